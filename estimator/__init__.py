@@ -1,0 +1,1 @@
+"""The paper's mathematics: formation, measurement graph, network model, Kalman filter."""

@@ -1,0 +1,76 @@
+"""The `mqs` command line: a thin layer that parses arguments and calls library functions.
+
+Each subcommand lives in its own module and registers itself through `COMMANDS`; a command
+handler returns the process exit status. Errors meant for the user (bad files, bad values)
+derive from one of `USER_ERRORS` and are printed as a single line with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from gcs import __version__
+from gcs.errors import MqsError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [MqsError]
+    for module, name in (
+        ("estimator.errors", "EstimatorError"),
+        ("vehicle_sim.errors", "VehicleError"),
+        ("mavwire.errors", "WireError"),
+    ):
+        try:
+            mod = __import__(module, fromlist=[name])
+            errors.append(getattr(mod, name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(errors)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    print(
+        "mqs run: the mission engine does not exist yet in this version; "
+        "nothing was simulated. Available today: mqs --version, mqs --help."
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mqs",
+        description=(
+            "Multi-quadcopter SITL over MAVLink: continuum-deformation coordination "
+            "with cooperative localization."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"mqs {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    run = sub.add_parser("run", help="run the mission on a scenario (default: embedded)")
+    run.set_defaults(handler=_cmd_run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler: Handler | None = getattr(args, "handler", None)
+    if handler is None:
+        parser.print_help()
+        return 0
+    try:
+        return handler(args)
+    except _user_errors() as exc:
+        print(f"mqs {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mqs {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,9 @@
+"""Errors the ground station raises for bad input; the CLI turns each into one line and exit 2."""
+
+
+class MqsError(Exception):
+    """Base of every user-facing error of the ground station (bad scenario, bad file, bad value)."""
+
+
+class ScenarioError(MqsError, ValueError):
+    """A scenario file or value is invalid; the message names the file, key and value."""

@@ -1,0 +1,1 @@
+"""The wire: MAVLink dialect, generated bindings, codec, endpoints, signing, lockstep clock."""

@@ -1,0 +1,1 @@
+"""One simulated quadcopter (or a batch): parameters, dynamics, controller, rotors, sensors."""
