@@ -1,0 +1,1 @@
+"""pymavlink bindings generated from ``mavwire/dialect/mqs.xml``; do not edit (regenerate)."""
