@@ -7,3 +7,11 @@ class MqsError(Exception):
 
 class ScenarioError(MqsError, ValueError):
     """A scenario file or value is invalid; the message names the file, key and value."""
+
+
+class LogError(MqsError, ValueError):
+    """An MCAP log cannot be written, read or recovered; the message names the file and why."""
+
+
+class PlanningError(MqsError, ValueError):
+    """No admissible plan: start or goal blocked, no grid path, or a degenerate trajectory."""
