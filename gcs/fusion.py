@@ -1,0 +1,108 @@
+"""The fusion center's per-step logic, shared by the in-process engine and the SITL process.
+
+Each step it (1) gathers the measurements that arrived into the filter's measurement array,
+(2) runs the Kalman filter, (3) computes every vehicle's setpoint: leaders fly the planned
+homogeneous-transformation trajectory, followers fly Σ α_ij x̂_j built from the *estimated*
+leader states (the paper's follower law), and (4) hands every vehicle its own estimated position
+and velocity, which is what its controller feeds back (followers have no GPS).
+
+The fusion center never sees ground truth; it only sees measurements.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.kalman import make_filter
+from estimator.network import NetworkModel, build_network
+from gcs.planning.trajectory import LeaderTrajectory
+from gcs.scenario import Scenario
+from mavwire.codec import to_wire_precision
+
+
+@dataclass(frozen=True)
+class FusionOutput:
+    """What one fusion step produced. Arrays are already rounded to wire precision where they
+    will cross the wire (ref, fb_pos_m, fb_vel_m_s), so both engines hand vehicles the same bits.
+    """
+
+    step: int
+    t_s: float
+    estimate: np.ndarray  # (3, 4, N) posterior, full precision
+    p_diag: np.ndarray  # (3, 4, N) posterior covariance diagonal
+    ref: np.ndarray  # (N, 5, 3) setpoint orders 0..4, ENU
+    fb_pos_m: np.ndarray  # (N, 3) each vehicle's own estimated position
+    fb_vel_m_s: np.ndarray  # (N, 3) each vehicle's own estimated velocity
+    lead: np.ndarray  # (3, 5, 3) planned leader reference at t_s
+
+
+def initial_estimate(trajectory: LeaderTrajectory, h: np.ndarray) -> np.ndarray:
+    """The filter's starting point: the planned desired configuration at t = 0 (3, 4, N)."""
+    lead0 = trajectory.leader_reference(0.0)  # (3, 5, 3)
+    return np.einsum("nl,aol->aon", h, lead0[:, :4, :])
+
+
+class FusionCenter:
+    """Runs the network Kalman filter and produces setpoints; one instance per run."""
+
+    def __init__(self, scenario: Scenario, trajectory: LeaderTrajectory) -> None:
+        self.scenario = scenario
+        self.trajectory = trajectory
+        self.model: NetworkModel = build_network(
+            scenario.formation, scenario.graph, scenario.gains, scenario.measured_orders
+        )
+        self.h = np.asarray(scenario.formation.H)  # (N, 3)
+        self.alpha = np.asarray(scenario.formation.alpha)  # (N-3, 3)
+        self.n_agents = scenario.formation.n_agents
+        self.n_orders = len(scenario.measured_orders)
+        self.n_rows = scenario.graph.n_rows
+        self.rows = [np.asarray(scenario.graph.rows_of(i)) for i in range(self.n_agents)]
+        x0 = initial_estimate(trajectory, self.h)
+        self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
+        self._lead_prev: np.ndarray | None = None
+
+    def empty_measurements(self) -> tuple[np.ndarray, np.ndarray]:
+        """A zeroed measurement array (3, n_orders, m0) and an all-missing row mask."""
+        return (
+            np.zeros((3, self.n_orders, self.n_rows)),
+            np.zeros(self.n_rows, dtype=bool),
+        )
+
+    def put(self, y: np.ndarray, mask: np.ndarray, agent: int, z: np.ndarray) -> None:
+        """Place agent `agent`'s measurement `z` (n_orders, rows, 3) into y and mark it."""
+        rows = self.rows[agent]
+        y[:, :, rows] = z.transpose(2, 0, 1)
+        mask[rows] = True
+
+    def assemble(self, measurements: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Measurements by agent index → (y, mask) for the filter."""
+        y, mask = self.empty_measurements()
+        for agent, z in measurements.items():
+            self.put(y, mask, agent, z)
+        return y, mask
+
+    def step(self, k: int, y: np.ndarray, mask: np.ndarray) -> FusionOutput:
+        """Filter step k (time k·Δt) on the rows that arrived, then every vehicle's setpoint."""
+        t_s = k * self.scenario.dt_s
+        x = self.filter.step(self._lead_prev, y, mask)
+        lead = self.trajectory.leader_reference(t_s)
+        ref = np.empty((self.n_agents, 5, 3))
+        # leaders: the planned trajectory, orders 0..4
+        ref[:3] = lead.transpose(2, 1, 0)
+        # followers: Σ_j α_ij x̂_j for orders 0..3 from the estimated leaders; snap from the plan
+        ref[3:, :4, :] = np.einsum("fl,aol->foa", self.alpha, x[:, :, :3])
+        ref[3:, 4, :] = np.einsum("fl,al->fa", self.alpha, lead[:, 4, :])
+        self._lead_prev = lead
+        return FusionOutput(
+            step=k,
+            t_s=t_s,
+            estimate=x.copy(),
+            p_diag=self.filter.p_diag.copy(),
+            ref=to_wire_precision(ref),
+            fb_pos_m=to_wire_precision(x[:, 0, :].T),
+            fb_vel_m_s=to_wire_precision(x[:, 1, :].T),
+            lead=lead,
+        )

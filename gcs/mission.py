@@ -1,0 +1,80 @@
+"""A whole mission as one library call: plan, find T* (unless T is given), fly, report.
+
+`mqs plan` and `mqs run` are thin layers over `plan_mission` and `run_main`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from gcs.engine import RunObserver, RunResult, run_mission
+from gcs.planning.plan import PlannedPath, plan_for_time, plan_path
+from gcs.scenario import Scenario
+from gcs.tstar import Candidate, TStarResult, find_tstar
+
+
+@dataclass
+class MissionPlan:
+    """The planned path, and T* with its search (or the T the user gave)."""
+
+    path: PlannedPath
+    total_time_s: float | None
+    tstar: TStarResult | None
+
+    def to_dict(self) -> dict:
+        return {
+            "waypoints_m": self.path.waypoints_m.tolist(),
+            "path_length_m": self.path.length_m,
+            "footprint_radius_m": self.path.footprint_radius_m,
+            "inflation_radius_m": self.path.inflation_radius_m,
+            "total_time_s": self.total_time_s,
+            "tstar": None if self.tstar is None else self.tstar.to_dict(),
+        }
+
+
+def plan_mission(
+    scenario: Scenario,
+    total_time_s: float | None = None,
+    *,
+    progress: Callable[[Candidate], None] | None = None,
+) -> MissionPlan:
+    """A* path, then T*: the given T, the scenario's mission.total_time_s, or a bisection."""
+    path = plan_path(scenario)
+    t = total_time_s if total_time_s is not None else scenario.total_time_s
+    if t is not None:
+        return MissionPlan(path, t, None)
+    ts = find_tstar(scenario, path, progress=progress)
+    return MissionPlan(path, ts.t_star_s, ts)
+
+
+@dataclass
+class MissionResult:
+    plan: MissionPlan
+    run: RunResult | None
+
+    def to_dict(self) -> dict:
+        return {
+            "plan": self.plan.to_dict(),
+            "run": None if self.run is None else self.run.to_dict(),
+        }
+
+
+def run_main(
+    scenario: Scenario,
+    total_time_s: float | None = None,
+    *,
+    noise_free: bool = False,
+    observers: Sequence[RunObserver] = (),
+    plan_progress: Callable[[Candidate], None] | None = None,
+    run_progress: Callable[[int, int], None] | None = None,
+) -> MissionResult:
+    """Plan, then fly the mission at T* (or the given T) with the in-process engine."""
+    plan = plan_mission(scenario, total_time_s, progress=plan_progress)
+    if plan.total_time_s is None:
+        return MissionResult(plan, None)
+    traj = plan_for_time(plan.path, scenario, plan.total_time_s).trajectory
+    run = run_mission(
+        scenario, traj, noise_free=noise_free, observers=observers, progress=run_progress
+    )
+    return MissionResult(plan, run)

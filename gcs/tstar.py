@@ -1,0 +1,147 @@
+"""T*: the shortest total time that keeps the mission safe, by the paper's bisection.
+
+The paper starts from a large T for which both safety conditions hold and bisects on T until a
+condition is violated. A longer T means smaller snap of S_L, hence smaller tracking error and
+lower rotor speeds, so feasibility is taken as monotone in T. Every candidate runs with the same
+seed (common random numbers), so candidates differ only in T.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from gcs.engine import RunResult, run_mission
+from gcs.planning.plan import PlannedPath, plan_for_time
+from gcs.safety import Violation
+from gcs.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One bisection probe: the total time tried and what happened."""
+
+    total_time_s: float
+    feasible: bool
+    first_violation: Violation | None
+    steps_run: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return {
+            "total_time_s": self.total_time_s,
+            "feasible": self.feasible,
+            "first_violation": None
+            if self.first_violation is None
+            else self.first_violation.to_dict(),
+            "steps_run": self.steps_run,
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+@dataclass
+class TStarResult:
+    """T* (None when no T in the range is feasible), the binding condition, every candidate."""
+
+    t_star_s: float | None
+    binding_condition: str | None
+    reason: str
+    t_min_s: float
+    t_max_s: float
+    tolerance_s: float
+    noise_free: bool
+    candidates: list[Candidate] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {
+            "t_star_s": self.t_star_s,
+            "binding_condition": self.binding_condition,
+            "reason": self.reason,
+            "t_min_s": self.t_min_s,
+            "t_max_s": self.t_max_s,
+            "tolerance_s": self.tolerance_s,
+            "noise_free": self.noise_free,
+            "candidates": [c.to_dict() for c in self.candidates],
+        }
+
+
+def _probe(
+    scenario: Scenario, path: PlannedPath, total_time_s: float, noise_free: bool
+) -> tuple[Candidate, RunResult]:
+    plan = plan_for_time(path, scenario, total_time_s)
+    result = run_mission(
+        scenario,
+        plan.trajectory,
+        noise_free=noise_free,
+        stop_on_violation=True,
+        record=False,
+    )
+    cand = Candidate(
+        total_time_s=total_time_s,
+        feasible=result.feasible,
+        first_violation=result.first_violation,
+        steps_run=result.steps_run,
+        wall_time_s=result.wall_time_s,
+    )
+    return cand, result
+
+
+def find_tstar(
+    scenario: Scenario,
+    path: PlannedPath,
+    *,
+    t_min_s: float | None = None,
+    t_max_s: float | None = None,
+    tolerance_s: float | None = None,
+    noise_free: bool | None = None,
+    progress: Callable[[Candidate], None] | None = None,
+) -> TStarResult:
+    """Bisect T in [t_min, t_max] (scenario's [tstar] table by default) to `tolerance_s`.
+
+    Returns T* = the smallest feasible T found, so that T* − tolerance is infeasible (or T* is
+    t_min itself when t_min is already feasible). If t_max is infeasible the result says so.
+    """
+    spec = scenario.tstar
+    lo = spec.t_min_s if t_min_s is None else t_min_s
+    hi = spec.t_max_s if t_max_s is None else t_max_s
+    tol = spec.tolerance_s if tolerance_s is None else tolerance_s
+    nf = spec.noise_free if noise_free is None else noise_free
+    res = TStarResult(None, None, "", lo, hi, tol, nf)
+
+    def probe(t: float) -> Candidate:
+        cand, _ = _probe(scenario, path, t, nf)
+        res.candidates.append(cand)
+        if progress is not None:
+            progress(cand)
+        return cand
+
+    top = probe(hi)
+    if not top.feasible:
+        v = top.first_violation
+        res.binding_condition = None if v is None else v.condition
+        res.reason = (
+            f"no feasible T in [{lo:g}, {hi:g}] s: even T = {hi:g} s fails"
+            + ("" if v is None else f" ({v.describe()})")
+            + "; raise tstar.t_max_s or relax the safety limits"
+        )
+        return res
+    bottom = probe(lo)
+    if bottom.feasible:
+        res.t_star_s = lo
+        res.reason = f"the lower bound T = {lo:g} s is already feasible; lower tstar.t_min_s"
+        return res
+    infeasible = bottom
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        cand = probe(mid)
+        if cand.feasible:
+            hi = mid
+        else:
+            lo, infeasible = mid, cand
+    res.t_star_s = hi
+    v = infeasible.first_violation
+    res.binding_condition = None if v is None else v.condition
+    res.reason = f"T* = {hi:.6g} s feasible, T = {lo:.6g} s infeasible" + (
+        "" if v is None else f" ({v.describe()})"
+    )
+    return res
