@@ -1,0 +1,451 @@
+"""The three forms of the fusion-center filter, sharing one ``step`` interface.
+
+- :class:`AxisFilter` (default): the model splits exactly by axis and Q, R, the mask and the
+  gains are the same for every axis, so one 4N×4N covariance recursion serves all three axes,
+  whose states are updated together as the columns of a (3, 4N) array. The update uses the
+  information form P⁺ = (P⁻⁻¹ + Cᵀ C / r)⁻¹ because C has ~3× more rows than the state, so
+  two 4N Cholesky inversions beat one (len(orders)·m0)-sized solve; P⁻ ≥ Q keeps it well
+  conditioned. Joseph's form, when asked, goes through the explicit gain instead.
+- :class:`FullFilter`: the paper's 12N recursion written literally with A_SYS, B_SYS, C_SYS.
+- :class:`SteadyStateFilter`: the converged posterior covariance P⁺∞ from the Riccati
+  equation, so the gain is fixed: K = P⁺∞ Cᵀ / r.
+"""
+
+import numpy as np
+import scipy.sparse
+from scipy.linalg import lapack
+
+from estimator.errors import FilterError
+from estimator.kalman import FilterSettings, predict, update
+from estimator.layout import full_to_state, lead_to_full, measurements_to_full
+from estimator.network import N_ORDERS, NetworkModel, discretise, discretise_matrices
+from estimator.riccati import SteadyStateCache
+
+# Sparse F and C pay off once the state is a few hundred long.
+_SPARSE_MIN_AGENTS = 40
+# Above this, the steady form applies P⁺∞ and sparse Cᵀ instead of a dense n×m gain.
+_STEADY_DENSE_MAX_AGENTS = 96
+DEFAULT_STEADY_CACHE = SteadyStateCache()
+
+
+def _spd_inverse(a: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite matrix by Cholesky (LAPACK potrf/potri)."""
+    c, info = lapack.dpotrf(a, lower=0, clean=1)
+    if info != 0:
+        raise FilterError(f"covariance lost positive definiteness (potrf info={info})")
+    inv, info = lapack.dpotri(c, lower=0)
+    if info != 0:
+        raise FilterError(f"covariance inversion failed (potri info={info})")
+    # potri fills the upper triangle; clean=1 left the lower one zero.
+    return inv + np.triu(inv, 1).T
+
+
+class BaseFilter:
+    """Shared input checking, state layout and inspection.
+
+    Attributes after each ``step``: ``x`` (3, 4, N) posterior, ``p_diag`` (3, 4, N)
+    posterior variances, ``x_prior`` (3, 4, N), ``innovation`` (3, len(orders), m0) with NaN
+    in rows that did not arrive, ``gain`` (the last update's gain over the rows used), ``k``
+    (steps taken).
+    """
+
+    def __init__(
+        self, model: NetworkModel, dt_s: float, settings: FilterSettings, x0: np.ndarray
+    ) -> None:
+        if not isinstance(model, NetworkModel):
+            raise FilterError(f"model must be a NetworkModel, got {type(model).__name__}")
+        self.model = model
+        self.settings = settings
+        self.discrete = discretise(model, dt_s, settings.discretisation)
+        self.n_agents = model.n_agents
+        self.m0 = model.graph.n_rows
+        self.n_orders = len(model.orders)
+        self.n_states = N_ORDERS * self.n_agents
+        self._q_var = float(settings.process_sigma) ** 2
+        self._r_var = float(settings.measurement_sigma) ** 2
+        x0_arr = np.asarray(x0, dtype=float)
+        if x0_arr.shape != (3, N_ORDERS, self.n_agents):
+            raise FilterError(f"x0 must have shape (3, 4, {self.n_agents}), got {x0_arr.shape}")
+        if not np.all(np.isfinite(x0_arr)):
+            raise FilterError("x0 has non-finite entries")
+        self._x0 = x0_arr
+        self._all_rows_mask = np.ones(self.m0, dtype=bool)
+        self._row_cache: dict[bytes, np.ndarray] = {}
+        self.k = 0
+
+    # ----- input checking -------------------------------------------------------------
+    def _check_step(
+        self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None
+    ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
+        ut = None
+        if lead_prev is not None:
+            lead = np.asarray(lead_prev, dtype=float)
+            if lead.ndim != 3 or lead.shape[0] != 3 or lead.shape[2] != 3 or lead.shape[1] < 4:
+                raise FilterError(
+                    f"lead_prev must have shape (3, 5, 3) or (3, 4, 3), got {lead.shape}"
+                )
+            ut = lead[:, :N_ORDERS, :].reshape(3, 4 * 3)
+            if not np.all(np.isfinite(ut)):
+                raise FilterError("lead_prev has non-finite entries")
+        y_arr = np.asarray(y, dtype=float)
+        if y_arr.shape != (3, self.n_orders, self.m0):
+            raise FilterError(
+                f"y must have shape (3, {self.n_orders}, {self.m0}) (axis, measured order, C0 "
+                f"row), got {y_arr.shape}"
+            )
+        if mask is not None:
+            mask_arr = np.asarray(mask)
+            if mask_arr.shape != (self.m0,) or mask_arr.dtype != bool:
+                raise FilterError(
+                    f"mask must be a bool array of shape ({self.m0},), got "
+                    f"{mask_arr.dtype} {mask_arr.shape}"
+                )
+            if mask_arr.all():
+                mask_arr = None
+        else:
+            mask_arr = None
+        arrived = y_arr if mask_arr is None else y_arr[:, :, mask_arr]
+        if not np.all(np.isfinite(arrived)):
+            bad = np.argwhere(~np.isfinite(y_arr))[0]
+            raise FilterError(
+                f"y has a non-finite value in a row that arrived (axis {bad[0]}, order index "
+                f"{bad[1]}, C0 row {bad[2]}); mark missing rows False in mask"
+            )
+        return ut, y_arr.reshape(3, self.n_orders * self.m0), mask_arr
+
+    def _axis_rows(self, mask: np.ndarray | None) -> np.ndarray:
+        """Indices into the per-axis output (order block, C0 row) of the rows that arrived."""
+        key = b"all" if mask is None else mask.tobytes()
+        rows = self._row_cache.get(key)
+        if rows is None:
+            m = self._all_rows_mask if mask is None else mask
+            idx = np.flatnonzero(m)
+            rows = np.concatenate([k * self.m0 + idx for k in range(self.n_orders)])
+            self._row_cache[key] = rows
+        return rows
+
+    def _rows_to_layout(self, values_t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        out = np.full((3, self.n_orders * self.m0), np.nan)
+        out[:, rows] = values_t
+        return out.reshape(3, self.n_orders, self.m0)
+
+
+class AxisFilter(BaseFilter):
+    """Per-axis time-varying Kalman filter with one shared covariance (the default form)."""
+
+    def __init__(
+        self,
+        model: NetworkModel,
+        dt_s: float,
+        settings: FilterSettings,
+        x0: np.ndarray,
+        *,
+        sparse: bool | None = None,
+    ) -> None:
+        super().__init__(model, dt_s, settings, x0)
+        self.sparse = self.n_agents >= _SPARSE_MIN_AGENTS if sparse is None else bool(sparse)
+        f, g, c = self.discrete.f_axis, self.discrete.g_axis, model.c_axis
+        if self.sparse:
+            self._f = scipy.sparse.csr_array(f)
+            self._g = scipy.sparse.csr_array(g)
+            self._c = scipy.sparse.csr_array(c)
+        else:
+            self._f, self._g, self._c = np.array(f), np.array(g), np.array(c)
+        self._ft = np.ascontiguousarray(f.T)
+        self._gt = np.ascontiguousarray(g.T)
+        self._info_cache: dict[bytes, tuple[object, np.ndarray]] = {}
+        self._xt = self._x0.reshape(3, self.n_states).copy()
+        self.p_post = (settings.initial_sigma**2) * np.eye(self.n_states)
+        self.p_prior = self.p_post.copy()
+        self._xt_prior = self._xt.copy()
+        self._nu = np.zeros((3, 0))
+        self._rows = np.zeros(0, dtype=int)
+        self._k_gain: np.ndarray | None = None
+
+    def _measurement(self, mask: np.ndarray | None) -> tuple[object, np.ndarray]:
+        """(C rows that arrived, Cᵀ C / r for them), cached per mask."""
+        key = b"all" if mask is None else mask.tobytes()
+        hit = self._info_cache.get(key)
+        if hit is None:
+            rows = self._axis_rows(mask)
+            cu = self._c[rows]
+            j = (cu.T @ cu) / self._r_var
+            j = j.toarray() if scipy.sparse.issparse(j) else np.asarray(j)
+            hit = (cu, j)
+            self._info_cache[key] = hit
+        return hit
+
+    def step(
+        self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Predict with the previous step's leader input (skip if None), update with ``y``.
+
+        Args:
+            lead_prev: (3, 5, 3) leader orders of step k−1, or None at k = 0.
+            y: (3, len(orders), m0) measurements of step k.
+            mask: (m0,) bool, the C0 rows that arrived (None: all).
+
+        Returns:
+            The posterior estimate (3, 4, N).
+        """
+        ut, yt, mask = self._check_step(lead_prev, y, mask)
+        if ut is not None:
+            if self.sparse:
+                xp = (self._f @ self._xt.T).T + ut @ self._gt
+                fp = self._f @ self.p_post
+                pp = (self._f @ fp.T).T
+            else:
+                xp = self._xt @ self._ft + ut @ self._gt
+                pp = self._f @ self.p_post @ self._ft
+            pp = 0.5 * (pp + pp.T)
+            pp[np.diag_indices_from(pp)] += self._q_var
+        else:
+            xp, pp = self._xt, self.p_post
+        rows = self._axis_rows(mask)
+        cu, j = self._measurement(mask)
+        nu = yt[:, rows] - (cu @ xp.T).T
+        if rows.size == 0:
+            post, xt, k_gain = pp, xp, np.zeros((self.n_states, 0))
+        elif self.settings.joseph:
+            cu_d = cu.toarray() if scipy.sparse.issparse(cu) else cu
+            s = cu_d @ pp @ cu_d.T
+            s[np.diag_indices_from(s)] += self._r_var
+            k_gain = np.linalg.solve(s, cu_d @ pp).T  # K = P⁻ Cᵀ S⁻¹ (S symmetric)
+            ikc = np.eye(self.n_states) - k_gain @ cu_d
+            # Joseph: stays symmetric positive definite even with a rounded gain.
+            post = ikc @ pp @ ikc.T + self._r_var * (k_gain @ k_gain.T)
+            post = 0.5 * (post + post.T)
+            xt = xp + nu @ k_gain.T
+        else:
+            post = _spd_inverse(_spd_inverse(pp) + j)
+            corr = (cu.T @ nu.T).T
+            xt = xp + (corr @ post) / self._r_var  # K ν = P⁺ Cᵀ ν / r
+            k_gain = None
+        self._xt_prior, self.p_prior, self.p_post, self._xt = xp, pp, post, xt
+        self._nu, self._rows, self._k_gain, self._cu = nu, rows, k_gain, cu
+        self.k += 1
+        return self.x
+
+    @property
+    def x(self) -> np.ndarray:
+        """Posterior estimate (3, 4, N)."""
+        return self._xt.reshape(3, N_ORDERS, self.n_agents).copy()
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        """Last prior (3, 4, N) (the posterior of the previous step on the first update)."""
+        return self._xt_prior.reshape(3, N_ORDERS, self.n_agents).copy()
+
+    @property
+    def p_diag(self) -> np.ndarray:
+        """Posterior variances (3, 4, N), equal for the three axes."""
+        d = np.diag(self.p_post).reshape(N_ORDERS, self.n_agents)
+        return np.broadcast_to(d, (3, N_ORDERS, self.n_agents)).copy()
+
+    @property
+    def innovation(self) -> np.ndarray:
+        """Last innovation y − C x⁻ (3, len(orders), m0), NaN where a row did not arrive."""
+        return self._rows_to_layout(self._nu, self._rows)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """Last gain per axis, (4N, rows used), columns in ``innovation`` row order."""
+        if self._k_gain is not None:
+            return self._k_gain.copy()
+        cu = self._cu.toarray() if scipy.sparse.issparse(self._cu) else self._cu
+        return (self.p_post @ cu.T) / self._r_var
+
+
+class FullFilter(BaseFilter):
+    """The paper's 12N filter written with A_SYS, B_SYS, C_SYS (the reference form)."""
+
+    def __init__(
+        self, model: NetworkModel, dt_s: float, settings: FilterSettings, x0: np.ndarray
+    ) -> None:
+        super().__init__(model, dt_s, settings, x0)
+        self._F, self._G = discretise_matrices(
+            np.asarray(model.a_sys),
+            np.asarray(model.b_sys),
+            self.discrete.dt_s,
+            settings.discretisation,
+        )
+        self._C = np.asarray(model.c_sys)
+        n12 = 3 * self.n_states
+        self._Q = self._q_var * np.eye(n12)
+        self._xv = np.asarray(self._x0).transpose(1, 0, 2).reshape(n12).copy()
+        self.p_post = (settings.initial_sigma**2) * np.eye(n12)
+        self.p_prior = self.p_post.copy()
+        self._x_prior = self._xv.copy()
+        self._last: object = None
+        self._rows_full = np.zeros(0, dtype=int)
+
+    def _full_rows(self, mask: np.ndarray | None) -> np.ndarray:
+        m = self._all_rows_mask if mask is None else mask
+        idx = np.flatnonzero(m)
+        return np.concatenate(
+            [(k * 3 + a) * self.m0 + idx for k in range(self.n_orders) for a in range(3)]
+        )
+
+    def step(
+        self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Same contract as :meth:`AxisFilter.step`."""
+        ut, _, mask = self._check_step(lead_prev, y, mask)
+        if ut is not None:
+            u = lead_to_full(np.asarray(lead_prev, dtype=float))
+            xp, pp = predict(self._xv, self.p_post, self._F, self._Q, self._G, u)
+        else:
+            xp, pp = self._xv, self.p_post
+        rows = self._full_rows(mask)
+        z = measurements_to_full(np.asarray(y, dtype=float))[rows]
+        res = update(
+            xp,
+            pp,
+            z,
+            self._C[rows],
+            self._r_var * np.eye(rows.size),
+            joseph=self.settings.joseph,
+        )
+        self._x_prior, self.p_prior = xp, pp
+        self._xv, self.p_post, self._last, self._rows_full = res.x, res.P, res, rows
+        self.k += 1
+        return self.x
+
+    @property
+    def x(self) -> np.ndarray:
+        """Posterior estimate (3, 4, N)."""
+        return full_to_state(self._xv, self.n_agents).copy()
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        """Last prior (3, 4, N)."""
+        return full_to_state(self._x_prior, self.n_agents).copy()
+
+    @property
+    def p_diag(self) -> np.ndarray:
+        """Posterior variances (3, 4, N)."""
+        return full_to_state(np.diag(self.p_post), self.n_agents).copy()
+
+    @property
+    def innovation(self) -> np.ndarray:
+        """Last innovation (3, len(orders), m0), NaN where a row did not arrive."""
+        full = np.full(3 * self.n_orders * self.m0, np.nan)
+        if self._last is not None:
+            full[self._rows_full] = self._last.innovation
+        return full.reshape(self.n_orders, 3, self.m0).transpose(1, 0, 2).copy()
+
+    @property
+    def gain(self) -> np.ndarray:
+        """Last gain (12N, rows used), rows in the paper's C_SYS order."""
+        return np.zeros((3 * self.n_states, 0)) if self._last is None else self._last.K.copy()
+
+
+class SteadyStateFilter(BaseFilter):
+    """Fixed-gain filter with the Riccati steady state (posterior covariance P⁺∞).
+
+    Missing rows: the update uses the columns of K = P⁺∞ Cᵀ / r for the rows that arrived,
+    which is no longer the optimal gain for that step (the time-varying forms are).
+    """
+
+    def __init__(
+        self,
+        model: NetworkModel,
+        dt_s: float,
+        settings: FilterSettings,
+        x0: np.ndarray,
+        *,
+        steady_cache: SteadyStateCache | None = None,
+        riccati_method: str = "auto",
+        dense: bool | None = None,
+    ) -> None:
+        super().__init__(model, dt_s, settings, x0)
+        cache = DEFAULT_STEADY_CACHE if steady_cache is None else steady_cache
+        f, g, c = self.discrete.f_axis, self.discrete.g_axis, np.asarray(model.c_axis)
+        self.p_prior, self.p_post = cache.get(f, c, self._q_var, self._r_var, riccati_method)
+        self.dense = self.n_agents <= _STEADY_DENSE_MAX_AGENTS if dense is None else bool(dense)
+        self._ft = np.ascontiguousarray(f.T)
+        self._gt = np.ascontiguousarray(g.T)
+        if self.dense:
+            k_gain = (self.p_post @ c.T) / self._r_var
+            ikc = np.eye(self.n_states) - k_gain @ c
+            self._phi_t = np.ascontiguousarray((ikc @ f).T)
+            self._gam_t = np.ascontiguousarray((ikc @ g).T)
+            self._k_t = np.ascontiguousarray(k_gain.T)
+            self._ct = np.ascontiguousarray(c.T)
+        else:
+            self._f = scipy.sparse.csr_array(f)
+            self._g = scipy.sparse.csr_array(g)
+            self._c = scipy.sparse.csr_array(c)
+            self._ct_sp = scipy.sparse.csr_array(c.T)
+            self._p_scaled = np.ascontiguousarray(self.p_post / self._r_var)
+        self._c_dense = c
+        self._xt = self._x0.reshape(3, self.n_states).copy()
+        self._prev = (self._xt.copy(), None, None, self._axis_rows(None))
+        self._p_diag = np.broadcast_to(
+            np.diag(self.p_post).reshape(N_ORDERS, self.n_agents), (3, N_ORDERS, self.n_agents)
+        )
+
+    def _prior_t(self, xt: np.ndarray, ut: np.ndarray | None) -> np.ndarray:
+        if ut is None:
+            return xt
+        return xt @ self._ft + ut @ self._gt
+
+    def step(
+        self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Same contract as :meth:`AxisFilter.step`, with the fixed steady-state gain."""
+        ut, yt, mask = self._check_step(lead_prev, y, mask)
+        xt = self._xt
+        rows = self._axis_rows(mask)
+        self._prev = (xt, ut, yt, rows)
+        if self.dense:
+            if mask is None and ut is not None:
+                # x⁺ = (I − KC) F x + (I − KC) G u + K y in one pass.
+                self._xt = xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
+            else:
+                xp = self._prior_t(xt, ut)
+                nu = yt[:, rows] - xp @ self._ct[:, rows]
+                self._xt = xp + nu @ self._k_t[rows]
+        else:
+            if ut is None:
+                xp = xt
+            else:
+                xp = (self._f @ xt.T).T + (self._g @ ut.T).T
+            cu = self._c if mask is None else self._c[rows]
+            nu = yt[:, rows] - (cu @ xp.T).T
+            corr = (cu.T @ nu.T).T
+            self._xt = xp + corr @ self._p_scaled  # K ν = P⁺∞ Cᵀ ν / r
+        self.k += 1
+        return self.x
+
+    @property
+    def x(self) -> np.ndarray:
+        """Posterior estimate (3, 4, N)."""
+        return self._xt.reshape(3, N_ORDERS, self.n_agents).copy()
+
+    @property
+    def x_prior(self) -> np.ndarray:
+        """Last prior (3, 4, N), recomputed on request (kept off the fast path)."""
+        xt, ut, _, _ = self._prev
+        return self._prior_t(xt, ut).reshape(3, N_ORDERS, self.n_agents)
+
+    @property
+    def p_diag(self) -> np.ndarray:
+        """Steady posterior variances (3, 4, N)."""
+        return self._p_diag.copy()
+
+    @property
+    def innovation(self) -> np.ndarray:
+        """Last innovation (3, len(orders), m0), NaN where a row did not arrive."""
+        xt, ut, yt, rows = self._prev
+        if yt is None:
+            return self._rows_to_layout(np.zeros((3, 0)), rows[:0])
+        xp = self._prior_t(xt, ut)
+        nu = yt[:, rows] - xp @ self._c_dense[rows].T
+        return self._rows_to_layout(nu, rows)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The steady gain per axis over the last step's rows, (4N, rows used)."""
+        rows = self._prev[3]
+        return (self.p_post @ self._c_dense[rows].T) / self._r_var

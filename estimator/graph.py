@@ -1,0 +1,199 @@
+"""Measurement graph: in-neighbour sets N_i and the matrix C0 of eq. (8).
+
+C0 has m0 = 3 + E rows: rows 0..2 are the leaders' absolute rows e_i; then, for each follower
+in ascending index and each of its in-neighbours in the listed order, one row e_j − e_i
+(follower i measures r_j − r_i). ``edges[r − 3] == (i, j)``.
+"""
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.errors import GraphError
+from estimator.formation import N_LEADERS
+
+
+@dataclass(frozen=True)
+class MeasurementGraph:
+    """Who measures whom.
+
+    Attributes:
+        n_agents: N.
+        in_neighbours: per agent, the 0-based in-neighbour indices; ``()`` for leaders.
+        edges: (follower, neighbour) pairs in C0 row order (rows 3, 4, …).
+        c0: (m0, N) measurement matrix.
+        n_rows: m0 = 3 + len(edges).
+    """
+
+    n_agents: int
+    in_neighbours: tuple[tuple[int, ...], ...]
+    edges: tuple[tuple[int, int], ...]
+    c0: np.ndarray
+    n_rows: int
+
+    def rows_of(self, agent: int) -> tuple[int, ...]:
+        """C0 row indices carrying agent ``agent``'s own measurements (0-based index)."""
+        if not 0 <= agent < self.n_agents:
+            raise GraphError(f"agent index {agent} is outside 0..{self.n_agents - 1}")
+        if agent < N_LEADERS:
+            return (agent,)
+        return tuple(N_LEADERS + r for r, (i, _) in enumerate(self.edges) if i == agent)
+
+    def c0_rows_of(self, agent: int) -> np.ndarray:
+        """The C0 rows of one agent, shape (rows, N)."""
+        return self.c0[list(self.rows_of(agent))]
+
+
+def proximity_in_neighbours(ref_xy_m: object, n_neighbours: int = 3) -> tuple[tuple[int, ...], ...]:
+    """Each follower's ``n_neighbours`` nearest agents in the reference configuration.
+
+    Distances are Euclidean in the x-y plane; ties go to the lower index. Leaders get ``()``.
+    """
+    ref = np.asarray(ref_xy_m, dtype=float)
+    if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < N_LEADERS:
+        raise GraphError(f"ref_xy_m must have shape (N ≥ 3, 2), got {ref.shape}")
+    n = ref.shape[0]
+    if isinstance(n_neighbours, bool) or not isinstance(n_neighbours, int | np.integer):
+        raise GraphError(f"n_neighbours must be an integer, got {n_neighbours!r}")
+    if n > N_LEADERS and not 1 <= n_neighbours <= n - 1:
+        raise GraphError(f"n_neighbours must be in 1..{n - 1} for N = {n}, got {n_neighbours}")
+    diff = ref[:, None, :] - ref[None, :, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    out: list[tuple[int, ...]] = [()] * N_LEADERS
+    for i in range(N_LEADERS, n):
+        d = dist[i].copy()
+        d[i] = np.inf
+        order = np.lexsort((np.arange(n), d))  # by distance, then by index
+        out.append(tuple(int(j) for j in order[:n_neighbours]))
+    return tuple(out)
+
+
+def _normalise_sets(
+    in_neighbours: Sequence[Sequence[int]] | Mapping[int, Sequence[int]], n: int
+) -> tuple[tuple[int, ...], ...]:
+    n_f = n - N_LEADERS
+    if isinstance(in_neighbours, Mapping):
+        keys = list(in_neighbours.keys())
+        for key in keys:
+            if isinstance(key, bool) or not isinstance(key, int | np.integer):
+                raise GraphError(f"in_neighbours key {key!r} must be a follower index")
+            if not N_LEADERS <= key < n:
+                raise GraphError(
+                    f"in_neighbours key {key} (agent {key + 1}) is not a follower; "
+                    f"followers are indices {N_LEADERS}..{n - 1}"
+                )
+        missing = [i + 1 for i in range(N_LEADERS, n) if i not in in_neighbours]
+        if missing:
+            raise GraphError(f"in_neighbours has no set for followers (agent ids) {missing}")
+        sets = [in_neighbours[i] for i in range(N_LEADERS, n)]
+    else:
+        sets = list(in_neighbours)
+        if len(sets) == n:  # one entry per agent: leaders' entries must be empty
+            for i in range(N_LEADERS):
+                if len(sets[i]) != 0:
+                    raise GraphError(
+                        f"leader {i + 1} must have no in-neighbours (it measures itself), "
+                        f"got {list(sets[i])}"
+                    )
+            sets = sets[N_LEADERS:]
+        elif len(sets) != n_f:
+            raise GraphError(
+                f"in_neighbours needs one set per follower ({n_f}) or per agent ({n}), "
+                f"got {len(sets)}"
+            )
+    out: list[tuple[int, ...]] = [()] * N_LEADERS
+    for i, raw in zip(range(N_LEADERS, n), sets, strict=True):
+        members = list(raw)
+        if len(members) < 1:
+            raise GraphError(f"follower {i + 1} has no in-neighbours; it needs at least 1")
+        seen: set[int] = set()
+        for j in members:
+            if isinstance(j, bool) or not isinstance(j, int | np.integer):
+                raise GraphError(f"follower {i + 1}: in-neighbour {j!r} is not an agent index")
+            j = int(j)
+            if not 0 <= j < n:
+                raise GraphError(
+                    f"follower {i + 1}: in-neighbour index {j} is unknown (valid 0..{n - 1})"
+                )
+            if j == i:
+                raise GraphError(f"follower {i + 1} lists itself as an in-neighbour")
+            if j in seen:
+                raise GraphError(f"follower {i + 1} lists in-neighbour agent {j + 1} twice")
+            seen.add(j)
+        out.append(tuple(int(j) for j in members))
+    return tuple(out)
+
+
+def unanchored_agents(n_agents: int, edges: Sequence[tuple[int, int]]) -> tuple[int, ...]:
+    """Agents with no chain of relative measurements to a leader (0-based, sorted).
+
+    The fusion center combines every row, so a chain may run either way along an edge: an
+    agent is anchored when its connected component of the measurement graph (edges taken
+    undirected) contains a leader. These are exactly the agents in ker C0.
+    """
+    adj: list[list[int]] = [[] for _ in range(n_agents)]
+    for i, j in edges:
+        adj[i].append(j)
+        adj[j].append(i)
+    anchored = [False] * n_agents
+    stack = list(range(min(N_LEADERS, n_agents)))
+    for s in stack:
+        anchored[s] = True
+    while stack:
+        v = stack.pop()
+        for w in adj[v]:
+            if not anchored[w]:
+                anchored[w] = True
+                stack.append(w)
+    return tuple(i for i in range(n_agents) if not anchored[i])
+
+
+def build_graph(
+    ref_xy_m: object,
+    in_neighbours: Sequence[Sequence[int]] | Mapping[int, Sequence[int]] | None = None,
+    n_neighbours: int = 3,
+    *,
+    require_localizable: bool = True,
+) -> MeasurementGraph:
+    """Build and validate the measurement graph.
+
+    Args:
+        ref_xy_m: (N, 2) reference positions (m); used for proximity and for N.
+        in_neighbours: None → the ``n_neighbours`` nearest agents (the paper's proximity
+            graph); else one sequence of 0-based indices per follower (or per agent, leaders
+            empty), or a mapping follower index → neighbours.
+        n_neighbours: neighbours per follower for the proximity graph.
+        require_localizable: raise if some follower has no chain of measurements to a
+            leader (always True in normal use; False only to study such graphs).
+
+    Raises:
+        GraphError: a neighbour that is the follower itself, unknown or repeated; an empty
+            set; wrong set count; an unlocalizable follower.
+    """
+    ref = np.asarray(ref_xy_m, dtype=float)
+    if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < N_LEADERS:
+        raise GraphError(f"ref_xy_m must have shape (N ≥ 3, 2), got {ref.shape}")
+    n = ref.shape[0]
+    if in_neighbours is None:
+        sets = proximity_in_neighbours(ref, n_neighbours)
+    else:
+        sets = _normalise_sets(in_neighbours, n)
+    edges = tuple((i, j) for i in range(N_LEADERS, n) for j in sets[i])
+    if require_localizable:
+        lost = unanchored_agents(n, edges)
+        if lost:
+            ids = [i + 1 for i in lost]
+            raise GraphError(
+                f"followers (agent ids) {ids} have no chain of relative measurements back to "
+                "a leader: they only measure each other, so their common position is "
+                "unobservable; add an in-neighbour linking them to the rest"
+            )
+    m0 = N_LEADERS + len(edges)
+    c0 = np.zeros((m0, n))
+    c0[np.arange(N_LEADERS), np.arange(N_LEADERS)] = 1.0
+    for r, (i, j) in enumerate(edges):
+        c0[N_LEADERS + r, j] += 1.0
+        c0[N_LEADERS + r, i] -= 1.0
+    c0.setflags(write=False)
+    return MeasurementGraph(n_agents=n, in_neighbours=sets, edges=edges, c0=c0, n_rows=m0)
