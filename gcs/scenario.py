@@ -1,0 +1,563 @@
+"""Scenario files: TOML parsed once into frozen, validated, typed objects.
+
+A scenario names everything a run needs: agents and their reference positions (relative to the
+formation point, see `gcs.planning.trajectory`), the measurement graph, quadcopter parameters,
+gains, Δt, noise, safety limits, obstacles, the planning problem and the T* search. Every error
+names the file, the dotted key and the value, and says what would be valid; unknown keys are
+rejected by name. Adding a table is one `_TABLES` entry plus its `_parse_*` function.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator.errors import EstimatorError
+from estimator.formation import Formation, build_formation
+from estimator.gains import OuterLoopGains
+from estimator.graph import MeasurementGraph, build_graph
+from estimator.kalman import FilterSettings
+from gcs.errors import PlanningError, ScenarioError
+from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
+from vehicle_sim.controller import YawGains
+from vehicle_sim.errors import VehicleError
+from vehicle_sim.params import QuadParams
+
+N_LEADERS = 3
+DEFORMATIONS = ("identity", "heading")
+VALID_ORDERS = (0, 1, 2, 3)
+# Grids larger than this take A* seconds to minutes; refuse them up front.
+MAX_GRID_NODES = 2_000_000
+_REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Truth-side noise: sensor σ (state units: m, m/s, m/s², m/s³, the same for every
+    measured order) and the acceleration disturbance σ (m/s²) held over each Δt."""
+
+    measurement_sigma: float
+    disturbance_accel_sigma_m_s2: float
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    """Safety limits: tracking-error bound δ (m), rotor limit (rad/s), vehicle radius ε (m)."""
+
+    delta_m: float = 0.5
+    omega_max_rad_s: float = 750.0
+    vehicle_radius_m: float = 0.2
+
+
+@dataclass(frozen=True, eq=False)
+class PlanningSpec:
+    """The formation point's planning problem (world frame ENU, m).
+
+    `deformation`: "identity" (Q = I) or "heading" (the formation turns to face each leg).
+    """
+
+    start_m: np.ndarray
+    goal_m: np.ndarray
+    bounds_min_m: np.ndarray
+    bounds_max_m: np.ndarray
+    grid_resolution_m: float
+    deformation: str = "identity"
+
+
+@dataclass(frozen=True)
+class TStarSpec:
+    """Bisection bracket and tolerance for the optimal total time T* (s)."""
+
+    t_min_s: float
+    t_max_s: float
+    tolerance_s: float
+    noise_free: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A parsed, validated scenario. Agent order is id order (index i = id − 1, 0..2 leaders)."""
+
+    source: str
+    text: str
+    seed: int
+    dt_s: float
+    total_time_s: float | None
+    agent_ids: tuple[int, ...]
+    ref_xy_m: np.ndarray
+    formation: Formation
+    graph: MeasurementGraph
+    quad: QuadParams
+    gains: OuterLoopGains
+    yaw_gains: YawGains
+    snap_feedforward: bool
+    measured_orders: tuple[int, ...]
+    filter: FilterSettings
+    noise: NoiseSpec
+    safety: SafetySpec
+    planning: PlanningSpec
+    obstacles: tuple[Obstacle, ...]
+    tstar: TStarSpec
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_ids)
+
+
+# --------------------------------------------------------------------------------------------
+# A table reader that tracks the dotted key, checks types, and rejects unknown keys.
+
+
+def _show(value: object) -> str:
+    return repr(value) if not isinstance(value, dict) else "{…}"
+
+
+class _Table:
+    def __init__(self, data: dict[str, Any], key: str, source: str) -> None:
+        self.data, self.key, self.source = data, key, source
+        self._used: set[str] = set()
+
+    def dotted(self, name: str) -> str:
+        return f"{self.key}.{name}" if self.key else name
+
+    def error(self, name: str, value: object, valid: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {self.dotted(name)} = {_show(value)}: {valid}")
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def get(self, name: str, default: object = _REQUIRED) -> Any:
+        self._used.add(name)
+        if name in self.data:
+            return self.data[name]
+        if default is _REQUIRED:
+            where = f"[{self.key}]" if self.key else "the top level"
+            raise ScenarioError(f"{self.source}: missing key {self.dotted(name)} in {where}")
+        return default
+
+    def number(
+        self,
+        name: str,
+        default: object = _REQUIRED,
+        *,
+        low: float | None = None,
+        low_open: bool = True,
+    ) -> float:
+        """A finite real number; with `low`, it must exceed it (or reach it if not low_open)."""
+        value = self.get(name, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.error(name, value, "must be a number")
+        if not math.isfinite(value):
+            raise self.error(name, value, "must be finite")
+        if low is not None and (value <= low if low_open else value < low):
+            raise self.error(name, value, f"must be {'>' if low_open else '>='} {low:g}")
+        return float(value)
+
+    def integer(self, name: str, default: object = _REQUIRED, *, low: int | None = None) -> int:
+        value = self.get(name, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, value, "must be an integer")
+        if low is not None and value < low:
+            raise self.error(name, value, f"must be an integer >= {low}")
+        return int(value)
+
+    def boolean(self, name: str, default: object = _REQUIRED) -> bool:
+        value = self.get(name, default)
+        if not isinstance(value, bool):
+            raise self.error(name, value, "must be true or false")
+        return value
+
+    def choice(self, name: str, choices: tuple[str, ...], default: object = _REQUIRED) -> str:
+        value = self.get(name, default)
+        if value not in choices:
+            raise self.error(name, value, f"must be one of {', '.join(map(repr, choices))}")
+        return str(value)
+
+    def string(self, name: str, default: object = _REQUIRED) -> str:
+        value = self.get(name, default)
+        if not isinstance(value, str):
+            raise self.error(name, value, "must be a string")
+        return value
+
+    def vector(self, name: str, length: int, default: object = _REQUIRED) -> np.ndarray:
+        value = self.get(name, default)
+        ok = isinstance(value, list) and len(value) == length
+        ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        if not ok:
+            raise self.error(name, value, f"must be a list of {length} numbers")
+        arr = np.array(value, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise self.error(name, value, "must be finite")
+        arr.setflags(write=False)
+        return arr
+
+    def table(self, name: str, required: bool = False) -> _Table:
+        value = self.get(name, _REQUIRED if required else {})
+        if not isinstance(value, dict):
+            raise self.error(name, value, "must be a table")
+        return _Table(value, self.dotted(name), self.source)
+
+    def tables(self, name: str, required: bool = False) -> list[_Table]:
+        value = self.get(name, _REQUIRED if required else [])
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise self.error(name, value, f"must be an array of tables, written [[{name}]]")
+        return [_Table(v, f"{self.dotted(name)}[{k}]", self.source) for k, v in enumerate(value)]
+
+    def finish(self) -> None:
+        """Reject every key that no parser read, naming it and the valid keys."""
+        unknown = [k for k in self.data if k not in self._used]
+        if unknown:
+            where = f"[{self.key}]" if self.key else "the top level"
+            valid = ", ".join(sorted(self._used)) or "none"
+            raise ScenarioError(
+                f"{self.source}: unknown key {self.dotted(unknown[0])!r} in {where}; "
+                f"valid keys there: {valid}"
+            )
+
+
+def _build(table: _Table, what: str, make: Callable[[], Any]) -> Any:
+    """Construct another package's object, turning its validation error into a ScenarioError."""
+    try:
+        return make()
+    except (EstimatorError, VehicleError, PlanningError) as exc:
+        raise ScenarioError(f"{table.source}: [{table.key}] {what}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Tables.
+
+
+@dataclass(frozen=True)
+class _Agents:
+    ids: tuple[int, ...]
+    ref_xy_m: np.ndarray
+
+
+def _parse_agents(root: _Table) -> _Agents:
+    rows = root.tables("agents", required=True)
+    if len(rows) < N_LEADERS:
+        raise root.error("agents", f"{len(rows)} agents", "needs at least the 3 leaders")
+    by_id: dict[int, np.ndarray] = {}
+    for row in rows:
+        agent_id = row.integer("id", low=1)
+        if agent_id in by_id:
+            raise row.error("id", agent_id, "is used by another agent; ids must be unique")
+        role = row.choice("role", ("leader", "follower"))
+        expected = "leader" if agent_id <= N_LEADERS else "follower"
+        if role != expected:
+            raise row.error("role", role, f"agent {agent_id} must be a {expected} (ids 1-3 lead)")
+        by_id[agent_id] = row.vector("ref_xy_m", 2)
+        row.finish()
+    ids = tuple(sorted(by_id))
+    if ids != tuple(range(1, len(ids) + 1)):
+        missing = sorted(set(range(1, len(ids) + 1)) - set(ids))
+        raise root.error("agents", list(ids), f"ids must be 1..{len(ids)}; missing {missing}")
+    ref = np.array([by_id[i] for i in ids])
+    ref.setflags(write=False)
+    return _Agents(ids=ids, ref_xy_m=ref)
+
+
+def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
+    t = root.table("graph")
+    n_nb = t.integer("n_neighbours", 3, low=1)
+    raw = t.get("in_neighbours", "proximity")
+    in_neighbours: dict[int, list[int]] | None
+    if raw == "proximity":
+        in_neighbours = None
+    elif isinstance(raw, dict):
+        sets = _Table(raw, t.dotted("in_neighbours"), t.source)
+        in_neighbours = {}
+        for key in raw:
+            members = sets.get(key)
+            if not key.isdigit() or not N_LEADERS < int(key) <= len(agents.ids):
+                raise sets.error(key, members, f"key must be a follower id 4..{len(agents.ids)}")
+            ok = isinstance(members, list) and all(
+                isinstance(j, int) and not isinstance(j, bool) for j in members
+            )
+            if not ok:
+                raise sets.error(key, members, "must be a list of agent ids")
+            in_neighbours[int(key) - 1] = [j - 1 for j in members]
+    else:
+        raise t.error("in_neighbours", raw, '"proximity" or a table follower id = [agent ids]')
+    t.finish()
+    return _build(t, "measurement graph", lambda: build_graph(agents.ref_xy_m, in_neighbours, n_nb))
+
+
+def _parse_quad(root: _Table) -> QuadParams:
+    t = root.table("quad")
+    names = [f.name for f in fields(QuadParams) if f.init]
+    values = {k: t.number(k, low=0.0) for k in names if t.has(k)}
+    t.finish()
+    return _build(t, "quadcopter parameters", lambda: QuadParams(**values))
+
+
+def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
+    t = root.table("control")
+    outer_names = ("k1_jerk", "k2_acc", "k3_vel", "k4_pos")
+    outer = {k: t.number(k, low=0.0) for k in outer_names if t.has(k)}
+    yaw = {k: t.number(k, low=0.0) for k in ("k_psi1_rate", "k_psi2_angle") if t.has(k)}
+    snap_ff = t.boolean("snap_feedforward", False)
+    t.finish()
+    gains = _build(t, "outer-loop gains", lambda: OuterLoopGains(**outer))
+    yaw_gains = _build(t, "yaw gains", lambda: YawGains(**yaw))
+    return gains, yaw_gains, snap_ff
+
+
+def _parse_sensing(root: _Table) -> tuple[tuple[int, ...], NoiseSpec]:
+    t = root.table("sensing")
+    orders = t.get("measured_orders", list(VALID_ORDERS))
+    ok = isinstance(orders, list) and len(orders) > 0
+    ok = ok and all(isinstance(o, int) and not isinstance(o, bool) for o in orders)
+    if not ok or any(o not in VALID_ORDERS for o in orders) or orders != sorted(set(orders)):
+        raise t.error(
+            "measured_orders",
+            orders,
+            "must be a non-empty sorted list of distinct orders from [0, 1, 2, 3] "
+            "(0 position … 3 jerk), e.g. [0, 1, 2, 3], [0] or [0, 1]",
+        )
+    noise = NoiseSpec(
+        measurement_sigma=t.number("measurement_sigma", 0.1, low=0.0, low_open=False),
+        disturbance_accel_sigma_m_s2=t.number(
+            "disturbance_accel_sigma_m_s2", 0.1, low=0.0, low_open=False
+        ),
+    )
+    t.finish()
+    return tuple(orders), noise
+
+
+def _parse_filter(root: _Table) -> FilterSettings:
+    t = root.table("filter")
+    kw: dict[str, Any] = {}
+    for name in ("form", "discretisation"):
+        if t.has(name):
+            kw[name] = t.string(name)
+    if t.has("joseph"):
+        kw["joseph"] = t.boolean("joseph")
+    for name in ("process_sigma", "measurement_sigma", "initial_sigma"):
+        if t.has(name):
+            kw[name] = t.number(name, low=0.0)
+    t.finish()
+    return _build(t, "filter settings", lambda: FilterSettings(**kw))
+
+
+def _parse_safety(root: _Table, quad: QuadParams) -> SafetySpec:
+    t = root.table("safety")
+    spec = SafetySpec(
+        delta_m=t.number("delta_m", 0.5, low=0.0),
+        omega_max_rad_s=t.number("omega_max_rad_s", 750.0, low=0.0),
+        vehicle_radius_m=t.number("vehicle_radius_m", 0.2, low=0.0, low_open=False),
+    )
+    hover = quad.hover_rotor_speed_rad_s
+    if spec.omega_max_rad_s <= hover:
+        raise t.error(
+            "omega_max_rad_s",
+            spec.omega_max_rad_s,
+            f"must exceed the hover rotor speed {hover:.1f} rad/s of [quad], "
+            "or no quadcopter can even hover",
+        )
+    t.finish()
+    return spec
+
+
+def _check_min_distance(root: _Table, agents: _Agents, safety: SafetySpec) -> None:
+    """d_min > 2(δ + ε): the reference configuration certifies no collision under Q = I."""
+    ref = agents.ref_xy_m
+    dist = np.linalg.norm(ref[:, None, :] - ref[None, :, :], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    need = 2.0 * (safety.delta_m + safety.vehicle_radius_m)
+    if dist[i, j] <= need:
+        a, b = sorted((int(i), int(j)))
+        raise root.error(
+            "agents",
+            f"agents {a + 1} and {b + 1} {dist[i, j]:.3f} m apart",
+            f"the minimum reference distance d_min must exceed 2(δ + ε) = {need:.3f} m "
+            "(safety.delta_m, safety.vehicle_radius_m) so no two vehicles can touch",
+        )
+
+
+def _parse_obstacles(root: _Table) -> tuple[Obstacle, ...]:
+    out: list[Obstacle] = []
+    for t in root.tables("obstacles"):
+        kind = t.choice("kind", ("box", "cylinder"))
+        name = t.string("name", "")
+        if kind == "box":
+            lo, hi = t.vector("min_m", 3), t.vector("max_m", 3)
+            if np.any(hi <= lo):
+                raise t.error("max_m", hi.tolist(), f"must exceed min_m = {lo.tolist()} per axis")
+            out.append(Box(min_m=tuple(lo.tolist()), max_m=tuple(hi.tolist()), name=name))
+        else:
+            center = t.vector("center_xy_m", 2)
+            radius = t.number("radius_m", low=0.0)
+            z_lo, z_hi = t.number("z_min_m"), t.number("z_max_m")
+            if z_hi <= z_lo:
+                raise t.error("z_max_m", z_hi, f"must exceed z_min_m = {z_lo}")
+            out.append(
+                Cylinder(
+                    center_xy_m=(float(center[0]), float(center[1])),
+                    radius_m=radius,
+                    z_min_m=z_lo,
+                    z_max_m=z_hi,
+                    name=name,
+                )
+            )
+        t.finish()
+    return tuple(out)
+
+
+def _parse_planning(root: _Table, obstacles: tuple[Obstacle, ...]) -> PlanningSpec:
+    t = root.table("planning", required=True)
+    lo, hi = t.vector("bounds_min_m", 3), t.vector("bounds_max_m", 3)
+    if np.any(hi <= lo):
+        raise t.error("bounds_max_m", hi.tolist(), f"must exceed bounds_min_m = {lo.tolist()}")
+    spec = PlanningSpec(
+        start_m=t.vector("start_m", 3),
+        goal_m=t.vector("goal_m", 3),
+        bounds_min_m=lo,
+        bounds_max_m=hi,
+        grid_resolution_m=t.number("grid_resolution_m", low=0.0),
+        deformation=t.choice("deformation", DEFORMATIONS, "identity"),
+    )
+    for name in ("start_m", "goal_m"):
+        p = getattr(spec, name)
+        if np.any(p < lo) or np.any(p > hi):
+            raise t.error(
+                name, p.tolist(), f"must lie inside the bounds {lo.tolist()}..{hi.tolist()}"
+            )
+        if obstacles:
+            k, dist = nearest_obstacle(obstacles, p)
+            if dist <= 0.0:
+                raise t.error(
+                    name, p.tolist(), f"lies inside {describe(obstacles, k)}; move it to free space"
+                )
+    if np.linalg.norm(spec.goal_m - spec.start_m) == 0.0:
+        raise t.error("goal_m", spec.goal_m.tolist(), "must differ from start_m")
+    planar = spec.start_m[2] == spec.goal_m[2]
+    extent = (hi - lo)[: 2 if planar else 3]
+    nodes = float(np.prod(np.floor(extent / spec.grid_resolution_m) + 1))
+    if nodes > MAX_GRID_NODES:
+        raise t.error(
+            "grid_resolution_m",
+            spec.grid_resolution_m,
+            f"gives {nodes:.3g} grid nodes over the bounds; use a coarser resolution "
+            f"(at most {MAX_GRID_NODES:.0e} nodes)",
+        )
+    t.finish()
+    return spec
+
+
+def _parse_tstar(root: _Table) -> TStarSpec:
+    t = root.table("tstar")
+    t_min = t.number("t_min_s", 10.0, low=0.0)
+    t_max = t.number("t_max_s", 2000.0, low=0.0)
+    if t_max <= t_min:
+        raise t.error("t_max_s", t_max, f"must exceed t_min_s = {t_min}")
+    spec = TStarSpec(
+        t_min_s=t_min,
+        t_max_s=t_max,
+        tolerance_s=t.number("tolerance_s", 1.0, low=0.0),
+        noise_free=t.boolean("noise_free", False),
+    )
+    t.finish()
+    return spec
+
+
+# Top-level tables every parser knows; a new table (e.g. [sitl]) adds its name here and a
+# `_parse_*` call in `_parse`.
+_TABLES = (
+    "agents",
+    "graph",
+    "quad",
+    "control",
+    "sensing",
+    "filter",
+    "safety",
+    "planning",
+    "obstacles",
+    "tstar",
+)
+
+
+def _parse(root: _Table, text: str) -> Scenario:
+    seed = root.integer("seed", low=0)
+    dt_s = root.number("dt_s", low=0.0)
+    total = root.number("total_time_s", low=0.0) if root.has("total_time_s") else None
+    agents = _parse_agents(root)
+    formation = _build(
+        _Table({}, "agents", root.source),
+        "formation",
+        lambda: build_formation(agents.ref_xy_m),
+    )
+    graph = _parse_graph(root, agents)
+    quad = _parse_quad(root)
+    gains, yaw_gains, snap_ff = _parse_control(root)
+    orders, noise = _parse_sensing(root)
+    filt = _parse_filter(root)
+    safety = _parse_safety(root, quad)
+    _check_min_distance(root, agents, safety)
+    obstacles = _parse_obstacles(root)
+    planning = _parse_planning(root, obstacles)
+    tstar = _parse_tstar(root)
+    for name in _TABLES:
+        root.get(name, None)  # mark as read: the parsers above checked their contents
+    root.finish()
+    return Scenario(
+        source=root.source,
+        text=text,
+        seed=seed,
+        dt_s=dt_s,
+        total_time_s=total,
+        agent_ids=agents.ids,
+        ref_xy_m=agents.ref_xy_m,
+        formation=formation,
+        graph=graph,
+        quad=quad,
+        gains=gains,
+        yaw_gains=yaw_gains,
+        snap_feedforward=snap_ff,
+        measured_orders=orders,
+        filter=filt,
+        noise=noise,
+        safety=safety,
+        planning=planning,
+        obstacles=obstacles,
+        tstar=tstar,
+    )
+
+
+def parse_scenario(text: str, source: str) -> Scenario:
+    """Parse and validate scenario TOML `text`; `source` names it in every error message."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return _parse(_Table(data, "", source), text)
+
+
+DEFAULT_RESOURCE = "default.toml"
+
+
+def default_scenario_text() -> str:
+    """The embedded default scenario, verbatim (`mqs scenario show` prints it)."""
+    return resources.files("gcs.scenarios").joinpath(DEFAULT_RESOURCE).read_text("utf-8")
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    """Load a scenario file, or the embedded default when `path` is None."""
+    if path is None:
+        return parse_scenario(default_scenario_text(), f"<embedded {DEFAULT_RESOURCE}>")
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read the scenario file: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: is not UTF-8 text: {exc.reason}") from None
+    return parse_scenario(text, str(p))
