@@ -40,6 +40,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scenario_show(args: argparse.Namespace) -> int:
+    from gcs.scenario import default_scenario_text
+
+    sys.stdout.write(default_scenario_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mqs",
@@ -52,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     run = sub.add_parser("run", help="run the mission on a scenario (default: embedded)")
     run.set_defaults(handler=_cmd_run)
+    scenario = sub.add_parser("scenario", help="inspect scenario files")
+    scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION")
+    scenario.set_defaults(handler=lambda _args: scenario.print_help() or 0)
+    show = scenario_sub.add_parser("show", help="print the embedded default scenario (TOML)")
+    show.set_defaults(handler=_cmd_scenario_show)
     return parser
 
 
