@@ -175,7 +175,9 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
                 attachments += 1
             else:
                 take(rec)
-    except (EndOfFile, McapError, struct.error, UnicodeDecodeError) as exc:
+    except EndOfFile:
+        pass  # the reader reached the end of the complete records, as it should
+    except (McapError, struct.error, UnicodeDecodeError) as exc:
         reason = f"{reason}; the record reader stopped early: {exc or type(exc).__name__}"
     if messages == 0 and metadata <= 1 and attachments == 0:
         raise LogError(f"log {src}: nothing to salvage, no complete chunk survived ({reason})")
