@@ -1,9 +1,9 @@
 """Closed-loop tracking of a quintic segment and yaw convergence (physics of the whole loop)."""
 
 import numpy as np
-from estimator.gains import OuterLoopGains
 from scipy.integrate import solve_ivp
 
+from estimator.gains import OuterLoopGains
 from vehicle_sim import state as st
 from vehicle_sim.controller import YawGains, control
 from vehicle_sim.dynamics import rk4_step
