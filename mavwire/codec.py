@@ -1,0 +1,663 @@
+"""Codec: mqs domain types <-> pymavlink message objects (the only place with NED, mm, cdeg).
+
+Every ``encode_*`` returns message objects of the generated ``mqs`` dialect, ready for
+``Link.send``; every ``decode_*`` takes parsed messages (whose header gives the sender's sysid)
+and returns domain types in SI/ENU, raising :class:`DecodeError` on NaN, inf, absurd or
+inconsistent values and :class:`UnsupportedError` on valid MAVLink mqs does not implement.
+
+Float fields cross as float32, so ``decode(encode(x))`` equals :func:`to_wire_precision` of x
+bit for bit for every vector field (the frame changes are signed permutations, exact).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mavwire import frames
+from mavwire.domain import (
+    MAX_ORDER_SETPOINT,
+    ArmCommand,
+    CommandAck,
+    FlightMode,
+    GlobalPosition,
+    LeaderMeasurement,
+    RelativeMeasurement,
+    SetModeCommand,
+    Setpoint,
+    StateEstimate,
+    TakeoffCommand,
+    Tick,
+    TickAck,
+    Truth,
+    VehicleCommand,
+    VehiclePose,
+    VehicleStatus,
+    check_agent_id,
+)
+from mavwire.errors import DecodeError, EncodeError, UnsupportedError, WireError
+from mavwire.generated import mqs as mav
+
+Message = mav.MAVLink_message
+
+# Largest magnitude accepted per derivative order (m, m/s, m/s^2, m/s^3, m/s^4): anything
+# beyond is a corrupted or hostile frame, not a quadcopter.
+ABSURD_LIMIT = (1.0e6, 1.0e4, 1.0e5, 1.0e6, 1.0e7)
+ABSURD_VARIANCE = 1.0e12
+MAX_TIME_BOOT_MS = 2**32 - 1
+
+SUPPORTED_SETPOINT_FRAMES = {
+    mav.MAV_FRAME_LOCAL_NED: "LOCAL_NED",
+    mav.MAV_FRAME_LOCAL_OFFSET_NED: "LOCAL_OFFSET_NED",
+    mav.MAV_FRAME_BODY_NED: "BODY_NED",
+    mav.MAV_FRAME_BODY_OFFSET_NED: "BODY_OFFSET_NED",
+}
+_OFFSET_FRAMES = (mav.MAV_FRAME_LOCAL_OFFSET_NED, mav.MAV_FRAME_BODY_OFFSET_NED)
+_BODY_FRAMES = (mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED)
+# type_mask ignore bits of position, velocity, acceleration, per axis (x, y, z of the frame).
+_IGNORE_BITS = (
+    (
+        mav.POSITION_TARGET_TYPEMASK_X_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_Z_IGNORE,
+    ),
+    (
+        mav.POSITION_TARGET_TYPEMASK_VX_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_VZ_IGNORE,
+    ),
+    (
+        mav.POSITION_TARGET_TYPEMASK_AX_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_AY_IGNORE,
+        mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE,
+    ),
+)
+ARM_FORCE_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (dis)arming
+# ODOMETRY covariance upper-triangle indices of the x, y, z diagonal entries (6x6, row-major).
+_COV_DIAG_XYZ = (0, 6, 11)
+_COV_DIAG_ROT = (15, 18, 20)
+
+
+# --- precision ---------------------------------------------------------------------------
+
+
+def to_wire_precision(a: ArrayLike) -> NDArray[np.float64]:
+    """The float32 rounding (nearest, ties to even) every float field of the wire applies,
+    returned as float64; the in-process engine applies it where the SITL run would encode."""
+    return np.asarray(a, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+def yaw_to_wire_precision(psi_rad: float) -> float:
+    """What an ENU heading becomes after the NED float32 yaw field: exactly decode(encode)."""
+    yaw_ned = np.float32(frames.yaw_enu_to_ned(psi_rad))
+    return frames.yaw_ned_to_enu(float(yaw_ned))
+
+
+# --- helpers -----------------------------------------------------------------------------
+
+
+def _orders_to_mask(orders: Sequence[int]) -> int:
+    return sum(1 << o for o in orders)
+
+
+def _mask_to_orders(mask: int, allowed: Sequence[int], what: str) -> tuple[int, ...]:
+    orders = tuple(o for o in range(8) if mask & (1 << o))
+    bad = [o for o in orders if o not in allowed]
+    if bad or not orders:
+        raise DecodeError(
+            f"{what}.valid_orders=0x{mask:02x} names orders {orders}; valid: a non-empty subset "
+            f"of {tuple(allowed)}"
+        )
+    return orders
+
+
+def _checked(what: str, value: ArrayLike, order: int) -> NDArray[np.float64]:
+    """Decoded float field(s) as float64, rejecting NaN/inf and magnitudes beyond the limit."""
+    a = np.asarray(value, dtype=np.float64)
+    limit = ABSURD_LIMIT[order]
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
+        raise DecodeError(f"{what}={np.atleast_1d(a).tolist()} is not finite or exceeds {limit}")
+    return a
+
+
+def _for_wire(what: str, value: ArrayLike, order: int) -> list[float]:
+    """An ENU vector as a NED list of floats for a float32 field, refusing absurd values."""
+    a = np.asarray(value, dtype=np.float64)
+    limit = ABSURD_LIMIT[order]
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
+        raise EncodeError(f"{what}={a.tolist()} is not finite or exceeds {limit}")
+    return [float(x) for x in frames.enu_to_ned(a)]
+
+
+def _src(msg: Message) -> int:
+    sysid = msg.get_srcSystem()
+    if not 1 <= sysid <= 255:
+        raise DecodeError(f"{msg.get_type()} has sender sysid {sysid}; an agent id is 1..255")
+    return sysid
+
+
+def _type(msg: Message, name: str) -> None:
+    if msg.get_type() != name:
+        raise WireError(f"expected a {name} message, got {msg.get_type()}")
+
+
+def _time_ms(t_us: int) -> int:
+    ms = t_us // 1000
+    if ms > MAX_TIME_BOOT_MS:
+        raise EncodeError(f"t_us={t_us} overflows the uint32 time_boot_ms field (max ~49.7 days)")
+    return ms
+
+
+def _pair_time(what: str, time_boot_ms: int, time_usec: int) -> None:
+    if time_usec // 1000 != time_boot_ms:
+        raise DecodeError(
+            f"{what}: companion time_usec={time_usec} does not match time_boot_ms={time_boot_ms}"
+        )
+
+
+# --- leader measurement: LOCAL_POSITION_NED + MQS_LEADER_HIGHER_ORDER ----------------------
+
+
+def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
+    """[LOCAL_POSITION_NED (position, velocity), MQS_LEADER_HIGHER_ORDER (acc, jerk, orders,
+    µs time)]; orders not measured travel as zeros."""
+    full = np.zeros((4, 3))
+    full[list(m.orders)] = m.values
+    p, v, a, j = (_for_wire(f"LeaderMeasurement.values[order {o}]", full[o], o) for o in range(4))
+    lpn = mav.MAVLink_local_position_ned_message(
+        time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2]
+    )
+    hi = mav.MAVLink_mqs_leader_higher_order_message(
+        time_usec=m.t_us, valid_orders=_orders_to_mask(m.orders), acc_ned=a, jerk_ned=j
+    )
+    return [lpn, hi]
+
+
+def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasurement:
+    """LOCAL_POSITION_NED + its companion MQS_LEADER_HIGHER_ORDER (same sender, same time)."""
+    _type(lpn, "LOCAL_POSITION_NED")
+    _type(higher, "MQS_LEADER_HIGHER_ORDER")
+    agent = _src(lpn)
+    if _src(higher) != agent:
+        raise DecodeError(
+            f"LOCAL_POSITION_NED from {agent} paired with MQS_LEADER_HIGHER_ORDER from "
+            f"{higher.get_srcSystem()}"
+        )
+    _pair_time("MQS_LEADER_HIGHER_ORDER", lpn.time_boot_ms, higher.time_usec)
+    orders = _mask_to_orders(higher.valid_orders, (0, 1, 2, 3), "MQS_LEADER_HIGHER_ORDER")
+    ned = {
+        0: (lpn.x, lpn.y, lpn.z),
+        1: (lpn.vx, lpn.vy, lpn.vz),
+        2: higher.acc_ned,
+        3: higher.jerk_ned,
+    }
+    values = [frames.ned_to_enu(_checked(f"leader {agent} order {o}", ned[o], o)) for o in orders]
+    return LeaderMeasurement(agent, higher.time_usec, orders, np.array(values))
+
+
+# --- relative measurement: MQS_RELATIVE_STATE ---------------------------------------------
+
+
+def encode_relative_measurement(m: RelativeMeasurement) -> Message:
+    """One MQS_RELATIVE_STATE (sender = the follower, neighbour_sysid = the in-neighbour)."""
+    full = np.zeros((4, 3))
+    full[list(m.orders)] = m.values
+    p, v, a, j = (_for_wire(f"RelativeMeasurement order {o}", full[o], o) for o in range(4))
+    return mav.MAVLink_mqs_relative_state_message(
+        time_usec=m.t_us,
+        neighbour_sysid=m.neighbour_id,
+        valid_orders=_orders_to_mask(m.orders),
+        pos_ned=p,
+        vel_ned=v,
+        acc_ned=a,
+        jerk_ned=j,
+    )
+
+
+def decode_relative_measurement(msg: Message) -> RelativeMeasurement:
+    """MQS_RELATIVE_STATE -> RelativeMeasurement (agent id from the frame's sender sysid)."""
+    _type(msg, "MQS_RELATIVE_STATE")
+    agent = _src(msg)
+    orders = _mask_to_orders(msg.valid_orders, (0, 1, 2, 3), "MQS_RELATIVE_STATE")
+    ned = (msg.pos_ned, msg.vel_ned, msg.acc_ned, msg.jerk_ned)
+    values = [frames.ned_to_enu(_checked(f"relative {agent} order {o}", ned[o], o)) for o in orders]
+    try:
+        return RelativeMeasurement(agent, msg.neighbour_sysid, msg.time_usec, orders, values)
+    except WireError as e:
+        raise DecodeError(f"MQS_RELATIVE_STATE: {e}") from e
+
+
+# --- truth: MQS_TRUTH (vehicle to vehicle) ------------------------------------------------
+
+
+def encode_truth(t: Truth) -> Message:
+    """MQS_TRUTH with the sender's true position ... jerk in NED."""
+    p, v, a, j = (_for_wire(f"Truth.derivs[order {o}]", t.derivs[o], o) for o in range(4))
+    return mav.MAVLink_mqs_truth_message(
+        time_usec=t.t_us, pos_ned=p, vel_ned=v, acc_ned=a, jerk_ned=j
+    )
+
+
+def decode_truth(msg: Message) -> Truth:
+    """MQS_TRUTH -> Truth (agent id from the sender sysid)."""
+    _type(msg, "MQS_TRUTH")
+    agent = _src(msg)
+    ned = (msg.pos_ned, msg.vel_ned, msg.acc_ned, msg.jerk_ned)
+    derivs = [frames.ned_to_enu(_checked(f"truth {agent} order {o}", ned[o], o)) for o in range(4)]
+    return Truth(agent, msg.time_usec, np.array(derivs))
+
+
+# --- lockstep: MQS_TICK, MQS_TICK_ACK -----------------------------------------------------
+
+
+def encode_tick(t: Tick) -> Message:
+    """MQS_TICK (fusion center -> vehicles)."""
+    return mav.MAVLink_mqs_tick_message(
+        time_usec=t.t_us, step=t.step, dt_usec=t.dt_us, target_system=t.target_id
+    )
+
+
+def decode_tick(msg: Message) -> Tick:
+    """MQS_TICK -> Tick; the time must equal step * dt (a lockstep run starts at 0)."""
+    _type(msg, "MQS_TICK")
+    try:
+        tick = Tick(msg.step, msg.time_usec, msg.dt_usec, msg.target_system)
+    except WireError as e:
+        raise DecodeError(f"MQS_TICK: {e}") from e
+    if tick.t_us != tick.step * tick.dt_us:
+        raise DecodeError(
+            f"MQS_TICK: time_usec={tick.t_us} != step {tick.step} * dt_usec {tick.dt_us}"
+        )
+    return tick
+
+
+def encode_tick_ack(a: TickAck) -> Message:
+    """MQS_TICK_ACK (vehicle -> fusion center)."""
+    return mav.MAVLink_mqs_tick_ack_message(time_usec=a.t_us, step=a.step)
+
+
+def decode_tick_ack(msg: Message) -> TickAck:
+    """MQS_TICK_ACK -> TickAck (agent id from the sender sysid)."""
+    _type(msg, "MQS_TICK_ACK")
+    return TickAck(_src(msg), msg.step, msg.time_usec)
+
+
+# --- own estimate: ODOMETRY ---------------------------------------------------------------
+
+
+def encode_state_estimate(e: StateEstimate) -> Message:
+    """ODOMETRY as an external localization source sends it: pose and velocity in LOCAL_NED
+    (frame_id = child_frame_id = MAV_FRAME_LOCAL_NED), attitude unknown (q[0] = NaN, rates
+    NaN), diagonal covariances (off-diagonals 0, rotational entries NaN), estimator MOCAP."""
+    p = _for_wire("StateEstimate.pos_m", e.pos_m, 0)
+    v = _for_wire("StateEstimate.vel_m_s", e.vel_m_s, 1)
+    nan = float("nan")
+    pose_cov = [0.0] * 21
+    vel_cov = [0.0] * 21
+    for k, idx in enumerate(_COV_DIAG_XYZ):
+        # a variance has no sign: permute ENU -> NED axes without negating
+        pose_cov[idx] = float(e.pos_var_m2[(1, 0, 2)[k]])
+        vel_cov[idx] = float(e.vel_var_m2_s2[(1, 0, 2)[k]])
+    for idx in _COV_DIAG_ROT:
+        pose_cov[idx] = nan
+        vel_cov[idx] = nan
+    return mav.MAVLink_odometry_message(
+        time_usec=e.t_us,
+        frame_id=mav.MAV_FRAME_LOCAL_NED,
+        child_frame_id=mav.MAV_FRAME_LOCAL_NED,
+        x=p[0],
+        y=p[1],
+        z=p[2],
+        q=[nan, 0.0, 0.0, 0.0],
+        vx=v[0],
+        vy=v[1],
+        vz=v[2],
+        rollspeed=nan,
+        pitchspeed=nan,
+        yawspeed=nan,
+        pose_covariance=pose_cov,
+        velocity_covariance=vel_cov,
+        reset_counter=0,
+        estimator_type=mav.MAV_ESTIMATOR_TYPE_MOCAP,
+        quality=0,
+    )
+
+
+def decode_state_estimate(msg: Message, agent_id: int) -> StateEstimate:
+    """ODOMETRY (frames LOCAL_NED) -> StateEstimate of ``agent_id`` (ODOMETRY has no target
+    field: the receiving vehicle knows who it is). Unknown covariance (NaN first element) is
+    refused: the controller needs none, but mqs always sends it."""
+    _type(msg, "ODOMETRY")
+    check_agent_id("agent_id", agent_id)
+    if msg.frame_id != mav.MAV_FRAME_LOCAL_NED or msg.child_frame_id != mav.MAV_FRAME_LOCAL_NED:
+        raise UnsupportedError(
+            f"ODOMETRY frame_id={msg.frame_id}, child_frame_id={msg.child_frame_id}; "
+            f"mqs accepts only MAV_FRAME_LOCAL_NED ({mav.MAV_FRAME_LOCAL_NED}) for both"
+        )
+    pos = frames.ned_to_enu(_checked("ODOMETRY position", (msg.x, msg.y, msg.z), 0))
+    vel = frames.ned_to_enu(_checked("ODOMETRY velocity", (msg.vx, msg.vy, msg.vz), 1))
+    variances = []
+    for name, cov in (("pose", msg.pose_covariance), ("velocity", msg.velocity_covariance)):
+        d = np.array([cov[i] for i in _COV_DIAG_XYZ], dtype=np.float64)
+        if not np.all(np.isfinite(d)) or np.any(d < 0.0) or np.any(d > ABSURD_VARIANCE):
+            raise DecodeError(f"ODOMETRY {name}_covariance diagonal {d.tolist()} is not valid")
+        variances.append(d[[1, 0, 2]])
+    return StateEstimate(agent_id, msg.time_usec, pos, vel, variances[0], variances[1])
+
+
+# --- setpoint: SET_POSITION_TARGET_LOCAL_NED + MQS_SETPOINT_HIGHER_ORDER -------------------
+
+
+def encode_setpoint(sp: Setpoint, target_component: int = 1) -> list[Message]:
+    """[SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED; orders 0..2, yaw, yaw rate, type_mask
+    from ``ref_valid`` and the None fields), MQS_SETPOINT_HIGHER_ORDER (jerk, snap)].
+
+    Jerk and snap are all-or-nothing per order (the companion message has one bit per order).
+    """
+    ned = [
+        _for_wire(f"Setpoint.ref[order {o}]", sp.ref[o], o) for o in range(MAX_ORDER_SETPOINT + 1)
+    ]
+    # ENU axis a lands on NED axis (1, 0, 2)[a]
+    type_mask = 0
+    for o in range(3):
+        for a in range(3):
+            if not sp.ref_valid[o, a]:
+                type_mask |= _IGNORE_BITS[o][(1, 0, 2)[a]]
+    if sp.yaw_rad is None:
+        type_mask |= mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    if sp.yaw_rate_rad_s is None:
+        type_mask |= mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    hi_orders = []
+    for o in (3, 4):
+        row = sp.ref_valid[o]
+        if row.any() and not row.all():
+            raise EncodeError(
+                f"Setpoint.ref_valid[{o}]={row.tolist()}: order {o} travels all axes or none"
+            )
+        if row.all():
+            hi_orders.append(o)
+    yaw = 0.0 if sp.yaw_rad is None else frames.yaw_enu_to_ned(sp.yaw_rad)
+    # a NED yaw rate (clockwise seen from above) is minus the ENU one
+    yaw_rate = 0.0 if sp.yaw_rate_rad_s is None else -sp.yaw_rate_rad_s
+    sp_msg = mav.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms=_time_ms(sp.t_us),
+        target_system=sp.agent_id,
+        target_component=target_component,
+        coordinate_frame=mav.MAV_FRAME_LOCAL_NED,
+        type_mask=type_mask,
+        x=ned[0][0],
+        y=ned[0][1],
+        z=ned[0][2],
+        vx=ned[1][0],
+        vy=ned[1][1],
+        vz=ned[1][2],
+        afx=ned[2][0],
+        afy=ned[2][1],
+        afz=ned[2][2],
+        yaw=yaw,
+        yaw_rate=yaw_rate,
+    )
+    hi = mav.MAVLink_mqs_setpoint_higher_order_message(
+        time_usec=sp.t_us,
+        target_system=sp.agent_id,
+        target_component=target_component,
+        valid_orders=_orders_to_mask(hi_orders),
+        jerk_ned=ned[3],
+        snap_ned=ned[4],
+    )
+    return [sp_msg, hi]
+
+
+def _heading_to_ned(yaw_ned_rad: float, v_frd_heading: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A vector in the vehicle's heading frame (forward, right, down) -> NED."""
+    c, s = np.cos(yaw_ned_rad), np.sin(yaw_ned_rad)
+    f, r, d = v_frd_heading
+    return np.array([c * f - s * r, s * f + c * r, d])
+
+
+def decode_setpoint(
+    msg: Message, higher: Message | None = None, current: VehiclePose | None = None
+) -> Setpoint:
+    """SET_POSITION_TARGET_LOCAL_NED (+ optional MQS_SETPOINT_HIGHER_ORDER) -> Setpoint in ENU.
+
+    type_mask ignore bits become ``ref_valid`` False (keep current); yaw / yaw-rate ignore
+    become None. Frames (body axes are the heading frame: yaw only, z down, as ArduCopter):
+    LOCAL_NED: all absolute, NED axes. LOCAL_OFFSET_NED: position = current + offset, NED axes.
+    BODY_NED: position absolute; velocity, acceleration, jerk, snap in heading axes.
+    BODY_OFFSET_NED: position = current + offset in heading axes, the rest in heading axes,
+    yaw relative to the current heading. Offset and body frames need ``current``.
+    Without the companion message jerk and snap are ref_valid False (keep current).
+    FORCE_SET (force instead of acceleration) is refused.
+    """
+    _type(msg, "SET_POSITION_TARGET_LOCAL_NED")
+    frame = msg.coordinate_frame
+    if frame not in SUPPORTED_SETPOINT_FRAMES:
+        raise UnsupportedError(
+            f"SET_POSITION_TARGET_LOCAL_NED coordinate_frame={frame}; supported: "
+            + ", ".join(f"{v}={k}" for k, v in SUPPORTED_SETPOINT_FRAMES.items())
+        )
+    mask = msg.type_mask
+    if mask & mav.POSITION_TARGET_TYPEMASK_FORCE_SET:
+        raise UnsupportedError(f"type_mask=0x{mask:04x} sets FORCE_SET; mqs takes accelerations")
+    if frame != mav.MAV_FRAME_LOCAL_NED and current is None:
+        raise WireError(
+            f"coordinate_frame {SUPPORTED_SETPOINT_FRAMES[frame]} needs the vehicle's current pose"
+        )
+    ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3))
+    valid_ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3), dtype=bool)
+    fields = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz))
+    for o in range(3):
+        valid_ned[o] = [not mask & bit for bit in _IGNORE_BITS[o]]
+        vals = [fields[o][a] if valid_ned[o, a] else 0.0 for a in range(3)]
+        ned[o] = _checked(f"SET_POSITION_TARGET_LOCAL_NED order {o}", vals, o)
+    t_us = msg.time_boot_ms * 1000
+    if higher is not None:
+        _type(higher, "MQS_SETPOINT_HIGHER_ORDER")
+        if higher.target_system != msg.target_system:
+            raise DecodeError(
+                f"MQS_SETPOINT_HIGHER_ORDER target {higher.target_system} != setpoint target "
+                f"{msg.target_system}"
+            )
+        _pair_time("MQS_SETPOINT_HIGHER_ORDER", msg.time_boot_ms, higher.time_usec)
+        t_us = higher.time_usec
+        if higher.valid_orders & ~0b11000:
+            raise DecodeError(
+                f"MQS_SETPOINT_HIGHER_ORDER.valid_orders=0x{higher.valid_orders:02x}; "
+                "only bits 3 (jerk) and 4 (snap) are valid"
+            )
+        for o, vals in ((3, higher.jerk_ned), (4, higher.snap_ned)):
+            if higher.valid_orders & (1 << o):
+                valid_ned[o] = True
+                ned[o] = _checked(f"MQS_SETPOINT_HIGHER_ORDER order {o}", vals, o)
+
+    yaw_ned = None
+    if not mask & mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
+        yaw_ned = float(_checked("SET_POSITION_TARGET_LOCAL_NED.yaw", msg.yaw, 0))
+    yaw_rate_ned = None
+    if not mask & mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE:
+        yaw_rate_ned = float(_checked("SET_POSITION_TARGET_LOCAL_NED.yaw_rate", msg.yaw_rate, 1))
+
+    if frame in _BODY_FRAMES:
+        assert current is not None
+        heading = frames.yaw_enu_to_ned(current.yaw_rad)
+        rotate_from = 0 if frame == mav.MAV_FRAME_BODY_OFFSET_NED else 1
+        for o in range(rotate_from, MAX_ORDER_SETPOINT + 1):
+            if valid_ned[o, 0] != valid_ned[o, 1]:
+                raise UnsupportedError(
+                    f"type_mask=0x{mask:04x} ignores one horizontal axis of order {o} in a body "
+                    "frame, where the heading rotation mixes them; ignore both or neither"
+                )
+            ned[o] = _heading_to_ned(heading, ned[o])
+        if yaw_ned is not None and frame == mav.MAV_FRAME_BODY_OFFSET_NED:
+            yaw_ned = heading + yaw_ned
+    if frame in _OFFSET_FRAMES:
+        assert current is not None
+        ned[0] = ned[0] + frames.enu_to_ned(current.pos_m)
+
+    ref = frames.ned_to_enu(ned)
+    valid = valid_ned[:, [1, 0, 2]]
+    yaw = None if yaw_ned is None else frames.yaw_ned_to_enu(yaw_ned)
+    yaw_rate = None if yaw_rate_ned is None else -yaw_rate_ned
+    try:
+        return Setpoint(msg.target_system, t_us, ref, yaw, yaw_rate, valid)
+    except WireError as e:
+        raise DecodeError(f"SET_POSITION_TARGET_LOCAL_NED: {e}") from e
+
+
+# --- HEARTBEAT ----------------------------------------------------------------------------
+
+
+def encode_heartbeat(s: VehicleStatus) -> Message:
+    """HEARTBEAT: QUADROTOR, autopilot GENERIC, custom mode = FlightMode, armed and guided bits."""
+    base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if s.mode == FlightMode.GUIDED:
+        base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+    if s.armed:
+        base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+    return mav.MAVLink_heartbeat_message(
+        type=mav.MAV_TYPE_QUADROTOR,
+        autopilot=mav.MAV_AUTOPILOT_GENERIC,
+        base_mode=base,
+        custom_mode=int(s.mode),
+        system_status=mav.MAV_STATE_ACTIVE if s.armed else mav.MAV_STATE_STANDBY,
+        mavlink_version=3,
+    )
+
+
+def decode_heartbeat(msg: Message) -> VehicleStatus:
+    """HEARTBEAT of an mqs vehicle -> VehicleStatus."""
+    _type(msg, "HEARTBEAT")
+    if not msg.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        raise UnsupportedError(f"HEARTBEAT base_mode=0x{msg.base_mode:02x} has no custom mode")
+    try:
+        mode = FlightMode(msg.custom_mode)
+    except ValueError as e:
+        valid = {m.name: int(m) for m in FlightMode}
+        raise DecodeError(f"HEARTBEAT custom_mode={msg.custom_mode}; valid: {valid}") from e
+    return VehicleStatus(_src(msg), bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode)
+
+
+# --- commands -----------------------------------------------------------------------------
+
+
+def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
+    """COMMAND_LONG for an ArmCommand, TakeoffCommand or SetModeCommand."""
+    p = [0.0] * 7
+    if isinstance(cmd, ArmCommand):
+        command = mav.MAV_CMD_COMPONENT_ARM_DISARM
+        p[0] = 1.0 if cmd.arm else 0.0
+        p[1] = ARM_FORCE_MAGIC if cmd.force else 0.0
+    elif isinstance(cmd, TakeoffCommand):
+        command = mav.MAV_CMD_NAV_TAKEOFF
+        p[3] = (
+            float("nan") if cmd.yaw_rad is None else np.degrees(frames.yaw_enu_to_ned(cmd.yaw_rad))
+        )
+        p[6] = cmd.height_m
+    elif isinstance(cmd, SetModeCommand):
+        command = mav.MAV_CMD_DO_SET_MODE
+        p[0] = float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        p[1] = float(int(cmd.mode))
+    else:
+        raise EncodeError(f"unknown command {cmd!r}")
+    return mav.MAVLink_command_long_message(cmd.target_id, target_component, command, 0, *p)
+
+
+def decode_command(msg: Message) -> VehicleCommand:
+    """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand.
+
+    TAKEOFF: param7 = height above the local origin (m), param4 = yaw (deg, NED) or NaN.
+    DO_SET_MODE: with CUSTOM_MODE_ENABLED in param1, param2 is the FlightMode; without it the
+    GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. Other commands raise
+    UnsupportedError (the vehicle answers MAV_RESULT_UNSUPPORTED).
+    """
+    _type(msg, "COMMAND_LONG")
+    target = msg.target_system
+    params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    if msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+        if msg.param1 not in (0.0, 1.0):
+            raise DecodeError(f"ARM_DISARM param1={msg.param1}; valid: 1 (arm) or 0 (disarm)")
+        return ArmCommand(target, msg.param1 == 1.0, msg.param2 == ARM_FORCE_MAGIC)
+    if msg.command == mav.MAV_CMD_NAV_TAKEOFF:
+        height = float(_checked("TAKEOFF param7 (height, m)", msg.param7, 0))
+        if not 0.0 < height <= 1000.0:
+            raise DecodeError(f"TAKEOFF param7={height} m; valid: a height in (0, 1000] m")
+        yaw = None
+        if not np.isnan(msg.param4):
+            yaw = frames.yaw_ned_to_enu(np.radians(_checked("TAKEOFF param4", msg.param4, 0)))
+        return TakeoffCommand(target, height, yaw)
+    if msg.command == mav.MAV_CMD_DO_SET_MODE:
+        base = int(_checked("DO_SET_MODE param1", msg.param1, 0))
+        if base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            try:
+                mode = FlightMode(int(_checked("DO_SET_MODE param2", msg.param2, 0)))
+            except ValueError as e:
+                valid = {m.name: int(m) for m in FlightMode}
+                raise DecodeError(f"DO_SET_MODE param2={msg.param2}; valid: {valid}") from e
+        else:
+            guided = base & mav.MAV_MODE_FLAG_GUIDED_ENABLED
+            mode = FlightMode.GUIDED if guided else FlightMode.HOLD
+        return SetModeCommand(target, mode)
+    raise UnsupportedError(
+        f"COMMAND_LONG command={msg.command} (params {params}) is not supported; supported: "
+        f"{mav.MAV_CMD_COMPONENT_ARM_DISARM} ARM_DISARM, {mav.MAV_CMD_NAV_TAKEOFF} TAKEOFF, "
+        f"{mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE"
+    )
+
+
+def encode_command_ack(ack: CommandAck) -> Message:
+    """COMMAND_ACK (vehicle -> the commanding station)."""
+    return mav.MAVLink_command_ack_message(
+        command=ack.command, result=ack.result, target_system=ack.target_id, target_component=0
+    )
+
+
+def decode_command_ack(msg: Message) -> CommandAck:
+    """COMMAND_ACK -> CommandAck (agent id from the sender sysid)."""
+    _type(msg, "COMMAND_ACK")
+    return CommandAck(_src(msg), msg.target_system, msg.command, msg.result)
+
+
+# --- GLOBAL_POSITION_INT (for map-based ground stations) ----------------------------------
+
+
+def encode_global_position(
+    origin: frames.GeodeticOrigin,
+    t_us: int,
+    pos_m: ArrayLike,
+    vel_m_s: ArrayLike,
+    yaw_rad: float | None = None,
+) -> Message:
+    """GLOBAL_POSITION_INT of a local ENU position/velocity about ``origin``: lat/lon 1e-7 deg,
+    alt and relative_alt (above the origin) mm, velocity cm/s NED, heading cdeg or unknown."""
+    pos = _checked("pos_m", pos_m, 0)
+    vel = frames.enu_to_ned(_checked("vel_m_s", vel_m_s, 1))
+    lat, lon, alt = frames.geodetic_from_enu(origin, pos)
+    hdg = 65535
+    if yaw_rad is not None:
+        hdg = int(round(np.degrees(frames.yaw_enu_to_ned(yaw_rad)) * 100.0)) % 36000
+    cm_s = [int(round(v * 100.0)) for v in vel]
+    if any(abs(v) > 32767 for v in cm_s):
+        raise EncodeError(f"vel_m_s={np.asarray(vel_m_s).tolist()} exceeds int16 cm/s")
+    return mav.MAVLink_global_position_int_message(
+        time_boot_ms=_time_ms(t_us),
+        lat=int(round(lat * 1e7)),
+        lon=int(round(lon * 1e7)),
+        alt=int(round(alt * 1000.0)),
+        relative_alt=int(round(float(pos[2]) * 1000.0)),
+        vx=cm_s[0],
+        vy=cm_s[1],
+        vz=cm_s[2],
+        hdg=hdg,
+    )
+
+
+def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> GlobalPosition:
+    """GLOBAL_POSITION_INT -> GlobalPosition in local ENU about ``origin`` (precision ~1 cm)."""
+    _type(msg, "GLOBAL_POSITION_INT")
+    pos = frames.enu_from_geodetic(origin, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt / 1000.0)
+    _checked("GLOBAL_POSITION_INT position", pos, 0)
+    vel = frames.ned_to_enu(np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0)
+    yaw = None if msg.hdg == 65535 else frames.yaw_ned_to_enu(np.radians(msg.hdg / 100.0))
+    return GlobalPosition(_src(msg), msg.time_boot_ms * 1000, pos, vel, yaw)

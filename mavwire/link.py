@@ -1,0 +1,253 @@
+"""A MAVLink 2 link: one local identity (sysid, compid) over one UDP endpoint.
+
+``send`` packs several messages into one datagram (frames concatenated); ``receive`` drains the
+socket and parses every frame of every datagram with pymavlink's parser in robust mode, so
+garbage, bad CRCs and truncated frames are counted per peer and never raise. With a signing
+key every outgoing frame is signed and every incoming frame must carry a valid signature with
+a fresh timestamp: unsigned, wrongly signed and replayed frames are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, fields
+from types import TracebackType
+
+from mavwire.endpoint import Address, UdpEndpoint
+from mavwire.errors import WireError
+from mavwire.generated import mqs as mav
+from mavwire.signing import SigningKey
+
+# MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
+SIGNING_EPOCH_UNIX_S = 1420070400
+# pymavlink accepts a new signed stream at most one minute behind its own timestamp.
+NEW_STREAM_WINDOW = 6000 * 1000
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) of a UNIX time in seconds."""
+    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+@dataclass
+class PeerStats:
+    """Frame counters of one peer (source address). ``received`` counts accepted frames."""
+
+    datagrams: int = 0
+    received: int = 0
+    bad_crc: int = 0
+    unsigned: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
+    garbage: int = 0
+    truncated: int = 0
+    malformed: int = 0
+    unknown: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Every frame (or run of garbage bytes) received but not delivered."""
+        return sum(getattr(self, f.name) for f in fields(self)) - self.datagrams - self.received
+
+    def copy(self) -> PeerStats:
+        return PeerStats(**{f.name: getattr(self, f.name) for f in fields(self)})
+
+    def __iadd__(self, other: PeerStats) -> PeerStats:
+        for f in fields(self):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+        return self
+
+
+@dataclass(frozen=True)
+class Inbound:
+    """One accepted frame: the parsed message, the sender's (sysid, compid) and address."""
+
+    msg: mav.MAVLink_message
+    sysid: int
+    compid: int
+    addr: Address
+
+
+class _SigningMAVLink(mav.MAVLink):
+    """pymavlink's MAVLink with a stricter signature check that records why it failed.
+
+    pymavlink stores a stream's timestamp before comparing the signature, so one forged frame
+    with a far-future timestamp would lock the genuine sender out; here the signature is
+    verified first and the timestamp rules (strictly increasing per stream; a new stream at
+    most one minute old) apply only to authentic frames.
+    """
+
+    last_reject: str = ""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        secret = self.signing.secret_key
+        assert secret is not None
+        h = hashlib.new("sha256")
+        h.update(secret)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            self.last_reject = "bad_signature"
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream_key = (msgbuf[-13], srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(stream_key)
+        if last is not None and timestamp <= last:
+            self.last_reject = "replayed"
+            return False
+        if last is None and timestamp + NEW_STREAM_WINDOW < self.signing.timestamp:
+            self.last_reject = "replayed"
+            return False
+        self.signing.stream_timestamps[stream_key] = timestamp
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        return True
+
+
+class Link:
+    """MAVLink 2 over one :class:`UdpEndpoint` as (``sysid``, ``compid``).
+
+    ``key=None`` disables signing (for tools that cannot sign): frames go out unsigned and any
+    frame is accepted. ``time_fn`` (UNIX seconds) seeds the signing timestamp. Give each Link
+    that talks to the same receiver its own ``link_id`` (signing streams are per link id).
+    """
+
+    def __init__(
+        self,
+        endpoint: UdpEndpoint,
+        sysid: int,
+        compid: int,
+        key: SigningKey | None,
+        *,
+        link_id: int = 0,
+        time_fn: Callable[[], float] = time.time,
+    ) -> None:
+        for name, v in (("sysid", sysid), ("compid", compid)):
+            if not 1 <= v <= 255:
+                raise WireError(f"Link {name}={v} must be in 1..255")
+        if not 0 <= link_id <= 255:
+            raise WireError(f"Link link_id={link_id} must be in 0..255")
+        self.endpoint = endpoint
+        self.sysid = sysid
+        self.compid = compid
+        self.key = key
+        self._mav = _SigningMAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._mav.robust_parsing = True
+        if key is not None:
+            self._mav.signing.secret_key = key.secret
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = link_id
+            self._mav.signing.timestamp = signing_timestamp(time_fn())
+        self._stats: dict[Address, PeerStats] = {}
+        self._peers: dict[int, Address] = {}
+
+    # --- sending ---------------------------------------------------------------------------
+
+    def pack(self, msgs: Iterable[mav.MAVLink_message]) -> bytes:
+        """Frames of ``msgs`` (signed if keyed), concatenated in order."""
+        return b"".join(m.pack(self._mav) for m in msgs)
+
+    def send(self, msgs: Iterable[mav.MAVLink_message], addr: Address) -> bool:
+        """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
+        return self.endpoint.send(self.pack(msgs), addr)
+
+    # --- receiving -------------------------------------------------------------------------
+
+    def receive(self) -> list[Inbound]:
+        """Every accepted frame of every datagram queued now, in arrival order."""
+        out: list[Inbound] = []
+        for data, addr in self.endpoint.recv_all():
+            out.extend(self.parse_datagram(data, addr))
+        return out
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block at most ``timeout_s`` until a datagram is readable."""
+        return self.endpoint.wait(timeout_s)
+
+    def parse_datagram(self, data: bytes, addr: Address) -> list[Inbound]:
+        """Parse one datagram from ``addr``; count what is rejected; never raises on content."""
+        st = self._stats.setdefault(addr, PeerStats())
+        st.datagrams += 1
+        m = self._mav
+        self._reset_parser()
+        try:
+            msgs = m.parse_buffer(data) or []
+        except Exception:  # generated code: hostile bytes must never take a process down
+            st.malformed += 1
+            self._reset_parser()
+            return []
+        if m.buf_len() > 0:  # a frame cut short by the datagram's end
+            st.truncated += 1
+            self._reset_parser()
+        out: list[Inbound] = []
+        for msg in msgs:
+            kind = self._classify(msg)
+            if kind:
+                setattr(st, kind, getattr(st, kind) + 1)
+                continue
+            st.received += 1
+            sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+            self._peers[sysid] = addr
+            out.append(Inbound(msg, sysid, compid, addr))
+        return out
+
+    def _classify(self, msg: mav.MAVLink_message) -> str:
+        """'' for a deliverable frame, else the PeerStats counter it belongs to."""
+        if isinstance(msg, mav.MAVLink_bad_data):
+            reason = str(msg.reason)
+            if reason == "Bad prefix":
+                return "garbage"
+            if reason.startswith("invalid MAVLink CRC"):
+                return "bad_crc"
+            if reason == "Invalid signature":
+                raw = bytes(msg.data)
+                signed = raw[:1] == b"\xfd" and len(raw) > 2 and raw[2] & mav.MAVLINK_IFLAG_SIGNED
+                return self._mav.last_reject if signed else "unsigned"
+            return "malformed"
+        if isinstance(msg, mav.MAVLink_unknown):
+            return "unknown"
+        return ""
+
+    def _reset_parser(self) -> None:
+        # Datagrams are whole: bytes left over from one must never prefix the next.
+        m = self._mav
+        m.buf = bytearray()
+        m.buf_index = 0
+        m.expected_length = mav.HEADER_LEN_V1 + 2
+        m.have_prefix_error = False
+
+    # --- bookkeeping -----------------------------------------------------------------------
+
+    def stats(self, addr: Address | None = None) -> PeerStats:
+        """Counters of one peer address, or the sum over all peers (a copy)."""
+        if addr is not None:
+            return self._stats.get(addr, PeerStats()).copy()
+        total = PeerStats()
+        for s in self._stats.values():
+            total += s
+        return total
+
+    @property
+    def peer_addresses(self) -> dict[Address, PeerStats]:
+        """Copies of the per-address counters."""
+        return {a: s.copy() for a, s in self._stats.items()}
+
+    def address_of(self, sysid: int) -> Address | None:
+        """Address the last accepted frame from ``sysid`` came from (routing by sysid)."""
+        return self._peers.get(sysid)
+
+    def close(self) -> None:
+        """Close the endpoint."""
+        self.endpoint.close()
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,109 @@
+"""MAVLink 2 signing keys: per-run generation, file and environment loading, fingerprints.
+
+The 32-byte secret never appears in a repr, a log or an error message; only its SHA-256
+fingerprint does. ``from_passphrase`` derives the key as SHA-256 of the passphrase, the same
+rule as MAVProxy's ``signing setup <passphrase>``, so a third-party station can join a run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mavwire.errors import SigningKeyError
+
+KEY_LEN = 32
+DEFAULT_ENV_VAR = "MQS_SIGNING_KEY"
+
+
+@dataclass(frozen=True)
+class SigningKey:
+    """A MAVLink 2 secret key (32 bytes). repr and str show only the fingerprint."""
+
+    secret: bytes = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.secret, bytes) or len(self.secret) != KEY_LEN:
+            n = len(self.secret) if isinstance(self.secret, bytes | bytearray) else "?"
+            raise SigningKeyError(f"a MAVLink signing key is exactly {KEY_LEN} bytes, got {n}")
+
+    @classmethod
+    def generate(cls) -> SigningKey:
+        """A fresh per-run key from the OS's cryptographic random source."""
+        return cls(secrets.token_bytes(KEY_LEN))
+
+    @classmethod
+    def from_hex(cls, text: str) -> SigningKey:
+        """Parse 64 hexadecimal characters (surrounding whitespace ignored)."""
+        t = text.strip()
+        try:
+            raw = bytes.fromhex(t)
+        except ValueError:
+            raw = b""
+        if len(raw) != KEY_LEN:
+            raise SigningKeyError(
+                f"a signing key in text form is {2 * KEY_LEN} hex characters, got {len(t)} "
+                "characters that do not decode to 32 bytes"
+            )
+        return cls(raw)
+
+    @classmethod
+    def from_passphrase(cls, passphrase: str) -> SigningKey:
+        """SHA-256 of the UTF-8 passphrase (MAVProxy's rule)."""
+        if not passphrase:
+            raise SigningKeyError("a signing passphrase must not be empty")
+        return cls(hashlib.sha256(passphrase.encode("utf-8")).digest())
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> SigningKey:
+        """Read a key file: 64 hex characters, or exactly 32 raw bytes."""
+        p = Path(path)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise SigningKeyError(f"cannot read signing key file {p}: {e.strerror}") from e
+        if len(data) == KEY_LEN:
+            return cls(data)
+        try:
+            return cls.from_hex(data.decode("ascii"))
+        except (UnicodeDecodeError, SigningKeyError) as e:
+            raise SigningKeyError(
+                f"signing key file {p} holds neither 32 raw bytes nor 64 hex characters"
+            ) from e
+
+    @classmethod
+    def from_env(
+        cls, var: str = DEFAULT_ENV_VAR, environ: dict[str, str] | None = None
+    ) -> SigningKey:
+        """Read 64 hex characters from environment variable ``var``."""
+        env = os.environ if environ is None else environ
+        if var not in env:
+            raise SigningKeyError(f"environment variable {var} is not set")
+        try:
+            return cls.from_hex(env[var])
+        except SigningKeyError as e:
+            raise SigningKeyError(f"environment variable {var}: {e}") from e
+
+    def to_hex(self) -> str:
+        """The secret as 64 hex characters, to hand to child processes. Never log it."""
+        return self.secret.hex()
+
+    def write(self, path: str | os.PathLike[str]) -> None:
+        """Write the key as hex to ``path``, readable by the owner only (mode 0600)."""
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(self.to_hex() + "\n")
+
+    @property
+    def fingerprint(self) -> str:
+        """First 16 hex characters of SHA-256(secret): safe to log, identifies the key."""
+        return hashlib.sha256(self.secret).hexdigest()[:16]
+
+    def __str__(self) -> str:
+        return f"SigningKey(fingerprint={self.fingerprint})"
+
+    def __repr__(self) -> str:
+        return str(self)
