@@ -41,6 +41,7 @@ class RecoverReport:
     reason: str
     metadata_kept: int = 0
     attachments_kept: int = 0
+    chunks_skipped: int = 0
 
 
 class _Limited:
@@ -133,7 +134,7 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
     writer.start(profile=header.profile, library=f"{header.library} recovered-by mqs/{__version__}")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
-    messages = chunks = metadata = attachments = 0
+    messages = chunks = metadata = attachments = skipped = 0
 
     def take(rec) -> None:
         nonlocal messages
@@ -159,9 +160,10 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
             if isinstance(rec, Chunk):
                 try:
                     inner = breakup_chunk(rec, validate_crc=True)
-                except (McapError, ValueError, zlib.error, EOFError) as exc:
-                    reason = f"a chunk failed its check ({exc}); kept the chunks before it"
-                    break
+                except (McapError, ValueError, zlib.error, EOFError):
+                    # A damaged chunk is skipped; the chunks after it are still good.
+                    skipped += 1
+                    continue
                 chunks += 1
                 for r in inner:
                     take(r)
@@ -181,6 +183,8 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
         reason = f"{reason}; the record reader stopped early: {exc or type(exc).__name__}"
     if messages == 0 and metadata <= 1 and attachments == 0:
         raise LogError(f"log {src}: nothing to salvage, no complete chunk survived ({reason})")
+    if skipped:
+        reason = f"{reason}; skipped {skipped} chunk(s) that failed their CRC check"
     writer.add_metadata(
         RECOVERED_METADATA,
         {
@@ -188,8 +192,9 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
             "messages_kept": str(messages),
             "chunks_kept": str(chunks),
             "bytes_read": str(limit),
+            "chunks_skipped": str(skipped),
             "reason": reason,
         },
     )
     writer.finish()
-    return RecoverReport(messages, chunks, limit, reason, metadata, attachments)
+    return RecoverReport(messages, chunks, limit, reason, metadata, attachments, skipped)

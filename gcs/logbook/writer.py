@@ -102,6 +102,8 @@ class Logbook:
         if not flush_interval_s > 0:
             raise LogError(f"flush_interval_s {flush_interval_s!r} must be > 0 seconds")
         self.path = Path(path)
+        if self.path.is_dir():
+            raise LogError(f"log path {self.path} is a directory; give a file name")
         try:
             self._file: BinaryIO = open(self.path, "xb")  # closed in close()
         except FileExistsError:
@@ -111,8 +113,6 @@ class Logbook:
             ) from None
         except (FileNotFoundError, NotADirectoryError):
             raise LogError(f"log folder {self.path.parent} does not exist") from None
-        except IsADirectoryError:
-            raise LogError(f"log path {self.path} is a directory; give a file name") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
         self._writer.start(profile="", library=library_string())
         self._clock = wall_clock
