@@ -112,8 +112,8 @@ def build_formation(ref_xy_m: object, *, allow_negative_alpha: bool = False) -> 
             follower outside the leaders' triangle (unless allowed).
     """
     ref = _as_ref_xy(ref_xy_m)
+    alpha_all = alpha_weights(ref)  # first, so singular leaders get their own message
     _check_distinct(ref)
-    alpha_all = alpha_weights(ref)
     n = ref.shape[0]
     w0 = alpha_all[N_LEADERS:]
     if not allow_negative_alpha:

@@ -54,13 +54,18 @@ def _kernel_of_c(model: NetworkModel) -> np.ndarray:
 def unobservable_subspace(model: NetworkModel) -> np.ndarray:
     """Orthonormal basis (4N, d) of the per-axis unobservable subspace of (A, C)."""
     a = np.asarray(model.a_axis)
+    # Absolute tolerance: when V is already invariant the residual is all round-off, and a
+    # tolerance relative to its own largest singular value would reject everything.
+    tol = _RANK_TOL * max(1.0, float(np.abs(a).sum(axis=1).max()))
     v = _kernel_of_c(model)
     while v.shape[1] > 0:
         av = a @ v
         outside = av - v @ (v.T @ av)  # component of A v leaving span(V)
-        keep = scipy.linalg.null_space(outside, rcond=_RANK_TOL)
-        if keep.shape[1] == v.shape[1]:
+        _, sv, vt = np.linalg.svd(outside, full_matrices=True)
+        rank = int(np.sum(sv > tol))
+        if rank == 0:
             break
+        keep = vt[rank:].T  # combinations of V's columns whose image stays in V
         v = scipy.linalg.orth(v @ keep) if keep.shape[1] else v[:, :0]
     return v
 
