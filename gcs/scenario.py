@@ -222,12 +222,13 @@ class _Table:
             )
 
 
-def _build(table: _Table, what: str, make: Callable[[], Any]) -> Any:
-    """Construct another package's object, turning its validation error into a ScenarioError."""
+def _build(source: str, key: str, make: Callable[[], Any]) -> Any:
+    """Construct another package's object, turning its validation error into a ScenarioError
+    that names the file and the key(s) the object was built from."""
     try:
         return make()
     except (EstimatorError, VehicleError, PlanningError) as exc:
-        raise ScenarioError(f"{table.source}: [{table.key}] {what}: {exc}") from None
+        raise ScenarioError(f"{source}: {key}: {exc}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,7 +288,7 @@ def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
     else:
         raise t.error("in_neighbours", raw, '"proximity" or a table follower id = [agent ids]')
     t.finish()
-    return _build(t, "measurement graph", lambda: build_graph(agents.ref_xy_m, in_neighbours, n_nb))
+    return _build(t.source, "graph", lambda: build_graph(agents.ref_xy_m, in_neighbours, n_nb))
 
 
 def _parse_quad(root: _Table) -> QuadParams:
@@ -295,7 +296,7 @@ def _parse_quad(root: _Table) -> QuadParams:
     names = [f.name for f in fields(QuadParams) if f.init]
     values = {k: t.number(k, low=0.0) for k in names if t.has(k)}
     t.finish()
-    return _build(t, "quadcopter parameters", lambda: QuadParams(**values))
+    return _build(t.source, "quad", lambda: QuadParams(**values))
 
 
 def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
@@ -305,8 +306,8 @@ def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
     yaw = {k: t.number(k, low=0.0) for k in ("k_psi1_rate", "k_psi2_angle") if t.has(k)}
     snap_ff = t.boolean("snap_feedforward", False)
     t.finish()
-    gains = _build(t, "outer-loop gains", lambda: OuterLoopGains(**outer))
-    yaw_gains = _build(t, "yaw gains", lambda: YawGains(**yaw))
+    gains = _build(t.source, "control.k1_jerk..k4_pos", lambda: OuterLoopGains(**outer))
+    yaw_gains = _build(t.source, "control.k_psi1_rate, k_psi2_angle", lambda: YawGains(**yaw))
     return gains, yaw_gains, snap_ff
 
 
@@ -344,7 +345,7 @@ def _parse_filter(root: _Table) -> FilterSettings:
         if t.has(name):
             kw[name] = t.number(name, low=0.0)
     t.finish()
-    return _build(t, "filter settings", lambda: FilterSettings(**kw))
+    return _build(t.source, "filter", lambda: FilterSettings(**kw))
 
 
 def _parse_safety(root: _Table, quad: QuadParams) -> SafetySpec:
@@ -375,11 +376,11 @@ def _check_min_distance(root: _Table, agents: _Agents, safety: SafetySpec) -> No
     need = 2.0 * (safety.delta_m + safety.vehicle_radius_m)
     if dist[i, j] <= need:
         a, b = sorted((int(i), int(j)))
-        raise root.error(
-            "agents",
-            f"agents {a + 1} and {b + 1} {dist[i, j]:.3f} m apart",
-            f"the minimum reference distance d_min must exceed 2(δ + ε) = {need:.3f} m "
-            "(safety.delta_m, safety.vehicle_radius_m) so no two vehicles can touch",
+        raise ScenarioError(
+            f"{root.source}: agents.ref_xy_m: agents {a + 1} at {ref[a].tolist()} and "
+            f"{b + 1} at {ref[b].tolist()} are {dist[i, j]:.3f} m apart; the minimum "
+            f"reference distance d_min must exceed 2(δ + ε) = {need:.3f} m "
+            "(safety.delta_m, safety.vehicle_radius_m) so no two vehicles can touch"
         )
 
 
@@ -490,11 +491,7 @@ def _parse(root: _Table, text: str) -> Scenario:
     dt_s = root.number("dt_s", low=0.0)
     total = root.number("total_time_s", low=0.0) if root.has("total_time_s") else None
     agents = _parse_agents(root)
-    formation = _build(
-        _Table({}, "agents", root.source),
-        "formation",
-        lambda: build_formation(agents.ref_xy_m),
-    )
+    formation = _build(root.source, "agents.ref_xy_m", lambda: build_formation(agents.ref_xy_m))
     graph = _parse_graph(root, agents)
     quad = _parse_quad(root)
     gains, yaw_gains, snap_ff = _parse_control(root)

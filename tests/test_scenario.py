@@ -94,7 +94,7 @@ BAD = [
         ["sensing.disturbance_accel_sigma_m_s2", "finite"],
     ),
     ("process_sigma = 0.1 ", "process_sigma = -1.0 ", ["filter.process_sigma = -1.0"]),
-    ('form = "axis"', 'form = "fast"', ["[filter]", "'fast'", "axis"]),
+    ('form = "axis"', 'form = "fast"', ["filter: FilterSettings.form 'fast'", "axis"]),
     (
         "omega_max_rad_s = 750.0",
         "omega_max_rad_s = 600.0",
@@ -102,7 +102,7 @@ BAD = [
     ),
     ("mass_kg = 0.468", "mass_kg = -0.468", ["quad.mass_kg = -0.468", "> 0"]),
     ("mass_kg = 0.468", "mass_kg = 0.468\nwings = 2", ["'quad.wings'"]),
-    ("k4_pos = 35.0", "k4_pos = 5000.0", ["[control]", "not Hurwitz"]),
+    ("k4_pos = 35.0", "k4_pos = 5000.0", ["control.k1_jerk..k4_pos: gains are not Hurwitz"]),
     ("snap_feedforward = false", "snap_feedforward = 0", ["snap_feedforward = 0", "true or"]),
     (
         "start_m = [0.0, 0.0, 10.0]",
@@ -117,8 +117,12 @@ BAD = [
     ("start_m = [0.0, 0.0, 10.0]", "start_m = [0.0, 0.0]", ["planning.start_m", "3 numbers"]),
     ("grid_resolution_m = 1.0", "grid_resolution_m = 0.05", ["grid_resolution_m = 0.05"]),
     ('deformation = "identity"', 'deformation = "twist"', ["planning.deformation = 'twist'"]),
-    ("ref_xy_m = [0.0, 5.0]", "ref_xy_m = [0.0, -2.5]", ["[agents]", "collinear"]),
-    ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [6.0, 2.3]", ["follower 8", "outside"]),
+    (
+        "ref_xy_m = [0.0, 5.0]",
+        "ref_xy_m = [0.0, -2.5]",
+        ["agents.ref_xy_m: leaders 1, 2, 3 are collinear"],
+    ),
+    ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [6.0, 2.3]", ["agents.ref_xy_m: follower 8", "outside"]),
     ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [0.6, 2.3, 0.0]", ["agents[7].ref_xy_m", "2 numbers"]),
     ("id = 8\n", "id = 7\n", ["agents[7].id = 7", "unique"]),
     ("id = 8\n", "id = 9\n", ["ids must be 1..8", "missing [8]"]),
@@ -126,9 +130,13 @@ BAD = [
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [1, 0]", ["measured_orders = [1, 0]"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [0, 4]", ["sorted list"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = []", ["measured_orders = []"]),
-    ("delta_m = 0.5", "delta_m = 1.0", ["d_min", "2(δ + ε) = 2.400 m", "agents 4 and 5"]),
+    (
+        "delta_m = 0.5",
+        "delta_m = 1.0",
+        ["agents.ref_xy_m: agents 4 at", "1.844 m apart", "2(δ + ε) = 2.400 m"],
+    ),
     ('in_neighbours = "proximity"', 'in_neighbours = "nearest"', ["graph.in_neighbours"]),
-    ("n_neighbours = 3", "n_neighbours = 9", ["[graph]", "n_neighbours"]),
+    ("n_neighbours = 3", "n_neighbours = 9", ["graph: n_neighbours must be in 1..7"]),
     ("max_m = [45.0, 25.0, 30.0]", "max_m = [30.0, 25.0, 30.0]", ["obstacles[0].max_m"]),
     ('kind = "box"\nname = "ridge"', 'kind = "cone"\nname = "ridge"', ["obstacles[0].kind"]),
     ("radius_m = 6.0", "radius_m = 0.0", ["obstacles[1].radius_m = 0.0", "> 0"]),
@@ -157,7 +165,7 @@ def test_bad_explicit_in_neighbours_are_named():
 
     with pytest.raises(ScenarioError, match=r"graph\.in_neighbours\.2 = \[1\].*follower id 4\.\.8"):
         parse_scenario(with_sets("2 = [1]\n"), SRC)
-    with pytest.raises(ScenarioError, match=r"\[graph\].*follower 4 lists itself"):
+    with pytest.raises(ScenarioError, match=r"my.toml: graph: follower 4 lists itself"):
         parse_scenario(with_sets("".join(f"{i} = [{i}]\n" for i in range(4, 9))), SRC)
     with pytest.raises(ScenarioError, match="no set for followers"):
         parse_scenario(with_sets("4 = [1, 5, 7]\n"), SRC)
