@@ -164,6 +164,55 @@ def _axis_nodes(start: float, lo: float, hi: float, res: float) -> np.ndarray:
     return start + res * np.arange(k_lo, k_hi + 1)
 
 
+@dataclass(frozen=True)
+class Occupancy:
+    """The search grid: node positions `mesh_m` (nx, ny, nz, 3), `free` (nx, ny, nz) nodes whose
+    clearance is at least `clearance_req_m + margin_m`, and start/goal node indices."""
+
+    mesh_m: np.ndarray
+    free: np.ndarray
+    margin_m: float
+    planar: bool
+    start_idx: tuple[int, int, int]
+    goal_idx: tuple[int, int, int]
+
+    @property
+    def search_grid(self) -> np.ndarray:
+        """The grid A* searches: (nx, ny) in the plane, else (nx, ny, nz)."""
+        return self.free[..., 0] if self.planar else self.free
+
+
+def build_occupancy(
+    start_m: np.ndarray,
+    goal_m: np.ndarray,
+    bounds_min_m: np.ndarray,
+    bounds_max_m: np.ndarray,
+    resolution_m: float,
+    obstacles: tuple[Obstacle, ...],
+    clearance_req_m: float,
+) -> Occupancy:
+    """Grid anchored at the start (plane if start and goal share z), free where it is safe."""
+    start, goal = np.asarray(start_m, float), np.asarray(goal_m, float)
+    lo, hi = np.asarray(bounds_min_m, float), np.asarray(bounds_max_m, float)
+    planar = bool(start[2] == goal[2])
+    axes = [_axis_nodes(start[a], lo[a], hi[a], resolution_m) for a in range(2 if planar else 3)]
+    if planar:
+        axes.append(np.array([start[2]]))
+    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    margin = resolution_m * math.sqrt(2 if planar else 3) / 2.0
+    clear = clearance_m(obstacles, mesh.reshape(-1, 3)).reshape(mesh.shape[:-1])
+    start_idx = tuple(int(np.argmin(np.abs(ax - start[a]))) for a, ax in enumerate(axes))
+    goal_idx = tuple(int(np.argmin(np.abs(ax - goal[a]))) for a, ax in enumerate(axes))
+    return Occupancy(
+        mesh_m=mesh,
+        free=clear >= clearance_req_m + margin,
+        margin_m=margin,
+        planar=planar,
+        start_idx=start_idx,
+        goal_idx=goal_idx,
+    )
+
+
 def plan_grid_path(
     start_m: np.ndarray,
     goal_m: np.ndarray,
@@ -186,16 +235,8 @@ def plan_grid_path(
     for name, p in (("start", start), ("goal", goal)):
         if np.any(p < lo) or np.any(p > hi):
             raise PlanningError(f"{name} {p.tolist()} is outside the bounds {lo} .. {hi}")
-    planar = bool(start[2] == goal[2])
-    axes = [_axis_nodes(start[a], lo[a], hi[a], resolution_m) for a in range(2 if planar else 3)]
-    if planar:
-        axes.append(np.array([start[2]]))
-    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    shape = mesh.shape[:-1]
-    margin = resolution_m * math.sqrt(2 if planar else 3) / 2.0
-    need = clearance_req_m + margin
-    clear = clearance_m(obstacles, mesh.reshape(-1, 3)).reshape(shape)
-    free = clear >= need
+    occ = build_occupancy(start, goal, lo, hi, resolution_m, obstacles, clearance_req_m)
+    need = clearance_req_m + occ.margin_m
     note = f" ({clearance_note})" if clearance_note else ""
     for name, p in (("start", start), ("goal", goal)):
         if obstacles:
@@ -203,23 +244,21 @@ def plan_grid_path(
             if dist < need:
                 raise PlanningError(
                     f"{name} {p.tolist()} is {dist:.2f} m from {describe(obstacles, k)}; the "
-                    f"formation needs {clearance_req_m:.2f} m{note} plus {margin:.2f} m grid "
-                    "margin: move it, shrink the formation or refine the grid"
+                    f"formation needs {clearance_req_m:.2f} m{note} plus {occ.margin_m:.2f} m "
+                    "grid margin: move it, shrink the formation or refine the grid"
                 )
-    start_idx = tuple(int(np.argmin(np.abs(ax - start[a]))) for a, ax in enumerate(axes))
-    goal_idx = tuple(int(np.argmin(np.abs(ax - goal[a]))) for a, ax in enumerate(axes))
-    grid_free = free[..., 0] if planar else free
+    grid = occ.search_grid
     try:
-        result = astar_grid(grid_free, start_idx[: grid_free.ndim], goal_idx[: grid_free.ndim])
+        result = astar_grid(grid, occ.start_idx[: grid.ndim], occ.goal_idx[: grid.ndim])
     except PlanningError as exc:
         raise PlanningError(
             f"A* from {start.tolist()} to {goal.tolist()} at {resolution_m} m resolution "
             f"with obstacles inflated by {clearance_req_m:.2f} m{note}: {exc}"
         ) from None
     cells = result.cells
-    if planar:
+    if occ.planar:
         cells = np.column_stack([cells, np.zeros(len(cells), dtype=int)])
-    path = mesh[tuple(cells.T)]
+    path = occ.mesh_m[tuple(cells.T)]
     path[0] = start
     if np.linalg.norm(path[-1] - goal) > 1e-9:
         if not segment_is_clear(path[-1], goal, obstacles, clearance_req_m, resolution_m / 4):
@@ -235,5 +274,5 @@ def plan_grid_path(
         clearance_req_m=float(clearance_req_m),
         resolution_m=float(resolution_m),
         n_expanded=result.n_expanded,
-        planar=planar,
+        planar=occ.planar,
     )
