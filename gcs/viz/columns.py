@@ -67,6 +67,10 @@ class ViewOptions:
             if not (np.isfinite(v) and v > 0):
                 raise VizError(f"view option {name} must be finite and > 0, got {v!r}")
 
+    def trail_window_rows(self, dt_s: float) -> int:
+        """Points per trail: trail_window_s at one point every trail_stride_steps steps."""
+        return max(1, int(round(self.trail_window_s / (self.trail_stride_steps * dt_s))))
+
 
 def agent_rgb(index: int) -> tuple[int, int, int]:
     return AGENT_PALETTE[index % len(AGENT_PALETTE)]
@@ -362,8 +366,7 @@ def send_series(
     if tsel.size:
         new = series.pos_true_m[tsel]
         hist = new if trail_history_m is None else np.concatenate([trail_history_m, new])
-        window = max(1, int(round(opt.trail_window_s / (opt.trail_stride_steps * scene.dt_s))))
-        strips = trail_strips(hist, tsel.size, window)
+        strips = trail_strips(hist, tsel.size, opt.trail_window_rows(scene.dt_s))
         rec.send_columns(
             ent.TRAILS,
             indexes=_indexes(steps[tsel], t_s[tsel]),

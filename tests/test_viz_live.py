@@ -1,0 +1,102 @@
+"""Live viewing sends, block by block, exactly what a whole-run recording holds."""
+
+import numpy as np
+import pytest
+from test_viz_recording import read_rrd
+from test_viz_synthetic import synthetic_inputs
+
+from gcs.engine import StepData
+from gcs.fusion import FusionOutput
+from gcs.viz import entities as ent
+from gcs.viz.columns import ViewOptions
+from gcs.viz.errors import VizError
+from gcs.viz.live import LiveMode, LiveView, open_live_stream
+from gcs.viz.rerun_view import save_recording
+from vehicle_sim.state import EULER, STATE_DIM
+
+
+def step_data(inputs, k: int) -> StepData:
+    """The StepData an engine would hand observers at step k of the synthetic run."""
+    s = inputs.series
+    n = inputs.scene.n_agents
+    estimate = np.zeros((3, 4, n))
+    estimate[:, 0, :] = s.pos_est_m[k].T
+    p_diag = np.ones((3, 4, n))
+    p_diag[:, 0, :] = inputs.pos_std_m[k].T ** 2
+    state = np.zeros((n, STATE_DIM))
+    state[:, :3] = s.pos_true_m[k]
+    state[:, EULER] = s.euler_rad[k]
+    truth = np.zeros((n, 4, 3))
+    truth[:, 0, :] = s.pos_true_m[k]
+    fusion = FusionOutput(
+        step=k,
+        t_s=float(s.t_s[k]),
+        estimate=estimate,
+        p_diag=p_diag,
+        ref=np.zeros((n, 5, 3)),
+        fb_pos_m=s.pos_est_m[k],
+        fb_vel_m_s=np.zeros((n, 3)),
+        lead=np.zeros((3, 5, 3)),
+    )
+    return StepData(
+        k, float(s.t_s[k]), {}, fusion, truth, state, s.rotor_speed_rad_s[k], s.pos_desired_m[k]
+    )
+
+
+OPT = ViewOptions(scene_stride_steps=4, trail_stride_steps=10, trail_window_s=0.5)
+
+
+@pytest.mark.parametrize("block_steps", [1, 7, 50, 1000])
+def test_live_blocks_equal_the_whole_recording(tmp_path, block_steps):
+    inputs = synthetic_inputs(total_time_s=1.5)
+    whole, _ = read_rrd(save_recording(inputs, tmp_path / "whole.rrd", options=OPT))
+    rec, uri = open_live_stream(LiveMode.FILE, rrd_path=tmp_path / "live.rrd")
+    assert uri is None
+    d_min = inputs.scene.d_min_m
+    with LiveView(
+        rec, inputs.scene, certificate_fn=lambda t: d_min, options=OPT, block_steps=block_steps
+    ) as view:
+        for k in range(inputs.n_steps):
+            view.on_step(step_data(inputs, k))
+    rec.disconnect()
+    assert view.steps_seen == inputs.n_steps
+    live, _ = read_rrd(tmp_path / "live.rrd")
+    for entity, cols in whole.items():
+        if entity in (ent.DELTA, ent.OMEGA_MAX, ent.CERTIFICATE_LIMIT):
+            # a constant: two rows per block instead of two per run, same value
+            assert set(np.concatenate(live[entity]["Scalars:scalars"])) == set(
+                np.concatenate(cols["Scalars:scalars"])
+            )
+            continue
+        for name, values in cols.items():
+            got = live[entity][name]
+            assert len(got) == len(values), (entity, name)
+            if name == "LineStrips3D:strips":
+                for a, b in zip(got, values, strict=True):
+                    assert len(a) == len(b)
+                    for sa, sb in zip(a, b, strict=True):
+                        assert np.allclose(np.array(sa), np.array(sb)), entity
+            else:
+                assert np.allclose(np.array(got, dtype=float), np.array(values, dtype=float)), (
+                    entity,
+                    name,
+                )
+
+
+def test_live_view_rejects_out_of_order_steps_and_bad_modes(tmp_path):
+    inputs = synthetic_inputs(total_time_s=0.2)
+    rec, _ = open_live_stream(LiveMode.FILE, rrd_path=tmp_path / "x.rrd")
+    view = LiveView(rec, inputs.scene, options=OPT, block_steps=5)
+    view.on_step(step_data(inputs, 0))
+    with pytest.raises(VizError, match="expected step 1, got 3"):
+        view.on_step(step_data(inputs, 3))
+    view.close()
+    with pytest.raises(VizError, match="closed"):
+        view.on_step(step_data(inputs, 1))
+    rec.disconnect()
+    with pytest.raises(VizError, match="needs rrd_path"):
+        open_live_stream(LiveMode.FILE)
+    with pytest.raises(VizError, match="live mode"):
+        open_live_stream("spawn")
+    with pytest.raises(VizError, match="block_steps"):
+        LiveView(rec, inputs.scene, block_steps=0)
