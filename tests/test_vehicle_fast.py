@@ -6,9 +6,10 @@ import pytest
 from estimator.gains import OuterLoopGains
 from vehicle_sim import state as st
 from vehicle_sim.controller import YawGains, control
-from vehicle_sim.dynamics import rk4_step
+from vehicle_sim.dynamics import output_derivatives, rk4_step
 from vehicle_sim.errors import SensorConfigError, ShapeError
-from vehicle_sim.numba_backend import control_fast, rk4_step_fast
+from vehicle_sim.numba_backend import control_fast, output_derivatives_fast, rk4_step_fast
+from vehicle_sim.numba_sensing import SwarmSensorFast
 from vehicle_sim.params import QuadParams
 from vehicle_sim.sensors import draw_disturbance, measure_absolute, measure_relative
 from vehicle_sim.swarm_sensing import SensingPlan, sense_swarm
@@ -54,6 +55,8 @@ def test_numba_backend_matches_numpy_over_a_quintic_segment(snap_feedforward):
         for f in ("u_tilde", "s", "u_psi", "rotor_speed_sq"):
             a, b = getattr(c_np, f), getattr(c_nb, f)
             assert np.all(np.abs(a - b) <= 1e-12 * (1.0 + np.abs(a))), f
+        truth_np, truth_nb = output_derivatives(x_np, PARAMS), output_derivatives_fast(x_nb, PARAMS)
+        assert np.all(np.abs(truth_np - truth_nb) <= 1e-12 * (1.0 + np.abs(truth_np)))
         x_np = rk4_step(x_np, c_np.u_tilde, PARAMS, dt_s, dist[k])
         x_nb = rk4_step_fast(x_nb, c_nb.u_tilde, PARAMS, dt_s, dist[k])
         worst = max(worst, np.abs(x_np - x_nb).max() / scale)
@@ -119,6 +122,19 @@ def test_swarm_sensing_equals_per_vehicle_calls_draw_for_draw(orders):
     # Every generator was advanced by exactly its own draws.
     for ra, rb in zip(rngs_a, rngs_b, strict=True):
         assert ra.bit_generator.state == rb.bit_generator.state
+    # The compiled sensor draws the same numbers from the same generators, step after step.
+    rngs_ref = [np.random.default_rng(s) for s in seeds]
+    rngs_c = [np.random.default_rng(s) for s in seeds]
+    fast = SwarmSensorFast(plan, rngs_c)
+    for step in range(3):
+        if step == 1:  # Python-side draws in between stay in the same stream
+            rngs_c[5].standard_normal(7)
+            rngs_ref[5].standard_normal(7)
+        m_ref, d_ref = sense_swarm(plan, truth, 0.1, 0.2, rngs_ref)
+        m_fast, d_fast = fast.sense(truth, 0.1, 0.2)
+        assert np.array_equal(m_fast, m_ref) and np.array_equal(d_fast, d_ref)
+    for ra, rc in zip(rngs_ref, rngs_c, strict=True):
+        assert ra.bit_generator.state == rc.bit_generator.state
 
 
 def test_swarm_sensing_rejects_bad_plans_and_inputs():

@@ -255,6 +255,47 @@ def _control_batch(
     return u_tilde, s_out, u_psi_out, tt, w2, singular, margin_out
 
 
+@njit(cache=True)
+def _outputs_batch(x, pp):  # pragma: no cover - compiled
+    batch = x.shape[0]
+    out = np.empty((batch, 4, 3))
+    ib = np.empty(3)
+    jb = np.empty(3)
+    kb = np.empty(3)
+    for b in range(batch):
+        s_phi = math.sin(x[b, 6])
+        s_th = math.sin(x[b, 7])
+        s_psi = math.sin(x[b, 8])
+        c_phi = math.cos(x[b, 6])
+        c_th = math.cos(x[b, 7])
+        c_psi = math.cos(x[b, 8])
+        ib[0] = c_th * c_psi
+        ib[1] = c_th * s_psi
+        ib[2] = -s_th
+        jb[0] = s_th * c_psi * s_phi - s_psi * c_phi
+        jb[1] = s_th * s_psi * s_phi + c_psi * c_phi
+        jb[2] = c_th * s_phi
+        kb[0] = s_th * c_psi * c_phi + s_psi * s_phi
+        kb[1] = s_th * s_psi * c_phi - c_psi * s_phi
+        kb[2] = c_th * c_phi
+        wx = x[b, 9]
+        wy = x[b, 10]
+        p_over_m = x[b, 12] * pp[_INV_M]
+        pdot_over_m = x[b, 13] * pp[_INV_M]
+        for a in range(3):
+            out[b, 0, a] = x[b, a]
+            out[b, 1, a] = x[b, 3 + a]
+            out[b, 2, a] = p_over_m * kb[a]
+            out[b, 3, a] = pdot_over_m * kb[a] + p_over_m * (wy * ib[a] - wx * jb[a])
+        out[b, 2, 2] -= pp[_G]
+    return out
+
+
+def output_derivatives_fast(x: np.ndarray, params: QuadParams) -> np.ndarray:
+    """Compiled twin of :func:`vehicle_sim.dynamics.output_derivatives`, ``(B, 4, 3)``."""
+    return _outputs_batch(st.check_state(x), _pack_params(params))
+
+
 def rk4_step_fast(
     x: np.ndarray,
     u_tilde: np.ndarray,
