@@ -113,22 +113,45 @@ def _mask_to_orders(mask: int, allowed: Sequence[int], what: str) -> tuple[int, 
     return orders
 
 
-def _checked(what: str, value: ArrayLike, order: int) -> NDArray[np.float64]:
-    """Decoded float field(s) as float64, rejecting NaN/inf and magnitudes beyond the limit."""
-    a = np.asarray(value, dtype=np.float64)
-    limit = ABSURD_LIMIT[order]
-    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
-        raise DecodeError(f"{what}={np.atleast_1d(a).tolist()} is not finite or exceeds {limit}")
+_LIMITS = np.array(ABSURD_LIMIT)
+
+
+def _check_rows(what: str, rows: ArrayLike, orders: Sequence[int]) -> NDArray[np.float64]:
+    """Rows of derivative orders ``orders`` as float64, NaN/inf/absurd magnitudes refused."""
+    a = np.array(rows, dtype=np.float64)
+    # NaN compares False, so one comparison rejects NaN, inf and absurd magnitudes alike
+    if not (np.abs(a) <= _LIMITS[list(orders)][:, None]).all():
+        raise DecodeError(
+            f"{what}: orders {tuple(orders)} = {a.tolist()} hold a non-finite value or exceed "
+            f"the limits {[ABSURD_LIMIT[o] for o in orders]}"
+        )
     return a
 
 
-def _for_wire(what: str, value: ArrayLike, order: int) -> list[float]:
-    """An ENU vector as a NED list of floats for a float32 field, refusing absurd values."""
-    a = np.asarray(value, dtype=np.float64)
-    limit = ABSURD_LIMIT[order]
-    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > limit):
-        raise EncodeError(f"{what}={a.tolist()} is not finite or exceeds {limit}")
-    return [float(x) for x in frames.enu_to_ned(a)]
+def _decode_rows(
+    what: str, ned_rows: Sequence[Sequence[float]], orders: Sequence[int]
+) -> NDArray[np.float64]:
+    """Decoded NED rows of derivative orders ``orders`` -> (k, 3) ENU, NaN/inf/absurd refused."""
+    return frames.ned_to_enu(_check_rows(what, ned_rows, orders))
+
+
+def _encode_rows(what: str, enu_rows: ArrayLike, orders: Sequence[int]) -> list[list[float]]:
+    """(k, 3) ENU rows of derivative orders ``orders`` -> NED lists for float32 fields."""
+    a = np.asarray(enu_rows, dtype=np.float64)
+    if not (np.abs(a) <= _LIMITS[list(orders)][:, None]).all():
+        raise EncodeError(
+            f"{what}: orders {tuple(orders)} = {a.tolist()} hold a non-finite value or exceed "
+            f"the limits {[ABSURD_LIMIT[o] for o in orders]}"
+        )
+    return frames.enu_to_ned(a).tolist()
+
+
+def _checked(what: str, value: float, order: int) -> float:
+    """A decoded scalar field, rejecting NaN/inf and magnitudes beyond the order's limit."""
+    v = float(value)
+    if not abs(v) <= ABSURD_LIMIT[order]:  # False for NaN too
+        raise DecodeError(f"{what}={v} is not finite or exceeds {ABSURD_LIMIT[order]}")
+    return v
 
 
 def _src(msg: Message) -> int:
@@ -165,7 +188,7 @@ def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
     µs time)]; orders not measured travel as zeros."""
     full = np.zeros((4, 3))
     full[list(m.orders)] = m.values
-    p, v, a, j = (_for_wire(f"LeaderMeasurement.values[order {o}]", full[o], o) for o in range(4))
+    p, v, a, j = _encode_rows(f"LeaderMeasurement of agent {m.agent_id}", full, range(4))
     lpn = mav.MAVLink_local_position_ned_message(
         time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2]
     )
@@ -193,8 +216,8 @@ def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasuremen
         2: higher.acc_ned,
         3: higher.jerk_ned,
     }
-    values = [frames.ned_to_enu(_checked(f"leader {agent} order {o}", ned[o], o)) for o in orders]
-    return LeaderMeasurement(agent, higher.time_usec, orders, np.array(values))
+    values = _decode_rows(f"leader {agent}", [ned[o] for o in orders], orders)
+    return LeaderMeasurement(agent, higher.time_usec, orders, values)
 
 
 # --- relative measurement: MQS_RELATIVE_STATE ---------------------------------------------
@@ -204,7 +227,7 @@ def encode_relative_measurement(m: RelativeMeasurement) -> Message:
     """One MQS_RELATIVE_STATE (sender = the follower, neighbour_sysid = the in-neighbour)."""
     full = np.zeros((4, 3))
     full[list(m.orders)] = m.values
-    p, v, a, j = (_for_wire(f"RelativeMeasurement order {o}", full[o], o) for o in range(4))
+    p, v, a, j = _encode_rows(f"RelativeMeasurement of agent {m.agent_id}", full, range(4))
     return mav.MAVLink_mqs_relative_state_message(
         time_usec=m.t_us,
         neighbour_sysid=m.neighbour_id,
@@ -222,7 +245,7 @@ def decode_relative_measurement(msg: Message) -> RelativeMeasurement:
     agent = _src(msg)
     orders = _mask_to_orders(msg.valid_orders, (0, 1, 2, 3), "MQS_RELATIVE_STATE")
     ned = (msg.pos_ned, msg.vel_ned, msg.acc_ned, msg.jerk_ned)
-    values = [frames.ned_to_enu(_checked(f"relative {agent} order {o}", ned[o], o)) for o in orders]
+    values = _decode_rows(f"relative {agent}", [ned[o] for o in orders], orders)
     try:
         return RelativeMeasurement(agent, msg.neighbour_sysid, msg.time_usec, orders, values)
     except WireError as e:
@@ -234,7 +257,7 @@ def decode_relative_measurement(msg: Message) -> RelativeMeasurement:
 
 def encode_truth(t: Truth) -> Message:
     """MQS_TRUTH with the sender's true position ... jerk in NED."""
-    p, v, a, j = (_for_wire(f"Truth.derivs[order {o}]", t.derivs[o], o) for o in range(4))
+    p, v, a, j = _encode_rows(f"Truth of agent {t.agent_id}", t.derivs, range(4))
     return mav.MAVLink_mqs_truth_message(
         time_usec=t.t_us, pos_ned=p, vel_ned=v, acc_ned=a, jerk_ned=j
     )
@@ -245,8 +268,7 @@ def decode_truth(msg: Message) -> Truth:
     _type(msg, "MQS_TRUTH")
     agent = _src(msg)
     ned = (msg.pos_ned, msg.vel_ned, msg.acc_ned, msg.jerk_ned)
-    derivs = [frames.ned_to_enu(_checked(f"truth {agent} order {o}", ned[o], o)) for o in range(4)]
-    return Truth(agent, msg.time_usec, np.array(derivs))
+    return Truth(agent, msg.time_usec, _decode_rows(f"truth {agent}", ned, range(4)))
 
 
 # --- lockstep: MQS_TICK, MQS_TICK_ACK -----------------------------------------------------
@@ -291,8 +313,7 @@ def encode_state_estimate(e: StateEstimate) -> Message:
     """ODOMETRY as an external localization source sends it: pose and velocity in LOCAL_NED
     (frame_id = child_frame_id = MAV_FRAME_LOCAL_NED), attitude unknown (q[0] = NaN, rates
     NaN), diagonal covariances (off-diagonals 0, rotational entries NaN), estimator MOCAP."""
-    p = _for_wire("StateEstimate.pos_m", e.pos_m, 0)
-    v = _for_wire("StateEstimate.vel_m_s", e.vel_m_s, 1)
+    p, v = _encode_rows(f"StateEstimate of agent {e.agent_id}", [e.pos_m, e.vel_m_s], (0, 1))
     nan = float("nan")
     pose_cov = [0.0] * 21
     vel_cov = [0.0] * 21
@@ -336,8 +357,8 @@ def decode_state_estimate(msg: Message, agent_id: int) -> StateEstimate:
             f"ODOMETRY frame_id={msg.frame_id}, child_frame_id={msg.child_frame_id}; "
             f"mqs accepts only MAV_FRAME_LOCAL_NED ({mav.MAV_FRAME_LOCAL_NED}) for both"
         )
-    pos = frames.ned_to_enu(_checked("ODOMETRY position", (msg.x, msg.y, msg.z), 0))
-    vel = frames.ned_to_enu(_checked("ODOMETRY velocity", (msg.vx, msg.vy, msg.vz), 1))
+    ned = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
+    pos, vel = _decode_rows("ODOMETRY position, velocity", ned, (0, 1))
     variances = []
     for name, cov in (("pose", msg.pose_covariance), ("velocity", msg.velocity_covariance)):
         d = np.array([cov[i] for i in _COV_DIAG_XYZ], dtype=np.float64)
@@ -356,9 +377,7 @@ def encode_setpoint(sp: Setpoint, target_component: int = 1) -> list[Message]:
 
     Jerk and snap are all-or-nothing per order (the companion message has one bit per order).
     """
-    ned = [
-        _for_wire(f"Setpoint.ref[order {o}]", sp.ref[o], o) for o in range(MAX_ORDER_SETPOINT + 1)
-    ]
+    ned = _encode_rows(f"Setpoint of agent {sp.agent_id}", sp.ref, range(MAX_ORDER_SETPOINT + 1))
     # ENU axis a lands on NED axis (1, 0, 2)[a]
     type_mask = 0
     for o in range(3):
@@ -447,11 +466,11 @@ def decode_setpoint(
         )
     ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3))
     valid_ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3), dtype=bool)
-    fields = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz))
-    for o in range(3):
-        valid_ned[o] = [not mask & bit for bit in _IGNORE_BITS[o]]
-        vals = [fields[o][a] if valid_ned[o, a] else 0.0 for a in range(3)]
-        ned[o] = _checked(f"SET_POSITION_TARGET_LOCAL_NED order {o}", vals, o)
+    valid_ned[:3] = [[not mask & bit for bit in bits] for bits in _IGNORE_BITS]
+    fields = [[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], [msg.afx, msg.afy, msg.afz]]
+    # ignored fields may hold anything (often NaN): zero them before checking
+    fields = np.where(valid_ned[:3], np.array(fields, dtype=np.float64), 0.0)
+    ned[:3] = _check_rows("SET_POSITION_TARGET_LOCAL_NED", fields, range(3))
     t_us = msg.time_boot_ms * 1000
     if higher is not None:
         _type(higher, "MQS_SETPOINT_HIGHER_ORDER")
@@ -470,14 +489,14 @@ def decode_setpoint(
         for o, vals in ((3, higher.jerk_ned), (4, higher.snap_ned)):
             if higher.valid_orders & (1 << o):
                 valid_ned[o] = True
-                ned[o] = _checked(f"MQS_SETPOINT_HIGHER_ORDER order {o}", vals, o)
+                ned[o] = _check_rows("MQS_SETPOINT_HIGHER_ORDER", [vals], (o,))[0]
 
     yaw_ned = None
     if not mask & mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-        yaw_ned = float(_checked("SET_POSITION_TARGET_LOCAL_NED.yaw", msg.yaw, 0))
+        yaw_ned = _checked("SET_POSITION_TARGET_LOCAL_NED.yaw", msg.yaw, 0)
     yaw_rate_ned = None
     if not mask & mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE:
-        yaw_rate_ned = float(_checked("SET_POSITION_TARGET_LOCAL_NED.yaw_rate", msg.yaw_rate, 1))
+        yaw_rate_ned = _checked("SET_POSITION_TARGET_LOCAL_NED.yaw_rate", msg.yaw_rate, 1)
 
     if frame in _BODY_FRAMES:
         assert current is not None
@@ -580,7 +599,7 @@ def decode_command(msg: Message) -> VehicleCommand:
             raise DecodeError(f"ARM_DISARM param1={msg.param1}; valid: 1 (arm) or 0 (disarm)")
         return ArmCommand(target, msg.param1 == 1.0, msg.param2 == ARM_FORCE_MAGIC)
     if msg.command == mav.MAV_CMD_NAV_TAKEOFF:
-        height = float(_checked("TAKEOFF param7 (height, m)", msg.param7, 0))
+        height = _checked("TAKEOFF param7 (height, m)", msg.param7, 0)
         if not 0.0 < height <= 1000.0:
             raise DecodeError(f"TAKEOFF param7={height} m; valid: a height in (0, 1000] m")
         yaw = None
@@ -631,8 +650,12 @@ def encode_global_position(
 ) -> Message:
     """GLOBAL_POSITION_INT of a local ENU position/velocity about ``origin``: lat/lon 1e-7 deg,
     alt and relative_alt (above the origin) mm, velocity cm/s NED, heading cdeg or unknown."""
-    pos = _checked("pos_m", pos_m, 0)
-    vel = frames.enu_to_ned(_checked("vel_m_s", vel_m_s, 1))
+    try:
+        pos, vel = np.asarray(pos_m, dtype=np.float64), np.asarray(vel_m_s, dtype=np.float64)
+        _check_rows("GLOBAL_POSITION_INT input", [pos, vel], (0, 1))
+    except (DecodeError, ValueError) as e:
+        raise EncodeError(str(e)) from e
+    vel = frames.enu_to_ned(vel)
     lat, lon, alt = frames.geodetic_from_enu(origin, pos)
     hdg = 65535
     if yaw_rad is not None:
@@ -657,7 +680,7 @@ def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> Globa
     """GLOBAL_POSITION_INT -> GlobalPosition in local ENU about ``origin`` (precision ~1 cm)."""
     _type(msg, "GLOBAL_POSITION_INT")
     pos = frames.enu_from_geodetic(origin, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt / 1000.0)
-    _checked("GLOBAL_POSITION_INT position", pos, 0)
+    _check_rows("GLOBAL_POSITION_INT position", [pos], (0,))
     vel = frames.ned_to_enu(np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0)
     yaw = None if msg.hdg == 65535 else frames.yaw_ned_to_enu(np.radians(msg.hdg / 100.0))
     return GlobalPosition(_src(msg), msg.time_boot_ms * 1000, pos, vel, yaw)

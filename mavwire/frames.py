@@ -37,22 +37,25 @@ def _vec3(v: ArrayLike) -> NDArray[np.float64]:
     return a
 
 
+# The same maps as an index and a sign (exact: a permutation and a multiplication by +-1).
+_WORLD_PERM = np.array([1, 0, 2])
+_WORLD_SIGN = np.array([1.0, 1.0, -1.0])
+_BODY_SIGN = np.array([1.0, -1.0, -1.0])
+
+
 def enu_to_ned(v_enu: ArrayLike) -> NDArray[np.float64]:
     """World vector(s) ENU -> NED, (..., 3): (e, n, u) -> (n, e, -u). Any unit."""
-    a = _vec3(v_enu)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _vec3(v_enu)[..., _WORLD_PERM] * _WORLD_SIGN
 
 
 def ned_to_enu(v_ned: ArrayLike) -> NDArray[np.float64]:
     """World vector(s) NED -> ENU, (..., 3): (n, e, d) -> (e, n, -d). Any unit."""
-    a = _vec3(v_ned)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _vec3(v_ned)[..., _WORLD_PERM] * _WORLD_SIGN
 
 
 def flu_to_frd(v_flu: ArrayLike) -> NDArray[np.float64]:
     """Body vector(s) or body rates FLU -> FRD, (..., 3): (x, y, z) -> (x, -y, -z)."""
-    a = _vec3(v_flu)
-    return np.stack([a[..., 0], -a[..., 1], -a[..., 2]], axis=-1)
+    return _vec3(v_flu) * _BODY_SIGN
 
 
 def frd_to_flu(v_frd: ArrayLike) -> NDArray[np.float64]:

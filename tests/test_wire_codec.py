@@ -228,7 +228,7 @@ def _hi(t_us: int = 10_000, valid: int = 0b11) -> mav.MAVLink_message:
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 3e7])
 def test_decode_rejects_non_finite_and_absurd_values(bad: float) -> None:
-    with pytest.raises(DecodeError, match="leader 1 order 0"):
+    with pytest.raises(DecodeError, match="leader 1: orders"):
         codec.decode_leader_measurement(_lpn(y=bad), _hi())
 
 
@@ -259,7 +259,7 @@ def test_relative_measurement_of_itself_is_rejected_on_decode(endpoints) -> None
 
 
 def test_encode_refuses_what_the_wire_cannot_carry() -> None:
-    with pytest.raises(EncodeError, match="exceeds"):
+    with pytest.raises(EncodeError, match="Truth of agent 1.*exceed"):
         codec.encode_truth(Truth(1, 0, np.full((4, 3), 2e6)))
     with pytest.raises(EncodeError, match="time_boot_ms"):
         codec.encode_leader_measurement(LeaderMeasurement(1, 2**33 * 1000, (0,), np.zeros((1, 3))))

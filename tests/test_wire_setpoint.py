@@ -137,7 +137,7 @@ def test_unsupported_frames_bits_and_missing_pose_are_named() -> None:
         codec.decode_setpoint(
             sent(mav.MAV_FRAME_BODY_NED, mav.POSITION_TARGET_TYPEMASK_VX_IGNORE), current=here
         )
-    with pytest.raises(WireError, match="not finite"):
+    with pytest.raises(WireError, match="non-finite"):
         codec.decode_setpoint(sent(mav.MAV_FRAME_LOCAL_NED, 0, vel=(float("nan"), 0, 0)))
 
 
