@@ -24,6 +24,7 @@ from numba import njit
 
 from estimator.gains import OuterLoopGains
 from vehicle_sim import numba_backend as nb
+from vehicle_sim import numba_sensing
 from vehicle_sim import state as st
 from vehicle_sim.controller import YawGains, control
 from vehicle_sim.dynamics import output_derivatives, rk4_step
@@ -119,6 +120,21 @@ def compile_seconds() -> float:
     ctrl(sw.x, sw.ref, sw.x[:, :3], sw.x[:, 3:6], pp, kg, 10.0, 35.0, False, 1e-3)
     rk4(sw.x, np.zeros((8, 4)), pp, np.zeros((8, 3)), True, DT_S, 1)
     outs(sw.x, pp)
+    plan = sw.plan
+    sense = njit(numba_sensing._sense.py_func)
+    sense(
+        sw.fast_sensor._rngs,
+        plan.offsets,
+        plan.row_owner,
+        plan.row_target,
+        np.array(plan.orders),
+        plan.meas_index,
+        plan.dist_index,
+        np.zeros((8, 4, 3)),
+        0.1,
+        0.1,
+        3,
+    )
     return time.perf_counter() - t0
 
 

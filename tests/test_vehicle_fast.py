@@ -64,6 +64,25 @@ def test_numba_backend_matches_numpy_over_a_quintic_segment(snap_feedforward):
     assert np.abs(x_np[:, st.POS] - b_m).max() < 0.5  # it really flew the segment
 
 
+def test_numba_backend_batch_rows_equal_single_calls():
+    rng = np.random.default_rng(4)
+    x = st.hover_state(rng.uniform(-3, 3, (16, 3)), PARAMS)
+    x[:, st.EULER] = rng.uniform(-1.0, 1.0, (16, 3))
+    x[:, st.RATES] = rng.uniform(-1.0, 1.0, (16, 3))
+    x[5, st.THETA] = np.pi / 2
+    ref = rng.normal(size=(16, 5, 3))
+    dist = rng.normal(0.0, 0.1, (16, 3))
+    whole = control_fast(x, ref, x[:, st.POS], x[:, st.VEL], PARAMS, GAINS, YAW, True)
+    x_next = rk4_step_fast(x, whole.u_tilde, PARAMS, 0.01, dist, substeps=2)
+    for i in range(16):
+        sl = slice(i, i + 1)
+        one = control_fast(x[sl], ref[sl], x[sl, st.POS], x[sl, st.VEL], PARAMS, GAINS, YAW, True)
+        for f in ("u_tilde", "s", "u_psi", "thrust_torque", "rotor_speed_sq", "singular"):
+            assert np.array_equal(getattr(one, f), getattr(whole, f)[sl]), (f, i)
+        step = rk4_step_fast(x[sl], whole.u_tilde[sl], PARAMS, 0.01, dist[sl], substeps=2)
+        assert np.array_equal(step, x_next[sl])
+
+
 def test_numba_control_flags_singular_rows_like_numpy():
     x = st.hover_state(np.zeros((4, 3)), PARAMS)
     x[1, st.THETA] = np.pi / 2
