@@ -4,7 +4,8 @@ A scenario names everything a run needs: agents and their reference positions (r
 formation point, see `gcs.planning.trajectory`), the measurement graph, quadcopter parameters,
 gains, Δt, noise, safety limits, obstacles, the planning problem and the T* search. Every error
 names the file, the dotted key and the value, and says what would be valid; unknown keys are
-rejected by name. Adding a table is one `_TABLES` entry plus its `_parse_*` function.
+rejected by name. Adding a table (e.g. [sitl]) is one `_parse_*` function reading it through
+the root `_Table`, called from `_parse`, plus its field on `Scenario`.
 """
 
 from __future__ import annotations
@@ -470,22 +471,6 @@ def _parse_tstar(root: _Table) -> TStarSpec:
     return spec
 
 
-# Top-level tables every parser knows; a new table (e.g. [sitl]) adds its name here and a
-# `_parse_*` call in `_parse`.
-_TABLES = (
-    "agents",
-    "graph",
-    "quad",
-    "control",
-    "sensing",
-    "filter",
-    "safety",
-    "planning",
-    "obstacles",
-    "tstar",
-)
-
-
 def _parse(root: _Table, text: str) -> Scenario:
     seed = root.integer("seed", low=0)
     dt_s = root.number("dt_s", low=0.0)
@@ -502,9 +487,7 @@ def _parse(root: _Table, text: str) -> Scenario:
     obstacles = _parse_obstacles(root)
     planning = _parse_planning(root, obstacles)
     tstar = _parse_tstar(root)
-    for name in _TABLES:
-        root.get(name, None)  # mark as read: the parsers above checked their contents
-    root.finish()
+    root.finish()  # every table above was read through root, so any other key is unknown
     return Scenario(
         source=root.source,
         text=text,

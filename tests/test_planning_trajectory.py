@@ -136,3 +136,20 @@ def test_bad_trajectory_input_is_rejected(kwargs, match):
     args.update(kwargs)
     with pytest.raises(PlanningError, match=match):
         build_leader_trajectory(**args)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_paths_are_c2_and_share_one_peak_speed(seed):
+    """Position, velocity, acceleration are continuous at waypoints; with T_j ∝ L_j every leg
+    peaks at the same formation-point speed 1.875 L/T (β' peaks at 30/16 at τ = 1/2)."""
+    rng = np.random.default_rng(seed)
+    wp = np.cumsum(rng.uniform(-20.0, 20.0, (6, 3)), axis=0)
+    traj = build_leader_trajectory(wp, 200.0, LEADERS_XY, heading_q(wp))
+    for t_j in traj.segment_start_s[1:-1]:
+        left, right = traj.leader_reference(t_j - 1e-7), traj.leader_reference(t_j)
+        np.testing.assert_allclose(left[:, :3], right[:, :3], atol=1e-5)
+    mid = (traj.segment_start_s[:-1] + traj.segment_start_s[1:]) / 2
+    speed = np.linalg.norm(traj.formation_point_many(mid)[:, :, 1], axis=1)
+    length = np.linalg.norm(np.diff(wp, axis=0), axis=1).sum()
+    np.testing.assert_allclose(speed, 1.875 * length / 200.0, rtol=1e-12)
+    assert not traj.waypoints_m.flags.writeable and not traj.q_waypoints.flags.writeable
