@@ -28,6 +28,12 @@ _STEADY_DENSE_MAX_AGENTS = 96
 DEFAULT_STEADY_CACHE = SteadyStateCache()
 
 
+def _as_float(a: object) -> np.ndarray:
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        return a
+    return np.asarray(a, dtype=float)
+
+
 def _spd_inverse(a: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite matrix by Cholesky (LAPACK potrf/potri)."""
     c, info = lapack.dpotrf(a, lower=0, clean=1)
@@ -77,22 +83,22 @@ class BaseFilter:
     def _check_step(
         self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None
     ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
+        """Shapes and mask; finiteness is checked on the result (see ``_check_finite``)."""
         ut = None
         if lead_prev is not None:
-            lead = np.asarray(lead_prev, dtype=float)
+            lead = _as_float(lead_prev)
             if lead.ndim != 3 or lead.shape[0] != 3 or lead.shape[2] != 3 or lead.shape[1] < 4:
                 raise FilterError(
                     f"lead_prev must have shape (3, 5, 3) or (3, 4, 3), got {lead.shape}"
                 )
             ut = lead[:, :N_ORDERS, :].reshape(3, 4 * 3)
-            if not np.all(np.isfinite(ut)):
-                raise FilterError("lead_prev has non-finite entries")
-        y_arr = np.asarray(y, dtype=float)
+        y_arr = _as_float(y)
         if y_arr.shape != (3, self.n_orders, self.m0):
             raise FilterError(
                 f"y must have shape (3, {self.n_orders}, {self.m0}) (axis, measured order, C0 "
                 f"row), got {y_arr.shape}"
             )
+        mask_arr = None
         if mask is not None:
             mask_arr = np.asarray(mask)
             if mask_arr.shape != (self.m0,) or mask_arr.dtype != bool:
@@ -102,16 +108,35 @@ class BaseFilter:
                 )
             if mask_arr.all():
                 mask_arr = None
-        else:
-            mask_arr = None
-        arrived = y_arr if mask_arr is None else y_arr[:, :, mask_arr]
-        if not np.all(np.isfinite(arrived)):
-            bad = np.argwhere(~np.isfinite(y_arr))[0]
-            raise FilterError(
-                f"y has a non-finite value in a row that arrived (axis {bad[0]}, order index "
-                f"{bad[1]}, C0 row {bad[2]}); mark missing rows False in mask"
-            )
         return ut, y_arr.reshape(3, self.n_orders * self.m0), mask_arr
+
+    def _check_finite(
+        self,
+        new_state: np.ndarray,
+        ut: np.ndarray | None,
+        yt: np.ndarray,
+        mask: np.ndarray | None,
+    ) -> None:
+        """Raise, naming the culprit, if a non-finite input reached the estimate.
+
+        A NaN or inf in the leader input or in a row that arrived always propagates into the
+        posterior (NaN·0 is NaN), so one check of the result replaces checks of every input
+        on the fast path; the filter's state is left as it was before the step.
+        """
+        if np.isfinite(new_state).all():
+            return
+        if ut is not None and not np.isfinite(ut).all():
+            raise FilterError("lead_prev has non-finite entries")
+        y3 = yt.reshape(3, self.n_orders, self.m0)
+        arrived = y3 if mask is None else np.where(mask, y3, 0.0)
+        bad = np.argwhere(~np.isfinite(arrived))
+        if bad.size:
+            a, o, r = bad[0]
+            raise FilterError(
+                f"y has a non-finite value in a row that arrived (axis {a}, order index {o}, "
+                f"C0 row {r}); mark missing rows False in mask"
+            )
+        raise FilterError("the estimate became non-finite (covariance or state overflow)")
 
     def _axis_rows(self, mask: np.ndarray | None) -> np.ndarray:
         """Indices into the per-axis output (order block, C0 row) of the rows that arrived."""
@@ -221,6 +246,7 @@ class AxisFilter(BaseFilter):
             corr = (cu.T @ nu.T).T
             xt = xp + (corr @ post) / self._r_var  # K ν = P⁺ Cᵀ ν / r
             k_gain = None
+        self._check_finite(xt, ut, yt, mask)
         self._xt_prior, self.p_prior, self.p_post, self._xt = xp, pp, post, xt
         self._nu, self._rows, self._k_gain, self._cu = nu, rows, k_gain, cu
         self.k += 1
@@ -290,7 +316,7 @@ class FullFilter(BaseFilter):
         self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None
     ) -> np.ndarray:
         """Same contract as :meth:`AxisFilter.step`."""
-        ut, _, mask = self._check_step(lead_prev, y, mask)
+        ut, yt, mask = self._check_step(lead_prev, y, mask)
         if ut is not None:
             u = lead_to_full(np.asarray(lead_prev, dtype=float))
             xp, pp = predict(self._xv, self.p_post, self._F, self._Q, self._G, u)
@@ -306,6 +332,7 @@ class FullFilter(BaseFilter):
             self._r_var * np.eye(rows.size),
             joseph=self.settings.joseph,
         )
+        self._check_finite(res.x, ut, yt, mask)
         self._x_prior, self.p_prior = xp, pp
         self._xv, self.p_post, self._last, self._rows_full = res.x, res.P, res, rows
         self.k += 1
@@ -397,15 +424,14 @@ class SteadyStateFilter(BaseFilter):
         ut, yt, mask = self._check_step(lead_prev, y, mask)
         xt = self._xt
         rows = self._axis_rows(mask)
-        self._prev = (xt, ut, yt, rows)
         if self.dense:
             if mask is None and ut is not None:
                 # x⁺ = (I − KC) F x + (I − KC) G u + K y in one pass.
-                self._xt = xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
+                new = xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
             else:
                 xp = self._prior_t(xt, ut)
                 nu = yt[:, rows] - xp @ self._ct[:, rows]
-                self._xt = xp + nu @ self._k_t[rows]
+                new = xp + nu @ self._k_t[rows]
         else:
             if ut is None:
                 xp = xt
@@ -414,7 +440,10 @@ class SteadyStateFilter(BaseFilter):
             cu = self._c if mask is None else self._c[rows]
             nu = yt[:, rows] - (cu @ xp.T).T
             corr = (cu.T @ nu.T).T
-            self._xt = xp + corr @ self._p_scaled  # K ν = P⁺∞ Cᵀ ν / r
+            new = xp + corr @ self._p_scaled  # K ν = P⁺∞ Cᵀ ν / r
+        self._check_finite(new, ut, yt, mask)
+        self._prev = (xt, ut, yt, rows)
+        self._xt = new
         self.k += 1
         return self.x
 

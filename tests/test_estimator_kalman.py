@@ -218,6 +218,8 @@ def test_inspection_attributes_and_first_step_is_update_only() -> None:
         assert np.all(filt.p_diag > 0) and filt.k == 2
 
 
+# A non-finite input is caught on the result, after numpy has warned about it.
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 def test_bad_settings_and_step_inputs_raise() -> None:
     for kw, field in [
         (dict(form="ukf"), "form"),
@@ -250,6 +252,19 @@ def test_bad_settings_and_step_inputs_raise() -> None:
     mask = np.ones(m0, dtype=bool)
     mask[5] = False
     filt.step(None, y_nan, mask)  # a missing row may hold anything
+    before = filt.x
+    lead_nan = np.zeros((3, 5, 3))
+    lead_nan[2, 1, 0] = np.inf
+    for form in ("axis", "full", "steady"):
+        other = make_filter(model, DT_S, FilterSettings(form=form), np.zeros((3, 4, N)))
+        with pytest.raises(FilterError, match="lead_prev has non-finite"):
+            other.step(lead_nan, y)
+        with pytest.raises(FilterError, match="C0 row 5"):
+            other.step(None, y_nan)
+        assert other.k == 0 and np.all(other.x == 0.0)  # a rejected step changes nothing
+    with pytest.raises(FilterError, match="lead_prev has non-finite"):
+        filt.step(lead_nan, y)
+    np.testing.assert_array_equal(filt.x, before)
     assert np.all(np.isfinite(filt.x))
     with pytest.raises(EstimatorError, match="dt_s"):
         make_filter(model, 0.0, FilterSettings(), np.zeros((3, 4, N)))
