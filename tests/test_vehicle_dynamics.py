@@ -185,3 +185,39 @@ def test_bad_inputs_raise_typed_errors_naming_the_field():
     with pytest.raises(ParameterError, match="min_margin"):
         SingularityTolerance(min_margin=0.0)
     assert issubclass(ShapeError, VehicleError) and issubclass(VehicleError, ValueError)
+
+
+def test_corrected_theta_equation_and_the_papers_literal_o3_o4():
+    """η̈ = B̃1⁻¹ J⁻¹ (τ − ω×Jω) − B̃1⁻¹ B̃2 holds; the appendix's literal O3 ũ + O4 does not."""
+    from vehicle_sim.attitude import gamma_dot_eta_dot
+
+    x = random_states(13, 16)
+    tau = np.random.default_rng(14).normal(0.0, 0.01, (16, 3))
+    u = np.concatenate([np.zeros((16, 1)), tau], axis=1)
+    xdot = state_derivative(x, u, PARAMS)
+
+    def eta_dot(z):
+        s, c = np.sin(z[:, st.EULER]), np.cos(z[:, st.EULER])
+        return np.stack(
+            euler_rates(z[:, st.WX], z[:, st.WY], z[:, st.WZ], s[:, 0], c[:, 0], s[:, 1], c[:, 1]),
+            axis=1,
+        )
+
+    eta_ddot = directional_derivative(eta_dot, x, xdot)
+    j = np.diag([PARAMS.ixx_kg_m2, PARAMS.iyy_kg_m2, PARAMS.izz_kg_m2])
+    j_inv = np.linalg.inv(j)
+    literal_gap = []
+    for b in range(16):
+        phi, th = x[b, st.PHI], x[b, st.THETA]
+        sp, cp, s_t, c_t = np.sin(phi), np.cos(phi), np.sin(th), np.cos(th)
+        b1 = np.array([[1.0, 0.0, -s_t], [0.0, cp, c_t * sp], [0.0, -sp, cp * c_t]])  # = Γ
+        b1_inv = np.linalg.inv(b1)
+        w = x[b, st.RATES]
+        gyro = np.cross(w, j @ w)
+        ed = eta_dot(x[b : b + 1])[0]
+        b2 = np.array(gamma_dot_eta_dot(*ed, sp, cp, s_t, c_t))
+        corrected = b1_inv @ j_inv @ (tau[b] - gyro) - b1_inv @ b2
+        literal = j_inv @ b1_inv @ tau[b] - b1_inv @ b2 - j_inv @ gyro
+        np.testing.assert_allclose(corrected, eta_ddot[b], rtol=1e-6, atol=1e-6)
+        literal_gap.append(np.abs(literal - eta_ddot[b]).max() / np.abs(eta_ddot[b]).max())
+    assert min(literal_gap) > 1e-3 and max(literal_gap) > 1e-1
