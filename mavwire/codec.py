@@ -20,6 +20,7 @@ from mavwire import frames
 from mavwire.domain import (
     MAX_ORDER_SETPOINT,
     ArmCommand,
+    Attitude,
     CommandAck,
     FlightMode,
     GlobalPosition,
@@ -556,6 +557,36 @@ def decode_heartbeat(msg: Message) -> VehicleStatus:
         valid = {m.name: int(m) for m in FlightMode}
         raise DecodeError(f"HEARTBEAT custom_mode={msg.custom_mode}; valid: {valid}") from e
     return VehicleStatus(_src(msg), bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode)
+
+
+# --- ATTITUDE (for ground stations) -------------------------------------------------------
+
+
+def encode_attitude(a: Attitude) -> Message:
+    """ATTITUDE: roll, pitch, yaw (rad, NED/FRD) = (phi, -theta, pi/2 - psi) and FRD body
+    rates (p, -q, -r) from the internal ENU/FLU angles and rates."""
+    roll, pitch, yaw = frames.euler_enu_flu_to_ned_frd(*a.euler_rad)
+    p, q, r = frames.flu_to_frd(a.rates_rad_s).tolist()
+    return mav.MAVLink_attitude_message(
+        time_boot_ms=_time_ms(a.t_us),
+        roll=roll,
+        pitch=pitch,
+        yaw=yaw,
+        rollspeed=p,
+        pitchspeed=q,
+        yawspeed=r,
+    )
+
+
+def decode_attitude(msg: Message) -> Attitude:
+    """ATTITUDE -> Attitude in ENU/FLU (agent id from the sender sysid)."""
+    _type(msg, "ATTITUDE")
+    angles = [_checked(f"ATTITUDE.{n}", getattr(msg, n), 0) for n in ("roll", "pitch", "yaw")]
+    if not abs(angles[1]) <= np.pi / 2 + 1e-6:
+        raise DecodeError(f"ATTITUDE.pitch={angles[1]} rad is outside [-pi/2, pi/2]")
+    rates = _check_rows("ATTITUDE rates", [[msg.rollspeed, msg.pitchspeed, msg.yawspeed]], (1,))
+    euler = frames.euler_ned_frd_to_enu_flu(*angles)
+    return Attitude(_src(msg), msg.time_boot_ms * 1000, euler, frames.frd_to_flu(rates[0]))
 
 
 # --- commands -----------------------------------------------------------------------------

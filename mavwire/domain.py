@@ -315,3 +315,20 @@ class CommandAck:
     target_id: int
     command: int
     result: int
+
+
+@dataclass(frozen=True, eq=False)
+class Attitude:
+    """Vehicle ``agent_id``'s attitude for ground stations: ENU/FLU 3-2-1 Euler angles
+    ``euler_rad`` = (phi, theta, psi) and FLU body rates ``rates_rad_s`` = (p, q, r)."""
+
+    agent_id: int
+    t_us: int
+    euler_rad: NDArray[np.float64]
+    rates_rad_s: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        check_agent_id("Attitude.agent_id", self.agent_id)
+        check_t_us("Attitude.t_us", self.t_us)
+        _set(self, "euler_rad", frozen_array("Attitude.euler_rad", self.euler_rad, (3,)))
+        _set(self, "rates_rad_s", frozen_array("Attitude.rates_rad_s", self.rates_rad_s, (3,)))

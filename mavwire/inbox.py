@@ -60,6 +60,7 @@ def decode_inbound(
         "MQS_TICK": lambda f: codec.decode_tick(f.msg),
         "MQS_TICK_ACK": lambda f: codec.decode_tick_ack(f.msg),
         "HEARTBEAT": lambda f: codec.decode_heartbeat(f.msg),
+        "ATTITUDE": lambda f: codec.decode_attitude(f.msg),
         "COMMAND_LONG": lambda f: codec.decode_command(f.msg),
         "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
     }

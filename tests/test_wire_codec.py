@@ -7,9 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavwire import codec
+from mavwire import codec, frames
 from mavwire.domain import (
     ArmCommand,
+    Attitude,
     CommandAck,
     FlightMode,
     LeaderMeasurement,
@@ -284,3 +285,27 @@ def test_domain_types_reject_bad_fields_by_name() -> None:
         StateEstimate(1, 0, np.zeros(3), np.zeros(3), [-1.0, 0, 0], np.zeros(3))
     with pytest.raises(ValueError):  # every wire error is a ValueError
         Tick(0, 0, 0)
+
+
+def test_attitude_round_trip_and_frame_change(endpoints) -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        euler = np.array(
+            [rng.uniform(-np.pi, np.pi), rng.uniform(-1.5, 1.5), rng.uniform(-np.pi, np.pi)]
+        )
+        rates = rng.normal(size=3)
+        a = Attitude(3, 40_000, euler, rates)
+        (msg,) = wire(endpoints, [codec.encode_attitude(a)], sender_id=3)
+        # the same attitude seen in NED/FRD: R_ned_frd = T R_enu_flu S
+        r_ned = frames.ENU_TO_NED @ frames.rotation_zyx(*euler) @ frames.FLU_TO_FRD
+        np.testing.assert_allclose(
+            frames.rotation_zyx(msg.roll, msg.pitch, msg.yaw), r_ned, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            [msg.rollspeed, msg.pitchspeed, msg.yawspeed], rates * [1, -1, -1], rtol=1e-6
+        )
+        back = codec.decode_attitude(msg)
+        assert back.t_us == 40_000 and back.agent_id == 3
+        diff = [frames.wrap_angle_rad(x) for x in back.euler_rad - euler]
+        np.testing.assert_allclose(diff, 0.0, atol=1e-6)
+        assert bits_equal(back.rates_rad_s, codec.to_wire_precision(rates))
