@@ -189,7 +189,9 @@ def main() -> None:
     if KalmanFilter is None:
         print("(filterpy not installed: its rows were skipped)")
     # Cross-check: scipy's DARE against the doubling iteration at the smallest N.
-    model, _ = scenario(sizes[0])
+    if min(sizes) > 128:
+        return
+    model, _ = scenario(min(sizes))
     disc = discretise(model, DT_S)
     c = np.asarray(model.c_axis)
     t0 = time.perf_counter()
@@ -199,7 +201,7 @@ def main() -> None:
     t2 = time.perf_counter()
     diff = np.abs(p1 - p2).max() / np.abs(p1).max()
     print(
-        f"\nRiccati at N = {sizes[0]}: scipy {1e3 * (t1 - t0):.1f} ms, doubling "
+        f"\nRiccati at N = {min(sizes)}: scipy {1e3 * (t1 - t0):.1f} ms, doubling "
         f"{1e3 * (t2 - t1):.1f} ms, relative difference {diff:.1e}"
     )
 

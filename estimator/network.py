@@ -8,6 +8,7 @@ the axis state is ``state[a].reshape(4N)`` (order-major, then agent), the axis i
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg
@@ -30,7 +31,9 @@ class NetworkModel:
         orders: measured derivative orders, a sorted tuple of distinct values in 0..3.
         a_axis: (4N, 4N); b_axis: (4N, 12); c_axis: (len(orders)·m0, 4N).
         a_sys: (12N, 12N); b_sys: (12N, 36); c_sys: (3·len(orders)·m0, 12N), equal to
-            I_12 ⊗ C0 for the paper's default orders (0, 1, 2, 3).
+            I_12 ⊗ C0 for the paper's default orders (0, 1, 2, 3). Built on first access
+            (written directly from eqs. (7)–(8), not from the per-axis matrices), because at
+            N = 1024 they take gigabytes and the per-axis forms are all a filter needs.
     """
 
     formation: Formation
@@ -40,9 +43,28 @@ class NetworkModel:
     a_axis: np.ndarray
     b_axis: np.ndarray
     c_axis: np.ndarray
-    a_sys: np.ndarray
-    b_sys: np.ndarray
-    c_sys: np.ndarray
+
+    @cached_property
+    def _full(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        mats = _full_matrices(self.formation, self.graph, self.gains, self.orders)
+        for arr in mats:
+            arr.setflags(write=False)
+        return mats
+
+    @property
+    def a_sys(self) -> np.ndarray:
+        """A_SYS (12N, 12N), eq. (7)."""
+        return self._full[0]
+
+    @property
+    def b_sys(self) -> np.ndarray:
+        """B_SYS (12N, 36), eq. (7)."""
+        return self._full[1]
+
+    @property
+    def c_sys(self) -> np.ndarray:
+        """C_SYS (3·len(orders)·m0, 12N), eq. (8)."""
+        return self._full[2]
 
     @property
     def n_agents(self) -> int:
@@ -150,10 +172,9 @@ def build_network(
         )
     orders = check_orders(measured_orders)
     a, b, c = _axis_matrices(formation, graph, gains, orders)
-    a_sys, b_sys, c_sys = _full_matrices(formation, graph, gains, orders)
-    for arr in (a, b, c, a_sys, b_sys, c_sys):
+    for arr in (a, b, c):
         arr.setflags(write=False)
-    return NetworkModel(formation, graph, gains, orders, a, b, c, a_sys, b_sys, c_sys)
+    return NetworkModel(formation, graph, gains, orders, a, b, c)
 
 
 def check_dt(dt_s: object) -> float:

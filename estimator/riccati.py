@@ -13,6 +13,7 @@ from collections import OrderedDict
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 
 from estimator.errors import FilterError
 
@@ -23,6 +24,12 @@ _AUTO_SCIPY_MAX_STATES = 160
 
 def _sym(a: np.ndarray) -> np.ndarray:
     return 0.5 * (a + a.T)
+
+
+def information_matrix(c: np.ndarray, r_var: float) -> np.ndarray:
+    """Cᵀ C / r as a dense array, formed sparsely (C has ≤ 2 nonzeros per row)."""
+    cs = scipy.sparse.csr_array(c)
+    return np.asarray((cs.T @ cs).toarray()) / r_var
 
 
 def doubling_dare(
@@ -66,14 +73,14 @@ def steady_state_prior(
     if method == "scipy":
         p = scipy.linalg.solve_discrete_are(f.T, c.T, q, r_var * np.eye(c.shape[0]))
         return _sym(p)
-    return doubling_dare(f, (c.T @ c) / r_var, q)
+    return doubling_dare(f, information_matrix(c, r_var), q)
 
 
 def posterior_from_prior(p_prior: np.ndarray, c: np.ndarray, r_var: float) -> np.ndarray:
     """P⁺ = (P⁻⁻¹ + Cᵀ C / r)⁻¹, the information-form measurement update."""
     n = p_prior.shape[0]
     info = scipy.linalg.cho_solve(scipy.linalg.cho_factor(p_prior), np.eye(n))
-    info = _sym(info) + (c.T @ c) / r_var
+    info = _sym(info) + information_matrix(c, r_var)
     return _sym(scipy.linalg.cho_solve(scipy.linalg.cho_factor(info), np.eye(n)))
 
 
