@@ -152,6 +152,16 @@ class Link:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
         return self.endpoint.send(self.pack(msgs), addr)
 
+    def send_to(self, sysid: int, msgs: Iterable[mav.MAVLink_message]) -> bool:
+        """Send ``msgs`` as one datagram to where ``sysid``'s frames come from (routing by
+        sysid on a shared port); WireError if no frame from ``sysid`` was accepted yet."""
+        addr = self._peers.get(sysid)
+        if addr is None:
+            raise WireError(
+                f"no accepted frame from sysid {sysid} yet; known sysids: {sorted(self._peers)}"
+            )
+        return self.endpoint.send(self.pack(msgs), addr)
+
     # --- receiving -------------------------------------------------------------------------
 
     def receive(self) -> list[Inbound]:

@@ -217,3 +217,17 @@ def test_unknown_message_ids_are_counted_not_delivered() -> None:
         frame[7:10] = b"\xff\xff\xff"  # message id 16777215: in no dialect
         assert rx.parse_datagram(bytes(frame), FAR) == []
         assert rx.stats(FAR).unknown == 1
+
+
+def test_send_to_routes_by_sysid_and_names_unknown_ones(sockets) -> None:
+    a, b = sockets
+    fc = Link(a, 250, 190, KEY, time_fn=lambda: NOW_S)
+    v7 = Link(b, 7, 1, KEY, time_fn=lambda: NOW_S)
+    with pytest.raises(WireError, match=r"sysid 7 yet; known sysids: \[\]"):
+        fc.send_to(7, frames_of(1))
+    v7.send(frames_of(1), a.address)
+    assert fc.wait(2.0) and len(fc.receive()) == 1
+    assert fc.send_to(7, [codec.encode_tick(Tick(0, 0, 10_000, 7))])
+    assert v7.wait(2.0)
+    (got,) = v7.receive()
+    assert codec.decode_tick(got.msg).target_id == 7

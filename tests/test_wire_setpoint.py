@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mavwire import codec
-from mavwire.domain import VehiclePose
+from mavwire.domain import Setpoint, VehiclePose
 from mavwire.errors import UnsupportedError, WireError
 from mavwire.generated import mqs as mav
 
@@ -159,3 +161,29 @@ def test_companion_message_must_match() -> None:
     back = codec.decode_setpoint(sp, hi)
     assert back.t_us == 7_000_500 and back.ref_valid[3:].all()
     np.testing.assert_allclose(back.ref[3], [0.0, 1.0, 0.0])
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.booleans(), min_size=9, max_size=9),
+    st.booleans(),
+    st.booleans(),
+    st.one_of(st.none(), st.floats(-3.0, 3.0)),
+    st.integers(0, 2**31),
+)
+def test_random_masks_round_trip_through_encode_and_decode(
+    low: list[bool], jerk: bool, snap: bool, yaw: float | None, seed: int
+) -> None:
+    valid = np.zeros((5, 3), dtype=bool)
+    valid[:3] = np.array(low).reshape(3, 3)
+    valid[3], valid[4] = jerk, snap
+    ref = np.random.default_rng(seed).normal(size=(5, 3))
+    sp = Setpoint(6, 90_000, ref, yaw_rad=yaw, ref_valid=valid)
+    gcs = mav.MAVLink(None, 250, 190)
+    parsed = [
+        mav.MAVLink(None, 6, 1).decode(bytearray(m.pack(gcs))) for m in codec.encode_setpoint(sp)
+    ]
+    back = codec.decode_setpoint(*parsed)
+    np.testing.assert_array_equal(back.ref_valid, valid)
+    assert back.ref.tobytes() == codec.to_wire_precision(np.where(valid, ref, 0.0)).tobytes()
+    assert back.yaw_rad == (None if yaw is None else codec.yaw_to_wire_precision(yaw))
