@@ -44,3 +44,19 @@ def test_bindings_know_common_messages_the_wire_uses() -> None:
     ):
         assert hasattr(mav, f"MAVLink_{name.lower()}_message"), name
     assert mav.WIRE_PROTOCOL_VERSION == "2.0"
+
+
+def test_vendored_common_xml_matches_the_installed_pymavlink_common() -> None:
+    # pymavlink's wheel ships bindings generated from its common.xml: same ids, CRC extras and
+    # fields mean the vendored XML is the same protocol, and mqs adds only private ids
+    from pymavlink.dialects.v20 import common
+
+    for msg_id, cls in common.mavlink_map.items():
+        ours = mav.mavlink_map[msg_id]
+        assert (ours.msgname, ours.crc_extra, ours.fieldnames) == (
+            cls.msgname,
+            cls.crc_extra,
+            cls.fieldnames,
+        )
+    added = set(mav.mavlink_map) - set(common.mavlink_map)
+    assert added and min(added) > 60100
