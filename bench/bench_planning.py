@@ -4,7 +4,8 @@ Rows:
 - A* (pure Python, heapq) on the default plane grid vs scipy's compiled Dijkstra on the same
   occupancy graph (graph build included in neither);
 - a new trajectory for another T (what each T* bisection step costs) vs a cold A*;
-- the vectorised leader reference over a whole run's samples vs a loop of single calls.
+- the vectorised leader reference over a whole run's samples vs a loop of single calls;
+- one leader reference per closed-loop step with Q = I (scalar path) vs a turning Q.
 
 Run: .venv/bin/python bench/bench_planning.py
 """
@@ -19,6 +20,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from gcs.planning.astar import astar_grid, build_occupancy, neighbour_offsets
 from gcs.planning.plan import plan_for_time, plan_path
+from gcs.planning.trajectory import build_leader_trajectory, heading_q
 from gcs.scenario import load_scenario
 
 
@@ -81,6 +83,14 @@ def main() -> None:
     loop_s = best_of(lambda: [traj.leader_reference(tk) for tk in sample], repeat=3)
     loop_full_s = loop_s * t.size / sample.size
 
+    # One call per closed-loop step: the scalar path (constant Q) vs the general one (turning Q).
+    turning = build_leader_trajectory(
+        path.waypoints_m, 300.0, scenario.ref_xy_m[:3], heading_q(path.waypoints_m)
+    )
+    n_calls = 2000
+    step_s = best_of(lambda: [traj.leader_reference(tk) for tk in t[:n_calls]]) / n_calls
+    step_turn_s = best_of(lambda: [turning.leader_reference(tk) for tk in t[:n_calls]]) / n_calls
+
     print(
         f"default scenario: grid {free.shape}, {int(free.sum())} free nodes, "
         f"{path.n_expanded} expanded, {len(path.waypoints_m)} waypoints, "
@@ -91,6 +101,7 @@ def main() -> None:
         ("A* (python) vs Dijkstra (scipy, whole grid)", astar_s, dijkstra_s),
         ("trajectory for a new T vs load + cold A* plan", new_t_s, cold_s),
         (f"leader_reference_many ({t.size} samples) vs loop", many_s, loop_full_s),
+        ("leader_reference per call, Q = I vs heading Q", step_s, step_turn_s),
     ]
     for name, value, base in rows:
         print(f"{name:<48}{value * 1e3:>10.3f}ms{base * 1e3:>10.3f}ms{value / base:>9.3f}")

@@ -85,13 +85,18 @@ def test_leader_derivatives_match_finite_differences_inside_segments():
                 np.testing.assert_allclose(lead[:, k], fd, rtol=1e-5, atol=1e-7)
 
 
-def test_many_equals_single_and_holds_after_the_end():
-    traj = build_leader_trajectory(WAYPOINTS, 60.0, LEADERS_XY, heading_q(WAYPOINTS))
-    t = np.array([-1.0, 0.0, 3.3, 17.0, 59.999, 60.0, 75.0])
+@pytest.mark.parametrize("q_mode", ["identity", "heading"])
+def test_many_equals_single_and_holds_after_the_end(q_mode):
+    q = identity_q(len(WAYPOINTS)) if q_mode == "identity" else heading_q(WAYPOINTS)
+    traj = build_leader_trajectory(WAYPOINTS, 60.0, LEADERS_XY, q)
+    assert traj.q_is_constant is (q_mode == "identity")
+    t = np.concatenate([[-1.0, 3.3, 17.0, 59.999, 75.0], traj.segment_start_s])
     many = traj.leader_reference_many(t)
-    assert many.shape == (7, 3, 5, 3)
+    assert many.shape == (len(t), 3, 5, 3)
     for k, tk in enumerate(t):
-        np.testing.assert_array_equal(many[k], traj.leader_reference(tk))
+        np.testing.assert_allclose(many[k], traj.leader_reference(tk), rtol=1e-14, atol=1e-12)
+    t = np.array([-1.0, 0.0, 75.0, 60.0])
+    many = traj.leader_reference_many(t)
     np.testing.assert_array_equal(many[-1], many[-2])  # held at the goal
     np.testing.assert_array_equal(many[-1][:, 1:], 0.0)
     np.testing.assert_array_equal(many[0][:, 1:], 0.0)
@@ -108,15 +113,37 @@ def test_leaders_follow_the_homogeneous_transformation():
     np.testing.assert_allclose(lead, expected, atol=1e-10)
 
 
-def test_heading_keeps_the_triangle_rigid_at_waypoints_and_shrinks_only_between():
+def test_heading_turns_the_triangle_rigidly():
     traj = build_leader_trajectory(WAYPOINTS, 80.0, LEADERS_XY, heading_q(WAYPOINTS))
-    side0 = np.linalg.norm(LEADERS_XY[0] - LEADERS_XY[1])
-    for t in traj.segment_start_s:
-        p = traj.leader_reference(t)[:, 0, :]
-        np.testing.assert_allclose(np.linalg.norm(p[:, 0] - p[:, 1]), side0, rtol=1e-12)
-    # First turn is 90°: a linear blend of two rotations 90° apart is cos 45° at mid-blend.
-    assert traj.min_q_singular_value(129) == pytest.approx(np.cos(np.pi / 4), rel=1e-9)
+    pos = traj.leader_reference_many(np.linspace(0.0, 80.0, 801))[:, :, 0, :]
+    ref = np.column_stack([LEADERS_XY, np.zeros(3)])
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        side = np.linalg.norm(pos[:, :, a] - pos[:, :, b], axis=1)
+        np.testing.assert_allclose(side, np.linalg.norm(ref[a] - ref[b]), rtol=1e-12)
+    # A plain matrix blend of the 90° turn would dip to cos 45°; the angle blend stays at 1.
+    assert traj.min_q_singular_value(129) == pytest.approx(1.0, abs=1e-12)
+    t_mid = traj.segment_start_s[0] + traj.segment_durations_s[0] / 2
+    q_mid = traj.q_of_t(t_mid)
+    assert np.degrees(np.arctan2(q_mid[1, 0], q_mid[0, 0])) == pytest.approx(45.0)
     np.testing.assert_allclose(traj.q_of_t(traj.segment_start_s[1]), heading_q(WAYPOINTS)[1])
+
+
+def test_rotation_and_stretch_blend_separately():
+    """Q_0 = I to Q_1 = R(90°)·diag(0.5, 0.5, 1): mid-segment Q = R(45°)·diag(0.75, 0.75, 1)."""
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    q1 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([0.5, 0.5, 1.0])
+    wp = WAYPOINTS[:2]
+    traj = build_leader_trajectory(wp, 10.0, LEADERS_XY, np.stack([np.eye(3), q1]))
+    r45 = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, np.sqrt(2)]]) / np.sqrt(2)
+    np.testing.assert_allclose(traj.q_of_t(5.0), r45 @ np.diag([0.75, 0.75, 1.0]), atol=1e-12)
+    np.testing.assert_allclose(traj.q_of_t(10.0 - 1e-12), q1, atol=1e-9)
+    assert traj.min_q_singular_value() == pytest.approx(0.5)
+    # Q's derivatives match finite differences of Q itself.
+    for t in (2.0, 5.0, 7.5):
+        dq = traj.q_derivatives(t)
+        for k in range(1, 5):
+            fd = _numeric_derivative(lambda x, k=k: traj.q_derivatives(x)[k - 1], t, 1e-4)
+            np.testing.assert_allclose(dq[k], fd, rtol=1e-5, atol=1e-8)
 
 
 @pytest.mark.parametrize(

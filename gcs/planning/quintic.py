@@ -31,3 +31,20 @@ def beta_derivatives(tau: np.ndarray, duration_s: np.ndarray | float) -> np.ndar
     out[4] = (-360.0 + 720.0 * s) / duration**4
     out[1:, ~inside] = 0.0
     return out
+
+
+def beta_derivatives_scalar(tau: float, duration_s: float) -> np.ndarray:
+    """`beta_derivatives` for one τ, in plain floats (a per-step call costs a few µs): (5,)."""
+    if not 0.0 <= tau <= 1.0:
+        return np.array([0.0 if tau < 0.0 else 1.0, 0.0, 0.0, 0.0, 0.0])
+    s = tau
+    d = duration_s
+    return np.array(
+        [
+            s**3 * (10.0 + s * (-15.0 + 6.0 * s)),
+            30.0 * s * s * (1.0 - s) ** 2 / d,
+            60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / d**2,
+            (60.0 - 360.0 * s + 360.0 * s * s) / d**3,
+            (-360.0 + 720.0 * s) / d**4,
+        ]
+    )
