@@ -360,12 +360,16 @@ def decode_state_estimate(msg: Message, agent_id: int) -> StateEstimate:
         )
     ned = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
     pos, vel = _decode_rows("ODOMETRY position, velocity", ned, (0, 1))
-    variances = []
-    for name, cov in (("pose", msg.pose_covariance), ("velocity", msg.velocity_covariance)):
-        d = np.array([cov[i] for i in _COV_DIAG_XYZ], dtype=np.float64)
-        if not np.all(np.isfinite(d)) or np.any(d < 0.0) or np.any(d > ABSURD_VARIANCE):
-            raise DecodeError(f"ODOMETRY {name}_covariance diagonal {d.tolist()} is not valid")
-        variances.append(d[[1, 0, 2]])
+    # x, y, z diagonal entries of both covariances, NED order -> ENU order
+    d = np.array(
+        [[cov[i] for i in _COV_DIAG_XYZ] for cov in (msg.pose_covariance, msg.velocity_covariance)]
+    )
+    if not ((d >= 0.0) & (d <= ABSURD_VARIANCE)).all():  # False for NaN too
+        raise DecodeError(
+            f"ODOMETRY covariance diagonals (pose, velocity) {d.tolist()} must be in "
+            f"[0, {ABSURD_VARIANCE}]"
+        )
+    variances = d[:, [1, 0, 2]]
     return StateEstimate(agent_id, msg.time_usec, pos, vel, variances[0], variances[1])
 
 

@@ -52,7 +52,7 @@ def frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray
     a = np.array(value, dtype=np.float64)
     if a.shape != shape:
         raise WireError(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():  # the method: np.all's dispatch costs more than the test
         raise WireError(f"{name} must be finite, got {a.tolist()}")
     a.setflags(write=False)
     return a
@@ -185,7 +185,7 @@ class StateEstimate:
         for name in ("pos_m", "vel_m_s", "pos_var_m2", "vel_var_m2_s2"):
             _set(self, name, frozen_array(f"StateEstimate.{name}", getattr(self, name), (3,)))
         for name in ("pos_var_m2", "vel_var_m2_s2"):
-            if np.any(getattr(self, name) < 0.0):
+            if (getattr(self, name) < 0.0).any():
                 raise WireError(f"StateEstimate.{name}={getattr(self, name)} must be >= 0")
 
 

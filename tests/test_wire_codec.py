@@ -309,3 +309,17 @@ def test_attitude_round_trip_and_frame_change(endpoints) -> None:
         diff = [frames.wrap_angle_rad(x) for x in back.euler_rad - euler]
         np.testing.assert_allclose(diff, 0.0, atol=1e-6)
         assert bits_equal(back.rates_rad_s, codec.to_wire_precision(rates))
+
+
+def test_odometry_from_other_sources_is_refused_by_name() -> None:
+    e = StateEstimate(3, 0, np.zeros(3), np.zeros(3), np.ones(3), np.ones(3))
+    unknown_cov = codec.encode_state_estimate(e)
+    unknown_cov.pose_covariance = [float("nan")] + [0.0] * 20  # "unknown" per common.xml
+    with pytest.raises(DecodeError, match="covariance"):
+        codec.decode_state_estimate(unknown_cov, agent_id=3)
+    body = codec.encode_state_estimate(e)
+    body.child_frame_id = mav.MAV_FRAME_BODY_FRD
+    with pytest.raises(UnsupportedError, match="child_frame_id=12"):
+        codec.decode_state_estimate(body, agent_id=3)
+    with pytest.raises(WireError, match="agent_id=0"):
+        codec.decode_state_estimate(codec.encode_state_estimate(e), agent_id=0)
