@@ -2,8 +2,10 @@
 (`plan_for_time`), so the T* bisection never re-runs the search.
 
 Inflation: obstacles grow by the formation's footprint radius (the largest distance of any
-agent from the formation point under the waypoint Jacobians; with Q blended linearly between
-waypoints this bounds every t) plus δ plus the vehicle radius ε.
+agent from the formation point under the waypoint Jacobians; Q(t) = R_z(θ(t)) M(t) with M
+blended linearly, so ‖Q(t) r‖ = ‖M(t) r‖ never exceeds it between waypoints either) plus δ
+plus the vehicle radius ε. Every agent's desired position lies in the convex hull of the
+leaders', so the leaders and followers alike stay within the footprint.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ N_LEADERS = 3
 def footprint_radius_m(ref_xy_m: np.ndarray, q_waypoints: np.ndarray) -> float:
     """Largest ‖Q_j r_{i,0}‖ over agents i and waypoint Jacobians Q_j (m).
 
-    Since Q(t) is a convex blend of consecutive Q_j, ‖Q(t) r‖ never exceeds this value.
+    Since Q(t) = R_z(θ) M(t) with M(t) a convex blend of consecutive M_j, ‖Q(t) r‖ never
+    exceeds this value.
     """
     ref = np.zeros((np.shape(ref_xy_m)[0], 3))
     ref[:, :2] = ref_xy_m
@@ -108,6 +111,12 @@ def plan_path(scenario: Scenario) -> PlannedPath:
         clearance_note=note,
     )
     q = _q_for(spec.deformation, grid.waypoints_m)
+    footprint_q = footprint_radius_m(scenario.ref_xy_m, q)
+    if footprint_q > footprint + 1e-9:  # a deformation that grows the formation needs more room
+        raise PlanningError(
+            f"deformation {spec.deformation!r} grows the footprint to {footprint_q:.2f} m, "
+            f"beyond the {footprint:.2f} m the obstacles were inflated by"
+        )
     for arr in (grid.waypoints_m, grid.grid_path_m, q):
         arr.setflags(write=False)
     path = PlannedPath(
@@ -115,7 +124,7 @@ def plan_path(scenario: Scenario) -> PlannedPath:
         grid_path_m=grid.grid_path_m,
         q_waypoints=q,
         inflation_radius_m=inflation,
-        footprint_radius_m=footprint_radius_m(scenario.ref_xy_m, q),
+        footprint_radius_m=footprint_q,
         n_expanded=grid.n_expanded,
     )
     if len(_CACHE) >= _CACHE_SIZE:
