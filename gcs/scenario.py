@@ -283,9 +283,17 @@ def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
             ok = isinstance(members, list) and all(
                 isinstance(j, int) and not isinstance(j, bool) for j in members
             )
-            if not ok:
-                raise sets.error(key, members, "must be a list of agent ids")
+            if not ok or not all(1 <= j <= len(agents.ids) for j in members):
+                raise sets.error(
+                    key, members, f"must be a list of agent ids from 1..{len(agents.ids)}"
+                )
             in_neighbours[int(key) - 1] = [j - 1 for j in members]
+        if t.has("n_neighbours"):
+            raise t.error(
+                "n_neighbours",
+                t.data["n_neighbours"],
+                'applies only to in_neighbours = "proximity"',
+            )
     else:
         raise t.error("in_neighbours", raw, '"proximity" or a table follower id = [agent ids]')
     t.finish()

@@ -167,6 +167,10 @@ def test_bad_explicit_in_neighbours_are_named():
         parse_scenario(with_sets("2 = [1]\n"), SRC)
     with pytest.raises(ScenarioError, match=r"my.toml: graph: follower 4 lists itself"):
         parse_scenario(with_sets("".join(f"{i} = [{i}]\n" for i in range(4, 9))), SRC)
+    with pytest.raises(ScenarioError, match=r"graph\.in_neighbours\.4 = \[0, 5\].*1\.\.8"):
+        parse_scenario(with_sets("4 = [0, 5]\n"), SRC)
+    with pytest.raises(ScenarioError, match=r"graph\.n_neighbours = 3: applies only to"):
+        parse_scenario(_edit('"proximity"\n', "{ 4 = [1, 5, 7] }\n"), SRC)
     with pytest.raises(ScenarioError, match="no set for followers"):
         parse_scenario(with_sets("4 = [1, 5, 7]\n"), SRC)
 
