@@ -116,3 +116,15 @@ def test_report_needs_a_recorded_run(short_run, tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(VizError, match="not a folder"):
         write_report(synthetic_inputs(total_time_s=0.3), tmp_path / "file")
+
+
+def test_moving_rms_equals_the_direct_window_mean():
+    from gcs.viz.figures import moving_rms
+
+    x = np.random.default_rng(3).standard_normal((50, 4))
+    got = moving_rms(x, 7)
+    for k in (0, 3, 25, 49):
+        lo, hi = max(0, k - 3), min(50, k + 4)
+        assert np.allclose(got[k], np.sqrt(np.mean(x[lo:hi] ** 2, axis=0)))
+    with pytest.raises(VizError, match="window"):
+        moving_rms(x, 0)

@@ -206,20 +206,46 @@ def segment_trajectories_figure(scene: SceneInfo, series: RunSeries, segment: in
     return fig
 
 
-def errors_figure(scene: SceneInfo, series: RunSeries) -> Figure:
-    """Fig. 6: tracking error ‖r_i − r_i,d‖ against δ, and estimation error ‖r̂_i − r_i‖."""
-    fig = _new_figure(8.0, 6.0)
+def moving_rms(x: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving RMS of x (K, ...) along axis 0 over `window` rows (edges: shorter)."""
+    if window < 1:
+        raise VizError(f"moving RMS window must be >= 1 row, got {window}")
+    sq = np.cumsum(np.concatenate([np.zeros((1, *x.shape[1:])), x**2]), axis=0)
+    k = np.arange(x.shape[0])
+    lo = np.clip(k - window // 2, 0, x.shape[0])
+    hi = np.clip(k + (window + 1) // 2, 0, x.shape[0])
+    shape = (-1,) + (1,) * (x.ndim - 1)
+    return np.sqrt((sq[hi] - sq[lo]) / (hi - lo).reshape(shape))
+
+
+def errors_figure(scene: SceneInfo, series: RunSeries, rms_window_s: float = 1.0) -> Figure:
+    """Fig. 6: tracking error ‖r_i − r_i,d‖ against δ, and estimation error ‖r̂_i − r_i‖ (raw,
+    faint, with its moving RMS over `rms_window_s` on top so the agents stay distinguishable)."""
+    fig = _new_figure(8.0, 6.5)
     ax_t, ax_e = fig.subplots(2, 1, sharex=True)
     t = series.t_s
+    window = max(1, int(round(rms_window_s / scene.dt_s)))
+    rms = moving_rms(series.estimation_error_m, window)
     for i in range(scene.n_agents):
-        ax_t.plot(t, series.tracking_error_m[:, i], lw=0.8, label=f"agent {i + 1}")
-        ax_e.plot(t, series.estimation_error_m[:, i], lw=0.8, label=f"agent {i + 1}")
+        color = f"C{i % 10}"
+        ax_t.plot(t, series.tracking_error_m[:, i], lw=0.9, color=color, label=f"agent {i + 1}")
+        ax_e.plot(t, series.estimation_error_m[:, i], lw=0.4, color=color, alpha=0.25)
+        ax_e.plot(t, rms[:, i], lw=1.2, color=color, label=f"agent {i + 1}")
     ax_t.axhline(scene.delta_m, color=LIMIT, lw=2.0, ls="--", label=f"δ = {scene.delta_m:g} m")
+    top = max(scene.delta_m, float(np.nanmax(series.tracking_error_m)))
+    ax_t.set_ylim(0.0, 1.35 * top)
     ax_t.set_ylabel("tracking error (m)")
     ax_e.set_ylabel("estimation error (m)")
     ax_e.set_xlabel("t (s)")
     ax_t.set_title("Tracking and estimation errors of all agents (cf. Fig. 6)")
-    ax_t.legend(loc="upper right", fontsize=7, ncol=3)
+    ax_t.legend(loc="upper left", fontsize=7, ncol=5)
+    ax_e.legend(
+        loc="upper left",
+        fontsize=7,
+        ncol=4,
+        title=f"moving RMS over {rms_window_s:g} s",
+        title_fontsize=7,
+    )
     for ax in (ax_t, ax_e):
         ax.grid(alpha=0.3)
     return fig

@@ -1,0 +1,143 @@
+"""`mqs report` and the live-view options of `mqs run`: thin layers over `gcs.viz`.
+
+`register(sub)` adds `mqs report`, which plans, flies the mission with the in-process engine
+and writes the figures, `summary.md`, `summary.json` (and, with `--rrd`, a Rerun recording).
+`add_view_args(parser)` and `live_view_from_args(args, ...)` give any run command the
+`--view` / `--serve` / `--rrd` options; the caller adds the returned `LiveView` to the run's
+observers and closes it after the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.engine import run_mission
+from gcs.mission import plan_mission
+from gcs.planning.plan import plan_for_time
+from gcs.planning.trajectory import LeaderTrajectory
+from gcs.safety import certificate_margin_m
+from gcs.scenario import load_scenario
+from gcs.viz.errors import VizError
+from gcs.viz.inputs import N_LEADERS, PositionSigmaRecorder, inputs_from_run, scene_from_scenario
+from gcs.viz.live import LiveMode, LiveView, open_live_stream
+from gcs.viz.report import write_report
+from gcs.viz.rerun_view import save_recording
+
+DEFAULT_REPORT_DIR = Path("logs") / "report"
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
+    if not 0 < value < 65536:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 1..65535, got {value}")
+    return value
+
+
+def add_view_args(p: argparse.ArgumentParser) -> None:
+    """`--view` (spawn the native viewer), `--serve` (web viewer), `--rrd FILE`, ports."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--view", action="store_true", help="stream the run live to a Rerun viewer")
+    g.add_argument(
+        "--serve", action="store_true", help="stream the run live to the Rerun web viewer"
+    )
+    p.add_argument("--rrd", metavar="FILE", help="also save the Rerun recording (.rrd) here")
+    p.add_argument("--grpc-port", type=_port, default=9876, help="Rerun gRPC port (9876)")
+    p.add_argument("--web-port", type=_port, default=None, help="web viewer port (--serve)")
+
+
+def leader_paths_m(trajectory: LeaderTrajectory, n_samples: int = 2000) -> np.ndarray:
+    """The leaders' planned positions at `n_samples` times over [0, T]: (M, 3 leaders, 3)."""
+    t = np.linspace(0.0, trajectory.total_time_s, n_samples)
+    ref = trajectory.leader_reference_many(t)  # (M, axis, order, leader)
+    return ref[:, :, 0, :N_LEADERS].transpose(0, 2, 1)
+
+
+def live_view_from_args(
+    args: argparse.Namespace, scenario: Any, plan: Any, trajectory: LeaderTrajectory
+) -> LiveView | None:
+    """A `LiveView` for `--view` / `--serve` (saving to `--rrd` too), or None without them."""
+    mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
+    if mode is None:
+        return None
+    rec, uri = open_live_stream(
+        mode,
+        rrd_path=args.rrd,
+        grpc_port=args.grpc_port,
+        web_port=args.web_port,
+    )
+    if uri is not None:
+        print(f"Rerun: streaming to {uri}", file=sys.stderr)
+    scene = scene_from_scenario(scenario, plan.path.waypoints_m, trajectory.total_time_s)
+    d_min = scene.d_min_m
+    return LiveView(
+        rec,
+        scene,
+        certificate_fn=lambda t_s: certificate_margin_m(trajectory.q_of_t(t_s), d_min),
+        leader_paths_m=leader_paths_m(trajectory),
+    )
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
+        raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
+    scenario = load_scenario(args.scenario)
+    plan = plan_mission(scenario, args.total_time)
+    if plan.total_time_s is None:
+        print("mqs report: no feasible total time was found; nothing was flown", file=sys.stderr)
+        return 1
+    trajectory = plan_for_time(plan.path, scenario, plan.total_time_s).trajectory
+    sigma = PositionSigmaRecorder()
+    run = run_mission(scenario, trajectory, noise_free=args.noise_free, observers=[sigma])
+    inputs = inputs_from_run(run, scenario, plan, pos_std_m=sigma.pos_std_m)
+    t_star = None if plan.tstar is None else plan.tstar.t_star_s
+    files = write_report(inputs, out, t_star_s=t_star)
+    print(f"summary: {files.summary_md}")
+    for path in files.figures.values():
+        print(f"figure:  {path}")
+    if args.rrd is not None:
+        print(f"rerun:   {save_recording(inputs, args.rrd)}")
+    return 0 if run.feasible else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `mqs report` to the `mqs` subcommands."""
+    p = sub.add_parser(
+        "report",
+        help="fly the mission in-process and write the paper's figures (PNG) and a summary",
+    )
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
+    p.add_argument(
+        "--T",
+        dest="total_time",
+        type=_positive_float,
+        metavar="SECONDS",
+        help="fly this total time instead of searching T* by bisection",
+    )
+    p.add_argument(
+        "--out",
+        default=str(DEFAULT_REPORT_DIR),
+        metavar="DIR",
+        help=f"folder for the figures and summary ({DEFAULT_REPORT_DIR})",
+    )
+    p.add_argument("--rrd", metavar="FILE", help="also save the Rerun recording (.rrd) here")
+    p.add_argument("--noise-free", action="store_true", help="no sensor noise, no disturbance")
+    p.set_defaults(handler=cmd_report)
