@@ -632,15 +632,19 @@ def decode_command(msg: Message) -> VehicleCommand:
     if msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
         if msg.param1 not in (0.0, 1.0):
             raise DecodeError(f"ARM_DISARM param1={msg.param1}; valid: 1 (arm) or 0 (disarm)")
-        return ArmCommand(target, msg.param1 == 1.0, msg.param2 == ARM_FORCE_MAGIC)
+        try:
+            return ArmCommand(target, msg.param1 == 1.0, msg.param2 == ARM_FORCE_MAGIC)
+        except WireError as e:
+            raise DecodeError(f"COMMAND_LONG ARM_DISARM: {e}") from e
     if msg.command == mav.MAV_CMD_NAV_TAKEOFF:
         height = _checked("TAKEOFF param7 (height, m)", msg.param7, 0)
-        if not 0.0 < height <= 1000.0:
-            raise DecodeError(f"TAKEOFF param7={height} m; valid: a height in (0, 1000] m")
         yaw = None
         if not np.isnan(msg.param4):
             yaw = frames.yaw_ned_to_enu(np.radians(_checked("TAKEOFF param4", msg.param4, 0)))
-        return TakeoffCommand(target, height, yaw)
+        try:
+            return TakeoffCommand(target, height, yaw)
+        except WireError as e:
+            raise DecodeError(f"COMMAND_LONG TAKEOFF: {e}") from e
     if msg.command == mav.MAV_CMD_DO_SET_MODE:
         base = int(_checked("DO_SET_MODE param1", msg.param1, 0))
         if base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -652,7 +656,10 @@ def decode_command(msg: Message) -> VehicleCommand:
         else:
             guided = base & mav.MAV_MODE_FLAG_GUIDED_ENABLED
             mode = FlightMode.GUIDED if guided else FlightMode.HOLD
-        return SetModeCommand(target, mode)
+        try:
+            return SetModeCommand(target, mode)
+        except WireError as e:
+            raise DecodeError(f"COMMAND_LONG DO_SET_MODE: {e}") from e
     raise UnsupportedError(
         f"COMMAND_LONG command={msg.command} (params {params}) is not supported; supported: "
         f"{mav.MAV_CMD_COMPONENT_ARM_DISARM} ARM_DISARM, {mav.MAV_CMD_NAV_TAKEOFF} TAKEOFF, "

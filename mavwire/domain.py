@@ -284,6 +284,9 @@ class ArmCommand:
     arm: bool
     force: bool = False
 
+    def __post_init__(self) -> None:
+        check_agent_id("ArmCommand.target_id", self.target_id)
+
 
 @dataclass(frozen=True)
 class TakeoffCommand:
@@ -294,6 +297,13 @@ class TakeoffCommand:
     height_m: float
     yaw_rad: float | None = None
 
+    def __post_init__(self) -> None:
+        check_agent_id("TakeoffCommand.target_id", self.target_id)
+        if not 0.0 < self.height_m <= 1000.0:
+            raise WireError(f"TakeoffCommand.height_m={self.height_m}; valid: (0, 1000] m")
+        if self.yaw_rad is not None and not np.isfinite(self.yaw_rad):
+            raise WireError(f"TakeoffCommand.yaw_rad={self.yaw_rad} must be finite or None")
+
 
 @dataclass(frozen=True)
 class SetModeCommand:
@@ -301,6 +311,10 @@ class SetModeCommand:
 
     target_id: int
     mode: FlightMode
+
+    def __post_init__(self) -> None:
+        check_agent_id("SetModeCommand.target_id", self.target_id)
+        _set(self, "mode", FlightMode(self.mode))
 
 
 VehicleCommand = ArmCommand | TakeoffCommand | SetModeCommand
@@ -315,6 +329,11 @@ class CommandAck:
     target_id: int
     command: int
     result: int
+
+    def __post_init__(self) -> None:
+        check_agent_id("CommandAck.agent_id", self.agent_id)
+        if not 0 <= self.target_id <= 255:
+            raise WireError(f"CommandAck.target_id={self.target_id}; valid: 0..255 (0 = all)")
 
 
 @dataclass(frozen=True, eq=False)

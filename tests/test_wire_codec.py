@@ -323,3 +323,18 @@ def test_odometry_from_other_sources_is_refused_by_name() -> None:
         codec.decode_state_estimate(body, agent_id=3)
     with pytest.raises(WireError, match="agent_id=0"):
         codec.decode_state_estimate(codec.encode_state_estimate(e), agent_id=0)
+
+
+def test_commands_with_bad_parameters_are_refused_by_name() -> None:
+    def long(command: int, *params: float, target: int = 2) -> mav.MAVLink_message:
+        p = list(params) + [0.0] * (7 - len(params))
+        return mav.MAVLink_command_long_message(target, 1, command, 0, *p)
+
+    with pytest.raises(DecodeError, match="height_m=-1.0"):
+        codec.decode_command(long(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1.0))
+    with pytest.raises(DecodeError, match="param1=0.5"):
+        codec.decode_command(long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.5))
+    with pytest.raises(DecodeError, match="param2=7"):
+        codec.decode_command(long(mav.MAV_CMD_DO_SET_MODE, 1, 7))
+    with pytest.raises(DecodeError, match="target_id=0"):  # broadcast arming is refused
+        codec.decode_command(long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=0))
