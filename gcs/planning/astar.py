@@ -121,6 +121,30 @@ def segment_is_clear(
     return bool(np.all(clearance_m(obstacles, pts) >= clearance_req_m + spacing / 2.0))
 
 
+def visible_from(
+    anchor_m: np.ndarray,
+    targets_m: np.ndarray,
+    obstacles: tuple[Obstacle, ...],
+    clearance_req_m: float,
+    step_m: float,
+) -> np.ndarray:
+    """For each target (K, 3), whether segment anchor→target keeps clearance_req_m; (K,) bool.
+
+    The same certificate as `segment_is_clear`, for all targets in one vectorised pass.
+    """
+    anchor = np.asarray(anchor_m, dtype=float)
+    targets = np.atleast_2d(np.asarray(targets_m, dtype=float))
+    lengths = np.linalg.norm(targets - anchor, axis=1)
+    counts = np.maximum(2, np.ceil(lengths / step_m).astype(int) + 1)
+    spacing = lengths / (counts - 1)
+    seg = np.repeat(np.arange(len(targets)), counts)
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    frac = (np.arange(seg.size) - offsets[seg]) / (counts[seg] - 1)
+    pts = anchor + frac[:, None] * (targets[seg] - anchor)
+    margin = clearance_m(obstacles, pts) - spacing[seg] / 2.0
+    return np.minimum.reduceat(margin, offsets) >= clearance_req_m
+
+
 def prune_line_of_sight(
     path_m: np.ndarray,
     obstacles: tuple[Obstacle, ...],
@@ -129,21 +153,22 @@ def prune_line_of_sight(
 ) -> np.ndarray:
     """Waypoints (n, 3) from a grid path (k, 3): keep a point only where line of sight breaks.
 
-    Forward string pulling: from each kept point, extend to the farthest later point reachable
-    by a clear straight segment through consecutive candidates. Consecutive grid points are
-    taken as clear (the grid already certifies its edges).
+    Greedy string pulling: from each kept point, jump to the farthest later path point it sees
+    through a clear straight segment. Consecutive grid points are always taken as clear (the
+    grid already certifies its edges), so the result is never longer than the grid path.
     """
     path = np.asarray(path_m, dtype=float)
     kept = [0]
-    anchor, j = 0, 1
-    while j < len(path) - 1:
-        if segment_is_clear(path[anchor], path[j + 1], obstacles, clearance_req_m, step_m):
-            j += 1
-            continue
-        kept.append(j)
-        anchor, j = j, j + 1
-    kept.append(len(path) - 1)
-    return path[np.unique(kept)]
+    while kept[-1] < len(path) - 1:
+        anchor = kept[-1]
+        later = np.arange(anchor + 2, len(path))
+        nxt = anchor + 1
+        if later.size:
+            seen = visible_from(path[anchor], path[later], obstacles, clearance_req_m, step_m)
+            if seen.any():
+                nxt = int(later[np.flatnonzero(seen)[-1]])
+        kept.append(nxt)
+    return path[kept]
 
 
 @dataclass(frozen=True)
