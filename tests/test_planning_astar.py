@@ -190,3 +190,11 @@ def test_blocked_start_and_disconnected_space_raise_planning_errors():
         plan_grid_path(
             np.array([0.0, 0.0, 30.0]), np.array([60.0, 5.0, 10.0]), LO, HI, 1.0, OBSTACLES, 1.0
         )
+
+
+def test_pruning_jumps_to_the_farthest_visible_point_past_an_occlusion():
+    """A detour p0→p1→p2→p3→p4 whose p0→p2 chord is blocked: p0 still sees p4 directly."""
+    post = (Box(min_m=(0.8, 1.0, -1.0), max_m=(1.2, 2.0, 1.0)),)
+    path = np.array([[0, 0, 0], [0, 3, 0], [2, 3, 0], [2, 0, 0], [10, 0, 0]], dtype=float)
+    assert not segment_is_clear(path[0], path[2], post, 0.5, 0.05)
+    np.testing.assert_array_equal(prune_line_of_sight(path, post, 0.5, 0.05), path[[0, 4]])
