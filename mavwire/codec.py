@@ -11,6 +11,7 @@ bit for bit for every vector field (the frame changes are signed permutations, e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -114,37 +115,59 @@ def _mask_to_orders(mask: int, allowed: Sequence[int], what: str) -> tuple[int, 
     return orders
 
 
-_LIMITS = np.array(ABSURD_LIMIT)
+# The helpers below work on Python lists: for 3-vectors that is several times cheaper than
+# numpy's per-call overhead, and the arithmetic (swap, negate) is the same, hence bit-exact.
 
 
-def _check_rows(what: str, rows: ArrayLike, orders: Sequence[int]) -> NDArray[np.float64]:
-    """Rows of derivative orders ``orders`` as float64, NaN/inf/absurd magnitudes refused."""
-    a = np.array(rows, dtype=np.float64)
-    # NaN compares False, so one comparison rejects NaN, inf and absurd magnitudes alike
-    if not (np.abs(a) <= _LIMITS[list(orders)][:, None]).all():
-        raise DecodeError(
-            f"{what}: orders {tuple(orders)} = {a.tolist()} hold a non-finite value or exceed "
-            f"the limits {[ABSURD_LIMIT[o] for o in orders]}"
-        )
-    return a
+def _rows_ok(rows: Sequence[Sequence[float]], orders: Sequence[int]) -> bool:
+    for row, o in zip(rows, orders, strict=True):
+        lim = ABSURD_LIMIT[o]
+        for x in row:
+            if not abs(x) <= lim:  # False for NaN too
+                return False
+    return True
+
+
+def _limit_text(what: str, rows: Sequence[Sequence[float]], orders: Sequence[int]) -> str:
+    return (
+        f"{what}: orders {tuple(orders)} = {[list(r) for r in rows]} hold a non-finite value "
+        f"or exceed the limits {[ABSURD_LIMIT[o] for o in orders]}"
+    )
+
+
+def _check_rows(what: str, rows: ArrayLike, orders: Sequence[int]) -> list[list[float]]:
+    """Rows of derivative orders ``orders`` as lists of floats, NaN/inf/absurd refused."""
+    r = np.asarray(rows, dtype=np.float64).tolist() if isinstance(rows, np.ndarray) else rows
+    r = [[float(x) for x in row] for row in r]
+    if not _rows_ok(r, orders):
+        raise DecodeError(_limit_text(what, r, orders))
+    return r
 
 
 def _decode_rows(
     what: str, ned_rows: Sequence[Sequence[float]], orders: Sequence[int]
-) -> NDArray[np.float64]:
-    """Decoded NED rows of derivative orders ``orders`` -> (k, 3) ENU, NaN/inf/absurd refused."""
-    return frames.ned_to_enu(_check_rows(what, ned_rows, orders))
+) -> list[list[float]]:
+    """Decoded NED rows of derivative orders ``orders`` -> ENU rows, NaN/inf/absurd refused."""
+    if not _rows_ok(ned_rows, orders):
+        raise DecodeError(_limit_text(what, ned_rows, orders))
+    return [[r[1], r[0], -r[2]] for r in ned_rows]
 
 
 def _encode_rows(what: str, enu_rows: ArrayLike, orders: Sequence[int]) -> list[list[float]]:
-    """(k, 3) ENU rows of derivative orders ``orders`` -> NED lists for float32 fields."""
-    a = np.asarray(enu_rows, dtype=np.float64)
-    if not (np.abs(a) <= _LIMITS[list(orders)][:, None]).all():
-        raise EncodeError(
-            f"{what}: orders {tuple(orders)} = {a.tolist()} hold a non-finite value or exceed "
-            f"the limits {[ABSURD_LIMIT[o] for o in orders]}"
-        )
-    return frames.enu_to_ned(a).tolist()
+    """ENU rows of derivative orders ``orders`` -> NED lists for float32 fields."""
+    rows = enu_rows.tolist() if isinstance(enu_rows, np.ndarray) else enu_rows
+    rows = [[float(x) for x in row] for row in rows]
+    if not _rows_ok(rows, orders):
+        raise EncodeError(_limit_text(what, rows, orders))
+    return [[r[1], r[0], -r[2]] for r in rows]
+
+
+def _full_rows(orders: Sequence[int], values: NDArray[np.float64], n: int) -> list[list[float]]:
+    """``n`` rows with ``values[k]`` at row ``orders[k]`` and zeros elsewhere."""
+    rows = [[0.0, 0.0, 0.0] for _ in range(n)]
+    for o, row in zip(orders, values.tolist(), strict=True):
+        rows[o] = row
+    return rows
 
 
 def _checked(what: str, value: float, order: int) -> float:
@@ -187,8 +210,7 @@ def _pair_time(what: str, time_boot_ms: int, time_usec: int) -> None:
 def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
     """[LOCAL_POSITION_NED (position, velocity), MQS_LEADER_HIGHER_ORDER (acc, jerk, orders,
     µs time)]; orders not measured travel as zeros."""
-    full = np.zeros((4, 3))
-    full[list(m.orders)] = m.values
+    full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"LeaderMeasurement of agent {m.agent_id}", full, range(4))
     lpn = mav.MAVLink_local_position_ned_message(
         time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2]
@@ -226,8 +248,7 @@ def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasuremen
 
 def encode_relative_measurement(m: RelativeMeasurement) -> Message:
     """One MQS_RELATIVE_STATE (sender = the follower, neighbour_sysid = the in-neighbour)."""
-    full = np.zeros((4, 3))
-    full[list(m.orders)] = m.values
+    full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"RelativeMeasurement of agent {m.agent_id}", full, range(4))
     return mav.MAVLink_mqs_relative_state_message(
         time_usec=m.t_us,
@@ -361,15 +382,14 @@ def decode_state_estimate(msg: Message, agent_id: int) -> StateEstimate:
     ned = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
     pos, vel = _decode_rows("ODOMETRY position, velocity", ned, (0, 1))
     # x, y, z diagonal entries of both covariances, NED order -> ENU order
-    d = np.array(
-        [[cov[i] for i in _COV_DIAG_XYZ] for cov in (msg.pose_covariance, msg.velocity_covariance)]
-    )
-    if not ((d >= 0.0) & (d <= ABSURD_VARIANCE)).all():  # False for NaN too
-        raise DecodeError(
-            f"ODOMETRY covariance diagonals (pose, velocity) {d.tolist()} must be in "
-            f"[0, {ABSURD_VARIANCE}]"
-        )
-    variances = d[:, [1, 0, 2]]
+    variances = []
+    for name, cov in (("pose", msg.pose_covariance), ("velocity", msg.velocity_covariance)):
+        n, e, d = (cov[i] for i in _COV_DIAG_XYZ)
+        if not all(0.0 <= v <= ABSURD_VARIANCE for v in (n, e, d)):  # False for NaN too
+            raise DecodeError(
+                f"ODOMETRY {name}_covariance diagonal {[n, e, d]} must be in [0, {ABSURD_VARIANCE}]"
+            )
+        variances.append([e, n, d])
     return StateEstimate(agent_id, msg.time_usec, pos, vel, variances[0], variances[1])
 
 
@@ -384,10 +404,11 @@ def encode_setpoint(sp: Setpoint, target_component: int = 1) -> list[Message]:
     """
     ned = _encode_rows(f"Setpoint of agent {sp.agent_id}", sp.ref, range(MAX_ORDER_SETPOINT + 1))
     # ENU axis a lands on NED axis (1, 0, 2)[a]
+    valid = sp.ref_valid.tolist()
     type_mask = 0
     for o in range(3):
         for a in range(3):
-            if not sp.ref_valid[o, a]:
+            if not valid[o][a]:
                 type_mask |= _IGNORE_BITS[o][(1, 0, 2)[a]]
     if sp.yaw_rad is None:
         type_mask |= mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
@@ -395,12 +416,10 @@ def encode_setpoint(sp: Setpoint, target_component: int = 1) -> list[Message]:
         type_mask |= mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
     hi_orders = []
     for o in (3, 4):
-        row = sp.ref_valid[o]
-        if row.any() and not row.all():
-            raise EncodeError(
-                f"Setpoint.ref_valid[{o}]={row.tolist()}: order {o} travels all axes or none"
-            )
-        if row.all():
+        row = valid[o]
+        if any(row) and not all(row):
+            raise EncodeError(f"Setpoint.ref_valid[{o}]={row}: order {o} travels all axes or none")
+        if all(row):
             hi_orders.append(o)
     yaw = 0.0 if sp.yaw_rad is None else frames.yaw_enu_to_ned(sp.yaw_rad)
     # a NED yaw rate (clockwise seen from above) is minus the ENU one
@@ -434,11 +453,11 @@ def encode_setpoint(sp: Setpoint, target_component: int = 1) -> list[Message]:
     return [sp_msg, hi]
 
 
-def _heading_to_ned(yaw_ned_rad: float, v_frd_heading: NDArray[np.float64]) -> NDArray[np.float64]:
+def _heading_to_ned(yaw_ned_rad: float, v_frd_heading: Sequence[float]) -> list[float]:
     """A vector in the vehicle's heading frame (forward, right, down) -> NED."""
-    c, s = np.cos(yaw_ned_rad), np.sin(yaw_ned_rad)
+    c, s = math.cos(yaw_ned_rad), math.sin(yaw_ned_rad)
     f, r, d = v_frd_heading
-    return np.array([c * f - s * r, s * f + c * r, d])
+    return [c * f - s * r, s * f + c * r, d]
 
 
 def decode_setpoint(
@@ -469,13 +488,17 @@ def decode_setpoint(
         raise WireError(
             f"coordinate_frame {SUPPORTED_SETPOINT_FRAMES[frame]} needs the vehicle's current pose"
         )
-    ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3))
-    valid_ned = np.zeros((MAX_ORDER_SETPOINT + 1, 3), dtype=bool)
-    valid_ned[:3] = [[not mask & bit for bit in bits] for bits in _IGNORE_BITS]
-    fields = [[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], [msg.afx, msg.afy, msg.afz]]
+    # rows = orders 0..4, columns = NED axes (Python lists: see the helpers above)
+    valid_ned = [[not mask & bit for bit in bits] for bits in _IGNORE_BITS]
+    valid_ned += [[False] * 3, [False] * 3]
+    fields = ((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz))
     # ignored fields may hold anything (often NaN): zero them before checking
-    fields = np.where(valid_ned[:3], np.array(fields, dtype=np.float64), 0.0)
-    ned[:3] = _check_rows("SET_POSITION_TARGET_LOCAL_NED", fields, range(3))
+    used = [
+        [f if v else 0.0 for f, v in zip(fr, vr, strict=True)]
+        for fr, vr in zip(fields, valid_ned, strict=False)
+    ]
+    ned = _check_rows("SET_POSITION_TARGET_LOCAL_NED", used, range(3))
+    ned += [[0.0] * 3, [0.0] * 3]
     t_us = msg.time_boot_ms * 1000
     if higher is not None:
         _type(higher, "MQS_SETPOINT_HIGHER_ORDER")
@@ -493,7 +516,7 @@ def decode_setpoint(
             )
         for o, vals in ((3, higher.jerk_ned), (4, higher.snap_ned)):
             if higher.valid_orders & (1 << o):
-                valid_ned[o] = True
+                valid_ned[o] = [True] * 3
                 ned[o] = _check_rows("MQS_SETPOINT_HIGHER_ORDER", [vals], (o,))[0]
 
     yaw_ned = None
@@ -508,7 +531,7 @@ def decode_setpoint(
         heading = frames.yaw_enu_to_ned(current.yaw_rad)
         rotate_from = 0 if frame == mav.MAV_FRAME_BODY_OFFSET_NED else 1
         for o in range(rotate_from, MAX_ORDER_SETPOINT + 1):
-            if valid_ned[o, 0] != valid_ned[o, 1]:
+            if valid_ned[o][0] != valid_ned[o][1]:
                 raise UnsupportedError(
                     f"type_mask=0x{mask:04x} ignores one horizontal axis of order {o} in a body "
                     "frame, where the heading rotation mixes them; ignore both or neither"
@@ -518,10 +541,11 @@ def decode_setpoint(
             yaw_ned = heading + yaw_ned
     if frame in _OFFSET_FRAMES:
         assert current is not None
-        ned[0] = ned[0] + frames.enu_to_ned(current.pos_m)
+        e, n, u = current.pos_m.tolist()
+        ned[0] = [ned[0][0] + n, ned[0][1] + e, ned[0][2] - u]
 
-    ref = frames.ned_to_enu(ned)
-    valid = valid_ned[:, [1, 0, 2]]
+    ref = [[r[1], r[0], -r[2]] for r in ned]
+    valid = [[v[1], v[0], v[2]] for v in valid_ned]
     yaw = None if yaw_ned is None else frames.yaw_ned_to_enu(yaw_ned)
     yaw_rate = None if yaw_rate_ned is None else -yaw_rate_ned
     try:
