@@ -11,8 +11,10 @@ bit for bit for every vector field (the frame changes are signed permutations, e
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -178,6 +180,25 @@ def _checked(what: str, value: float, order: int) -> float:
     return v
 
 
+_F = TypeVar("_F", bound=Callable[..., object])
+
+
+def _decoder(fn: _F) -> _F:
+    """Make every refusal of a decoder a DecodeError (or UnsupportedError): a domain type's
+    validation (e.g. a uint64 time beyond 2**63) is a property of the received frame."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: object, **kwargs: object) -> object:
+        try:
+            return fn(*args, **kwargs)
+        except (DecodeError, UnsupportedError):
+            raise
+        except WireError as e:
+            raise DecodeError(f"{fn.__name__}: {e}") from e
+
+    return wrapper  # type: ignore[return-value]
+
+
 def _src(msg: Message) -> int:
     sysid = msg.get_srcSystem()
     if not 1 <= sysid <= 255:
@@ -221,6 +242,7 @@ def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
     return [lpn, hi]
 
 
+@_decoder
 def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasurement:
     """LOCAL_POSITION_NED + its companion MQS_LEADER_HIGHER_ORDER (same sender, same time)."""
     _type(lpn, "LOCAL_POSITION_NED")
@@ -261,6 +283,7 @@ def encode_relative_measurement(m: RelativeMeasurement) -> Message:
     )
 
 
+@_decoder
 def decode_relative_measurement(msg: Message) -> RelativeMeasurement:
     """MQS_RELATIVE_STATE -> RelativeMeasurement (agent id from the frame's sender sysid)."""
     _type(msg, "MQS_RELATIVE_STATE")
@@ -285,6 +308,7 @@ def encode_truth(t: Truth) -> Message:
     )
 
 
+@_decoder
 def decode_truth(msg: Message) -> Truth:
     """MQS_TRUTH -> Truth (agent id from the sender sysid)."""
     _type(msg, "MQS_TRUTH")
@@ -303,6 +327,7 @@ def encode_tick(t: Tick) -> Message:
     )
 
 
+@_decoder
 def decode_tick(msg: Message) -> Tick:
     """MQS_TICK -> Tick; the time must equal step * dt (a lockstep run starts at 0)."""
     _type(msg, "MQS_TICK")
@@ -322,6 +347,7 @@ def encode_tick_ack(a: TickAck) -> Message:
     return mav.MAVLink_mqs_tick_ack_message(time_usec=a.t_us, step=a.step)
 
 
+@_decoder
 def decode_tick_ack(msg: Message) -> TickAck:
     """MQS_TICK_ACK -> TickAck (agent id from the sender sysid)."""
     _type(msg, "MQS_TICK_ACK")
@@ -368,6 +394,7 @@ def encode_state_estimate(e: StateEstimate) -> Message:
     )
 
 
+@_decoder
 def decode_state_estimate(msg: Message, agent_id: int) -> StateEstimate:
     """ODOMETRY (frames LOCAL_NED) -> StateEstimate of ``agent_id`` (ODOMETRY has no target
     field: the receiving vehicle knows who it is). Unknown covariance (NaN first element) is
@@ -460,6 +487,7 @@ def _heading_to_ned(yaw_ned_rad: float, v_frd_heading: Sequence[float]) -> list[
     return [c * f - s * r, s * f + c * r, d]
 
 
+@_decoder
 def decode_setpoint(
     msg: Message, higher: Message | None = None, current: VehiclePose | None = None
 ) -> Setpoint:
@@ -574,6 +602,7 @@ def encode_heartbeat(s: VehicleStatus) -> Message:
     )
 
 
+@_decoder
 def decode_heartbeat(msg: Message) -> VehicleStatus:
     """HEARTBEAT of an mqs vehicle -> VehicleStatus."""
     _type(msg, "HEARTBEAT")
@@ -606,6 +635,7 @@ def encode_attitude(a: Attitude) -> Message:
     )
 
 
+@_decoder
 def decode_attitude(msg: Message) -> Attitude:
     """ATTITUDE -> Attitude in ENU/FLU (agent id from the sender sysid)."""
     _type(msg, "ATTITUDE")
@@ -642,6 +672,7 @@ def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
     return mav.MAVLink_command_long_message(cmd.target_id, target_component, command, 0, *p)
 
 
+@_decoder
 def decode_command(msg: Message) -> VehicleCommand:
     """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand.
 
@@ -698,6 +729,7 @@ def encode_command_ack(ack: CommandAck) -> Message:
     )
 
 
+@_decoder
 def decode_command_ack(msg: Message) -> CommandAck:
     """COMMAND_ACK -> CommandAck (agent id from the sender sysid)."""
     _type(msg, "COMMAND_ACK")
@@ -742,6 +774,7 @@ def encode_global_position(
     )
 
 
+@_decoder
 def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> GlobalPosition:
     """GLOBAL_POSITION_INT -> GlobalPosition in local ENU about ``origin`` (precision ~1 cm)."""
     _type(msg, "GLOBAL_POSITION_INT")

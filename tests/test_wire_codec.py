@@ -338,3 +338,13 @@ def test_commands_with_bad_parameters_are_refused_by_name() -> None:
         codec.decode_command(long(mav.MAV_CMD_DO_SET_MODE, 1, 7))
     with pytest.raises(DecodeError, match="target_id=0"):  # broadcast arming is refused
         codec.decode_command(long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=0))
+
+
+def test_frame_values_the_domain_types_refuse_are_decode_errors() -> None:
+    m = mav.MAVLink_mqs_truth_message(2**64 - 1, [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
+    parsed = mav.MAVLink(None, 0, 0).decode(bytearray(m.pack(mav.MAVLink(None, 2, 1))))
+    with pytest.raises(DecodeError, match="decode_truth: Truth.t_us"):
+        codec.decode_truth(parsed)
+    anonymous = mav.MAVLink(None, 0, 0).decode(bytearray(m.pack(mav.MAVLink(None, 0, 1))))
+    with pytest.raises(DecodeError, match="sender sysid 0"):
+        codec.decode_truth(anonymous)
