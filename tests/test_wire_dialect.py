@@ -60,3 +60,15 @@ def test_vendored_common_xml_matches_the_installed_pymavlink_common() -> None:
         )
     added = set(mav.mavlink_map) - set(common.mavlink_map)
     assert added and min(added) > 60100
+
+
+def test_docs_describe_every_custom_message_and_field() -> None:
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "wire.md").read_text()
+    messages = ET.parse(DIALECT_XML).getroot().find("messages")
+    assert messages is not None
+    for msg in messages.findall("message"):
+        section = f"### {msg.get('id')} `{msg.get('name')}`"
+        assert section in doc, section
+        body = doc.split(section, 1)[1].split("\n### ", 1)[0]
+        for f in msg.findall("field"):
+            assert f.get("name") in body, (msg.get("name"), f.get("name"))
