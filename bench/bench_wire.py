@@ -142,6 +142,19 @@ def main() -> None:
                 f"{name:58s} {n_frames:6d} {size:6d} {enc:8.2f} {enc / base_encode:7.1f} "
                 f"{dec:8.2f} {dec / base_parse:7.1f}"
             )
+        # the whole path of one step's bundle: pack, sendto, select, recvfrom, parse, decode
+        bundle = [codec.encode_relative_measurement(r) for r in rels]
+
+        def loopback() -> None:
+            vehicle.send(bundle, ep_fc.address)
+            fc.wait(1.0)
+            decode_all(fc.receive())
+
+        rt = best_us(loopback, n=1000)
+        print(
+            f"{'loopback: follower bundle send -> receive -> decode':58s} {3:6d} "
+            f"{len(vehicle.pack(bundle)):6d} {rt:8.2f} {rt / base_encode:7.1f}"
+        )
         assert fc.stats().dropped == 0, fc.stats()
 
 
