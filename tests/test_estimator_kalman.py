@@ -80,7 +80,8 @@ def _run(filt, ys, masks=None):
 )
 def test_axis_form_matches_full_12n_filter(method: str, joseph: bool, orders) -> None:
     model = _model(orders)
-    x0, _, ys = _simulate(model, method, 120, seed=11)
+    # A whole run: P converges within ~50 steps, and the masks vary every step.
+    x0, _, ys = _simulate(model, method, 120 if orders == (0, 1, 2, 3) else 70, seed=11)
     rng = np.random.default_rng(5)
     masks = [rng.random(model.graph.n_rows) > 0.3 for _ in ys]
     masks[7][:] = False  # a step where nothing arrived
