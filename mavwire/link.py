@@ -22,6 +22,9 @@ from mavwire.signing import SigningKey
 
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400
+# An observer of raw traffic (e.g. the MCAP logbook): (direction "in" | "out", datagram, peer).
+DatagramObserver = Callable[[str, bytes, "Address"], None]
+
 # pymavlink accepts a new signed stream at most one minute behind its own timestamp.
 NEW_STREAM_WINDOW = 6000 * 1000
 
@@ -111,6 +114,8 @@ class Link:
     ``key=None`` disables signing (for tools that cannot sign): frames go out unsigned and any
     frame is accepted. ``time_fn`` (UNIX seconds) seeds the signing timestamp. Give each Link
     that talks to the same receiver its own ``link_id`` (signing streams are per link id).
+    ``observer`` (optional) sees every datagram sent and received, raw, before parsing: the
+    link does not know what it does with them (log them, count them).
     """
 
     def __init__(
@@ -122,6 +127,7 @@ class Link:
         *,
         link_id: int = 0,
         time_fn: Callable[[], float] = time.time,
+        observer: DatagramObserver | None = None,
     ) -> None:
         for name, v in (("sysid", sysid), ("compid", compid)):
             if not 1 <= v <= 255:
@@ -141,6 +147,7 @@ class Link:
             self._mav.signing.timestamp = signing_timestamp(time_fn())
         self._stats: dict[Address, PeerStats] = {}
         self._peers: dict[int, Address] = {}
+        self._observer = observer
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -150,7 +157,12 @@ class Link:
 
     def send(self, msgs: Iterable[mav.MAVLink_message], addr: Address) -> bool:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
-        return self.endpoint.send(self.pack(msgs), addr)
+        return self._send(self.pack(msgs), addr)
+
+    def _send(self, data: bytes, addr: Address) -> bool:
+        if self._observer is not None:
+            self._observer("out", data, addr)
+        return self.endpoint.send(data, addr)
 
     def send_to(self, sysid: int, msgs: Iterable[mav.MAVLink_message]) -> bool:
         """Send ``msgs`` as one datagram to where ``sysid``'s frames come from (routing by
@@ -160,7 +172,7 @@ class Link:
             raise WireError(
                 f"no accepted frame from sysid {sysid} yet; known sysids: {sorted(self._peers)}"
             )
-        return self.endpoint.send(self.pack(msgs), addr)
+        return self._send(self.pack(msgs), addr)
 
     # --- receiving -------------------------------------------------------------------------
 
@@ -177,6 +189,8 @@ class Link:
 
     def parse_datagram(self, data: bytes, addr: Address) -> list[Inbound]:
         """Parse one datagram from ``addr``; count what is rejected; never raises on content."""
+        if self._observer is not None:
+            self._observer("in", data, addr)
         st = self._stats.setdefault(addr, PeerStats())
         st.datagrams += 1
         m = self._mav

@@ -231,3 +231,19 @@ def test_send_to_routes_by_sysid_and_names_unknown_ones(sockets) -> None:
     assert v7.wait(2.0)
     (got,) = v7.receive()
     assert codec.decode_tick(got.msg).target_id == 7
+
+
+def test_observer_sees_raw_datagrams_both_ways(sockets) -> None:
+    a, b = sockets
+    seen_tx: list[tuple[str, bytes, tuple]] = []
+    seen_rx: list[tuple[str, bytes, tuple]] = []
+    tx = Link(a, 4, 1, KEY, time_fn=lambda: NOW_S, observer=lambda *e: seen_tx.append(e))
+    rx = Link(b, 250, 190, KEY, time_fn=lambda: NOW_S, observer=lambda *e: seen_rx.append(e))
+    tx.send(frames_of(2), b.address)
+    assert rx.wait(2.0)
+    got = rx.receive()
+    assert [(d, addr) for d, _, addr in seen_tx] == [("out", b.address)]
+    assert [(d, addr) for d, _, addr in seen_rx] == [("in", a.address)]
+    assert seen_tx[0][1] == seen_rx[0][1]  # the same bytes
+    # each accepted frame keeps its own raw bytes, which concatenate to the datagram
+    assert b"".join(bytes(g.msg.get_msgbuf()) for g in got) == seen_rx[0][1]
