@@ -38,6 +38,9 @@ class FilterSettings:
             units: m, m/s, m/s², m/s³).
         measurement_sigma: σ_r, standard deviation of each measurement row (same units).
         initial_sigma: σ₀ of the initial estimate's error.
+
+    The steady form starts from (and keeps) the Riccati posterior P⁺∞, so ``joseph`` and
+    ``initial_sigma`` only affect the time-varying forms.
     """
 
     form: str = "axis"
