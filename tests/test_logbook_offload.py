@@ -116,3 +116,32 @@ def test_sigkilled_caller_leaves_a_closed_valid_log(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def test_child_decodes_frames_like_pymavlink(tmp_path):
+    from pymavlink.dialects.v20 import common as mav
+
+    link = mav.MAVLink(None, srcSystem=4, srcComponent=1)
+    link.signing.secret_key = bytes(range(32))  # signed frames decode without the key
+    link.signing.sign_outgoing = True
+    msgs = [
+        link.local_position_ned_encode(k, k * 0.5, 2.0, -1.0, 0.0, 0.1, float("nan"))
+        for k in range(5)
+    ]
+    raws = [bytes(m.pack(link)) for m in msgs]
+    with LogbookProcess(tmp_path / "d.mcap", decode_dialect="pymavlink.dialects.v20.common") as lp:
+        for k, raw in enumerate(raws):
+            lp.frame(Direction.IN, 4, "LOCAL_POSITION_NED", raw, None, k)
+        lp.frame(Direction.IN, 4, "LOCAL_POSITION_NED", b"\xfd garbage", None, 9)
+    with open_log(tmp_path / "d.mcap") as log:
+        assert [f.raw for f in log.frames()] == [*raws, b"\xfd garbage"]
+        dec = [m.obj for m in log.json("/decoded/in/4/LOCAL_POSITION_NED")]
+    rx = mav.MAVLink(None)  # what a plain pymavlink receiver decodes (float32 on the wire)
+    got = [rx.decode(bytearray(r)).to_dict() for r in raws]
+    want = [{k: (None if v != v else v) for k, v in d.items()} for d in got]
+    assert dec == want  # the undecodable frame is logged raw only
+
+
+def test_unknown_dialect_is_a_clear_error(tmp_path):
+    with pytest.raises(LogError, match="dialect module 'no.such.dialect'"):
+        LogbookProcess(tmp_path / "u.mcap", decode_dialect="no.such.dialect")

@@ -61,6 +61,7 @@ def test_every_frame_is_logged_exactly_once_bit_exact(tmp_path):
     estimates = _write(path, frames, rng)
     with open_log(path) as log:
         got = list(log.frames())
+        assert list(log.frames(log_time_order=False)) == got  # sim time never decreases
         stats = log.statistics()
         est = list(log.json("/fc/estimate"))
         dec = list(log.json(decoded_topic(Direction.OUT, 3, "SET_POSITION_TARGET_LOCAL_NED")))

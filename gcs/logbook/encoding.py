@@ -67,12 +67,17 @@ def _default(list_max: int):
 
 
 def _nonfinite_to_none(o: Any) -> Any:
-    if isinstance(o, float):
+    t = type(o)
+    if t is float:
         return o if math.isfinite(o) else None
-    if isinstance(o, dict):
+    if t is dict:
         return {k: _nonfinite_to_none(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
+    if t is list or t is tuple:
+        if all(type(v) is float for v in o):  # the common case: a MAVLink float array
+            return [v if math.isfinite(v) else None for v in o]
         return [_nonfinite_to_none(v) for v in o]
+    if isinstance(o, float):  # np.float64 and other float subclasses
+        return float(o) if math.isfinite(o) else None
     return o
 
 
@@ -89,9 +94,8 @@ class JsonPayloads:
         try:
             return self._encoder.encode(obj).encode()
         except ValueError:
-            # Only non-finite plain floats fail here (arrays take the base64 path); rare.
-            plain = json.loads(json.dumps(obj, default=self._encoder.default))
-            return self._encoder.encode(_nonfinite_to_none(plain)).encode()
+            # Only non-finite plain floats fail here (arrays take the base64 path).
+            return self._encoder.encode(_nonfinite_to_none(obj)).encode()
         except TypeError as exc:
             raise LogError(f"payload {str(obj)[:80]!r} cannot be logged as JSON: {exc}") from exc
 

@@ -26,18 +26,21 @@ import numpy as np
 
 from gcs.errors import LogError
 from gcs.logbook import topics
+from gcs.logbook.mavdecode import FrameDecoder
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 from gcs.logbook.writer import Logbook, _ns
 
 _READY_TIMEOUT_S = 60.0
+_DIRECTIONS = {d.value: d for d in Direction}  # sent as "in"/"out": cheaper to pickle
 _CLOSE_TIMEOUT_S = 120.0
 
 
-def _serve(rx, tx, path: str, kwargs: dict[str, Any]) -> None:
+def _serve(rx, tx, path: str, kwargs: dict[str, Any], dialect: str | None) -> None:
     """The child: apply batches of calls to a `Logbook` until told to close or the pipe ends."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
+        decoder = FrameDecoder(dialect) if dialect is not None else None
         lb = Logbook(path, **kwargs)
     except LogError as exc:
         tx.send(("error", str(exc)))
@@ -56,7 +59,7 @@ def _serve(rx, tx, path: str, kwargs: dict[str, Any]) -> None:
                 status, error = batch[1], batch[2]
                 break
             for call in batch[1]:
-                _apply(lb, call)
+                _apply(lb, call, decoder)
     except Exception as exc:  # a bad payload (LogError) or a bug: report it, keep the log valid
         status, error = "aborted", f"log writer failed: {exc}"
         tx.send(("error", error))
@@ -69,10 +72,13 @@ def _serve(rx, tx, path: str, kwargs: dict[str, Any]) -> None:
             pass
 
 
-def _apply(lb: Logbook, call: tuple) -> None:
+def _apply(lb: Logbook, call: tuple, decoder: FrameDecoder | None) -> None:
     op = call[0]
     if op == "f":
         _, d, s, name, raw, fields, t_sim, t_wall = call
+        d = _DIRECTIONS[d]
+        if fields is None and decoder is not None:
+            fields = decoder.fields(raw)
         lb.frame(d, s, name, raw, fields, t_sim, t_wall)
     elif op == "j":
         _, topic, schema_name, blob, t_sim, t_wall, schema = call
@@ -89,8 +95,10 @@ class LogbookProcess:
     """Same methods as `Logbook`; the file is written by a child process (spawned).
 
     `send_interval_s` bounds what a killed caller loses; `wall_clock_ns` stamps publish times
-    at the call (not when the child writes). Other keyword arguments go to the child's
-    `Logbook` (chunk_size, flush_interval_s, compression, fsync, array_list_max).
+    at the call (not when the child writes). With `decode_dialect` (a pymavlink dialect module
+    name), a frame logged with `fields=None` is decoded by the child, so the caller pays for
+    neither the decoding nor the pickling of its fields. Other keyword arguments go to the
+    child's `Logbook` (chunk_size, flush_interval_s, compression, fsync, array_list_max).
     """
 
     def __init__(
@@ -100,6 +108,7 @@ class LogbookProcess:
         send_interval_s: float = 0.05,
         batch_max: int = 1024,
         wall_clock_ns: Callable[[], int] = time.time_ns,
+        decode_dialect: str | None = None,
         **logbook_kwargs: Any,
     ) -> None:
         self.path = Path(path)
@@ -112,7 +121,7 @@ class LogbookProcess:
         self._rx_status, tx_status = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_serve,
-            args=(rx, tx_status, str(self.path), logbook_kwargs),
+            args=(rx, tx_status, str(self.path), logbook_kwargs, decode_dialect),
             name=f"logbook:{self.path.name}",
             daemon=False,  # it must outlive a dying parent long enough to close the file
         )
@@ -158,7 +167,10 @@ class LogbookProcess:
         t_sim_ns: int,
         t_wall_ns: int | None = None,
     ) -> None:
-        """As `Logbook.frame`. `raw` and `fields` must not be mutated after the call."""
+        """As `Logbook.frame` (`fields=None`: decoded by the child if `decode_dialect` was given).
+
+        `raw` and `fields` must not be mutated after the call.
+        """
         self._check_open()
         key = (direction, sysid, msg_name)
         if key not in self._seen:
@@ -168,7 +180,7 @@ class LogbookProcess:
             raise LogError(f"frame raw for {msg_name!r} must be bytes, got {type(raw)}")
         t_wall = self._clock_ns() if t_wall_ns is None else _ns(t_wall_ns, "t_wall_ns")
         self._calls.append(
-            ("f", direction, sysid, msg_name, raw, fields, _ns(t_sim_ns, "t_sim_ns"), t_wall)
+            ("f", direction.value, sysid, msg_name, raw, fields, _ns(t_sim_ns, "t_sim_ns"), t_wall)
         )
         self._maybe_send()
 

@@ -150,11 +150,11 @@ class LogReader:
             attachment_count=st.attachment_count,
         )
 
-    def _iter(self, selected: list[str] | None):
+    def _iter(self, selected: list[str] | None, ordered: bool = True):
         if selected is not None and not selected:
             return
         try:
-            yield from self._reader.iter_messages(topics=selected, log_time_order=True)
+            yield from self._reader.iter_messages(topics=selected, log_time_order=ordered)
         except (McapError, EOFError, ValueError) as exc:
             raise LogError(f"log {self.path} is corrupt: {exc}") from exc
 
@@ -163,8 +163,13 @@ class LogReader:
         direction: Direction | None = None,
         sysids: Iterable[int] | None = None,
         msg_names: Iterable[str] | None = None,
+        log_time_order: bool = True,
     ) -> Iterator[LoggedFrame]:
-        """Raw frames in log-time order (file order among equal times), optionally filtered."""
+        """Raw frames in log-time order (file order among equal times), optionally filtered.
+
+        `log_time_order=False` yields them in file order, which is the same order for a log
+        whose sim times never decrease (as the engines write them), and is faster.
+        """
         ids = None if sysids is None else set(sysids)
         names = None if msg_names is None else set(msg_names)
         selected = []
@@ -177,7 +182,7 @@ class LogReader:
                 if names is None or m in names:
                     selected.append(topic)
         keys = {t: topics.parse_raw_topic(t) for t in selected}
-        for _schema, channel, msg in self._iter(selected):
+        for _schema, channel, msg in self._iter(selected, log_time_order):
             d, s, m = keys[channel.topic]
             yield LoggedFrame(d, s, m, msg.data, msg.log_time, msg.publish_time, msg.sequence)
 
