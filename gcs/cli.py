@@ -7,12 +7,19 @@ derive from one of `USER_ERRORS` and are printed as a single line with exit stat
 
 from __future__ import annotations
 
-import argparse
-import sys
-from collections.abc import Callable, Sequence
+import os
 
-from gcs import __version__
-from gcs.errors import MqsError
+# The filter's matrices are small (4N×4N): BLAS threads only contend for the two cores with the
+# vehicle processes, and made a run ~4× slower here. Set before numpy is first imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+
+from gcs import __version__  # noqa: E402
+from gcs.errors import MqsError  # noqa: E402
 
 Handler = Callable[[argparse.Namespace], int]
 

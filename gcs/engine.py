@@ -10,7 +10,6 @@ Observers (logbook, Rerun) watch a run through `RunObserver`; the loop does not 
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -24,10 +23,11 @@ from gcs.safety import (
     SafetyMonitor,
     Violation,
     certificate_margin_m,
-    pairwise_min_distance_m,
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
+from mavwire.codec import to_wire_precision
+from vehicle_sim.controller import ControlOutput
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.onboard import act, sense
 from vehicle_sim.state import EULER, hover_state
@@ -140,32 +140,98 @@ def vehicle_generators(seed: int, n_agents: int) -> list[np.random.Generator]:
     return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n_agents)]
 
 
-def sense_all(
-    scenario: Scenario,
-    truth: np.ndarray,
-    sigma: float,
-    rngs: Sequence[np.random.Generator],
-) -> dict[int, np.ndarray]:
-    """Every vehicle's measurement of this step, rounded as the wire would: {agent: z}."""
-    orders = scenario.measured_orders
-    return {
-        i: sense(truth[i], truth[list(nbrs)] if i >= N_LEADERS else None, orders, sigma, rngs[i])
-        for i, nbrs in enumerate(scenario.graph.in_neighbours)
-    }
-
-
-def obstacle_clearance(scenario: Scenario, pos_m: np.ndarray) -> tuple[float, int]:
-    """Smallest signed distance of any agent to any obstacle, and that agent (0-based)."""
-    if not scenario.obstacles:
-        return math.inf, 0
-    d = np.min([ob.distance_m(pos_m) for ob in scenario.obstacles], axis=0)
-    i = int(np.argmin(d))
-    return float(d[i]), i
-
-
 def n_steps_for(total_time_s: float, dt_s: float, settle_s: float) -> int:
     """Steps covering t ∈ [0, T + settle] inclusive of t = 0."""
     return int(round((total_time_s + settle_s) / dt_s)) + 1
+
+
+class _NumpyVehicles:
+    """The reference backend: each vehicle through `vehicle_sim.onboard`, exactly as a vehicle
+    process runs it (batch of one per call)."""
+
+    def __init__(self, scenario: Scenario, rngs: Sequence[np.random.Generator]) -> None:
+        self.sc = scenario
+        self.rngs = rngs
+        self.nbrs = [list(n) for n in scenario.graph.in_neighbours]
+
+    def truth(self, x: np.ndarray) -> np.ndarray:
+        return output_derivatives(x, self.sc.quad)
+
+    def sense(self, truth: np.ndarray, sigma: float, sigma_d: float) -> dict[int, np.ndarray]:
+        orders = self.sc.measured_orders
+        return {
+            i: sense(truth[i], truth[nb] if i >= N_LEADERS else None, orders, sigma, self.rngs[i])
+            for i, nb in enumerate(self.nbrs)
+        }
+
+    def act(self, x, out: FusionOutput, sigma_d: float) -> tuple[np.ndarray, ControlOutput]:
+        sc = self.sc
+        rows = [
+            act(
+                x[i : i + 1],
+                out.ref[i : i + 1],
+                out.fb_pos_m[i : i + 1],
+                out.fb_vel_m_s[i : i + 1],
+                sc.quad,
+                sc.gains,
+                sc.yaw_gains,
+                sc.dt_s,
+                sigma_d,
+                self.rngs[i : i + 1],
+                snap_feedforward=sc.snap_feedforward,
+            )
+            for i in range(len(x))
+        ]
+        nxt = np.concatenate([r.next_state for r in rows])
+        fields = ControlOutput.__dataclass_fields__
+        ctrl = ControlOutput(
+            **{f: np.concatenate([getattr(r.control, f) for r in rows]) for f in fields}
+        )
+        return nxt, ctrl
+
+
+class _NumbaVehicles:
+    """The fast backend: the whole batch in compiled kernels, same numbers and same draws
+    (`vehicle_sim.numba_backend`, `vehicle_sim.numba_sensing`)."""
+
+    def __init__(self, scenario: Scenario, rngs: Sequence[np.random.Generator]) -> None:
+        from vehicle_sim.numba_backend import control_fast, output_derivatives_fast, rk4_step_fast
+        from vehicle_sim.numba_sensing import SwarmSensorFast
+        from vehicle_sim.swarm_sensing import SensingPlan
+
+        self.sc = scenario
+        plan = SensingPlan(scenario.n_agents, scenario.graph.edges, scenario.measured_orders)
+        self.sensor = SwarmSensorFast(plan, rngs)
+        self._control = control_fast
+        self._rk4 = rk4_step_fast
+        self._outputs = output_derivatives_fast
+        self._dist: np.ndarray | None = None
+
+    def truth(self, x: np.ndarray) -> np.ndarray:
+        return self._outputs(x, self.sc.quad)
+
+    def sense(self, truth: np.ndarray, sigma: float, sigma_d: float) -> np.ndarray:
+        # the truth a vehicle measures against crossed the wire (docs/conventions.md)
+        meas, self._dist = self.sensor.sense(to_wire_precision(truth), sigma, sigma_d)
+        return to_wire_precision(meas)  # (n_orders, m0, 3) in C0 row order
+
+    def act(self, x, out: FusionOutput, sigma_d: float) -> tuple[np.ndarray, ControlOutput]:
+        sc = self.sc
+        ctrl = self._control(
+            x,
+            out.ref,
+            out.fb_pos_m,
+            out.fb_vel_m_s,
+            sc.quad,
+            sc.gains,
+            sc.yaw_gains,
+            snap_feedforward=sc.snap_feedforward,
+        )
+        nxt = self._rk4(x, ctrl.u_tilde, sc.quad, sc.dt_s, disturbance_accel_m_s2=self._dist)
+        return nxt, ctrl
+
+
+BACKENDS = ("numba", "numpy")
 
 
 def run_mission(
@@ -176,98 +242,93 @@ def run_mission(
     stop_on_violation: bool = False,
     record: bool = True,
     settle_s: float = 0.0,
+    backend: str = "numba",
     observers: Sequence[RunObserver] = (),
     progress: Callable[[int, int], None] | None = None,
+    block_steps: int = 250,
 ) -> RunResult:
     """Fly the mission of `trajectory` on `scenario` in one process and check its safety.
 
     noise_free: no sensor noise and no disturbance (the filter keeps its Q and R).
-    stop_on_violation: end the run at the first violated condition (T* search).
+    stop_on_violation: end the run soon after the first violated condition (T* search): the
+      monitors run on blocks of `block_steps` steps, so up to one block more is flown.
     record: keep the time series in the result (memory ∝ steps × agents).
     settle_s: extra hover time after the trajectory ends, still monitored.
+    backend: "numba" (compiled batch kernels) or "numpy" (the per-vehicle reference path a
+      vehicle process runs); both give the same numbers.
     """
-    params = scenario.quad
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     dt_s = scenario.dt_s
-    n = scenario.formation.n_agents
+    n = scenario.n_agents
     h = np.asarray(scenario.formation.H)
     n_steps = n_steps_for(trajectory.total_time_s, dt_s, settle_s)
     sigma = 0.0 if noise_free else scenario.noise.measurement_sigma
     sigma_d = 0.0 if noise_free else scenario.noise.disturbance_accel_sigma_m_s2
     rngs = vehicle_generators(scenario.seed, n)
+    vehicles = (_NumbaVehicles if backend == "numba" else _NumpyVehicles)(scenario, rngs)
 
-    fusion = FusionCenter(scenario, trajectory)
-    lead0 = trajectory.leader_reference(0.0)
-    x = hover_state(h @ lead0[:, 0, :].T, params)  # start hovering on the desired configuration
+    fusion = FusionCenter(scenario, trajectory, n_steps)
+    t_all = np.arange(n_steps) * dt_s
+    desired_all = np.einsum("nl,kal->kna", h, fusion.lead_all[:, :, 0, :])  # (K, N, 3)
+    d_min = reference_min_distance_m(scenario.ref_xy_m)
+    cert_all = certificate_margin_m(trajectory.q_derivatives_many(t_all)[:, 0], d_min)
     monitor = SafetyMonitor(
         n_agents=n,
         delta_m=scenario.safety.delta_m,
         omega_max_rad_s=scenario.safety.omega_max_rad_s,
         vehicle_radius_m=scenario.safety.vehicle_radius_m,
-        d_min_m=reference_min_distance_m(scenario.ref_xy_m),
+        d_min_m=d_min,
     )
-    series = RunSeries.allocate(n_steps, n) if record else None
-    est_err_max = np.zeros(n)
-    est_err_sq = np.zeros(n)
+    series = RunSeries.allocate(n_steps, n)
+    series.t_s[:] = t_all
+    series.pos_desired_m[:] = desired_all
+    series.certificate_m[:] = cert_all
+    w2 = np.zeros((n_steps, n, 4))
+    singular = np.zeros((n_steps, n), dtype=bool)
+    x = hover_state(desired_all[0], scenario.quad)  # start hovering on the desired configuration
     wall0 = time.perf_counter()
     steps_run = 0
+    block0 = 0
+    stop = False
     for k in range(n_steps):
-        t_s = k * dt_s
-        truth = output_derivatives(x, params)  # (N, 4, 3)
-        meas = sense_all(scenario, truth, sigma, rngs)
-        y, mask = fusion.assemble(meas)
-        out = fusion.step(k, y, mask)
-        step = act(
-            x,
-            out.ref,
-            out.fb_pos_m,
-            out.fb_vel_m_s,
-            params,
-            scenario.gains,
-            scenario.yaw_gains,
-            dt_s,
-            sigma_d,
-            rngs,
-            snap_feedforward=scenario.snap_feedforward,
-        )
-        ctrl = step.control
-        omega = np.sqrt(np.maximum(ctrl.rotor_speed_sq, 0.0))
-
-        pos = x[:, :3]
-        desired = h @ out.lead[:, 0, :].T  # (N, 3) planned r_i,d
-        track = np.linalg.norm(pos - desired, axis=1)
-        est_err = np.linalg.norm(out.estimate[:, 0, :].T - pos, axis=1)
-        np.maximum(est_err_max, est_err, out=est_err_max)
-        est_err_sq += est_err**2
-        sep = pairwise_min_distance_m(pos)
-        clear = obstacle_clearance(scenario, pos)
-        cert = certificate_margin_m(trajectory.q_of_t(t_s), monitor.d_min_m)
-        failed = monitor.observe(t_s, track, ctrl.rotor_speed_sq, ctrl.singular, sep, clear, cert)
-        if series is not None:
-            series.t_s[k] = t_s
-            series.pos_true_m[k] = pos
-            series.pos_desired_m[k] = desired
+        truth = vehicles.truth(x)  # (N, 4, 3)
+        if not np.isfinite(truth).all():
+            monitor.flag_divergence(k * dt_s, int(np.argmax(~np.isfinite(truth).all(axis=(1, 2)))))
+            stop = True
+        else:
+            meas = vehicles.sense(truth, sigma, sigma_d)
+            if isinstance(meas, dict):
+                y, mask = fusion.assemble(meas)
+            else:
+                y, mask = meas.transpose(2, 0, 1), fusion.all_rows
+            out = fusion.step(k, y, mask)
+            x_next, ctrl = vehicles.act(x, out, sigma_d)
+            series.pos_true_m[k] = x[:, :3]
             series.pos_est_m[k] = out.estimate[:, 0, :].T
-            series.rotor_speed_rad_s[k] = omega
             series.euler_rad[k] = x[:, EULER]
-            series.tracking_error_m[k] = track
-            series.estimation_error_m[k] = est_err
-            series.min_separation_m[k] = sep[0]
-            series.obstacle_clearance_m[k] = clear[0]
-            series.certificate_m[k] = cert
-        if observers:
-            data = StepData(k, t_s, meas, out, truth, x, omega, desired)
-            for ob in observers:
-                ob.on_step(data)
-        steps_run = k + 1
-        if progress is not None and (k % 1000 == 0 or k == n_steps - 1):
-            progress(k + 1, n_steps)
-        if failed and stop_on_violation:
-            break
-        x = step.next_state
+            w2[k] = ctrl.rotor_speed_sq
+            singular[k] = ctrl.singular
+            if observers:
+                data = StepData(
+                    k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
+                    np.sqrt(np.maximum(ctrl.rotor_speed_sq, 0.0)), desired_all[k],
+                )  # fmt: skip
+                for ob in observers:
+                    ob.on_step(data)
+            x = x_next
+            steps_run = k + 1
+        if stop or k + 1 - block0 == block_steps or k + 1 == n_steps:
+            hit = _monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
+            block0 = steps_run
+            if progress is not None:
+                progress(steps_run, n_steps)
+            if stop or (hit is not None and stop_on_violation):
+                break
 
     wall = time.perf_counter() - wall0
-    if series is not None and steps_run < n_steps:
-        series = series.truncate(steps_run)
+    series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
+    est_err = series.estimation_error_m[:steps_run]
     return RunResult(
         total_time_s=trajectory.total_time_s,
         dt_s=dt_s,
@@ -277,7 +338,52 @@ def run_mission(
         first_violation=monitor.first,
         safety=monitor.summary(),
         wall_time_s=wall,
-        max_estimation_error_m=est_err_max.tolist(),
-        rms_estimation_error_m=np.sqrt(est_err_sq / max(steps_run, 1)).tolist(),
-        series=series,
+        max_estimation_error_m=est_err.max(axis=0, initial=0.0).tolist(),
+        rms_estimation_error_m=np.sqrt((est_err**2).mean(axis=0)).tolist()
+        if steps_run
+        else [0.0] * n,
+        series=series.truncate(steps_run) if record else None,
     )
+
+
+def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) -> dict:
+    """Measurements by agent index, whichever form the backend produced."""
+    if isinstance(meas, dict):
+        return meas
+    return {i: meas[:, list(rows), :] for i, rows in enumerate(fusion.rows)}
+
+
+def _monitor_block(
+    scenario: Scenario,
+    monitor: SafetyMonitor,
+    series: RunSeries,
+    w2: np.ndarray,
+    singular: np.ndarray,
+    a: int,
+    b: int,
+) -> int | None:
+    """Derived errors for steps [a, b) and the safety monitors on them."""
+    if b <= a:
+        return None
+    sl = slice(a, b)
+    pos = series.pos_true_m[sl]
+    series.tracking_error_m[sl] = np.linalg.norm(pos - series.pos_desired_m[sl], axis=2)
+    series.estimation_error_m[sl] = np.linalg.norm(series.pos_est_m[sl] - pos, axis=2)
+    flat = pos.reshape(-1, 3)
+    if scenario.obstacles:
+        clear = np.min([ob.distance_m(flat) for ob in scenario.obstacles], axis=0)
+    else:
+        clear = np.full(len(flat), np.inf)
+    clear = clear.reshape(pos.shape[:2])
+    series.obstacle_clearance_m[sl] = clear.min(axis=1)
+    hit = monitor.observe(
+        series.t_s[sl],
+        series.tracking_error_m[sl],
+        w2[sl],
+        singular[sl],
+        pos,
+        clear,
+        series.certificate_m[sl],
+    )
+    series.min_separation_m[sl] = monitor.block_separation_m
+    return hit

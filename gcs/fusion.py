@@ -39,18 +39,21 @@ class FusionOutput:
     lead: np.ndarray  # (3, 5, 3) planned leader reference at t_s
 
 
-def initial_estimate(trajectory: LeaderTrajectory, h: np.ndarray) -> np.ndarray:
-    """The filter's starting point: the planned desired configuration at t = 0 (3, 4, N)."""
-    lead0 = trajectory.leader_reference(0.0)  # (3, 5, 3)
+def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The filter's starting point: the planned desired configuration (3, 4, N) from the
+    leaders' reference at t = 0, lead0 (3, 5, 3)."""
     return np.einsum("nl,aol->aon", h, lead0[:, :4, :])
 
 
 class FusionCenter:
     """Runs the network Kalman filter and produces setpoints; one instance per run."""
 
-    def __init__(self, scenario: Scenario, trajectory: LeaderTrajectory) -> None:
+    def __init__(self, scenario: Scenario, trajectory: LeaderTrajectory, n_steps: int) -> None:
         self.scenario = scenario
         self.trajectory = trajectory
+        self.n_steps = n_steps
+        # the planned leader input for every step, computed once: (K, 3, 5, 3)
+        self.lead_all = trajectory.leader_reference_many(np.arange(n_steps) * scenario.dt_s)
         self.model: NetworkModel = build_network(
             scenario.formation, scenario.graph, scenario.gains, scenario.measured_orders
         )
@@ -60,7 +63,9 @@ class FusionCenter:
         self.n_orders = len(scenario.measured_orders)
         self.n_rows = scenario.graph.n_rows
         self.rows = [np.asarray(scenario.graph.rows_of(i)) for i in range(self.n_agents)]
-        x0 = initial_estimate(trajectory, self.h)
+        self.all_rows = np.ones(self.n_rows, dtype=bool)
+        self.all_rows.setflags(write=False)
+        x0 = initial_estimate(self.lead_all[0], self.h)
         self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
         self._lead_prev: np.ndarray | None = None
 
@@ -85,10 +90,12 @@ class FusionCenter:
         return y, mask
 
     def step(self, k: int, y: np.ndarray, mask: np.ndarray) -> FusionOutput:
-        """Filter step k (time k·Δt) on the rows that arrived, then every vehicle's setpoint."""
+        """Filter step k (time k·Δt) on the rows that arrived, then every vehicle's setpoint.
+
+        Steps must come in order 0, 1, 2, … (the filter predicts with step k−1's input)."""
         t_s = k * self.scenario.dt_s
         x = self.filter.step(self._lead_prev, y, mask)
-        lead = self.trajectory.leader_reference(t_s)
+        lead = self.lead_all[k]
         ref = np.empty((self.n_agents, 5, 3))
         # leaders: the planned trajectory, orders 0..4
         ref[:3] = lead.transpose(2, 1, 0)

@@ -25,7 +25,8 @@ SEPARATION = "separation"
 OBSTACLE = "obstacle_clearance"
 CERTIFICATE = "certificate"
 SINGULAR = "singularity"
-CONDITIONS = (ROTOR, TRACKING, SEPARATION, OBSTACLE, CERTIFICATE, SINGULAR)
+DIVERGED = "diverged"
+CONDITIONS = (ROTOR, TRACKING, SEPARATION, OBSTACLE, CERTIFICATE, SINGULAR, DIVERGED)
 
 
 @dataclass(frozen=True)
@@ -58,25 +59,21 @@ class Violation:
         }
 
 
-def pairwise_min_distance_m(pos_m: np.ndarray) -> tuple[float, int, int]:
-    """Smallest distance between two agents of `pos_m` (N,3), and the pair (0-based)."""
-    diff = pos_m[:, None, :] - pos_m[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    np.fill_diagonal(dist, np.inf)
-    flat = int(np.argmin(dist))
-    i, j = divmod(flat, dist.shape[0])
-    return float(dist[i, j]), min(i, j), max(i, j)
-
-
 def reference_min_distance_m(ref_xy_m: np.ndarray) -> float:
     """d_min: the smallest pairwise distance of the reference configuration (N,2)."""
-    pos = np.column_stack([ref_xy_m, np.zeros(len(ref_xy_m))])
-    return pairwise_min_distance_m(pos)[0]
+    diff = ref_xy_m[:, None, :] - ref_xy_m[None, :, :]
+    dist = np.sqrt((diff**2).sum(axis=2))
+    np.fill_diagonal(dist, np.inf)
+    return float(dist.min())
 
 
-def certificate_margin_m(q: np.ndarray, d_min_m: float) -> float:
-    """σ_min(Q)·d_min: the guaranteed pairwise distance under the homogeneous map Q (3,3)."""
-    return float(np.linalg.svd(q, compute_uv=False)[-1]) * d_min_m
+def certificate_margin_m(q: np.ndarray, d_min_m: float) -> np.ndarray:
+    """σ_min(Q)·d_min for Q (..., 3, 3): the guaranteed pairwise distance under the map Q.
+
+    The reference configuration is planar (z = 0), so only Q's first two columns act on it and
+    ‖Q(r_i,0 − r_j,0)‖ ≥ σ_min(Q[:, :2])·d_min.
+    """
+    return np.linalg.svd(q[..., :, :2], compute_uv=False)[..., -1] * d_min_m
 
 
 @dataclass
@@ -95,6 +92,7 @@ class SafetyMonitor:
     min_obstacle_clearance_m: float = field(init=False, default=np.inf)
     min_certificate_m: float = field(init=False, default=np.inf)
     first: Violation | None = field(init=False, default=None)
+    block_separation_m: np.ndarray | None = field(init=False, default=None)
     counts: dict[str, int] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -118,84 +116,131 @@ class SafetyMonitor:
 
     def observe(
         self,
-        t_s: float,
+        t_s: np.ndarray,
         tracking_error_m: np.ndarray,
         rotor_speed_sq: np.ndarray,
         singular: np.ndarray,
-        separation_m: tuple[float, int, int],
-        obstacle_clearance_m: tuple[float, int],
-        certificate_m: float,
-    ) -> bool:
-        """Feed one step. Returns True when any condition failed on this step.
+        pos_m: np.ndarray,
+        obstacle_clearance_m: np.ndarray,
+        certificate_m: np.ndarray,
+    ) -> int | None:
+        """Feed a block of C consecutive steps; returns the block index of the first step on
+        which any condition failed, or None.
 
-        tracking_error_m (N,), rotor_speed_sq (N,4) (ω², may be ≤ 0 when infeasible),
-        singular (N,) bool, separation (distance, agent a, agent b), obstacle clearance
-        (distance, agent), certificate σ_min(Q)·d_min.
+        t_s (C,), tracking_error_m (C,N), rotor_speed_sq (C,N,4) (ω², ≤ 0 when infeasible),
+        singular (C,N) bool, pos_m (C,N,3) true positions, obstacle_clearance_m (C,N) signed
+        distance of every agent to the nearest obstacle, certificate_m (C,) σ_min(Q)·d_min.
         """
-        failed = False
-        np.maximum(self.max_tracking_error_m, tracking_error_m, out=self.max_tracking_error_m)
         omega = np.sqrt(np.maximum(rotor_speed_sq, 0.0))
-        np.maximum(self.max_rotor_speed_rad_s, omega.max(axis=1), out=self.max_rotor_speed_rad_s)
-        np.minimum(self.min_rotor_speed_sq, rotor_speed_sq.min(axis=1), out=self.min_rotor_speed_sq)
+        np.maximum(
+            self.max_tracking_error_m, tracking_error_m.max(axis=0), out=self.max_tracking_error_m
+        )
+        np.maximum(
+            self.max_rotor_speed_rad_s, omega.max(axis=(0, 2)), out=self.max_rotor_speed_rad_s
+        )
+        np.minimum(
+            self.min_rotor_speed_sq, rotor_speed_sq.min(axis=(0, 2)), out=self.min_rotor_speed_sq
+        )
+        n = pos_m.shape[1]
+        diff = pos_m[:, :, None, :] - pos_m[:, None, :, :]
+        dist = np.sqrt(np.einsum("cijk,cijk->cij", diff, diff))
+        dist[:, np.arange(n), np.arange(n)] = np.inf
+        sep = dist.reshape(len(t_s), -1).min(axis=1)
+        self.block_separation_m = sep  # the block's minimum distance per step, for the series
+        clear = obstacle_clearance_m.min(axis=1)
+        self.min_separation_m = min(self.min_separation_m, float(sep.min()))
+        self.min_obstacle_clearance_m = min(self.min_obstacle_clearance_m, float(clear.min()))
+        self.min_certificate_m = min(self.min_certificate_m, float(certificate_m.min()))
 
-        bad_track = tracking_error_m >= self.delta_m
-        if bad_track.any():
-            i = int(np.argmax(tracking_error_m))
-            self._flag(Violation(TRACKING, i + 1, t_s, float(tracking_error_m[i]), self.delta_m))
-            failed = True
-        if singular.any():
-            i = int(np.argmax(singular))
-            self._flag(Violation(SINGULAR, i + 1, t_s, 1.0, 0.0, "pitch near ±90°"))
-            failed = True
-        low = rotor_speed_sq <= 0.0
-        high = omega > self.omega_max_rad_s
-        if low.any() or high.any():
-            if low.any():
-                i, j = np.unravel_index(int(np.argmin(rotor_speed_sq)), rotor_speed_sq.shape)
-                v = Violation(
+        bad = {
+            TRACKING: (tracking_error_m >= self.delta_m).any(axis=1),
+            SINGULAR: singular.any(axis=1),
+            ROTOR: ((rotor_speed_sq <= 0.0) | (omega > self.omega_max_rad_s)).any(axis=(1, 2)),
+            SEPARATION: sep <= self.separation_limit_m,
+            OBSTACLE: clear <= self.vehicle_radius_m,
+            CERTIFICATE: certificate_m <= self.certificate_limit_m,
+        }
+        first_c: int | None = None
+        for cond, rows in bad.items():
+            self.counts[cond] += int(rows.sum())
+            if rows.any():
+                c = int(np.argmax(rows))
+                first_c = c if first_c is None else min(first_c, c)
+        if first_c is None:
+            return None
+        if self.first is None:
+            c = first_c
+            t = float(t_s[c])
+            for cond, rows in bad.items():  # the order of `bad` ranks conditions on one step
+                if rows[c]:
+                    self.first = self._describe(
+                        cond,
+                        t,
+                        c,
+                        tracking_error_m,
+                        rotor_speed_sq,
+                        omega,
+                        singular,
+                        dist,
+                        clear,
+                        obstacle_clearance_m,
+                        certificate_m,
+                    )
+                    break
+        return first_c
+
+    def _describe(self, cond, t, c, track, w2, omega, singular, dist, clear, clear_all, cert):
+        if cond == TRACKING:
+            i = int(np.argmax(track[c]))
+            return Violation(TRACKING, i + 1, t, float(track[c, i]), self.delta_m)
+        if cond == SINGULAR:
+            i = int(np.argmax(singular[c]))
+            return Violation(SINGULAR, i + 1, t, 1.0, 0.0, "attitude or thrust near singular")
+        if cond == ROTOR:
+            if (w2[c] <= 0.0).any():
+                i, j = np.unravel_index(int(np.argmin(w2[c])), w2[c].shape)
+                return Violation(
                     ROTOR,
                     int(i) + 1,
-                    t_s,
-                    float(rotor_speed_sq[i, j]),
+                    t,
+                    float(w2[c, i, j]),
                     0.0,
-                    f"rotor {int(j) + 1}: required ω² ≤ 0",
+                    f"rotor {int(j) + 1}: required ω² ≤ 0 (rad²/s²)",
                 )
-            else:
-                i, j = np.unravel_index(int(np.argmax(omega)), omega.shape)
-                v = Violation(
-                    ROTOR,
-                    int(i) + 1,
-                    t_s,
-                    float(omega[i, j]),
-                    self.omega_max_rad_s,
-                    f"rotor {int(j) + 1} above ω_max",
-                )
-            self._flag(v)
-            failed = True
-        dist, a, b = separation_m
-        self.min_separation_m = min(self.min_separation_m, dist)
-        if dist <= self.separation_limit_m:
-            self._flag(
-                Violation(
-                    SEPARATION,
-                    a + 1,
-                    t_s,
-                    dist,
-                    self.separation_limit_m,
-                    f"agents {a + 1} and {b + 1}",
-                )
+            i, j = np.unravel_index(int(np.argmax(omega[c])), omega[c].shape)
+            return Violation(
+                ROTOR,
+                int(i) + 1,
+                t,
+                float(omega[c, i, j]),
+                self.omega_max_rad_s,
+                f"rotor {int(j) + 1} above ω_max (rad/s)",
             )
-            failed = True
-        clearance, who = obstacle_clearance_m
-        self.min_obstacle_clearance_m = min(self.min_obstacle_clearance_m, clearance)
-        if clearance <= self.vehicle_radius_m:
-            self._flag(Violation(OBSTACLE, who + 1, t_s, clearance, self.vehicle_radius_m))
-            failed = True
-        self.min_certificate_m = min(self.min_certificate_m, certificate_m)
-        if certificate_m <= self.certificate_limit_m:
-            self._flag(Violation(CERTIFICATE, 0, t_s, certificate_m, self.certificate_limit_m))
-            failed = True
-        return failed
+        if cond == SEPARATION:
+            a, b = np.unravel_index(int(np.argmin(dist[c])), dist[c].shape)
+            a, b = int(min(a, b)), int(max(a, b))
+            return Violation(
+                SEPARATION,
+                a + 1,
+                t,
+                float(dist[c, a, b]),
+                self.separation_limit_m,
+                f"agents {a + 1} and {b + 1}",
+            )
+        if cond == OBSTACLE:
+            i = int(np.argmin(clear_all[c]))
+            return Violation(OBSTACLE, i + 1, t, float(clear[c]), self.vehicle_radius_m)
+        return Violation(
+            CERTIFICATE, 0, t, float(cert[c]), self.certificate_limit_m, "σ_min(Q)·d_min"
+        )
+
+    def flag_divergence(self, t_s: float, agent: int) -> None:
+        """The truth of `agent` (0-based) became non-finite: the closed loop diverged."""
+        self.counts[DIVERGED] += 1
+        if self.first is None:
+            self.first = Violation(
+                DIVERGED, agent + 1, t_s, float("nan"), 0.0, "state became non-finite"
+            )
 
     def summary(self) -> dict:
         return {

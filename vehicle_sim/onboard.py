@@ -31,14 +31,15 @@ def sense(
     """One vehicle's measurement (len(orders), rows, 3), rounded to wire precision.
 
     Leaders (neighbour_truth None) measure their own absolute orders; followers measure
-    r_j − r_i to each in-neighbour, whose truth (k, 4, 3) came over the truth channel.
+    r_j − r_i to each in-neighbour, whose truth (k, 4, 3) came over the truth channel as
+    float32. Sensors see every truth at that precision, the vehicle's own included, so that one
+    rule holds for all (and the compiled swarm sensor gives the same bits).
     """
+    own = to_wire_precision(own_truth)
     if neighbour_truth is None:
-        z = measure_absolute(own_truth, tuple(orders), sigma, rng)
+        z = measure_absolute(own, tuple(orders), sigma, rng)
     else:
-        z = measure_relative(
-            own_truth, to_wire_precision(neighbour_truth), tuple(orders), sigma, rng
-        )
+        z = measure_relative(own, to_wire_precision(neighbour_truth), tuple(orders), sigma, rng)
     return to_wire_precision(z)
 
 

@@ -1,0 +1,194 @@
+"""`mqs plan` and `mqs run`: thin layers over `gcs.mission`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import TextIO
+
+from gcs.engine import RunResult
+from gcs.mission import MissionPlan, plan_mission, run_main
+from gcs.scenario import Scenario, load_scenario
+from gcs.tstar import Candidate
+
+PAPER_TSTAR_S = 640.0  # the paper's T* for its own (unpublished) scenario
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scenario",
+        metavar="FILE",
+        help="scenario TOML file (default: the embedded scenario; see `mqs scenario show`)",
+    )
+    p.add_argument("--json", action="store_true", help="print the result object as JSON")
+
+
+class Progress:
+    """Progress lines on stderr: one per T* candidate, a running percentage for long runs."""
+
+    def __init__(self, stream: TextIO = sys.stderr, enabled: bool = True) -> None:
+        self.stream = stream
+        self.enabled = enabled
+        self._tty = hasattr(stream, "isatty") and stream.isatty()
+        self._last_pct = -1
+
+    def candidate(self, c: Candidate) -> None:
+        if not self.enabled:
+            return
+        what = (
+            "feasible"
+            if c.feasible
+            else ("infeasible" if c.first_violation is None else c.first_violation.describe())
+        )
+        print(f"  T* search: T = {c.total_time_s:9.3f} s  {what}", file=self.stream, flush=True)
+
+    def steps(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        pct = int(100 * done / total)
+        if pct == self._last_pct:
+            return
+        self._last_pct = pct
+        if self._tty:
+            end = "\n" if done == total else ""
+            print(f"\r  flying: {pct:3d} % ({done}/{total} steps)", end=end, file=self.stream)
+            self.stream.flush()
+        elif pct % 10 == 0:
+            print(f"  flying: {pct:3d} % ({done}/{total} steps)", file=self.stream, flush=True)
+
+
+def format_plan(sc: Scenario, plan: MissionPlan) -> str:
+    lines = [f"scenario: {sc.source}", "waypoints Γ (m):"]
+    for i, w in enumerate(plan.path.waypoints_m, start=1):
+        lines.append(f"  Γ{i:<3d} x = {w[0]:8.2f}  y = {w[1]:8.2f}  z = {w[2]:7.2f}")
+    lines.append(f"path length: {plan.path.length_m:.2f} m")
+    lines.append(
+        f"footprint radius {plan.path.footprint_radius_m:.3f} m, "
+        f"obstacles inflated by {plan.path.inflation_radius_m:.3f} m"
+    )
+    if plan.tstar is not None:
+        ts = plan.tstar
+        lines.append(
+            f"T* search: [{ts.t_min_s:g}, {ts.t_max_s:g}] s, tolerance {ts.tolerance_s:g} s, "
+            f"{len(ts.candidates)} candidates, {'noise-free' if ts.noise_free else 'seeded noise'}"
+        )
+        lines.append(f"  {ts.reason}")
+    if plan.total_time_s is None:
+        lines.append("T*: none feasible in the search range")
+    else:
+        which = "T*" if plan.tstar is not None else "T (given)"
+        lines.append(f"{which} = {plan.total_time_s:.3f} s   (paper, its own scenario: 640 s)")
+    return "\n".join(lines)
+
+
+def format_run(sc: Scenario, run: RunResult) -> str:
+    s = run.safety
+    delta = sc.safety.delta_m
+    wmax = sc.safety.omega_max_rad_s
+    lines = [
+        f"flew T = {run.total_time_s:.3f} s: {run.steps_run}/{run.n_steps} steps of "
+        f"{run.dt_s:g} s in {run.wall_time_s:.2f} s wall "
+        f"({run.sim_time_s / max(run.wall_time_s, 1e-9):.0f}× real time)",
+        "",
+        " agent  role      max ‖r−r_d‖ (m)  max ω_r (rad/s)  max ‖r̂−r‖ (m)  rms ‖r̂−r‖ (m)",
+    ]
+    for i in range(len(s["max_tracking_error_m"])):
+        role = "leader" if i < 3 else "follower"
+        lines.append(
+            f" {i + 1:5d}  {role:8s}  {s['max_tracking_error_m'][i]:15.4f}  "
+            f"{s['max_rotor_speed_rad_s'][i]:15.1f}  {run.max_estimation_error_m[i]:13.4f}  "
+            f"{run.rms_estimation_error_m[i]:13.4f}"
+        )
+    lines += [
+        f" limits            δ = {delta:<12g}  ω_max = {wmax:<9g}",
+        "",
+        f"min inter-agent distance {s['min_separation_m']:.3f} m "
+        f"(limit 2ε = {2 * sc.safety.vehicle_radius_m:.3f} m)",
+        f"min obstacle clearance   {s['min_obstacle_clearance_m']:.3f} m "
+        f"(limit ε = {sc.safety.vehicle_radius_m:.3f} m)",
+        f"min σ_min(Q)·d_min       {s['min_certificate_m']:.3f} m "
+        f"(limit 2(δ+ε) = {2 * (delta + sc.safety.vehicle_radius_m):.3f} m)",
+        "safe: yes"
+        if run.feasible
+        else f"safe: NO — first violation: {run.first_violation.describe()}"
+        if run.first_violation
+        else "safe: run incomplete",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario)
+    prog = Progress(enabled=not args.json)
+    plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+    if args.json:
+        print(json.dumps(plan.to_dict(), indent=2))
+    else:
+        print(format_plan(sc, plan))
+    return 0 if plan.total_time_s is not None else 1
+
+
+def cmd_run_fast(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario)
+    prog = Progress(enabled=not args.json)
+    res = run_main(
+        sc,
+        args.total_time,
+        noise_free=args.noise_free,
+        plan_progress=prog.candidate,
+        run_progress=prog.steps,
+    )
+    if args.json:
+        print(json.dumps(res.to_dict(), indent=2))
+    else:
+        print(format_plan(sc, res.plan))
+        print()
+        if res.run is None:
+            print("no run: no feasible total time was found")
+        else:
+            print(format_run(sc, res.run))
+    if res.run is None:
+        return 1
+    return 0 if res.run.feasible else 1
+
+
+def add_time_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--T",
+        dest="total_time",
+        type=positive_float,
+        metavar="SECONDS",
+        help="fly this total time instead of searching T* by bisection",
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    plan = sub.add_parser("plan", help="plan the path (A*) and find T* by bisection")
+    add_scenario_args(plan)
+    add_time_arg(plan)
+    plan.set_defaults(handler=cmd_plan)
+
+    run = sub.add_parser("run", help="plan and fly the mission (T* unless --T), print a summary")
+    add_scenario_args(run)
+    add_time_arg(run)
+    run.add_argument(
+        "--engine",
+        choices=["fast"],
+        default="fast",
+        help="fast: the in-process engine (one process, same models and numbers)",
+    )
+    run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
+    run.set_defaults(handler=cmd_run_fast)
