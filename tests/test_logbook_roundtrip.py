@@ -233,3 +233,19 @@ def test_background_thread_flushes_a_caller_that_went_quiet(tmp_path):
             except LogError:
                 (tmp_path / "r.mcap").unlink(missing_ok=True)
         assert kept == 20
+
+
+def test_nonfinite_fields_become_null_and_finite_ones_stay(tmp_path):
+    path = tmp_path / "nan.mcap"
+    rows = [{"a": 1.5, "q": [0.1, float("nan")]}, {"a": float("inf"), "q": [1.0, 2.0]}]
+    rows.append({"a": 2.5, "q": [3.0, 4.0]})
+    with Logbook(path) as lb:
+        for k, row in enumerate(rows):
+            lb.frame(Direction.IN, 1, "ODOMETRY", bytes([k]), row, k)
+    with open_log(path) as log:
+        got = [m.obj for m in log.json("/decoded/in/1/ODOMETRY")]
+    assert got == [
+        {"a": 1.5, "q": [0.1, None]},
+        {"a": None, "q": [1.0, 2.0]},
+        {"a": 2.5, "q": [3.0, 4.0]},
+    ]

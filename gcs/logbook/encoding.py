@@ -88,14 +88,24 @@ class JsonPayloads:
         self._encoder = json.JSONEncoder(
             allow_nan=False, separators=(",", ":"), default=_default(list_max)
         )
+        self._nonfinite_keys: set[Any] = set()
 
-    def dumps(self, obj: Any) -> bytes:
-        """UTF-8 JSON of `obj` (dicts, lists, numbers, strings, numpy arrays and scalars)."""
+    def dumps(self, obj: Any, key: Any = None) -> bytes:
+        """UTF-8 JSON of `obj` (dicts, lists, numbers, strings, numpy arrays and scalars).
+
+        `key` names the stream `obj` belongs to: once a stream has carried a non-finite float
+        (MAVLink's NaN = unused), its payloads are cleaned first instead of failing twice.
+        """
         try:
-            return self._encoder.encode(obj).encode()
-        except ValueError:
-            # Only non-finite plain floats fail here (arrays take the base64 path).
-            return self._encoder.encode(_nonfinite_to_none(obj)).encode()
+            if key is not None and key in self._nonfinite_keys:
+                return self._encoder.encode(_nonfinite_to_none(obj)).encode()
+            try:
+                return self._encoder.encode(obj).encode()
+            except ValueError:
+                # Only non-finite plain floats fail here (arrays take the base64 path).
+                if key is not None:
+                    self._nonfinite_keys.add(key)
+                return self._encoder.encode(_nonfinite_to_none(obj)).encode()
         except TypeError as exc:
             raise LogError(f"payload {str(obj)[:80]!r} cannot be logged as JSON: {exc}") from exc
 

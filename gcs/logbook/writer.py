@@ -218,7 +218,7 @@ class Logbook:
             t_wall = self._wall_ns(t_wall_ns)
             self._add(chans[0], raw, t_sim, t_wall)
             if fields is not None:
-                self._add(chans[1], self._json.dumps(fields), t_sim, t_wall)
+                self._add(chans[1], self._json.dumps(fields, chans[1]), t_sim, t_wall)
             self._maybe_flush()
 
     def json(
