@@ -80,3 +80,17 @@ def test_leader_paths_follow_the_trajectory():
     assert np.allclose(paths[0], ref + wp[0])
     assert np.allclose(paths[-1], ref + wp[1])
     assert ent.LEADER_PATHS.startswith(ent.WORLD)
+
+
+def test_certificate_series_equals_the_safety_monitors_margin():
+    from gcs.planning.trajectory import build_leader_trajectory, heading_q
+    from gcs.safety import certificate_margin_m
+    from gcs.viz.cli import certificate_series
+
+    sc = load_scenario(None)
+    wp = np.array([[0.0, 0.0, 10.0], [4.0, 3.0, 10.0], [8.0, -1.0, 10.0]])
+    traj = build_leader_trajectory(wp, 6.0, np.asarray(sc.ref_xy_m)[:3], heading_q(wp))
+    t = np.linspace(0.0, 6.0, 25)
+    got = certificate_series(traj, 1.84)(t)
+    want = [certificate_margin_m(traj.q_of_t(x), 1.84) for x in t]
+    assert np.allclose(got, want, rtol=1e-12)

@@ -54,7 +54,11 @@ def test_live_blocks_equal_the_whole_recording(tmp_path, block_steps):
     assert uri is None
     d_min = inputs.scene.d_min_m
     with LiveView(
-        rec, inputs.scene, certificate_fn=lambda t: d_min, options=OPT, block_steps=block_steps
+        rec,
+        inputs.scene,
+        certificate_fn=lambda t: np.full(len(t), d_min),
+        options=OPT,
+        block_steps=block_steps,
     ) as view:
         for k in range(inputs.n_steps):
             view.on_step(step_data(inputs, k))
@@ -100,3 +104,32 @@ def test_live_view_rejects_out_of_order_steps_and_bad_modes(tmp_path):
         open_live_stream("spawn")
     with pytest.raises(VizError, match="block_steps"):
         LiveView(rec, inputs.scene, block_steps=0)
+    with pytest.raises(VizError, match="flush_interval_s"):
+        LiveView(rec, inputs.scene, flush_interval_s=0.0)
+
+
+def test_live_view_flushes_on_the_wall_clock(tmp_path):
+    inputs = synthetic_inputs(total_time_s=0.5)
+    now = [0.0]
+    rec, _ = open_live_stream(LiveMode.FILE, rrd_path=tmp_path / "c.rrd")
+    view = LiveView(rec, inputs.scene, options=OPT, flush_interval_s=1.0, clock=lambda: now[0])
+    for k in range(10):
+        view.on_step(step_data(inputs, k))
+    assert view._fill == 10  # nothing sent: no time has passed
+    now[0] = 1.5
+    view.on_step(step_data(inputs, 10))
+    assert view._fill == 0  # a second of wall clock: the block went out
+    view.close()
+    rec.disconnect()
+    rows, _ = read_rrd(tmp_path / "c.rrd")
+    assert len(rows[ent.agent_entity(ent.TRACKING, 0)]["step"]) == 11
+
+
+def test_block_min_pairwise_distance_equals_a_brute_force_loop():
+    from itertools import combinations
+
+    from gcs.viz.live import min_pairwise_distance_m
+
+    pos = np.random.default_rng(5).standard_normal((6, 8, 3))
+    want = [min(np.linalg.norm(p[a] - p[b]) for a, b in combinations(range(8), 2)) for p in pos]
+    assert np.allclose(min_pairwise_distance_m(pos), want, rtol=1e-14)

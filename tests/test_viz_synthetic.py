@@ -9,8 +9,9 @@ import numpy as np
 
 from gcs.engine import RunSeries
 from gcs.planning.obstacles import Box, Cylinder
-from gcs.safety import pairwise_min_distance_m, reference_min_distance_m
+from gcs.safety import reference_min_distance_m
 from gcs.viz.inputs import SceneInfo, VizInputs
+from gcs.viz.live import min_pairwise_distance_m
 
 REF_XY_M = np.array(
     [[0.0, 0.0], [8.0, 0.0], [4.0, 7.0], [4.0, 2.0], [3.0, 3.5], [5.0, 3.5], [4.0, 5.0], [2.5, 1.5]]
@@ -83,7 +84,7 @@ def synthetic_inputs(seed: int = 7, total_time_s: float = 4.0, with_std: bool = 
         euler_rad=0.02 * rng.standard_normal((k, n, 3)),
         tracking_error_m=np.linalg.norm(true - desired, axis=2),
         estimation_error_m=np.linalg.norm(est - true, axis=2),
-        min_separation_m=np.array([pairwise_min_distance_m(p)[0] for p in true]),
+        min_separation_m=min_pairwise_distance_m(true),
         obstacle_clearance_m=np.full(k, 3.0),
         certificate_m=np.full(k, scene.d_min_m),  # Q = I: σ_min = 1
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,18 @@ def leader_paths_m(trajectory: LeaderTrajectory, n_samples: int = 2000) -> np.nd
     return ref[:, :, 0, :N_LEADERS].transpose(0, 2, 1)
 
 
+def certificate_series(
+    trajectory: LeaderTrajectory, d_min_m: float
+) -> Callable[[np.ndarray], np.ndarray]:
+    """t_s (K,) → σ_min(Q(t))·d_min (K,), m: the collision certificate along `trajectory`."""
+
+    def certificate(t_s: np.ndarray) -> np.ndarray:
+        q = trajectory.q_derivatives_many(np.asarray(t_s, dtype=float))[:, 0]
+        return np.asarray(certificate_margin_m(q, d_min_m), dtype=float)
+
+    return certificate
+
+
 def live_view_from_args(
     args: argparse.Namespace, scenario: Any, plan: Any, trajectory: LeaderTrajectory
 ) -> LiveView | None:
@@ -86,11 +99,10 @@ def live_view_from_args(
     if uri is not None:
         print(f"Rerun: streaming to {uri}", file=sys.stderr)
     scene = scene_from_scenario(scenario, plan.path.waypoints_m, trajectory.total_time_s)
-    d_min = scene.d_min_m
     return LiveView(
         rec,
         scene,
-        certificate_fn=lambda t_s: certificate_margin_m(trajectory.q_of_t(t_s), d_min),
+        certificate_fn=certificate_series(trajectory, scene.d_min_m),
         leader_paths_m=leader_paths_m(trajectory),
     )
 

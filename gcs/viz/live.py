@@ -1,9 +1,11 @@
 """Live viewing: an observer that streams a run to Rerun while it flies.
 
-`LiveView` watches a run (`on_step`), keeps the latest `block_steps` steps in preallocated
-buffers and sends them as columns when the block is full, so the cost per step is a few array
-copies rather than one `rr.log` per entity; `close()` sends the rest. The rows it sends are the
-rows `build_recording` would send for the same run (same strides on the global step index).
+`LiveView` watches a run (`on_step`), keeps the latest steps in preallocated buffers and sends
+them as columns every `flush_interval_s` of wall clock (or when `block_steps` are buffered), so
+a step costs a few array copies rather than one `rr.log` per entity, and the sending cost is
+bounded per second of wall clock however fast the lockstep runs; `close()` sends the rest.
+The rows it sends are the rows `build_recording` would send for the same run (same strides on
+the global step index).
 
 `open_live_stream` makes the stream: spawn a native viewer, serve the web viewer on a local
 port, or only write a file; any of them can also save an `.rrd`.
@@ -11,6 +13,7 @@ port, or only write a file; any of them can also save an `.rrd`.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
@@ -20,8 +23,6 @@ import numpy as np
 import rerun as rr
 
 from gcs.engine import RunSeries, StepData
-from gcs.planning.obstacles import clearance_m
-from gcs.safety import pairwise_min_distance_m
 from gcs.viz.blueprint import default_blueprint
 from gcs.viz.columns import ViewOptions, log_static_scene, send_series
 from gcs.viz.errors import VizError
@@ -80,11 +81,22 @@ def open_live_stream(
     return rec, uri
 
 
-class LiveView:
-    """Run observer streaming each step to `recording` in blocks of `block_steps` steps.
+def min_pairwise_distance_m(pos_m: np.ndarray) -> np.ndarray:
+    """Smallest distance between two agents at each row of pos_m (K, N, 3): (K,)."""
+    diff = pos_m[:, :, None, :] - pos_m[:, None, :, :]
+    dist = np.sqrt(np.einsum("kijc,kijc->kij", diff, diff))
+    n = pos_m.shape[1]
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    return dist.min(axis=(1, 2))
 
-    certificate_fn(t_s) → σ_min(Q(t))·d_min (m) fills the certificate series (NaN without it:
-    a step does not carry Q). leader_paths_m (M, 3, 3): the leaders' planned paths, static.
+
+class LiveView:
+    """Run observer streaming each step to `recording` in blocks: every `flush_interval_s`
+    seconds of `clock` (wall clock by default) or every `block_steps` steps, whichever first.
+
+    certificate_fn(t_s (K,)) → σ_min(Q(t))·d_min (K,) in m fills the certificate series, called
+    once per block (NaN without it: a step does not carry Q). leader_paths_m (M, 3, 3): the
+    leaders' planned paths, static.
     Use as a context manager, or call `close()` after the run.
     """
 
@@ -93,21 +105,30 @@ class LiveView:
         recording: rr.RecordingStream,
         scene: SceneInfo,
         *,
-        certificate_fn: Callable[[float], float] | None = None,
+        certificate_fn: Callable[[np.ndarray], np.ndarray] | None = None,
         leader_paths_m: np.ndarray | None = None,
         options: ViewOptions | None = None,
-        block_steps: int = 50,
+        block_steps: int = 2000,
+        flush_interval_s: float = 0.25,
+        clock: Callable[[], float] = time.monotonic,
         blueprint: bool = True,
     ) -> None:
         if not isinstance(block_steps, int) or block_steps < 1:
             raise VizError(f"block_steps must be an integer >= 1, got {block_steps!r}")
+        if not flush_interval_s > 0:
+            raise VizError(
+                f"flush_interval_s must be > 0 (s of wall clock), got {flush_interval_s}"
+            )
+        self.flush_interval_s = float(flush_interval_s)
+        self.clock = clock
+        self._last_flush = clock()
         self.recording = recording
         self.scene = scene
         self.options = options or ViewOptions()
         self.certificate_fn = certificate_fn
         self.block_steps = block_steps
         self._buf = RunSeries.allocate(block_steps, scene.n_agents)
-        self._std = np.zeros((block_steps, scene.n_agents, 3))
+        self._var = np.zeros((block_steps, scene.n_agents, 3))
         self._fill = 0
         self._step0: int | None = None
         self._trail_history = np.zeros((0, scene.n_agents, 3))
@@ -127,51 +148,53 @@ class LiveView:
                 f"LiveView expected step {self._step0 + self._fill}, got {data.step} "
                 "(steps must arrive in order, one at a time)"
             )
+        # Copies only: every derived quantity is computed per block in flush().
         r, b = self._fill, self._buf
-        pos = data.state[:, :3]
-        est = data.fusion.estimate[:, 0, :].T
         b.t_s[r] = data.t_s
-        b.pos_true_m[r] = pos
+        b.pos_true_m[r] = data.state[:, :3]
         b.pos_desired_m[r] = data.desired
-        b.pos_est_m[r] = est
+        b.pos_est_m[r] = data.fusion.estimate[:, 0, :].T
         b.rotor_speed_rad_s[r] = data.rotor_speed_rad_s
         b.euler_rad[r] = data.state[:, EULER]
-        b.tracking_error_m[r] = np.linalg.norm(pos - data.desired, axis=1)
-        b.estimation_error_m[r] = np.linalg.norm(est - pos, axis=1)
-        b.min_separation_m[r] = pairwise_min_distance_m(pos)[0]
-        b.obstacle_clearance_m[r] = clearance_m(self.scene.obstacles, pos).min()
-        b.certificate_m[r] = (
-            np.nan if self.certificate_fn is None else self.certificate_fn(data.t_s)
-        )
-        self._std[r] = np.sqrt(np.maximum(data.fusion.p_diag[:, 0, :].T, 0.0))
+        self._var[r] = data.fusion.p_diag[:, 0, :].T
         self._fill += 1
         self.steps_seen += 1
-        if self._fill == self.block_steps:
+        if (
+            self._fill == self.block_steps
+            or self.clock() - self._last_flush >= self.flush_interval_s
+        ):
             self.flush()
 
     def flush(self) -> None:
         """Send the buffered steps now."""
+        self._last_flush = self.clock()
         if self._fill == 0:
             return
         n = self._fill
         block = self._buf.truncate(n)
+        block.tracking_error_m[:] = np.linalg.norm(block.pos_true_m - block.pos_desired_m, axis=2)
+        block.estimation_error_m[:] = np.linalg.norm(block.pos_est_m - block.pos_true_m, axis=2)
+        block.min_separation_m[:] = min_pairwise_distance_m(block.pos_true_m)
+        block.obstacle_clearance_m[:] = np.nan  # not shown in the view
+        if self.certificate_fn is None:
+            block.certificate_m[:] = np.nan
+        else:
+            block.certificate_m[:] = self.certificate_fn(block.t_s)
         send_series(
             self.recording,
             self.scene,
             block,
             step0=self._step0,
-            pos_std_m=self._std[:n],
+            pos_std_m=np.sqrt(np.maximum(self._var[:n], 0.0)),
             trail_history_m=self._trail_history,
             options=self.options,
         )
         steps = self._step0 + np.arange(n)
         keep = steps % self.options.trail_stride_steps == 0
         if keep.any():
-            window = self.options.trail_window_s / (
-                self.options.trail_stride_steps * self.scene.dt_s
-            )
+            window = self.options.trail_window_rows(self.scene.dt_s)
             hist = np.concatenate([self._trail_history, block.pos_true_m[keep]])
-            self._trail_history = hist[-max(1, int(round(window))) :].copy()
+            self._trail_history = hist[-window:].copy()
         self._fill = 0
 
     def close(self) -> None:

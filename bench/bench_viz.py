@@ -1,0 +1,144 @@
+"""Benchmark of the visualisation: live-view overhead on a lockstep run, 640 s log conversion,
+and the report's figures. Plain script; prints a table; ratios are against baselines run in the
+same process.
+
+    .venv/bin/python bench/bench_viz.py [--quick]
+
+Target (issue #8): live viewing slows a lockstep run by at most 20 % (ratio ≤ 1.20).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from gcs.engine import RunSeries, run_mission
+from gcs.planning.trajectory import build_leader_trajectory
+from gcs.scenario import load_scenario
+from gcs.viz import entities as ent
+from gcs.viz.cli import certificate_series, leader_paths_m
+from gcs.viz.figures import write_figure_set
+from gcs.viz.inputs import VizInputs, scene_from_scenario
+from gcs.viz.live import LiveMode, LiveView, open_live_stream
+from gcs.viz.rerun_view import new_stream, save_recording
+
+
+def short_mission(total_time_s: float):
+    sc = load_scenario(None)
+    start = np.asarray(sc.planning.start_m, dtype=float)
+    wp = np.array([start, start + [0.5 * total_time_s, 0.4 * total_time_s, 0.0]])
+    traj = build_leader_trajectory(wp, total_time_s, np.asarray(sc.ref_xy_m)[:3])
+    return sc, wp, traj
+
+
+def time_run(sc, traj, observers) -> float:
+    t0 = time.perf_counter()
+    run_mission(sc, traj, observers=observers, record=True)
+    return time.perf_counter() - t0
+
+
+def bench_live(total_time_s: float, repeats: int, tmp: Path) -> list[tuple[str, float, float]]:
+    sc, wp, traj = short_mission(total_time_s)
+    scene = scene_from_scenario(sc, wp, total_time_s)
+    d_min = scene.d_min_m
+    time_run(sc, traj, [])  # warm-up: imports, JIT, caches
+    base, live = [], []
+    for r in range(repeats):  # interleaved, so machine load hits both alike
+        base.append(time_run(sc, traj, []))
+        rec, _ = open_live_stream(LiveMode.FILE, rrd_path=tmp / f"live{r}.rrd")
+        view = LiveView(
+            rec,
+            scene,
+            certificate_fn=certificate_series(traj, d_min),
+            leader_paths_m=leader_paths_m(traj),
+        )
+        t0 = time.perf_counter()
+        result = run_mission(sc, traj, observers=[view], record=True)
+        view.close()
+        if view.steps_seen != result.steps_run:
+            raise RuntimeError(f"LiveView saw {view.steps_seen} of {result.steps_run} steps")
+        rec.disconnect()
+        live.append(time.perf_counter() - t0)
+    steps = int(round(total_time_s / sc.dt_s)) + 1
+    b, lv = min(base), min(live)
+    return [
+        (f"lockstep run, {steps} steps, no viewer (baseline)", b, 1.0),
+        ("same run + LiveView (file sink, flush every 0.25 s)", lv, lv / b),
+    ]
+
+
+def synthetic_inputs(duration_s: float, n: int, dt_s: float = 0.01) -> VizInputs:
+    sc = load_scenario(None)
+    k = int(round(duration_s / dt_s)) + 1
+    rng = np.random.default_rng(0)
+    s = RunSeries.allocate(k, n)
+    s.t_s[:] = np.arange(k) * dt_s
+    s.pos_desired_m[:] = np.cumsum(rng.standard_normal((k, n, 3)) * 0.01, axis=0)
+    s.pos_true_m[:] = s.pos_desired_m + 0.05 * rng.standard_normal((k, n, 3))
+    s.pos_est_m[:] = s.pos_true_m + 0.05 * rng.standard_normal((k, n, 3))
+    s.rotor_speed_rad_s[:] = 620 + rng.standard_normal((k, n, 4))
+    s.euler_rad[:] = 0.01 * rng.standard_normal((k, n, 3))
+    s.tracking_error_m[:] = np.linalg.norm(s.pos_true_m - s.pos_desired_m, axis=2)
+    s.estimation_error_m[:] = np.linalg.norm(s.pos_est_m - s.pos_true_m, axis=2)
+    s.min_separation_m[:] = 1.8
+    s.certificate_m[:] = 1.84
+    scene = scene_from_scenario(sc, np.array([[0, 0, 10.0], [100, 0, 10.0]]), duration_s)
+    return VizInputs(scene, s, pos_std_m=np.full((k, n, 3), 0.06))
+
+
+def bench_convert(duration_s: float, tmp: Path) -> list[tuple[str, float, float]]:
+    inputs = synthetic_inputs(duration_s, 8)
+    k = inputs.n_steps
+    t0 = time.perf_counter()
+    save_recording(inputs, tmp / "conv.rrd")
+    conv = time.perf_counter() - t0
+    # Baseline: one rr.log per step for a single per-agent scalar series, scaled to all of
+    # them (4 groups × 8 agents + 2), the way a naive converter would do it.
+    rec = new_stream()
+    rec.save(tmp / "perstep.rrd")
+    m = min(k, 5000)
+    t0 = time.perf_counter()
+    for i in range(m):
+        rec.set_time(ent.STEP, sequence=i)
+        rec.log("plots/x", rr.Scalars(float(inputs.series.tracking_error_m[i, 0])))
+    rec.flush()
+    rec.disconnect()
+    per_step = (time.perf_counter() - t0) * (k / m) * (4 * 8 + 2)
+    size_mb = (tmp / "conv.rrd").stat().st_size / 1e6
+    return [
+        (f"per-step rr.log, scalar series only (est., {k} rows)", per_step, 1.0),
+        (f"save_recording, {duration_s:g} s N = 8 ({size_mb:.0f} MB .rrd)", conv, conv / per_step),
+    ]
+
+
+def bench_figures(duration_s: float, tmp: Path) -> list[tuple[str, float, float]]:
+    inputs = synthetic_inputs(duration_s, 8)
+    t0 = time.perf_counter()
+    write_figure_set(inputs, tmp / "figs")
+    return [(f"write_figure_set, {duration_s:g} s N = 8 (8 PNG)", time.perf_counter() - t0, 0.0)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="shorter runs (smoke test)")
+    args = ap.parse_args()
+    run_s, repeats, long_s = (2.0, 2, 60.0) if args.quick else (5.0, 3, 640.0)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        rows = bench_live(run_s, repeats, tmp) + bench_convert(long_s, tmp)
+        rows += bench_figures(long_s, tmp)
+    print(f"{'case':<62} {'seconds':>9} {'ratio':>7}")
+    for name, sec, ratio in rows:
+        print(f"{name:<62} {sec:9.3f} {ratio:7.3f}" if ratio else f"{name:<62} {sec:9.3f}")
+    live_ratio = rows[1][2]
+    verdict = "meets" if live_ratio <= 1.2 else "MISSES"
+    print(f"live-view overhead ratio {live_ratio:.3f}: {verdict} the ≤ 1.20 target")
+
+
+if __name__ == "__main__":
+    main()
