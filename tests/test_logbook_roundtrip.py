@@ -249,3 +249,26 @@ def test_nonfinite_fields_become_null_and_finite_ones_stay(tmp_path):
         {"a": None, "q": [1.0, 2.0]},
         {"a": 2.5, "q": [3.0, 4.0]},
     ]
+
+
+def test_foxglove_topics_use_the_well_known_schema_names(tmp_path):
+    path = tmp_path / "fox.mcap"
+    pos = np.random.default_rng(1).standard_normal((3, 8))
+    with Logbook(path) as lb:
+        lb.swarm_poses(pos, 1_500_000_000)
+        lb.obstacles(np.array([[5.0, 6.0, 0.0]]), np.array([1.0]), 20.0, 0)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    assert names == {
+        "/swarm/poses": "foxglove.PosesInFrame",
+        "/scene/obstacles": "foxglove.SceneUpdate",
+    }
+    with open_log(path) as log:
+        (poses,) = [m.obj for m in log.json("/swarm/poses")]
+        (scene,) = [m.obj for m in log.json("/scene/obstacles")]
+    assert poses["timestamp"] == {"sec": 1, "nsec": 500_000_000} and poses["frame_id"] == "world"
+    got = np.array([[p["position"][a] for p in poses["poses"]] for a in "xyz"])
+    assert np.array_equal(got, pos)
+    (cyl,) = scene["entities"][0]["cylinders"]
+    assert cyl["size"] == {"x": 2.0, "y": 2.0, "z": 20.0}

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from gcs.errors import LogError
-from gcs.logbook import topics
+from gcs.logbook import foxglove, topics
 from gcs.logbook.mavdecode import FrameDecoder
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
@@ -217,6 +217,20 @@ class LogbookProcess:
     def truth(self, agent_id: int, t_sim_ns: int, state: Mapping[str, Any]) -> None:
         """As `Logbook.truth`."""
         self.json(topics.truth_topic(agent_id), "mqs.Truth", dict(state), t_sim_ns)
+
+    def swarm_poses(self, pos_m: np.ndarray, t_sim_ns: int) -> None:
+        """As `Logbook.swarm_poses`."""
+        payload = foxglove.poses_in_frame(pos_m, t_sim_ns)
+        schema = foxglove.SCHEMAS[foxglove.POSES_IN_FRAME]
+        self.json(topics.SWARM_POSES, foxglove.POSES_IN_FRAME, payload, t_sim_ns, schema=schema)
+
+    def obstacles(
+        self, center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_sim_ns: int = 0
+    ) -> None:
+        """As `Logbook.obstacles`."""
+        payload = foxglove.obstacle_scene(center_m, radius_m, height_m, t_sim_ns)
+        schema = foxglove.SCHEMAS[foxglove.SCENE_UPDATE]
+        self.json(topics.OBSTACLES, foxglove.SCENE_UPDATE, payload, t_sim_ns, schema=schema)
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """As `Logbook.metadata`."""
