@@ -138,8 +138,8 @@ def filterpy_full(model, lead, y, x0):
     return step
 
 
-def ours(model, lead, y, x0, form: str):
-    filt = make_filter(model, DT_S, FilterSettings(form=form), x0)
+def ours(model, lead, y, x0, form: str, **kw):
+    filt = make_filter(model, DT_S, FilterSettings(form=form), x0, **kw)
     return lambda: filt.step(lead, y)
 
 
@@ -167,13 +167,16 @@ def main() -> None:
         make_filter(model, DT_S, FilterSettings(form="steady"), x0)
         solve_s = time.perf_counter() - t0
         cases.append(("estimator steady", ours, {"form": "steady"}, 20000 if n <= 16 else 200))
+        if n > 96:  # the large-N path: P⁺∞ applied in float32
+            f32 = {"form": "steady", "gain_dtype": "float32"}
+            cases.append(("estimator steady float32", ours, f32, 200))
         baseline = None
         for name, builder, kw, reps in cases:
             step = builder(model, lead, y, x0, **kw)
             sec = time_per_step(step, reps, budget_s=10.0 if n > 64 else 3.0)
             if name.startswith("naive"):
                 baseline = sec
-            form = name.split()[-1]
+            form = name.split()[1] if name.startswith("estimator") else ""
             rows.append((n, name, sec, baseline, TARGETS_US.get((n, form))))
         print(f"N = {n}: steady-state gain solve (cached afterwards) {solve_s:.3g} s")
     print()

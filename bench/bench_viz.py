@@ -65,10 +65,10 @@ def bench_live(total_time_s: float, repeats: int, tmp: Path) -> list[tuple[str, 
         rec.disconnect()
         live.append(time.perf_counter() - t0)
     steps = int(round(total_time_s / sc.dt_s)) + 1
-    b, lv = min(base), min(live)
+    b, lv = float(np.median(base)), float(np.median(live))
     return [
-        (f"lockstep run, {steps} steps, no viewer (baseline)", b, 1.0),
-        ("same run + LiveView (file sink, flush every 0.25 s)", lv, lv / b),
+        (f"lockstep run, {steps} steps, no viewer (baseline, median)", b, 1.0),
+        ("same run + LiveView (file sink, flush every 0.25 s, median)", lv, lv / b),
     ]
 
 
@@ -127,7 +127,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs (smoke test)")
     args = ap.parse_args()
-    run_s, repeats, long_s = (2.0, 2, 60.0) if args.quick else (5.0, 3, 640.0)
+    run_s, repeats, long_s = (3.0, 3, 60.0) if args.quick else (10.0, 5, 640.0)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rows = bench_live(run_s, repeats, tmp) + bench_convert(long_s, tmp)

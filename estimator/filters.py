@@ -370,6 +370,9 @@ class FullFilter(BaseFilter):
 class SteadyStateFilter(BaseFilter):
     """Fixed-gain filter with the Riccati steady state (posterior covariance P⁺∞).
 
+    For large N (``dense=False``) the step applies P⁺∞ and sparse Cᵀ instead of a dense
+    (4N × rows) gain; ``gain_dtype="float32"`` stores P⁺∞ in single precision there.
+
     Missing rows: the update uses the columns of K = P⁺∞ Cᵀ / r for the rows that arrived,
     which is no longer the optimal gain for that step (the time-varying forms are).
     """
@@ -384,8 +387,11 @@ class SteadyStateFilter(BaseFilter):
         steady_cache: SteadyStateCache | None = None,
         riccati_method: str = "auto",
         dense: bool | None = None,
+        gain_dtype: str = "float64",
     ) -> None:
         super().__init__(model, dt_s, settings, x0)
+        if gain_dtype not in ("float64", "float32"):
+            raise FilterError(f"gain_dtype must be 'float64' or 'float32', got {gain_dtype!r}")
         cache = DEFAULT_STEADY_CACHE if steady_cache is None else steady_cache
         f, g, c = self.discrete.f_axis, self.discrete.g_axis, np.asarray(model.c_axis)
         self.p_prior, self.p_post = cache.get(f, c, self._q_var, self._r_var, riccati_method)
@@ -404,7 +410,10 @@ class SteadyStateFilter(BaseFilter):
             self._g = scipy.sparse.csr_array(g)
             self._c = scipy.sparse.csr_array(c)
             self._ct_sp = scipy.sparse.csr_array(c.T)
-            self._p_scaled = np.ascontiguousarray(self.p_post / self._r_var)
+            # float32 halves the memory traffic of the dominant dense product (large N);
+            # the estimate then agrees with float64 to ~1e-6 relative, not to round-off.
+            self._gain_dtype = np.dtype(gain_dtype)
+            self._p_scaled = np.ascontiguousarray(self.p_post / self._r_var, dtype=gain_dtype)
         self._c_dense = c
         self._xt = self._x0.reshape(3, self.n_states).copy()
         self._prev = (self._xt.copy(), None, None, self._axis_rows(None))
@@ -439,7 +448,7 @@ class SteadyStateFilter(BaseFilter):
                 xp = (self._f @ xt.T).T + (self._g @ ut.T).T
             cu = self._c if mask is None else self._c[rows]
             nu = yt[:, rows] - (cu @ xp.T).T
-            corr = (cu.T @ nu.T).T
+            corr = (cu.T @ nu.T).T.astype(self._gain_dtype, copy=False)
             new = xp + corr @ self._p_scaled  # K ν = P⁺∞ Cᵀ ν / r
         self._check_finite(new, ut, yt, mask)
         self._prev = (xt, ut, yt, rows)

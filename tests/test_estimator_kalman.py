@@ -156,6 +156,12 @@ def test_steady_state_matches_time_varying_after_convergence() -> None:
     # The sparse (large-N) steady path gives the same numbers as the dense one.
     sp = make_filter(model, DT_S, FilterSettings(form="steady"), x0, dense=False)
     np.testing.assert_allclose(_run(sp, ys), xs, rtol=1e-11, atol=1e-11)
+    sp32 = make_filter(
+        model, DT_S, FilterSettings(form="steady"), x0, dense=False, gain_dtype="float32"
+    )
+    x32 = _run(sp32, ys)
+    assert x32.dtype == np.float64
+    assert 0 < np.abs(x32 - xs).max() / np.abs(xs).max() < 1e-5
 
 
 def test_steady_cache_reuses_solution() -> None:
