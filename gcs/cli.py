@@ -39,18 +39,22 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(errors)
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    print(
-        "mqs run: the mission engine does not exist yet in this version; "
-        "nothing was simulated. Available today: mqs --version, mqs --help."
-    )
-    return 0
-
-
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
     from gcs.scenario import default_scenario_text
 
     sys.stdout.write(default_scenario_text())
+    return 0
+
+
+def _cmd_scenario_check(args: argparse.Namespace) -> int:
+    from gcs.scenario import load_scenario
+
+    sc = load_scenario(args.file)
+    print(
+        f"{sc.source}: valid — {sc.n_agents} agents (3 leaders), "
+        f"{len(sc.graph.edges)} relative measurements, {len(sc.obstacles)} obstacles, "
+        f"Δt = {sc.dt_s:g} s, seed {sc.seed}"
+    )
     return 0
 
 
@@ -64,13 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"mqs {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    run = sub.add_parser("run", help="run the mission on a scenario (default: embedded)")
-    run.set_defaults(handler=_cmd_run)
+    from gcs import cli_mission
+
+    cli_mission.register(sub)
     scenario = sub.add_parser("scenario", help="inspect scenario files")
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION")
     scenario.set_defaults(handler=lambda _args: scenario.print_help() or 0)
     show = scenario_sub.add_parser("show", help="print the embedded default scenario (TOML)")
     show.set_defaults(handler=_cmd_scenario_show)
+    check = scenario_sub.add_parser("check", help="validate a scenario file and summarise it")
+    check.add_argument("file", metavar="FILE", help="scenario TOML file")
+    check.set_defaults(handler=_cmd_scenario_check)
     return parser
 
 

@@ -51,6 +51,8 @@ class TStarResult:
     tolerance_s: float
     noise_free: bool
     candidates: list[Candidate] = field(default_factory=list)
+    #: whether T* − tolerance was flown and failed (False flags a non-monotone search)
+    below_tolerance_infeasible: bool | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -61,6 +63,7 @@ class TStarResult:
             "t_max_s": self.t_max_s,
             "tolerance_s": self.tolerance_s,
             "noise_free": self.noise_free,
+            "below_tolerance_infeasible": self.below_tolerance_infeasible,
             "candidates": [c.to_dict() for c in self.candidates],
         }
 
@@ -98,8 +101,10 @@ def find_tstar(
 ) -> TStarResult:
     """Bisect T in [t_min, t_max] (scenario's [tstar] table by default) to `tolerance_s`.
 
-    Returns T* = the smallest feasible T found, so that T* − tolerance is infeasible (or T* is
-    t_min itself when t_min is already feasible). If t_max is infeasible the result says so.
+    The bracket [infeasible, feasible] comes from t_min and its doublings (capped at t_max);
+    bisection then halves it until it is narrower than the tolerance. Returns T* = the smallest
+    feasible T found, so that some T ≥ T* − tolerance was infeasible (or T* = t_min when t_min
+    is already feasible). If t_max is infeasible the result says so, with no T*.
     """
     spec = scenario.tstar
     lo = spec.t_min_s if t_min_s is None else t_min_s
@@ -115,22 +120,31 @@ def find_tstar(
             progress(cand)
         return cand
 
-    top = probe(hi)
-    if not top.feasible:
-        v = top.first_violation
-        res.binding_condition = None if v is None else v.condition
-        res.reason = (
-            f"no feasible T in [{lo:g}, {hi:g}] s: even T = {hi:g} s fails"
-            + ("" if v is None else f" ({v.describe()})")
-            + "; raise tstar.t_max_s or relax the safety limits"
-        )
-        return res
+    # Bracket first: probe t_min, then double it until a feasible T (capped at t_max). Short
+    # infeasible candidates stop at their first violation, so this costs far less than flying
+    # t_max first, and it brackets the same T* when feasibility is monotone in T.
     bottom = probe(lo)
     if bottom.feasible:
         res.t_star_s = lo
         res.reason = f"the lower bound T = {lo:g} s is already feasible; lower tstar.t_min_s"
         return res
     infeasible = bottom
+    while True:
+        t = min(2.0 * lo, hi)
+        cand = probe(t)
+        if cand.feasible:
+            hi = t
+            break
+        lo, infeasible = t, cand
+        if t >= hi:
+            v = cand.first_violation
+            res.binding_condition = None if v is None else v.condition
+            res.reason = (
+                f"no feasible T in [{res.t_min_s:g}, {res.t_max_s:g}] s: even T = {hi:g} s fails"
+                + ("" if v is None else f" ({v.describe()})")
+                + "; raise tstar.t_max_s or relax the safety limits"
+            )
+            return res
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         cand = probe(mid)
@@ -139,9 +153,16 @@ def find_tstar(
         else:
             lo, infeasible = mid, cand
     res.t_star_s = hi
+    # T* − tolerance is the claim a user checks: fly it too (it is usually just below `lo`).
+    check = probe(max(hi - tol, res.t_min_s))
+    res.below_tolerance_infeasible = not check.feasible
+    if not check.feasible:
+        infeasible = check
     v = infeasible.first_violation
     res.binding_condition = None if v is None else v.condition
-    res.reason = f"T* = {hi:.6g} s feasible, T = {lo:.6g} s infeasible" + (
+    res.reason = f"T* = {hi:.6g} s feasible, T = {infeasible.total_time_s:.6g} s infeasible" + (
         "" if v is None else f" ({v.describe()})"
     )
+    if not res.below_tolerance_infeasible:
+        res.reason += f"; note: T* − tolerance = {check.total_time_s:.6g} s was feasible again"
     return res
