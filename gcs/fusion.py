@@ -40,9 +40,15 @@ class FusionOutput:
 
 
 def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """The filter's starting point: the planned desired configuration (3, 4, N) from the
-    leaders' reference at t = 0, lead0 (3, 5, 3)."""
-    return np.einsum("nl,aol->aon", h, lead0[:, :4, :])
+    """The filter's starting point (3, 4, N): the swarm hovering at rest on the planned desired
+    configuration, from the leaders' reference at t = 0, lead0 (3, 5, 3).
+
+    Only positions come from the plan: the quintic's jerk jumps from 0 to 60·Δ/T_1³ at t = 0,
+    while the vehicles start hovering with zero velocity, acceleration and jerk.
+    """
+    x0 = np.zeros((3, 4, h.shape[0]))
+    x0[:, 0, :] = lead0[:, 0, :] @ h.T
+    return x0
 
 
 class FusionCenter:
