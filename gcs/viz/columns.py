@@ -11,7 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
+from rerun.components import LineStrip3DBatch
 
 from gcs.engine import RunSeries
 from gcs.planning.obstacles import Box, Cylinder
@@ -234,20 +236,36 @@ def log_static_scene(
     )
 
 
-def trail_strips(history_m: np.ndarray, n_new: int, window: int) -> list[np.ndarray]:
+def strips_array(points_m: np.ndarray, lengths: np.ndarray) -> pa.Array:
+    """Polylines as one Arrow `LineStrip3D` array: strip s is the next lengths[s] rows of
+    points_m (P, 3). Built in one go; rerun would otherwise convert strip by strip."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    pts = np.ascontiguousarray(points_m, dtype=np.float32).reshape(-1)
+    if lengths.sum() * 3 != pts.size:
+        raise VizError(f"strip lengths sum to {lengths.sum()} but there are {pts.size // 3} points")
+    list_type = LineStrip3DBatch._ARROW_DATATYPE
+    values = pa.FixedSizeListArray.from_arrays(pa.array(pts), type=list_type.value_type)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
+    return pa.ListArray.from_arrays(offsets, values, type=list_type)
+
+
+def trail_strips(history_m: np.ndarray, n_new: int, window: int) -> tuple[np.ndarray, np.ndarray]:
     """Trail polylines for the last `n_new` rows of `history_m` (M, N, 3).
 
-    Row m gets, for each agent, the points history_m[max(0, m − window + 1) : m + 1]; the
-    result is flat, row-major (row, agent), N strips per row.
+    Row m gets, for each agent, the points history_m[max(0, m − window + 1) : m + 1]. Returns
+    the points (P, 3) and the strip lengths (n_new·N,), row-major (row, agent).
     """
     m_total, n, _ = history_m.shape
     if not 0 <= n_new <= m_total:
         raise VizError(f"trail n_new must be in 0..{m_total}, got {n_new}")
-    out: list[np.ndarray] = []
+    points, lengths = [], []
     for m in range(m_total - n_new, m_total):
-        block = history_m[max(0, m - window + 1) : m + 1]
-        out.extend(block[:, a] for a in range(n))
-    return out
+        block = history_m[max(0, m - window + 1) : m + 1]  # (L, N, 3)
+        points.append(block.transpose(1, 0, 2).reshape(-1, 3))
+        lengths.append(np.full(n, block.shape[0]))
+    if not points:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(points), np.concatenate(lengths)
 
 
 def _limit_rows(
@@ -347,7 +365,9 @@ def send_series(
         rec.send_columns(
             ent.LEADER_TRIANGLE,
             indexes=s_idx,
-            columns=rr.LineStrips3D.columns(strips=list(tri)).partition([1] * sel.size),
+            columns=rr.LineStrips3D.columns(
+                strips=strips_array(tri.reshape(-1, 3), np.full(sel.size, 4))
+            ).partition([1] * sel.size),
         )
         if scene.edges:
             fol = np.array([i for i, _ in scene.edges])
@@ -366,9 +386,11 @@ def send_series(
     if tsel.size:
         new = series.pos_true_m[tsel]
         hist = new if trail_history_m is None else np.concatenate([trail_history_m, new])
-        strips = trail_strips(hist, tsel.size, opt.trail_window_rows(scene.dt_s))
+        points, lengths = trail_strips(hist, tsel.size, opt.trail_window_rows(scene.dt_s))
         rec.send_columns(
             ent.TRAILS,
             indexes=_indexes(steps[tsel], t_s[tsel]),
-            columns=rr.LineStrips3D.columns(strips=strips).partition([n] * tsel.size),
+            columns=rr.LineStrips3D.columns(strips=strips_array(points, lengths)).partition(
+                [n] * tsel.size
+            ),
         )
