@@ -4,7 +4,9 @@ same process.
 
     .venv/bin/python bench/bench_viz.py [--quick]
 
-Target (issue #8): live viewing slows a lockstep run by at most 20 % (ratio ≤ 1.20).
+Target (issue #8): live viewing slows a lockstep run by at most 20 % (ratio ≤ 1.20). The
+end-to-end ratio is noisy on a shared machine; the second figure replays a real run's steps
+into LiveView alone and adds its cost per step to the engine's.
 """
 
 from __future__ import annotations
@@ -72,6 +74,40 @@ def bench_live(total_time_s: float, repeats: int, tmp: Path) -> list[tuple[str, 
     ]
 
 
+class _Collect:
+    def __init__(self) -> None:
+        self.steps: list = []
+
+    def on_step(self, data) -> None:
+        self.steps.append(data)
+
+
+def bench_live_isolated(total_time_s: float, tmp: Path) -> list[tuple[str, float, float]]:
+    """LiveView's own cost per step, replaying a real run's StepData (no engine in the loop),
+    against the engine's cost per step measured on the same run."""
+    sc, wp, traj = short_mission(total_time_s)
+    scene = scene_from_scenario(sc, wp, total_time_s)
+    collect = _Collect()
+    time_run(sc, traj, [])  # warm-up
+    t0 = time.perf_counter()
+    run_mission(sc, traj, observers=[collect], record=True)
+    engine = (time.perf_counter() - t0) / len(collect.steps)
+    best = np.inf
+    for r in range(3):
+        rec, _ = open_live_stream(LiveMode.FILE, rrd_path=tmp / f"iso{r}.rrd")
+        view = LiveView(rec, scene, certificate_fn=certificate_series(traj, scene.d_min_m))
+        t0 = time.perf_counter()
+        for data in collect.steps:
+            view.on_step(data)
+        view.close()
+        best = min(best, (time.perf_counter() - t0) / len(collect.steps))
+        rec.disconnect()
+    return [
+        ("engine, per step (collecting observer)", engine, 1.0),
+        ("LiveView alone, per step (replayed StepData, best of 3)", best, 1.0 + best / engine),
+    ]
+
+
 def synthetic_inputs(duration_s: float, n: int, dt_s: float = 0.01) -> VizInputs:
     sc = load_scenario(None)
     k = int(round(duration_s / dt_s)) + 1
@@ -130,14 +166,16 @@ def main() -> None:
     run_s, repeats, long_s = (3.0, 3, 60.0) if args.quick else (10.0, 5, 640.0)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        rows = bench_live(run_s, repeats, tmp) + bench_convert(long_s, tmp)
+        rows = bench_live(run_s, repeats, tmp) + bench_live_isolated(run_s, tmp)
+        rows += bench_convert(long_s, tmp)
         rows += bench_figures(long_s, tmp)
-    print(f"{'case':<62} {'seconds':>9} {'ratio':>7}")
+    print(f"{'case':<62} {'seconds':>11} {'ratio':>7}")
     for name, sec, ratio in rows:
-        print(f"{name:<62} {sec:9.3f} {ratio:7.3f}" if ratio else f"{name:<62} {sec:9.3f}")
-    live_ratio = rows[1][2]
-    verdict = "meets" if live_ratio <= 1.2 else "MISSES"
-    print(f"live-view overhead ratio {live_ratio:.3f}: {verdict} the ≤ 1.20 target")
+        line = f"{name:<62} {sec:11.6f}"
+        print(f"{line} {ratio:7.3f}" if ratio else line)
+    for label, ratio in (("end to end", rows[1][2]), ("engine + LiveView cost", rows[3][2])):
+        verdict = "meets" if ratio <= 1.2 else "MISSES"
+        print(f"live-view slow-down, {label}: {ratio:.3f} ({verdict} the ≤ 1.20 target)")
 
 
 if __name__ == "__main__":
