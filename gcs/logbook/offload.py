@@ -87,6 +87,10 @@ def _apply(lb: Logbook, call: tuple, decoder: FrameDecoder | None) -> None:
         lb.metadata(call[1], call[2])
     elif op == "a":
         lb.attachment(call[1], call[2], call[3], call[4])
+    elif op == "r":
+        from gcs.logbook.runlog import write_records  # RunLog's batched records
+
+        write_records(lb, call[1], call[2])
     elif op == "flush":
         lb.flush()
 
@@ -248,6 +252,12 @@ class LogbookProcess:
         """As `Logbook.run_info`."""
         self.metadata(RUN_METADATA_NAME, info.as_metadata())
         self.attachment(SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode())
+
+    def records(self, batch: list[tuple], decode: frozenset[str] | None) -> None:
+        """A batch of `RunLog` records, written by the child (`runlog.write_records`)."""
+        self._check_open()
+        self._calls.append(("r", batch, decode))
+        self._maybe_send()
 
     def flush(self) -> None:
         """Send what is queued and have the child close its open chunk."""

@@ -26,6 +26,9 @@ PLAN = "/plan"
 SWARM_POSES = "/swarm/poses"
 OBSTACLES = "/scene/obstacles"
 TRUTH_PREFIX = "/truth/"
+TRUTH_SWARM = "/truth/swarm"
+LINK_STATS = "/link/stats"
+RUN_RESULT = "/run/result"
 RAW_PREFIX = "/mavlink/"
 DECODED_PREFIX = "/decoded/"
 
@@ -78,3 +81,20 @@ def parse_raw_topic(topic: str) -> tuple[Direction, int, str] | None:
     if len(parts) != 3 or parts[0] not in ("in", "out") or not parts[1].isdigit():
         return None
     return Direction(parts[0]), int(parts[1]), parts[2]
+
+
+def datagram_topic(direction: Direction, sysid: int) -> str:
+    """Topic of whole datagrams from/to one vehicle: `/mavlink/<dir>/<sysid>` (each message is
+    one datagram, its frames concatenated bit-exact; the frames' names are in their headers)."""
+    _check_frame_key(direction, sysid, "DATAGRAM")
+    return f"{RAW_PREFIX}{direction.value}/{sysid}"
+
+
+def parse_datagram_topic(topic: str) -> tuple[Direction, int] | None:
+    """(direction, sysid) of a datagram topic, or None for any other topic."""
+    if not topic.startswith(RAW_PREFIX):
+        return None
+    parts = topic[len(RAW_PREFIX) :].split("/")
+    if len(parts) != 2 or parts[0] not in ("in", "out") or not parts[1].isdigit():
+        return None
+    return Direction(parts[0]), int(parts[1])

@@ -248,6 +248,30 @@ class Logbook:
             self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
             self._maybe_flush()
 
+    def raw(
+        self,
+        topic: str,
+        encoding: str,
+        data: bytes,
+        t_sim_ns: int,
+        t_wall_ns: int | None = None,
+        channel_metadata: Mapping[str, str] | None = None,
+    ) -> None:
+        """Log `data` as is on `topic` (schemaless, message encoding `encoding`, e.g. a whole
+        MAVLink datagram as `mavlink2`); `channel_metadata` is used when the channel is new."""
+        if not isinstance(topic, str) or not topic.startswith("/"):
+            raise LogError(f"topic {topic!r} must be a string starting with '/'")
+        if not isinstance(data, bytes):
+            raise LogError(f"raw data for {topic!r} must be bytes, got {type(data).__name__}")
+        t_sim = _ns(t_sim_ns, "t_sim_ns")
+        with self._lock:
+            self._check_open()
+            chan = self._channels.get(topic)
+            if chan is None:
+                chan = self._channel(topic, encoding, "", None, channel_metadata)
+            self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
+            self._maybe_flush()
+
     def estimate(
         self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray, **extra: Any
     ) -> None:
@@ -340,9 +364,16 @@ class Logbook:
             self._schemas[name] = sid
         return sid
 
-    def _channel(self, topic: str, encoding: str, schema_name: str, schema: bytes | None) -> int:
+    def _channel(
+        self,
+        topic: str,
+        encoding: str,
+        schema_name: str,
+        schema: bytes | None,
+        metadata: Mapping[str, str] | None = None,
+    ) -> int:
         sid = self._schema(schema_name, schema) if schema is not None else 0
-        chan = self._writer.register_channel(topic, encoding, sid)
+        chan = self._writer.register_channel(topic, encoding, sid, dict(metadata or {}))
         self._channels[topic] = chan
         self._seq[chan] = 0
         self._topic_of[chan] = topic

@@ -1,0 +1,171 @@
+"""`EngineLogObserver`: the in-process engine's steps logged as the frames the SITL would send.
+
+Per step k (t_us = k·Δt in µs), as in `gcs.sitl.fusion_process` and `vehicle_sim.process`:
+- in, from vehicle i (sysid i + 1): [measurement frames…, MQS_TICK_ACK]; a leader's
+  LOCAL_POSITION_NED + MQS_LEADER_HIGHER_ORDER, a follower's MQS_RELATIVE_STATE per
+  in-neighbour in `scenario.graph.in_neighbours[i]` order;
+- out, to vehicle i: [SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER, ODOMETRY,
+  MQS_TICK of step k + 1]; before step 0 each vehicle gets [MQS_TICK of step 0].
+Frames are encoded by `mavwire.codec` and packed by one pymavlink `MAVLink` per sender (sequence
+numbers advance as on the wire; unsigned, as the in-process engine has no key). The estimate,
+desired trajectory and truth of each step go to the `RunLog` too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gcs.engine import StepData
+from gcs.logbook.runlog import RunLog
+from gcs.logbook.topics import Direction
+from gcs.scenario import Scenario
+from mavwire import codec
+from mavwire.domain import (
+    LeaderMeasurement,
+    RelativeMeasurement,
+    Setpoint,
+    StateEstimate,
+    Tick,
+    TickAck,
+)
+from mavwire.generated import mqs as mav
+
+GCS_SYSID = 250
+GCS_COMPID = 190
+VEHICLE_COMPID = 1
+N_LEADERS = 3
+
+
+class EngineLogObserver:
+    """A `gcs.engine.RunObserver` writing each step to `log`; call `finish(result)` at the end
+    (closes the log with the result and the safety summary)."""
+
+    def __init__(
+        self,
+        log: RunLog,
+        scenario: Scenario,
+        *,
+        gcs_sysid: int = GCS_SYSID,
+        gcs_compid: int = GCS_COMPID,
+        log_truth: bool = True,
+    ) -> None:
+        self.log = log
+        self.sc = scenario
+        self.n = scenario.n_agents
+        self.orders = tuple(scenario.measured_orders)
+        self.dt_us = int(round(scenario.dt_s * 1e6))
+        self.nbr_ids: list[tuple[int, ...]] = [
+            tuple(j + 1 for j in nb) for nb in scenario.graph.in_neighbours
+        ]
+        self._vehicles = [
+            mav.MAVLink(None, srcSystem=i + 1, srcComponent=VEHICLE_COMPID) for i in range(self.n)
+        ]
+        self._gcs = mav.MAVLink(None, srcSystem=gcs_sysid, srcComponent=gcs_compid)
+        self.log_truth = log_truth
+        self._started = False
+
+    def _pack(self, link: mav.MAVLink, msgs: Sequence[mav.MAVLink_message]) -> bytes:
+        return b"".join(m.pack(link) for m in msgs)
+
+    def inbound(self, i: int, t_us: int, step: int, z: np.ndarray) -> bytes:
+        """Vehicle i's datagram of a step: its measurement z (n_orders, rows, 3) and the ack."""
+        aid = i + 1
+        if i < N_LEADERS:
+            msgs = codec.encode_leader_measurement(
+                LeaderMeasurement(aid, t_us, self.orders, z[:, 0, :])
+            )
+        else:
+            msgs = [
+                codec.encode_relative_measurement(
+                    RelativeMeasurement(aid, j, t_us, self.orders, z[:, r, :])
+                )
+                for r, j in enumerate(self.nbr_ids[i])
+            ]
+        msgs.append(codec.encode_tick_ack(TickAck(aid, step, t_us)))
+        return self._pack(self._vehicles[i], msgs)
+
+    def outbound(self, i: int, t_us: int, step: int, data: StepData) -> bytes:
+        """The fusion center's datagram to vehicle i: setpoint, own estimate, next tick."""
+        aid = i + 1
+        out = data.fusion
+        msgs = codec.encode_setpoint(Setpoint(aid, t_us, out.ref[i]))
+        msgs.append(
+            codec.encode_state_estimate(
+                StateEstimate(
+                    aid,
+                    t_us,
+                    out.fb_pos_m[i],
+                    out.fb_vel_m_s[i],
+                    out.p_diag[:, 0, i],
+                    out.p_diag[:, 1, i],
+                )  # fmt: skip
+            )
+        )
+        msgs.append(codec.encode_tick(Tick(step + 1, t_us + self.dt_us, self.dt_us, aid)))
+        return self._pack(self._gcs, msgs)
+
+    def on_step(self, data: StepData) -> None:
+        k = data.step
+        t_us = k * self.dt_us
+        t_ns = t_us * 1000
+        log = self.log
+        if not self._started:
+            self._started = True
+            for i in range(self.n):
+                tick = codec.encode_tick(Tick(k, t_us, self.dt_us, i + 1))
+                log.datagram(Direction.OUT, i + 1, self._pack(self._gcs, [tick]), t_ns)
+        for i in range(self.n):
+            z = data.measurements.get(i)
+            if z is not None:
+                log.datagram(Direction.IN, i + 1, self.inbound(i, t_us, k, z), t_ns)
+        log.estimate(k, t_ns, data.fusion.estimate, data.fusion.p_diag)
+        for i in range(self.n):
+            log.datagram(Direction.OUT, i + 1, self.outbound(i, t_us, k, data), t_ns)
+        log.desired(k, t_ns, data.desired, data.fusion.ref)
+        if self.log_truth:
+            log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s)
+
+    def finish(self, result: object = None) -> None:
+        """Close the log with the run's result (the engine's `RunResult`)."""
+        self.log.close(result)
+
+
+def run_logged(
+    scenario: Scenario,
+    trajectory,
+    path,
+    *,
+    argv: Sequence[str] = (),
+    waypoints_m: np.ndarray | None = None,
+    settle_s: float = 0.0,
+    offload: bool = False,
+    decode=None,
+    **run_kwargs,
+):
+    """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
+
+    The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
+    end, the result; an exception leaves a valid log marked aborted."""
+    from gcs.engine import n_steps_for, run_mission
+    from gcs.logbook.runinfo import RunInfo
+
+    n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
+    info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
+    with RunLog(path, offload=offload, decode=decode) as log:
+        log.start(
+            info,
+            dt_s=scenario.dt_s,
+            total_time_s=trajectory.total_time_s,
+            settle_s=settle_s,
+            n_steps=n_steps,
+            waypoints_m=waypoints_m,
+            noise_free=bool(run_kwargs.get("noise_free", False)),
+        )
+        observers = [*run_kwargs.pop("observers", ()), EngineLogObserver(log, scenario)]
+        result = run_mission(
+            scenario, trajectory, settle_s=settle_s, observers=observers, **run_kwargs
+        )
+        log.close(result)
+    return result

@@ -1,0 +1,357 @@
+"""`RunLog`: the one object both engines write a run's MCAP log through.
+
+Layout (topics in `topics`): every datagram into and out of the fusion center is one raw
+message on `/mavlink/<in|out>/<sysid>` (its frames concatenated, bit-exact, message encoding
+`mavlink2`; the frames' message names are in their headers, see `frames`); decoded frames are
+JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default);
+the estimate `x` (3, 4, N) and covariance diagonal one record per step on `/fc/estimate`
+(float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole swarm per step
+on `/truth/swarm`; link counters on `/link/stats`; the plan on `/plan` and in the `mqs.plan`
+metadata; the result and safety summary on `/run/result` and `/safety` at close.
+
+Cost: each call only appends a tuple (the arrays as bytes) to a list; batches go to the writer,
+in this process (`offload=False`) or in a child process (`offload=True`, `LogbookProcess`),
+which builds the JSON, decodes frames and writes MCAP off the fusion center's step. Log time is
+sim time (step · Δt in ns), publish time the wall time at the call.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.errors import LogError
+from gcs.logbook import topics
+from gcs.logbook.offload import LogbookProcess
+from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
+from gcs.logbook.topics import Direction
+from gcs.logbook.writer import Logbook
+
+PLAN_METADATA = "mqs.plan"
+DIALECT_MODULE = "mavwire.generated.mqs"
+DEFAULT_BATCH_RECORDS = 512
+DEFAULT_BATCH_INTERVAL_S = 0.05
+_DIR = {Direction.IN: "in", Direction.OUT: "out"}
+_DIRECTIONS = {"in": Direction.IN, "out": Direction.OUT}
+
+
+def _arrays(named: Mapping[str, np.ndarray]) -> dict[str, tuple[bytes, tuple[int, ...]]]:
+    """Arrays snapshotted as little-endian float64 bytes (cheap; exact)."""
+    return {
+        k: (np.ascontiguousarray(v, dtype="<f8").tobytes(), np.shape(v)) for k, v in named.items()
+    }
+
+
+class _FrameFields:
+    """Splits a datagram into decoded frames (pymavlink, the project's dialect)."""
+
+    def __init__(self) -> None:
+        from mavwire.generated import mqs as mav
+
+        self._mav_mod = mav
+        self._mav = mav.MAVLink(None)
+        self._mav.robust_parsing = True
+
+    def frames(self, data: bytes) -> list[tuple[str, dict[str, Any]]]:
+        m = self._mav
+        m.buf = bytearray()
+        m.buf_index = 0
+        m.expected_length = self._mav_mod.HEADER_LEN_V1 + 2
+        m.have_prefix_error = False
+        try:
+            msgs = m.parse_buffer(data) or []
+        except Exception:  # a datagram that does not parse is still logged raw
+            return []
+        out = []
+        for msg in msgs:
+            name = msg.get_type()
+            if name in ("BAD_DATA", "UNKNOWN") or name.startswith("UNKNOWN_"):
+                continue
+            out.append((name, msg.to_dict()))
+        return out
+
+
+_FIELDS: _FrameFields | None = None
+
+
+def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None) -> None:
+    """Write a batch of `RunLog` records to `lb` (in the caller's process or the child's).
+
+    `decode`: the message names whose frames also go to the decoded JSON topics (None: all).
+    """
+    global _FIELDS
+    for rec in batch:
+        op = rec[0]
+        if op == "d":
+            _, d, sysid, data, t_sim, t_wall = rec
+            direction = _DIRECTIONS[d]
+            lb.raw(
+                topics.datagram_topic(direction, sysid),
+                topics.RAW_ENCODING,
+                data,
+                t_sim,
+                t_wall,
+                {"direction": d, "sysid": str(sysid), "content": "one datagram per message"},
+            )
+            if decode is None or decode:
+                if _FIELDS is None:
+                    _FIELDS = _FrameFields()
+                for name, fields in _FIELDS.frames(data):
+                    if decode is None or name in decode:
+                        topic = topics.decoded_topic(direction, sysid, name)
+                        lb.json(topic, f"mavlink.{name}", fields, t_sim, t_wall)
+        elif op == "a":
+            _, topic, schema_name, step, t_sim, t_wall, arrays = rec
+            obj: dict[str, Any] = {"step": step, "t_s": t_sim * 1e-9}
+            for k, (buf, shape) in arrays.items():
+                obj[k] = np.frombuffer(buf, dtype="<f8").reshape(shape)
+            lb.json(topic, schema_name, obj, t_sim, t_wall)
+        elif op == "j":
+            _, topic, schema_name, obj, t_sim, t_wall = rec
+            lb.json(topic, schema_name, obj, t_sim, t_wall)
+        elif op == "m":
+            lb.metadata(rec[1], rec[2])
+        elif op == "t":
+            lb.attachment(rec[1], rec[2], rec[3], rec[4])
+        else:  # pragma: no cover - records are made only by RunLog
+            raise LogError(f"unknown run-log record {op!r}")
+
+
+def frame_sysid(data: bytes) -> int:
+    """Sender system id of a datagram's first frame (MAVLink 2 or 1), 0 if there is none."""
+    if len(data) >= 6 and data[0] == 0xFD:
+        return data[5]
+    if len(data) >= 4 and data[0] == 0xFE:
+        return data[3]
+    return 0
+
+
+class RunLog:
+    """One run's log. Use as a context manager, or call `close(result)`.
+
+    `path` must not exist. `offload=True` writes in a child process (the caller then pays only
+    for queueing); `decode` limits the decoded JSON topics to these message names (None: all;
+    empty: none). `wall_clock_ns` stamps publish times (injected for tests). Other keyword
+    arguments go to `Logbook` (chunk_size, flush_interval_s, compression, fsync).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        offload: bool = False,
+        decode: Collection[str] | None = None,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
+        batch_records: int = DEFAULT_BATCH_RECORDS,
+        batch_interval_s: float = DEFAULT_BATCH_INTERVAL_S,
+        **logbook_kwargs: Any,
+    ) -> None:
+        if not isinstance(batch_records, int) or batch_records < 1:
+            raise LogError(f"batch_records {batch_records!r} must be an integer >= 1")
+        if not batch_interval_s > 0:
+            raise LogError(f"batch_interval_s {batch_interval_s!r} must be > 0 seconds")
+        self.path = Path(path)
+        self._decode = None if decode is None else frozenset(decode)
+        self._sink: Logbook | LogbookProcess
+        if offload:
+            self._sink = LogbookProcess(self.path, **logbook_kwargs)
+        else:
+            self._sink = Logbook(self.path, wall_clock=lambda: wall_clock_ns() * 1e-9,
+                                 **logbook_kwargs)  # fmt: skip
+        self._clock = wall_clock_ns
+        self._batch: list[tuple] = []
+        self._batch_max = batch_records
+        self._interval_ns = int(batch_interval_s * 1e9)
+        self._last_ns = time.monotonic_ns()
+        self._closed = False
+        self._dt_ns = 0
+        self._peer_sysid: dict[Any, int] = {}
+        self.counts: dict[str, int] = {"datagrams_in": 0, "datagrams_out": 0, "steps": 0}
+
+    # -- lifecycle ----------------------------------------------------------------------
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc is None:
+            self.close()
+        else:
+            self.close(status="aborted", error=f"{exc_type.__name__}: {exc}")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def start(
+        self,
+        info: RunInfo,
+        *,
+        dt_s: float,
+        total_time_s: float,
+        settle_s: float,
+        n_steps: int,
+        waypoints_m: np.ndarray | None = None,
+        noise_free: bool = False,
+        extra: Mapping[str, str] | None = None,
+    ) -> None:
+        """Run metadata (scenario text, seed, versions, argv, key fingerprint) and the plan.
+
+        Floats are written as `repr`, which parses back to the same double: replay rebuilds
+        the trajectory from them bit for bit.
+        """
+        self._check_open()
+        if not dt_s > 0:
+            raise LogError(f"dt_s {dt_s!r} must be > 0 seconds")
+        self._dt_ns = int(round(dt_s * 1e9))
+        plan = {
+            "dt_s": repr(float(dt_s)),
+            "total_time_s": repr(float(total_time_s)),
+            "settle_s": repr(float(settle_s)),
+            "n_steps": str(int(n_steps)),
+            "noise_free": str(bool(noise_free)).lower(),
+            **dict(extra or {}),
+        }
+        self._push(("m", RUN_METADATA_NAME, info.as_metadata()))
+        self._push(("t", SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode(), 0))
+        self._push(("m", PLAN_METADATA, plan))
+        obj: dict[str, Any] = {
+            "total_time_s": float(total_time_s),
+            "settle_s": float(settle_s),
+            "dt_s": float(dt_s),
+            "n_steps": int(n_steps),
+        }
+        if waypoints_m is not None:
+            obj["waypoints_m"] = np.asarray(waypoints_m, dtype=float).tolist()
+        self._push(("j", topics.PLAN, "mqs.Plan", obj, 0, self._clock()))
+        self.flush()
+
+    def close(self, result: Any = None, status: str = "complete", error: str = "") -> None:
+        """Write the result (a `RunResult` or its dict) and safety summary; close the file."""
+        if self._closed:
+            return
+        try:
+            if result is not None:
+                d = result.to_dict() if hasattr(result, "to_dict") else dict(result)
+                t_end = max(int(d.get("steps_run", 1)) - 1, 0) * self._dt_ns
+                now = self._clock()
+                self._push(("j", topics.RUN_RESULT, "mqs.RunResult", d, t_end, now))
+                safety = {"safety": d.get("safety"), "first_violation": d.get("first_violation"),
+                          "feasible": d.get("feasible")}  # fmt: skip
+                self._push(("j", topics.SAFETY, "mqs.Safety", safety, t_end, now))
+            self.flush()
+        finally:
+            self._closed = True
+            self._sink.close(status, error)
+
+    # -- what both engines write ----------------------------------------------------------
+
+    def datagram(
+        self,
+        direction: Direction,
+        sysid: int,
+        data: bytes,
+        t_sim_ns: int,
+        t_wall_ns: int | None = None,
+    ) -> None:
+        """One datagram in or out of the fusion center; `sysid` is the vehicle at the other end.
+
+        `data` must not be mutated afterwards (bytes are immutable; a bytearray is copied)."""
+        d = _DIR.get(direction)
+        if d is None:
+            raise LogError(f"datagram direction {direction!r} is not a Direction (IN or OUT)")
+        if type(data) is not bytes:
+            if not isinstance(data, bytearray | memoryview):
+                raise LogError(f"datagram data must be bytes, got {type(data).__name__}")
+            data = bytes(data)
+        if type(sysid) is not int or not 0 <= sysid <= 255:
+            raise LogError(f"datagram sysid {sysid!r} is not a MAVLink system id 0..255")
+        if type(t_sim_ns) is not int or t_sim_ns < 0:
+            raise LogError(f"datagram t_sim_ns {t_sim_ns!r} must be an integer >= 0 ns")
+        self.counts["datagrams_" + d] += 1
+        self._push(
+            ("d", d, sysid, data, t_sim_ns, self._clock() if t_wall_ns is None else t_wall_ns)
+        )
+
+    def estimate(self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray) -> None:
+        """The filter's posterior `x` (3, 4, N) and covariance diagonal (3, 4, N) of a step."""
+        self.counts["steps"] += 1
+        rec = ("a", topics.ESTIMATE, "mqs.Estimate", int(step), int(t_sim_ns), self._clock(),
+               _arrays({"x": x, "p_diag": p_diag}))  # fmt: skip
+        self._push(rec)
+        if time.monotonic_ns() - self._last_ns >= self._interval_ns:
+            self.flush()
+
+    def desired(self, step: int, t_sim_ns: int, pos_m: np.ndarray, ref: np.ndarray) -> None:
+        """The planned desired positions (N, 3) and the setpoints sent (N, 5, 3), ENU."""
+        rec = ("a", topics.DESIRED, "mqs.Desired", int(step), int(t_sim_ns), self._clock(),
+               _arrays({"pos_m": pos_m, "ref": ref}))  # fmt: skip
+        self._push(rec)
+
+    def truth(
+        self,
+        step: int,
+        t_sim_ns: int,
+        derivs: np.ndarray,
+        rotor_speed_rad_s: np.ndarray | None = None,
+    ) -> None:
+        """Ground truth of every vehicle (N, 4, 3) position … jerk ENU, and rotor speeds (N, 4)."""
+        named = {"derivs": derivs}
+        if rotor_speed_rad_s is not None:
+            named["rotor_speed_rad_s"] = rotor_speed_rad_s
+        rec = ("a", topics.TRUTH_SWARM, "mqs.SwarmTruth", int(step), int(t_sim_ns),
+               self._clock(), _arrays(named))  # fmt: skip
+        self._push(rec)
+
+    def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
+        """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record
+        is what `inspect` reports (signing rejections, bad CRCs, ...)."""
+        obj = {}
+        for sysid, st in stats.items():
+            obj[str(int(sysid))] = asdict(st) if is_dataclass(st) else dict(st)
+        self._push(("j", topics.LINK_STATS, "mqs.LinkStats", obj, int(t_sim_ns), self._clock()))
+
+    def link_observer(self, sim_time_ns: Callable[[], int]) -> Callable[[str, bytes, Any], None]:
+        """An observer for `mavwire.link.Link(observer=...)`: logs each datagram at the sim time
+        `sim_time_ns()` returns; the vehicle's sysid comes from inbound frame headers and is
+        remembered by address for outbound datagrams."""
+
+        def observe(direction: str, data: bytes, peer: Any) -> None:
+            if direction == "in":
+                sysid = frame_sysid(data)
+                if sysid:
+                    self._peer_sysid[peer] = sysid
+                self.datagram(Direction.IN, sysid, data, sim_time_ns())
+            else:
+                self.datagram(Direction.OUT, self._peer_sysid.get(peer, 0), data, sim_time_ns())
+
+        return observe
+
+    def flush(self) -> None:
+        """Hand the queued records to the writer now."""
+        self._check_open()
+        if self._batch:
+            batch, self._batch = self._batch, []
+            if isinstance(self._sink, LogbookProcess):
+                self._sink.records(batch, self._decode)
+            else:
+                write_records(self._sink, batch, self._decode)
+        self._last_ns = time.monotonic_ns()
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise LogError(f"run log {self.path} is closed; nothing more can be written")
+
+    def _push(self, rec: tuple) -> None:
+        if self._closed:
+            self._check_open()
+        self._batch.append(rec)
+        if len(self._batch) >= self._batch_max:
+            self.flush()
