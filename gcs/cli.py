@@ -69,8 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"mqs {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     from gcs import cli_mission
+    from gcs.sitl import cli as sitl_cli
 
     cli_mission.register(sub)
+    sitl_cli.register(sub)
     scenario = sub.add_parser("scenario", help="inspect scenario files")
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION")
     scenario.set_defaults(handler=lambda _args: scenario.print_help() or 0)

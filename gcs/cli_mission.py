@@ -95,13 +95,20 @@ def format_plan(sc: Scenario, plan: MissionPlan) -> str:
 
 
 def format_run(sc: Scenario, run: RunResult) -> str:
-    s = run.safety
+    return format_run_dict(sc, run.to_dict())
+
+
+def format_run_dict(sc: Scenario, run: dict) -> str:
+    """The run summary table, from `RunResult.to_dict()` (both engines produce it)."""
+    s = run["safety"]
     delta = sc.safety.delta_m
     wmax = sc.safety.omega_max_rad_s
+    eps = sc.safety.vehicle_radius_m
+    sim_s = run["steps_run"] * run["dt_s"]
     lines = [
-        f"flew T = {run.total_time_s:.3f} s: {run.steps_run}/{run.n_steps} steps of "
-        f"{run.dt_s:g} s in {run.wall_time_s:.2f} s wall "
-        f"({run.sim_time_s / max(run.wall_time_s, 1e-9):.0f}× real time)",
+        f"flew T = {run['total_time_s']:.3f} s: {run['steps_run']}/{run['n_steps']} steps of "
+        f"{run['dt_s']:g} s in {run['wall_time_s']:.2f} s wall "
+        f"({sim_s / max(run['wall_time_s'], 1e-9):.1f}× real time)",
         "",
         " agent  role      max ‖r−r_d‖ (m)  max ω_r (rad/s)  max ‖r̂−r‖ (m)  rms ‖r̂−r‖ (m)",
     ]
@@ -109,23 +116,28 @@ def format_run(sc: Scenario, run: RunResult) -> str:
         role = "leader" if i < 3 else "follower"
         lines.append(
             f" {i + 1:5d}  {role:8s}  {s['max_tracking_error_m'][i]:15.4f}  "
-            f"{s['max_rotor_speed_rad_s'][i]:15.1f}  {run.max_estimation_error_m[i]:13.4f}  "
-            f"{run.rms_estimation_error_m[i]:13.4f}"
+            f"{s['max_rotor_speed_rad_s'][i]:15.1f}  {run['max_estimation_error_m'][i]:13.4f}  "
+            f"{run['rms_estimation_error_m'][i]:13.4f}"
         )
+    v = run["first_violation"]
+    if run["feasible"]:
+        verdict = "safe: yes"
+    elif v is not None:
+        who = f"agent {v['agent_id']}" if v["agent_id"] else "swarm"
+        verdict = (
+            f"safe: NO — first violation: {v['condition']} by {who} at t = {v['t_s']:.2f} s "
+            f"(value {v['value']:.6g}, limit {v['limit']:.6g}) {v['detail']}"
+        )
+    else:
+        verdict = "safe: run incomplete"
     lines += [
         f" limits            δ = {delta:<12g}  ω_max = {wmax:<9g}",
         "",
-        f"min inter-agent distance {s['min_separation_m']:.3f} m "
-        f"(limit 2ε = {2 * sc.safety.vehicle_radius_m:.3f} m)",
-        f"min obstacle clearance   {s['min_obstacle_clearance_m']:.3f} m "
-        f"(limit ε = {sc.safety.vehicle_radius_m:.3f} m)",
+        f"min inter-agent distance {s['min_separation_m']:.3f} m (limit 2ε = {2 * eps:.3f} m)",
+        f"min obstacle clearance   {s['min_obstacle_clearance_m']:.3f} m (limit ε = {eps:.3f} m)",
         f"min σ_min(Q)·d_min       {s['min_certificate_m']:.3f} m "
-        f"(limit 2(δ+ε) = {2 * (delta + sc.safety.vehicle_radius_m):.3f} m)",
-        "safe: yes"
-        if run.feasible
-        else f"safe: NO — first violation: {run.first_violation.describe()}"
-        if run.first_violation
-        else "safe: run incomplete",
+        f"(limit 2(δ+ε) = {2 * (delta + eps):.3f} m)",
+        verdict,
     ]
     return "\n".join(lines)
 
@@ -139,6 +151,49 @@ def cmd_plan(args: argparse.Namespace) -> int:
     else:
         print(format_plan(sc, plan))
     return 0 if plan.total_time_s is not None else 1
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    if args.engine == "sitl":
+        return cmd_run_sitl(args)
+    return cmd_run_fast(args)
+
+
+def cmd_run_sitl(args: argparse.Namespace) -> int:
+    from gcs.sitl.launcher import launch_sitl
+    from mavwire.signing import SigningKey
+
+    sc = load_scenario(args.scenario)
+    prog = Progress(enabled=not args.json)
+    plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+    if plan.total_time_s is None:
+        print(format_plan(sc, plan))
+        return 1
+    if args.no_signing:
+        key = None
+    elif args.key_file:
+        key = SigningKey.from_file(args.key_file)
+    else:
+        key = SigningKey.generate()
+    if not args.json:
+        print(format_plan(sc, plan))
+        print()
+        sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
+        print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, lockstep, {sig}")
+    out = launch_sitl(
+        sc,
+        plan.total_time_s,
+        key=key,
+        progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
+    )
+    run = out.summary["run"]
+    if args.json:
+        print(json.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"]}))
+    else:
+        print(format_run_dict(sc, run))
+        lost = [i for i, ls in out.summary["links"].items() if ls["lost_at_step"] is not None]
+        print("vehicles lost: " + (", ".join(lost) if lost else "none"))
+    return 0 if run["feasible"] else 1
 
 
 def cmd_run_fast(args: argparse.Namespace) -> int:
@@ -186,9 +241,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_time_arg(run)
     run.add_argument(
         "--engine",
-        choices=["fast"],
-        default="fast",
-        help="fast: the in-process engine (one process, same models and numbers)",
+        choices=["sitl", "fast"],
+        default="sitl",
+        help="sitl (default): a fusion-center process and one process per vehicle over "
+        "MAVLink 2 on loopback, in lockstep; fast: the in-process engine (same models and "
+        "numbers, one process)",
     )
+    run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
+    run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
-    run.set_defaults(handler=cmd_run_fast)
+    run.set_defaults(handler=cmd_run)

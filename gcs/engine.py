@@ -29,7 +29,7 @@ from gcs.scenario import Scenario
 from mavwire.codec import to_wire_precision
 from vehicle_sim.controller import ControlOutput
 from vehicle_sim.dynamics import output_derivatives
-from vehicle_sim.onboard import act, sense
+from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.state import EULER, hover_state
 
 N_LEADERS = 3
@@ -133,11 +133,6 @@ class RunResult:
             "wall_time_s": self.wall_time_s,
             "speed_vs_real_time": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
         }
-
-
-def vehicle_generators(seed: int, n_agents: int) -> list[np.random.Generator]:
-    """One generator per vehicle from the scenario seed (docs/conventions.md)."""
-    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n_agents)]
 
 
 def n_steps_for(total_time_s: float, dt_s: float, settle_s: float) -> int:
@@ -319,7 +314,7 @@ def run_mission(
             x = x_next
             steps_run = k + 1
         if stop or k + 1 - block0 == block_steps or k + 1 == n_steps:
-            hit = _monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
+            hit = monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
             block0 = steps_run
             if progress is not None:
                 progress(steps_run, n_steps)
@@ -353,7 +348,7 @@ def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) ->
     return {i: meas[:, list(rows), :] for i, rows in enumerate(fusion.rows)}
 
 
-def _monitor_block(
+def monitor_block(
     scenario: Scenario,
     monitor: SafetyMonitor,
     series: RunSeries,

@@ -21,6 +21,12 @@ from vehicle_sim.params import QuadParams
 from vehicle_sim.sensors import draw_disturbance, measure_absolute, measure_relative
 
 
+def vehicle_generators(seed: int, n_agents: int) -> list[np.random.Generator]:
+    """One generator per vehicle from the scenario seed (docs/conventions.md); a vehicle
+    process keeps `vehicle_generators(seed, N)[agent_id - 1]`."""
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n_agents)]
+
+
 def sense(
     own_truth: np.ndarray,
     neighbour_truth: np.ndarray | None,

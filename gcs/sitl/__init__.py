@@ -1,0 +1,1 @@
+"""Multi-process SITL: the fusion-center process, the launcher, their CLI."""

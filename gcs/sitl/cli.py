@@ -1,0 +1,200 @@
+"""`mqs vehicle` and `mqs gcs`: the two kinds of SITL process, runnable on their own hosts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+from gcs.errors import MqsError
+from gcs.scenario import Scenario, load_scenario
+
+KEY_ENV = "MQS_SIGNING_KEY"
+
+
+def parse_addr(text: str) -> tuple[str, int]:
+    """argparse type: HOST:PORT."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(
+            f"expected HOST:PORT with a port in 1..65535, got {text!r}"
+        )
+    return host, int(port)
+
+
+def parse_ports(text: str) -> list[int]:
+    """argparse type: comma-separated UDP ports."""
+    try:
+        ports = [int(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ports, got {text!r}") from None
+    if any(not 0 < p < 65536 for p in ports):
+        raise argparse.ArgumentTypeError(f"ports must be in 1..65535, got {text!r}")
+    return ports
+
+
+def parse_xyz(text: str) -> tuple[float, float, float]:
+    """argparse type: X,Y,Z in metres (ENU)."""
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres, got {text!r}") from None
+    if not all(np.isfinite((x, y, z))):
+        raise argparse.ArgumentTypeError(f"X,Y,Z must be finite, got {text!r}")
+    return x, y, z
+
+
+def signing_key(args: argparse.Namespace):
+    """The run's key: --key-file, else $MQS_SIGNING_KEY, else none with --no-signing."""
+    from mavwire.signing import SigningKey
+
+    if args.no_signing:
+        return None
+    if args.key_file:
+        return SigningKey.from_file(args.key_file)
+    if os.environ.get(KEY_ENV):
+        return SigningKey.from_env(KEY_ENV)
+    raise MqsError(
+        f"MAVLink 2 signing is on by default: give --key-file FILE or set {KEY_ENV} "
+        "(64 hex digits), or pass --no-signing"
+    )
+
+
+def add_signing_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key-file", metavar="FILE", help=f"signing key file (default: ${KEY_ENV})")
+    p.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
+
+
+def start_position(scenario: Scenario, agent_id: int) -> tuple[float, float, float]:
+    """Where agent `agent_id` starts: its place in the planned configuration at t = 0."""
+    from gcs.planning.plan import plan_for_time, plan_path
+
+    traj = plan_for_time(plan_path(scenario), scenario, 1.0).trajectory
+    lead0 = traj.leader_reference(0.0)[:, 0, :]  # (3 axes, 3 leaders)
+    pos = np.asarray(scenario.formation.H)[agent_id - 1] @ lead0.T
+    return float(pos[0]), float(pos[1]), float(pos[2])
+
+
+def cmd_vehicle(args: argparse.Namespace) -> int:
+    from vehicle_sim.process import VehicleConfig, run_vehicle
+
+    sc = load_scenario(args.scenario)
+    n = sc.n_agents
+    if not 1 <= args.sysid <= n:
+        raise MqsError(f"--sysid {args.sysid} is not an agent of {sc.source} (valid: 1..{n})")
+    if len(args.truth_ports) != n:
+        raise MqsError(
+            f"--truth-ports lists {len(args.truth_ports)} ports; the scenario has {n} vehicles"
+        )
+    i = args.sysid - 1
+    graph = sc.graph
+    cfg = VehicleConfig(
+        agent_id=args.sysid,
+        n_agents=n,
+        in_neighbour_ids=tuple(j + 1 for j in graph.in_neighbours[i]),
+        out_neighbour_ids=tuple(a + 1 for a, nbrs in enumerate(graph.in_neighbours) if i in nbrs),
+        params=sc.quad,
+        gains=sc.gains,
+        yaw_gains=sc.yaw_gains,
+        snap_feedforward=sc.snap_feedforward,
+        dt_s=sc.dt_s,
+        orders=sc.measured_orders,
+        measurement_sigma=sc.noise.measurement_sigma,
+        disturbance_sigma_m_s2=sc.noise.disturbance_accel_sigma_m_s2,
+        seed=sc.seed,
+        start_pos_m=args.start or start_position(sc, args.sysid),
+        gcs_addr=args.gcs,
+        truth_addrs={j + 1: (args.host, p) for j, p in enumerate(args.truth_ports)},
+        truth_log_addr=args.truth_log,
+        bind_host=args.host,
+        key=signing_key(args),
+        setpoint_timeout_s=args.setpoint_timeout,
+    )
+    return run_vehicle(cfg)
+
+
+def cmd_gcs(args: argparse.Namespace) -> int:
+    from gcs.cli_mission import format_run
+    from gcs.mission import plan_mission
+    from gcs.planning.plan import plan_for_time
+    from gcs.sitl.fusion_process import FusionCenterProcess
+
+    sc = load_scenario(args.scenario)
+    plan = plan_mission(sc, args.total_time)
+    if plan.total_time_s is None:
+        raise MqsError(f"no feasible total time for {sc.source}: {plan.tstar.reason}")
+    traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
+    fc = FusionCenterProcess(
+        sc,
+        traj,
+        host=args.host,
+        port=args.port,
+        truth_log_port=args.truth_log_port,
+        key=signing_key(args),
+        settle_s=args.settle,
+        step_timeout_s=args.step_timeout,
+    )
+    try:
+        if not args.quiet:
+            print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
+        run = fc.run()
+    finally:
+        fc.close()
+    summary = {
+        "run": run.result.to_dict(),
+        "links": {
+            i: {
+                "steps_acked": ls.steps_acked,
+                "steps_missed": ls.steps_missed,
+                "lost_at_step": ls.lost_at_step,
+            }
+            for i, ls in run.links.items()
+        },
+        "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
+    }
+    if args.result:
+        np.savez(args.result, estimates=run.estimates, setpoints=run.setpoints, truth=run.truth)
+    if args.summary:
+        with open(args.summary, "w") as fh:
+            json.dump(summary, fh)
+    if not args.quiet:
+        print(format_run(sc, run.result))
+    return 0 if run.result.feasible else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    v = sub.add_parser("vehicle", help="run one simulated quadcopter (a SITL vehicle process)")
+    v.add_argument("--sysid", type=int, required=True, help="agent id = MAVLink system id")
+    v.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
+    v.add_argument("--gcs", type=parse_addr, default=("127.0.0.1", 14560), metavar="HOST:PORT",
+                   help="the fusion center's UDP address (default 127.0.0.1:14560)")  # fmt: skip
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    v.add_argument("--truth-ports", type=parse_ports, required=True, metavar="P1,P2,…",
+                   help="truth-channel UDP port of every vehicle, in agent order")  # fmt: skip
+    v.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
+                   help="evaluation port recording truth (never read by the filter)")  # fmt: skip
+    v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
+                   help="start position, m ENU (default: its planned place at t=0)")  # fmt: skip
+    v.add_argument("--setpoint-timeout", type=float, default=2.0, metavar="S",
+                   help="hold position after this many seconds without setpoints")  # fmt: skip
+    add_signing_args(v)
+    v.set_defaults(handler=cmd_vehicle)
+
+    g = sub.add_parser("gcs", help="run the fusion center (a SITL ground-station process)")
+    g.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
+    g.add_argument("--T", dest="total_time", type=float, metavar="SECONDS",
+                   help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
+    g.add_argument("--settle", type=float, default=0.0, metavar="S",
+                   help="extra hover time after the trajectory")  # fmt: skip
+    g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
+    g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
+    g.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
+                   help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
+    g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
+    g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
+    g.add_argument("--quiet", action="store_true", help="print nothing")
+    add_signing_args(g)
+    g.set_defaults(handler=cmd_gcs)

@@ -1,0 +1,272 @@
+"""The fusion-center process: one UDP port for the whole swarm, lockstep, the shared filter.
+
+Per step k it gathers every vehicle's measurement datagram of step k (each ends with
+MQS_TICK_ACK), puts the rows that arrived into the filter (`gcs.fusion.FusionCenter`, the same
+object the in-process engine runs), and answers every vehicle with its setpoint, its own
+estimate (ODOMETRY) and the tick of step k+1. A vehicle silent for `step_timeout_s` is marked
+lost; the run goes on with the rows that still arrive.
+
+Ground truth reaches this process only on a separate evaluation port (`truth_log`), which the
+filter never reads: it feeds the safety monitors and the log, as an observer of the run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
+from gcs.fusion import FusionCenter
+from gcs.planning.trajectory import LeaderTrajectory
+from gcs.safety import SafetyMonitor, certificate_margin_m, reference_min_distance_m
+from gcs.scenario import Scenario
+from mavwire import codec
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Setpoint, StateEstimate, Tick
+from mavwire.endpoint import UdpEndpoint
+from mavwire.inbox import decode_inbound
+from mavwire.link import Link, PeerStats
+from mavwire.signing import SigningKey
+
+GCS_SYSID = 250
+GCS_COMPID = 190
+
+
+@dataclass
+class LinkState:
+    """What the fusion center knows of one vehicle's link."""
+
+    agent_id: int
+    last_heard_wall_s: float = 0.0
+    datagrams: int = 0
+    steps_acked: int = 0
+    steps_missed: int = 0
+    lost_at_step: int | None = None
+
+
+@dataclass
+class SitlRun:
+    """The fusion center's record of a lockstep run (estimates and setpoints per step, and the
+    evaluation truth) plus per-vehicle link state."""
+
+    result: RunResult
+    estimates: np.ndarray  # (K, 3, 4, N)
+    setpoints: np.ndarray  # (K, N, 5, 3)
+    truth: np.ndarray  # (K, N, 4, 3), NaN where a truth frame never came
+    links: dict[int, LinkState] = field(default_factory=dict)
+    peer_stats: dict[str, PeerStats] = field(default_factory=dict)
+
+
+class FusionCenterProcess:
+    """Owns the sockets and the loop; `run()` flies the mission in lockstep."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        trajectory: LeaderTrajectory,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        truth_log_port: int = 0,
+        key: SigningKey | None = None,
+        settle_s: float = 0.0,
+        connect_timeout_s: float = 60.0,
+        step_timeout_s: float = 5.0,
+        observer: Callable[[str, bytes, tuple], None] | None = None,
+    ) -> None:
+        self.sc = scenario
+        self.traj = trajectory
+        self.n = scenario.n_agents
+        self.n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
+        self.dt_us = int(round(scenario.dt_s * 1e6))
+        self.link = Link(UdpEndpoint(host, port), GCS_SYSID, GCS_COMPID, key, observer=observer)
+        self.truth_link = Link(UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key)
+        self.connect_timeout_s = connect_timeout_s
+        self.step_timeout_s = step_timeout_s
+        self.fusion = FusionCenter(scenario, trajectory, self.n_steps)
+        self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
+        self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
+        self.truth = np.full((self.n_steps, self.n, 4, 3), np.nan)
+        self.w2 = np.full((self.n_steps, self.n, 4), np.nan)
+
+    @property
+    def port(self) -> int:
+        return self.link.endpoint.port
+
+    @property
+    def truth_log_port(self) -> int:
+        return self.truth_link.endpoint.port
+
+    def close(self) -> None:
+        self.link.close()
+        self.truth_link.close()
+
+    # --- evaluation channel ----------------------------------------------------------------
+
+    def _drain_truth(self) -> None:
+        for inbound in self.truth_link.receive():
+            kind = inbound.msg.get_type()
+            i = inbound.sysid - 1
+            if not 0 <= i < self.n:
+                continue
+            if kind == "MQS_TRUTH":
+                t = codec.decode_truth(inbound.msg)
+                k = t.t_us // self.dt_us
+                if 0 <= k < self.n_steps:
+                    self.truth[k, i] = t.derivs
+            elif kind == "ACTUATOR_OUTPUT_STATUS":
+                k = inbound.msg.time_usec // self.dt_us
+                if 0 <= k < self.n_steps:
+                    self.w2[k, i] = inbound.msg.actuator[:4]
+
+    # --- the lockstep loop -----------------------------------------------------------------
+
+    def wait_for_vehicles(self) -> None:
+        """Block until every vehicle's HEARTBEAT arrived (their addresses are then known)."""
+        deadline = time.monotonic() + self.connect_timeout_s
+        heard: set[int] = set()
+        while heard != set(self.links):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = sorted(set(self.links) - heard)
+                raise TimeoutError(
+                    f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s"
+                )
+            self.link.wait(min(left, 0.1))
+            for inbound in self.link.receive():
+                if inbound.msg.get_type() == "HEARTBEAT" and inbound.sysid in self.links:
+                    heard.add(inbound.sysid)
+                    self.links[inbound.sysid].last_heard_wall_s = time.monotonic()
+
+    def _send_tick(self, agent_id: int, k: int, extra: list) -> None:
+        tick = codec.encode_tick(Tick(k, k * self.dt_us, self.dt_us, agent_id))
+        self.link.send_to(agent_id, [*extra, tick])
+
+    def _gather(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Measurements of step k until every live vehicle acked it (or the step times out)."""
+        y, mask = self.fusion.empty_measurements()
+        t_us = k * self.dt_us
+        waiting = {i for i, ls in self.links.items() if ls.lost_at_step is None}
+        deadline = time.monotonic() + self.step_timeout_s
+        while waiting:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                for i in waiting:
+                    ls = self.links[i]
+                    ls.steps_missed += 1
+                    ls.lost_at_step = k
+                break
+            if not self.link.wait(min(left, 0.5)):
+                continue
+            frames = self.link.receive()
+            now = time.monotonic()
+            for inbound, obj in decode_inbound(frames).items:
+                ls = self.links.get(inbound.sysid)
+                if ls is None:
+                    continue
+                ls.last_heard_wall_s = now
+                if isinstance(obj, LeaderMeasurement) and obj.t_us == t_us:
+                    i = obj.agent_id - 1
+                    if i < 3 and obj.orders == self.sc.measured_orders:
+                        self.fusion.put(y, mask, i, obj.values[:, None, :])
+                elif isinstance(obj, RelativeMeasurement) and obj.t_us == t_us:
+                    row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
+                    if row is not None and obj.orders == self.sc.measured_orders:
+                        y[:, :, row] = obj.values.T
+                        mask[row] = True
+                elif type(obj).__name__ == "TickAck" and obj.step == k:
+                    ls.steps_acked += 1
+                    waiting.discard(obj.agent_id)
+        return y, mask
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> SitlRun:
+        n, n_steps = self.n, self.n_steps
+        est = np.zeros((n_steps, 3, 4, n))
+        sps = np.zeros((n_steps, n, 5, 3))
+        self.wait_for_vehicles()
+        wall0 = time.perf_counter()
+        for i in self.links:
+            self._send_tick(i, 0, [])
+        for k in range(n_steps):
+            y, mask = self._gather(k)
+            out = self.fusion.step(k, y, mask)
+            est[k] = out.estimate
+            sps[k] = out.ref
+            t_us = k * self.dt_us
+            for i, ls in self.links.items():
+                if ls.lost_at_step is not None:
+                    continue
+                a = i - 1
+                frames = codec.encode_setpoint(Setpoint(i, t_us, out.ref[a]))
+                frames.append(
+                    codec.encode_state_estimate(
+                        StateEstimate(
+                            i,
+                            t_us,
+                            out.fb_pos_m[a],
+                            out.fb_vel_m_s[a],
+                            out.p_diag[:, 0, a],
+                            out.p_diag[:, 1, a],
+                        )
+                    )
+                )
+                self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+            self._drain_truth()
+            if progress is not None and (k % 500 == 0 or k == n_steps - 1):
+                progress(k + 1, n_steps)
+        wall = time.perf_counter() - wall0
+        deadline = time.monotonic() + 5.0
+        while np.isnan(self.w2).any() and time.monotonic() < deadline:
+            self.truth_link.wait(0.05)
+            self._drain_truth()
+        return SitlRun(
+            result=self._evaluate(est, wall),
+            estimates=est,
+            setpoints=sps,
+            truth=self.truth.copy(),
+            links=self.links,
+            peer_stats={f"{a[0]}:{a[1]}": s for a, s in self.link.peer_addresses.items()},
+        )
+
+    def _evaluate(self, est: np.ndarray, wall_s: float) -> RunResult:
+        """The same safety monitors as the in-process engine, on the evaluation channel."""
+        sc, n, n_steps = self.sc, self.n, self.n_steps
+        t_all = np.arange(n_steps) * sc.dt_s
+        h = np.asarray(sc.formation.H)
+        series = RunSeries.allocate(n_steps, n)
+        series.t_s[:] = t_all
+        series.pos_desired_m[:] = np.einsum("nl,kal->kna", h, self.fusion.lead_all[:, :, 0, :])
+        d_min = reference_min_distance_m(sc.ref_xy_m)
+        series.certificate_m[:] = certificate_margin_m(
+            self.traj.q_derivatives_many(t_all)[:, 0], d_min
+        )
+        series.pos_true_m[:] = np.nan_to_num(self.truth[:, :, 0, :], nan=np.inf)
+        series.pos_est_m[:] = est[:, :, 0, :].transpose(0, 2, 1)
+        w2 = np.nan_to_num(self.w2, nan=0.0)
+        monitor = SafetyMonitor(
+            n_agents=n,
+            delta_m=sc.safety.delta_m,
+            omega_max_rad_s=sc.safety.omega_max_rad_s,
+            vehicle_radius_m=sc.safety.vehicle_radius_m,
+            d_min_m=d_min,
+        )
+        singular = np.zeros((n_steps, n), dtype=bool)
+        for a in range(0, n_steps, 250):
+            monitor_block(sc, monitor, series, w2, singular, a, min(a + 250, n_steps))
+        series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
+        err = series.estimation_error_m
+        return RunResult(
+            total_time_s=self.traj.total_time_s,
+            dt_s=sc.dt_s,
+            n_steps=n_steps,
+            steps_run=n_steps,
+            noise_free=False,
+            first_violation=monitor.first,
+            safety=monitor.summary(),
+            wall_time_s=wall_s,
+            max_estimation_error_m=err.max(axis=0).tolist(),
+            rms_estimation_error_m=np.sqrt((err**2).mean(axis=0)).tolist(),
+            series=series,
+        )

@@ -1,0 +1,153 @@
+"""`mqs run` for the multi-process SITL: plan, start the fusion center and N vehicle processes,
+supervise them, tear everything down, summarise.
+
+Every child is started by this process and ended by it: on completion, on Ctrl-C, or as soon as
+any child dies early. The signing key reaches children through the environment
+(MQS_SIGNING_KEY), never a command line; logs keep only its fingerprint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gcs.errors import MqsError
+from gcs.scenario import Scenario
+from mavwire.signing import SigningKey
+
+KEY_ENV = "MQS_SIGNING_KEY"
+
+
+class LaunchError(MqsError):
+    """A SITL process failed to start, died early, or the run timed out."""
+
+
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n distinct UDP ports free on `host` right now (bound to port 0, then released)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((host, 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class SitlOutcome:
+    """What the fusion center wrote, read back: its summary and the arrays for comparisons."""
+
+    summary: dict
+    estimates: np.ndarray
+    setpoints: np.ndarray
+    truth: np.ndarray
+    wall_time_s: float
+
+
+def _child_env(key: SigningKey | None) -> dict[str, str]:
+    env = dict(os.environ)
+    env.pop(KEY_ENV, None)
+    if key is not None:
+        env[KEY_ENV] = key.to_hex()
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
+
+
+def launch_sitl(
+    scenario: Scenario,
+    total_time_s: float,
+    *,
+    key: SigningKey | None,
+    host: str = "127.0.0.1",
+    settle_s: float = 0.0,
+    timeout_s: float | None = None,
+    workdir: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> SitlOutcome:
+    """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host` (lockstep)."""
+    n = scenario.n_agents
+    say = progress or (lambda _msg: None)
+    with tempfile.TemporaryDirectory(prefix="mqs-sitl-", dir=workdir) as tmp:
+        tmpdir = Path(tmp)
+        scen_path = tmpdir / "scenario.toml"
+        scen_path.write_text(scenario.text)
+        result_path = tmpdir / "result.npz"
+        summary_path = tmpdir / "summary.json"
+        ports = free_udp_ports(n + 2, host)
+        gcs_port, truth_log_port, truth_ports = ports[0], ports[1], ports[2:]
+        truth_arg = ",".join(str(p) for p in truth_ports)
+        py = [sys.executable, "-m", "gcs"]
+        common = ["--scenario", str(scen_path), "--host", host]
+        if key is None:
+            common.append("--no-signing")
+        env = _child_env(key)
+        fc_cmd = [*py, "gcs", *common, "--port", str(gcs_port)]
+        fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
+        fc_cmd += ["--truth-log-port", str(truth_log_port)]
+        fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
+        procs: list[tuple[str, subprocess.Popen]] = []
+        old_int = signal.getsignal(signal.SIGINT)
+        try:
+            procs.append(("fusion center", subprocess.Popen(fc_cmd, env=env)))
+            for i in range(1, n + 1):
+                cmd = [*py, "vehicle", "--sysid", str(i), *common]
+                cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
+                cmd += ["--truth-log", f"{host}:{truth_log_port}"]
+                procs.append((f"vehicle {i}", subprocess.Popen(cmd, env=env)))
+            say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
+            t0 = time.monotonic()
+            fc = procs[0][1]
+            while True:
+                rc = fc.poll()
+                if rc is not None:
+                    if rc != 0:
+                        raise LaunchError(f"the fusion center exited with status {rc}")
+                    break
+                for name, p in procs[1:]:
+                    if p.poll() is not None:
+                        raise LaunchError(
+                            f"{name} (pid {p.pid}) died early with status {p.returncode}; "
+                            "the run was stopped"
+                        )
+                if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                    raise LaunchError(f"the SITL run did not finish within {timeout_s:g} s")
+                time.sleep(0.1)
+            wall = time.monotonic() - t0
+        finally:
+            signal.signal(signal.SIGINT, old_int)
+            _teardown(procs)
+        summary = json.loads(summary_path.read_text())
+        arrays = np.load(result_path)
+        return SitlOutcome(
+            summary=summary,
+            estimates=arrays["estimates"],
+            setpoints=arrays["setpoints"],
+            truth=arrays["truth"],
+            wall_time_s=wall,
+        )
+
+
+def _teardown(procs: list[tuple[str, subprocess.Popen]], grace_s: float = 3.0) -> None:
+    """SIGTERM every child still running, then SIGKILL what is left: no orphans."""
+    for _, p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for _, p in procs:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5.0)
