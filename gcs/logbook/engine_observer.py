@@ -67,7 +67,12 @@ class EngineLogObserver:
         self._started = False
 
     def _pack(self, link: mav.MAVLink, msgs: Sequence[mav.MAVLink_message]) -> bytes:
-        return b"".join(m.pack(link) for m in msgs)
+        # pymavlink advances the sequence number in send(), not in pack(): do it here, per frame
+        parts = []
+        for m in msgs:
+            parts.append(m.pack(link))
+            link.seq = (link.seq + 1) % 256
+        return b"".join(parts)
 
     def inbound(self, i: int, t_us: int, step: int, z: np.ndarray) -> bytes:
         """Vehicle i's datagram of a step: its measurement z (n_orders, rows, 3) and the ack."""
