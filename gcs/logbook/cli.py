@@ -1,4 +1,5 @@
-"""`mqs log ...` subcommands over the logbook library (the lead wires `register` into gcs.cli).
+"""`mqs log ...`, `mqs replay` and `mqs inspect` over the logbook library (the lead wires
+`register` into gcs.cli; it adds all three).
 
 Handlers return the exit status; bad input raises `LogError`, which the CLI's main prints as
 one line with exit status 2.
@@ -7,6 +8,8 @@ one line with exit status 2.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 
 from gcs.logbook.recover import recover
 
@@ -20,8 +23,96 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _speed(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from gcs.logbook.replay import replay
+
+    speed = 1.0 if args.realtime and args.speed is None else args.speed
+    rep = replay(args.log, filter_settings=args.estimator or None, out_path=args.out, speed=speed)
+    if args.json:
+        print(json.dumps(rep.to_dict(), indent=2))
+    else:
+        what = "bit for bit" if rep.bit_exact else "NOT bit for bit"
+        first = (
+            ""
+            if rep.first_diff_step is None
+            else f", first difference at step {rep.first_diff_step}"
+        )
+        print(
+            f"mqs replay: {rep.steps} steps ({rep.datagrams} datagrams, {rep.frames} frames, "
+            f"{rep.rejected_frames} rejected) in {rep.wall_time_s:.2f} s "
+            f"({rep.speed_vs_real_time:.0f}× real time)"
+        )
+        print(
+            f"estimates vs the log: {rep.steps_compared} steps compared, largest difference "
+            f"{rep.max_abs_diff:.17g} ({what}{first})"
+        )
+        if rep.out_path:
+            print(f"new log: {rep.out_path}")
+    # a plain replay must reproduce the log; a what-if replay is expected to differ
+    return 0 if rep.bit_exact or args.estimator else 1
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from gcs.logbook.inspect import format_report, inspect_log, report_json
+
+    rep = inspect_log(args.log)
+    print(report_json(rep) if args.json else format_report(rep))
+    return 0
+
+
+def register_replay(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """`mqs replay LOG [--estimator KEY=VALUE ...] [--out FILE] [--realtime | --speed X]`."""
+    p = subparsers.add_parser(
+        "replay",
+        help="re-run a log's measurements through the filter; exact check or what-if",
+        description=(
+            "Feed the logged measurement frames through the same parser and filter and compare "
+            "with the logged estimates (exit 1 unless bit for bit). With --estimator, re-run "
+            "with other filter settings and write a new log."
+        ),
+    )
+    p.add_argument("log", metavar="LOG", help="an mqs .mcap run log")
+    p.add_argument(
+        "--estimator",
+        action="append",
+        metavar="KEY=VALUE",
+        help="filter setting to change, e.g. form=steady (repeatable)",
+    )
+    p.add_argument("--out", metavar="FILE", help="write the replayed run to this new log")
+    p.add_argument("--realtime", action="store_true", help="play back at real time (--speed 1)")
+    p.add_argument("--speed", type=_speed, metavar="X", help="play back at X × real time")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(handler=_cmd_replay)
+    return p
+
+
+def register_inspect(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """`mqs inspect LOG [--json]`."""
+    p = subparsers.add_parser(
+        "inspect",
+        help="counts, rates, gaps, drops, latency, rejections and safety of a log",
+    )
+    p.add_argument("log", metavar="LOG", help="an mqs .mcap run log (a recovered one too)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(handler=_cmd_inspect)
+    return p
+
+
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add `log` (with `recover IN OUT`) to the `mqs` subcommands; returns the `log` parser."""
+    """Add `log` (with `recover IN OUT`), `replay` and `inspect` to the `mqs` subcommands;
+    returns the `log` parser."""
+    register_replay(subparsers)
+    register_inspect(subparsers)
     log = subparsers.add_parser("log", help="work with MCAP run logs (recover)")
     log_sub = log.add_subparsers(dest="log_command", metavar="LOG_COMMAND", required=True)
     rec = log_sub.add_parser(
