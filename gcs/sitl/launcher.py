@@ -112,7 +112,8 @@ def launch_sitl(
             while True:
                 rc = fc.poll()
                 if rc is not None:
-                    if rc != 0:
+                    # 0: safe run, 1: completed but unsafe; anything else is a failure
+                    if rc not in (0, 1) or not summary_path.exists():
                         raise LaunchError(f"the fusion center exited with status {rc}")
                     break
                 for name, p in procs[1:]:

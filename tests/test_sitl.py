@@ -1,0 +1,127 @@
+"""Multi-process SITL on loopback: same numbers as the in-process engine; clean teardown."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from engine_scenarios import short_scenario
+
+from gcs.engine import run_mission
+from gcs.planning.plan import plan_for_time, plan_path
+from gcs.sitl.launcher import LaunchError, launch_sitl
+from mavwire.codec import to_wire_precision
+from mavwire.signing import SigningKey
+
+pytestmark = pytest.mark.slow
+T_S = 8.0
+
+
+class Collect:
+    def __init__(self) -> None:
+        self.est: list[np.ndarray] = []
+        self.ref: list[np.ndarray] = []
+        self.truth: list[np.ndarray] = []
+
+    def on_step(self, data) -> None:
+        self.est.append(data.fusion.estimate)
+        self.ref.append(data.fusion.ref)
+        self.truth.append(data.truth)
+
+
+def _children_of(pid: int) -> list[int]:
+    """Live (non-zombie) child processes of `pid`, from /proc."""
+    kids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            kids.append(int(entry))
+    return sorted(kids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return short_scenario()
+
+
+def test_lockstep_sitl_equals_the_in_process_engine(scenario):
+    traj = plan_for_time(plan_path(scenario), scenario, T_S).trajectory
+    seen = Collect()
+    run_mission(scenario, traj, observers=[seen])
+    out = launch_sitl(scenario, T_S, key=SigningKey.generate(), timeout_s=120)
+    est, ref, truth = np.array(seen.est), np.array(seen.ref), np.array(seen.truth)
+    assert out.estimates.shape == est.shape
+    scale = np.abs(est).max()
+    assert np.abs(out.estimates - est).max() <= 1e-9 * scale
+    assert np.abs(out.setpoints - ref).max() <= 1e-9 * np.abs(ref).max()
+    # truth reaches the evaluation port as float32: equal to the engine's truth so rounded
+    assert np.array_equal(out.truth, to_wire_precision(truth))
+    assert out.summary["run"]["feasible"]
+    assert all(ls["lost_at_step"] is None for ls in out.summary["links"].values())
+    assert not _children_of(os.getpid())
+
+
+def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
+    def kill_a_vehicle() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            kids = _children_of(os.getpid())
+            if len(kids) == scenario.n_agents + 1:
+                time.sleep(3.0)  # let the run get going
+                os.kill(kids[-1], signal.SIGKILL)
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_a_vehicle, daemon=True)
+    killer.start()
+    with pytest.raises(LaunchError, match="died early"):
+        launch_sitl(scenario, 60.0, key=None, timeout_s=120)
+    killer.join(timeout=5)
+    time.sleep(0.2)
+    assert not _children_of(os.getpid())
+
+
+def test_interrupting_the_launcher_leaves_no_process(tmp_path):
+    script = (
+        "import sys; sys.path.insert(0, 'tests')\n"
+        "from engine_scenarios import short_scenario\n"
+        "from gcs.sitl.launcher import launch_sitl\n"
+        "launch_sitl(short_scenario(), 120.0, key=None, timeout_s=120)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(_children_of(proc.pid)) < 9:
+            time.sleep(0.2)
+        kids = _children_of(proc.pid)
+        assert len(kids) == 9
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        time.sleep(0.5)
+        alive = [k for k in kids if k in _children_of(proc.pid) or _alive(k)]
+        assert not alive, f"children left behind: {alive}"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
