@@ -1,0 +1,84 @@
+"""Replay: the logged estimates come back bit for bit; what-if settings give a new, close log."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from engine_scenarios import short_scenario
+
+from gcs.logbook import open_log, topics
+from gcs.logbook.encoding import decode_array
+from gcs.logbook.engine_observer import run_logged
+from gcs.logbook.replay import ReplayError, parse_filter_settings, replay
+from gcs.planning.plan import plan_for_time, plan_path
+
+
+@pytest.fixture(scope="module")
+def log_path(tmp_path_factory):
+    sc = short_scenario()
+    traj = plan_for_time(plan_path(sc), sc, 4.0).trajectory
+    path = tmp_path_factory.mktemp("replay") / "run.mcap"
+    run_logged(sc, traj, path, settle_s=0.5, decode=())
+    return path
+
+
+def _estimates(path):
+    with open_log(path) as log:
+        return np.stack([decode_array(r.obj["x"]) for r in log.json(topics.ESTIMATE)])
+
+
+def test_replay_reproduces_the_logged_estimates_bit_for_bit(log_path):
+    rep = replay(log_path)
+    n_steps = int(round(4.5 / 0.01)) + 1
+    assert rep.steps == rep.steps_compared == n_steps
+    assert rep.max_abs_diff == 0.0
+    assert rep.bit_exact and rep.first_diff_step is None
+    assert rep.rejected_frames == 0
+    assert rep.out_path is None
+
+
+def test_replay_notices_a_different_filter_and_writes_a_new_log(log_path, tmp_path):
+    out = tmp_path / "whatif.mcap"
+    rep = replay(log_path, filter_settings=["form=steady"], out_path=out)
+    assert rep.filter_settings["form"] == "steady"
+    assert not rep.bit_exact and rep.first_diff_step == 0
+    # the steady gain starts from the converged covariance: different, but close estimates
+    assert 0.0 < rep.max_abs_diff < 0.5
+    new, old = _estimates(out), _estimates(log_path)
+    assert new.shape == old.shape and not np.array_equal(new, old)
+    assert np.max(np.abs(new[-100:, :, 0] - old[-100:, :, 0])) < 0.05
+    # the new log carries its settings: replaying it reproduces its own estimates exactly
+    again = replay(out)
+    assert again.bit_exact and again.max_abs_diff == 0.0
+    with open_log(out) as log:
+        assert log.metadata()["mqs.run"]["engine"] == "replay"
+
+
+def test_playback_follows_its_own_clock(log_path):
+    now = [0.0]
+
+    def sleep(s):
+        now[0] += s
+
+    rep = replay(log_path, speed=10.0, clock=lambda: now[0], sleep=sleep)
+    # the last step starts at (steps − 1)·Δt of sim time, i.e. a tenth of that in wall time
+    assert now[0] == pytest.approx((rep.steps - 1) * 0.01 / 10.0, rel=1e-9)
+
+
+def test_bad_estimator_settings_are_named():
+    with pytest.raises(ReplayError, match="'gain'.*valid keys"):
+        parse_filter_settings(["gain=3"])
+    with pytest.raises(ReplayError, match="KEY=VALUE"):
+        parse_filter_settings(["steady"])
+    with pytest.raises(ReplayError, match="joseph='maybe' must be true or false"):
+        parse_filter_settings(["joseph=maybe"])
+    assert parse_filter_settings(["joseph=true", "process_sigma=0.2"]) == {
+        "joseph": True,
+        "process_sigma": 0.2,
+    }
+
+
+def test_unknown_form_is_refused(log_path):
+    with pytest.raises(ValueError, match="form 'magic'"):
+        replay(log_path, filter_settings=["form=magic"], out_path=log_path.with_name("m.mcap"))
+    assert not log_path.with_name("m.mcap").exists()

@@ -1,0 +1,128 @@
+"""RunLog + EngineLogObserver on a short in-process run: count for count, bit-exact, complete."""
+
+from __future__ import annotations
+
+import collections
+import json
+
+import numpy as np
+import pytest
+from engine_scenarios import short_scenario
+
+from gcs.logbook import open_log, topics
+from gcs.logbook.encoding import decode_array
+from gcs.logbook.engine_observer import run_logged
+from gcs.logbook.inspect import frame_headers, message_name
+from gcs.logbook.runlog import RunLog
+from gcs.logbook.topics import Direction
+from gcs.planning.plan import plan_for_time, plan_path
+
+
+@pytest.fixture(scope="module")
+def logged_run(tmp_path_factory):
+    """A short logged run, with every datagram the observer handed to the RunLog recorded."""
+    sc = short_scenario()
+    path_plan = plan_path(sc)
+    traj = plan_for_time(path_plan, sc, 8.0).trajectory
+    sent: list[tuple[Direction, int, bytes, int]] = []
+    original = RunLog.datagram
+
+    def spy(self, direction, sysid, data, t_sim_ns, t_wall_ns=None):
+        sent.append((direction, sysid, data, t_sim_ns))
+        return original(self, direction, sysid, data, t_sim_ns, t_wall_ns)
+
+    path = tmp_path_factory.mktemp("runlog") / "run.mcap"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(RunLog, "datagram", spy)
+    try:
+        result = run_logged(sc, traj, path, waypoints_m=path_plan.waypoints_m, argv=("test",))
+    finally:
+        mp.undo()
+    return sc, result, path, sent
+
+
+def test_every_datagram_is_in_the_log_exactly_once_bit_exact(logged_run):
+    sc, result, path, sent = logged_run
+    n = sc.n_agents
+    # per step: one datagram in and one out per vehicle, plus the tick of step 0 to each
+    assert len(sent) == result.steps_run * 2 * n + n
+    with open_log(path) as log:
+        logged = []
+        for t in log.topics():
+            key = topics.parse_datagram_topic(t)
+            if key is None:
+                continue
+            for _s, _c, msg in log._iter([t]):
+                logged.append((key[0], key[1], msg.data, msg.log_time))
+        stats = log.statistics()
+    assert collections.Counter(logged) == collections.Counter(sent)
+    for d in (Direction.IN, Direction.OUT):
+        for sysid in range(1, n + 1):
+            want = sum(1 for s in sent if s[0] == d and s[1] == sysid)
+            assert stats.channel_message_counts[topics.datagram_topic(d, sysid)] == want
+
+
+def test_decoded_topics_hold_every_frame_of_the_datagrams(logged_run):
+    sc, result, path, sent = logged_run
+    frames = collections.Counter()
+    for d, sysid, data, _t in sent:
+        for msgid, _src, _comp, _seq in frame_headers(data):
+            frames[topics.decoded_topic(d, sysid, message_name(msgid))] += 1
+    with open_log(path) as log:
+        counts = log.statistics().channel_message_counts
+    decoded = {t: c for t, c in counts.items() if t.startswith(topics.DECODED_PREFIX)}
+    assert decoded == dict(frames)
+    # the vehicle's datagram is its measurement frames then the ack; ours ends with the tick
+    leader_in = [s for s in sent if s[0] == Direction.IN and s[1] == 1][0]
+    names = [message_name(h[0]) for h in frame_headers(leader_in[2])]
+    assert names == ["LOCAL_POSITION_NED", "MQS_LEADER_HIGHER_ORDER", "MQS_TICK_ACK"]
+    follower_in = [s for s in sent if s[0] == Direction.IN and s[1] == 4][0]
+    names = [message_name(h[0]) for h in frame_headers(follower_in[2])]
+    assert names == ["MQS_RELATIVE_STATE"] * len(sc.graph.in_neighbours[3]) + ["MQS_TICK_ACK"]
+
+
+def test_estimates_are_logged_exactly_once_per_step(logged_run):
+    sc, result, path, _sent = logged_run
+    with open_log(path) as log:
+        recs = list(log.json(topics.ESTIMATE))
+        meta = log.metadata()
+    assert [r.obj["step"] for r in recs] == list(range(result.steps_run))
+    assert [r.t_sim_ns for r in recs] == [k * 10_000_000 for k in range(result.steps_run)]
+    pos = np.stack([decode_array(r.obj["x"])[:, 0, :].T for r in recs])
+    # the engine's own record of the estimated positions, bit for bit
+    assert np.array_equal(pos, result.series.pos_est_m)
+    assert meta["mqs.plan"]["total_time_s"] == repr(8.0)
+    assert meta["mqs.run"]["engine"] == "fast"
+
+
+def test_truth_result_and_plan_are_logged(logged_run):
+    sc, result, path, _sent = logged_run
+    with open_log(path) as log:
+        truth = list(log.json(topics.TRUTH_SWARM))
+        res = [r.obj for r in log.json(topics.RUN_RESULT)]
+        safety = [r.obj for r in log.json(topics.SAFETY)]
+        plan = [r.obj for r in log.json(topics.PLAN)]
+    assert len(truth) == result.steps_run
+    pos = np.stack([decode_array(r.obj["derivs"])[:, 0, :] for r in truth])
+    assert np.array_equal(pos, result.series.pos_true_m)
+    assert res[0]["steps_run"] == result.steps_run
+    # JSON has no inf: the obstacle-free scenario's infinite clearance is logged as null
+    want = {k: (None if v == float("inf") else v) for k, v in result.safety.items()}
+    assert safety[0]["safety"] == json.loads(json.dumps(want))
+    assert plan[0]["total_time_s"] == 8.0 and len(plan[0]["waypoints_m"]) >= 2
+
+
+def test_bad_datagram_calls_name_the_field(tmp_path):
+    from gcs.errors import LogError
+
+    with RunLog(tmp_path / "x.mcap") as log:
+        with pytest.raises(LogError, match="direction"):
+            log.datagram("in", 1, b"\xfd", 0)
+        with pytest.raises(LogError, match="sysid 300"):
+            log.datagram(Direction.IN, 300, b"\xfd", 0)
+        with pytest.raises(LogError, match="t_sim_ns -1"):
+            log.datagram(Direction.IN, 1, b"\xfd", -1)
+        with pytest.raises(LogError, match="must be bytes"):
+            log.datagram(Direction.IN, 1, "text", 0)
+    with pytest.raises(LogError, match="closed"):
+        log.datagram(Direction.IN, 1, b"\xfd", 0)
