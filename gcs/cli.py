@@ -70,9 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     from gcs import cli_mission
     from gcs.sitl import cli as sitl_cli
+    from gcs.viz import cli as viz_cli
 
     cli_mission.register(sub)
     sitl_cli.register(sub)
+    viz_cli.register(sub)
     scenario = sub.add_parser("scenario", help="inspect scenario files")
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION")
     scenario.set_defaults(handler=lambda _args: scenario.print_help() or 0)

@@ -8,8 +8,9 @@ import math
 import sys
 from typing import TextIO
 
-from gcs.engine import RunResult
-from gcs.mission import MissionPlan, plan_mission, run_main
+from gcs.engine import RunResult, run_mission
+from gcs.errors import MqsError
+from gcs.mission import MissionPlan, MissionResult, plan_mission
 from gcs.scenario import Scenario, load_scenario
 from gcs.tstar import Candidate
 
@@ -163,6 +164,11 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.sitl.launcher import launch_sitl
     from mavwire.signing import SigningKey
 
+    if args.view or args.serve or args.rrd:
+        raise MqsError(
+            "--view/--serve/--rrd stream the in-process engine for now: add --engine fast "
+            "(same models and numbers)"
+        )
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
@@ -197,27 +203,46 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
 
 
 def cmd_run_fast(args: argparse.Namespace) -> int:
+    from gcs.planning.plan import plan_for_time
+    from gcs.viz.cli import live_view_from_args
+
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
-    res = run_main(
-        sc,
-        args.total_time,
-        noise_free=args.noise_free,
-        plan_progress=prog.candidate,
-        run_progress=prog.steps,
-    )
-    if args.json:
-        print(json.dumps(res.to_dict(), indent=2))
-    else:
-        print(format_plan(sc, res.plan))
+    plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+    if not args.json:
+        print(format_plan(sc, plan))
         print()
-        if res.run is None:
-            print("no run: no feasible total time was found")
+    if plan.total_time_s is None:
+        if args.json:
+            print(json.dumps(MissionResult(plan, None).to_dict(), indent=2))
         else:
-            print(format_run(sc, res.run))
-    if res.run is None:
+            print("no run: no feasible total time was found")
         return 1
-    return 0 if res.run.feasible else 1
+    traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
+    view = live_view_from_args(args, sc, plan, traj)
+    try:
+        run = run_mission(
+            sc,
+            traj,
+            noise_free=args.noise_free,
+            observers=[view] if view is not None else [],
+            progress=prog.steps,
+        )
+    finally:
+        if view is not None:
+            view.close()
+    if args.rrd and view is None:
+        from gcs.viz.inputs import inputs_from_run
+        from gcs.viz.rerun_view import save_recording
+
+        save_recording(inputs_from_run(run, sc, plan), args.rrd)
+    if args.json:
+        print(json.dumps(MissionResult(plan, run).to_dict(), indent=2))
+    else:
+        print(format_run(sc, run))
+        if args.rrd:
+            print(f"Rerun recording: {args.rrd}")
+    return 0 if run.feasible else 1
 
 
 def add_time_arg(p: argparse.ArgumentParser) -> None:
@@ -250,4 +275,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
+    from gcs.viz.cli import add_view_args
+
+    add_view_args(run)
     run.set_defaults(handler=cmd_run)
