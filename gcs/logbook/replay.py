@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -163,14 +164,49 @@ def logged_run(log: LogReader) -> LoggedRun:
         raise ReplayError(f"log {log.path} has malformed run metadata: {exc}") from None
 
 
+_MEASUREMENT_IDS = frozenset(
+    (
+        mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mav.MAVLINK_MSG_ID_MQS_LEADER_HIGHER_ORDER,
+        mav.MAVLINK_MSG_ID_MQS_RELATIVE_STATE,
+    )
+)
+
+
 class _Parser:
-    """pymavlink's parser in robust mode, reset per datagram, as `mavwire.link.Link` runs it."""
+    """pymavlink's decoder (CRC checked, the project's dialect), one frame at a time.
+
+    A datagram that is a clean run of MAVLink 2 frames (what both engines send) is cut at its
+    headers and only the measurement frames are decoded (the filter reads nothing else); any
+    other datagram goes through pymavlink's robust byte parser, reset per datagram, as
+    `mavwire.link.Link` runs it.
+    """
 
     def __init__(self) -> None:
         self._mav = mav.MAVLink(None)
         self._mav.robust_parsing = True
 
-    def inbound(self, data: bytes, addr: tuple[str, int]) -> list[Inbound]:
+    def inbound(
+        self, data: bytes, addr: tuple[str, int], cuts: list | None
+    ) -> tuple[list[Inbound], int]:
+        """The measurement frames of a datagram (cut at `cuts`, or parsed byte by byte when
+        it is not a clean run of frames) and how many frames it held."""
+        if cuts is None:
+            frames = self._robust(data, addr)
+            return frames, len(frames)
+        out = []
+        decode = self._mav.decode
+        for start, end, msgid in cuts:
+            if msgid not in _MEASUREMENT_IDS:
+                continue
+            try:
+                msg = decode(bytearray(data[start:end]))
+            except (mav.MAVError, struct.error, ValueError, KeyError, IndexError):
+                continue  # a frame the live parser would also have dropped (bad CRC)
+            out.append(Inbound(msg, msg.get_srcSystem(), msg.get_srcComponent(), addr))
+        return out, len(cuts)
+
+    def _robust(self, data: bytes, addr: tuple[str, int]) -> list[Inbound]:
         m = self._mav
         m.buf = bytearray()
         m.buf_index = 0
@@ -187,6 +223,140 @@ class _Parser:
         ]
 
 
+def _cut_frames(data: bytes) -> list[tuple[int, int, int]] | None:
+    """(start, end, msgid) of each frame if `data` is exactly a run of MAVLink 2 frames."""
+    out = []
+    pos, n = 0, len(data)
+    while pos < n:
+        if data[pos] != 0xFD or pos + 12 > n:
+            return None
+        end = pos + 12 + data[pos + 1] + (13 if data[pos + 2] & 0x01 else 0)
+        if end > n:
+            return None
+        out.append((pos, end, data[pos + 7] | (data[pos + 8] << 8) | (data[pos + 9] << 16)))
+        pos = end
+    return out
+
+
+def _field_slices(cls: type) -> dict[str, slice]:
+    """Where each field sits in the tuple the message's own unpacker returns (wire order)."""
+    out, pos = {}, 0
+    for name, n in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
+        out[name] = slice(pos, pos + n)
+        pos += n
+    return out
+
+
+class _FastMeasurements:
+    """The measurement frames of a cleanly framed datagram, straight into (y, mask).
+
+    It decodes with each message's own pymavlink unpacker and CRC (crc_extra), and takes a
+    frame only when it passes everything the codec and the SITL fusion center check (sender
+    and neighbour ids, valid_orders equal to the measured orders, time of the step, the
+    companion's time, finite values within the codec's limits); NED → ENU is the codec's
+    exact permutation and negation. It returns False, touching nothing, for any datagram it
+    cannot take whole, and the caller then runs the exact path (pymavlink parser,
+    `decode_inbound`). A test holds both paths to identical estimates.
+    """
+
+    _LPN = mav.MAVLink_local_position_ned_message
+    _HI = mav.MAVLink_mqs_leader_higher_order_message
+    _REL = mav.MAVLink_mqs_relative_state_message
+
+    def __init__(self, orders: tuple[int, ...], edge_row: dict[tuple[int, int], int]) -> None:
+        from mavwire.codec import ABSURD_LIMIT
+
+        self.orders = orders
+        self.mask_bits = sum(1 << o for o in orders)
+        self.limits = np.array([ABSURD_LIMIT[o] for o in orders])[None, :, None]
+        self.edge_row = edge_row
+        self.crc = mav.x25crc
+        lpn, hi, rel = (_field_slices(c) for c in (self._LPN, self._HI, self._REL))
+        # where each measured order's NED triple sits in the unpacked tuples
+        lpn_o = {0: (lpn["x"].start, 3), 1: (lpn["vx"].start, 3)}
+        hi_o = {2: hi["acc_ned"].start, 3: hi["jerk_ned"].start}
+        self.lead_idx = [("a", *lpn_o[o]) if o in lpn_o else ("b", hi_o[o], 3) for o in orders]
+        rel_o = {0: "pos_ned", 1: "vel_ned", 2: "acc_ned", 3: "jerk_ned"}
+        self.rel_idx = [rel[rel_o[o]].start for o in orders]
+        self.lpn_t, self.hi_t, self.hi_v = (
+            lpn["time_boot_ms"].start, hi["time_usec"].start, hi["valid_orders"].start,
+        )  # fmt: skip
+        self.rel_t, self.rel_n, self.rel_v = (
+            rel["time_usec"].start, rel["neighbour_sysid"].start, rel["valid_orders"].start,
+        )  # fmt: skip
+        self.cls = {c.id: c for c in (self._LPN, self._HI, self._REL)}
+
+    def _payload(self, data: bytes, start: int, end: int, msgid: int) -> tuple | None:
+        cls = self.cls[msgid]
+        sig = 13 if data[start + 2] & 0x01 else 0
+        crc_at = end - sig - 2
+        crc = self.crc(data[start + 1 : crc_at] + bytes((cls.crc_extra,))).crc
+        if crc != data[crc_at] | (data[crc_at + 1] << 8):
+            return None
+        payload = data[start + 10 : crc_at]
+        size = cls.unpacker.size
+        if len(payload) > size:
+            return None
+        return cls.unpacker.unpack(payload + bytes(size - len(payload)))
+
+    def take(self, data, cuts, t_us: int, rows: list[int], values: list) -> bool:
+        """Append the datagram's measurement rows and NED values; False (nothing appended)
+        if any frame needs the exact path."""
+        n_rows = len(rows)
+        j, n = 0, len(cuts)
+        lpn_id, hi_id, rel_id = self._LPN.id, self._HI.id, self._REL.id
+        while j < n:
+            start, end, msgid = cuts[j]
+            src = data[start + 5]
+            if msgid == lpn_id:
+                ok = j + 1 < n and cuts[j + 1][2] == hi_id and 1 <= src <= 3
+                if ok:
+                    h_start, h_end, _ = cuts[j + 1]
+                    ok = data[h_start + 5] == src and data[h_start + 6] == data[start + 6]
+                a = self._payload(data, start, end, lpn_id) if ok else None
+                b = self._payload(data, h_start, h_end, hi_id) if a is not None else None
+                if b is None:
+                    del rows[n_rows:], values[n_rows:]
+                    return False
+                t_hi = b[self.hi_t]
+                if t_hi != t_us or t_hi // 1000 != a[self.lpn_t] or b[self.hi_v] != self.mask_bits:
+                    del rows[n_rows:], values[n_rows:]
+                    return False
+                src_t = {"a": a, "b": b}
+                rows.append(src - 1)
+                values.append([src_t[w][i : i + k] for w, i, k in self.lead_idx])
+                j += 2
+                continue
+            if msgid == rel_id:
+                r = self._payload(data, start, end, msgid)
+                row = None if r is None else self.edge_row.get((src - 1, r[self.rel_n] - 1))
+                if row is None or r[self.rel_t] != t_us or r[self.rel_v] != self.mask_bits:
+                    del rows[n_rows:], values[n_rows:]
+                    return False
+                rows.append(row)
+                values.append([r[i : i + 3] for i in self.rel_idx])
+            elif msgid == hi_id:  # a companion without its LOCAL_POSITION_NED: the exact path
+                del rows[n_rows:], values[n_rows:]
+                return False
+            j += 1
+        return True
+
+    def put(self, rows: list[int], values: list, y: np.ndarray, mask: np.ndarray) -> bool:
+        """Check and place a step's rows (all of them, or none: False)."""
+        if not rows:
+            return True
+        ned = np.array(values)  # (k, n_orders, 3)
+        if not (np.abs(ned) <= self.limits).all():  # False for NaN too
+            return False
+        enu = ned[:, :, [1, 0, 2]]
+        enu[:, :, 2] = -enu[:, :, 2]
+        # a later frame for the same row wins, as in the exact path
+        for r, v in zip(rows, enu, strict=True):
+            y[:, :, r] = v.T
+            mask[r] = True
+        return True
+
+
 def replay(
     log_path: str | Path,
     *,
@@ -194,6 +364,7 @@ def replay(
     out_path: str | Path | None = None,
     speed: float | None = None,
     on_step: Callable[[ReplayStep], None] | None = None,
+    exact_parser: bool = False,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
 ) -> ReplayReport:
@@ -203,6 +374,9 @@ def replay(
       new log is written (the inbound datagrams again and the new estimates).
     speed: play back at `speed` × real time on `clock` (None: as fast as possible).
     on_step: called after every step (e.g. a Rerun view).
+    exact_parser: decode every datagram with pymavlink's parser and `decode_inbound`; by
+      default clean measurement frames take a fast path held to the same arrays (see
+      `_FastMeasurements`), and everything else still takes this one.
     """
     from gcs.engine import n_steps_for
     from gcs.fusion import FusionCenter
@@ -241,7 +415,9 @@ def replay(
         if asked or out_path is not None:
             writer = _new_log(log, run, sc, overrides, out_path)
         parser = _Parser()
-        stream = log._iter(in_topics + est_topics, True)
+        fast = None if exact_parser else _FastMeasurements(orders, edge_row)
+        # file order: both engines write in sim-time order (checked below), and it is cheaper
+        stream = log._iter(in_topics + est_topics, False)
         tally = {"compared": 0, "datagrams": 0, "frames": 0, "rejected": 0}
         diffs: list[tuple[int, float, bool]] = []
         play0 = clock()
@@ -267,26 +443,50 @@ def replay(
             for s, group in itertools.groupby(stream, key=lambda r: r[2].log_time // dt_ns):
                 if s >= n_steps:
                     break
+                if s < k:
+                    raise ReplayError(
+                        f"log {log.path} is not in sim-time order (step {s} after step {k - 1})"
+                    )
                 while k < s:  # a step with nothing logged: the filter still steps (no rows)
                     run_step(k, *fc.empty_measurements(), None)
                     k += 1
                 y, mask = fc.empty_measurements()
                 ref = None
                 t_us = s * dt_us
+                rows: list[int] = []
+                values: list = []
+                datagrams: list[tuple[bytes, list | None, bool]] = []
                 for _schema, channel, msg in group:
                     if channel.topic == topics.ESTIMATE:
                         obj = json.loads(msg.data)
                         if int(obj["step"]) == s:
                             ref = decode_array(obj["x"])
                         continue
-                    tally["datagrams"] += 1
+                    data = msg.data
                     if writer is not None:
                         sysid = int(channel.topic.rsplit("/", 1)[1])
-                        writer.datagram(
-                            Direction.IN, sysid, msg.data, msg.log_time, msg.publish_time
-                        )
-                    inbound = parser.inbound(msg.data, ("log", 0))
-                    tally["frames"] += len(inbound)
+                        writer.datagram(Direction.IN, sysid, data, msg.log_time, msg.publish_time)
+                    cuts = _cut_frames(data)
+                    took = (
+                        fast is not None
+                        and cuts is not None
+                        and fast.take(data, cuts, t_us, rows, values)
+                    )
+                    datagrams.append((data, cuts, took))
+                tally["datagrams"] += len(datagrams)
+                exact = [d for d in datagrams if not d[2]]
+                if fast is None or (exact and len(exact) < len(datagrams)):
+                    exact = datagrams  # mixed: all through the exact path, in arrival order
+                elif not fast.put(rows, values, y, mask):
+                    exact = datagrams  # a value beyond the codec's limits: let it judge
+                if exact is datagrams:
+                    y, mask = fc.empty_measurements()
+                for _data, cuts, took in datagrams:
+                    if cuts is not None and (took and exact is not datagrams):
+                        tally["frames"] += len(cuts)
+                for data, cuts, _took in exact:
+                    inbound, n_frames = parser.inbound(data, ("log", 0), cuts)
+                    tally["frames"] += n_frames
                     dec = decode_inbound(inbound)
                     tally["rejected"] += len(dec.rejected)
                     _put_measurements(fc, y, mask, dec.items, t_us, orders, edge_row)
