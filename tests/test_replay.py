@@ -82,3 +82,48 @@ def test_unknown_form_is_refused(log_path):
     with pytest.raises(ValueError, match="form 'magic'"):
         replay(log_path, filter_settings=["form=magic"], out_path=log_path.with_name("m.mcap"))
     assert not log_path.with_name("m.mcap").exists()
+
+
+def _damaged_copy(src, dst):
+    """The log again, with some measurement frames damaged the ways a link damages them."""
+    from gcs.logbook.runlog import RunLog
+
+    with open_log(src) as log:
+        meta = log.metadata()
+        scenario = log.attachments()["scenario.toml"]
+        wanted = [t for t in log.topics() if t.startswith("/mavlink/in/")]
+        msgs = list(log._iter(wanted + [topics.ESTIMATE], False))
+    with RunLog(dst, decode=()) as out:
+        for name, rec in meta.items():
+            if name in ("mqs.run", "mqs.plan"):
+                out._push(("m", name, rec))
+        out._push(("t", "scenario.toml", "application/toml", scenario, 0))
+        for i, (_s, channel, msg) in enumerate(msgs):
+            if channel.topic == topics.ESTIMATE:
+                continue
+            data = bytearray(msg.data)
+            sysid = int(channel.topic.rsplit("/", 1)[1])
+            if i % 37 == 5:
+                data[14] ^= 0x40  # a flipped payload bit: bad CRC, the frame is dropped
+            elif i % 37 == 11:
+                data = bytearray(b"\x00garbage") + data  # not a clean run of frames
+            elif i % 37 == 17:
+                data = data[: len(data) // 2]  # cut short
+            out.datagram(topics.Direction.IN, sysid, bytes(data), msg.log_time, msg.publish_time)
+
+
+def test_fast_and_exact_parsers_give_identical_estimates(log_path, tmp_path):
+    damaged = tmp_path / "damaged.mcap"
+    _damaged_copy(log_path, damaged)
+    runs = {}
+    for exact in (False, True):
+        seen = []
+        rep = replay(damaged, exact_parser=exact, on_step=lambda st, seen=seen: seen.append(st))
+        runs[exact] = (rep, np.stack([st.estimate for st in seen]))
+    (fast, est_fast), (exact, est_exact) = runs[False], runs[True]
+    assert np.array_equal(est_fast, est_exact)
+    assert fast.steps == exact.steps and fast.datagrams == exact.datagrams
+    # the damage reached the filter: the estimates are no longer the logged run's
+    assert not np.array_equal(est_fast, _estimates(log_path))
+    # and on the undamaged log both paths are the logged run, bit for bit
+    assert replay(log_path, exact_parser=True).bit_exact
