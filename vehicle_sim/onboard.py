@@ -71,14 +71,25 @@ def act(
     *,
     snap_feedforward: bool = False,
     substeps: int = 1,
+    backend: str = "numpy",
 ) -> Actuation:
     """Controller on the told setpoint and estimate, then one RK4 step with the disturbance.
 
     x (B,14), ref (B,5,3), fb_pos_m / fb_vel_m_s (B,3); rngs has one generator per vehicle.
+    backend "numpy" is the reference; "numba" runs the compiled twins of the same functions
+    (`vehicle_sim.numba_backend`, equal to numpy to ≤ 1e-12 and bit-equal in our tests).
     """
-    ctrl = control(
+    if backend == "numba":
+        from vehicle_sim.numba_backend import control_fast as ctl
+        from vehicle_sim.numba_backend import rk4_step_fast as rk4
+    else:
+        ctl, rk4 = control, rk4_step
+    ctrl = ctl(
         x, ref, fb_pos_m, fb_vel_m_s, params, gains, yaw_gains, snap_feedforward=snap_feedforward
     )
     dist = np.stack([draw_disturbance(disturbance_sigma_m_s2, rng) for rng in rngs])
-    nxt = rk4_step(x, ctrl.u_tilde, params, dt_s, disturbance_accel_m_s2=dist, substeps=substeps)
+    if backend == "numba":
+        nxt = rk4(x, ctrl.u_tilde, params, dt_s, disturbance_accel_m_s2=dist)
+    else:
+        nxt = rk4(x, ctrl.u_tilde, params, dt_s, disturbance_accel_m_s2=dist, substeps=substeps)
     return Actuation(nxt, ctrl)

@@ -79,6 +79,7 @@ class VehicleConfig:
     key: SigningKey | None = None
     setpoint_timeout_s: float = 2.0
     truth_timeout_s: float = 5.0
+    backend: str = "numba"  # "numpy": the reference path (same numbers, slower)
 
     @property
     def is_leader(self) -> bool:
@@ -240,6 +241,7 @@ class VehicleProcess:
                 cfg.disturbance_sigma_m_s2,
                 [self.rng],
                 snap_feedforward=cfg.snap_feedforward,
+                backend=cfg.backend,
             )
             st.x = out.next_state
             st.rotor_speed_sq = out.control.rotor_speed_sq[0]

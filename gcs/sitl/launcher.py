@@ -56,9 +56,33 @@ class SitlOutcome:
     wall_time_s: float
 
 
+def _precompile() -> None:
+    """Byte-compile the project once so N + 1 children do not each compile the 1.8 MB MAVLink
+    bindings from source (~2.6 s apiece here when PYTHONDONTWRITEBYTECODE is set)."""
+    import compileall
+
+    import estimator
+    import gcs
+    import mavwire
+    import vehicle_sim
+
+    for pkg in (gcs, vehicle_sim, estimator, mavwire):
+        compileall.compile_dir(Path(pkg.__file__).parent, quiet=1)
+    # warm numba's on-disk cache before N vehicles would compile the kernels at once
+    import vehicle_sim.numba_backend  # noqa: F401
+
+
+def _lower_priority() -> None:
+    """Vehicles run at a lower priority than the fusion center, so that its burst of N sends
+    per step is not preempted by each woken vehicle (on 2 cores that preemption made every
+    sendto cost ~0.7 ms)."""
+    os.nice(5)
+
+
 def _child_env(key: SigningKey | None) -> dict[str, str]:
     env = dict(os.environ)
     env.pop(KEY_ENV, None)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)  # let children use the compiled bytecode
     if key is not None:
         env[KEY_ENV] = key.to_hex()
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -79,6 +103,7 @@ def launch_sitl(
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host` (lockstep)."""
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
+    _precompile()
     with tempfile.TemporaryDirectory(prefix="mqs-sitl-", dir=workdir) as tmp:
         tmpdir = Path(tmp)
         scen_path = tmpdir / "scenario.toml"
@@ -105,7 +130,9 @@ def launch_sitl(
                 cmd = [*py, "vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
-                procs.append((f"vehicle {i}", subprocess.Popen(cmd, env=env)))
+                procs.append(
+                    (f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=_lower_priority))
+                )
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
             t0 = time.monotonic()
             fc = procs[0][1]
