@@ -7,6 +7,8 @@ that turn a bad file into a `LogError` naming the file and what is wrong with it
 from __future__ import annotations
 
 import json
+import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +24,8 @@ from gcs.logbook.topics import Direction
 from gcs.logbook.writer import LIBRARY_PREFIX
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, offset_start, crc
 
 
@@ -197,6 +201,79 @@ class LogReader:
             if channel.message_encoding != topics.JSON_ENCODING:
                 raise LogError(f"topic {channel.topic!r} is not JSON ({channel.message_encoding})")
             yield LoggedJson(channel.topic, json.loads(msg.data), msg.log_time, msg.publish_time)
+
+    def raw_messages(self, topic_names: Iterable[str]) -> Iterator[tuple[str, int, int, bytes]]:
+        """(topic, log time ns, publish time ns, data) of the given topics in file order.
+
+        A lean reader for replay and inspect: it walks the summary's chunk index, reads and
+        decompresses each chunk that holds a wanted channel (CRC-checked), and cuts its
+        message records with `struct` (the official reader parses every field of every record
+        through a stream object, ~5x slower). A log without chunks falls back to that reader.
+        """
+        wanted = set(topic_names)
+        chans = {cid: c.topic for cid, c in self._summary.channels.items() if c.topic in wanted}
+        if not chans:
+            return
+        chunks = sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        if not chunks:
+            for _schema, channel, msg in self._iter(sorted(wanted), False):
+                yield channel.topic, msg.log_time, msg.publish_time, msg.data
+            return
+        unpack_head = _RECORD_HEAD.unpack_from
+        unpack_msg = _MESSAGE_HEAD.unpack_from
+        for ci in chunks:
+            if ci.message_index_offsets and not any(c in ci.message_index_offsets for c in chans):
+                continue
+            records = self._chunk_records(ci)
+            pos, end = 0, len(records)
+            while pos < end:
+                op, length = unpack_head(records, pos)
+                body = pos + _RECORD_HEAD.size
+                if op == 0x05:  # Message
+                    cid, _seq, log_time, pub_time = unpack_msg(records, body)
+                    topic = chans.get(cid)
+                    if topic is not None:
+                        yield (
+                            topic,
+                            log_time,
+                            pub_time,
+                            records[body + _MESSAGE_HEAD.size : body + length],
+                        )
+                pos = body + length
+
+    def _chunk_records(self, ci: Any) -> bytes:
+        try:
+            self._file.seek(ci.chunk_start_offset)
+            rec = self._file.read(ci.chunk_length)
+            op, _length = _RECORD_HEAD.unpack_from(rec, 0)
+            if op != 0x06:
+                raise ValueError(f"no chunk record at byte {ci.chunk_start_offset}")
+            pos = _RECORD_HEAD.size + 24  # message start and end times, uncompressed size
+            crc, clen = struct.unpack_from("<II", rec, pos)
+            pos += 8
+            compression = rec[pos : pos + clen].decode()
+            pos += clen
+            (rlen,) = struct.unpack_from("<Q", rec, pos)
+            data = rec[pos + 8 : pos + 8 + rlen]
+            if compression == "zstd":
+                import zstandard
+
+                data = zstandard.decompress(data, ci.uncompressed_size)
+            elif compression == "lz4":
+                import lz4.frame
+
+                data = lz4.frame.decompress(data)
+            elif compression:
+                raise ValueError(f"unknown chunk compression {compression!r}")
+            if crc and zlib.crc32(data) != crc:
+                raise ValueError(f"chunk at byte {ci.chunk_start_offset} fails its CRC check")
+            return data
+        except (ValueError, struct.error, EOFError, UnicodeDecodeError) as exc:
+            raise LogError(f"log {self.path} is corrupt: {exc}") from exc
+        except Exception as exc:  # zstandard / lz4 errors have their own classes
+            raise LogError(
+                f"log {self.path} is corrupt: a chunk does not decompress ({exc})"
+            ) from exc
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Every Metadata record by name (a later record of the same name wins)."""

@@ -270,7 +270,6 @@ class _FastMeasurements:
         self.mask_bits = sum(1 << o for o in orders)
         self.limits = np.array([ABSURD_LIMIT[o] for o in orders])[None, :, None]
         self.edge_row = edge_row
-        self.crc = mav.x25crc
         lpn, hi, rel = (_field_slices(c) for c in (self._LPN, self._HI, self._REL))
         # where each measured order's NED triple sits in the unpacked tuples
         lpn_o = {0: (lpn["x"].start, 3), 1: (lpn["vx"].start, 3)}
@@ -285,12 +284,15 @@ class _FastMeasurements:
             rel["time_usec"].start, rel["neighbour_sysid"].start, rel["valid_orders"].start,
         )  # fmt: skip
         self.cls = {c.id: c for c in (self._LPN, self._HI, self._REL)}
+        self.extra = {c.id: bytes((c.crc_extra,)) for c in self.cls.values()}
+        self.mcrf4xx = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what x25crc calls)
 
     def _payload(self, data: bytes, start: int, end: int, msgid: int) -> tuple | None:
+        """The frame's unpacked payload if its CRC (with the message's crc_extra) holds."""
         cls = self.cls[msgid]
-        sig = 13 if data[start + 2] & 0x01 else 0
-        crc_at = end - sig - 2
-        crc = self.crc(data[start + 1 : crc_at] + bytes((cls.crc_extra,))).crc
+        crc_at = end - (13 if data[start + 2] & 0x01 else 0) - 2
+        view = memoryview(data)
+        crc = self.mcrf4xx(self.extra[msgid], self.mcrf4xx(view[start + 1 : crc_at], 0xFFFF))
         if crc != data[crc_at] | (data[crc_at + 1] << 8):
             return None
         payload = data[start + 10 : crc_at]
@@ -415,9 +417,10 @@ def replay(
         if asked or out_path is not None:
             writer = _new_log(log, run, sc, overrides, out_path)
         parser = _Parser()
-        fast = None if exact_parser else _FastMeasurements(orders, edge_row)
+        # without pymavlink's C CRC the fast path would not be fast: take the exact one
+        fast = None if exact_parser or mav.mcrf4xx is None else _FastMeasurements(orders, edge_row)
         # file order: both engines write in sim-time order (checked below), and it is cheaper
-        stream = log._iter(in_topics + est_topics, False)
+        stream = log.raw_messages(in_topics + est_topics)
         tally = {"compared": 0, "datagrams": 0, "frames": 0, "rejected": 0}
         diffs: list[tuple[int, float, bool]] = []
         play0 = clock()
@@ -440,7 +443,7 @@ def replay(
 
         k = 0
         try:
-            for s, group in itertools.groupby(stream, key=lambda r: r[2].log_time // dt_ns):
+            for s, group in itertools.groupby(stream, key=lambda r: r[1] // dt_ns):
                 if s >= n_steps:
                     break
                 if s < k:
@@ -456,16 +459,15 @@ def replay(
                 rows: list[int] = []
                 values: list = []
                 datagrams: list[tuple[bytes, list | None, bool]] = []
-                for _schema, channel, msg in group:
-                    if channel.topic == topics.ESTIMATE:
-                        obj = json.loads(msg.data)
+                for topic, log_time, pub_time, data in group:
+                    if topic == topics.ESTIMATE:
+                        obj = json.loads(data)
                         if int(obj["step"]) == s:
                             ref = decode_array(obj["x"])
                         continue
-                    data = msg.data
                     if writer is not None:
-                        sysid = int(channel.topic.rsplit("/", 1)[1])
-                        writer.datagram(Direction.IN, sysid, data, msg.log_time, msg.publish_time)
+                        sysid = int(topic.rsplit("/", 1)[1])
+                        writer.datagram(Direction.IN, sysid, data, log_time, pub_time)
                     cuts = _cut_frames(data)
                     took = (
                         fast is not None
