@@ -143,17 +143,17 @@ def inspect_log(path: str | Path) -> InspectReport:
         w_min = w_max = None
         dt_ns = int(round(dt_s * 1e9)) if dt_s else None
         keys = {t: topics.parse_datagram_topic(t) for t in dg_topics}
-        for _s, channel, msg in log._iter(dg_topics, True):
-            direction, sysid = keys[channel.topic]
+        # file order is the order the fusion center logged them in (arrival order)
+        for topic, t, w, data in log.raw_messages(dg_topics):
+            direction, sysid = keys[topic]
             v = vehicles.get(sysid)
             if v is None:
                 v = vehicles[sysid] = VehicleStats(sysid)
-            t, w = msg.log_time, msg.publish_time
             t_min = t if t_min is None else min(t_min, t)
             t_max = t if t_max is None else max(t_max, t)
             w_min = w if w_min is None else min(w_min, w)
             w_max = w if w_max is None else max(w_max, w)
-            heads = frame_headers(msg.data)
+            heads = frame_headers(data)
             d = direction.value
             for msgid, src, comp, seq in heads:
                 name = message_name(msgid)
