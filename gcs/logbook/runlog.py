@@ -17,6 +17,7 @@ sim time (step · Δt in ns), publish time the wall time at the call.
 
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import asdict, is_dataclass
@@ -36,15 +37,84 @@ PLAN_METADATA = "mqs.plan"
 DIALECT_MODULE = "mavwire.generated.mqs"
 DEFAULT_BATCH_RECORDS = 512
 DEFAULT_BATCH_INTERVAL_S = 0.05
-_DIR = {Direction.IN: "in", Direction.OUT: "out"}
-_DIRECTIONS = {"in": Direction.IN, "out": Direction.OUT}
+_DIR = {Direction.IN: 0, Direction.OUT: 1}
+_DIRECTIONS = (Direction.IN, Direction.OUT)
+# The hot records (datagrams, per-step arrays) are packed into one bytearray, so handing a
+# batch to the child costs a memory copy, not a pickle of thousands of tuples.
+_DATAGRAM = struct.Struct("<BBBQQI")  # op 1, direction (0 in, 1 out), sysid, t_sim, t_wall, len
+_ARRAYS = struct.Struct("<BBIQQB")  # op 2, kind, step, t_sim, t_wall, number of arrays
+_ARRAY = struct.Struct("<BB")  # name, ndim; then ndim uint16 dims, then float64 data
+_F8 = np.dtype("<f8")
+_KINDS = (
+    (topics.ESTIMATE, "mqs.Estimate"),
+    (topics.DESIRED, "mqs.Desired"),
+    (topics.TRUTH_SWARM, "mqs.SwarmTruth"),
+)
+_ESTIMATE, _DESIRED, _TRUTH = range(3)
+_NAMES = ("x", "p_diag", "pos_m", "ref", "derivs", "rotor_speed_rad_s")
+_NAME_ID = {n: i for i, n in enumerate(_NAMES)}
 
 
-def _arrays(named: Mapping[str, np.ndarray]) -> dict[str, tuple[bytes, tuple[int, ...]]]:
-    """Arrays snapshotted as little-endian float64 bytes (cheap; exact)."""
-    return {
-        k: (np.ascontiguousarray(v, dtype="<f8").tobytes(), np.shape(v)) for k, v in named.items()
-    }
+def _pack_arrays(
+    buf: bytearray, kind: int, step: int, t_sim: int, t_wall: int, named: Mapping[str, Any]
+) -> None:
+    """Append one per-step record of float64 arrays (snapshotted as bytes: cheap, exact)."""
+    rec = bytearray(_ARRAYS.pack(2, kind, step, t_sim, t_wall, len(named)))
+    for name, value in named.items():
+        a = value if type(value) is np.ndarray and value.dtype == _F8 else np.asarray(value, _F8)
+        shape = a.shape
+        rec += _ARRAY.pack(_NAME_ID[name], len(shape))
+        rec += struct.pack(f"<{len(shape)}H", *shape)
+        rec += a.tobytes()  # C order, whatever the strides
+    buf += rec  # whole records only, even if an array above could not be packed
+
+
+def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> None:
+    pos, n = 0, len(blob)
+    while pos < n:
+        op = blob[pos]
+        if op == 1:
+            _, d, sysid, t_sim, t_wall, length = _DATAGRAM.unpack_from(blob, pos)
+            pos += _DATAGRAM.size
+            _write_datagram(lb, _DIRECTIONS[d], sysid, blob[pos : pos + length], t_sim, t_wall,
+                            decode)  # fmt: skip
+            pos += length
+        elif op == 2:
+            _, kind, step, t_sim, t_wall, count = _ARRAYS.unpack_from(blob, pos)
+            pos += _ARRAYS.size
+            obj: dict[str, Any] = {"step": step, "t_s": t_sim * 1e-9}
+            for _ in range(count):
+                name, ndim = _ARRAY.unpack_from(blob, pos)
+                pos += _ARRAY.size
+                shape = struct.unpack_from(f"<{ndim}H", blob, pos)
+                pos += 2 * ndim
+                size = 8 * int(np.prod(shape))
+                obj[_NAMES[name]] = np.frombuffer(blob, "<f8", size // 8, pos).reshape(shape)
+                pos += size
+            topic, schema = _KINDS[kind]
+            lb.json(topic, schema, obj, t_sim, t_wall)
+        else:  # pragma: no cover - written only by RunLog
+            raise LogError(f"run-log record buffer is corrupt at byte {pos} (op {op})")
+
+
+def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
+                    t_wall: int, decode: frozenset[str] | None) -> None:  # fmt: skip
+    global _FIELDS
+    lb.raw(
+        topics.datagram_topic(direction, sysid),
+        topics.RAW_ENCODING,
+        data,
+        t_sim,
+        t_wall,
+        {"direction": direction.value, "sysid": str(sysid), "content": "one datagram per message"},
+    )
+    if decode is None or decode:
+        if _FIELDS is None:
+            _FIELDS = _FrameFields()
+        for name, fields in _FIELDS.frames(data):
+            if decode is None or name in decode:
+                topic = topics.decoded_topic(direction, sysid, name)
+                lb.json(topic, f"mavlink.{name}", fields, t_sim, t_wall)
 
 
 class _FrameFields:
@@ -84,33 +154,10 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
 
     `decode`: the message names whose frames also go to the decoded JSON topics (None: all).
     """
-    global _FIELDS
     for rec in batch:
         op = rec[0]
-        if op == "d":
-            _, d, sysid, data, t_sim, t_wall = rec
-            direction = _DIRECTIONS[d]
-            lb.raw(
-                topics.datagram_topic(direction, sysid),
-                topics.RAW_ENCODING,
-                data,
-                t_sim,
-                t_wall,
-                {"direction": d, "sysid": str(sysid), "content": "one datagram per message"},
-            )
-            if decode is None or decode:
-                if _FIELDS is None:
-                    _FIELDS = _FrameFields()
-                for name, fields in _FIELDS.frames(data):
-                    if decode is None or name in decode:
-                        topic = topics.decoded_topic(direction, sysid, name)
-                        lb.json(topic, f"mavlink.{name}", fields, t_sim, t_wall)
-        elif op == "a":
-            _, topic, schema_name, step, t_sim, t_wall, arrays = rec
-            obj: dict[str, Any] = {"step": step, "t_s": t_sim * 1e-9}
-            for k, (buf, shape) in arrays.items():
-                obj[k] = np.frombuffer(buf, dtype="<f8").reshape(shape)
-            lb.json(topic, schema_name, obj, t_sim, t_wall)
+        if op == "B":
+            _write_packed(lb, rec[1], decode)
         elif op == "j":
             _, topic, schema_name, obj, t_sim, t_wall = rec
             lb.json(topic, schema_name, obj, t_sim, t_wall)
@@ -165,13 +212,14 @@ class RunLog:
                                  **logbook_kwargs)  # fmt: skip
         self._clock = wall_clock_ns
         self._batch: list[tuple] = []
+        self._buf = bytearray()
+        self._n = 0  # records queued (packed and tuples)
         self._batch_max = batch_records
         self._interval_ns = int(batch_interval_s * 1e9)
         self._last_ns = time.monotonic_ns()
         self._closed = False
         self._dt_ns = 0
         self._peer_sysid: dict[Any, int] = {}
-        self.counts: dict[str, int] = {"datagrams_in": 0, "datagrams_out": 0, "steps": 0}
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -263,35 +311,49 @@ class RunLog:
 
         `data` must not be mutated afterwards (bytes are immutable; a bytearray is copied)."""
         d = _DIR.get(direction)
-        if d is None:
+        if (
+            d is None
+            or type(data) is not bytes
+            or type(sysid) is not int
+            or type(t_sim_ns) is not int
+            or not 0 <= sysid <= 255
+            or t_sim_ns < 0
+            or self._closed
+        ):
+            data = self._checked_datagram(direction, sysid, data, t_sim_ns)
+            d = _DIR[direction]
+        buf = self._buf
+        buf += _DATAGRAM.pack(1, d, sysid, t_sim_ns, self._clock() if t_wall_ns is None else
+                              t_wall_ns, len(data))  # fmt: skip
+        buf += data
+        self._n += 1
+        if self._n >= self._batch_max:
+            self.flush()
+
+    def _checked_datagram(self, direction: Any, sysid: Any, data: Any, t_sim_ns: Any) -> bytes:
+        """The slow path of `datagram`: a clear error for bad input, bytes for bytes-likes."""
+        if direction not in _DIR:
             raise LogError(f"datagram direction {direction!r} is not a Direction (IN or OUT)")
-        if type(data) is not bytes:
-            if not isinstance(data, bytearray | memoryview):
-                raise LogError(f"datagram data must be bytes, got {type(data).__name__}")
-            data = bytes(data)
         if type(sysid) is not int or not 0 <= sysid <= 255:
             raise LogError(f"datagram sysid {sysid!r} is not a MAVLink system id 0..255")
         if type(t_sim_ns) is not int or t_sim_ns < 0:
             raise LogError(f"datagram t_sim_ns {t_sim_ns!r} must be an integer >= 0 ns")
-        self.counts["datagrams_" + d] += 1
-        self._push(
-            ("d", d, sysid, data, t_sim_ns, self._clock() if t_wall_ns is None else t_wall_ns)
-        )
+        self._check_open()
+        if isinstance(data, bytearray | memoryview):
+            return bytes(data)
+        if type(data) is not bytes:
+            raise LogError(f"datagram data must be bytes, got {type(data).__name__}")
+        return data
 
     def estimate(self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray) -> None:
         """The filter's posterior `x` (3, 4, N) and covariance diagonal (3, 4, N) of a step."""
-        self.counts["steps"] += 1
-        rec = ("a", topics.ESTIMATE, "mqs.Estimate", int(step), int(t_sim_ns), self._clock(),
-               _arrays({"x": x, "p_diag": p_diag}))  # fmt: skip
-        self._push(rec)
+        self._arrays(_ESTIMATE, step, t_sim_ns, {"x": x, "p_diag": p_diag})
         if time.monotonic_ns() - self._last_ns >= self._interval_ns:
             self.flush()
 
     def desired(self, step: int, t_sim_ns: int, pos_m: np.ndarray, ref: np.ndarray) -> None:
         """The planned desired positions (N, 3) and the setpoints sent (N, 5, 3), ENU."""
-        rec = ("a", topics.DESIRED, "mqs.Desired", int(step), int(t_sim_ns), self._clock(),
-               _arrays({"pos_m": pos_m, "ref": ref}))  # fmt: skip
-        self._push(rec)
+        self._arrays(_DESIRED, step, t_sim_ns, {"pos_m": pos_m, "ref": ref})
 
     def truth(
         self,
@@ -304,9 +366,7 @@ class RunLog:
         named = {"derivs": derivs}
         if rotor_speed_rad_s is not None:
             named["rotor_speed_rad_s"] = rotor_speed_rad_s
-        rec = ("a", topics.TRUTH_SWARM, "mqs.SwarmTruth", int(step), int(t_sim_ns),
-               self._clock(), _arrays(named))  # fmt: skip
-        self._push(rec)
+        self._arrays(_TRUTH, step, t_sim_ns, named)
 
     def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
         """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record
@@ -335,8 +395,10 @@ class RunLog:
     def flush(self) -> None:
         """Hand the queued records to the writer now."""
         self._check_open()
+        self._seal()
         if self._batch:
             batch, self._batch = self._batch, []
+            self._n = 0
             if isinstance(self._sink, LogbookProcess):
                 self._sink.records(batch, self._decode)
             else:
@@ -349,9 +411,30 @@ class RunLog:
         if self._closed:
             raise LogError(f"run log {self.path} is closed; nothing more can be written")
 
+    def _seal(self) -> None:
+        if self._buf:
+            self._batch.append(("B", bytes(self._buf)))
+            self._buf = bytearray()
+
+    def _arrays(self, kind: int, step: int, t_sim_ns: int, named: Mapping[str, Any]) -> None:
+        if self._closed:
+            self._check_open()
+        try:
+            _pack_arrays(self._buf, kind, int(step), int(t_sim_ns), self._clock(), named)
+        except (struct.error, TypeError, ValueError) as exc:
+            shapes = {k: np.shape(v) for k, v in named.items()}
+            raise LogError(
+                f"arrays {shapes} cannot be logged (at most 65535 per axis): {exc}"
+            ) from exc
+        self._n += 1
+        if self._n >= self._batch_max:
+            self.flush()
+
     def _push(self, rec: tuple) -> None:
         if self._closed:
             self._check_open()
+        self._seal()  # keep the records in call order
         self._batch.append(rec)
-        if len(self._batch) >= self._batch_max:
+        self._n += 1
+        if self._n >= self._batch_max:
             self.flush()
