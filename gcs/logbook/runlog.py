@@ -208,8 +208,8 @@ class RunLog:
         if offload:
             self._sink = LogbookProcess(self.path, **logbook_kwargs)
         else:
-            self._sink = Logbook(self.path, wall_clock=lambda: wall_clock_ns() * 1e-9,
-                                 **logbook_kwargs)  # fmt: skip
+            # the writer keeps its own clock for flushing: records carry their wall times
+            self._sink = Logbook(self.path, **logbook_kwargs)
         self._clock = wall_clock_ns
         self._batch: list[tuple] = []
         self._buf = bytearray()
