@@ -77,10 +77,52 @@ def start_position(scenario: Scenario, agent_id: int) -> tuple[float, float, flo
     return float(pos[0]), float(pos[1]), float(pos[2])
 
 
+def parse_origin(text: str) -> tuple[float, float, float]:
+    """argparse type: LAT,LON,ALT (degrees, degrees, metres AMSL), validated."""
+    from mavwire.errors import WireError
+    from mavwire.frames import GeodeticOrigin
+
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+        GeodeticOrigin(lat, lon, alt)
+    except ValueError as e:
+        detail = str(e) if isinstance(e, WireError) else "three numbers"
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}: {detail}") from None
+    return lat, lon, alt
+
+
+def cmd_standalone(args: argparse.Namespace, sc: Scenario) -> int:
+    from mavwire.frames import GeodeticOrigin
+    from vehicle_sim.process import StandaloneConfig, run_standalone
+
+    start = args.start or (0.0, 0.0, 0.0)
+    if start[2] != 0.0:
+        raise MqsError(f"--start {start}: a standalone vehicle starts landed; Z must be 0")
+    cfg = StandaloneConfig(
+        agent_id=args.sysid,
+        params=sc.quad,
+        gains=sc.gains,
+        yaw_gains=sc.yaw_gains,
+        dt_s=sc.dt_s,
+        station_addr=args.gcs,
+        origin=GeodeticOrigin(*args.origin),
+        start_xy_m=(start[0], start[1]),
+        bind_host=args.host,
+        bind_port=args.port,
+        key=signing_key(args),
+        speedup=args.speedup,
+    )
+    return run_standalone(cfg)
+
+
 def cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_sim.process import VehicleConfig, run_vehicle
 
     sc = load_scenario(args.scenario)
+    if args.standalone:
+        return cmd_standalone(args, sc)
+    if args.truth_ports is None:
+        raise MqsError("--truth-ports is required for a swarm vehicle (or pass --standalone)")
     n = sc.n_agents
     if not 1 <= args.sysid <= n:
         raise MqsError(f"--sysid {args.sysid} is not an agent of {sc.source} (valid: 1..{n})")
@@ -171,8 +213,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--gcs", type=parse_addr, default=("127.0.0.1", 14560), metavar="HOST:PORT",
                    help="the fusion center's UDP address (default 127.0.0.1:14560)")  # fmt: skip
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    v.add_argument("--truth-ports", type=parse_ports, required=True, metavar="P1,P2,…",
+    v.add_argument("--truth-ports", type=parse_ports, metavar="P1,P2,…",
                    help="truth-channel UDP port of every vehicle, in agent order")  # fmt: skip
+    v.add_argument("--standalone", action="store_true",
+                   help="no fusion center: fly for a ground station at --gcs")  # fmt: skip
+    v.add_argument("--port", type=int, default=0,
+                   help="standalone: UDP port to bind (default: any free port)")  # fmt: skip
+    v.add_argument("--origin", type=parse_origin, default=(47.397742, 8.545594, 488.0),
+                   metavar="LAT,LON,ALT",
+                   help="standalone: geodetic origin (deg, deg, m AMSL)")  # fmt: skip
+    v.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                   help="real-time clock: sim time = wall time × X (default 1)")  # fmt: skip
     v.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
                    help="evaluation port recording truth (never read by the filter)")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
