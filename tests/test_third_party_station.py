@@ -1,0 +1,208 @@
+"""A plain pymavlink station (common.xml only) flies a standalone `mqs vehicle` over loopback.
+
+The vehicle runs as its own process (`python -m gcs vehicle --standalone`), real-time clock at
+a speed-up, and the station is a UDP socket with pymavlink's shipped common.xml bindings: it
+sees the heartbeat and mode, switches to GUIDED, arms, takes off, sends a position target and
+watches LOCAL_POSITION_NED converge to it. Signed runs accept only signed commands.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common
+
+from gcs.sitl.launcher import free_udp_ports
+from mavwire.link import signing_timestamp
+from mavwire.signing import SigningKey
+
+SYSID = 3
+SPEEDUP = 5.0
+CUSTOM_HOLD, CUSTOM_GUIDED = 0, 1  # MQS_CUSTOM_MODE
+
+
+class Station:
+    """A minimal common.xml ground station on one UDP socket (sysid 255)."""
+
+    def __init__(self, port: int, key: SigningKey | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.mav = common.MAVLink(None, 255, 190)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = key.secret
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = signing_timestamp(time.time())
+        self.vehicle: tuple[str, int] | None = None
+        self.last: dict[str, object] = {}
+
+    def poll(self, seconds: float) -> list:
+        out, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_srcSystem() == SYSID:
+                    self.vehicle = addr
+                    self.last[m.get_type()] = m
+                    out.append(m)
+        return out
+
+    def until(self, pred, seconds: float, what: str):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for m in self.poll(0.05):
+                if pred(m):
+                    return m
+        raise AssertionError(f"no {what} within {seconds} s; last: {sorted(self.last)}")
+
+    def send(self, msg) -> None:
+        assert self.vehicle is not None
+        self.sock.sendto(msg.pack(self.mav), self.vehicle)
+
+    def command(self, command: int, *params: float, expect: int | None = None) -> int:
+        p = [*params, *[0.0] * (7 - len(params))]
+        self.send(common.MAVLink_command_long_message(SYSID, 1, command, 0, *p))
+        ack = self.until(
+            lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 5.0, "COMMAND_ACK"
+        )
+        if expect is not None:
+            assert ack.result == expect, (command, ack.result)
+        return ack.result
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def start_vehicle(station_port: int, *extra: str) -> subprocess.Popen:
+    vehicle_port = free_udp_ports(1)[0]
+    cmd = [sys.executable, "-m", "gcs", "vehicle", "--sysid", str(SYSID), "--standalone"]
+    cmd += ["--port", str(vehicle_port), "--gcs", f"127.0.0.1:{station_port}"]
+    cmd += ["--speedup", str(SPEEDUP), *extra]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.stderr.read().decode() if proc.stderr else ""
+
+
+def is_hb(m, armed: bool, mode: int) -> bool:
+    if m.get_type() != "HEARTBEAT":
+        return False
+    return bool(m.base_mode & common.MAV_MODE_FLAG_SAFETY_ARMED) == armed and (
+        m.custom_mode == mode
+    )
+
+
+def near(m, n: float, e: float, d: float, tol: float) -> bool:
+    if m.get_type() != "LOCAL_POSITION_NED":
+        return False
+    return abs(m.x - n) < tol and abs(m.y - e) < tol and abs(m.z - d) < tol
+
+
+@pytest.fixture
+def unsigned():
+    port = free_udp_ports(1)[0]
+    st = Station(port)
+    proc = start_vehicle(port, "--no-signing", "--start", "2,-1,0")
+    try:
+        yield st, proc
+    finally:
+        st.close()
+        stop(proc)
+
+
+def test_a_common_xml_station_flies_a_standalone_vehicle(unsigned) -> None:
+    st, proc = unsigned
+    hb = st.until(lambda m: m.get_type() == "HEARTBEAT", 30.0, "HEARTBEAT")
+    assert hb.type == common.MAV_TYPE_QUADROTOR and hb.autopilot == common.MAV_AUTOPILOT_GENERIC
+    assert is_hb(hb, armed=False, mode=CUSTOM_HOLD)
+    assert hb.system_status == common.MAV_STATE_STANDBY
+    # landed: on the ground at its start (ENU 2, -1 → NED north -1, east 2), not falling
+    lpn = st.until(lambda m: m.get_type() == "LOCAL_POSITION_NED", 5.0, "LOCAL_POSITION_NED")
+    assert (lpn.x, lpn.y, lpn.z, lpn.vz) == (-1.0, 2.0, 0.0, 0.0)
+    st.until(lambda m: m.get_type() == "ATTITUDE", 5.0, "ATTITUDE")
+    gpi = st.until(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 5.0, "GLOBAL_POSITION_INT")
+    assert gpi.relative_alt == 0 and gpi.alt == 488_000  # the default origin's altitude
+
+    takeoff = common.MAV_CMD_NAV_TAKEOFF
+    st.command(takeoff, 0, 0, 0, float("nan"), 0, 0, 3.0, expect=common.MAV_RESULT_DENIED)
+    st.command(
+        common.MAV_CMD_DO_SET_MODE,
+        common.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        CUSTOM_GUIDED,
+        expect=common.MAV_RESULT_ACCEPTED,
+    )
+    st.command(common.MAV_CMD_COMPONENT_ARM_DISARM, 1, expect=common.MAV_RESULT_ACCEPTED)
+    st.until(lambda m: is_hb(m, armed=True, mode=CUSTOM_GUIDED), 5.0, "armed GUIDED HEARTBEAT")
+    st.command(common.MAV_CMD_DO_REPOSITION, expect=common.MAV_RESULT_UNSUPPORTED)
+    st.command(takeoff, 0, 0, 0, float("nan"), 0, 0, 3.0, expect=common.MAV_RESULT_ACCEPTED)
+    st.until(lambda m: near(m, -1.0, 2.0, -3.0, 0.05), 20.0, "LOCAL_POSITION_NED at 3 m")
+
+    # position only (type_mask ignores velocity, acceleration, yaw, yaw rate), LOCAL_NED
+    mask = 0b1101_1111_1000
+    goto = common.MAVLink_set_position_target_local_ned_message(
+        0, SYSID, 1, common.MAV_FRAME_LOCAL_NED, mask, 3.0, 1.5, -4.0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    t0 = time.monotonic()
+    st.send(goto)
+    st.until(lambda m: near(m, 3.0, 1.5, -4.0, 0.02), 20.0, "LOCAL_POSITION_NED at the target")
+    assert time.monotonic() - t0 < 20.0
+    # an offset in the body frame: 1 m forward of the heading (ENU east = NED yaw π/2)
+    step = common.MAVLink_set_position_target_local_ned_message(
+        0, SYSID, 1, common.MAV_FRAME_BODY_OFFSET_NED, mask, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    st.send(step)
+    st.until(lambda m: near(m, 3.0, 2.5, -4.0, 0.02), 20.0, "the body-offset target")
+    st.poll(0.3)
+    gpi = st.last["GLOBAL_POSITION_INT"]
+    assert abs(gpi.relative_alt - 4000) < 30
+    assert proc.poll() is None
+
+
+def test_signed_vehicle_obeys_only_signed_commands() -> None:
+    key = SigningKey.generate()
+    port = free_udp_ports(1)[0]
+    signed, plain = Station(port, key), None
+    env_key = {"MQS_SIGNING_KEY": key.to_hex()}
+    os.environ.update(env_key)
+    try:
+        proc = start_vehicle(port)
+    finally:
+        del os.environ["MQS_SIGNING_KEY"]
+    try:
+        signed.until(lambda m: m.get_type() == "HEARTBEAT", 30.0, "signed HEARTBEAT")
+        plain = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        unsigned_mav = common.MAVLink(None, 255, 190)
+        arm = common.MAVLink_command_long_message(
+            SYSID, 1, common.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        )
+        plain.sendto(arm.pack(unsigned_mav), signed.vehicle)
+        # no ACK reaches the unsigned sender's socket, and the vehicle stays disarmed
+        plain.settimeout(1.0)
+        with pytest.raises(TimeoutError):
+            plain.recvfrom(65535)
+        signed.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_HOLD), 5.0, "disarmed HEARTBEAT")
+        signed.command(common.MAV_CMD_COMPONENT_ARM_DISARM, 1, expect=common.MAV_RESULT_ACCEPTED)
+        signed.until(lambda m: is_hb(m, armed=True, mode=CUSTOM_HOLD), 5.0, "armed HEARTBEAT")
+    finally:
+        signed.close()
+        if plain is not None:
+            plain.close()
+        stop(proc)
