@@ -65,31 +65,53 @@ def part_a(steps: int, tmp: Path) -> list[tuple]:
         )
     enc.log.close()
 
-    def loop(log):
+    def loop(log, period_s: float = 0.0) -> float:
+        """Run the steps; seconds spent inside the logging calls. `period_s` > 0 pads each
+        step to that period by sleeping, as the SITL fusion center waits on its sockets."""
         fcl = FusionCenter(sc, plan.trajectory, steps)
+        spent = stepping = 0.0
+        next_t = time.perf_counter()
         for k in range(steps):
+            t_step = time.perf_counter()
             out = fcl.step(k, ys[k], mask)
+            stepping += time.perf_counter() - t_step
             if log is not None:
+                t0 = time.perf_counter()
                 t = k * 10_000_000
                 for d, s, b in datagrams[k]:
                     log.datagram(d, s, b, t)
                 log.estimate(k, t, out.estimate, out.p_diag)
+                spent += time.perf_counter() - t0
+            if period_s:
+                next_t += period_s
+                pause = next_t - time.perf_counter()
+                if pause > 0:
+                    time.sleep(pause)
+        return spent, stepping
 
     loop(None)  # warm-up
     _, base_w, base_c = _timed(lambda: loop(None))
-    rows = [("fusion step, no logging (baseline)", base_w, base_c, "")]
-    for label, kw in (
-        ("RunLog in-process, raw only", {"decode": ()}),
-        ("RunLog in-process, every frame decoded", {}),
-        ("RunLog offload (child), raw only", {"decode": (), "offload": True}),
-        ("RunLog offload (child), every frame decoded", {"offload": True}),
+    rows = [("fusion step, no logging (baseline)", base_w, base_c, 0.0, base_w, "")]
+    for label, kw, period_s in (
+        ("RunLog in-process, raw only", {"decode": ()}, 0.0),
+        ("RunLog in-process, every frame decoded", {}, 0.0),
+        ("RunLog offload (child), raw only", {"decode": (), "offload": True}, 0.0),
+        ("RunLog offload (child), every frame decoded", {"offload": True}, 0.0),
+        ("offload, raw only, steps paced to 1 ms", {"decode": (), "offload": True}, 1e-3),
+        ("offload, every frame decoded, paced to 2 ms", {"offload": True}, 2e-3),
     ):
         log = RunLog(tmp / f"a-{len(rows)}.mcap", **kw)
-        _, w, c = _timed(lambda log=log: loop(log))
+        (spent, stepping), w, c = _timed(lambda log=log, p=period_s: loop(log, p))
         _, wc, cc = _timed(log.close)
         note = f"close waited {wc:.2f} s" if kw.get("offload") else ""
-        rows.append((label, w, c, note))
-    return [(label, w / steps, c / steps, w / base_w - 1, note) for label, w, c, note in rows]
+        if period_s:
+            note += f"; fusion step here {stepping / steps * 1e6:.0f} us"
+        rows.append((label, w if not period_s else stepping + spent, c, spent, stepping, note))
+    # the share is against the fusion step timed in the same loop (a paced loop runs colder)
+    return [
+        (label, w / steps, c / steps, spent / steps, spent / stepping, note)
+        for label, w, c, spent, stepping, note in rows
+    ]
 
 
 def part_b(total_time_s: float) -> tuple[float, float, int]:
@@ -152,9 +174,13 @@ def main() -> None:
 
     print(f"A. logging cost on the fusion center, N = 8, {args.steps} steps, 16 datagrams + 1 "
           "estimate per step")  # fmt: skip
-    print(f"{'loop':<46} {'wall us/step':>12} {'cpu us/step':>12} {'added (wall)':>13}  note")
-    for label, w, c, added, note in part_a(args.steps, tmp):
-        print(f"{label:<46} {w * 1e6:12.1f} {c * 1e6:12.1f} {added * 100:12.1f}%  {note}")
+    print(f"{'loop':<46} {'wall us/step':>12} {'cpu us/step':>12} {'in log calls':>13} "
+          f"{'vs step':>8}  note")  # fmt: skip
+    for label, w, c, spent, share, note in part_a(args.steps, tmp):
+        print(f"{label:<46} {w * 1e6:12.1f} {c * 1e6:12.1f} {spent * 1e6:13.1f} "
+              f"{share * 100:7.1f}%  {note}")  # fmt: skip
+    print("   (paced rows: wall = fusion step + log calls, the rest of the period is sleep; the\n"
+          "    share is against the fusion step timed inside the same loop)")  # fmt: skip
 
     if not args.skip_replay:
         print(f"\nB/C. a T = {args.replay_T:g} s, N = 8 mission, logged by the in-process engine")

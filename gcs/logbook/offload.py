@@ -253,11 +253,17 @@ class LogbookProcess:
         self.metadata(RUN_METADATA_NAME, info.as_metadata())
         self.attachment(SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode())
 
-    def records(self, batch: list[tuple], decode: frozenset[str] | None) -> None:
-        """A batch of `RunLog` records, written by the child (`runlog.write_records`)."""
+    def records(
+        self, batch: list[tuple], decode: frozenset[str] | None, send: bool = False
+    ) -> None:
+        """A batch of `RunLog` records, written by the child (`runlog.write_records`);
+        `send=True` hands everything queued to the child now."""
         self._check_open()
         self._calls.append(("r", batch, decode))
-        self._maybe_send()
+        if send:
+            self._send()
+        else:
+            self._maybe_send()
 
     def flush(self) -> None:
         """Send what is queued and have the child close its open chunk."""

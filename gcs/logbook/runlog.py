@@ -17,7 +17,9 @@ sim time (step · Δt in ns), publish time the wall time at the call.
 
 from __future__ import annotations
 
+import queue
 import struct
+import threading
 import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import asdict, is_dataclass
@@ -35,7 +37,7 @@ from gcs.logbook.writer import Logbook
 
 PLAN_METADATA = "mqs.plan"
 DIALECT_MODULE = "mavwire.generated.mqs"
-DEFAULT_BATCH_RECORDS = 512
+DEFAULT_BATCH_RECORDS = 128
 DEFAULT_BATCH_INTERVAL_S = 0.05
 _DIR = {Direction.IN: 0, Direction.OUT: 1}
 _DIRECTIONS = (Direction.IN, Direction.OUT)
@@ -205,8 +207,18 @@ class RunLog:
         self.path = Path(path)
         self._decode = None if decode is None else frozenset(decode)
         self._sink: Logbook | LogbookProcess
+        self._queue: queue.SimpleQueue | None = None
+        self._sender: threading.Thread | None = None
+        self._sender_error: BaseException | None = None
         if offload:
             self._sink = LogbookProcess(self.path, **logbook_kwargs)
+            # a thread hands the batches to the child: a pipe write that waits for the child
+            # to drain it (it releases the GIL) never holds up the fusion center's loop
+            self._queue = queue.SimpleQueue()
+            self._sender = threading.Thread(
+                target=self._send_loop, name=f"runlog-send:{self.path.name}", daemon=True
+            )
+            self._sender.start()
         else:
             # the writer keeps its own clock for flushing: records carry their wall times
             self._sink = Logbook(self.path, **logbook_kwargs)
@@ -295,7 +307,13 @@ class RunLog:
             self.flush()
         finally:
             self._closed = True
+            if self._sender is not None:
+                assert self._queue is not None
+                self._queue.put(None)
+                self._sender.join()
             self._sink.close(status, error)
+        if self._sender_error is not None:
+            raise LogError(f"run log {self.path}: {self._sender_error}") from self._sender_error
 
     # -- what both engines write ----------------------------------------------------------
 
@@ -396,11 +414,13 @@ class RunLog:
         """Hand the queued records to the writer now."""
         self._check_open()
         self._seal()
+        if self._sender_error is not None:
+            raise LogError(f"run log {self.path}: {self._sender_error}") from self._sender_error
         if self._batch:
             batch, self._batch = self._batch, []
             self._n = 0
-            if isinstance(self._sink, LogbookProcess):
-                self._sink.records(batch, self._decode)
+            if self._queue is not None:
+                self._queue.put(batch)
             else:
                 write_records(self._sink, batch, self._decode)
         self._last_ns = time.monotonic_ns()
@@ -410,6 +430,19 @@ class RunLog:
     def _check_open(self) -> None:
         if self._closed:
             raise LogError(f"run log {self.path} is closed; nothing more can be written")
+
+    def _send_loop(self) -> None:
+        assert self._queue is not None and isinstance(self._sink, LogbookProcess)
+        while True:
+            batch = self._queue.get()
+            if batch is None:
+                return
+            if self._sender_error is not None:
+                continue  # drain: the error is raised in the caller's thread
+            try:
+                self._sink.records(batch, self._decode, send=self._queue.empty())
+            except BaseException as exc:  # reported at the caller's next flush or close
+                self._sender_error = exc
 
     def _seal(self) -> None:
         if self._buf:
