@@ -65,6 +65,7 @@ def scenario():
 
 
 def test_lockstep_sitl_equals_the_in_process_engine(scenario):
+    before = set(_children_of(os.getpid()))
     traj = plan_for_time(plan_path(scenario), scenario, T_S).trajectory
     seen = Collect()
     run_mission(scenario, traj, observers=[seen])
@@ -78,27 +79,28 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario):
     assert np.array_equal(out.truth, to_wire_precision(truth))
     assert out.summary["run"]["feasible"]
     assert all(ls["lost_at_step"] is None for ls in out.summary["links"].values())
-    assert not _children_of(os.getpid())
+    assert set(_children_of(os.getpid())) <= before
 
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
     def kill_a_vehicle() -> None:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            kids = _children_of(os.getpid())
+            kids = sorted(set(_children_of(os.getpid())) - before)
             if len(kids) == scenario.n_agents + 1:
                 time.sleep(3.0)  # let the run get going
                 os.kill(kids[-1], signal.SIGKILL)
                 return
             time.sleep(0.1)
 
+    before = set(_children_of(os.getpid()))
     killer = threading.Thread(target=kill_a_vehicle, daemon=True)
     killer.start()
     with pytest.raises(LaunchError, match="died early"):
         launch_sitl(scenario, 60.0, key=None, timeout_s=120)
     killer.join(timeout=5)
     time.sleep(0.2)
-    assert not _children_of(os.getpid())
+    assert set(_children_of(os.getpid())) <= before
 
 
 def test_interrupting_the_launcher_leaves_no_process(tmp_path):

@@ -62,6 +62,28 @@ from vehicle_sim.state import EULER, POS, RATES, THRUST, THRUST_RATE, VEL, hover
 
 GCS_SYSID = 250
 HEARTBEAT_PERIOD_S = 1.0
+CLOCKS = ("lockstep", "realtime")
+# Real time: a setpoint, estimate or neighbour truth older than this is held, not extrapolated.
+MAX_EXTRAPOLATION_S = 0.25
+TRUTH_LOG_BATCH = 100  # steps of evaluation truth per datagram (~250 bytes a step)
+
+
+class ProcessConfigError(VehicleError):
+    """A vehicle process setting is not valid."""
+
+
+def taylor(rows: np.ndarray, dt_s: float) -> np.ndarray:
+    """Derivative rows (orders 0..m, then axes) carried ``dt_s`` forward along their own Taylor
+    series: row o becomes Σ_{j≥o} rows[j] · dt^(j−o)/(j−o)!. Real-time mode uses it to bring
+    the latest setpoint, estimate or neighbour truth to the vehicle's current step."""
+    out = np.array(rows, dtype=np.float64)
+    m = out.shape[0]
+    for o in range(m):
+        c = 1.0
+        for j in range(o + 1, m):
+            c *= dt_s / (j - o)
+            out[o] += c * rows[j]
+    return out
 
 
 @dataclass(frozen=True)
@@ -87,13 +109,32 @@ class VehicleConfig:
     truth_log_addr: Address | None = None
     bind_host: str = "127.0.0.1"
     key: SigningKey | None = None
-    setpoint_timeout_s: float = 2.0
+    setpoint_timeout_s: float = 2.0  # of sim time: the wall timeout is this / speedup
     truth_timeout_s: float = 5.0
     backend: str = "numba"  # "numpy": the reference path (same numbers, slower)
+    clock: str = "lockstep"  # or "realtime": free-run on the wall clock × speedup
+    speedup: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ProcessConfigError(f"VehicleConfig.clock={self.clock!r}; valid: {CLOCKS}")
+        if not (isinstance(self.speedup, int | float) and 0 < self.speedup < float("inf")):
+            raise ProcessConfigError(
+                f"VehicleConfig.speedup={self.speedup!r}; valid: a finite number > 0"
+            )
+        if not self.setpoint_timeout_s > 0:
+            raise ProcessConfigError(
+                f"VehicleConfig.setpoint_timeout_s={self.setpoint_timeout_s!r}; valid: > 0 s"
+            )
 
     @property
     def is_leader(self) -> bool:
         return self.agent_id <= 3
+
+    @property
+    def hold_after_wall_s(self) -> float:
+        """Wall seconds without a setpoint before the vehicle holds position."""
+        return self.setpoint_timeout_s / self.speedup
 
 
 @dataclass
@@ -111,6 +152,13 @@ class VehicleState:
     truths: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)  # t_us → {id: (4,3)}
     rotor_speed_sq: np.ndarray | None = None  # (4,) of the last control step, rad²/s²
     rotor_t_us: int = 0
+    # real time: when the latest setpoint and estimate were valid, the neighbours' latest truth
+    ref_t_us: int = -1
+    est_t_us: int = -1
+    neighbours: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
+    hold_ref: np.ndarray | None = None
+    stale_frames: int = 0  # setpoints/estimates older than what the vehicle already had
+    unsensed_steps: int = 0  # steps without a measurement (a neighbour's truth never came)
 
 
 class VehicleProcess:
@@ -338,7 +386,7 @@ DENIED = mav.MAV_RESULT_DENIED
 UNSUPPORTED = mav.MAV_RESULT_UNSUPPORTED
 
 
-class StandaloneError(VehicleError):
+class StandaloneError(ProcessConfigError):
     """A standalone vehicle's setting is not valid."""
 
 

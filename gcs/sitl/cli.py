@@ -242,7 +242,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
     g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
-    g.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
+    g.add_argument("--step-timeout", type=float, default=30.0, metavar="S",
                    help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")

@@ -73,7 +73,7 @@ class FusionCenterProcess:
         key: SigningKey | None = None,
         settle_s: float = 0.0,
         connect_timeout_s: float = 60.0,
-        step_timeout_s: float = 5.0,
+        step_timeout_s: float = 30.0,
         observer: Callable[[str, bytes, tuple], None] | None = None,
     ) -> None:
         self.sc = scenario
