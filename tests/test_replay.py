@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from engine_scenarios import short_scenario
+from engine_scenarios import edited_default, short_scenario
 
 from gcs.logbook import open_log, topics
 from gcs.logbook.encoding import decode_array
@@ -84,6 +84,18 @@ def test_unknown_form_is_refused(log_path):
     assert not log_path.with_name("m.mcap").exists()
 
 
+def _absurd_relative(sysid: int, t_us: int) -> bytes:
+    """A well-formed MQS_RELATIVE_STATE whose position is beyond the codec's limits."""
+    from gcs.scenario import parse_scenario
+    from mavwire.generated import mqs as mav
+
+    nbr = parse_scenario(edited_default(), "x").graph.in_neighbours[sysid - 1][0] + 1
+    link = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    msg = mav.MAVLink_mqs_relative_state_message(t_us, nbr, 0b1111, [2e6, 0, 0], [0] * 3,
+                                                  [0] * 3, [0] * 3)  # fmt: skip
+    return bytes(msg.pack(link))
+
+
 def _damaged_copy(src, dst):
     """The log again, with some measurement frames damaged the ways a link damages them."""
     from gcs.logbook.runlog import RunLog
@@ -109,6 +121,10 @@ def _damaged_copy(src, dst):
                 data = bytearray(b"\x00garbage") + data  # not a clean run of frames
             elif i % 37 == 17:
                 data = data[: len(data) // 2]  # cut short
+            elif i % 37 == 23 and sysid > 3:
+                data = bytearray(_absurd_relative(sysid, msg.log_time // 1000)) + data
+            elif i % 37 == 29:
+                data = data + data  # every frame twice: the later one wins
             out.datagram(topics.Direction.IN, sysid, bytes(data), msg.log_time, msg.publish_time)
 
 
@@ -123,6 +139,7 @@ def test_fast_and_exact_parsers_give_identical_estimates(log_path, tmp_path):
     (fast, est_fast), (exact, est_exact) = runs[False], runs[True]
     assert np.array_equal(est_fast, est_exact)
     assert fast.steps == exact.steps and fast.datagrams == exact.datagrams
+    assert fast.rejected_frames == exact.rejected_frames > 0  # the absurd frames
     # the damage reached the filter: the estimates are no longer the logged run's
     assert not np.array_equal(est_fast, _estimates(log_path))
     # and on the undamaged log both paths are the logged run, bit for bit

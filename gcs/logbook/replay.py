@@ -10,9 +10,11 @@ for the step's time and the scenario's orders. The estimates are compared with t
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import json
+import re
 import struct
 import time
 from collections.abc import Callable, Mapping
@@ -36,6 +38,9 @@ from mavwire.inbox import decode_inbound
 from mavwire.link import Inbound
 
 FILTER_KEYS = {f.name: f.type for f in dataclasses.fields(FilterSettings)}
+
+
+_BLOCK_STEPS = 256  # steps decoded at once on the fast path
 
 
 class ReplayError(LogError):
@@ -238,125 +243,170 @@ def _cut_frames(data: bytes) -> list[tuple[int, int, int]] | None:
     return out
 
 
-def _field_slices(cls: type) -> dict[str, slice]:
-    """Where each field sits in the tuple the message's own unpacker returns (wire order)."""
-    out, pos = {}, 0
-    for name, n in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
-        out[name] = slice(pos, pos + n)
-        pos += n
-    return out
+_NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
+                "B": "u1", "b": "i1", "f": "<f4", "d": "<f8"}  # fmt: skip
 
 
-class _FastMeasurements:
-    """The measurement frames of a cleanly framed datagram, straight into (y, mask).
+def _numpy_dtype(cls: type) -> np.dtype:
+    """The message's payload as a numpy record, from its own pymavlink unpacker format."""
+    tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
+    fields = []
+    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+        n = int(count or 1)
+        fields.append((name, _NUMPY_CODES[code], (n,)) if n > 1 else (name, _NUMPY_CODES[code]))
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a dialect change would show here
+        raise ReplayError(f"{cls.msgname}: numpy layout {dt} does not match its unpacker")
+    return dt
 
-    It decodes with each message's own pymavlink unpacker and CRC (crc_extra), and takes a
-    frame only when it passes everything the codec and the SITL fusion center check (sender
-    and neighbour ids, valid_orders equal to the measured orders, time of the step, the
-    companion's time, finite values within the codec's limits); NED → ENU is the codec's
-    exact permutation and negation. It returns False, touching nothing, for any datagram it
-    cannot take whole, and the caller then runs the exact path (pymavlink parser,
-    `decode_inbound`). A test holds both paths to identical estimates.
+
+class _BlockDecoder:
+    """The measurement frames of a block of steps, straight into (y, mask) per step.
+
+    Per frame it checks what the wire checks (MAVLink 2 framing, CRC with the message's
+    crc_extra, a leader's LOCAL_POSITION_NED followed by its MQS_LEADER_HIGHER_ORDER from the
+    same sender); then, over the whole block at once, what the codec and the SITL fusion center
+    check (sender and neighbour ids, valid_orders equal to the measured orders, the step's time
+    and the companion's, finite values within the codec's limits), with the payloads read
+    through each message's own layout and NED → ENU as the codec's exact swap and negation.
+    A step with any frame it cannot take, or two frames for one row, is flagged: the caller
+    runs it through the exact path (pymavlink, `decode_inbound`). A test holds both paths to
+    identical estimates.
     """
 
     _LPN = mav.MAVLink_local_position_ned_message
     _HI = mav.MAVLink_mqs_leader_higher_order_message
     _REL = mav.MAVLink_mqs_relative_state_message
 
-    def __init__(self, orders: tuple[int, ...], edge_row: dict[tuple[int, int], int]) -> None:
+    def __init__(self, fc: Any, orders: tuple[int, ...], edge_row: dict, dt_us: int) -> None:
         from mavwire.codec import ABSURD_LIMIT
 
+        self.fc = fc
         self.orders = orders
+        self.dt_us = dt_us
         self.mask_bits = sum(1 << o for o in orders)
         self.limits = np.array([ABSURD_LIMIT[o] for o in orders])[None, :, None]
-        self.edge_row = edge_row
-        lpn, hi, rel = (_field_slices(c) for c in (self._LPN, self._HI, self._REL))
-        # where each measured order's NED triple sits in the unpacked tuples
-        lpn_o = {0: (lpn["x"].start, 3), 1: (lpn["vx"].start, 3)}
-        hi_o = {2: hi["acc_ned"].start, 3: hi["jerk_ned"].start}
-        self.lead_idx = [("a", *lpn_o[o]) if o in lpn_o else ("b", hi_o[o], 3) for o in orders]
-        rel_o = {0: "pos_ned", 1: "vel_ned", 2: "acc_ned", 3: "jerk_ned"}
-        self.rel_idx = [rel[rel_o[o]].start for o in orders]
-        self.lpn_t, self.hi_t, self.hi_v = (
-            lpn["time_boot_ms"].start, hi["time_usec"].start, hi["valid_orders"].start,
-        )  # fmt: skip
-        self.rel_t, self.rel_n, self.rel_v = (
-            rel["time_usec"].start, rel["neighbour_sysid"].start, rel["valid_orders"].start,
-        )  # fmt: skip
-        self.cls = {c.id: c for c in (self._LPN, self._HI, self._REL)}
-        self.extra = {c.id: bytes((c.crc_extra,)) for c in self.cls.values()}
+        self.n_rows = fc.n_rows
+        self.row_of = np.full((256, 256), -1, dtype=np.int64)  # [sender, neighbour] -> row
+        for (i, j), row in edge_row.items():
+            self.row_of[i + 1, j + 1] = row
+        self.dtypes = {c.id: _numpy_dtype(c) for c in (self._LPN, self._HI, self._REL)}
+        self.size = {c.id: c.unpacker.size for c in (self._LPN, self._HI, self._REL)}
+        self.extra = {c.id: bytes((c.crc_extra,)) for c in (self._LPN, self._HI, self._REL)}
         self.mcrf4xx = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what x25crc calls)
 
-    def _payload(self, data: bytes, start: int, end: int, msgid: int) -> tuple | None:
-        """The frame's unpacked payload if its CRC (with the message's crc_extra) holds."""
-        cls = self.cls[msgid]
+    def _payload(self, data: bytes, start: int, end: int, msgid: int) -> bytes | None:
+        """The frame's payload, zero-padded to full size, if its CRC holds."""
         crc_at = end - (13 if data[start + 2] & 0x01 else 0) - 2
-        view = memoryview(data)
-        crc = self.mcrf4xx(self.extra[msgid], self.mcrf4xx(view[start + 1 : crc_at], 0xFFFF))
+        crc = self.mcrf4xx(self.extra[msgid], self.mcrf4xx(memoryview(data)[start + 1 : crc_at],
+                                                           0xFFFF))  # fmt: skip
         if crc != data[crc_at] | (data[crc_at + 1] << 8):
             return None
         payload = data[start + 10 : crc_at]
-        size = cls.unpacker.size
-        if len(payload) > size:
-            return None
-        return cls.unpacker.unpack(payload + bytes(size - len(payload)))
+        size = self.size[msgid]
+        return payload + bytes(size - len(payload)) if len(payload) <= size else None
 
-    def take(self, data, cuts, t_us: int, rows: list[int], values: list) -> bool:
-        """Append the datagram's measurement rows and NED values; False (nothing appended)
-        if any frame needs the exact path."""
-        n_rows = len(rows)
-        j, n = 0, len(cuts)
+    def _frames(self, datagrams: list[bytes], lead: list, rel: list) -> int | None:
+        """Collect one step's measurement payloads (sender, bytes); None: the exact path."""
         lpn_id, hi_id, rel_id = self._LPN.id, self._HI.id, self._REL.id
-        while j < n:
-            start, end, msgid = cuts[j]
-            src = data[start + 5]
-            if msgid == lpn_id:
-                ok = j + 1 < n and cuts[j + 1][2] == hi_id and 1 <= src <= 3
-                if ok:
+        n_frames = 0
+        for data in datagrams:
+            cuts = _cut_frames(data)
+            if cuts is None:
+                return None
+            n_frames += len(cuts)
+            j, n = 0, len(cuts)
+            while j < n:
+                start, end, msgid = cuts[j]
+                if msgid == lpn_id:
+                    if j + 1 >= n or cuts[j + 1][2] != hi_id:
+                        return None
                     h_start, h_end, _ = cuts[j + 1]
-                    ok = data[h_start + 5] == src and data[h_start + 6] == data[start + 6]
-                a = self._payload(data, start, end, lpn_id) if ok else None
-                b = self._payload(data, h_start, h_end, hi_id) if a is not None else None
-                if b is None:
-                    del rows[n_rows:], values[n_rows:]
-                    return False
-                t_hi = b[self.hi_t]
-                if t_hi != t_us or t_hi // 1000 != a[self.lpn_t] or b[self.hi_v] != self.mask_bits:
-                    del rows[n_rows:], values[n_rows:]
-                    return False
-                src_t = {"a": a, "b": b}
-                rows.append(src - 1)
-                values.append([src_t[w][i : i + k] for w, i, k in self.lead_idx])
-                j += 2
-                continue
-            if msgid == rel_id:
-                r = self._payload(data, start, end, msgid)
-                row = None if r is None else self.edge_row.get((src - 1, r[self.rel_n] - 1))
-                if row is None or r[self.rel_t] != t_us or r[self.rel_v] != self.mask_bits:
-                    del rows[n_rows:], values[n_rows:]
-                    return False
-                rows.append(row)
-                values.append([r[i : i + 3] for i in self.rel_idx])
-            elif msgid == hi_id:  # a companion without its LOCAL_POSITION_NED: the exact path
-                del rows[n_rows:], values[n_rows:]
-                return False
-            j += 1
-        return True
+                    src = data[start + 5]
+                    if data[h_start + 5] != src or data[h_start + 6] != data[start + 6]:
+                        return None
+                    a = self._payload(data, start, end, lpn_id)
+                    b = self._payload(data, h_start, h_end, hi_id) if a is not None else None
+                    if b is None or not 1 <= src <= 3:
+                        return None
+                    lead.append((src, a, b))
+                    j += 2
+                    continue
+                if msgid == rel_id:
+                    r = self._payload(data, start, end, rel_id)
+                    if r is None:
+                        return None
+                    rel.append((data[start + 5], r))
+                elif msgid == hi_id:  # a companion without its LOCAL_POSITION_NED
+                    return None
+                j += 1
+        return n_frames
 
-    def put(self, rows: list[int], values: list, y: np.ndarray, mask: np.ndarray) -> bool:
-        """Check and place a step's rows (all of them, or none: False)."""
-        if not rows:
-            return True
-        ned = np.array(values)  # (k, n_orders, 3)
-        if not (np.abs(ned) <= self.limits).all():  # False for NaN too
-            return False
-        enu = ned[:, :, [1, 0, 2]]
-        enu[:, :, 2] = -enu[:, :, 2]
-        # a later frame for the same row wins, as in the exact path
-        for r, v in zip(rows, enu, strict=True):
-            y[:, :, r] = v.T
-            mask[r] = True
-        return True
+    def block(self, steps: list[tuple[int, Any, list[bytes]]]):
+        """(y (B, 3, n_orders, m0), mask (B, m0), exact (B,) bool, frames (B,)) of a block."""
+        nb = len(steps)
+        exact = np.zeros(nb, dtype=bool)
+        frames = np.zeros(nb, dtype=np.int64)
+        lead_step, lead, rel_step, rel = [], [], [], []
+        for b, (_s, _ref, datagrams) in enumerate(steps):
+            ld: list = []
+            rl: list = []
+            n = self._frames(datagrams, ld, rl)
+            if n is None:
+                exact[b] = True
+                continue
+            frames[b] = n
+            lead += ld
+            rel += rl
+            lead_step += [b] * len(ld)
+            rel_step += [b] * len(rl)
+        t_us = np.array([s for s, _r, _d in steps], dtype=np.uint64) * np.uint64(self.dt_us)
+        parts = []  # (block index, row, ned (k, n_orders, 3), ok) per message kind
+        if lead:
+            ia = np.asarray(lead_step)
+            a = np.frombuffer(b"".join(x[1] for x in lead), dtype=self.dtypes[self._LPN.id])
+            h = np.frombuffer(b"".join(x[2] for x in lead), dtype=self.dtypes[self._HI.id])
+            src = np.array([x[0] for x in lead], dtype=np.int64)
+            t_hi = h["time_usec"]
+            ok = (t_hi == t_us[ia]) & (t_hi // np.uint64(1000) == a["time_boot_ms"])
+            ok &= h["valid_orders"] == self.mask_bits
+            by_order = {
+                0: np.stack([a["x"], a["y"], a["z"]], axis=1),
+                1: np.stack([a["vx"], a["vy"], a["vz"]], axis=1),
+                2: h["acc_ned"],
+                3: h["jerk_ned"],
+            }
+            ned = np.stack([by_order[o] for o in self.orders], axis=1).astype(np.float64)
+            parts.append((ia, src - 1, ned, ok))
+        if rel:
+            ir = np.asarray(rel_step)
+            r = np.frombuffer(b"".join(x[1] for x in rel), dtype=self.dtypes[self._REL.id])
+            src = np.array([x[0] for x in rel], dtype=np.int64)
+            row = self.row_of[src, r["neighbour_sysid"]]
+            ok = (row >= 0) & (r["time_usec"] == t_us[ir]) & (r["valid_orders"] == self.mask_bits)
+            names = ("pos_ned", "vel_ned", "acc_ned", "jerk_ned")
+            ned = np.stack([r[names[o]] for o in self.orders], axis=1).astype(np.float64)
+            parts.append((ir, row, ned, ok))
+        y = np.zeros((nb, 3, len(self.orders), self.n_rows))
+        mask = np.zeros((nb, self.n_rows), dtype=bool)
+        if parts:
+            idx = np.concatenate([p[0] for p in parts])
+            row = np.concatenate([p[1] for p in parts])
+            ned = np.concatenate([p[2] for p in parts])
+            ok = np.concatenate([p[3] for p in parts])
+            ok &= (np.abs(ned) <= self.limits).all(axis=(1, 2))  # False for NaN too
+            exact[idx[~ok]] = True
+            # two frames for one row in a step: arrival order decides, the exact path keeps it
+            key = idx * self.n_rows + np.where(ok, row, 0)
+            uniq, counts = np.unique(key, return_counts=True)
+            exact[(uniq[counts > 1] // self.n_rows)] = True
+            take = ~exact[idx]
+            idx, row, ned = idx[take], row[take], ned[take]
+            enu = ned[:, :, [1, 0, 2]]
+            enu[:, :, 2] = np.negative(enu[:, :, 2])
+            y[idx, :, :, row] = enu.transpose(0, 2, 1)
+            mask[idx, row] = True
+        return y, mask, exact, frames
 
 
 def replay(
@@ -378,7 +428,7 @@ def replay(
     on_step: called after every step (e.g. a Rerun view).
     exact_parser: decode every datagram with pymavlink's parser and `decode_inbound`; by
       default clean measurement frames take a fast path held to the same arrays (see
-      `_FastMeasurements`), and everything else still takes this one.
+      `_BlockDecoder`), and everything else still takes this one.
     """
     from gcs.engine import n_steps_for
     from gcs.fusion import FusionCenter
@@ -418,7 +468,9 @@ def replay(
             writer = _new_log(log, run, sc, overrides, out_path)
         parser = _Parser()
         # without pymavlink's C CRC the fast path would not be fast: take the exact one
-        fast = None if exact_parser or mav.mcrf4xx is None else _FastMeasurements(orders, edge_row)
+        fast = None
+        if not (exact_parser or mav.mcrf4xx is None):
+            fast = _BlockDecoder(fc, orders, edge_row, dt_us)
         # file order: both engines write in sim-time order (checked below), and it is cheaper
         stream = log.raw_messages(in_topics + est_topics)
         tally = {"compared": 0, "datagrams": 0, "frames": 0, "rejected": 0}
@@ -441,8 +493,11 @@ def replay(
                 if wait > 0:
                     sleep(wait)
 
-        k = 0
-        try:
+        originals: collections.deque = collections.deque()  # datagrams for the new log
+
+        def steps_of_log():
+            """(step, logged estimate, inbound datagrams) for every step 0, 1, …, in order."""
+            k = 0
             for s, group in itertools.groupby(stream, key=lambda r: r[1] // dt_ns):
                 if s >= n_steps:
                     break
@@ -451,49 +506,52 @@ def replay(
                         f"log {log.path} is not in sim-time order (step {s} after step {k - 1})"
                     )
                 while k < s:  # a step with nothing logged: the filter still steps (no rows)
-                    run_step(k, *fc.empty_measurements(), None)
+                    yield k, None, []
                     k += 1
-                y, mask = fc.empty_measurements()
                 ref = None
-                t_us = s * dt_us
-                rows: list[int] = []
-                values: list = []
-                datagrams: list[tuple[bytes, list | None, bool]] = []
+                datagrams = []
                 for topic, log_time, pub_time, data in group:
                     if topic == topics.ESTIMATE:
                         obj = json.loads(data)
                         if int(obj["step"]) == s:
                             ref = decode_array(obj["x"])
                         continue
+                    datagrams.append(data)
                     if writer is not None:
                         sysid = int(topic.rsplit("/", 1)[1])
-                        writer.datagram(Direction.IN, sysid, data, log_time, pub_time)
-                    cuts = _cut_frames(data)
-                    took = (
-                        fast is not None
-                        and cuts is not None
-                        and fast.take(data, cuts, t_us, rows, values)
-                    )
-                    datagrams.append((data, cuts, took))
-                tally["datagrams"] += len(datagrams)
-                exact = [d for d in datagrams if not d[2]]
-                if fast is None or (exact and len(exact) < len(datagrams)):
-                    exact = datagrams  # mixed: all through the exact path, in arrival order
-                elif not fast.put(rows, values, y, mask):
-                    exact = datagrams  # a value beyond the codec's limits: let it judge
-                if exact is datagrams:
-                    y, mask = fc.empty_measurements()
-                for _data, cuts, took in datagrams:
-                    if cuts is not None and (took and exact is not datagrams):
-                        tally["frames"] += len(cuts)
-                for data, cuts, _took in exact:
-                    inbound, n_frames = parser.inbound(data, ("log", 0), cuts)
-                    tally["frames"] += n_frames
-                    dec = decode_inbound(inbound)
-                    tally["rejected"] += len(dec.rejected)
-                    _put_measurements(fc, y, mask, dec.items, t_us, orders, edge_row)
-                run_step(k, y, mask, ref)
+                        originals.append((s, sysid, data, log_time, pub_time))
+                yield s, ref, datagrams
                 k += 1
+
+        def exact_step(s: int, datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+            y, mask = fc.empty_measurements()
+            for data in datagrams:
+                inbound, n_frames = parser.inbound(data, ("log", 0), _cut_frames(data))
+                tally["frames"] += n_frames
+                dec = decode_inbound(inbound)
+                tally["rejected"] += len(dec.rejected)
+                _put_measurements(fc, y, mask, dec.items, s * dt_us, orders, edge_row)
+            return y, mask
+
+        k = 0
+        try:
+            steps = steps_of_log()
+            while block := list(itertools.islice(steps, _BLOCK_STEPS)):
+                if fast is not None:
+                    ys, masks, exact, frames = fast.block(block)
+                for b, (s, ref, datagrams) in enumerate(block):
+                    tally["datagrams"] += len(datagrams)
+                    if fast is None or exact[b]:
+                        y, mask = exact_step(s, datagrams)
+                    else:
+                        y, mask = ys[b], masks[b]
+                        tally["frames"] += int(frames[b])
+                    # the new log in sim-time order: a step's datagrams, then its estimate
+                    while originals and originals[0][0] == s:
+                        _s, sysid, data, log_time, pub_time = originals.popleft()
+                        writer.datagram(Direction.IN, sysid, data, log_time, pub_time)
+                    run_step(s, y, mask, ref)
+                    k = s + 1
         except BaseException as exc:
             if writer is not None:
                 writer.close(status="aborted", error=f"{type(exc).__name__}: {exc}")
