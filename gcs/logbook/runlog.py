@@ -9,10 +9,15 @@ the estimate `x` (3, 4, N) and covariance diagonal one record per step on `/fc/e
 on `/truth/swarm`; link counters on `/link/stats`; the plan on `/plan` and in the `mqs.plan`
 metadata; the result and safety summary on `/run/result` and `/safety` at close.
 
-Cost: each call only appends a tuple (the arrays as bytes) to a list; batches go to the writer,
-in this process (`offload=False`) or in a child process (`offload=True`, `LogbookProcess`),
-which builds the JSON, decodes frames and writes MCAP off the fusion center's step. Log time is
+Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~0.7 µs and ~4 µs
+a call here); batches go to the writer, in this process (`offload=False`: mcap's writer costs
+~4 µs a message, more than the fusion center's step budget) or, through a sender thread, to a
+child process (`offload=True`, `LogbookProcess`) that builds the JSON, decodes frames and
+writes MCAP off the fusion center's step (bench/bench_replay.py has the figures). Log time is
 sim time (step · Δt in ns), publish time the wall time at the call.
+
+The SITL fusion center hands its datagrams over with `link_observer(...)` as the
+`mavwire.link.Link` observer; the in-process engine through `EngineLogObserver`.
 """
 
 from __future__ import annotations
@@ -36,7 +41,6 @@ from gcs.logbook.topics import Direction
 from gcs.logbook.writer import Logbook
 
 PLAN_METADATA = "mqs.plan"
-DIALECT_MODULE = "mavwire.generated.mqs"
 DEFAULT_BATCH_RECORDS = 128
 DEFAULT_BATCH_INTERVAL_S = 0.05
 _DIR = {Direction.IN: 0, Direction.OUT: 1}
