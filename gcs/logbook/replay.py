@@ -6,6 +6,15 @@ go through the same parser (pymavlink, the project's dialect) and decoder
 (`mavwire.inbox.decode_inbound`) and into the filter as the SITL fusion center puts them: a
 leader's measurement on its row, a follower's relative measurement on the row of its edge, only
 for the step's time and the scenario's orders. The estimates are compared with the logged ones.
+
+Speed: a clean measurement frame (the normal case) takes `_BlockDecoder`, which reads 256
+steps at once through each message's own pymavlink layout and applies the codec's checks
+vectorised; anything it cannot take goes through the parser and `decode_inbound` above, and a
+test holds both paths to identical estimates (`exact_parser=True` forces the parser).
+
+Signing: the key is never logged, so replay cannot check signatures; it takes every frame that
+parses. A signed run whose link rejected frames (see `mqs inspect`) may therefore not replay
+exactly.
 """
 
 from __future__ import annotations
