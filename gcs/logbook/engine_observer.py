@@ -13,13 +13,16 @@ desired trajectory and truth of each step go to the `RunLog` too.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from gcs.engine import StepData
+from gcs.engine import RunResult, StepData
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
+from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario
 from mavwire import codec
 from mavwire.domain import (
@@ -139,16 +142,16 @@ class EngineLogObserver:
 
 def run_logged(
     scenario: Scenario,
-    trajectory,
-    path,
+    trajectory: LeaderTrajectory,
+    path: str | Path,
     *,
     argv: Sequence[str] = (),
     waypoints_m: np.ndarray | None = None,
     settle_s: float = 0.0,
     offload: bool = False,
-    decode=None,
-    **run_kwargs,
-):
+    decode: Collection[str] | None = None,
+    **run_kwargs: Any,
+) -> RunResult:
     """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
 
     The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
