@@ -227,8 +227,13 @@ class LogReader:
             records = self._chunk_records(ci)
             pos, end = 0, len(records)
             while pos < end:
-                op, length = unpack_head(records, pos)
                 body = pos + _RECORD_HEAD.size
+                op, length = unpack_head(records, pos) if body <= end else (0, end)
+                if body + length > end or (op == 0x05 and length < _MESSAGE_HEAD.size):
+                    raise LogError(
+                        f"log {self.path} is corrupt: a record at byte {pos} of the chunk at "
+                        f"byte {ci.chunk_start_offset} runs past the chunk's end"
+                    )
                 if op == 0x05:  # Message
                     cid, _seq, log_time, pub_time = unpack_msg(records, body)
                     topic = chans.get(cid)
