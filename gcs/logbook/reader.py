@@ -27,6 +27,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, offset_start, crc
+# What the official reader raises on a damaged file besides McapError (fuzzing found each:
+# struct cuts, bad seeks, absurd lengths, unknown channel ids, zstd errors of their own class).
+_DAMAGE = (Exception,)
 
 
 @dataclass(frozen=True)
@@ -105,12 +108,13 @@ class LogReader:
                     f"salvage it with `mqs log recover {self.path} OUT.mcap`"
                 )
             self._file.seek(0)
-            self._reader: McapReader = make_reader(self._file)
+            # chunk CRCs checked: a damaged chunk is an error, not garbage records
+            self._reader: McapReader = make_reader(self._file, validate_crcs=True)
             try:
                 self.library = self._reader.get_header().library
                 summary = self._reader.get_summary()
-            except (McapError, EOFError, ValueError, KeyError) as exc:
-                raise LogError(f"log {self.path} is corrupt: {exc}") from exc
+            except _DAMAGE as exc:
+                raise LogError(f"log {self.path} is corrupt: {_why(exc)}") from exc
             if not self.library.startswith(LIBRARY_PREFIX):
                 raise LogError(
                     f"log {self.path} was not written by mqs (its writer is "
@@ -142,6 +146,8 @@ class LogReader:
         assert st is not None  # checked in __init__
         by_topic: dict[str, int] = {}
         for cid, n in st.channel_message_counts.items():
+            if cid not in self._summary.channels:
+                raise LogError(f"log {self.path} is corrupt: statistics name unknown channel {cid}")
             topic = self._summary.channels[cid].topic
             by_topic[topic] = by_topic.get(topic, 0) + n
         return LogStats(
@@ -159,8 +165,8 @@ class LogReader:
             return
         try:
             yield from self._reader.iter_messages(topics=selected, log_time_order=ordered)
-        except (McapError, EOFError, ValueError) as exc:
-            raise LogError(f"log {self.path} is corrupt: {exc}") from exc
+        except _DAMAGE as exc:
+            raise LogError(f"log {self.path} is corrupt: {_why(exc)}") from exc
 
     def frames(
         self,
@@ -200,7 +206,14 @@ class LogReader:
         for _schema, channel, msg in self._iter(wanted):
             if channel.message_encoding != topics.JSON_ENCODING:
                 raise LogError(f"topic {channel.topic!r} is not JSON ({channel.message_encoding})")
-            yield LoggedJson(channel.topic, json.loads(msg.data), msg.log_time, msg.publish_time)
+            try:
+                obj = json.loads(msg.data)
+            except ValueError as exc:  # bad UTF-8 or bad JSON
+                raise LogError(
+                    f"log {self.path} is corrupt: a {channel.topic!r} message is not JSON "
+                    f"({_why(exc)})"
+                ) from exc
+            yield LoggedJson(channel.topic, obj, msg.log_time, msg.publish_time)
 
     def raw_messages(self, topic_names: Iterable[str]) -> Iterator[tuple[str, int, int, bytes]]:
         """(topic, log time ns, publish time ns, data) of the given topics in file order.
@@ -282,11 +295,23 @@ class LogReader:
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Every Metadata record by name (a later record of the same name wins)."""
-        return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        try:
+            return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        except _DAMAGE as exc:
+            raise LogError(f"log {self.path} is corrupt: {_why(exc)}") from exc
 
     def attachments(self) -> dict[str, bytes]:
         """Every attachment's data by name."""
-        return {a.name: a.data for a in self._reader.iter_attachments()}
+        try:
+            return {a.name: a.data for a in self._reader.iter_attachments()}
+        except _DAMAGE as exc:
+            raise LogError(f"log {self.path} is corrupt: {_why(exc)}") from exc
+
+
+def _why(exc: BaseException) -> str:
+    """One line saying what the reader tripped on."""
+    text = " ".join(str(exc).split()) or "no detail"
+    return text if isinstance(exc, McapError | LogError) else f"{type(exc).__name__}: {text}"
 
 
 def open_log(path: str | Path) -> LogReader:
