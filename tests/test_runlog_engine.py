@@ -106,6 +106,14 @@ def test_truth_result_and_plan_are_logged(logged_run):
     pos = np.stack([decode_array(r.obj["derivs"])[:, 0, :] for r in truth])
     assert np.array_equal(pos, result.series.pos_true_m)
     assert res[0]["steps_run"] == result.steps_run
+    with open_log(path) as log:
+        steps = [r.obj for r in log.json(topics.SAFETY_STEP)]
+    track = np.stack([decode_array(r["tracking_error_m"]) for r in steps])
+    np.testing.assert_allclose(track, result.series.tracking_error_m, rtol=1e-12, atol=0)
+    sep = np.array([decode_array(r["min_separation_m"])[0] for r in steps])
+    np.testing.assert_allclose(sep, result.series.min_separation_m, rtol=1e-12, atol=0)
+    rotor = np.stack([decode_array(r["max_rotor_speed_rad_s"]) for r in steps])
+    assert np.array_equal(rotor, result.series.rotor_speed_rad_s.max(axis=2))
     # JSON has no inf: the obstacle-free scenario's infinite clearance is logged as null
     want = {k: (None if v == float("inf") else v) for k, v in result.safety.items()}
     assert safety[0]["safety"] == json.loads(json.dumps(want))

@@ -8,7 +8,8 @@ Per step k (t_us = k·Δt in µs), as in `gcs.sitl.fusion_process` and `vehicle_
   MQS_TICK of step k + 1]; before step 0 each vehicle gets [MQS_TICK of step 0].
 Frames are encoded by `mavwire.codec` and packed by one pymavlink `MAVLink` per sender (sequence
 numbers advance as on the wire; unsigned, as the in-process engine has no key). The estimate,
-desired trajectory and truth of each step go to the `RunLog` too.
+desired trajectory, truth and safety metrics (tracking error, smallest separation, fastest
+rotor) of each step go to the `RunLog` too.
 """
 
 from __future__ import annotations
@@ -134,6 +135,17 @@ class EngineLogObserver:
         log.desired(k, t_ns, data.desired, data.fusion.ref)
         if self.log_truth:
             log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s)
+            pos = data.truth[:, 0, :]
+            diff = pos[:, None, :] - pos[None, :, :]
+            dist = np.sqrt((diff**2).sum(axis=2))
+            np.fill_diagonal(dist, np.inf)
+            log.safety_step(
+                k,
+                t_ns,
+                np.linalg.norm(pos - data.desired, axis=1),
+                float(dist.min()),
+                data.rotor_speed_rad_s.max(axis=1),
+            )
 
     def finish(self, result: object = None) -> None:
         """Close the log with the run's result (the engine's `RunResult`)."""

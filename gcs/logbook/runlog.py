@@ -55,9 +55,11 @@ _KINDS = (
     (topics.ESTIMATE, "mqs.Estimate"),
     (topics.DESIRED, "mqs.Desired"),
     (topics.TRUTH_SWARM, "mqs.SwarmTruth"),
+    (topics.SAFETY_STEP, "mqs.SafetyStep"),
 )
-_ESTIMATE, _DESIRED, _TRUTH = range(3)
-_NAMES = ("x", "p_diag", "pos_m", "ref", "derivs", "rotor_speed_rad_s")
+_ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)
+_NAMES = ("x", "p_diag", "pos_m", "ref", "derivs", "rotor_speed_rad_s", "tracking_error_m",
+          "min_separation_m", "max_rotor_speed_rad_s")  # fmt: skip
 _NAME_ID = {n: i for i, n in enumerate(_NAMES)}
 
 
@@ -389,6 +391,23 @@ class RunLog:
         if rotor_speed_rad_s is not None:
             named["rotor_speed_rad_s"] = rotor_speed_rad_s
         self._arrays(_TRUTH, step, t_sim_ns, named)
+
+    def safety_step(
+        self,
+        step: int,
+        t_sim_ns: int,
+        tracking_error_m: np.ndarray,
+        min_separation_m: float,
+        max_rotor_speed_rad_s: np.ndarray,
+    ) -> None:
+        """One step's safety metrics: ‖r_i − r_i,d‖ per agent (N,), the smallest pairwise
+        distance (m), each agent's fastest rotor (N,) (rad/s). Evaluation only, like truth."""
+        named = {
+            "tracking_error_m": tracking_error_m,
+            "min_separation_m": np.asarray([min_separation_m], dtype=float),
+            "max_rotor_speed_rad_s": max_rotor_speed_rad_s,
+        }
+        self._arrays(_SAFETY, step, t_sim_ns, named)
 
     def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
         """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record
