@@ -144,3 +144,34 @@ def test_fast_and_exact_parsers_give_identical_estimates(log_path, tmp_path):
     assert not np.array_equal(est_fast, _estimates(log_path))
     # and on the undamaged log both paths are the logged run, bit for bit
     assert replay(log_path, exact_parser=True).bit_exact
+
+
+def test_cli_replay_and_inspect_report_on_a_real_log(log_path, tmp_path, capsys):
+    import argparse
+    import json
+
+    from gcs.logbook import cli as logbook_cli
+
+    parser = argparse.ArgumentParser(prog="mqs")
+    logbook_cli.register(parser.add_subparsers(dest="command"))
+
+    def run(*argv):
+        args = parser.parse_args(list(argv))
+        return args.handler(args)
+
+    assert run("replay", str(log_path)) == 0
+    out = capsys.readouterr().out
+    assert "largest difference 0 (bit for bit)" in out
+    assert run("replay", str(log_path), "--json") == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["max_abs_diff"] == 0.0 and rep["bit_exact"] is True
+    new = tmp_path / "steady.mcap"
+    assert run("replay", str(log_path), "--estimator", "form=steady", "--out", str(new)) == 0
+    assert "NOT bit for bit" in capsys.readouterr().out and new.exists()
+    assert run("inspect", str(log_path), "--json") == 0
+    ins = json.loads(capsys.readouterr().out)
+    assert [v["datagrams_in"] for v in ins["vehicles"]] == [rep["steps"]] * 8
+    with open_log(log_path) as log:
+        safety = next(iter(log.json(topics.SAFETY))).obj
+    # (a 4 s mission is fast enough to break the rotor limit: inspect reports what was logged)
+    assert ins["first_violation"] == safety["first_violation"] and ins["status"] == "complete"
