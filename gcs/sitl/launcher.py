@@ -68,8 +68,22 @@ def _precompile() -> None:
 
     for pkg in (gcs, vehicle_sim, estimator, mavwire):
         compileall.compile_dir(Path(pkg.__file__).parent, quiet=1)
-    # warm numba's on-disk cache before N vehicles would compile the kernels at once
-    import vehicle_sim.numba_backend  # noqa: F401
+    # Compile numba's kernels once, into its on-disk cache, before N vehicles would each
+    # compile them at once (seconds apiece on 2 cores, while their peers wait).
+    import numpy as np
+
+    from estimator.gains import OuterLoopGains
+    from vehicle_sim.controller import YawGains
+    from vehicle_sim.numba_backend import control_fast, output_derivatives_fast, rk4_step_fast
+    from vehicle_sim.params import QuadParams
+    from vehicle_sim.state import hover_state
+
+    params = QuadParams()
+    x = hover_state(np.zeros((1, 3)), params)
+    z = np.zeros((1, 3))
+    ctrl = control_fast(x, np.zeros((1, 5, 3)), z, z, params, OuterLoopGains(), YawGains())
+    rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
+    output_derivatives_fast(x, params)
 
 
 def _lower_priority() -> None:
@@ -97,10 +111,14 @@ def launch_sitl(
     host: str = "127.0.0.1",
     settle_s: float = 0.0,
     timeout_s: float | None = None,
+    setpoint_timeout_s: float = 30.0,
     workdir: Path | None = None,
     progress: Callable[[str], None] | None = None,
+    clock: str = "lockstep",
+    speedup: float = 1.0,
 ) -> SitlOutcome:
-    """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host` (lockstep)."""
+    """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
+    (deterministic) or "realtime" (wall clock × `speedup`)."""
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
     _precompile()
@@ -117,6 +135,8 @@ def launch_sitl(
         common = ["--scenario", str(scen_path), "--host", host]
         if key is None:
             common.append("--no-signing")
+        if clock != "lockstep":
+            common += ["--clock", clock, "--speedup", repr(float(speedup))]
         env = _child_env(key)
         fc_cmd = [*py, "gcs", *common, "--port", str(gcs_port)]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
@@ -130,6 +150,9 @@ def launch_sitl(
                 cmd = [*py, "vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
+                # lockstep: a vehicle waits for its peers; only a long silence means the
+                # fusion center is gone (then the vehicle holds position)
+                cmd += ["--setpoint-timeout", repr(setpoint_timeout_s)]
                 procs.append(
                     (f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=_lower_priority))
                 )
