@@ -1,0 +1,178 @@
+"""Every `mqs` subcommand given a missing file, a directory, a garbage file or an out-of-range
+number: status 2, no traceback, and (for what the handlers check) exactly one line on stderr.
+
+Bad values caught by argparse's `type=` checks exit 2 through `parser.error`, which prints the
+usage block before the error line; the one-line form of those waits for a one-line parser in
+`gcs.cli` (see the strict xfail below: it turns into a failure the day that lands).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gcs.cli import build_parser, main
+
+SCRIPT = Path(sys.executable).with_name("mqs")
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory) -> dict[str, str]:
+    d = tmp_path_factory.mktemp("bad")
+    garbage = d / "garbage.bin"
+    garbage.write_bytes(bytes(range(256)) * 3)
+    text = d / "notes.txt"
+    text.write_text("this is not a scenario [[[\n")
+    (d / "adir").mkdir()
+    return {
+        "missing": str(d / "missing.toml"),
+        "dir": str(d / "adir"),
+        "garbage": str(garbage),
+        "text": str(text),
+    }
+
+
+TRUTH = "1,2,3,4,5,6,7,8"
+FILE_KINDS = ("missing", "dir", "garbage", "text")
+
+
+def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
+    """Per subcommand, argument lists its handler refuses (after argparse accepted them)."""
+    scen = [["--scenario", bad[k]] for k in FILE_KINDS]
+    keys = [["--key-file", bad[k]] for k in ("missing", "dir", "garbage")]
+    veh = ["vehicle", "--sysid", "1", "--truth-ports", TRUTH]
+    return {
+        "plan": [["plan", *a] for a in scen],
+        "run": [["run", *a] for a in scen] + [["run", "--T", "50", *a] for a in keys],
+        "report": [["report", *a] for a in scen]
+        + [["report", "--T", "50", "--out", bad["garbage"]], ["report", "--rrd", "x.txt"]],
+        "scenario": [["scenario", "check", bad[k]] for k in FILE_KINDS],
+        "vehicle": [[*veh, "--no-signing", *a] for a in scen]
+        + [[*veh, *a] for a in keys]
+        + [
+            ["vehicle", "--sysid", "0", "--truth-ports", TRUTH, "--no-signing"],
+            ["vehicle", "--sysid", "99", "--truth-ports", TRUTH, "--no-signing"],
+            ["vehicle", "--sysid", "1", "--truth-ports", "1,2", "--no-signing"],
+            [*veh, "--no-signing", "--setpoint-timeout", "-1"],
+            [*veh, "--no-signing", "--setpoint-timeout", "nan"],
+        ],
+        "gcs": [["gcs", "--no-signing", *a] for a in scen]
+        # --T: without it the T* search (~20 s) runs before the key is read (reported)
+        + [["gcs", "--T", "50", *a] for a in keys]
+        + [
+            ["gcs", "--no-signing", "--T", "-1"],
+            ["gcs", "--no-signing", "--T", "50", "--port", "70000"],
+            ["gcs", "--no-signing", "--T", "50", "--truth-log-port", "-5"],
+        ],
+        "replay": [["replay", bad[k]] for k in FILE_KINDS],
+        "inspect": [["inspect", bad[k]] for k in FILE_KINDS],
+        "log": [["log", "recover", bad[k], bad["missing"] + ".out"] for k in FILE_KINDS],
+    }
+
+
+# Values argparse's type= checks refuse (exit 2 via parser.error).
+ARGPARSE_CASES = {
+    "plan": [["plan", "--T", "-5"], ["plan", "--T", "nan"], ["plan", "--T", "0"]],
+    "run": [
+        ["run", "--T", "inf"],
+        ["run", "--engine", "warp"],
+        ["run", "--engine", "fast", "--grpc-port", "70000"],
+    ],
+    "report": [["report", "--T", "-1e9"], ["report", "--T", "abc"]],
+    "scenario": [["scenario", "show", "extra"], ["scenario", "check"]],
+    "vehicle": [
+        ["vehicle", "--sysid", "x", "--truth-ports", TRUTH],
+        ["vehicle", "--sysid", "1", "--truth-ports", "0,1"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--gcs", "host:99999"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--start", "1,2,nan"],
+    ],
+    "gcs": [["gcs", "--port", "many"], ["gcs", "--T", "soon"]],
+    "replay": [["replay", "x.mcap", "--speed", "-2"]],
+    "inspect": [["inspect"]],
+    "log": [["log", "recover", "only-one"]],
+}
+
+
+def _subcommands() -> set[str]:
+    parser = build_parser()
+    subs = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
+    return set(subs[0].choices)
+
+
+def _check_one_line(code: int, err: str, argv: list[str]) -> None:
+    assert code == 2, (argv, code, err)
+    assert "Traceback" not in err, (argv, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), (argv, err)
+    assert err.startswith(f"mqs {argv[0]}: error: "), (argv, err)
+
+
+def test_every_subcommand_has_bad_input_cases(bad):
+    cases = _handler_cases(bad)
+    missing = _subcommands() - set(cases)
+    assert not missing, f"add bad-input cases for {sorted(missing)}"
+    assert not _subcommands() - set(ARGPARSE_CASES)
+
+
+def test_handlers_answer_bad_files_and_values_with_one_line(bad, capsys):
+    commands = _subcommands()
+    n = 0
+    for name, cases in _handler_cases(bad).items():
+        if name not in commands:
+            continue
+        for argv in cases:
+            code = main(argv)
+            _check_one_line(code, capsys.readouterr().err, argv)
+            n += 1
+    assert n >= 40
+
+
+def test_file_errors_name_the_file(bad, capsys):
+    for kind in FILE_KINDS:
+        assert main(["plan", "--scenario", bad[kind]]) == 2
+        assert bad[kind] in capsys.readouterr().err
+
+
+def test_argparse_refusals_exit_2_and_name_the_argument(capsys):
+    commands = _subcommands()
+    for name, cases in ARGPARSE_CASES.items():
+        if name not in commands:
+            continue
+        for argv in cases:
+            with pytest.raises(SystemExit) as exc:
+                main(argv)
+            err = capsys.readouterr().err
+            assert exc.value.code == 2, argv
+            assert "Traceback" not in err
+            last = err.strip().splitlines()[-1]
+            assert last.startswith("mqs") and ": error: " in last, (argv, err)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="argparse prints its usage block before the error line; gcs.cli needs a parser "
+    "class whose error() prints one line (subparsers inherit it) — lead's file",
+)
+def test_argparse_refusals_are_one_line(capsys):
+    for argv in (["plan", "--T", "-5"], ["vehicle", "--sysid", "x", "--truth-ports", TRUTH]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        _check_one_line(exc.value.code, capsys.readouterr().err, argv)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["plan", "--scenario", "MISSING"],
+        ["scenario", "check", "DIR"],
+        ["vehicle", "--sysid", "42", "--truth-ports", TRUTH, "--no-signing"],
+    ],
+)
+def test_console_script_gives_one_line_and_status_2(bad, argv):
+    argv = [bad["missing"] if a == "MISSING" else bad["dir"] if a == "DIR" else a for a in argv]
+    out = subprocess.run([str(SCRIPT), *argv], capture_output=True, text=True, timeout=60)
+    _check_one_line(out.returncode, out.stderr, argv)
+    assert out.stdout == ""
