@@ -18,6 +18,7 @@ one vehicle, with its own generator, so both engines give the same numbers.
 
 from __future__ import annotations
 
+import select
 import signal
 import sys
 import time
@@ -63,9 +64,18 @@ from vehicle_sim.state import EULER, POS, RATES, THRUST, THRUST_RATE, VEL, hover
 GCS_SYSID = 250
 HEARTBEAT_PERIOD_S = 1.0
 CLOCKS = ("lockstep", "realtime")
+# Setpoint watchdog defaults. Lockstep: above the fusion center's 5 s step timeout, so a fusion
+# center slowed by a loaded machine is never mistaken for a dead one (holding would break the
+# lockstep's determinism). Real time: 2 s of sim time.
+LOCKSTEP_HOLD_AFTER_S = 10.0
+REALTIME_HOLD_AFTER_S = 2.0
 # Real time: a setpoint, estimate or neighbour truth older than this is held, not extrapolated.
 MAX_EXTRAPOLATION_S = 0.25
 TRUTH_LOG_BATCH = 100  # steps of evaluation truth per datagram (~250 bytes a step)
+# Real time: a vehicle sends a step's measurement once the fusion center answered its last one
+# (a setpoint at least as new), or this many steps after it anyway: the measurement rate then
+# follows what the fusion center can process, instead of queueing frames it would find late.
+MAX_UNANSWERED_STEPS = 5
 
 
 class ProcessConfigError(VehicleError):
@@ -109,7 +119,7 @@ class VehicleConfig:
     truth_log_addr: Address | None = None
     bind_host: str = "127.0.0.1"
     key: SigningKey | None = None
-    setpoint_timeout_s: float = 2.0  # of sim time: the wall timeout is this / speedup
+    setpoint_timeout_s: float | None = None  # None: LOCKSTEP_HOLD_AFTER_S / REALTIME_HOLD_AFTER_S
     truth_timeout_s: float = 5.0
     backend: str = "numba"  # "numpy": the reference path (same numbers, slower)
     clock: str = "lockstep"  # or "realtime": free-run on the wall clock × speedup
@@ -122,7 +132,7 @@ class VehicleConfig:
             raise ProcessConfigError(
                 f"VehicleConfig.speedup={self.speedup!r}; valid: a finite number > 0"
             )
-        if not self.setpoint_timeout_s > 0:
+        if self.setpoint_timeout_s is not None and not self.setpoint_timeout_s > 0:
             raise ProcessConfigError(
                 f"VehicleConfig.setpoint_timeout_s={self.setpoint_timeout_s!r}; valid: > 0 s"
             )
@@ -132,9 +142,20 @@ class VehicleConfig:
         return self.agent_id <= 3
 
     @property
+    def hold_after_s(self) -> float:
+        """The setpoint watchdog's timeout: wall seconds in lockstep (sim time stands still
+        while the fusion center is silent), sim seconds in real time."""
+        if self.setpoint_timeout_s is not None:
+            return self.setpoint_timeout_s
+        return LOCKSTEP_HOLD_AFTER_S if self.clock == "lockstep" else REALTIME_HOLD_AFTER_S
+
+    @property
     def hold_after_wall_s(self) -> float:
-        """Wall seconds without a setpoint before the vehicle holds position."""
-        return self.setpoint_timeout_s / self.speedup
+        """Wall seconds without a setpoint before the vehicle holds position (real time: the
+        sim-time timeout scaled by 1/speedup)."""
+        if self.clock == "lockstep":
+            return self.hold_after_s
+        return self.hold_after_s / self.speedup
 
 
 @dataclass
@@ -158,6 +179,8 @@ class VehicleState:
     neighbours: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
     hold_ref: np.ndarray | None = None
     stale_frames: int = 0  # setpoints/estimates older than what the vehicle already had
+    last_sent_t_us: int = -(2**62)  # real time: stamp of the last measurement sent
+    held_back_steps: int = 0  # real time: measurements not sent (fusion center behind)
     unsensed_steps: int = 0  # steps without a measurement (a neighbour's truth never came)
 
 
@@ -188,71 +211,316 @@ class VehicleProcess:
     def run(self) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._stop)
-        next_hb = 0.0
         try:
-            while self.running:
-                now = time.monotonic()
-                if self.st.step < 0 and now >= next_hb:
-                    # before the first tick: announce ourselves so the fusion center routes to us
-                    self.link.send([self._heartbeat()], self.cfg.gcs_addr)
-                    next_hb = now + 0.2
-                if not self.link.wait(0.05):
-                    self._watchdog()
-                    continue
-                self._handle(self.link.receive())
+            if self.cfg.clock == "realtime":
+                self.emits = 0
+                self._run_realtime()
+                st = self.st
+                self._say(
+                    f"real time: {st.step} steps, {self.emits} wake-ups, "
+                    f"{st.held_back_steps} measurements held back (fusion center behind), "
+                    f"{st.unsensed_steps} without neighbour truth, {st.stale_frames} stale frames"
+                )
+            else:
+                self._run_lockstep()
         finally:
             self.link.close()
             self.truth_link.close()
         return 0
 
+    def _run_lockstep(self) -> None:
+        next_hb = 0.0
+        while self.running:
+            now = time.monotonic()
+            if self.st.step < 0 and now >= next_hb:
+                # before the first tick: announce ourselves so the fusion center routes to us
+                self.link.send([self._heartbeat()], self.cfg.gcs_addr)
+                next_hb = now + 0.2
+            if not self.link.wait(0.05):
+                self._watchdog()
+                continue
+            self._handle(self.link.receive())
+
     def _stop(self, *_: object) -> None:
         self.running = False
+
+    def _say(self, text: str) -> None:
+        print(f"vehicle {self.cfg.agent_id}: {text}", file=sys.stderr, flush=True)
+
+    def _enter_hold(self) -> None:
+        """HOLD: fly to where the vehicle is now, on its onboard inertial truth (the stand-in
+        for an onboard estimator: without the fusion center a follower has no estimate)."""
+        st = self.st
+        st.mode = FlightMode.HOLD
+        st.hold_ref = np.vstack([st.x[0, :3], np.zeros((4, 3))])
+        cfg = self.cfg
+        what = "wall" if cfg.clock == "lockstep" else f"sim ({cfg.hold_after_wall_s:g} s wall)"
+        self._say(f"no setpoint for {cfg.hold_after_s:g} s {what} — holding position (HOLD)")
+        self.link.send([self._heartbeat()], self.cfg.gcs_addr)
+
+    def _leave_hold(self) -> None:
+        self.st.mode = FlightMode.GUIDED
+        self._say("setpoints resumed — GUIDED")
+
+    def _hold_act(self, rng: np.random.Generator) -> None:
+        st = self.st
+        out = act(
+            st.x,
+            st.hold_ref[None],
+            st.x[:, :3],
+            st.x[:, 3:6],
+            self.cfg.params,
+            self.cfg.gains,
+            self.cfg.yaw_gains,
+            self.cfg.dt_s,
+            self.cfg.disturbance_sigma_m_s2,
+            [rng],
+            backend=self.cfg.backend,
+        )
+        st.x = out.next_state
+        st.rotor_speed_sq = out.control.rotor_speed_sq[0]
 
     def _watchdog(self) -> None:
         st = self.st
         if st.step < 0 or st.mode == FlightMode.HOLD:
             return
-        if time.monotonic() - st.last_fc_wall_s > self.cfg.setpoint_timeout_s:
-            st.mode = FlightMode.HOLD
-            print(
-                f"vehicle {self.cfg.agent_id}: no setpoint for {self.cfg.setpoint_timeout_s:g} s"
-                " — holding position",
-                file=sys.stderr,
-                flush=True,
-            )
+        if time.monotonic() - st.last_fc_wall_s > self.cfg.hold_after_wall_s:
+            self._enter_hold()
             self._hold()
 
     def _hold(self) -> None:
-        """Hold the last position on the vehicle's own clock while the fusion center is silent.
-
-        Without the fusion center a follower has no estimate; holding flies on the onboard
-        inertial truth (the stand-in for an onboard estimator), at real time.
-        """
-        st = self.st
-        hold_ref = np.vstack([st.x[0, :3], np.zeros((4, 3))])
-        next_t = time.monotonic()
+        """Lockstep: hold on the vehicle's own clock (wall × speedup) while the fusion center
+        is silent, with a HEARTBEAT (mode HOLD) every second, until its setpoints resume."""
+        st, cfg = self.st, self.cfg
+        step_wall_s = cfg.dt_s / cfg.speedup
+        hold_rng = np.random.default_rng(0)  # hold draws do not touch the run's generator
+        next_t = next_hb = time.monotonic()
         while self.running and st.mode == FlightMode.HOLD:
-            out = act(
-                st.x,
-                hold_ref[None],
-                st.x[:, :3],
-                st.x[:, 3:6],
-                self.cfg.params,
-                self.cfg.gains,
-                self.cfg.yaw_gains,
-                self.cfg.dt_s,
-                0.0,
-                [np.random.default_rng(0)],  # hold draws do not touch the run's generator
-            )
-            st.x = out.next_state
-            next_t += self.cfg.dt_s
+            self._hold_act(hold_rng)
+            now = time.monotonic()
+            if now >= next_hb:
+                self.link.send([self._heartbeat()], cfg.gcs_addr)
+                next_hb = now + HEARTBEAT_PERIOD_S
+            next_t += step_wall_s
             if self.link.wait(max(0.0, next_t - time.monotonic())):
                 frames = self.link.receive()
-                if frames:
-                    st.mode = FlightMode.GUIDED
+                if any(
+                    f.sysid == GCS_SYSID and f.msg.get_type() in _FC_STEP_FRAMES for f in frames
+                ):
                     st.last_fc_wall_s = time.monotonic()
+                    self._leave_hold()
                     self._handle(frames)
                     return
+
+    # --- real time ---------------------------------------------------------------------------
+
+    def _await_start(self) -> bool:
+        """Announce ourselves until the fusion center's MQS_TICK(0) says the run starts."""
+        next_hb = 0.0
+        while self.running:
+            now = time.monotonic()
+            if now >= next_hb:
+                self.link.send([self._heartbeat()], self.cfg.gcs_addr)
+                next_hb = now + 0.2
+            if self.link.wait(0.05):
+                for f in self.link.receive():
+                    if f.sysid == GCS_SYSID and f.msg.get_type() == "MQS_TICK":
+                        return True
+        return False
+
+    def _run_realtime(self) -> None:
+        """Free-run on the wall clock × speedup from the fusion center's start tick.
+
+        Each step k: integrate to x_k with the latest setpoint and estimate (carried to t_k by
+        their own derivatives), send the truth to the out-neighbours and the evaluation port,
+        sense with the latest neighbour truth (carried to t_k likewise) and send the
+        measurements stamped t_k. If the process falls behind, it integrates every missed step
+        but senses only the newest (the others are lost frames for the fusion center).
+        """
+        cfg, st = self.cfg, self.st
+        self._warm_up()
+        if not self._await_start():
+            return
+        clock = RealTimeClock(self.dt_us, cfg.speedup)
+        st.step = 0
+        st.last_fc_wall_s = time.monotonic()
+        self.next_hb_wall_s = 0.0
+        self._rt_truth_log([self._truth_frames()])
+        self._rt_emit()
+        while self.running:
+            k_now = clock.current_step()
+            if k_now > st.step:
+                log = []
+                while st.step < k_now:
+                    self._rt_advance()
+                    log.append(self._truth_frames())
+                self._rt_truth_log(log)
+                self._rt_emit()
+                if (
+                    st.mode == FlightMode.GUIDED
+                    and time.monotonic() - st.last_fc_wall_s > cfg.hold_after_wall_s
+                ):
+                    self._enter_hold()
+            timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
+            select.select([self.link.endpoint, self.truth_link.endpoint], [], [], timeout)
+            self._rt_receive()
+
+    def _warm_up(self) -> None:
+        """Call every per-step kernel once on copies, before announcing ourselves: numba loads
+        its compiled code on the first call, which takes up to seconds on a loaded machine,
+        and in real time that would be seconds of lost steps."""
+        cfg, st = self.cfg, self.st
+        rng = np.random.default_rng(0)  # not the run's generator
+        act(
+            st.x.copy(),
+            st.ref[None],
+            st.x[:, :3],
+            st.x[:, 3:6],
+            cfg.params,
+            cfg.gains,
+            cfg.yaw_gains,
+            cfg.dt_s,
+            cfg.disturbance_sigma_m_s2,
+            [rng],
+            snap_feedforward=cfg.snap_feedforward,
+            backend=cfg.backend,
+        )
+        truth = output_derivatives(st.x, cfg.params)[0]
+        sense(truth, None if cfg.is_leader else truth[None], cfg.orders, 0.0, rng)
+        taylor(truth, 0.0)
+
+    def _rt_advance(self) -> None:
+        """Step 4 from x_k to x_{k+1} (k = st.step) on the latest setpoint and estimate."""
+        cfg, st = self.cfg, self.st
+        t_us = st.step * self.dt_us
+        if st.mode == FlightMode.HOLD or st.ref_t_us < 0 or st.est_t_us < 0:
+            if st.hold_ref is None:
+                st.hold_ref = st.ref.copy()
+            self._hold_act(self.rng)
+        else:
+            ref = taylor(st.ref, _age_s(t_us, st.ref_t_us))
+            est = taylor(np.stack([st.fb_pos_m, st.fb_vel_m_s]), _age_s(t_us, st.est_t_us))
+            out = act(
+                st.x,
+                ref[None],
+                est[0][None],
+                est[1][None],
+                cfg.params,
+                cfg.gains,
+                cfg.yaw_gains,
+                cfg.dt_s,
+                cfg.disturbance_sigma_m_s2,
+                [self.rng],
+                snap_feedforward=cfg.snap_feedforward,
+                backend=cfg.backend,
+            )
+            st.x = out.next_state
+            st.rotor_speed_sq = out.control.rotor_speed_sq[0]
+        st.rotor_t_us = t_us
+        st.step += 1
+
+    def _truth_frames(self) -> list:
+        """Evaluation frames of the current step: MQS_TRUTH, and the ω² that produced it."""
+        st = self.st
+        truth = output_derivatives(st.x, self.cfg.params)[0]
+        frames = [codec.encode_truth(Truth(self.cfg.agent_id, st.step * self.dt_us, truth))]
+        if st.rotor_speed_sq is not None:
+            frames.append(
+                mav.MAVLink_actuator_output_status_message(
+                    st.rotor_t_us, 0b1111, [*map(float, st.rotor_speed_sq), *[0.0] * 28]
+                )
+            )
+        return frames
+
+    def _rt_truth_log(self, per_step: list[list]) -> None:
+        if self.cfg.truth_log_addr is None:
+            return
+        for a in range(0, len(per_step), TRUTH_LOG_BATCH):
+            batch = [f for frames in per_step[a : a + TRUTH_LOG_BATCH] for f in frames]
+            self.truth_link.send(batch, self.cfg.truth_log_addr)
+
+    def _rt_emit(self) -> None:
+        """Truth to the out-neighbours, then this step's measurement to the fusion center."""
+        cfg, st = self.cfg, self.st
+        self.emits += 1
+        t_us = st.step * self.dt_us
+        truth = output_derivatives(st.x, cfg.params)[0]
+        if cfg.out_neighbour_ids:
+            msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
+            for j in cfg.out_neighbour_ids:
+                self.truth_link.send([msg], cfg.truth_addrs[j])
+        frames = []
+        answered = st.ref_t_us >= st.last_sent_t_us
+        if not answered and t_us - st.last_sent_t_us < MAX_UNANSWERED_STEPS * self.dt_us:
+            st.held_back_steps += 1
+        elif cfg.is_leader:
+            z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
+            frames += codec.encode_leader_measurement(
+                LeaderMeasurement(cfg.agent_id, t_us, cfg.orders, z[:, 0, :])
+            )
+            st.last_sent_t_us = t_us
+        elif all(j in st.neighbours for j in cfg.in_neighbour_ids):
+            nbr = np.stack(
+                [
+                    taylor(st.neighbours[j][1], _age_s(t_us, st.neighbours[j][0]))
+                    for j in cfg.in_neighbour_ids
+                ]
+            )
+            z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
+            for r, j in enumerate(cfg.in_neighbour_ids):
+                frames.append(
+                    codec.encode_relative_measurement(
+                        RelativeMeasurement(cfg.agent_id, j, t_us, cfg.orders, z[:, r, :])
+                    )
+                )
+            st.last_sent_t_us = t_us
+        else:
+            st.unsensed_steps += 1
+        now = time.monotonic()
+        if now >= self.next_hb_wall_s:
+            frames.append(self._heartbeat())
+            self.next_hb_wall_s = now + HEARTBEAT_PERIOD_S
+        if frames:
+            self.link.send(frames, cfg.gcs_addr)
+
+    def _rt_receive(self) -> None:
+        """Keep the newest setpoint, estimate and neighbour truth; count older ones as stale."""
+        cfg, st = self.cfg, self.st
+        # each neighbour sends one truth datagram a step, in order: only its newest matters
+        newest = {addr: data for data, addr in self.truth_link.endpoint.recv_all()}
+        for addr, data in newest.items():
+            for f in self.truth_link.parse_datagram(data, addr):
+                if f.msg.get_type() != "MQS_TRUTH" or f.sysid not in cfg.in_neighbour_ids:
+                    continue
+                t = codec.decode_truth(f.msg)
+                if t.t_us >= st.neighbours.get(f.sysid, (-1, None))[0]:
+                    st.neighbours[f.sysid] = (t.t_us, t.derivs)
+        frames = self.link.receive()
+        if not frames:
+            return
+        dec = decode_inbound(frames, own_id=cfg.agent_id, pose=self._pose())
+        fresh = False
+        for inbound, obj in dec.items:
+            if inbound.sysid != GCS_SYSID:
+                continue
+            if isinstance(obj, Setpoint) and obj.agent_id == cfg.agent_id:
+                if obj.t_us < st.ref_t_us:
+                    st.stale_frames += 1
+                    continue
+                st.ref = obj.merged_into(st.ref)
+                st.ref_t_us = obj.t_us
+                fresh = True
+            elif isinstance(obj, StateEstimate):
+                if obj.t_us < st.est_t_us:
+                    st.stale_frames += 1
+                    continue
+                st.fb_pos_m = obj.pos_m.copy()
+                st.fb_vel_m_s = obj.vel_m_s.copy()
+                st.est_t_us = obj.t_us
+        if fresh:
+            st.last_fc_wall_s = time.monotonic()
+            if st.mode == FlightMode.HOLD:
+                self._leave_hold()
 
     # --- messages --------------------------------------------------------------------------
 
@@ -369,6 +637,14 @@ class VehicleProcess:
             if left <= 0 or not self.running:
                 return None
             self.truth_link.wait(min(left, 0.05))
+
+
+_FC_STEP_FRAMES = ("SET_POSITION_TARGET_LOCAL_NED", "MQS_TICK")
+
+
+def _age_s(now_us: int, then_us: int) -> float:
+    """How far (s) to carry a value of time then_us to now_us, bounded by MAX_EXTRAPOLATION_S."""
+    return min(max(now_us - then_us, 0), int(MAX_EXTRAPOLATION_S * 1e6)) * 1e-6
 
 
 def run_vehicle(cfg: VehicleConfig) -> int:

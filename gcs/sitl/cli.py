@@ -67,6 +67,24 @@ def add_signing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
 
 
+def parse_speedup(text: str) -> float:
+    """argparse type: a finite speed-up > 0."""
+    try:
+        x = float(text)
+    except ValueError:
+        x = float("nan")
+    if not 0 < x < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return x
+
+
+def add_clock_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep (deterministic, as fast as possible) or realtime")  # fmt: skip
+    p.add_argument("--speedup", type=parse_speedup, default=1.0, metavar="X",
+                   help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
+
+
 def start_position(scenario: Scenario, agent_id: int) -> tuple[float, float, float]:
     """Where agent `agent_id` starts: its place in the planned configuration at t = 0."""
     from gcs.planning.plan import plan_for_time, plan_path
@@ -153,6 +171,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         bind_host=args.host,
         key=signing_key(args),
         setpoint_timeout_s=args.setpoint_timeout,
+        clock=args.clock,
+        speedup=args.speedup,
     )
     return run_vehicle(cfg)
 
@@ -177,6 +197,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         key=signing_key(args),
         settle_s=args.settle,
         step_timeout_s=args.step_timeout,
+        clock=args.clock,
+        speedup=args.speedup,
     )
     try:
         if not args.quiet:
@@ -186,14 +208,10 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         fc.close()
     summary = {
         "run": run.result.to_dict(),
-        "links": {
-            i: {
-                "steps_acked": ls.steps_acked,
-                "steps_missed": ls.steps_missed,
-                "lost_at_step": ls.lost_at_step,
-            }
-            for i, ls in run.links.items()
-        },
+        "clock": {"mode": run.clock, "speedup": args.speedup},
+        "links": run.link_report,
+        "sends_skipped": run.sends_skipped,
+        "truth_gaps": run.truth_gaps,
         "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
     }
     if args.result:
@@ -222,14 +240,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--origin", type=parse_origin, default=(47.397742, 8.545594, 488.0),
                    metavar="LAT,LON,ALT",
                    help="standalone: geodetic origin (deg, deg, m AMSL)")  # fmt: skip
-    v.add_argument("--speedup", type=float, default=1.0, metavar="X",
-                   help="real-time clock: sim time = wall time × X (default 1)")  # fmt: skip
+    add_clock_args(v)
     v.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
                    help="evaluation port recording truth (never read by the filter)")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
                    help="start position, m ENU (default: its planned place at t=0)")  # fmt: skip
-    v.add_argument("--setpoint-timeout", type=float, default=2.0, metavar="S",
-                   help="hold position after this many seconds without setpoints")  # fmt: skip
+    v.add_argument("--setpoint-timeout", type=float, metavar="S",
+                   help="hold position after S s without setpoints (lockstep: wall, default 10;"
+                        " realtime: sim time, default 2)")  # fmt: skip
     add_signing_args(v)
     v.set_defaults(handler=cmd_vehicle)
 
@@ -247,5 +265,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
     g.add_argument("--quiet", action="store_true", help="print nothing")
+    add_clock_args(g)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)

@@ -1,10 +1,14 @@
-"""The fusion-center process: one UDP port for the whole swarm, lockstep, the shared filter.
+"""The fusion-center process: one UDP port for the whole swarm, the shared filter.
 
-Per step k it gathers every vehicle's measurement datagram of step k (each ends with
-MQS_TICK_ACK), puts the rows that arrived into the filter (`gcs.fusion.FusionCenter`, the same
-object the in-process engine runs), and answers every vehicle with its setpoint, its own
-estimate (ODOMETRY) and the tick of step k+1. A vehicle silent for `step_timeout_s` is marked
-lost; the run goes on with the rows that still arrive.
+Two clocks. Lockstep (default, deterministic): per step k it gathers every vehicle's
+measurement datagram of step k (each ends with MQS_TICK_ACK), puts the rows that arrived into
+the filter (`gcs.fusion.FusionCenter`, the same object the in-process engine runs), and
+answers every vehicle with its setpoint, its own estimate (ODOMETRY) and the tick of step k+1.
+A vehicle silent for `step_timeout_s` is marked lost; the run goes on with the rows that
+still arrive.
+
+Real time (`clock="realtime"`): the loop of `gcs.sitl.realtime` steps on the wall clock ×
+speed-up and filters whatever arrived for the current step; vehicles free-run.
 
 Ground truth reaches this process only on a separate evaluation port (`truth_log`), which the
 filter never reads: it feeds the safety monitors and the log, as an observer of the run.
@@ -19,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
+from gcs.errors import MqsError
 from gcs.fusion import FusionCenter
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import SafetyMonitor, certificate_margin_m, reference_min_distance_m
@@ -32,18 +37,39 @@ from mavwire.signing import SigningKey
 
 GCS_SYSID = 250
 GCS_COMPID = 190
+CLOCKS = ("lockstep", "realtime")
+_REJECTIONS = ("unsigned", "bad_signature", "replayed", "bad_crc", "garbage", "truncated")
+_REJECTIONS += ("malformed", "unknown")
+
+
+class SitlConfigError(MqsError, ValueError):
+    """A fusion-center process setting is not valid (clock, speed-up, timeouts)."""
 
 
 @dataclass
 class LinkState:
-    """What the fusion center knows of one vehicle's link."""
+    """What the fusion center knows of one vehicle's link (wall times from time.monotonic)."""
 
     agent_id: int
     last_heard_wall_s: float = 0.0
+    first_heard_wall_s: float | None = None
     datagrams: int = 0
+    frames: int = 0  # accepted frames from this vehicle on the swarm port
     steps_acked: int = 0
     steps_missed: int = 0
     lost_at_step: int | None = None
+    # real time: measurement frames by arrival against the step being filtered
+    on_time: int = 0  # for the step being filtered
+    early: int = 0  # for a later step, kept until that step (a slow fusion center)
+    late: int = 0  # for a step already filtered: counted, not applied
+    duplicate: int = 0  # a row already in for its step: applied once
+    steps_incomplete: int = 0  # steps filtered without every row of this vehicle
+    wrong_orders: int = 0  # measured orders other than the scenario's
+
+    def heard(self, now: float) -> None:
+        if self.first_heard_wall_s is None:
+            self.first_heard_wall_s = now
+        self.last_heard_wall_s = now
 
 
 @dataclass
@@ -57,6 +83,10 @@ class SitlRun:
     truth: np.ndarray  # (K, N, 4, 3), NaN where a truth frame never came
     links: dict[int, LinkState] = field(default_factory=dict)
     peer_stats: dict[str, PeerStats] = field(default_factory=dict)
+    link_report: dict[int, dict] = field(default_factory=dict)  # JSON-ready, see link_report()
+    clock: str = "lockstep"
+    sends_skipped: int = 0  # real time: steps whose setpoints were not sent (catching up)
+    truth_gaps: int = 0  # real time: evaluation truth rows filled from the previous step
 
 
 class FusionCenterProcess:
@@ -75,7 +105,18 @@ class FusionCenterProcess:
         connect_timeout_s: float = 60.0,
         step_timeout_s: float = 30.0,
         observer: Callable[[str, bytes, tuple], None] | None = None,
+        clock: str = "lockstep",
+        speedup: float = 1.0,
     ) -> None:
+        if clock not in CLOCKS:
+            raise SitlConfigError(f"clock={clock!r}; valid: {CLOCKS}")
+        if not (isinstance(speedup, int | float) and 0 < speedup < float("inf")):
+            raise SitlConfigError(f"speedup={speedup!r}; valid: a finite number > 0")
+        if clock == "lockstep" and speedup != 1.0:
+            raise SitlConfigError(f"speedup={speedup!r} needs clock='realtime' (lockstep: 1)")
+        self.clock = clock
+        self.speedup = float(speedup)
+        self.sends_skipped = 0
         self.sc = scenario
         self.traj = trajectory
         self.n = scenario.n_agents
@@ -135,10 +176,20 @@ class FusionCenterProcess:
                     f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s"
                 )
             self.link.wait(min(left, 0.1))
-            for inbound in self.link.receive():
+            frames = self.link.receive()
+            self.note_heard(frames)
+            for inbound in frames:
                 if inbound.msg.get_type() == "HEARTBEAT" and inbound.sysid in self.links:
                     heard.add(inbound.sysid)
-                    self.links[inbound.sysid].last_heard_wall_s = time.monotonic()
+
+    def note_heard(self, frames) -> None:
+        """Count accepted frames per vehicle and when it was last heard."""
+        now = time.monotonic()
+        for inbound in frames:
+            ls = self.links.get(inbound.sysid)
+            if ls is not None:
+                ls.frames += 1
+                ls.heard(now)
 
     def _send_tick(self, agent_id: int, k: int, extra: list) -> None:
         tick = codec.encode_tick(Tick(k, k * self.dt_us, self.dt_us, agent_id))
@@ -161,12 +212,11 @@ class FusionCenterProcess:
             if not self.link.wait(min(left, 0.5)):
                 continue
             frames = self.link.receive()
-            now = time.monotonic()
+            self.note_heard(frames)
             for inbound, obj in decode_inbound(frames).items:
                 ls = self.links.get(inbound.sysid)
                 if ls is None:
                     continue
-                ls.last_heard_wall_s = now
                 if isinstance(obj, LeaderMeasurement) and obj.t_us == t_us:
                     i = obj.agent_id - 1
                     if i < 3 and obj.orders == self.sc.measured_orders:
@@ -181,7 +231,33 @@ class FusionCenterProcess:
                     waiting.discard(obj.agent_id)
         return y, mask
 
-    def run(self, progress: Callable[[int, int], None] | None = None) -> SitlRun:
+    def send_step(self, k: int, out, *, tick: bool) -> None:
+        """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
+        appends MQS_TICK(k+1) and skips lost vehicles."""
+        t_us = k * self.dt_us
+        for i, ls in self.links.items():
+            if tick and ls.lost_at_step is not None:
+                continue
+            a = i - 1
+            frames = codec.encode_setpoint(Setpoint(i, t_us, out.ref[a]))
+            frames.append(
+                codec.encode_state_estimate(
+                    StateEstimate(
+                        i,
+                        t_us,
+                        out.fb_pos_m[a],
+                        out.fb_vel_m_s[a],
+                        out.p_diag[:, 0, a],
+                        out.p_diag[:, 1, a],
+                    )
+                )
+            )
+            if tick:
+                self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+            elif self.link.address_of(i) is not None:
+                self.link.send_to(i, frames)
+
+    def _run_lockstep(self, progress: Callable[[int, int], None] | None) -> tuple:
         n, n_steps = self.n, self.n_steps
         est = np.zeros((n_steps, 3, 4, n))
         sps = np.zeros((n_steps, n, 5, 3))
@@ -194,33 +270,24 @@ class FusionCenterProcess:
             out = self.fusion.step(k, y, mask)
             est[k] = out.estimate
             sps[k] = out.ref
-            t_us = k * self.dt_us
-            for i, ls in self.links.items():
-                if ls.lost_at_step is not None:
-                    continue
-                a = i - 1
-                frames = codec.encode_setpoint(Setpoint(i, t_us, out.ref[a]))
-                frames.append(
-                    codec.encode_state_estimate(
-                        StateEstimate(
-                            i,
-                            t_us,
-                            out.fb_pos_m[a],
-                            out.fb_vel_m_s[a],
-                            out.p_diag[:, 0, a],
-                            out.p_diag[:, 1, a],
-                        )
-                    )
-                )
-                self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+            self.send_step(k, out, tick=True)
             self._drain_truth()
             if progress is not None and (k % 500 == 0 or k == n_steps - 1):
                 progress(k + 1, n_steps)
-        wall = time.perf_counter() - wall0
-        deadline = time.monotonic() + 5.0
-        while np.isnan(self.w2).any() and time.monotonic() < deadline:
-            self.truth_link.wait(0.05)
-            self._drain_truth()
+        return est, sps, time.perf_counter() - wall0
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> SitlRun:
+        truth_gaps = 0
+        if self.clock == "realtime":
+            from gcs.sitl.realtime import fill_gaps, run_realtime
+
+            est, sps, wall = run_realtime(self, progress)
+            self._drain_truth_until_complete(1.0)
+            self.truth, truth_gaps = fill_gaps(self.truth)
+            self.w2, _ = fill_gaps(self.w2)
+        else:
+            est, sps, wall = self._run_lockstep(progress)
+            self._drain_truth_until_complete(5.0)
         return SitlRun(
             result=self._evaluate(est, wall),
             estimates=est,
@@ -228,7 +295,53 @@ class FusionCenterProcess:
             truth=self.truth.copy(),
             links=self.links,
             peer_stats={f"{a[0]}:{a[1]}": s for a, s in self.link.peer_addresses.items()},
+            link_report=self.link_report(),
+            clock=self.clock,
+            sends_skipped=self.sends_skipped,
+            truth_gaps=truth_gaps,
         )
+
+    def _drain_truth_until_complete(self, wait_s: float) -> None:
+        deadline = time.monotonic() + wait_s
+        while np.isnan(self.w2).any() and time.monotonic() < deadline:
+            self.truth_link.wait(0.05)
+            self._drain_truth()
+
+    def link_report(self) -> dict[int, dict]:
+        """Per vehicle: address, last heard (s before now), frame and datagram counts and
+        rates (per wall second while heard), step accounting, and what the link dropped from
+        the vehicle's address (signing rejections among them, from `Link.stats`)."""
+        now = time.monotonic()
+        out: dict[int, dict] = {}
+        for i, ls in self.links.items():
+            addr = self.link.address_of(i)
+            ps = self.link.stats(addr) if addr is not None else PeerStats()
+            span = 0.0
+            if ls.first_heard_wall_s is not None:
+                span = ls.last_heard_wall_s - ls.first_heard_wall_s
+            out[i] = {
+                "address": None if addr is None else f"{addr[0]}:{addr[1]}",
+                "last_heard_s_ago": None
+                if ls.first_heard_wall_s is None
+                else round(now - ls.last_heard_wall_s, 6),
+                "frames_in": ls.frames,
+                "frame_rate_hz": ls.frames / span if span > 0 else None,
+                "datagrams_in": ps.datagrams,
+                "datagram_rate_hz": ps.datagrams / span if span > 0 else None,
+                "steps_acked": ls.steps_acked,
+                "steps_missed": ls.steps_missed,
+                "lost_at_step": ls.lost_at_step,
+                "measurements": {
+                    "on_time": ls.on_time,
+                    "early": ls.early,
+                    "late": ls.late,
+                    "duplicate": ls.duplicate,
+                    "wrong_orders": ls.wrong_orders,
+                    "steps_incomplete": ls.steps_incomplete,
+                },
+                "rejected": {name: getattr(ps, name) for name in _REJECTIONS},
+            }
+        return out
 
     def _evaluate(self, est: np.ndarray, wall_s: float) -> RunResult:
         """The same safety monitors as the in-process engine, on the evaluation channel."""

@@ -111,7 +111,7 @@ def launch_sitl(
     host: str = "127.0.0.1",
     settle_s: float = 0.0,
     timeout_s: float | None = None,
-    setpoint_timeout_s: float = 30.0,
+    setpoint_timeout_s: float | None = None,
     workdir: Path | None = None,
     progress: Callable[[str], None] | None = None,
     clock: str = "lockstep",
@@ -151,8 +151,11 @@ def launch_sitl(
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
                 # lockstep: a vehicle waits for its peers; only a long silence means the
-                # fusion center is gone (then the vehicle holds position)
-                cmd += ["--setpoint-timeout", repr(setpoint_timeout_s)]
+                # fusion center is gone (then the vehicle holds position). Real time: the
+                # vehicle's own default, 2 s of sim time, unless given.
+                if setpoint_timeout_s is not None or clock == "lockstep":
+                    hold_s = 30.0 if setpoint_timeout_s is None else setpoint_timeout_s
+                    cmd += ["--setpoint-timeout", repr(hold_s)]
                 procs.append(
                     (f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=_lower_priority))
                 )

@@ -1,0 +1,164 @@
+"""The fusion center's real-time loop: steps on the wall clock × speed-up, lateness tolerated.
+
+Step k's window opens when the clock reaches t_k. The fusion center collects the measurement
+frames stamped t_k until every live row is in or GATHER_FRACTION of the step's wall time has
+passed, filters with the rows that arrived (the others masked), and sends every vehicle its
+setpoint and estimate of step k. Vehicles free-run on their own clocks, started by the
+fusion center's MQS_TICK(0), and apply the newest setpoint they hold.
+
+Frames are classified against the step being filtered (`StepInbox.route`): a frame for step k
+is on time; for a later step, early (kept until that step: the fusion center itself is
+behind); for a step already filtered, late (counted, never applied: the filter cannot go
+back); a row that is already in for its step, a duplicate (applied once). When the loop falls
+more than one step behind the clock it filters every step (the filter is cheap and must
+predict through each) but sends setpoints only for the newest, counted as `sends_skipped`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mavwire.clock import RealTimeClock
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement
+from mavwire.inbox import decode_inbound
+
+if TYPE_CHECKING:
+    from gcs.sitl.fusion_process import FusionCenterProcess
+
+GATHER_FRACTION = 0.6  # of a step's wall time spent waiting for that step's measurements
+MAX_EARLY_STEPS = 1000  # a frame stamped further ahead than this is not kept
+
+
+class StepInbox:
+    """Measurement arrays per step not yet filtered: step → (y, mask) of the filter's layout."""
+
+    def __init__(self, fc: FusionCenterProcess) -> None:
+        self.fc = fc
+        self.pending: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def arrays(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        got = self.pending.get(step)
+        if got is None:
+            got = self.pending[step] = self.fc.fusion.empty_measurements()
+        return got
+
+    def done(self, step: int) -> None:
+        """Step filtered: forget it and anything older."""
+        for s in [s for s in self.pending if s <= step]:
+            del self.pending[s]
+
+    def route(self, frames, k: int) -> None:
+        """Put the measurements among ``frames`` into their step's arrays; ``k`` is the step
+        being filtered now. Counts land in each vehicle's LinkState."""
+        fc = self.fc
+        fc.note_heard(frames)
+        for inbound, obj in decode_inbound(frames).items:
+            ls = fc.links.get(inbound.sysid)
+            if ls is None:
+                continue
+            if isinstance(obj, LeaderMeasurement):
+                i = obj.agent_id - 1
+                if i >= 3:
+                    continue
+                rows = fc.fusion.rows[i]
+                values = obj.values[:, None, :]
+            elif isinstance(obj, RelativeMeasurement):
+                row = fc.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
+                if row is None:
+                    continue
+                rows = np.array([row])
+                values = obj.values[:, None, :]
+            else:
+                continue
+            if obj.orders != fc.sc.measured_orders:
+                ls.wrong_orders += 1
+                continue
+            s, off = divmod(obj.t_us, fc.dt_us)
+            if off or s < k:
+                ls.late += 1
+                continue
+            if s >= min(k + MAX_EARLY_STEPS, fc.n_steps):
+                continue
+            y, mask = self.arrays(s)
+            if mask[rows].all():
+                ls.duplicate += 1
+                continue
+            y[:, :, rows] = values.transpose(2, 0, 1)
+            mask[rows] = True
+            if s == k:
+                ls.on_time += 1
+            else:
+                ls.early += 1
+
+
+def run_realtime(
+    fc: FusionCenterProcess, progress: Callable[[int, int], None] | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fly the mission on the wall clock × ``fc.speedup``; (estimates, setpoints, wall s)."""
+    n, n_steps = fc.n, fc.n_steps
+    est = np.zeros((n_steps, 3, 4, n))
+    sps = np.zeros((n_steps, n, 5, 3))
+    fc.wait_for_vehicles()
+    wall0 = time.perf_counter()
+    for i in fc.links:
+        fc._send_tick(i, 0, [])  # the start signal: every vehicle's clock starts on it
+    clock = RealTimeClock(fc.dt_us, fc.speedup)
+    step_wall_s = fc.sc.dt_s / fc.speedup
+    silent_after_s = fc.step_timeout_s
+    inbox = StepInbox(fc)
+    rows_of = [np.asarray(r) for r in fc.fusion.rows]
+    for k in range(n_steps):
+        y, mask = inbox.arrays(k)
+        close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
+        close_at = time.monotonic() + close_s
+        live = np.zeros_like(mask)
+        for i, ls in fc.links.items():
+            if ls.lost_at_step is None:
+                live[rows_of[i - 1]] = True
+        inbox.route(fc.link.receive(), k)
+        while not mask[live].all():
+            left = close_at - time.monotonic()
+            if left <= 0:
+                break
+            if fc.link.wait(left):
+                inbox.route(fc.link.receive(), k)
+        out = fc.fusion.step(k, y, mask)
+        inbox.done(k)
+        est[k] = out.estimate
+        sps[k] = out.ref
+        now = time.monotonic()
+        for i, ls in fc.links.items():
+            if not mask[rows_of[i - 1]].all():
+                ls.steps_incomplete += 1
+            if ls.lost_at_step is None and now - ls.last_heard_wall_s > silent_after_s:
+                ls.lost_at_step = k
+            elif ls.lost_at_step is not None and now - ls.last_heard_wall_s <= silent_after_s:
+                ls.lost_at_step = None  # heard again: a real-time link recovers
+        if clock.current_step() <= k + 1 or k == n_steps - 1:
+            fc.send_step(k, out, tick=False)
+        else:
+            fc.sends_skipped += 1
+        fc._drain_truth()
+        if progress is not None and (k % 500 == 0 or k == n_steps - 1):
+            progress(k + 1, n_steps)
+    return est, sps, time.perf_counter() - wall0
+
+
+def fill_gaps(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """Rows (axis 0 = step, axis 1 = vehicle) that are NaN take the previous step's value, for
+    the evaluation of a real-time run, where UDP may lose an evaluation frame; returns the
+    filled copy and how many (step, vehicle) rows were filled. Rows before a vehicle's first
+    frame stay NaN."""
+    out = a.copy()
+    gaps = np.isnan(out).reshape(out.shape[0], out.shape[1], -1).any(axis=2)
+    filled = 0
+    for k in range(1, out.shape[0]):
+        row = gaps[k] & ~np.isnan(out[k - 1]).reshape(out.shape[1], -1).any(axis=1)
+        if row.any():
+            out[k, row] = out[k - 1, row]
+            filled += int(row.sum())
+    return out, filled
