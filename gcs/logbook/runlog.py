@@ -43,6 +43,7 @@ from gcs.logbook.writer import Logbook
 PLAN_METADATA = "mqs.plan"
 DEFAULT_BATCH_RECORDS = 128
 DEFAULT_BATCH_INTERVAL_S = 0.05
+DEFAULT_CHUNK_SIZE = 256 * 1024
 _DIR = {Direction.IN: 0, Direction.OUT: 1}
 _DIRECTIONS = (Direction.IN, Direction.OUT)
 # The hot records (datagrams, per-step arrays) are packed into one bytearray, so handing a
@@ -212,6 +213,10 @@ class RunLog:
             raise LogError(f"batch_interval_s {batch_interval_s!r} must be > 0 seconds")
         self.path = Path(path)
         self._decode = None if decode is None else frozenset(decode)
+        # Bigger chunks than the Logbook's 16 KiB: the writer still closes the open chunk every
+        # flush interval (1 s), so a crash loses no more, and a 640 s log has ~1k chunks, not
+        # ~25k, whose index the reader must parse before the first message.
+        logbook_kwargs.setdefault("chunk_size", DEFAULT_CHUNK_SIZE)
         self._sink: Logbook | LogbookProcess
         self._queue: queue.SimpleQueue | None = None
         self._sender: threading.Thread | None = None
