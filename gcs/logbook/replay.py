@@ -486,17 +486,20 @@ def replay(
         diffs: list[tuple[int, float, bool]] = []
         play0 = clock()
 
+        kf, lead_all = fc.filter, fc.lead_all
+
         def run_step(k: int, y: np.ndarray, mask: np.ndarray, ref: np.ndarray | None) -> None:
-            out = fc.step(k, y, mask)
+            # FusionCenter.step's filter call, exactly (predict with step k−1's leader input,
+            # none at k = 0); the setpoints it goes on to compute are not needed here
+            x = kf.step(lead_all[k - 1] if k else None, y, mask)
             if ref is not None:
                 tally["compared"] += 1
-                diff = float(np.max(np.abs(out.estimate - ref))) if ref.size else 0.0
-                if diff != 0.0 or not np.array_equal(out.estimate, ref):
-                    diffs.append((k, diff, False))
+                if not np.array_equal(x, ref, equal_nan=True):
+                    diffs.append((k, _largest_difference(x, ref), False))
             if writer is not None:
-                writer.estimate(k, k * dt_ns, out.estimate, out.p_diag)
+                writer.estimate(k, k * dt_ns, x, kf.p_diag)
             if on_step is not None:
-                on_step(ReplayStep(k, k * sc.dt_s, out.estimate, ref))
+                on_step(ReplayStep(k, k * sc.dt_s, x.copy(), ref))
             if speed is not None:
                 wait = play0 + (k * sc.dt_s) / speed - clock()
                 if wait > 0:
@@ -583,6 +586,15 @@ def replay(
         filter_settings=dataclasses.asdict(sc.filter),
         out_path=None if writer is None else str(writer.path),
     )
+
+
+def _largest_difference(x: np.ndarray, ref: np.ndarray) -> float:
+    """max |x − ref| where they differ; NaN against a number (a diverged filter) counts as inf."""
+    if x.shape != ref.shape:
+        return float("inf")
+    differ = ~((x == ref) | (np.isnan(x) & np.isnan(ref)))
+    d = np.abs(x - ref)[differ]
+    return float(np.max(np.where(np.isnan(d), np.inf, d))) if d.size else 0.0
 
 
 def _put_measurements(fc, y, mask, items, t_us: int, orders, edge_row) -> None:
