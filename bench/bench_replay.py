@@ -69,29 +69,32 @@ def part_a(steps: int, tmp: Path) -> list[tuple]:
         """Run the steps; seconds spent inside the logging calls. `period_s` > 0 pads each
         step to that period by sleeping, as the SITL fusion center waits on its sockets."""
         fcl = FusionCenter(sc, plan.trajectory, steps)
-        spent = stepping = 0.0
-        next_t = time.perf_counter()
+        spent = stepping = spent_cpu = stepping_cpu = 0.0
+        clock, cpu = time.perf_counter, time.thread_time  # thread CPU: preemption excluded
+        next_t = clock()
         for k in range(steps):
-            t_step = time.perf_counter()
+            t_step, c_step = clock(), cpu()
             out = fcl.step(k, ys[k], mask)
-            stepping += time.perf_counter() - t_step
+            t0, c0 = clock(), cpu()
+            stepping += t0 - t_step
+            stepping_cpu += c0 - c_step
             if log is not None:
-                t0 = time.perf_counter()
                 t = k * 10_000_000
                 for d, s, b in datagrams[k]:
                     log.datagram(d, s, b, t)
                 log.estimate(k, t, out.estimate, out.p_diag)
-                spent += time.perf_counter() - t0
+                spent += clock() - t0
+                spent_cpu += cpu() - c0
             if period_s:
                 next_t += period_s
                 pause = next_t - time.perf_counter()
                 if pause > 0:
                     time.sleep(pause)
-        return spent, stepping
+        return spent, stepping, spent_cpu, stepping_cpu
 
     loop(None)  # warm-up
     _, base_w, base_c = _timed(lambda: loop(None))
-    rows = [("fusion step, no logging (baseline)", base_w, base_c, 0.0, base_w, "")]
+    rows = [("fusion step, no logging (baseline)", base_w, base_c, 0.0, base_w, 0.0, 1.0, "")]
     for label, kw, period_s in (
         ("RunLog in-process, raw only", {"decode": ()}, 0.0),
         ("RunLog in-process, every frame decoded", {}, 0.0),
@@ -101,16 +104,19 @@ def part_a(steps: int, tmp: Path) -> list[tuple]:
         ("offload, every frame decoded, paced to 2 ms", {"offload": True}, 2e-3),
     ):
         log = RunLog(tmp / f"a-{len(rows)}.mcap", **kw)
-        (spent, stepping), w, c = _timed(lambda log=log, p=period_s: loop(log, p))
+        (spent, stepping, spent_c, stepping_c), w, c = _timed(
+            lambda log=log, p=period_s: loop(log, p)
+        )
         _, wc, cc = _timed(log.close)
         note = f"close waited {wc:.2f} s" if kw.get("offload") else ""
         if period_s:
             note += f"; fusion step here {stepping / steps * 1e6:.0f} us"
-        rows.append((label, w if not period_s else stepping + spent, c, spent, stepping, note))
+        rows.append((label, w if not period_s else stepping + spent, c, spent, stepping,
+                     spent_c, stepping_c, note))  # fmt: skip
     # the share is against the fusion step timed in the same loop (a paced loop runs colder)
     return [
-        (label, w / steps, c / steps, spent / steps, spent / stepping, note)
-        for label, w, c, spent, stepping, note in rows
+        (label, w / steps, c / steps, spent / steps, spent / stepping, sc_ / stc, note)
+        for label, w, c, spent, stepping, sc_, stc, note in rows
     ]
 
 
@@ -144,17 +150,20 @@ def part_c(tmp: Path, total_time_s: float) -> tuple[list[tuple], Path, tuple]:
     for label, exact in (("replay, fast path", False), ("replay, exact parser", True)):
         rep, w, c = _timed(lambda exact=exact: replay(path, exact_parser=exact))
         rows.append((label, rep.steps, w, c, sim_s / w, sim_s / c, rep.max_abs_diff))
-    fc = FusionCenter(sc, plan.trajectory, res.steps_run)
-    y, mask = fc.empty_measurements()
-    mask[:] = True
+    for label, whole in (("bare FusionCenter.step loop", True), ("bare filter.step loop", False)):
+        fc = FusionCenter(sc, plan.trajectory, res.steps_run)
+        y, mask = fc.empty_measurements()
+        mask[:] = True
 
-    def bare():
-        for k in range(res.steps_run):
-            fc.step(k, y, mask)
+        def bare(fc=fc, y=y, mask=mask, whole=whole):
+            for k in range(res.steps_run):
+                if whole:
+                    fc.step(k, y, mask)
+                else:  # what replay runs: the filter alone
+                    fc.filter.step(fc.lead_all[k - 1] if k else None, y, mask)
 
-    _, w, c = _timed(bare)
-    rows.append(("bare filter loop (FusionCenter.step)", res.steps_run, w, c, sim_s / w,
-                 sim_s / c, float("nan")))  # fmt: skip
+        _, w, c = _timed(bare)
+        rows.append((label, res.steps_run, w, c, sim_s / w, sim_s / c, float("nan")))
     del np
     return rows, path, (wg, cg, res.steps_run)
 
@@ -175,10 +184,10 @@ def main() -> None:
     print(f"A. logging cost on the fusion center, N = 8, {args.steps} steps, 16 datagrams + 1 "
           "estimate per step")  # fmt: skip
     print(f"{'loop':<46} {'wall us/step':>12} {'cpu us/step':>12} {'in log calls':>13} "
-          f"{'vs step':>8}  note")  # fmt: skip
-    for label, w, c, spent, share, note in part_a(args.steps, tmp):
+          f"{'vs step':>8} {'vs step (thread cpu)':>21}  note")  # fmt: skip
+    for label, w, c, spent, share, share_cpu, note in part_a(args.steps, tmp):
         print(f"{label:<46} {w * 1e6:12.1f} {c * 1e6:12.1f} {spent * 1e6:13.1f} "
-              f"{share * 100:7.1f}%  {note}")  # fmt: skip
+              f"{share * 100:7.1f}% {share_cpu * 100:20.1f}%  {note}")  # fmt: skip
     print("   (paced rows: wall = fusion step + log calls, the rest of the period is sleep; the\n"
           "    share is against the fusion step timed inside the same loop)")  # fmt: skip
 
