@@ -22,8 +22,10 @@ fate of the n-th datagram depends only on the seed and n, never on timing.
 
 No thread: queued datagrams are released by the endpoint's own later ``send``, ``recv_all``
 and ``wait`` calls (``wait`` wakes up at the next due time to release it, so a process waiting
-for its peer's answer keeps its own delayed datagrams flowing) and by ``flush``. ``close``
-discards what is still queued (counted in ``FaultStats.discarded``).
+for its peer's answer keeps its own delayed datagrams flowing), by ``release_due`` and
+``flush``. A process that selects over several sockets uses :func:`wait_readable` (or bounds
+its ``select`` by ``next_release_in_s``). ``close`` discards what is still queued (counted in
+``FaultStats.discarded``).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from __future__ import annotations
 import heapq
 import select
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from types import TracebackType
 
@@ -342,6 +344,17 @@ class FaultyEndpoint:
             ok = self._deliver(data, addr) and ok
         return ok
 
+    def release_due(self) -> bool:
+        """Hand the OS every queued datagram whose time has come (what ``send``, ``recv_all``
+        and ``wait`` do first); False if the OS refused one."""
+        return self._release(self._time())
+
+    def next_release_in_s(self) -> float | None:
+        """Seconds until the next queued or held datagram is due (0 if overdue), None if
+        nothing waits: the longest a caller selecting on ``fileno`` may sleep."""
+        due = self._next_due()
+        return None if due is None else max(0.0, due - self._time())
+
     def _push(self, due: float, data: bytes, addr: Address, number: int) -> None:
         heapq.heappush(self._queue, (due, self._seq, data, addr, number))
         self._seq += 1
@@ -373,6 +386,32 @@ class FaultyEndpoint:
     def _notify(self, event: str, data: bytes, addr: Address) -> None:
         if self._observer is not None:
             self._observer(event, data, addr)
+
+
+def wait_readable(
+    endpoints: Sequence[UdpEndpoint | FaultyEndpoint], timeout_s: float
+) -> list[UdpEndpoint | FaultyEndpoint]:
+    """``select`` over several endpoints (plain or faulty) for at most ``timeout_s``; the
+    readable ones. Faulty endpoints' delayed datagrams keep leaving on time meanwhile (a bare
+    ``select`` on their ``fileno`` would sleep through their due times)."""
+    if not timeout_s >= 0:
+        raise EndpointError(f"timeout_s={timeout_s} must be >= 0")
+    slow = [e for e in endpoints if isinstance(e, FaultyEndpoint)]
+    end = time.monotonic() + timeout_s
+    while True:
+        step = max(0.0, end - time.monotonic())
+        for e in slow:
+            e.release_due()
+            due = e.next_release_in_s()
+            if due is not None:
+                step = min(step, due)
+        readable, _, _ = select.select([e.fileno() for e in endpoints], [], [], step)
+        if readable:
+            return [e for e in endpoints if e.fileno() in readable]
+        if time.monotonic() >= end:
+            for e in slow:
+                e.release_due()
+            return []
 
 
 def faulty(

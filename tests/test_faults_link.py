@@ -362,3 +362,26 @@ def test_argparse_type_gives_a_usage_error(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "loss=7.0 must be a probability" in err and "Traceback" not in err
+
+
+def test_wait_readable_keeps_delayed_datagrams_flowing_across_endpoints():
+    from mavwire.faults import wait_readable
+
+    spec = FaultSpec(latency_s=0.04, seed=1)
+    with (
+        UdpEndpoint() as peer,
+        FaultyEndpoint(UdpEndpoint(), spec) as tx,
+        UdpEndpoint() as other,
+    ):
+        tx.send(b"ping", peer.address)
+        assert tx.next_release_in_s() is not None
+        t0 = time.monotonic()
+        # nothing arrives at tx or other: the call times out, but tx's datagram left on time
+        assert wait_readable([tx, other], 0.15) == []
+        assert tx.pending == 0 and tx.next_release_in_s() is None
+        assert time.monotonic() - t0 >= 0.15
+        assert peer.wait(0.5) and [d for d, _ in peer.recv_all()] == [b"ping"]
+        other.send(b"x", tx.address)
+        assert wait_readable([tx, other], 1.0) == [tx]
+        with pytest.raises(WireError, match="timeout_s=-1"):
+            wait_readable([tx], -1)
