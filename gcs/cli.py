@@ -24,6 +24,14 @@ from gcs.errors import MqsError  # noqa: E402
 Handler = Callable[[argparse.Namespace], int]
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with usage errors as one line (`mqs run: error: …; see mqs run --help`) and
+    exit status 2; subcommand parsers inherit the class."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _user_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [MqsError]
     for module, name in (
@@ -59,7 +67,7 @@ def _cmd_scenario_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="mqs",
         description=(
             "Multi-quadcopter SITL over MAVLink: continuum-deformation coordination "
@@ -69,12 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"mqs {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     from gcs import cli_mission
+    from gcs.logbook import cli as log_cli
     from gcs.sitl import cli as sitl_cli
     from gcs.viz import cli as viz_cli
 
     cli_mission.register(sub)
     sitl_cli.register(sub)
     viz_cli.register(sub)
+    log_cli.register(sub)
     scenario = sub.add_parser("scenario", help="inspect scenario files")
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION")
     scenario.set_defaults(handler=lambda _args: scenario.print_help() or 0)

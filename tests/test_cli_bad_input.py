@@ -1,13 +1,13 @@
 """Every `mqs` subcommand given a missing file, a directory, a garbage file or an out-of-range
 number: status 2, no traceback, and (for what the handlers check) exactly one line on stderr.
 
-Bad values caught by argparse's `type=` checks exit 2 through `parser.error`, which prints the
-usage block before the error line; the one-line form of those waits for a one-line parser in
-`gcs.cli` (see the strict xfail below: it turns into a failure the day that lands).
+Bad values caught by argparse's `type=` checks exit 2 through `parser.error`, which `gcs.cli`'s
+parser class prints as one line too.
 """
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 from pathlib import Path
@@ -152,15 +152,25 @@ def test_argparse_refusals_exit_2_and_name_the_argument(capsys):
 
 
 @pytest.mark.xfail(
+    type(build_parser()).error is argparse.ArgumentParser.error,
     strict=True,
-    reason="argparse prints its usage block before the error line; gcs.cli needs a parser "
-    "class whose error() prints one line (subparsers inherit it) — lead's file",
+    reason="argparse's own error() prints its usage block before the error line; gcs.cli "
+    "needs a parser class whose error() prints one line (subparsers inherit it)",
 )
 def test_argparse_refusals_are_one_line(capsys):
-    for argv in (["plan", "--T", "-5"], ["vehicle", "--sysid", "x", "--truth-ports", TRUTH]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        _check_one_line(exc.value.code, capsys.readouterr().err, argv)
+    commands = _subcommands()
+    for name, cases in ARGPARSE_CASES.items():
+        if name not in commands:
+            continue
+        for argv in cases:
+            with pytest.raises(SystemExit) as exc:
+                main(argv)
+            err = capsys.readouterr().err
+            assert exc.value.code == 2 and "Traceback" not in err, (argv, err)
+            assert err.count("\n") == 1 and err.startswith("mqs") and ": error: " in err, (
+                argv,
+                err,
+            )
 
 
 @pytest.mark.parametrize(
