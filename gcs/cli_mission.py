@@ -202,7 +202,16 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     return 0 if run["feasible"] else 1
 
 
+def scenario_stem(sc: Scenario) -> str:
+    """A short name for log files: the scenario file's stem, or "default"."""
+    from pathlib import Path
+
+    return "default" if sc.source.startswith("<") else Path(sc.source).stem
+
+
 def cmd_run_fast(args: argparse.Namespace) -> int:
+    from gcs.logbook.engine_observer import run_logged
+    from gcs.logbook.writer import default_log_path
     from gcs.planning.plan import plan_for_time
     from gcs.viz.cli import live_view_from_args
 
@@ -220,14 +229,24 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         return 1
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
     view = live_view_from_args(args, sc, plan, traj)
+    observers = [view] if view is not None else []
+    log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
     try:
-        run = run_mission(
-            sc,
-            traj,
-            noise_free=args.noise_free,
-            observers=[view] if view is not None else [],
-            progress=prog.steps,
-        )
+        if log_path is None:
+            run = run_mission(
+                sc, traj, noise_free=args.noise_free, observers=observers, progress=prog.steps
+            )
+        else:
+            run = run_logged(
+                sc,
+                traj,
+                log_path,
+                argv=sys.argv,
+                waypoints_m=plan.path.waypoints_m,
+                noise_free=args.noise_free,
+                observers=observers,
+                progress=prog.steps,
+            )
     finally:
         if view is not None:
             view.close()
@@ -237,9 +256,13 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
 
         save_recording(inputs_from_run(run, sc, plan), args.rrd)
     if args.json:
-        print(json.dumps(MissionResult(plan, run).to_dict(), indent=2))
+        out = MissionResult(plan, run).to_dict()
+        out["log"] = None if log_path is None else str(log_path)
+        print(json.dumps(out, indent=2))
     else:
         print(format_run(sc, run))
+        if log_path is not None:
+            print(f"log: {log_path}")
         if args.rrd:
             print(f"Rerun recording: {args.rrd}")
     return 0 if run.feasible else 1
@@ -272,6 +295,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "MAVLink 2 on loopback, in lockstep; fast: the in-process engine (same models and "
         "numbers, one process)",
     )
+    run.add_argument(
+        "--out", default="logs", metavar="DIR", help="folder for the run's MCAP log (logs/)"
+    )
+    run.add_argument("--no-log", action="store_true", help="write no MCAP log")
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
