@@ -175,3 +175,19 @@ def test_cli_replay_and_inspect_report_on_a_real_log(log_path, tmp_path, capsys)
         safety = next(iter(log.json(topics.SAFETY))).obj
     # (a 4 s mission is fast enough to break the rotor limit: inspect reports what was logged)
     assert ins["first_violation"] == safety["first_violation"] and ins["status"] == "complete"
+
+
+def test_decoding_in_a_worker_process_gives_the_same_replay(log_path, tmp_path):
+    here = replay(log_path, workers=False)
+    there = replay(log_path, workers=True)
+    assert there.bit_exact and there.max_abs_diff == 0.0
+    for name in ("steps", "steps_compared", "datagrams", "frames", "rejected_frames"):
+        assert getattr(there, name) == getattr(here, name), name
+    damaged = tmp_path / "damaged.mcap"
+    _damaged_copy(log_path, damaged)
+    est = {}
+    for w in (False, True):
+        seen = []
+        replay(damaged, workers=w, on_step=lambda st, seen=seen: seen.append(st.estimate))
+        est[w] = np.stack(seen)
+    assert np.array_equal(est[False], est[True])

@@ -50,6 +50,7 @@ FILTER_KEYS = {f.name: f.type for f in dataclasses.fields(FilterSettings)}
 
 
 _BLOCK_STEPS = 256  # steps decoded at once on the fast path
+_WORKER_MIN_STEPS = 20_000
 
 
 class ReplayError(LogError):
@@ -287,15 +288,14 @@ class _BlockDecoder:
     _HI = mav.MAVLink_mqs_leader_higher_order_message
     _REL = mav.MAVLink_mqs_relative_state_message
 
-    def __init__(self, fc: Any, orders: tuple[int, ...], edge_row: dict, dt_us: int) -> None:
+    def __init__(self, n_rows: int, orders: tuple[int, ...], edge_row: dict, dt_us: int) -> None:
         from mavwire.codec import ABSURD_LIMIT
 
-        self.fc = fc
         self.orders = orders
         self.dt_us = dt_us
         self.mask_bits = sum(1 << o for o in orders)
         self.limits = np.array([ABSURD_LIMIT[o] for o in orders])[None, :, None]
-        self.n_rows = fc.n_rows
+        self.n_rows = n_rows
         self.row_of = np.full((256, 256), -1, dtype=np.int64)  # [sender, neighbour] -> row
         for (i, j), row in edge_row.items():
             self.row_of[i + 1, j + 1] = row
@@ -426,6 +426,7 @@ def replay(
     speed: float | None = None,
     on_step: Callable[[ReplayStep], None] | None = None,
     exact_parser: bool = False,
+    workers: bool | None = None,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
 ) -> ReplayReport:
@@ -438,6 +439,8 @@ def replay(
     exact_parser: decode every datagram with pymavlink's parser and `decode_inbound`; by
       default clean measurement frames take a fast path held to the same arrays (see
       `_BlockDecoder`), and everything else still takes this one.
+    workers: read and decode in a second process while this one runs the filter (None: for
+      logs of at least 20 000 steps, where the process start pays off).
     """
     from gcs.engine import n_steps_for
     from gcs.fusion import FusionCenter
@@ -477,11 +480,7 @@ def replay(
             writer = _new_log(log, run, sc, overrides, out_path)
         parser = _Parser()
         # without pymavlink's C CRC the fast path would not be fast: take the exact one
-        fast = None
-        if not (exact_parser or mav.mcrf4xx is None):
-            fast = _BlockDecoder(fc, orders, edge_row, dt_us)
-        # file order: both engines write in sim-time order (checked below), and it is cheaper
-        stream = log.raw_messages(in_topics + est_topics)
+        fast = not (exact_parser or mav.mcrf4xx is None) or None
         tally = {"compared": 0, "datagrams": 0, "frames": 0, "rejected": 0}
         diffs: list[tuple[int, float, bool]] = []
         play0 = clock()
@@ -505,36 +504,6 @@ def replay(
                 if wait > 0:
                     sleep(wait)
 
-        originals: collections.deque = collections.deque()  # datagrams for the new log
-
-        def steps_of_log():
-            """(step, logged estimate, inbound datagrams) for every step 0, 1, …, in order."""
-            k = 0
-            for s, group in itertools.groupby(stream, key=lambda r: r[1] // dt_ns):
-                if s >= n_steps:
-                    break
-                if s < k:
-                    raise ReplayError(
-                        f"log {log.path} is not in sim-time order (step {s} after step {k - 1})"
-                    )
-                while k < s:  # a step with nothing logged: the filter still steps (no rows)
-                    yield k, None, []
-                    k += 1
-                ref = None
-                datagrams = []
-                for topic, log_time, pub_time, data in group:
-                    if topic == topics.ESTIMATE:
-                        obj = json.loads(data)
-                        if int(obj["step"]) == s:
-                            ref = decode_array(obj["x"])
-                        continue
-                    datagrams.append(data)
-                    if writer is not None:
-                        sysid = int(topic.rsplit("/", 1)[1])
-                        originals.append((s, sysid, data, log_time, pub_time))
-                yield s, ref, datagrams
-                k += 1
-
         def exact_step(s: int, datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
             y, mask = fc.empty_measurements()
             for data in datagrams:
@@ -545,22 +514,26 @@ def replay(
                 _put_measurements(fc, y, mask, dec.items, s * dt_us, orders, edge_row)
             return y, mask
 
+        job = _DecodeJob(
+            str(log.path), in_topics + est_topics, n_steps, dt_ns, fc.n_rows, orders,
+            edge_row, fast is not None, writer is not None,
+        )  # fmt: skip
+        use_worker = workers if workers is not None else n_steps >= _WORKER_MIN_STEPS
         k = 0
         try:
-            steps = steps_of_log()
-            while block := list(itertools.islice(steps, _BLOCK_STEPS)):
-                if fast is not None:
-                    ys, masks, exact, frames = fast.block(block)
-                for b, (s, ref, datagrams) in enumerate(block):
-                    tally["datagrams"] += len(datagrams)
-                    if fast is None or exact[b]:
+            blocks = _blocks_from_worker(job) if use_worker else _decoded_blocks(job, log)
+            for steps, ys, masks, exact, frames, originals in blocks:
+                originals = collections.deque(originals)
+                for b, (s, ref, n_datagrams, datagrams) in enumerate(steps):
+                    tally["datagrams"] += n_datagrams
+                    if ys is None or exact[b]:
                         y, mask = exact_step(s, datagrams)
                     else:
                         y, mask = ys[b], masks[b]
                         tally["frames"] += int(frames[b])
                     # the new log in sim-time order: a step's datagrams, then its estimate
                     while originals and originals[0][0] == s:
-                        _s, sysid, data, log_time, pub_time = originals.popleft()
+                        _s, sysid, log_time, pub_time, data = originals.popleft()
                         writer.datagram(Direction.IN, sysid, data, log_time, pub_time)
                     run_step(s, y, mask, ref)
                     k = s + 1
@@ -586,6 +559,103 @@ def replay(
         filter_settings=dataclasses.asdict(sc.filter),
         out_path=None if writer is None else str(writer.path),
     )
+
+
+@dataclass(frozen=True)
+class _DecodeJob:
+    """What the block decoding needs (picklable, for the worker process)."""
+
+    path: str
+    topics: list[str]
+    n_steps: int
+    dt_ns: int
+    n_rows: int
+    orders: tuple[int, ...]
+    edge_row: dict[tuple[int, int], int]
+    fast: bool
+    keep_originals: bool
+
+
+def _steps_of_log(job: _DecodeJob, log: LogReader):
+    """(step, logged estimate, [(sysid, log time, publish time, datagram)]) for every step
+    0, 1, …, in order; a step with nothing logged comes with no datagrams (the filter still
+    steps). File order: both engines write in sim-time order (checked)."""
+    k = 0
+    stream = log.raw_messages(job.topics)
+    for s, group in itertools.groupby(stream, key=lambda r: r[1] // job.dt_ns):
+        if s >= job.n_steps:
+            break
+        if s < k:
+            raise ReplayError(f"log {log.path} is not in sim-time order (step {s} after {k - 1})")
+        while k < s:
+            yield k, None, []
+            k += 1
+        ref = None
+        datagrams = []
+        for topic, log_time, pub_time, data in group:
+            if topic == topics.ESTIMATE:
+                obj = json.loads(data)
+                if int(obj["step"]) == s:
+                    ref = decode_array(obj["x"])
+                continue
+            datagrams.append((int(topic.rsplit("/", 1)[1]), log_time, pub_time, data))
+        yield s, ref, datagrams
+        k += 1
+
+
+def _decoded_blocks(job: _DecodeJob, log: LogReader):
+    """Blocks of steps: ([(step, ref, n datagrams, datagrams if the exact path needs them)],
+    ys, masks, exact, frames, originals for a new log); ys is None without the fast path."""
+    fast = (
+        _BlockDecoder(job.n_rows, job.orders, job.edge_row, job.dt_ns // 1000) if job.fast else None
+    )
+    steps = _steps_of_log(job, log)
+    while block := list(itertools.islice(steps, _BLOCK_STEPS)):
+        plain = [(s, ref, [d[3] for d in dgs]) for s, ref, dgs in block]
+        originals = [(s, *d) for s, _ref, dgs in block for d in dgs] if job.keep_originals else []
+        if fast is None:
+            yield [(s, r, len(d), d) for s, r, d in plain], None, None, None, None, originals
+            continue
+        ys, masks, exact, frames = fast.block(plain)
+        out = [(s, r, len(d), d if exact[b] else []) for b, (s, r, d) in enumerate(plain)]
+        yield out, ys, masks, exact, frames, originals
+
+
+def _worker(job: _DecodeJob, q: Any) -> None:
+    """The decoding process: reads and decodes blocks while the caller runs the filter."""
+    try:
+        with open_log(job.path) as log:
+            for item in _decoded_blocks(job, log):
+                q.put(item)
+        q.put(None)
+    except BaseException as exc:  # the caller raises it
+        q.put(("error", f"{type(exc).__name__}: {exc}", isinstance(exc, LogError)))
+
+
+def _blocks_from_worker(job: _DecodeJob):
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue(maxsize=8)  # bounded: the worker runs at most 8 blocks ahead
+    proc = ctx.Process(target=_worker, args=(job, q), name="replay-decode", daemon=True)
+    proc.start()
+    try:
+        while True:
+            try:
+                item = q.get(timeout=5.0)
+            except Exception:  # queue.Empty: is the worker still there?
+                if not proc.is_alive():
+                    raise ReplayError("the replay decoding process died") from None
+                continue
+            if item is None:
+                return
+            if item[0] == "error":
+                raise (ReplayError if item[2] else RuntimeError)(item[1])
+            yield item
+    finally:
+        if proc.is_alive():
+            proc.terminate()
+        proc.join(timeout=10)
 
 
 def _largest_difference(x: np.ndarray, ref: np.ndarray) -> float:
