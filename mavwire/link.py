@@ -152,8 +152,14 @@ class Link:
     # --- sending ---------------------------------------------------------------------------
 
     def pack(self, msgs: Iterable[mav.MAVLink_message]) -> bytes:
-        """Frames of ``msgs`` (signed if keyed), concatenated in order."""
-        return b"".join(m.pack(self._mav) for m in msgs)
+        """Frames of ``msgs`` (signed if keyed), concatenated in order; each frame takes the
+        next sequence number, as pymavlink's own ``send`` does (receivers count drops by it)."""
+        mv = self._mav
+        out = []
+        for m in msgs:
+            out.append(m.pack(mv))
+            mv.seq = (mv.seq + 1) % 256
+        return b"".join(out)
 
     def send(self, msgs: Iterable[mav.MAVLink_message], addr: Address) -> bool:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""

@@ -247,3 +247,20 @@ def test_observer_sees_raw_datagrams_both_ways(sockets) -> None:
     assert seen_tx[0][1] == seen_rx[0][1]  # the same bytes
     # each accepted frame keeps its own raw bytes, which concatenate to the datagram
     assert b"".join(bytes(g.msg.get_msgbuf()) for g in got) == seen_rx[0][1]
+
+
+def test_packed_frames_take_consecutive_sequence_numbers():
+    from mavwire import codec
+    from mavwire.domain import Tick
+    from mavwire.endpoint import UdpEndpoint
+    from mavwire.link import Link
+
+    with UdpEndpoint() as a, UdpEndpoint() as b:
+        tx = Link(a, 7, 1, None)
+        rx = Link(b, 9, 1, None)
+        msgs = [codec.encode_tick(Tick(k, k * 10_000, 10_000)) for k in range(300)]
+        frames = []
+        for i in range(0, 300, 100):
+            frames += rx.parse_datagram(tx.pack(msgs[i : i + 100]), ("127.0.0.1", 1))
+        seqs = [f.msg.get_seq() for f in frames]
+        assert seqs == [k % 256 for k in range(300)]
