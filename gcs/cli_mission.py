@@ -243,6 +243,9 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
                 log_path,
                 argv=sys.argv,
                 waypoints_m=plan.path.waypoints_m,
+                # raw frames always; decoded JSON per message only on request: decoding ~60
+                # frames a step costs the in-process engine ~10× its own step time
+                decode=None if args.decoded_log else (),
                 noise_free=args.noise_free,
                 observers=observers,
                 progress=prog.steps,
@@ -299,6 +302,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out", default="logs", metavar="DIR", help="folder for the run's MCAP log (logs/)"
     )
     run.add_argument("--no-log", action="store_true", help="write no MCAP log")
+    run.add_argument(
+        "--decoded-log",
+        action="store_true",
+        help="fast engine: also log every frame decoded as JSON (for Foxglove plots; slower)",
+    )
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
