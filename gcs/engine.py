@@ -241,6 +241,7 @@ def run_mission(
     observers: Sequence[RunObserver] = (),
     progress: Callable[[int, int], None] | None = None,
     block_steps: int = 250,
+    delivery: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> RunResult:
     """Fly the mission of `trajectory` on `scenario` in one process and check its safety.
 
@@ -251,6 +252,8 @@ def run_mission(
     settle_s: extra hover time after the trajectory ends, still monitored.
     backend: "numba" (compiled batch kernels) or "numpy" (the per-vehicle reference path a
       vehicle process runs); both give the same numbers.
+    delivery: (step, arrived-rows mask (m0,)) → the rows the fusion center receives, to emulate
+      a lossy link (e.g. `bench/loss_table.py`); the filter uses only the rows left True.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -297,6 +300,8 @@ def run_mission(
                 y, mask = fusion.assemble(meas)
             else:
                 y, mask = meas.transpose(2, 0, 1), fusion.all_rows
+            if delivery is not None:
+                mask = delivery(k, mask.copy())
             out = fusion.step(k, y, mask)
             x_next, ctrl = vehicles.act(x, out, sigma_d)
             series.pos_true_m[k] = x[:, :3]

@@ -113,3 +113,16 @@ def test_too_fast_a_mission_is_infeasible_and_stops_at_the_first_violation(scena
     # the monitors run on blocks of 250 steps: the run ends within one block of the violation
     assert r.steps_run < r.n_steps
     assert v.t_s <= r.steps_run * scenario.dt_s < v.t_s + 250 * scenario.dt_s + 1e-9
+
+
+def test_delivery_hook_drops_rows_and_the_filter_coasts_on_its_model(scenario, trajectory):
+    """With a leader's rows withheld the filter still runs; estimates degrade, never NaN."""
+    full = run_mission(scenario, trajectory, noise_free=True)
+
+    def lose_leader_1(k, mask):
+        mask[scenario.graph.rows_of(0)] = False
+        return mask
+
+    lossy = run_mission(scenario, trajectory, noise_free=True, delivery=lose_leader_1)
+    assert np.isfinite(lossy.series.pos_est_m).all()
+    assert lossy.series.estimation_error_m[:, 0].max() > full.series.estimation_error_m[:, 0].max()
