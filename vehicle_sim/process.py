@@ -255,12 +255,15 @@ class VehicleProcess:
         st.hold_ref = np.vstack([st.x[0, :3], np.zeros((4, 3))])
         cfg = self.cfg
         what = "wall" if cfg.clock == "lockstep" else f"sim ({cfg.hold_after_wall_s:g} s wall)"
-        self._say(f"no setpoint for {cfg.hold_after_s:g} s {what} — holding position (HOLD)")
+        self._say(
+            f"no setpoint for {cfg.hold_after_s:g} s {what} — holding position (HOLD) "
+            f"at step {st.step}"
+        )
         self.link.send([self._heartbeat()], self.cfg.gcs_addr)
 
     def _leave_hold(self) -> None:
         self.st.mode = FlightMode.GUIDED
-        self._say("setpoints resumed — GUIDED")
+        self._say(f"setpoints resumed — GUIDED at step {self.st.step}")
 
     def _hold_act(self, rng: np.random.Generator) -> None:
         st = self.st
@@ -341,7 +344,9 @@ class VehicleProcess:
         self._warm_up()
         if not self._await_start():
             return
-        clock = RealTimeClock(self.dt_us, cfg.speedup)
+        self.clock_shift_s = 0.0
+        clock = RealTimeClock(self.dt_us, cfg.speedup, self._shifted_time)
+        self.rt_clock = clock
         st.step = 0
         st.last_fc_wall_s = time.monotonic()
         self.next_hb_wall_s = 0.0
@@ -351,19 +356,28 @@ class VehicleProcess:
             k_now = clock.current_step()
             if k_now > st.step:
                 log = []
+                # bounded catch-up: a starved vehicle lags the clock rather than stopping
+                # to answer signals and frames
+                k_now = min(k_now, st.step + MAX_CATCH_UP_STEPS)
                 while st.step < k_now:
                     self._rt_advance()
                     log.append(self._truth_frames())
                 self._rt_truth_log(log)
                 self._rt_emit()
-                if (
-                    st.mode == FlightMode.GUIDED
-                    and time.monotonic() - st.last_fc_wall_s > cfg.hold_after_wall_s
+                # no setpoint for the timeout, or only a stale one (a fusion center that fell
+                # behind): flying on an estimate that old would be open loop
+                stale_s = (st.step * self.dt_us - min(st.ref_t_us, st.est_t_us)) * 1e-6
+                if st.mode == FlightMode.GUIDED and (
+                    time.monotonic() - st.last_fc_wall_s > cfg.hold_after_wall_s
+                    or (st.ref_t_us >= 0 and stale_s > cfg.hold_after_s)
                 ):
                     self._enter_hold()
             timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
             select.select([self.link.endpoint, self.truth_link.endpoint], [], [], timeout)
             self._rt_receive()
+
+    def _shifted_time(self) -> float:
+        return time.monotonic() + self.clock_shift_s
 
     def _warm_up(self) -> None:
         """Call every per-step kernel once on copies, before announcing ourselves: numba loads
@@ -510,6 +524,11 @@ class VehicleProcess:
                 st.ref = obj.merged_into(st.ref)
                 st.ref_t_us = obj.t_us
                 fresh = True
+            elif isinstance(obj, Tick):
+                # the fusion center's clock was at least here when it sent this: never lag it
+                behind = obj.step - self.rt_clock.current_step()
+                if behind > 0:
+                    self.clock_shift_s += behind * cfg.dt_s / cfg.speedup
             elif isinstance(obj, StateEstimate):
                 if obj.t_us < st.est_t_us:
                     st.stale_frames += 1
@@ -519,7 +538,8 @@ class VehicleProcess:
                 st.est_t_us = obj.t_us
         if fresh:
             st.last_fc_wall_s = time.monotonic()
-            if st.mode == FlightMode.HOLD:
+            stale_s = (st.step * self.dt_us - min(st.ref_t_us, st.est_t_us)) * 1e-6
+            if st.mode == FlightMode.HOLD and stale_s <= cfg.hold_after_s:
                 self._leave_hold()
 
     # --- messages --------------------------------------------------------------------------

@@ -146,8 +146,12 @@ class FusionCenterProcess:
 
     # --- evaluation channel ----------------------------------------------------------------
 
-    def _drain_truth(self) -> None:
-        for inbound in self.truth_link.receive():
+    def _drain_truth(self, max_datagrams: int | None = None) -> None:
+        """Read the evaluation port; real time reads at most ``max_datagrams`` per call, so
+        that evaluation never starves the filter (what overflows is a counted truth gap)."""
+        queued = self.truth_link.endpoint.recv_all(max_datagrams or 10_000)
+        frames = [f for data, addr in queued for f in self.truth_link.parse_datagram(data, addr)]
+        for inbound in frames:
             kind = inbound.msg.get_type()
             i = inbound.sysid - 1
             if not 0 <= i < self.n:
@@ -231,9 +235,10 @@ class FusionCenterProcess:
                     waiting.discard(obj.agent_id)
         return y, mask
 
-    def send_step(self, k: int, out, *, tick: bool) -> None:
+    def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
-        appends MQS_TICK(k+1) and skips lost vehicles."""
+        appends MQS_TICK(k+1) and skips lost vehicles. Real time appends MQS_TICK(clock_step)
+        (the step just filtered), so that a vehicle whose clock lags can catch up."""
         t_us = k * self.dt_us
         for i, ls in self.links.items():
             if tick and ls.lost_at_step is not None:
@@ -255,6 +260,9 @@ class FusionCenterProcess:
             if tick:
                 self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
             elif self.link.address_of(i) is not None:
+                if clock_step is not None:
+                    beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
+                    frames.append(codec.encode_tick(beacon))
                 self.link.send_to(i, frames)
 
     def _run_lockstep(self, progress: Callable[[int, int], None] | None) -> tuple:

@@ -3,15 +3,19 @@
 Step k's window opens when the clock reaches t_k. The fusion center collects the measurement
 frames stamped t_k until every live row is in or GATHER_FRACTION of the step's wall time has
 passed, filters with the rows that arrived (the others masked), and sends every vehicle its
-setpoint and estimate of step k. Vehicles free-run on their own clocks, started by the
-fusion center's MQS_TICK(0), and apply the newest setpoint they hold.
+setpoint and estimate of step k, with MQS_TICK(k). Vehicles free-run on their own clocks,
+started by the fusion center's MQS_TICK(0) and moved forward whenever a tick shows them behind
+the step the fusion center has filtered (their measurements would arrive late), and apply the
+newest setpoint they hold. (The tick names the filtered step, not the fusion center's clock:
+a fusion center that falls behind must not drive the vehicles further ahead of it.)
 
 Frames are classified against the step being filtered (`StepInbox.route`): a frame for step k
 is on time; for a later step, early (kept until that step: the fusion center itself is
 behind); for a step already filtered, late (counted, never applied: the filter cannot go
 back); a row that is already in for its step, a duplicate (applied once). When the loop falls
 more than one step behind the clock it filters every step (the filter is cheap and must
-predict through each) but sends setpoints only for the newest, counted as `sends_skipped`.
+predict through each) but sends setpoints only every SEND_EVERY_BEHIND steps until it has
+caught up; the steps not sent are counted as `sends_skipped`.
 """
 
 from __future__ import annotations
@@ -31,6 +35,9 @@ if TYPE_CHECKING:
 
 GATHER_FRACTION = 0.6  # of a step's wall time spent waiting for that step's measurements
 MAX_EARLY_STEPS = 1000  # a frame stamped further ahead than this is not kept
+# Behind the clock, setpoints still go out every this many steps: vehicles carry them forward
+# by their derivatives, and never go a watchdog period without one.
+SEND_EVERY_BEHIND = 10
 
 
 class StepInbox:
@@ -111,6 +118,7 @@ def run_realtime(
     silent_after_s = fc.step_timeout_s
     inbox = StepInbox(fc)
     rows_of = [np.asarray(r) for r in fc.fusion.rows]
+    last_sent = -SEND_EVERY_BEHIND
     for k in range(n_steps):
         y, mask = inbox.arrays(k)
         close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
@@ -138,11 +146,13 @@ def run_realtime(
                 ls.lost_at_step = k
             elif ls.lost_at_step is not None and now - ls.last_heard_wall_s <= silent_after_s:
                 ls.lost_at_step = None  # heard again: a real-time link recovers
-        if clock.current_step() <= k + 1 or k == n_steps - 1:
-            fc.send_step(k, out, tick=False)
+        now_step = clock.current_step()
+        if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
+            fc.send_step(k, out, tick=False, clock_step=k)
+            last_sent = k
         else:
             fc.sends_skipped += 1
-        fc._drain_truth()
+        fc._drain_truth(max_datagrams=n)
         if progress is not None and (k % 500 == 0 or k == n_steps - 1):
             progress(k + 1, n_steps)
     return est, sps, time.perf_counter() - wall0

@@ -1,0 +1,195 @@
+"""Real-time SITL on loopback: wall clock × speed-up, lateness tolerated, same tracking order
+as lockstep; the link report accounts for every measurement frame; watchdog and bad settings.
+
+Real-time runs depend on the machine's load: they run a 4-vehicle swarm (3 leaders and one
+follower measuring them) so that one fusion center keeps up at speed-up 5 on 2 cores.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from engine_scenarios import edited_default
+
+from gcs.planning.plan import plan_for_time, plan_path
+from gcs.scenario import parse_scenario
+from gcs.sitl.fusion_process import FusionCenterProcess, SitlConfigError
+from gcs.sitl.launcher import launch_sitl
+from gcs.sitl.realtime import StepInbox, fill_gaps
+from mavwire import codec
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement
+from mavwire.endpoint import UdpEndpoint
+from mavwire.link import Link
+from vehicle_sim.process import ProcessConfigError, VehicleConfig, taylor
+
+T_S = 8.0
+SPEEDUP = 5.0
+
+
+def four_vehicles():
+    text = edited_default()
+    a, b = text.index("[[agents]]\nid = 5"), text.index("# Who measures whom")
+    return parse_scenario(text[:a] + text[b:], "<4 vehicles>")
+
+
+@pytest.fixture(scope="module")
+def small():
+    return four_vehicles()
+
+
+@pytest.mark.slow
+def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small) -> None:
+    lock = launch_sitl(small, T_S, key=None, timeout_s=180)
+    rt = launch_sitl(small, T_S, key=None, timeout_s=180, clock="realtime", speedup=SPEEDUP)
+    assert rt.summary["clock"] == {"mode": "realtime", "speedup": SPEEDUP}
+    run = rt.summary["run"]
+    assert run["steps_run"] == lock.summary["run"]["steps_run"]
+    # the loop kept the clock: T at speed-up 5 in about T/5 of wall time
+    assert run["speed_vs_real_time"] > 0.8 * SPEEDUP
+    e_rt = np.array(run["safety"]["max_tracking_error_m"])
+    e_ls = np.array(lock.summary["run"]["safety"]["max_tracking_error_m"])
+    assert np.all(e_rt < 3.0 * e_ls + 0.05), (e_rt, e_ls)
+    est_rt = np.array(run["max_estimation_error_m"])
+    assert np.all(est_rt < 3.0 * np.array(lock.summary["run"]["max_estimation_error_m"]))
+    assert run["feasible"]
+    n_steps = run["n_steps"]
+    for agent, link in rt.summary["links"].items():
+        m = link["measurements"]
+        # each measurement frame is one row; a leader has 1 row, the follower 3
+        rows = 1 if int(agent) <= 3 else 3
+        applied = m["on_time"] + m["early"]
+        assert applied <= rows * n_steps
+        assert m["steps_incomplete"] <= n_steps
+        assert applied >= rows * (n_steps - m["steps_incomplete"])  # complete steps had all
+        assert link["frames_in"] >= applied + m["late"] + m["duplicate"]
+        assert link["last_heard_s_ago"] is not None and link["frame_rate_hz"] > 0
+        assert set(link["rejected"]) >= {"unsigned", "bad_signature", "replayed"}
+        assert link["lost_at_step"] is None
+
+
+def test_the_inbox_applies_a_row_once_keeps_early_ones_and_drops_late_ones(small) -> None:
+    traj = plan_for_time(plan_path(small), small, 2.0).trajectory
+    fc = FusionCenterProcess(small, traj, clock="realtime", speedup=SPEEDUP)
+    try:
+        with UdpEndpoint() as ep:
+            sender = Link(ep, 1, 1, None)
+            follower = Link(UdpEndpoint(), 4, 1, None)
+            dt_us = fc.dt_us
+            values = np.arange(12.0).reshape(4, 3)
+
+            def leader_at(step: int) -> list:
+                m = LeaderMeasurement(1, step * dt_us, (0, 1, 2, 3), values)
+                data = sender.pack(codec.encode_leader_measurement(m))
+                return sender_parse(fc, data)
+
+            def sender_parse(fc, data):
+                return fc.link.parse_datagram(data, ("127.0.0.1", 1))
+
+            inbox = StepInbox(fc)
+            inbox.route(leader_at(5), 5)
+            inbox.route(leader_at(5), 5)  # the same row again: a duplicate
+            inbox.route(leader_at(7), 5)  # ahead: kept for step 7
+            inbox.route(leader_at(4), 5)  # behind: late
+            rel = RelativeMeasurement(4, 1, 5 * dt_us, (0, 1, 2, 3), values)
+            rdata = follower.pack([codec.encode_relative_measurement(rel)])
+            inbox.route(fc.link.parse_datagram(rdata, ("127.0.0.1", 2)), 5)
+            follower.close()
+        ls1, ls4 = fc.links[1], fc.links[4]
+        assert (ls1.on_time, ls1.duplicate, ls1.early, ls1.late) == (1, 1, 1, 1)
+        assert ls4.on_time == 1
+        y, mask = inbox.arrays(5)
+        row = fc.edge_row[(3, 0)]
+        assert mask[0] and mask[row] and mask.sum() == 2
+        # y[axis, order, row]: the leader's measured orders along each axis
+        np.testing.assert_array_equal(y[:, :, 0], values.T)
+        assert inbox.arrays(7)[1][0]
+        inbox.done(5)
+        assert 5 not in inbox.pending and 7 in inbox.pending
+    finally:
+        fc.close()
+
+
+def test_fill_gaps_carries_the_previous_step_and_counts() -> None:
+    a = np.arange(2 * 5 * 3, dtype=float).reshape(5, 2, 3)
+    a[2, 1] = np.nan
+    a[3, 1, 0] = np.nan
+    a[0, 0] = np.nan  # before the first frame: stays NaN
+    out, n = fill_gaps(a)
+    assert n == 2
+    np.testing.assert_array_equal(out[2, 1], a[1, 1])
+    np.testing.assert_array_equal(out[3, 1], a[1, 1])
+    assert np.isnan(out[0, 0]).all() and not np.isnan(out[1:]).any()
+
+
+def test_taylor_carries_a_polynomial_exactly() -> None:
+    # r(t) = 1 + 2t + 3t^2/2 + 4t^3/6 + 5t^4/24 along x; derivatives at 0 and at 0.3 s
+    rows = np.zeros((5, 3))
+    rows[:, 0] = [1, 2, 3, 4, 5]
+    t = 0.3
+    want = [
+        1 + 2 * t + 3 * t**2 / 2 + 4 * t**3 / 6 + 5 * t**4 / 24,
+        2 + 3 * t + 4 * t**2 / 2 + 5 * t**3 / 6,
+        3 + 4 * t + 5 * t**2 / 2,
+        4 + 5 * t,
+        5,
+    ]
+    np.testing.assert_allclose(taylor(rows, t)[:, 0], want, rtol=1e-14)
+    assert np.array_equal(taylor(rows, 0.0), rows)
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [({"clock": "fast"}, "clock"), ({"speedup": 0.0}, "speedup"), ({"speedup": -1}, "speedup")],
+)
+def test_bad_clock_settings_name_the_field(small, kw, field) -> None:
+    traj = plan_for_time(plan_path(small), small, 2.0).trajectory
+    with pytest.raises(SitlConfigError, match=field):
+        FusionCenterProcess(small, traj, **kw)
+    with pytest.raises(SitlConfigError, match="speedup"):
+        FusionCenterProcess(small, traj, speedup=5.0)  # lockstep has no speed-up
+    base = dict(
+        agent_id=1,
+        n_agents=4,
+        in_neighbour_ids=(),
+        out_neighbour_ids=(4,),
+        params=small.quad,
+        gains=small.gains,
+        yaw_gains=small.yaw_gains,
+        snap_feedforward=False,
+        dt_s=small.dt_s,
+        orders=small.measured_orders,
+        measurement_sigma=0.1,
+        disturbance_sigma_m_s2=0.1,
+        seed=1,
+        start_pos_m=(0.0, 0.0, 1.0),
+        gcs_addr=("127.0.0.1", 1),
+        truth_addrs={},
+    )
+    with pytest.raises(ProcessConfigError, match=field):
+        VehicleConfig(**(base | kw))
+    assert issubclass(SitlConfigError, ValueError) and issubclass(ProcessConfigError, ValueError)
+
+
+def test_watchdog_timeouts_scale_with_the_clock(small) -> None:
+    base = dict(
+        agent_id=1,
+        n_agents=4,
+        in_neighbour_ids=(),
+        out_neighbour_ids=(4,),
+        params=small.quad,
+        gains=small.gains,
+        yaw_gains=small.yaw_gains,
+        snap_feedforward=False,
+        dt_s=small.dt_s,
+        orders=small.measured_orders,
+        measurement_sigma=0.1,
+        disturbance_sigma_m_s2=0.1,
+        seed=1,
+        start_pos_m=(0.0, 0.0, 1.0),
+        gcs_addr=("127.0.0.1", 1),
+        truth_addrs={},
+    )
+    rt = VehicleConfig(**base, clock="realtime", speedup=5.0, setpoint_timeout_s=2.0)
+    assert rt.hold_after_s == 2.0 and rt.hold_after_wall_s == pytest.approx(0.4)
+    ls = VehicleConfig(**base, setpoint_timeout_s=30.0)
+    assert ls.hold_after_wall_s == 30.0  # lockstep: sim time stands still, the timeout is wall
