@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from gcs.engine import RunResult, StepData
+from gcs.logbook import topics
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.trajectory import LeaderTrajectory
@@ -35,6 +36,7 @@ from mavwire.domain import (
     TickAck,
 )
 from mavwire.generated import mqs as mav
+from vehicle_sim.state import EULER
 
 GCS_SYSID = 250
 GCS_COMPID = 190
@@ -134,7 +136,7 @@ class EngineLogObserver:
             log.datagram(Direction.OUT, i + 1, self.outbound(i, t_us, k, data), t_ns)
         log.desired(k, t_ns, data.desired, data.fusion.ref)
         if self.log_truth:
-            log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s)
+            self._truth(k, t_ns, data)
             pos = data.truth[:, 0, :]
             diff = pos[:, None, :] - pos[None, :, :]
             dist = np.sqrt((diff**2).sum(axis=2))
@@ -146,6 +148,20 @@ class EngineLogObserver:
                 float(dist.min()),
                 data.rotor_speed_rad_s.max(axis=1),
             )
+
+    def _truth(self, k: int, t_ns: int, data: StepData) -> None:
+        # `RunLog.truth` packs only derivs and rotor speeds; the record with the Euler angles
+        # added goes through the run log's own record queue (same topic, schema and order).
+        # The arrays are copied: the record is written after this step's buffers are reused.
+        obj = {
+            "step": k,
+            "t_s": t_ns * 1e-9,
+            "derivs": np.array(data.truth, dtype=float),
+            "rotor_speed_rad_s": np.array(data.rotor_speed_rad_s, dtype=float),
+            "euler_rad": np.array(data.state[:, EULER], dtype=float),
+        }
+        log = self.log
+        log._push(("j", topics.TRUTH_SWARM, "mqs.SwarmTruth", obj, t_ns, log._clock()))
 
     def finish(self, result: object = None) -> None:
         """Close the log with the run's result (the engine's `RunResult`)."""
