@@ -156,9 +156,9 @@ def launch_sitl(
                 if setpoint_timeout_s is not None or clock == "lockstep":
                     hold_s = 30.0 if setpoint_timeout_s is None else setpoint_timeout_s
                     cmd += ["--setpoint-timeout", repr(hold_s)]
-                procs.append(
-                    (f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=_lower_priority))
-                )
+                # real time: vehicles are the physics clock, they must not be starved
+                nice = _lower_priority if clock == "lockstep" else None
+                procs.append((f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=nice)))
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
             t0 = time.monotonic()
             fc = procs[0][1]
