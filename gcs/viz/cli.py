@@ -1,7 +1,10 @@
 """`mqs report` and the live-view options of `mqs run`: thin layers over `gcs.viz`.
 
 `register(sub)` adds `mqs report`, which plans, flies the mission with the in-process engine
-and writes the figures, `summary.md`, `summary.json` (and, with `--rrd`, a Rerun recording).
+and writes the figures, `summary.md`, `summary.json` (and, with `--rrd`, a Rerun recording) —
+or, given a run log `LOG`, draws them from the log without flying — and `mqs view LOG`, which
+converts a run log to a Rerun recording (`LOG.rrd` beside it by default) or streams it to a
+viewer (`--spawn`, `--serve`).
 `add_view_args(parser)` and `live_view_from_args(args, ...)` give any run command the
 `--view` / `--serve` / `--rrd` options; the caller adds the returned `LiveView` to the run's
 observers and closes it after the run.
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,10 +28,11 @@ from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import certificate_margin_m
 from gcs.scenario import load_scenario
 from gcs.viz.errors import VizError
+from gcs.viz.from_log import inputs_from_log, write_log_report
 from gcs.viz.inputs import N_LEADERS, PositionSigmaRecorder, inputs_from_run, scene_from_scenario
 from gcs.viz.live import LiveMode, LiveView, open_live_stream
 from gcs.viz.report import write_report
-from gcs.viz.rerun_view import save_recording
+from gcs.viz.rerun_view import build_recording, save_recording
 
 DEFAULT_REPORT_DIR = Path("logs") / "report"
 
@@ -107,10 +112,39 @@ def live_view_from_args(
     )
 
 
+def _report_from_log(args: argparse.Namespace, out: Path) -> int:
+    given = [
+        opt
+        for opt, value in (
+            ("--scenario", args.scenario),
+            ("--T", args.total_time),
+            ("--noise-free", args.noise_free or None),
+        )
+        if value is not None
+    ]
+    if given:
+        raise VizError(
+            f"{', '.join(given)} cannot be used with a LOG: the log fixes the scenario, T and "
+            "noise (drop them, or drop LOG to fly a new run)"
+        )
+    inputs = inputs_from_log(args.log)
+    files, skipped = write_log_report(inputs, out)
+    print(f"summary: {files.summary_md}")
+    for path in files.figures.values():
+        print(f"figure:  {path}")
+    for stem, why in skipped.items():
+        print(f"skipped: {stem} ({why})")
+    if args.rrd is not None:
+        print(f"rerun:   {save_recording(inputs, args.rrd)}")
+    return 0 if files.numbers.feasible else 1
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
         raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
+    if args.log is not None:
+        return _report_from_log(args, out)
     scenario = load_scenario(args.scenario)
     plan = plan_mission(scenario, args.total_time)
     if plan.total_time_s is None:
@@ -130,11 +164,74 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0 if run.feasible else 1
 
 
+def default_rrd_path(log_path: str | Path) -> Path:
+    """Where `mqs view LOG` saves by default: LOG with its suffix replaced by `.rrd`."""
+    return Path(log_path).with_suffix(".rrd")
+
+
+def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -> int:
+    """`mqs view LOG`: the log as a Rerun recording, saved and/or streamed to a viewer.
+
+    `wait` blocks while a `--serve` viewer reads the recording (default: until Ctrl-C)."""
+    mode = LiveMode.SPAWN if args.spawn else LiveMode.SERVE if args.serve else None
+    rrd = args.rrd
+    if rrd is None and mode is None:
+        rrd = str(default_rrd_path(args.log))
+    if rrd is not None:
+        if Path(rrd).suffix != ".rrd":
+            raise VizError(f"--rrd {rrd!r} must end in .rrd")
+        if not Path(rrd).parent.is_dir():
+            raise VizError(f"--rrd {rrd!r}: folder {str(Path(rrd).parent)!r} does not exist")
+    inputs = inputs_from_log(args.log)
+    if mode is None:
+        print(f"rerun:   {save_recording(inputs, rrd)}")
+        return 0
+    rec, uri = open_live_stream(
+        mode, rrd_path=rrd, grpc_port=args.grpc_port, web_port=args.web_port
+    )
+    try:
+        build_recording(inputs, recording=rec, blueprint=False)  # the sinks carry the blueprint
+        rec.flush()
+        if rrd is not None:
+            print(f"rerun:   {rrd}")
+        if mode is LiveMode.SERVE:
+            print(f"Rerun: serving {uri}; press Ctrl-C to stop", file=sys.stderr)
+            try:
+                (wait or _wait_for_interrupt)()
+            except KeyboardInterrupt:
+                pass
+    finally:
+        rec.disconnect()
+    return 0
+
+
+def _wait_for_interrupt() -> None:
+    while True:
+        time.sleep(3600)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add `mqs report` to the `mqs` subcommands."""
+    """Add `mqs report` and `mqs view` to the `mqs` subcommands."""
+    v = sub.add_parser("view", help="convert a run log (MCAP) to a Rerun recording, or view it")
+    v.add_argument("log", metavar="LOG", help="run log (.mcap) written by mqs run --engine fast")
+    v.add_argument("--rrd", metavar="FILE", help="save the recording here (default: LOG.rrd)")
+    g = v.add_mutually_exclusive_group()
+    g.add_argument("--spawn", action="store_true", help="stream to a spawned native viewer")
+    g.add_argument("--serve", action="store_true", help="serve it to the Rerun web viewer")
+    v.add_argument("--grpc-port", type=_port, default=9876, help="Rerun gRPC port (9876)")
+    v.add_argument("--web-port", type=_port, default=None, help="web viewer port (--serve)")
+    v.set_defaults(handler=cmd_view)
+
     p = sub.add_parser(
         "report",
-        help="fly the mission in-process and write the paper's figures (PNG) and a summary",
+        help="write the paper's figures (PNG) and a summary: of a run log, or of a new run "
+        "flown in-process",
+    )
+    p.add_argument(
+        "log",
+        nargs="?",
+        metavar="LOG",
+        help="draw from this run log (.mcap) instead of flying (no --scenario/--T/--noise-free)",
     )
     p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
     p.add_argument(
