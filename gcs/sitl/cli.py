@@ -211,6 +211,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         "clock": {"mode": run.clock, "speedup": args.speedup},
         "links": run.link_report,
         "sends_skipped": run.sends_skipped,
+        "step_latency_ms": run.step_latency_ms(),
         "truth_gaps": run.truth_gaps,
         "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
     }

@@ -87,6 +87,15 @@ class SitlRun:
     clock: str = "lockstep"
     sends_skipped: int = 0  # real time: steps whose setpoints were not sent (catching up)
     truth_gaps: int = 0  # real time: evaluation truth rows filled from the previous step
+    step_wall_s: np.ndarray | None = None  # wall time of each step's loop iteration
+
+    def step_latency_ms(self) -> dict[str, float] | None:
+        """Percentiles of the per-step wall time (ms): lockstep's full round trip per step."""
+        if self.step_wall_s is None or not len(self.step_wall_s):
+            return None
+        q = np.percentile(self.step_wall_s * 1e3, [50, 90, 99])
+        top = float(self.step_wall_s.max() * 1e3)
+        return {"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "max": top}
 
 
 class FusionCenterProcess:
@@ -116,6 +125,7 @@ class FusionCenterProcess:
             raise SitlConfigError(f"speedup={speedup!r} needs clock='realtime' (lockstep: 1)")
         self.clock = clock
         self.speedup = float(speedup)
+        self.step_wall_s = np.zeros(n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s))
         self.sends_skipped = 0
         self.sc = scenario
         self.traj = trajectory
@@ -273,6 +283,7 @@ class FusionCenterProcess:
         wall0 = time.perf_counter()
         for i in self.links:
             self._send_tick(i, 0, [])
+        t_prev = time.perf_counter()
         for k in range(n_steps):
             y, mask = self._gather(k)
             out = self.fusion.step(k, y, mask)
@@ -280,6 +291,9 @@ class FusionCenterProcess:
             sps[k] = out.ref
             self.send_step(k, out, tick=True)
             self._drain_truth()
+            t_now = time.perf_counter()
+            self.step_wall_s[k] = t_now - t_prev  # the whole round trip of step k
+            t_prev = t_now
             if progress is not None and (k % 500 == 0 or k == n_steps - 1):
                 progress(k + 1, n_steps)
         return est, sps, time.perf_counter() - wall0
@@ -307,6 +321,7 @@ class FusionCenterProcess:
             clock=self.clock,
             sends_skipped=self.sends_skipped,
             truth_gaps=truth_gaps,
+            step_wall_s=self.step_wall_s.copy(),
         )
 
     def _drain_truth_until_complete(self, wait_s: float) -> None:

@@ -119,6 +119,7 @@ def run_realtime(
     inbox = StepInbox(fc)
     rows_of = [np.asarray(r) for r in fc.fusion.rows]
     last_sent = -SEND_EVERY_BEHIND
+    t_prev = time.perf_counter()
     for k in range(n_steps):
         y, mask = inbox.arrays(k)
         close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
@@ -153,6 +154,8 @@ def run_realtime(
         else:
             fc.sends_skipped += 1
         fc._drain_truth(max_datagrams=n)
+        fc.step_wall_s[k] = time.perf_counter() - t_prev
+        t_prev = time.perf_counter()
         if progress is not None and (k % 500 == 0 or k == n_steps - 1):
             progress(k + 1, n_steps)
     return est, sps, time.perf_counter() - wall0
