@@ -9,8 +9,17 @@ Lockstep protocol, step k (docs/wire.md):
   vehicle → fusion center: [measurement frames…, HEARTBEAT (1 Hz sim time), MQS_TICK_ACK(k)]
 
 The vehicle never runs ahead: it only integrates when the fusion center's setpoint arrives.
-If nothing comes from the fusion center for `setpoint_timeout_s` (wall time), it holds its
-position on its own clock (HOLD mode, reported in its HEARTBEAT) until setpoints resume.
+If nothing comes from the fusion center for `setpoint_timeout_s` (wall time: sim time stands
+still in lockstep), it holds its position on its own clock (HOLD mode, reported in its
+HEARTBEAT and on stderr) until setpoints resume.
+
+Real time (`clock="realtime"`): from the fusion center's MQS_TICK(0) the vehicle free-runs on
+the wall clock × speedup, flying on the newest setpoint and estimate (carried to its own step
+by their derivatives) and sensing with the newest neighbour truth; the watchdog's timeout is
+sim time (wall × speedup), and an estimate older than it counts as none.
+
+Standalone (`StandaloneVehicle`, `mqs vehicle --standalone`): no fusion center; a third-party
+ground station arms, switches modes, takes off and sends setpoints with common.xml messages.
 
 The process runs the same `vehicle_sim.onboard` code as the in-process engine, for a batch of
 one vehicle, with its own generator, so both engines give the same numbers.
