@@ -1,6 +1,6 @@
-"""Benchmark of the visualisation: live-view overhead on a lockstep run, 640 s log conversion,
-and the report's figures. Plain script; prints a table; ratios are against baselines run in the
-same process.
+"""Benchmark of the visualisation: live-view overhead on a lockstep run, 640 s log conversion
+(synthetic series, and a real logged run's MCAP → VizInputs → .rrd), and the report's figures.
+Plain script; prints a table; ratios are against baselines run in the same process.
 
     .venv/bin/python bench/bench_viz.py [--quick]
 
@@ -152,6 +152,40 @@ def bench_convert(duration_s: float, tmp: Path) -> list[tuple[str, float, float]
     ]
 
 
+def bench_log_convert(duration_s: float, tmp: Path) -> list[tuple[str, float, float]]:
+    """`mqs view LOG` on a real N = 8 log of `duration_s` (the in-process engine's run log, raw
+    frames only as `mqs run` writes it), against saving the same run's recording from memory."""
+    from gcs.logbook.engine_observer import run_logged
+    from gcs.planning.plan import plan_for_time, plan_path
+    from gcs.viz.from_log import inputs_from_log
+    from gcs.viz.inputs import PositionSigmaRecorder, inputs_from_run
+
+    sc = load_scenario(None)  # the default scenario's A* path, as `mqs run --T` flies it
+    path = plan_path(sc)
+    traj = plan_for_time(path, sc, duration_s).trajectory
+    sigma = PositionSigmaRecorder()
+    log = tmp / "long.mcap"
+    t0 = time.perf_counter()
+    run = run_logged(sc, traj, log, waypoints_m=path.waypoints_m, decode=(), observers=[sigma])
+    fly = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    save_recording(inputs_from_run(run, sc, path, pos_std_m=sigma.pos_std_m), tmp / "mem.rrd")
+    mem = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    inputs = inputs_from_log(log)
+    read = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    save_recording(inputs, tmp / "log.rrd")
+    conv = read + time.perf_counter() - t0
+    mb = log.stat().st_size / 1e6
+    return [
+        (f"fly + log {duration_s:g} s N = 8 ({inputs.n_steps} steps, {mb:.0f} MB)", fly, 0.0),
+        ("save_recording of that run from memory (baseline)", mem, 1.0),
+        ("inputs_from_log alone (read + monitor_block)", read, read / mem),
+        ("mqs view LOG: inputs_from_log + save_recording", conv, conv / mem),
+    ]
+
+
 def bench_figures(duration_s: float, tmp: Path) -> list[tuple[str, float, float]]:
     inputs = synthetic_inputs(duration_s, 8)
     t0 = time.perf_counter()
@@ -168,6 +202,7 @@ def main() -> None:
         tmp = Path(d)
         rows = bench_live(run_s, repeats, tmp) + bench_live_isolated(run_s, tmp)
         rows += bench_convert(long_s, tmp)
+        rows += bench_log_convert(long_s, tmp)
         rows += bench_figures(long_s, tmp)
     print(f"{'case':<62} {'seconds':>11} {'ratio':>7}")
     for name, sec, ratio in rows:
