@@ -126,7 +126,13 @@ def _logged_waypoints(log: LogReader) -> np.ndarray | None:
     for rec in log.json(topics.PLAN):
         wp = rec.obj.get("waypoints_m") if isinstance(rec.obj, dict) else None
         if wp is not None:
-            return np.asarray(wp, dtype=float)
+            try:
+                return np.asarray(wp, dtype=float)
+            except (TypeError, ValueError):
+                raise LogViewError(
+                    f"log {log.path}: the /plan waypoints_m {str(wp)[:60]!r} are not an (n, 3) "
+                    "array of numbers"
+                ) from None
     return None
 
 
@@ -136,7 +142,18 @@ def _logged_result(log: LogReader) -> dict | None:
     last = None
     for rec in log.json(topics.RUN_RESULT):
         last = rec.obj
-    return last if isinstance(last, dict) else None
+    # the report reads `feasible` and `first_violation` from it
+    if not isinstance(last, dict) or not isinstance(last.get("feasible"), bool):
+        raise LogViewError(
+            f"log {log.path}: its {topics.RUN_RESULT} record has no feasible true/false "
+            f"(got {str(last)[:60]!r})"
+        )
+    fv = last.get("first_violation")
+    if fv is not None and not (
+        isinstance(fv, dict) and {"condition", "t_s", "value", "limit"} <= fv.keys()
+    ):
+        raise LogViewError(f"log {log.path}: its first_violation {str(fv)[:60]!r} is malformed")
+    return last
 
 
 def _series_from_steps(
