@@ -190,3 +190,54 @@ def test_bad_logs_are_one_line_and_exit_2(logged, tmp_path, capsys):
     _one_line_exit_2(capsys, ["report", str(log), "--T", "3"], "--T cannot be used with a LOG")
     with pytest.raises(LogViewError, match="bare.mcap has no /fc/estimate"):
         inputs_from_log(bare)
+
+
+def _hand_written_log(path, sc, n_steps, *, bad=None, result=None):
+    """A log of `n_steps` steps with seeded random arrays, written through RunLog; `bad` maps
+    (kind, step) to a replacement step number or array shape, to damage one record."""
+    rng = np.random.default_rng(7)
+    n = sc.n_agents
+    bad = bad or {}
+    with RunLog(path, decode=()) as log:
+        log.start(
+            RunInfo(sc.source, sc.text, sc.seed, (), "fast"),
+            dt_s=sc.dt_s,
+            total_time_s=T_S,
+            settle_s=0.0,
+            n_steps=n_steps,
+        )
+        for k in range(n_steps):
+            t_ns = k * 10_000_000
+            x_shape = bad.get(("x", k), (3, 4, n))
+            log.estimate(
+                bad.get(("estimate", k), k), t_ns, rng.random(x_shape), rng.random((3, 4, n))
+            )
+            log.desired(k, t_ns, rng.random((n, 3)), rng.random((n, 5, 3)))
+            if k < bad.get("truth_steps", n_steps):
+                log.truth(k, t_ns, rng.random((n, 4, 3)), 600 + rng.random((n, 4)))
+        log.close(result)
+
+
+def test_hand_written_logs_keep_common_steps_and_name_bad_records(tmp_path):
+    sc = short_scenario()
+    ok = tmp_path / "ok.mcap"
+    _hand_written_log(ok, sc, 5, bad={"truth_steps": 3})
+    inputs = inputs_from_log(ok)  # truth ends early (a salvaged log): the common steps
+    assert inputs.n_steps == 3 and inputs.result is None
+    assert np.array_equal(inputs.series.t_s, np.arange(3) * sc.dt_s)
+    for name, bad, match in (
+        ("gap", {("estimate", 2): 3}, r"/fc/estimate record 2 is for step 3, expected step 2"),
+        (
+            "shape",
+            {("x", 1): (3, 4, 2)},
+            r"x of step 1 has shape \(3, 4, 2\), expected \(3, 4, 8\)",
+        ),
+    ):
+        p = tmp_path / f"{name}.mcap"
+        _hand_written_log(p, sc, 4, bad=bad)
+        with pytest.raises(LogViewError, match=match):
+            inputs_from_log(p)
+    p = tmp_path / "result.mcap"
+    _hand_written_log(p, sc, 2, result={"steps_run": 2, "first_violation": None})
+    with pytest.raises(LogViewError, match="/run/result record has no feasible"):
+        inputs_from_log(p)
