@@ -160,6 +160,10 @@ def test_a_log_without_euler_angles_skips_only_the_attitude_figure(tmp_path, cap
     assert (
         "fig8_attitude is not drawn: the log has no euler_rad" in (out / "summary.md").read_text()
     )
+    assert main(["view", str(log_path)]) == 0
+    assert "note: the log has no euler_rad" in capsys.readouterr().err
+    rows, _ = read_rrd(log_path.with_suffix(".rrd"))
+    assert len(rows[ent.agent_entity(ent.TRACKING, 0)]["step"]) == inputs.n_steps
 
 
 def _one_line_exit_2(capsys, argv, match):

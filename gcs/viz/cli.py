@@ -28,7 +28,7 @@ from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import certificate_margin_m
 from gcs.scenario import load_scenario
 from gcs.viz.errors import VizError
-from gcs.viz.from_log import inputs_from_log, write_log_report
+from gcs.viz.from_log import inputs_from_log, missing_series, write_log_report
 from gcs.viz.inputs import N_LEADERS, PositionSigmaRecorder, inputs_from_run, scene_from_scenario
 from gcs.viz.live import LiveMode, LiveView, open_live_stream
 from gcs.viz.report import write_report
@@ -183,6 +183,8 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
         if not Path(rrd).parent.is_dir():
             raise VizError(f"--rrd {rrd!r}: folder {str(Path(rrd).parent)!r} does not exist")
     inputs = inputs_from_log(args.log)
+    for name in missing_series(inputs):
+        print(f"note: the log has no {name}: its plots stay empty", file=sys.stderr)
     if mode is None:
         print(f"rerun:   {save_recording(inputs, rrd)}")
         return 0
