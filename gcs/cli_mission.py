@@ -186,19 +186,29 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print()
         sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
         print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, lockstep, {sig}")
+    from gcs.logbook.writer import default_log_path
+
+    log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
     out = launch_sitl(
         sc,
         plan.total_time_s,
         key=key,
+        clock=args.clock,
+        speedup=args.speedup,
+        log_path=log_path,
         progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
     )
     run = out.summary["run"]
+    log = None if log_path is None else str(log_path)
     if args.json:
-        print(json.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"]}))
+        print(json.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
+                          "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
         lost = [i for i, ls in out.summary["links"].items() if ls["lost_at_step"] is not None]
         print("vehicles lost: " + (", ".join(lost) if lost else "none"))
+        if log is not None:
+            print(f"log: {log}")
     return 0 if run["feasible"] else 1
 
 
@@ -308,6 +318,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="fast engine: also log every frame decoded as JSON (for Foxglove plots; slower)",
     )
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
+    run.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default="lockstep",
+        help="SITL clock: lockstep (deterministic, default) or realtime (wall × --speedup)",
+    )
+    run.add_argument(
+        "--speedup", type=positive_float, default=1.0, metavar="X", help="SITL realtime: ×X"
+    )
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
     from gcs.viz.cli import add_view_args

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import sys
 
 import numpy as np
 
@@ -12,6 +14,26 @@ from gcs.errors import MqsError
 from gcs.scenario import Scenario, load_scenario
 
 KEY_ENV = "MQS_SIGNING_KEY"
+
+
+def _number(text: str, ok, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or not ok(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number {what}, got {text!r}")
+    return value
+
+
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    return _number(text, lambda v: v > 0, "> 0")
+
+
+def non_negative(text: str) -> float:
+    """argparse type: a finite number ≥ 0."""
+    return _number(text, lambda v: v >= 0, ">= 0")
 
 
 def parse_addr(text: str) -> tuple[str, int]:
@@ -177,6 +199,43 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     return run_vehicle(cfg)
 
 
+def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
+    """The fusion center's run log: every datagram as it passes, estimates each step."""
+    from gcs.engine import n_steps_for
+    from gcs.logbook.runinfo import RunInfo
+    from gcs.logbook.runlog import RunLog
+
+    log = RunLog(args.log, offload=True)
+    info = RunInfo(
+        sc.source,
+        sc.text,
+        sc.seed,
+        tuple(sys.argv),
+        f"sitl-{args.clock}",
+        "" if key is None else key.fingerprint,
+    )
+    log.start(
+        info,
+        dt_s=sc.dt_s,
+        total_time_s=traj.total_time_s,
+        settle_s=args.settle,
+        n_steps=n_steps_for(traj.total_time_s, sc.dt_s, args.settle),
+        waypoints_m=plan.path.waypoints_m,
+    )
+    return log
+
+
+def _close_log(log, run, dt_ns: int) -> None:
+    """Truth and rotor speeds from the evaluation port, link counters, the result; close."""
+    rotor = run.result.series.rotor_speed_rad_s
+    for k in range(len(run.truth)):
+        if np.isfinite(run.truth[k]).all():
+            log.truth(k, k * dt_ns, run.truth[k], rotor[k])
+    t_end = (len(run.truth) - 1) * dt_ns
+    log.link_stats(t_end, {int(i): r.get("rejected", {}) for i, r in run.link_report.items()})
+    log.close(run.result)
+
+
 def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_run
     from gcs.mission import plan_mission
@@ -184,28 +243,45 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.sitl.fusion_process import FusionCenterProcess
 
     sc = load_scenario(args.scenario)
+    key = signing_key(args)  # before planning: a bad key file fails at once
     plan = plan_mission(sc, args.total_time)
     if plan.total_time_s is None:
         raise MqsError(f"no feasible total time for {sc.source}: {plan.tstar.reason}")
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
+    log = _open_log(args, sc, key, plan, traj) if args.log else None
+    dt_ns = int(round(sc.dt_s * 1e9))
+    holder: dict = {}
     fc = FusionCenterProcess(
         sc,
         traj,
         host=args.host,
         port=args.port,
         truth_log_port=args.truth_log_port,
-        key=signing_key(args),
+        key=key,
         settle_s=args.settle,
         step_timeout_s=args.step_timeout,
         clock=args.clock,
         speedup=args.speedup,
+        observer=None
+        if log is None
+        else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
+        step_observer=None
+        if log is None
+        else (lambda k, out: log.estimate(k, k * dt_ns, out.estimate, out.p_diag)),
     )
+    holder["fc"] = fc
     try:
         if not args.quiet:
             print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
         run = fc.run()
+    except BaseException as exc:
+        if log is not None:
+            log.close(status="aborted", error=f"{type(exc).__name__}: {exc}")
+        raise
     finally:
         fc.close()
+    if log is not None:
+        _close_log(log, run, dt_ns)
     summary = {
         "run": run.result.to_dict(),
         "clock": {"mode": run.clock, "speedup": args.speedup},
@@ -256,15 +332,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
     g.add_argument("--T", dest="total_time", type=float, metavar="SECONDS",
                    help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
-    g.add_argument("--settle", type=float, default=0.0, metavar="S",
+    g.add_argument("--settle", type=non_negative, default=0.0, metavar="S",
                    help="extra hover time after the trajectory")  # fmt: skip
     g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
     g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
-    g.add_argument("--step-timeout", type=float, default=30.0, metavar="S",
+    g.add_argument("--step-timeout", type=positive, default=30.0, metavar="S",
                    help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
+    g.add_argument("--log", metavar="FILE.mcap", help="write the run's MCAP log (a new file)")
     g.add_argument("--quiet", action="store_true", help="print nothing")
     add_clock_args(g)
     add_signing_args(g)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -114,6 +115,7 @@ class FusionCenterProcess:
         connect_timeout_s: float = 60.0,
         step_timeout_s: float = 30.0,
         observer: Callable[[str, bytes, tuple], None] | None = None,
+        step_observer: Callable[[int, Any], None] | None = None,
         clock: str = "lockstep",
         speedup: float = 1.0,
     ) -> None:
@@ -128,6 +130,8 @@ class FusionCenterProcess:
         self.step_wall_s = np.zeros(n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s))
         self.sends_skipped = 0
         self.sc = scenario
+        self.step_observer = step_observer  # (k, FusionOutput) after each filter step (a log)
+        self.current_step = 0  # the step being gathered or answered (sim time of log records)
         self.traj = trajectory
         self.n = scenario.n_agents
         self.n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
@@ -285,10 +289,13 @@ class FusionCenterProcess:
             self._send_tick(i, 0, [])
         t_prev = time.perf_counter()
         for k in range(n_steps):
+            self.current_step = k
             y, mask = self._gather(k)
             out = self.fusion.step(k, y, mask)
             est[k] = out.estimate
             sps[k] = out.ref
+            if self.step_observer is not None:
+                self.step_observer(k, out)
             self.send_step(k, out, tick=True)
             self._drain_truth()
             t_now = time.perf_counter()

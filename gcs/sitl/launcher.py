@@ -116,6 +116,7 @@ def launch_sitl(
     progress: Callable[[str], None] | None = None,
     clock: str = "lockstep",
     speedup: float = 1.0,
+    log_path: Path | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`)."""
@@ -142,6 +143,8 @@ def launch_sitl(
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
+        if log_path is not None:
+            fc_cmd += ["--log", str(log_path)]
         procs: list[tuple[str, subprocess.Popen]] = []
         old_int = signal.getsignal(signal.SIGINT)
         try:
