@@ -64,12 +64,13 @@ def scenario():
     return short_scenario()
 
 
-def test_lockstep_sitl_equals_the_in_process_engine(scenario):
+def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path):
     before = set(_children_of(os.getpid()))
     traj = plan_for_time(plan_path(scenario), scenario, T_S).trajectory
     seen = Collect()
     run_mission(scenario, traj, observers=[seen])
-    out = launch_sitl(scenario, T_S, key=SigningKey.generate(), timeout_s=120)
+    log_path = tmp_path / "sitl.mcap"
+    out = launch_sitl(scenario, T_S, key=SigningKey.generate(), timeout_s=120, log_path=log_path)
     est, ref, truth = np.array(seen.est), np.array(seen.ref), np.array(seen.truth)
     assert out.estimates.shape == est.shape
     scale = np.abs(est).max()
@@ -80,6 +81,11 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario):
     assert out.summary["run"]["feasible"]
     assert all(ls["lost_at_step"] is None for ls in out.summary["links"].values())
     assert set(_children_of(os.getpid())) <= before
+    # the fusion center's log replays through the same parser and filter bit for bit
+    from gcs.logbook.replay import replay
+
+    rep = replay(log_path)
+    assert rep.steps_compared == len(est) and rep.max_abs_diff == 0.0
 
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
