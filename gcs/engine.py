@@ -26,13 +26,15 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from mavwire.codec import to_wire_precision
+from mavwire.codec import ABSURD_LIMIT, to_wire_precision
 from vehicle_sim.controller import ControlOutput
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.state import EULER, hover_state
 
 N_LEADERS = 3
+#: per derivative order (position … jerk), the largest magnitude the wire carries
+TRUTH_LIMIT = np.asarray(ABSURD_LIMIT[:4])[None, :, None]
 
 
 @dataclass(frozen=True)
@@ -291,8 +293,11 @@ def run_mission(
     stop = False
     for k in range(n_steps):
         truth = vehicles.truth(x)  # (N, 4, 3)
-        if not np.isfinite(truth).all():
-            monitor.flag_divergence(k * dt_s, int(np.argmax(~np.isfinite(truth).all(axis=(1, 2)))))
+        # a state the wire could not carry (non-finite, or beyond the codec's limits) means the
+        # closed loop diverged: the SITL would refuse to send it, so the run ends here too
+        gone = ~(np.abs(truth) <= TRUTH_LIMIT).all(axis=(1, 2))
+        if gone.any():
+            monitor.flag_divergence(k * dt_s, int(np.argmax(gone)))
             stop = True
         else:
             meas = vehicles.sense(truth, sigma, sigma_d)
