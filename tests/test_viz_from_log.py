@@ -14,6 +14,7 @@ from test_viz_recording import read_rrd
 
 from gcs.cli import main
 from gcs.engine import run_mission
+from gcs.logbook import open_log, topics
 from gcs.logbook.engine_observer import EngineLogObserver, run_logged
 from gcs.logbook.runinfo import RunInfo
 from gcs.logbook.runlog import RunLog
@@ -128,14 +129,31 @@ def test_report_from_a_log_writes_every_figure_and_the_runs_numbers(logged, tmp_
     assert "skipped" not in capsys.readouterr().out
 
 
-class _PreEulerObserver(EngineLogObserver):
-    """The observer as it was before the truth record carried Euler angles."""
+class _NoDesired:
+    """A RunLog that drops the desired record, as the SITL fusion center's log has none."""
+
+    def __init__(self, log):
+        self._log = log
+
+    def desired(self, *args):
+        pass
+
+    def __getattr__(self, name):
+        return getattr(self._log, name)
+
+
+class _SitlLikeObserver(EngineLogObserver):
+    """The observer without Euler angles in the truth record (as before, and as the SITL) and
+    without desired records."""
+
+    def __init__(self, log, sc):
+        super().__init__(_NoDesired(log), sc)
 
     def _truth(self, k, t_ns, data):
         self.log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s)
 
 
-def test_a_log_without_euler_angles_skips_only_the_attitude_figure(tmp_path, capsys):
+def test_a_log_without_euler_or_desired_skips_only_the_attitude_figure(tmp_path, capsys):
     sc = short_scenario()
     path_plan = plan_path(sc)
     traj = plan_for_time(path_plan, sc, T_S).trajectory
@@ -144,11 +162,18 @@ def test_a_log_without_euler_angles_skips_only_the_attitude_figure(tmp_path, cap
     with RunLog(log_path, decode=()) as log:
         n_steps = int(round(T_S / sc.dt_s)) + 1
         log.start(info, dt_s=sc.dt_s, total_time_s=T_S, settle_s=0.0, n_steps=n_steps)
-        run = run_mission(sc, traj, observers=[_PreEulerObserver(log, sc)])
+        run = run_mission(sc, traj, observers=[_SitlLikeObserver(log, sc)])
         log.close(run)
+    with open_log(log_path) as reader:
+        assert topics.DESIRED not in reader.topics()
     inputs = inputs_from_log(log_path)
     assert np.all(np.isnan(inputs.series.euler_rad))
     assert np.array_equal(inputs.series.pos_true_m, run.series.pos_true_m)
+    # the desired positions recomputed along the plan are the engine's, bit for bit
+    assert np.array_equal(inputs.series.pos_desired_m, run.series.pos_desired_m)
+    np.testing.assert_allclose(
+        inputs.series.tracking_error_m, run.series.tracking_error_m, rtol=1e-12, atol=0
+    )
     assert missing_series(inputs) == ("euler_rad",)
     out = tmp_path / "rep"
     main(["report", str(log_path), "--out", str(out)])

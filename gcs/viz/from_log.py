@@ -6,8 +6,10 @@ and the `RunSeries` from the per-step records (`/fc/estimate`, `/fc/desired`, `/
 true, desired and estimated positions, rotor speeds and Euler angles are the logged float64
 arrays, bit for bit; the certificate is recomputed along the trajectory as the engine does,
 and the tracking and estimation errors, smallest separation and obstacle clearance by
-`gcs.engine.monitor_block` itself. Logs written before the truth record carried Euler angles
-get NaN attitude (`missing_series` names it, and the report skips the attitude figure).
+`gcs.engine.monitor_block` itself. A log without `/fc/desired` (the SITL fusion center's) gets
+the desired positions r_i,d = H S_L along the plan, computed as the engine does. Logs whose
+truth record has no Euler angles (older logs, SITL logs) get NaN attitude (`missing_series`
+names it, and the report skips the attitude figure).
 
 World frame ENU, SI units; row k of every series is step k (t = k·Δt).
 """
@@ -41,6 +43,8 @@ MONITOR_BLOCK_STEPS = 250
 #: series that a log may lack → the figures drawn from them
 OPTIONAL_SERIES_FIGURES: dict[str, tuple[str, ...]] = {"euler_rad": ("fig8_attitude",)}
 _STEP_TOPICS = (topics.ESTIMATE, topics.DESIRED, topics.TRUTH_SWARM)
+#: a SITL fusion center's log has estimates and truth per step but no desired record
+_REQUIRED_TOPICS = (topics.ESTIMATE, topics.TRUTH_SWARM)
 _WAYPOINT_TOL_M = 1e-9
 
 
@@ -54,7 +58,7 @@ class _StepArrays:
 
     x: np.ndarray  # (K, 3, 4, N) estimate
     p_diag: np.ndarray  # (K, 3, 4, N)
-    desired_m: np.ndarray  # (K, N, 3)
+    desired_m: np.ndarray | None  # (K, N, 3), None if not logged
     derivs: np.ndarray  # (K, N, 4, 3) truth
     rotor_speed_rad_s: np.ndarray  # (K, N, 4)
     euler_rad: np.ndarray | None  # (K, N, 3), None if not logged
@@ -63,15 +67,15 @@ class _StepArrays:
 def _read_steps(log: LogReader) -> dict[str, list[dict]]:
     """Each per-step topic's records in file order (steps are written in order)."""
     present = set(log.topics())
-    missing = [t for t in _STEP_TOPICS if t not in present]
+    missing = [t for t in _REQUIRED_TOPICS if t not in present]
     if missing:
         raise LogViewError(
-            f"log {log.path} has no {', '.join(missing)} records: only a log written by the "
-            "in-process engine's run log (mqs run --engine fast) holds estimate, desired and "
-            "truth per step"
+            f"log {log.path} has no {', '.join(missing)} records: a run log of mqs run holds "
+            "the estimate and the truth of every step (a replay's output log has no truth)"
         )
-    out: dict[str, list[dict]] = {t: [] for t in _STEP_TOPICS}
-    for topic, _t_log, _t_pub, data in log.raw_messages(_STEP_TOPICS):
+    wanted = [t for t in _STEP_TOPICS if t in present]
+    out: dict[str, list[dict]] = {t: [] for t in wanted}
+    for topic, _t_log, _t_pub, data in log.raw_messages(wanted):
         try:
             out[topic].append(json.loads(data))
         except ValueError as exc:
@@ -107,13 +111,14 @@ def _step_arrays(log: LogReader, n: int) -> _StepArrays:
     # a log salvaged by `mqs log recover` may end mid-step: keep the steps every topic has
     k = min(len(r) for r in recs.values())
     if k == 0:
-        raise LogViewError(f"log {log.path} holds no complete step (estimate, desired, truth)")
-    est, des, tru = (recs[t][:k] for t in _STEP_TOPICS)
+        raise LogViewError(f"log {log.path} holds no complete step (estimate and truth)")
+    est, tru = recs[topics.ESTIMATE][:k], recs[topics.TRUTH_SWARM][:k]
+    des = recs[topics.DESIRED][:k] if topics.DESIRED in recs else None
     has_euler = all(isinstance(r, dict) and "euler_rad" in r for r in tru)
     return _StepArrays(
         x=_stack(log, topics.ESTIMATE, est, "x", (3, 4, n)),
         p_diag=_stack(log, topics.ESTIMATE, est, "p_diag", (3, 4, n)),
-        desired_m=_stack(log, topics.DESIRED, des, "pos_m", (n, 3)),
+        desired_m=None if des is None else _stack(log, topics.DESIRED, des, "pos_m", (n, 3)),
         derivs=_stack(log, topics.TRUTH_SWARM, tru, "derivs", (n, 4, 3)),
         rotor_speed_rad_s=_stack(log, topics.TRUTH_SWARM, tru, "rotor_speed_rad_s", (n, 4)),
         euler_rad=_stack(log, topics.TRUTH_SWARM, tru, "euler_rad", (n, 3)) if has_euler else None,
@@ -157,14 +162,23 @@ def _logged_result(log: LogReader) -> dict | None:
 
 
 def _series_from_steps(
-    scenario: Scenario, trajectory: LeaderTrajectory, arrays: _StepArrays, dt_s: float
+    scenario: Scenario,
+    trajectory: LeaderTrajectory,
+    arrays: _StepArrays,
+    dt_s: float,
+    n_steps: int,
 ) -> RunSeries:
     """The `RunSeries` of logged steps, the derived columns computed as the engine does."""
     k, n = arrays.x.shape[0], scenario.n_agents
     series = RunSeries.allocate(k, n)
     series.t_s[:] = np.arange(k) * dt_s
     series.pos_true_m[:] = arrays.derivs[:, :, 0, :]
-    series.pos_desired_m[:] = arrays.desired_m
+    if arrays.desired_m is not None:
+        series.pos_desired_m[:] = arrays.desired_m
+    else:  # r_i,d = H S_L along the plan, computed as the engine does (`run_mission`)
+        h = np.asarray(scenario.formation.H)
+        lead = trajectory.leader_reference_many(np.arange(n_steps) * dt_s)[:k, :, 0, :]
+        series.pos_desired_m[:] = np.einsum("nl,kal->kna", h, lead)
     series.pos_est_m[:] = arrays.x[:, :, 0, :].transpose(0, 2, 1)
     series.rotor_speed_rad_s[:] = arrays.rotor_speed_rad_s
     series.euler_rad[:] = np.nan if arrays.euler_rad is None else arrays.euler_rad
@@ -216,7 +230,9 @@ def inputs_from_log(path: str | Path) -> VizInputs:
             "trajectory and certificate cannot be rebuilt"
         )
     trajectory = plan_for_time(path_plan, scenario, run.total_time_s).trajectory
-    series = _series_from_steps(scenario, trajectory, arrays, run.dt_s)
+    series = _series_from_steps(
+        scenario, trajectory, arrays, run.dt_s, max(run.n_steps, arrays.x.shape[0])
+    )
     scene = scene_from_scenario(scenario, wp, run.total_time_s)
     pos_std_m = np.sqrt(np.maximum(arrays.p_diag[:, :, 0, :].transpose(0, 2, 1), 0.0))
     return VizInputs(scene, series, pos_std_m=pos_std_m, result=result)
