@@ -253,7 +253,7 @@ def skipped_figures(inputs: VizInputs) -> dict[str, str]:
     out: dict[str, str] = {}
     for name in missing_series(inputs):
         for stem in OPTIONAL_SERIES_FIGURES[name]:
-            out[stem] = f"the log has no {name} (written before the truth record carried it)"
+            out[stem] = f"the log has no {name} (older logs and SITL logs do not carry it)"
     return out
 
 
