@@ -46,6 +46,8 @@ def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
     keys = [["--key-file", bad[k]] for k in ("missing", "dir", "garbage")]
     veh = ["vehicle", "--sysid", "1", "--truth-ports", TRUTH]
     return {
+        "view": [["view", bad[k]] for k in FILE_KINDS]
+        + [["view", bad["garbage"], "--rrd", "x.txt"]],
         "plan": [["plan", *a] for a in scen],
         "run": [["run", *a] for a in scen] + [["run", "--T", "50", *a] for a in keys],
         "report": [["report", *a] for a in scen]
@@ -76,6 +78,11 @@ def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
 
 # Values argparse's type= checks refuse (exit 2 via parser.error).
 ARGPARSE_CASES = {
+    "view": [
+        ["view"],
+        ["view", "x.mcap", "--grpc-port", "70000"],
+        ["view", "x.mcap", "--spawn", "--serve"],
+    ],
     "plan": [["plan", "--T", "-5"], ["plan", "--T", "nan"], ["plan", "--T", "0"]],
     "run": [
         ["run", "--T", "inf"],
