@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 
 from gcs.engine import RunResult, StepData
-from gcs.logbook import topics
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.trajectory import LeaderTrajectory
@@ -150,18 +149,7 @@ class EngineLogObserver:
             )
 
     def _truth(self, k: int, t_ns: int, data: StepData) -> None:
-        # `RunLog.truth` packs only derivs and rotor speeds; the record with the Euler angles
-        # added goes through the run log's own record queue (same topic, schema and order).
-        # The arrays are copied: the record is written after this step's buffers are reused.
-        obj = {
-            "step": k,
-            "t_s": t_ns * 1e-9,
-            "derivs": np.array(data.truth, dtype=float),
-            "rotor_speed_rad_s": np.array(data.rotor_speed_rad_s, dtype=float),
-            "euler_rad": np.array(data.state[:, EULER], dtype=float),
-        }
-        log = self.log
-        log._push(("j", topics.TRUTH_SWARM, "mqs.SwarmTruth", obj, t_ns, log._clock()))
+        self.log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s, data.state[:, EULER])
 
     def finish(self, result: object = None) -> None:
         """Close the log with the run's result (the engine's `RunResult`)."""

@@ -59,8 +59,18 @@ _KINDS = (
     (topics.SAFETY_STEP, "mqs.SafetyStep"),
 )
 _ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)
-_NAMES = ("x", "p_diag", "pos_m", "ref", "derivs", "rotor_speed_rad_s", "tracking_error_m",
-          "min_separation_m", "max_rotor_speed_rad_s")  # fmt: skip
+_NAMES = (
+    "x",
+    "p_diag",
+    "pos_m",
+    "ref",
+    "derivs",
+    "rotor_speed_rad_s",
+    "tracking_error_m",
+    "min_separation_m",
+    "max_rotor_speed_rad_s",
+    "euler_rad",
+)  # fmt: skip (append only)
 _NAME_ID = {n: i for i, n in enumerate(_NAMES)}
 
 
@@ -390,11 +400,15 @@ class RunLog:
         t_sim_ns: int,
         derivs: np.ndarray,
         rotor_speed_rad_s: np.ndarray | None = None,
+        euler_rad: np.ndarray | None = None,
     ) -> None:
-        """Ground truth of every vehicle (N, 4, 3) position … jerk ENU, and rotor speeds (N, 4)."""
+        """Ground truth of every vehicle (N, 4, 3) position … jerk ENU, rotor speeds (N, 4) and
+        Euler angles φ, θ, ψ (N, 3), rad."""
         named = {"derivs": derivs}
         if rotor_speed_rad_s is not None:
             named["rotor_speed_rad_s"] = rotor_speed_rad_s
+        if euler_rad is not None:
+            named["euler_rad"] = euler_rad
         self._arrays(_TRUTH, step, t_sim_ns, named)
 
     def safety_step(
