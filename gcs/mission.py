@@ -1,15 +1,16 @@
-"""A whole mission as one library call: plan, find T* (unless T is given), fly, report.
+"""A mission's plan as one library call: A* path, then T* (unless T is given).
 
-`mqs plan` and `mqs run` are thin layers over `plan_mission` and `run_main`.
+`mqs plan` and `mqs run` are thin layers over `plan_mission`, then `gcs.engine.run_mission`
+(in-process) or `gcs.sitl.launcher.launch_sitl` (multi-process).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from gcs.engine import RunObserver, RunResult, run_mission
-from gcs.planning.plan import PlannedPath, plan_for_time, plan_path
+from gcs.engine import RunResult
+from gcs.planning.plan import PlannedPath, plan_path
 from gcs.scenario import Scenario
 from gcs.tstar import Candidate, TStarResult, find_tstar
 
@@ -58,23 +59,3 @@ class MissionResult:
             "plan": self.plan.to_dict(),
             "run": None if self.run is None else self.run.to_dict(),
         }
-
-
-def run_main(
-    scenario: Scenario,
-    total_time_s: float | None = None,
-    *,
-    noise_free: bool = False,
-    observers: Sequence[RunObserver] = (),
-    plan_progress: Callable[[Candidate], None] | None = None,
-    run_progress: Callable[[int, int], None] | None = None,
-) -> MissionResult:
-    """Plan, then fly the mission at T* (or the given T) with the in-process engine."""
-    plan = plan_mission(scenario, total_time_s, progress=plan_progress)
-    if plan.total_time_s is None:
-        return MissionResult(plan, None)
-    traj = plan_for_time(plan.path, scenario, plan.total_time_s).trajectory
-    run = run_mission(
-        scenario, traj, noise_free=noise_free, observers=observers, progress=run_progress
-    )
-    return MissionResult(plan, run)
