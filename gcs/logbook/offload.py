@@ -22,14 +22,11 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from gcs.errors import LogError
-from gcs.logbook import foxglove, topics
+from gcs.logbook import topics
 from gcs.logbook.mavdecode import FrameDecoder
-from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
-from gcs.logbook.writer import Logbook, _ns
+from gcs.logbook.writer import Logbook, TypedRecords, _ns
 
 _READY_TIMEOUT_S = 60.0
 _DIRECTIONS = {d.value: d for d in Direction}  # sent as "in"/"out": cheaper to pickle
@@ -95,7 +92,7 @@ def _apply(lb: Logbook, call: tuple, decoder: FrameDecoder | None) -> None:
         lb.flush()
 
 
-class LogbookProcess:
+class LogbookProcess(TypedRecords):
     """Same methods as `Logbook`; the file is written by a child process (spawned).
 
     `send_interval_s` bounds what a killed caller loses; `wall_clock_ns` stamps publish times
@@ -211,31 +208,6 @@ class LogbookProcess:
         )
         self._maybe_send()
 
-    def estimate(
-        self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray, **extra: Any
-    ) -> None:
-        """As `Logbook.estimate`."""
-        obj = {"step": int(step), "t_s": t_sim_ns * 1e-9, "x": x, "p_diag": p_diag, **extra}
-        self.json(topics.ESTIMATE, "mqs.Estimate", obj, t_sim_ns)
-
-    def truth(self, agent_id: int, t_sim_ns: int, state: Mapping[str, Any]) -> None:
-        """As `Logbook.truth`."""
-        self.json(topics.truth_topic(agent_id), "mqs.Truth", dict(state), t_sim_ns)
-
-    def swarm_poses(self, pos_m: np.ndarray, t_sim_ns: int) -> None:
-        """As `Logbook.swarm_poses`."""
-        payload = foxglove.poses_in_frame(pos_m, t_sim_ns)
-        schema = foxglove.SCHEMAS[foxglove.POSES_IN_FRAME]
-        self.json(topics.SWARM_POSES, foxglove.POSES_IN_FRAME, payload, t_sim_ns, schema=schema)
-
-    def obstacles(
-        self, center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_sim_ns: int = 0
-    ) -> None:
-        """As `Logbook.obstacles`."""
-        payload = foxglove.obstacle_scene(center_m, radius_m, height_m, t_sim_ns)
-        schema = foxglove.SCHEMAS[foxglove.SCENE_UPDATE]
-        self.json(topics.OBSTACLES, foxglove.SCENE_UPDATE, payload, t_sim_ns, schema=schema)
-
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """As `Logbook.metadata`."""
         self._check_open()
@@ -247,11 +219,6 @@ class LogbookProcess:
         self._check_open()
         self._calls.append(("a", name, media_type, data, t_sim_ns))
         self._maybe_send()
-
-    def run_info(self, info: RunInfo) -> None:
-        """As `Logbook.run_info`."""
-        self.metadata(RUN_METADATA_NAME, info.as_metadata())
-        self.attachment(SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode())
 
     def records(
         self, batch: list[tuple], decode: frozenset[str] | None, send: bool = False

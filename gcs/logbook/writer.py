@@ -78,7 +78,52 @@ def _ns(value: Any, name: str) -> int:
     return t
 
 
-class Logbook:
+class TypedRecords:
+    """The typed records of a run log, built on `json`, `metadata` and `attachment`: written
+    once here for both writers (`Logbook` in-process, `LogbookProcess` in a child)."""
+
+    def estimate(
+        self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray, **extra: Any
+    ) -> None:
+        """The filter's estimate `x` (3, 4, N) (conventions.md) and covariance diagonal."""
+        obj = {"step": int(step), "t_s": t_sim_ns * 1e-9, "x": x, "p_diag": p_diag, **extra}
+        self.json(topics.ESTIMATE, "mqs.Estimate", obj, t_sim_ns)
+
+    def truth(self, agent_id: int, t_sim_ns: int, state: Mapping[str, Any]) -> None:
+        """One vehicle's ground truth (e.g. pos_m, vel_m_s, rotor speeds) under `/truth/`."""
+        self.json(topics.truth_topic(agent_id), "mqs.Truth", dict(state), t_sim_ns)
+
+    def swarm_poses(self, pos_m: np.ndarray, t_sim_ns: int) -> None:
+        """The swarm's positions (3, N), ENU metres, as a Foxglove `PosesInFrame`."""
+        payload = foxglove.poses_in_frame(pos_m, t_sim_ns)
+        self.json(
+            topics.SWARM_POSES,
+            foxglove.POSES_IN_FRAME,
+            payload,
+            t_sim_ns,
+            schema=foxglove.SCHEMAS[foxglove.POSES_IN_FRAME],
+        )
+
+    def obstacles(
+        self, center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_sim_ns: int = 0
+    ) -> None:
+        """Obstacles as vertical cylinders, a Foxglove `SceneUpdate`."""
+        payload = foxglove.obstacle_scene(center_m, radius_m, height_m, t_sim_ns)
+        self.json(
+            topics.OBSTACLES,
+            foxglove.SCENE_UPDATE,
+            payload,
+            t_sim_ns,
+            schema=foxglove.SCHEMAS[foxglove.SCENE_UPDATE],
+        )
+
+    def run_info(self, info: RunInfo) -> None:
+        """The run's metadata record and its scenario text as an attachment."""
+        self.metadata(RUN_METADATA_NAME, info.as_metadata())
+        self.attachment(SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode())
+
+
+class Logbook(TypedRecords):
     """Writes one run's MCAP log. Use as a context manager; it always closes the file validly.
 
     `path` must not exist (a log is never overwritten); its folder must. `wall_clock` returns
@@ -272,41 +317,6 @@ class Logbook:
             self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
             self._maybe_flush()
 
-    def estimate(
-        self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray, **extra: Any
-    ) -> None:
-        """The filter's estimate `x` (3, 4, N) (conventions.md) and covariance diagonal."""
-        obj = {"step": int(step), "t_s": t_sim_ns * 1e-9, "x": x, "p_diag": p_diag, **extra}
-        self.json(topics.ESTIMATE, "mqs.Estimate", obj, t_sim_ns)
-
-    def truth(self, agent_id: int, t_sim_ns: int, state: Mapping[str, Any]) -> None:
-        """One vehicle's ground truth (e.g. pos_m, vel_m_s, rotor speeds) under `/truth/`."""
-        self.json(topics.truth_topic(agent_id), "mqs.Truth", dict(state), t_sim_ns)
-
-    def swarm_poses(self, pos_m: np.ndarray, t_sim_ns: int) -> None:
-        """The swarm's positions (3, N), ENU metres, as a Foxglove `PosesInFrame`."""
-        payload = foxglove.poses_in_frame(pos_m, t_sim_ns)
-        self.json(
-            topics.SWARM_POSES,
-            foxglove.POSES_IN_FRAME,
-            payload,
-            t_sim_ns,
-            schema=foxglove.SCHEMAS[foxglove.POSES_IN_FRAME],
-        )
-
-    def obstacles(
-        self, center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_sim_ns: int = 0
-    ) -> None:
-        """Obstacles as vertical cylinders, a Foxglove `SceneUpdate`."""
-        payload = foxglove.obstacle_scene(center_m, radius_m, height_m, t_sim_ns)
-        self.json(
-            topics.OBSTACLES,
-            foxglove.SCENE_UPDATE,
-            payload,
-            t_sim_ns,
-            schema=foxglove.SCHEMAS[foxglove.SCENE_UPDATE],
-        )
-
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """An MCAP Metadata record; values that are not strings are written as JSON."""
         if not isinstance(name, str) or not name:
@@ -328,11 +338,6 @@ class Logbook:
         with self._lock:
             self._check_open()
             self._writer.add_attachment(self._wall_ns(None), t_sim, name, media_type, bytes(data))
-
-    def run_info(self, info: RunInfo) -> None:
-        """The run's metadata record and its scenario text as an attachment."""
-        self.metadata(RUN_METADATA_NAME, info.as_metadata())
-        self.attachment(SCENARIO_ATTACHMENT, "application/toml", info.scenario_text.encode())
 
     def flush(self) -> None:
         """Close the open chunk and hand everything to the OS now."""
