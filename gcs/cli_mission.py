@@ -164,11 +164,15 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.sitl.launcher import launch_sitl
     from mavwire.signing import SigningKey
 
-    if args.view or args.serve or args.rrd:
+    if args.view or args.serve:
         raise MqsError(
-            "--view/--serve/--rrd stream the in-process engine for now: add --engine fast "
-            "(same models and numbers)"
+            "--view/--serve stream the in-process engine live: add --engine fast (same models "
+            "and numbers), or save the SITL run with --rrd FILE / open its log with mqs view LOG"
         )
+    if args.rrd and args.no_log:
+        raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
+    if args.rrd and not args.rrd.endswith(".rrd"):
+        raise MqsError(f"--rrd {args.rrd!r} must end in .rrd")
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
@@ -209,6 +213,13 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print("vehicles lost: " + (", ".join(lost) if lost else "none"))
         if log is not None:
             print(f"log: {log}")
+    if args.rrd:
+        from gcs.viz.from_log import inputs_from_log
+        from gcs.viz.rerun_view import save_recording
+
+        save_recording(inputs_from_log(log_path), args.rrd)
+        if not args.json:
+            print(f"Rerun recording: {args.rrd}")
     return 0 if run["feasible"] else 1
 
 

@@ -86,6 +86,12 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path):
 
     rep = replay(log_path)
     assert rep.steps_compared == len(est) and rep.max_abs_diff == 0.0
+    # and it draws: the views rebuilt from the SITL log hold its truth and estimates
+    from gcs.viz.from_log import inputs_from_log
+
+    series = inputs_from_log(log_path).series
+    assert np.array_equal(series.pos_true_m, out.truth[:, :, 0, :])
+    assert np.array_equal(series.pos_est_m, out.estimates[:, :, 0, :].transpose(0, 2, 1))
 
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
