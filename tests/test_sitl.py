@@ -139,3 +139,36 @@ def test_interrupting_the_launcher_leaves_no_process(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=10)
+
+
+def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
+    """SIGKILL agent 8 (an in-neighbour of agent 7) mid-run with keep_going: the fusion center
+    marks only 8 lost, agent 7 measures its other in-neighbours, the run completes."""
+    before = set(_children_of(os.getpid()))
+
+    def kill_agent_8() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            kids = sorted(set(_children_of(os.getpid())) - before)
+            if len(kids) == scenario.n_agents + 1:
+                time.sleep(14.0)  # start-up takes several seconds: kill mid-flight
+                os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle 8
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_agent_8, daemon=True)
+    killer.start()
+    out = launch_sitl(scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=2.0)
+    killer.join(timeout=5)
+    links = out.summary["links"]
+    lost = {int(i): ls["lost_at_step"] for i, ls in links.items() if ls["lost_at_step"] is not None}
+    assert list(lost) == [8], links
+    assert 0 < lost[8] < out.estimates.shape[0]
+    # after the loss the others are still estimated from what arrives (no NaN, bounded error)
+    k = lost[8] + 50
+    est = out.estimates[k, :, 0, :7].T  # positions of agents 1..7
+    truth = out.truth[k, :7, 0, :]
+    assert np.isfinite(est).all()
+    assert np.linalg.norm(est - truth, axis=1).max() < 1.0
+    time.sleep(0.2)
+    assert set(_children_of(os.getpid())) <= before

@@ -180,6 +180,7 @@ class VehicleState:
     step: int = -1
     last_fc_wall_s: float = field(default_factory=time.monotonic)
     truths: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)  # t_us → {id: (4,3)}
+    silent: set[int] = field(default_factory=set)  # in-neighbours whose truth stopped coming
     rotor_speed_sq: np.ndarray | None = None  # (4,) of the last control step, rad²/s²
     rotor_t_us: int = 0
     # real time: when the latest setpoint and estimate were valid, the neighbours' latest truth
@@ -630,25 +631,32 @@ class VehicleProcess:
                 LeaderMeasurement(cfg.agent_id, tick.t_us, cfg.orders, z[:, 0, :])
             )
         else:
-            nbr = self._neighbour_truth(tick.t_us)
-            if nbr is None:
-                return  # a neighbour's truth never came: no measurement this step (counted)
-            z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
-            for r, j in enumerate(cfg.in_neighbour_ids):
-                frames.append(
-                    codec.encode_relative_measurement(
-                        RelativeMeasurement(cfg.agent_id, j, tick.t_us, cfg.orders, z[:, r, :])
+            have = self._neighbour_truth(tick.t_us)
+            ids = [j for j in cfg.in_neighbour_ids if j in have]
+            if ids:
+                # measure the in-neighbours whose truth came (all of them, unless one died)
+                nbr = np.stack([have[j] for j in ids])
+                z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
+                for r, j in enumerate(ids):
+                    frames.append(
+                        codec.encode_relative_measurement(
+                            RelativeMeasurement(cfg.agent_id, j, tick.t_us, cfg.orders, z[:, r, :])
+                        )
                     )
-                )
         if tick.step % self.steps_per_heartbeat == 0:
             frames.append(self._heartbeat())
         frames.append(codec.encode_tick_ack(TickAck(cfg.agent_id, tick.step, tick.t_us)))
         self.link.send(frames, cfg.gcs_addr)
 
-    def _neighbour_truth(self, t_us: int) -> np.ndarray | None:
-        """The in-neighbours' truth of time t_us, (k, 4, 3) in the listed order."""
+    def _neighbour_truth(self, t_us: int) -> dict[int, np.ndarray]:
+        """The in-neighbours' truth of time t_us that came, {agent id: (4, 3)}.
+
+        Waits for every in-neighbour not known to be silent, at most `truth_timeout_s`; one
+        that misses that deadline is silent from then on (a dead vehicle must not stall its
+        out-neighbours every step) until its truth comes again. With every vehicle alive this is
+        all in-neighbours, so a lockstep step senses exactly as the in-process engine does.
+        """
         cfg, st = self.cfg, self.st
-        want = set(cfg.in_neighbour_ids)
         deadline = time.monotonic() + cfg.truth_timeout_s
         while True:
             for inbound in self.truth_link.receive():
@@ -657,15 +665,22 @@ class VehicleProcess:
                 t = codec.decode_truth(inbound.msg)
                 st.truths.setdefault(t.t_us, {})[inbound.sysid] = t.derivs
             have = st.truths.get(t_us, {})
-            if want <= have.keys():
-                out = np.stack([have[j] for j in cfg.in_neighbour_ids])
+            st.silent -= have.keys()
+            want = set(cfg.in_neighbour_ids) - st.silent
+            if want <= have.keys() or time.monotonic() >= deadline or not self.running:
+                missing = want - have.keys()
+                if missing:
+                    st.silent |= missing
+                    print(
+                        f"vehicle {cfg.agent_id}: no truth from in-neighbour(s) "
+                        f"{sorted(missing)} for {cfg.truth_timeout_s:g} s; measuring the others",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 for old in [t for t in st.truths if t <= t_us]:
                     del st.truths[old]
-                return out
-            left = deadline - time.monotonic()
-            if left <= 0 or not self.running:
-                return None
-            self.truth_link.wait(min(left, 0.05))
+                return dict(have)
+            self.truth_link.wait(max(0.0, min(deadline - time.monotonic(), 0.05)))
 
 
 _FC_STEP_FRAMES = ("SET_POSITION_TARGET_LOCAL_NED", "MQS_TICK")

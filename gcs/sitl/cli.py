@@ -193,6 +193,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         bind_host=args.host,
         key=signing_key(args),
         setpoint_timeout_s=args.setpoint_timeout,
+        truth_timeout_s=args.truth_timeout,
         clock=args.clock,
         speedup=args.speedup,
     )
@@ -322,6 +323,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="evaluation port recording truth (never read by the filter)")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
                    help="start position, m ENU (default: its planned place at t=0)")  # fmt: skip
+    v.add_argument("--truth-timeout", type=positive, default=30.0, metavar="S",
+                   help="measure the others after S s without an in-neighbour's truth")  # fmt: skip
     v.add_argument("--setpoint-timeout", type=float, metavar="S",
                    help="hold position after S s without setpoints (lockstep: wall, default 10;"
                         " realtime: sim time, default 2)")  # fmt: skip

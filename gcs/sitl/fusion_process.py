@@ -190,7 +190,7 @@ class FusionCenterProcess:
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = sorted(set(self.links) - heard)
-                raise TimeoutError(
+                raise MqsError(
                     f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s"
                 )
             self.link.wait(min(left, 0.1))

@@ -117,9 +117,16 @@ def launch_sitl(
     clock: str = "lockstep",
     speedup: float = 1.0,
     log_path: Path | None = None,
+    keep_going: bool = False,
+    loss_timeout_s: float | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
-    (deterministic) or "realtime" (wall clock × `speedup`)."""
+    (deterministic) or "realtime" (wall clock × `speedup`).
+
+    keep_going: a vehicle that dies does not stop the run; the fusion center marks it lost
+      after `loss_timeout_s` of silence and flies on with the others, whose followers measure
+      the in-neighbours still alive (the summary's `links` say who was lost and when).
+    """
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
     _precompile()
@@ -143,6 +150,8 @@ def launch_sitl(
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
+        if loss_timeout_s is not None:
+            fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
         if log_path is not None:
             fc_cmd += ["--log", str(log_path)]
         procs: list[tuple[str, subprocess.Popen]] = []
@@ -153,6 +162,10 @@ def launch_sitl(
                 cmd = [*py, "vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
+                if loss_timeout_s is not None:
+                    # half the fusion center's: a follower that waited for a dead neighbour
+                    # still answers before the fusion center would give up on it too
+                    cmd += ["--truth-timeout", repr(loss_timeout_s / 2)]
                 # lockstep: a vehicle waits for its peers; only a long silence means the
                 # fusion center is gone (then the vehicle holds position). Real time: the
                 # vehicle's own default, 2 s of sim time, unless given.
@@ -173,7 +186,7 @@ def launch_sitl(
                         raise LaunchError(f"the fusion center exited with status {rc}")
                     break
                 for name, p in procs[1:]:
-                    if p.poll() is not None:
+                    if p.poll() is not None and not keep_going:
                         raise LaunchError(
                             f"{name} (pid {p.pid}) died early with status {p.returncode}; "
                             "the run was stopped"
