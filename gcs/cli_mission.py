@@ -169,6 +169,11 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             "--view/--serve stream the in-process engine live: add --engine fast (same models "
             "and numbers), or save the SITL run with --rrd FILE / open its log with mqs view LOG"
         )
+    if args.noise_free:
+        raise MqsError(
+            "--noise-free is for the in-process engine: add --engine fast, or set the "
+            "[sensing] sigmas to 0 in the scenario for the SITL"
+        )
     if args.rrd and args.no_log:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd and not args.rrd.endswith(".rrd"):
@@ -339,7 +344,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--speedup", type=positive_float, default=1.0, metavar="X", help="SITL realtime: ×X"
     )
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
-    run.add_argument("--noise-free", action="store_true", help="no sensor noise and no disturbance")
+    run.add_argument(
+        "--noise-free", action="store_true", help="fast engine: no sensor noise, no disturbance"
+    )
     from gcs.viz.cli import add_view_args
 
     add_view_args(run)
