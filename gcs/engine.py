@@ -17,6 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
+from estimator.formation import N_LEADERS
 from gcs.fusion import FusionCenter, FusionOutput
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
@@ -32,7 +33,6 @@ from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.state import EULER, hover_state
 
-N_LEADERS = 3
 #: per derivative order (position … jerk), the largest magnitude the wire carries
 TRUTH_LIMIT = np.asarray(ABSURD_LIMIT[:4])[None, :, None]
 

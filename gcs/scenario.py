@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from estimator.errors import EstimatorError
-from estimator.formation import Formation, build_formation
+from estimator.formation import N_LEADERS, Formation, build_formation
 from estimator.gains import OuterLoopGains
 from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
@@ -31,7 +31,6 @@ from vehicle_sim.controller import YawGains
 from vehicle_sim.errors import VehicleError
 from vehicle_sim.params import QuadParams
 
-N_LEADERS = 3
 DEFORMATIONS = ("identity", "heading")
 VALID_ORDERS = (0, 1, 2, 3)
 # Grids larger than this take A* seconds to minutes; refuse them up front.

@@ -153,6 +153,28 @@ def test_taylor_carries_a_polynomial_exactly() -> None:
     assert np.array_equal(taylor(rows, 0.0), rows)
 
 
+def _vehicle_config_kwargs(small) -> dict:
+    """A valid leader VehicleConfig's keyword arguments, for tests that vary one field."""
+    return dict(
+        agent_id=1,
+        n_agents=4,
+        in_neighbour_ids=(),
+        out_neighbour_ids=(4,),
+        params=small.quad,
+        gains=small.gains,
+        yaw_gains=small.yaw_gains,
+        snap_feedforward=False,
+        dt_s=small.dt_s,
+        orders=small.measured_orders,
+        measurement_sigma=0.1,
+        disturbance_sigma_m_s2=0.1,
+        seed=1,
+        start_pos_m=(0.0, 0.0, 1.0),
+        gcs_addr=("127.0.0.1", 1),
+        truth_addrs={},
+    )
+
+
 @pytest.mark.parametrize(
     "kw, field",
     [({"clock": "fast"}, "clock"), ({"speedup": 0.0}, "speedup"), ({"speedup": -1}, "speedup")],
@@ -163,48 +185,14 @@ def test_bad_clock_settings_name_the_field(small, kw, field) -> None:
         FusionCenterProcess(small, traj, **kw)
     with pytest.raises(SitlConfigError, match="speedup"):
         FusionCenterProcess(small, traj, speedup=5.0)  # lockstep has no speed-up
-    base = dict(
-        agent_id=1,
-        n_agents=4,
-        in_neighbour_ids=(),
-        out_neighbour_ids=(4,),
-        params=small.quad,
-        gains=small.gains,
-        yaw_gains=small.yaw_gains,
-        snap_feedforward=False,
-        dt_s=small.dt_s,
-        orders=small.measured_orders,
-        measurement_sigma=0.1,
-        disturbance_sigma_m_s2=0.1,
-        seed=1,
-        start_pos_m=(0.0, 0.0, 1.0),
-        gcs_addr=("127.0.0.1", 1),
-        truth_addrs={},
-    )
+    base = _vehicle_config_kwargs(small)
     with pytest.raises(ProcessConfigError, match=field):
         VehicleConfig(**(base | kw))
     assert issubclass(SitlConfigError, ValueError) and issubclass(ProcessConfigError, ValueError)
 
 
 def test_watchdog_timeouts_scale_with_the_clock(small) -> None:
-    base = dict(
-        agent_id=1,
-        n_agents=4,
-        in_neighbour_ids=(),
-        out_neighbour_ids=(4,),
-        params=small.quad,
-        gains=small.gains,
-        yaw_gains=small.yaw_gains,
-        snap_feedforward=False,
-        dt_s=small.dt_s,
-        orders=small.measured_orders,
-        measurement_sigma=0.1,
-        disturbance_sigma_m_s2=0.1,
-        seed=1,
-        start_pos_m=(0.0, 0.0, 1.0),
-        gcs_addr=("127.0.0.1", 1),
-        truth_addrs={},
-    )
+    base = _vehicle_config_kwargs(small)
     rt = VehicleConfig(**base, clock="realtime", speedup=5.0, setpoint_timeout_s=2.0)
     assert rt.hold_after_s == 2.0 and rt.hold_after_wall_s == pytest.approx(0.4)
     ls = VehicleConfig(**base, setpoint_timeout_s=30.0)

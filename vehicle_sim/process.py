@@ -60,6 +60,7 @@ from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import UnsupportedError
 from mavwire.frames import GeodeticOrigin
 from mavwire.generated import mqs as mav
+from mavwire.ids import GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link
 from mavwire.signing import SigningKey
@@ -70,7 +71,6 @@ from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.params import QuadParams
 from vehicle_sim.state import EULER, POS, RATES, THRUST, THRUST_RATE, VEL, hover_state
 
-GCS_SYSID = 250
 HEARTBEAT_PERIOD_S = 1.0
 CLOCKS = ("lockstep", "realtime")
 # Setpoint watchdog defaults. Lockstep: above the fusion center's 5 s step timeout, so a fusion

@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimator.formation import N_LEADERS
 from vehicle_sim.errors import SensorConfigError, ShapeError
 from vehicle_sim.sensors import check_orders
-
-N_LEADERS = 3
 
 
 @dataclass(frozen=True)

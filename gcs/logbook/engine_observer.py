@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, StepData
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
@@ -35,12 +36,8 @@ from mavwire.domain import (
     TickAck,
 )
 from mavwire.generated import mqs as mav
+from mavwire.ids import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from vehicle_sim.state import EULER
-
-GCS_SYSID = 250
-GCS_COMPID = 190
-VEHICLE_COMPID = 1
-N_LEADERS = 3
 
 
 class EngineLogObserver:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from estimator.formation import N_LEADERS
 from gcs.errors import PlanningError
 from gcs.planning.astar import plan_grid_path
 from gcs.planning.trajectory import (
@@ -26,8 +27,6 @@ from gcs.planning.trajectory import (
 
 if TYPE_CHECKING:
     from gcs.scenario import Scenario
-
-N_LEADERS = 3
 
 
 def footprint_radius_m(ref_xy_m: np.ndarray, q_waypoints: np.ndarray) -> float:

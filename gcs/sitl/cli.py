@@ -12,8 +12,7 @@ import numpy as np
 
 from gcs.errors import MqsError
 from gcs.scenario import Scenario, load_scenario
-
-KEY_ENV = "MQS_SIGNING_KEY"
+from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
 
 def _number(text: str, ok, what: str) -> float:

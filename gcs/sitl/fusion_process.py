@@ -32,12 +32,11 @@ from gcs.scenario import Scenario
 from mavwire import codec
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Setpoint, StateEstimate, Tick
 from mavwire.endpoint import UdpEndpoint
+from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link, PeerStats
 from mavwire.signing import SigningKey
 
-GCS_SYSID = 250
-GCS_COMPID = 190
 CLOCKS = ("lockstep", "realtime")
 _REJECTIONS = ("unsigned", "bad_signature", "replayed", "bad_crc", "garbage", "truncated")
 _REJECTIONS += ("malformed", "unknown")

@@ -24,9 +24,8 @@ import numpy as np
 
 from gcs.errors import MqsError
 from gcs.scenario import Scenario
+from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 from mavwire.signing import SigningKey
-
-KEY_ENV = "MQS_SIGNING_KEY"
 
 
 class LaunchError(MqsError):

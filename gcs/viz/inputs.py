@@ -18,12 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, RunSeries, StepData
 from gcs.planning.obstacles import Box, Cylinder
 from gcs.safety import reference_min_distance_m
 from gcs.viz.errors import VizError
-
-N_LEADERS = 3
 
 #: RunSeries fields with a per-agent axis 1 and their trailing shape
 _SERIES_AGENT_FIELDS: dict[str, tuple[int, ...]] = {

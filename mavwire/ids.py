@@ -1,0 +1,7 @@
+"""MAVLink identities of an mqs swarm (docs/conventions.md): one copy for every process."""
+
+#: the fusion center: its own system id, and MAV_COMP_ID_MISSIONPLANNER
+GCS_SYSID = 250
+GCS_COMPID = 190
+#: every vehicle is sysid = agent id, component MAV_COMP_ID_AUTOPILOT1
+VEHICLE_COMPID = 1
