@@ -25,10 +25,12 @@ from engine_scenarios import edited_default  # noqa: E402
 
 from gcs.engine import run_mission  # noqa: E402
 from gcs.planning.plan import plan_for_time, plan_path  # noqa: E402
-from gcs.scenario import Scenario, parse_scenario  # noqa: E402
+from gcs.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
 from gcs.sitl.launcher import launch_sitl  # noqa: E402
+from mavwire.signing import SigningKey  # noqa: E402
 
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+SIGNING_KEY: SigningKey | None = None  # set in main()
 
 
 def scenario(n: int) -> Scenario:
@@ -40,11 +42,12 @@ def scenario(n: int) -> Scenario:
 
 
 class CpuSampler:
-    """CPU seconds (user + system) of the pids the launcher names, sampled until they exit."""
+    """CPU seconds (user + system) of the pids the launcher names, sampled every 20 ms until
+    they exit, as a time series per pid (so a window inside the flight can be cut out)."""
 
     def __init__(self) -> None:
         self.pids: list[int] = []
-        self.cpu_s: dict[int, float] = {}
+        self.series: dict[int, list[tuple[float, float]]] = {}
         self.done = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
         self.thread.start()
@@ -60,26 +63,53 @@ class CpuSampler:
                 try:
                     with open(f"/proc/{pid}/stat") as fh:
                         f = fh.read().rsplit(")", 1)[1].split()
-                    self.cpu_s[pid] = (int(f[11]) + int(f[12])) * TICK_S
                 except OSError:
-                    pass
-            time.sleep(0.05)
+                    continue
+                cpu_s = (int(f[11]) + int(f[12])) * TICK_S
+                self.series.setdefault(pid, []).append((time.monotonic(), cpu_s))
+            time.sleep(0.02)
 
-    def stop(self) -> tuple[float, list[float]]:
+    def stop(self) -> None:
         self.done.set()
         self.thread.join(timeout=1.0)
-        cpu = [self.cpu_s.get(p, float("nan")) for p in self.pids]
-        return cpu[0], cpu[1:]
+
+    def window_cpu_s(self, pid: int, t_a: float, t_b: float) -> float:
+        """CPU seconds the process used between monotonic times t_a and t_b."""
+        pts = self.series.get(pid, [])
+
+        def at(t: float) -> float:
+            before = [c for ts, c in pts if ts <= t]
+            return before[-1] if before else (pts[0][1] if pts else float("nan"))
+
+        return at(t_b) - at(t_a)
+
+    def flight_cpu_ms_per_step(self, loop_s: float, n_steps: int) -> tuple[float, list[float]]:
+        """CPU ms per step of the fusion center and of each vehicle, over the middle 80 % of
+        the flight: the flight ends when the fusion center exits (its evaluation afterwards
+        takes well under 10 % of the loop), so start-up and teardown are left out."""
+        fc_pts = self.series.get(self.pids[0], [])
+        t_end = fc_pts[-1][0] if fc_pts else time.monotonic()
+        t_a, t_b = t_end - 0.9 * loop_s, t_end - 0.1 * loop_s
+        steps = 0.8 * n_steps
+        per = [1e3 * self.window_cpu_s(p, t_a, t_b) / steps for p in self.pids]
+        return per[0], per[1:]
 
 
 def row(sc: Scenario, t_s: float, clock: str, speedup: float, engine_wall_s: float) -> dict:
     cpu = CpuSampler()
     out = launch_sitl(
-        sc, t_s, key=None, timeout_s=600, progress=cpu.progress, clock=clock, speedup=speedup
+        sc,
+        t_s,
+        key=SIGNING_KEY,
+        timeout_s=600,
+        progress=cpu.progress,
+        clock=clock,
+        speedup=speedup,
     )
-    fc_cpu, veh_cpu = cpu.stop()
+    cpu.stop()
     run = out.summary["run"]
     loop_s = run["wall_time_s"]
+    fc_ms, veh_ms = cpu.flight_cpu_ms_per_step(loop_s, run["n_steps"])
     links = out.summary["links"].values()
     lat = out.summary["step_latency_ms"]
     return {
@@ -95,30 +125,65 @@ def row(sc: Scenario, t_s: float, clock: str, speedup: float, engine_wall_s: flo
         "p50": lat["p50"],
         "p90": lat["p90"],
         "p99": lat["p99"],
-        "fc_cpu": fc_cpu,
-        "veh_cpu": max(veh_cpu),
+        "fc_ms": fc_ms,
+        "veh_ms": sum(veh_ms) / len(veh_ms),
+        "veh_max_ms": max(veh_ms),
+        "cores": (fc_ms + sum(veh_ms)) * run["n_steps"] / 1e3 / loop_s,
         "track_m": max(run["safety"]["max_tracking_error_m"]),
     }
 
 
+def parse_case(text: str) -> tuple[int, str, float]:
+    """'lockstep:8' or 'realtime:8:5' → (N, clock, speed-up)."""
+    parts = text.split(":")
+    if parts[0] == "lockstep" and len(parts) == 2:
+        return int(parts[1]), "lockstep", 1.0
+    if parts[0] == "realtime" and len(parts) == 3:
+        return int(parts[1]), "realtime", float(parts[2])
+    raise argparse.ArgumentTypeError(
+        f"case {text!r}; valid: lockstep:N or realtime:N:SPEEDUP (N = 4 or 8, or --scenario's)"
+    )
+
+
 def main() -> None:
+    global SIGNING_KEY
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--T", type=float, default=8.0, help="mission time per run, s (default 8)")
+    ap.add_argument(
+        "--cases",
+        type=lambda t: [parse_case(c) for c in t.split(",")],
+        default=[(8, "lockstep", 1.0), (8, "realtime", 5.0), (4, "realtime", 5.0)],
+        help="comma-separated lockstep:N / realtime:N:SPEEDUP (default "
+        "lockstep:8,realtime:8:5,realtime:4:5)",
+    )
+    ap.add_argument("--scenario", type=Path, help="a scenario file (its N) instead of 4 / 8")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each case (default 1)")
+    ap.add_argument("--no-signing", action="store_true", help="unsigned frames (default signed)")
     args = ap.parse_args()
+    SIGNING_KEY = None if args.no_signing else SigningKey.generate()
     rows = []
-    for n, clock, speedup in ((8, "lockstep", 1.0), (8, "realtime", 5.0), (4, "realtime", 5.0)):
-        sc = scenario(n)
-        traj = plan_for_time(plan_path(sc), sc, args.T).trajectory
-        t0 = time.perf_counter()
-        run_mission(sc, traj)
-        engine_s = time.perf_counter() - t0
-        rows.append(row(sc, args.T, clock, speedup, engine_s))
-    load = os.getloadavg()[0]
-    print(f"SITL on loopback, T = {args.T:g} s per run, load average {load:.1f} (2 cores shared)")
+    loads = [os.getloadavg()[0]]
+    engine_s: dict[int, float] = {}
+    for _ in range(args.repeat):
+        for n, clock, speedup in args.cases:
+            sc = load_scenario(args.scenario) if args.scenario else scenario(n)
+            traj = plan_for_time(plan_path(sc), sc, args.T).trajectory
+            if n not in engine_s:
+                run_mission(sc, traj)  # loads numba's cached kernels: not part of the baseline
+                t0 = time.perf_counter()
+                run_mission(sc, traj)
+                engine_s[n] = time.perf_counter() - t0
+            rows.append(row(sc, args.T, clock, speedup, engine_s[n]))
+            loads.append(os.getloadavg()[0])
+    signed = "unsigned" if SIGNING_KEY is None else "signed"
+    print(
+        f"SITL on loopback, {signed}, T = {args.T:g} s per run, load average "
+        f"{min(loads):.1f}..{max(loads):.1f} (2 cores shared)"
+    )
     head = (
         f"{'mode':<14}{'N':>3}{'steps':>7}{'loop s':>8}{'steps/s':>9}{'x real':>8}"
         f"{'x engine':>10}{'frames/s':>10}{'dgram/s':>9}{'p50 ms':>8}{'p90 ms':>8}{'p99 ms':>8}"
-        f"{'FC cpu s':>9}{'veh cpu s':>10}{'track m':>9}"
+        f"{'FC ms':>7}{'veh ms':>7}{'max':>6}{'cores':>6}{'track m':>9}"
     )
     print(head)
     for r in rows:
@@ -126,11 +191,14 @@ def main() -> None:
             f"{r['mode']:<14}{r['N']:>3}{r['steps']:>7}{r['loop_s']:>8.2f}{r['steps_s']:>9.0f}"
             f"{r['x_real']:>8.2f}{r['x_engine']:>10.1f}{r['frames_in_s']:>10.0f}"
             f"{r['dgrams_in_s']:>9.0f}{r['p50']:>8.2f}{r['p90']:>8.2f}{r['p99']:>8.2f}"
-            f"{r['fc_cpu']:>9.2f}{r['veh_cpu']:>10.2f}{r['track_m']:>9.3f}"
+            f"{r['fc_ms']:>7.2f}{r['veh_ms']:>7.2f}{r['veh_max_ms']:>6.2f}{r['cores']:>6.2f}"
+            f"{r['track_m']:>9.3f}"
         )
-    print("FC / veh cpu s: CPU seconds over the whole process life, start-up included (fusion")
-    print("center; busiest vehicle). track m: largest true tracking error of the run.")
-    print("Real-time p50..p99: wall time per filtered step (the loop paces itself on the clock).")
+    print("FC ms / veh ms / max: CPU ms per step of the fusion center, of a vehicle (mean) and")
+    print("of the busiest vehicle, over the middle 80 % of the flight; cores: all of them per")
+    print("wall second. x engine: SITL loop wall over the in-process engine's (same scenario).")
+    print("track m: largest true tracking error. Real-time p50..p99: wall time per filtered")
+    print("step (the loop paces itself on the clock).")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from types import TracebackType
 
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
+from mavwire.framing import pack_frame, parse_frames
 from mavwire.generated import mqs as mav
 from mavwire.signing import SigningKey
 
@@ -155,15 +156,22 @@ class Link:
         """Frames of ``msgs`` (signed if keyed), concatenated in order; each frame takes the
         next sequence number, as pymavlink's own ``send`` does (receivers count drops by it)."""
         mv = self._mav
+        sysid, compid, signing = self.sysid, self.compid, mv.signing
         out = []
         for m in msgs:
-            out.append(m.pack(mv))
+            out.append(pack_frame(m, mv.seq, sysid, compid, signing))
             mv.seq = (mv.seq + 1) % 256
         return b"".join(out)
 
     def send(self, msgs: Iterable[mav.MAVLink_message], addr: Address) -> bool:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
         return self._send(self.pack(msgs), addr)
+
+    def send_many(self, msgs: Iterable[mav.MAVLink_message], addrs: Iterable[Address]) -> int:
+        """Send the same datagram of ``msgs`` (packed and signed once) to every address in
+        ``addrs``; the number the OS accepted."""
+        data = self.pack(msgs)
+        return sum(self._send(data, addr) for addr in addrs)
 
     def _send(self, data: bytes, addr: Address) -> bool:
         if self._observer is not None:
@@ -202,12 +210,12 @@ class Link:
         m = self._mav
         self._reset_parser()
         try:
-            msgs = m.parse_buffer(data) or []
+            msgs, cut_short = parse_frames(m, data)
         except Exception:  # generated code: hostile bytes must never take a process down
             st.malformed += 1
             self._reset_parser()
             return []
-        if m.buf_len() > 0:  # a frame cut short by the datagram's end
+        if cut_short:  # a frame cut short by the datagram's end
             st.truncated += 1
             self._reset_parser()
         out: list[Inbound] = []

@@ -63,6 +63,7 @@ from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link
+from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from vehicle_sim.controller import YawGains
 from vehicle_sim.dynamics import output_derivatives
@@ -212,6 +213,13 @@ class VehicleProcess:
             fb_pos_m=np.asarray(cfg.start_pos_m, dtype=float),
             fb_vel_m_s=np.zeros(3),
         )
+        self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
+        self.truth_log: list = []  # lockstep: evaluation frames not sent yet
+        if cfg.backend == "numba":  # the in-process engine's numba path uses the same twin
+            from vehicle_sim.numba_backend import output_derivatives_fast as outputs
+        else:
+            outputs = output_derivatives
+        self._outputs = outputs
         self.running = True
         self.dt_us = int(round(cfg.dt_s * 1e6))
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
@@ -224,7 +232,7 @@ class VehicleProcess:
         try:
             if self.cfg.clock == "realtime":
                 self.emits = 0
-                self._run_realtime()
+                profiled(f"vehicle-{self.cfg.agent_id}", self._run_realtime)
                 st = self.st
                 self._say(
                     f"real time: {st.step} steps, {self.emits} wake-ups, "
@@ -232,7 +240,7 @@ class VehicleProcess:
                     f"{st.unsensed_steps} without neighbour truth, {st.stale_frames} stale frames"
                 )
             else:
-                self._run_lockstep()
+                profiled(f"vehicle-{self.cfg.agent_id}", self._run_lockstep)
         finally:
             self.link.close()
             self.truth_link.close()
@@ -247,9 +255,16 @@ class VehicleProcess:
                 self.link.send([self._heartbeat()], self.cfg.gcs_addr)
                 next_hb = now + 0.2
             if not self.link.wait(0.05):
+                self._flush_truth_log()
                 self._watchdog()
                 continue
             self._handle(self.link.receive())
+        self._flush_truth_log()
+
+    def _flush_truth_log(self) -> None:
+        if self.truth_log:
+            self.truth_link.send(self.truth_log, self.cfg.truth_log_addr)
+            self.truth_log = []
 
     def _stop(self, *_: object) -> None:
         self.running = False
@@ -409,7 +424,7 @@ class VehicleProcess:
             snap_feedforward=cfg.snap_feedforward,
             backend=cfg.backend,
         )
-        truth = output_derivatives(st.x, cfg.params)[0]
+        truth = self._outputs(st.x, cfg.params)[0]
         sense(truth, None if cfg.is_leader else truth[None], cfg.orders, 0.0, rng)
         taylor(truth, 0.0)
 
@@ -446,7 +461,7 @@ class VehicleProcess:
     def _truth_frames(self) -> list:
         """Evaluation frames of the current step: MQS_TRUTH, and the ω² that produced it."""
         st = self.st
-        truth = output_derivatives(st.x, self.cfg.params)[0]
+        truth = self._outputs(st.x, self.cfg.params)[0]
         frames = [codec.encode_truth(Truth(self.cfg.agent_id, st.step * self.dt_us, truth))]
         if st.rotor_speed_sq is not None:
             frames.append(
@@ -468,11 +483,10 @@ class VehicleProcess:
         cfg, st = self.cfg, self.st
         self.emits += 1
         t_us = st.step * self.dt_us
-        truth = output_derivatives(st.x, cfg.params)[0]
+        truth = self._outputs(st.x, cfg.params)[0]
         if cfg.out_neighbour_ids:
             msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
-            for j in cfg.out_neighbour_ids:
-                self.truth_link.send([msg], cfg.truth_addrs[j])
+            self.truth_link.send_many([msg], self.out_addrs)
         frames = []
         answered = st.ref_t_us >= st.last_sent_t_us
         if not answered and t_us - st.last_sent_t_us < MAX_UNANSWERED_STEPS * self.dt_us:
@@ -608,22 +622,23 @@ class VehicleProcess:
     def _on_tick(self, tick: Tick) -> None:
         cfg, st = self.cfg, self.st
         st.step = tick.step
-        truth = output_derivatives(st.x, cfg.params)[0]  # (4, 3)
+        truth = self._outputs(st.x, cfg.params)[0]  # (4, 3)
         own = Truth(cfg.agent_id, tick.t_us, truth)
         msg = codec.encode_truth(own)
-        for j in cfg.out_neighbour_ids:
-            self.truth_link.send([msg], cfg.truth_addrs[j])
+        self.truth_link.send_many([msg], self.out_addrs)  # one signed datagram for all
         if cfg.truth_log_addr is not None:
             # evaluation only (the fusion center's filter never reads this port): the truth,
-            # and the previous step's required ω² per rotor (rad²/s², ≤ 0 when infeasible)
-            log = [msg]
+            # and the previous step's required ω² per rotor (rad²/s², ≤ 0 when infeasible);
+            # batched, since no one waits for it (flushed when the fusion center pauses)
+            self.truth_log.append(msg)
             if st.rotor_speed_sq is not None:
-                log.append(
+                self.truth_log.append(
                     mav.MAVLink_actuator_output_status_message(
                         st.rotor_t_us, 0b1111, [*map(float, st.rotor_speed_sq), *[0.0] * 28]
                     )
                 )
-            self.truth_link.send(log, cfg.truth_log_addr)
+            if len(self.truth_log) >= 2 * TRUTH_LOG_BATCH:
+                self._flush_truth_log()
         frames = []
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)

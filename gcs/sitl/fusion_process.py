@@ -35,6 +35,7 @@ from mavwire.endpoint import UdpEndpoint
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link, PeerStats
+from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 
 CLOCKS = ("lockstep", "realtime")
@@ -309,12 +310,12 @@ class FusionCenterProcess:
         if self.clock == "realtime":
             from gcs.sitl.realtime import fill_gaps, run_realtime
 
-            est, sps, wall = run_realtime(self, progress)
+            est, sps, wall = profiled("fusion-center", lambda: run_realtime(self, progress))
             self._drain_truth_until_complete(1.0)
             self.truth, truth_gaps = fill_gaps(self.truth)
             self.w2, _ = fill_gaps(self.w2)
         else:
-            est, sps, wall = self._run_lockstep(progress)
+            est, sps, wall = profiled("fusion-center", lambda: self._run_lockstep(progress))
             self._drain_truth_until_complete(5.0)
         return SitlRun(
             result=self._evaluate(est, wall),

@@ -1,0 +1,27 @@
+"""Opt-in profiling of a SITL process: ``MQS_PROFILE_DIR=DIR`` makes each vehicle and the
+fusion center run under cProfile and write ``DIR/<name>.prof`` when it ends (read it with
+``python -m pstats``). Off (no cost) when the variable is unset."""
+
+from __future__ import annotations
+
+import cProfile
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+ENV_VAR = "MQS_PROFILE_DIR"
+T = TypeVar("T")
+
+
+def profiled(name: str, fn: Callable[[], T]) -> T:
+    """Run ``fn()``; under cProfile into ``$MQS_PROFILE_DIR/<name>.prof`` if that is set."""
+    out_dir = os.environ.get(ENV_VAR)
+    if not out_dir:
+        return fn()
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(fn)
+    finally:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(out_dir) / f"{name}.prof"))
