@@ -247,6 +247,7 @@ class VehicleProcess:
         return 0
 
     def _run_lockstep(self) -> None:
+        self._warm_up()  # numba's first calls load code: not inside step 0, where all wait
         next_hb = 0.0
         while self.running:
             now = time.monotonic()
