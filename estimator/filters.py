@@ -11,6 +11,8 @@
   equation, so the gain is fixed: K = P⁺∞ Cᵀ / r.
 """
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse
 from scipy.linalg import lapack
@@ -155,6 +157,87 @@ class BaseFilter:
         return out.reshape(3, self.n_orders, self.m0)
 
 
+class FixedGain:
+    """The update x⁺ = x⁻ + K (y − C x⁻) with a fixed K = P⁺ Cᵀ / r over the rows of ``c``.
+
+    Shared by the steady-state filter (P⁺ = P⁺∞) and the per-axis filter once its covariance
+    has converged (P⁺ frozen). Dense: x⁺ = Φ x + Γ u + K y with Φ = (I − KC) F and
+    Γ = (I − KC) G in one pass. Sparse (large N): F, G and C stay sparse and K ν is applied as
+    P⁺ (Cᵀ ν) / r, so no dense 4N × rows gain is formed.
+    """
+
+    def __init__(
+        self,
+        f: np.ndarray,
+        g: np.ndarray,
+        c: np.ndarray,
+        p_post: np.ndarray,
+        r_var: float,
+        *,
+        dense: bool,
+        gain_dtype: str = "float64",
+    ) -> None:
+        self.dense = dense
+        self._ft = np.ascontiguousarray(f.T)
+        self._gt = np.ascontiguousarray(g.T)
+        if dense:
+            k_gain = (p_post @ c.T) / r_var
+            ikc = np.eye(f.shape[0]) - k_gain @ c
+            self._phi_t = np.ascontiguousarray((ikc @ f).T)
+            self._gam_t = np.ascontiguousarray((ikc @ g).T)
+            self._k_t = np.ascontiguousarray(k_gain.T)
+            self._ct = np.ascontiguousarray(c.T)
+        else:
+            self._f = scipy.sparse.csr_array(f)
+            self._g = scipy.sparse.csr_array(g)
+            self._c = scipy.sparse.csr_array(c)
+            # float32 halves the memory traffic of the dominant dense product (large N);
+            # the estimate then agrees with float64 to ~1e-6 relative, not to round-off.
+            self._gain_dtype = np.dtype(gain_dtype)
+            self._p_scaled = np.ascontiguousarray(p_post / r_var, dtype=gain_dtype)
+
+    def prior(self, xt: np.ndarray, ut: np.ndarray | None) -> np.ndarray:
+        """x⁻ = F x + G u per axis (rows of the (3, 4N) array); x itself when ut is None."""
+        if ut is None:
+            return xt
+        if self.dense:
+            return xt @ self._ft + ut @ self._gt
+        return (self._f @ xt.T).T + (self._g @ ut.T).T
+
+    def update(
+        self,
+        xt: np.ndarray,
+        ut: np.ndarray | None,
+        yt: np.ndarray,
+        rows: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The posterior (3, 4N) from the last posterior xt, the input ut and the measurements
+        yt (3, rows of c), or, with ``rows``, only those rows of c (the columns of K for them)
+        with yt (3, len(rows))."""
+        if rows is None and self.dense and ut is not None:
+            return xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
+        xp = self.prior(xt, ut)
+        if self.dense:
+            ct, kt = (self._ct, self._k_t) if rows is None else (self._ct[:, rows], self._k_t[rows])
+            return xp + (yt - xp @ ct) @ kt
+        cu = self._c if rows is None else self._c[rows]
+        nu = yt - (cu @ xp.T).T
+        corr = (cu.T @ nu.T).T.astype(self._gain_dtype, copy=False)
+        return xp + corr @ self._p_scaled
+
+
+@dataclass(frozen=True)
+class _Frozen:
+    """A converged covariance for one set of arrived rows, and its fixed-gain update."""
+
+    key: bytes
+    rows: np.ndarray
+    p_prior: np.ndarray
+    p_post: np.ndarray
+    p_diag: np.ndarray  # (4, N)
+    fixed: FixedGain
+
+
 class AxisFilter(BaseFilter):
     """Per-axis time-varying Kalman filter with one shared covariance (the default form)."""
 
@@ -186,6 +269,11 @@ class AxisFilter(BaseFilter):
         self._nu = np.zeros((3, 0))
         self._rows = np.zeros(0, dtype=int)
         self._k_gain: np.ndarray | None = None
+        # The converged covariance for one set of arrived rows (see FilterSettings.freeze_rtol)
+        self._frozen: _Frozen | None = None
+        self._last_key: bytes | None = None
+        # after a frozen step: (last posterior, input, measurements used) for x_prior/innovation
+        self._lazy: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None
 
     def _measurement(self, mask: np.ndarray | None) -> tuple[object, np.ndarray]:
         """(C rows that arrived, Cᵀ C / r for them), cached per mask."""
@@ -214,6 +302,11 @@ class AxisFilter(BaseFilter):
             The posterior estimate (3, 4, N).
         """
         ut, yt, mask = self._check_step(lead_prev, y, mask)
+        key = b"all" if mask is None else mask.tobytes()
+        frozen = self._frozen
+        if frozen is not None and ut is not None and frozen.key == key:
+            return self._frozen_step(frozen, ut, yt, mask)
+        self._frozen = self._lazy = None
         if ut is not None:
             if self.sparse:
                 xp = (self._f @ self._xt.T).T + ut @ self._gt
@@ -247,31 +340,90 @@ class AxisFilter(BaseFilter):
             xt = xp + (corr @ post) / self._r_var  # K ν = P⁺ Cᵀ ν / r
             k_gain = None
         self._check_finite(xt, ut, yt, mask)
+        if ut is not None and key == self._last_key:
+            self._frozen = self._freeze(key, rows, cu, pp, post)
+        if self._frozen is not None:
+            pp, post = self._frozen.p_prior, self._frozen.p_post
+        self._last_key = key
         self._xt_prior, self.p_prior, self.p_post, self._xt = xp, pp, post, xt
         self._nu, self._rows, self._k_gain, self._cu = nu, rows, k_gain, cu
         self.k += 1
         return self.x
+
+    def _frozen_step(
+        self, frozen: _Frozen, ut: np.ndarray, yt: np.ndarray, mask: np.ndarray | None
+    ) -> np.ndarray:
+        """One step with the covariance held at its converged value: the state update only."""
+        y_used = yt if mask is None else yt[:, frozen.rows]
+        xt = frozen.fixed.update(self._xt, ut, y_used)
+        self._check_finite(xt, ut, yt, mask)
+        self._lazy = (self._xt, ut, y_used)
+        self._xt = xt
+        self.k += 1
+        return self.x
+
+    def _freeze(
+        self, key: bytes, rows: np.ndarray, cu: object, pp: np.ndarray, post: np.ndarray
+    ) -> _Frozen | None:
+        """The frozen covariance if this step, with the same rows as the last, moved P⁻ and
+        P⁺ by at most freeze_rtol of their largest entry."""
+        rtol = self.settings.freeze_rtol
+        if rtol == 0.0 or self.settings.joseph or rows.size == 0:
+            return None
+        for new, old in ((pp, self.p_prior), (post, self.p_post)):
+            if np.abs(new - old).max() > rtol * np.abs(new).max():
+                return None
+        pp, post = pp.copy(), post.copy()
+        pp.setflags(write=False)
+        post.setflags(write=False)
+        cu_d = cu.toarray() if scipy.sparse.issparse(cu) else np.asarray(cu)
+        fixed = FixedGain(
+            self.discrete.f_axis,
+            self.discrete.g_axis,
+            cu_d,
+            post,
+            self._r_var,
+            dense=not self.sparse,
+        )
+        p_diag = np.diag(post).reshape(N_ORDERS, self.n_agents)
+        return _Frozen(key, rows, pp, post, p_diag, fixed)
+
+    @property
+    def frozen(self) -> bool:
+        """Whether the covariance is frozen at its converged value for the current rows."""
+        return self._frozen is not None
 
     @property
     def x(self) -> np.ndarray:
         """Posterior estimate (3, 4, N)."""
         return self._xt.reshape(3, N_ORDERS, self.n_agents).copy()
 
+    def _last_prior_and_innovation(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._lazy is None:
+            return self._xt_prior, self._nu
+        xt, ut, y_used = self._lazy
+        xp = self._frozen.fixed.prior(xt, ut)
+        return xp, y_used - (self._cu @ xp.T).T
+
     @property
     def x_prior(self) -> np.ndarray:
         """Last prior (3, 4, N) (the posterior of the previous step on the first update)."""
-        return self._xt_prior.reshape(3, N_ORDERS, self.n_agents).copy()
+        xp = self._last_prior_and_innovation()[0]
+        return xp.reshape(3, N_ORDERS, self.n_agents).copy()
 
     @property
     def p_diag(self) -> np.ndarray:
         """Posterior variances (3, 4, N), equal for the three axes."""
-        d = np.diag(self.p_post).reshape(N_ORDERS, self.n_agents)
+        if self._frozen is not None:
+            d = self._frozen.p_diag
+        else:
+            d = np.diag(self.p_post).reshape(N_ORDERS, self.n_agents)
         return np.broadcast_to(d, (3, N_ORDERS, self.n_agents)).copy()
 
     @property
     def innovation(self) -> np.ndarray:
         """Last innovation y − C x⁻ (3, len(orders), m0), NaN where a row did not arrive."""
-        return self._rows_to_layout(self._nu, self._rows)
+        return self._rows_to_layout(self._last_prior_and_innovation()[1], self._rows)
 
     @property
     def gain(self) -> np.ndarray:
@@ -396,24 +548,9 @@ class SteadyStateFilter(BaseFilter):
         f, g, c = self.discrete.f_axis, self.discrete.g_axis, np.asarray(model.c_axis)
         self.p_prior, self.p_post = cache.get(f, c, self._q_var, self._r_var, riccati_method)
         self.dense = self.n_agents <= _STEADY_DENSE_MAX_AGENTS if dense is None else bool(dense)
-        self._ft = np.ascontiguousarray(f.T)
-        self._gt = np.ascontiguousarray(g.T)
-        if self.dense:
-            k_gain = (self.p_post @ c.T) / self._r_var
-            ikc = np.eye(self.n_states) - k_gain @ c
-            self._phi_t = np.ascontiguousarray((ikc @ f).T)
-            self._gam_t = np.ascontiguousarray((ikc @ g).T)
-            self._k_t = np.ascontiguousarray(k_gain.T)
-            self._ct = np.ascontiguousarray(c.T)
-        else:
-            self._f = scipy.sparse.csr_array(f)
-            self._g = scipy.sparse.csr_array(g)
-            self._c = scipy.sparse.csr_array(c)
-            self._ct_sp = scipy.sparse.csr_array(c.T)
-            # float32 halves the memory traffic of the dominant dense product (large N);
-            # the estimate then agrees with float64 to ~1e-6 relative, not to round-off.
-            self._gain_dtype = np.dtype(gain_dtype)
-            self._p_scaled = np.ascontiguousarray(self.p_post / self._r_var, dtype=gain_dtype)
+        self._fixed = FixedGain(
+            f, g, c, self.p_post, self._r_var, dense=self.dense, gain_dtype=gain_dtype
+        )
         self._c_dense = c
         self._xt = self._x0.reshape(3, self.n_states).copy()
         self._prev = (self._xt.copy(), None, None, self._axis_rows(None))
@@ -422,9 +559,7 @@ class SteadyStateFilter(BaseFilter):
         )
 
     def _prior_t(self, xt: np.ndarray, ut: np.ndarray | None) -> np.ndarray:
-        if ut is None:
-            return xt
-        return xt @ self._ft + ut @ self._gt
+        return self._fixed.prior(xt, ut)
 
     def step(
         self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None
@@ -433,23 +568,10 @@ class SteadyStateFilter(BaseFilter):
         ut, yt, mask = self._check_step(lead_prev, y, mask)
         xt = self._xt
         rows = self._axis_rows(mask)
-        if self.dense:
-            if mask is None and ut is not None:
-                # x⁺ = (I − KC) F x + (I − KC) G u + K y in one pass.
-                new = xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
-            else:
-                xp = self._prior_t(xt, ut)
-                nu = yt[:, rows] - xp @ self._ct[:, rows]
-                new = xp + nu @ self._k_t[rows]
+        if mask is None:
+            new = self._fixed.update(xt, ut, yt)
         else:
-            if ut is None:
-                xp = xt
-            else:
-                xp = (self._f @ xt.T).T + (self._g @ ut.T).T
-            cu = self._c if mask is None else self._c[rows]
-            nu = yt[:, rows] - (cu @ xp.T).T
-            corr = (cu.T @ nu.T).T.astype(self._gain_dtype, copy=False)
-            new = xp + corr @ self._p_scaled  # K ν = P⁺∞ Cᵀ ν / r
+            new = self._fixed.update(xt, ut, yt[:, rows], rows)
         self._check_finite(new, ut, yt, mask)
         self._prev = (xt, ut, yt, rows)
         self._xt = new

@@ -38,6 +38,12 @@ class FilterSettings:
             units: m, m/s, m/s², m/s³).
         measurement_sigma: σ_r, standard deviation of each measurement row (same units).
         initial_sigma: σ₀ of the initial estimate's error.
+        freeze_rtol: the per-axis form stops recomputing the covariance once a step with the
+            same arrived rows as the step before changes P⁻ and P⁺ by at most this much
+            (relative to their largest entry), and reuses them while the rows stay the same.
+            The exact recursion itself then only jitters at rounding level (~5e-16 relative),
+            so 1e-14 gives the time-varying filter's numbers (to ~1e-15) at a fraction of the
+            cost; 0 recomputes every step.
 
     The steady form starts from (and keeps) the Riccati posterior P⁺∞, so ``joseph`` and
     ``initial_sigma`` only affect the time-varying forms.
@@ -49,6 +55,7 @@ class FilterSettings:
     process_sigma: float = 0.1
     measurement_sigma: float = 0.1
     initial_sigma: float = 0.1
+    freeze_rtol: float = 1e-14
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -69,6 +76,15 @@ class FilterSettings:
                 raise FilterError(
                     f"FilterSettings.{name} must be a finite standard deviation > 0, got {value!r}"
                 )
+        rtol = self.freeze_rtol
+        real = isinstance(rtol, int | float | np.floating | np.integer) and not isinstance(
+            rtol, bool
+        )
+        if not real or not np.isfinite(rtol) or not 0.0 <= rtol < 1e-3:
+            raise FilterError(
+                f"FilterSettings.freeze_rtol must be a number in [0, 1e-3) (0: never freeze), "
+                f"got {rtol!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -352,6 +352,8 @@ def _parse_filter(root: _Table) -> FilterSettings:
     for name in ("process_sigma", "measurement_sigma", "initial_sigma"):
         if t.has(name):
             kw[name] = t.number(name, low=0.0)
+    if t.has("freeze_rtol"):
+        kw["freeze_rtol"] = t.number("freeze_rtol", low=0.0, low_open=False)
     t.finish()
     return _build(t.source, "filter", lambda: FilterSettings(**kw))
 
