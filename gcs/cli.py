@@ -66,6 +66,16 @@ def _cmd_scenario_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scenario_generate(args: argparse.Namespace) -> int:
+    from gcs.scenario import parse_scenario
+    from gcs.scenario_generate import generate_scenario_text
+
+    text = generate_scenario_text(args.agents, args.spacing_m)
+    parse_scenario(text, "<generated>")  # it must load, or the generator has a bug
+    sys.stdout.write(text)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="mqs",
@@ -93,6 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
     check = scenario_sub.add_parser("check", help="validate a scenario file and summarise it")
     check.add_argument("file", metavar="FILE", help="scenario TOML file")
     check.set_defaults(handler=_cmd_scenario_check)
+    gen = scenario_sub.add_parser(
+        "generate", help="print a scenario with N agents on a lattice (scaling studies)"
+    )
+    gen.add_argument("--agents", type=int, required=True, metavar="N", help="4 … 4096 agents")
+    gen.add_argument(
+        "--spacing-m", type=float, default=2.0, metavar="M", help="lattice spacing (default 2)"
+    )
+    gen.set_defaults(handler=_cmd_scenario_generate)
     return parser
 
 
