@@ -27,8 +27,7 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from mavwire.codec import ABSURD_LIMIT, to_wire_precision
-from vehicle_sim.controller import ControlOutput
+from mavwire.codec import ABSURD_LIMIT
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.state import EULER, hover_state
@@ -151,17 +150,25 @@ class _NumpyVehicles:
         self.rngs = rngs
         self.nbrs = [list(n) for n in scenario.graph.in_neighbours]
 
-    def truth(self, x: np.ndarray) -> np.ndarray:
-        return output_derivatives(x, self.sc.quad)
-
-    def sense(self, truth: np.ndarray, sigma: float, sigma_d: float) -> dict[int, np.ndarray]:
+    def observe(
+        self, x: np.ndarray, sigma: float, sigma_d: float
+    ) -> tuple[np.ndarray, dict[int, np.ndarray] | None, np.ndarray]:
+        """(truth (N, 4, 3), measurements by agent, vehicles beyond the wire's reach (N,))."""
+        truth = output_derivatives(x, self.sc.quad)
+        gone = ~(np.abs(truth) <= TRUTH_LIMIT).all(axis=(1, 2))
+        if gone.any():
+            return truth, None, gone
         orders = self.sc.measured_orders
-        return {
+        meas = {
             i: sense(truth[i], truth[nb] if i >= N_LEADERS else None, orders, sigma, self.rngs[i])
             for i, nb in enumerate(self.nbrs)
         }
+        return truth, meas, gone
 
-    def act(self, x, out: FusionOutput, sigma_d: float) -> tuple[np.ndarray, ControlOutput]:
+    def act(
+        self, x: np.ndarray, out: FusionOutput, sigma_d: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(next state (N, 14), rotor speeds squared (N, 4), singular (N,))."""
         sc = self.sc
         rows = [
             act(
@@ -179,53 +186,40 @@ class _NumpyVehicles:
             )
             for i in range(len(x))
         ]
-        nxt = np.concatenate([r.next_state for r in rows])
-        fields = ControlOutput.__dataclass_fields__
-        ctrl = ControlOutput(
-            **{f: np.concatenate([getattr(r.control, f) for r in rows]) for f in fields}
+        return (
+            np.concatenate([r.next_state for r in rows]),
+            np.concatenate([r.control.rotor_speed_sq for r in rows]),
+            np.concatenate([r.control.singular for r in rows]),
         )
-        return nxt, ctrl
 
 
 class _NumbaVehicles:
-    """The fast backend: the whole batch in compiled kernels, same numbers and same draws
-    (`vehicle_sim.numba_backend`, `vehicle_sim.numba_sensing`)."""
+    """The fast backend: the whole batch in two compiled calls a step, same numbers and same
+    draws (`vehicle_sim.numba_swarm`)."""
 
     def __init__(self, scenario: Scenario, rngs: Sequence[np.random.Generator]) -> None:
-        from vehicle_sim.numba_backend import control_fast, output_derivatives_fast, rk4_step_fast
-        from vehicle_sim.numba_sensing import SwarmSensorFast
+        from vehicle_sim.numba_swarm import SwarmKernels
         from vehicle_sim.swarm_sensing import SensingPlan
 
-        self.sc = scenario
-        plan = SensingPlan(scenario.n_agents, scenario.graph.edges, scenario.measured_orders)
-        self.sensor = SwarmSensorFast(plan, rngs)
-        self._control = control_fast
-        self._rk4 = rk4_step_fast
-        self._outputs = output_derivatives_fast
+        sc = scenario
+        plan = SensingPlan(sc.n_agents, sc.graph.edges, sc.measured_orders)
+        self.kernels = SwarmKernels(
+            plan, rngs, sc.quad, sc.gains, sc.yaw_gains, sc.snap_feedforward, sc.dt_s,
+            ABSURD_LIMIT[:4],
+        )  # fmt: skip
         self._dist: np.ndarray | None = None
 
-    def truth(self, x: np.ndarray) -> np.ndarray:
-        return self._outputs(x, self.sc.quad)
+    def observe(
+        self, x: np.ndarray, sigma: float, sigma_d: float
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """(truth, measurements (len(orders), m0, 3) in C0 row order, gone (N,))."""
+        truth, meas, self._dist, gone = self.kernels.observe(x, sigma, sigma_d)
+        return truth, (None if gone.any() else meas), gone
 
-    def sense(self, truth: np.ndarray, sigma: float, sigma_d: float) -> np.ndarray:
-        # the truth a vehicle measures against crossed the wire (docs/conventions.md)
-        meas, self._dist = self.sensor.sense(to_wire_precision(truth), sigma, sigma_d)
-        return to_wire_precision(meas)  # (n_orders, m0, 3) in C0 row order
-
-    def act(self, x, out: FusionOutput, sigma_d: float) -> tuple[np.ndarray, ControlOutput]:
-        sc = self.sc
-        ctrl = self._control(
-            x,
-            out.ref,
-            out.fb_pos_m,
-            out.fb_vel_m_s,
-            sc.quad,
-            sc.gains,
-            sc.yaw_gains,
-            snap_feedforward=sc.snap_feedforward,
-        )
-        nxt = self._rk4(x, ctrl.u_tilde, sc.quad, sc.dt_s, disturbance_accel_m_s2=self._dist)
-        return nxt, ctrl
+    def act(
+        self, x: np.ndarray, out: FusionOutput, sigma_d: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.kernels.act(x, out.ref, out.fb_pos_m, out.fb_vel_m_s, self._dist)
 
 
 BACKENDS = ("numba", "numpy")
@@ -292,15 +286,13 @@ def run_mission(
     block0 = 0
     stop = False
     for k in range(n_steps):
-        truth = vehicles.truth(x)  # (N, 4, 3)
+        truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
         # a state the wire could not carry (non-finite, or beyond the codec's limits) means the
         # closed loop diverged: the SITL would refuse to send it, so the run ends here too
-        gone = ~(np.abs(truth) <= TRUTH_LIMIT).all(axis=(1, 2))
-        if gone.any():
+        if meas is None:
             monitor.flag_divergence(k * dt_s, int(np.argmax(gone)))
             stop = True
         else:
-            meas = vehicles.sense(truth, sigma, sigma_d)
             if isinstance(meas, dict):
                 y, mask = fusion.assemble(meas)
             else:
@@ -308,16 +300,14 @@ def run_mission(
             if delivery is not None:
                 mask = delivery(k, mask.copy())
             out = fusion.step(k, y, mask)
-            x_next, ctrl = vehicles.act(x, out, sigma_d)
+            x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
             series.pos_true_m[k] = x[:, :3]
             series.pos_est_m[k] = out.estimate[:, 0, :].T
             series.euler_rad[k] = x[:, EULER]
-            w2[k] = ctrl.rotor_speed_sq
-            singular[k] = ctrl.singular
             if observers:
                 data = StepData(
                     k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
-                    np.sqrt(np.maximum(ctrl.rotor_speed_sq, 0.0)), desired_all[k],
+                    np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
                 )  # fmt: skip
                 for ob in observers:
                     ob.on_step(data)

@@ -1,0 +1,121 @@
+"""The whole swarm's onboard step in two compiled calls, for the in-process engine.
+
+`observe` = true outputs, the wire's reach check, the wire rounding of the truth the
+followers measure against, sensing and the wire rounding of the measurements; `act` =
+controller then RK4 with the step's disturbance. They call the very kernels of
+`numba_backend` and `numba_sensing` in the engine's order (docs/conventions.md), so the numbers
+are bit-identical to calling those one by one; what goes is the Python between them (argument
+checks, parameter packing, result objects), about half of the vehicles' time at N = 8.
+Inputs are trusted: the engine builds them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numba import njit, typed
+
+from vehicle_sim.controller import SingularityTolerance, YawGains
+from vehicle_sim.numba_backend import _control_batch, _outputs_batch, _pack_params, _rk4_batch
+from vehicle_sim.numba_sensing import _sense
+from vehicle_sim.params import QuadParams
+from vehicle_sim.swarm_sensing import N_LEADERS, SensingPlan
+
+
+@njit(cache=True)
+def _to_wire(a):  # pragma: no cover - compiled
+    """float32 rounding (nearest, ties to even), as mavwire.codec.to_wire_precision."""
+    return a.astype(np.float32).astype(np.float64)
+
+
+@njit(cache=True)
+def _observe(
+    x, pp, limit, rngs, offsets, owner, target, orders, meas_index, dist_index, sig, sig_d
+):  # pragma: no cover - compiled
+    truth = _outputs_batch(x, pp)
+    n = truth.shape[0]
+    gone = np.zeros(n, dtype=np.bool_)
+    any_gone = False
+    for i in range(n):
+        for o in range(4):
+            for a in range(3):
+                if not abs(truth[i, o, a]) <= limit[o]:
+                    gone[i] = True
+                    any_gone = True
+    if any_gone:  # the run ends here; nothing is sensed
+        return truth, np.zeros((orders.size, owner.size, 3)), np.zeros((n, 3)), gone
+    meas, dist = _sense(
+        rngs, offsets, owner, target, orders, meas_index, dist_index, _to_wire(truth), sig,
+        sig_d, N_LEADERS,
+    )  # fmt: skip
+    return truth, _to_wire(meas), dist, gone
+
+
+@njit(cache=True)
+def _act(
+    x, ref, fb_pos, fb_vel, pp, kg, k_psi1, k_psi2, snap_ff, margin, dist, dt
+):  # pragma: no cover
+    u_tilde, _, _, _, w2, singular, _ = _control_batch(
+        x, ref, fb_pos, fb_vel, pp, kg, k_psi1, k_psi2, snap_ff, margin
+    )
+    return _rk4_batch(x, u_tilde, pp, dist, True, dt, 1), w2, singular
+
+
+class SwarmKernels:
+    """The N vehicles of one run, bound to their parameters, gains and generators.
+
+    Args:
+        plan: the swarm's sensing rows.
+        rngs: one generator per vehicle (advanced by every :meth:`observe`).
+        params, gains (OuterLoopGains), yaw_gains, snap_feedforward, dt_s: as the scenario.
+        truth_limit: per order 0..3, the largest magnitude the wire carries.
+    """
+
+    def __init__(
+        self,
+        plan: SensingPlan,
+        rngs: Sequence[np.random.Generator],
+        params: QuadParams,
+        gains: object,
+        yaw_gains: YawGains,
+        snap_feedforward: bool,
+        dt_s: float,
+        truth_limit: Sequence[float],
+    ) -> None:
+        self._plan = plan
+        self._rngs = typed.List(rngs)
+        self._orders = np.array(plan.orders, dtype=np.int64)
+        self._pp = _pack_params(params)
+        self._kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=float)
+        self._yaw = (float(yaw_gains.k_psi1_rate), float(yaw_gains.k_psi2_angle))
+        self._snap_ff = bool(snap_feedforward)
+        self._margin = float(SingularityTolerance().min_margin)
+        self._dt_s = float(dt_s)
+        self._limit = np.asarray(truth_limit, dtype=float)[:4].copy()
+
+    def observe(
+        self, x: np.ndarray, sigma: float, sigma_d: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """truth (N, 4, 3); measurements (len(orders), m0, 3) in C0 row order, wire-rounded;
+        the step's disturbance (N, 3); and which vehicles left the wire's range (N,) bool
+        (then nothing is sensed and no generator is advanced)."""
+        p = self._plan
+        return _observe(
+            x, self._pp, self._limit, self._rngs, p.offsets, p.row_owner, p.row_target,
+            self._orders, p.meas_index, p.dist_index, float(sigma), float(sigma_d),
+        )  # fmt: skip
+
+    def act(
+        self,
+        x: np.ndarray,
+        ref: np.ndarray,
+        fb_pos_m: np.ndarray,
+        fb_vel_m_s: np.ndarray,
+        dist: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """next state (N, 14), required rotor speeds squared (N, 4), singular (N,)."""
+        return _act(
+            x, ref, fb_pos_m, fb_vel_m_s, self._pp, self._kg, self._yaw[0], self._yaw[1],
+            self._snap_ff, self._margin, dist, self._dt_s,
+        )  # fmt: skip
