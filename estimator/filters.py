@@ -234,7 +234,7 @@ class _Frozen:
     rows: np.ndarray
     p_prior: np.ndarray
     p_post: np.ndarray
-    p_diag: np.ndarray  # (4, N)
+    p_diag: np.ndarray  # (3, 4, N), read-only
     fixed: FixedGain
 
 
@@ -385,7 +385,9 @@ class AxisFilter(BaseFilter):
             self._r_var,
             dense=not self.sparse,
         )
-        p_diag = np.diag(post).reshape(N_ORDERS, self.n_agents)
+        d = np.diag(post).reshape(N_ORDERS, self.n_agents)
+        p_diag = np.broadcast_to(d, (3, N_ORDERS, self.n_agents)).copy()
+        p_diag.setflags(write=False)
         return _Frozen(key, rows, pp, post, p_diag, fixed)
 
     @property
@@ -413,11 +415,11 @@ class AxisFilter(BaseFilter):
 
     @property
     def p_diag(self) -> np.ndarray:
-        """Posterior variances (3, 4, N), equal for the three axes."""
+        """Posterior variances (3, 4, N), equal for the three axes (read-only while the
+        covariance is frozen)."""
         if self._frozen is not None:
-            d = self._frozen.p_diag
-        else:
-            d = np.diag(self.p_post).reshape(N_ORDERS, self.n_agents)
+            return self._frozen.p_diag
+        d = np.diag(self.p_post).reshape(N_ORDERS, self.n_agents)
         return np.broadcast_to(d, (3, N_ORDERS, self.n_agents)).copy()
 
     @property

@@ -213,8 +213,8 @@ class _NumbaVehicles:
         self, x: np.ndarray, sigma: float, sigma_d: float
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """(truth, measurements (len(orders), m0, 3) in C0 row order, gone (N,))."""
-        truth, meas, self._dist, gone = self.kernels.observe(x, sigma, sigma_d)
-        return truth, (None if gone.any() else meas), gone
+        truth, meas, self._dist, gone, any_gone = self.kernels.observe(x, sigma, sigma_d)
+        return truth, (None if any_gone else meas), gone
 
     def act(
         self, x: np.ndarray, out: FusionOutput, sigma_d: float
@@ -296,9 +296,9 @@ def run_mission(
             if isinstance(meas, dict):
                 y, mask = fusion.assemble(meas)
             else:
-                y, mask = meas.transpose(2, 0, 1), fusion.all_rows
+                y, mask = meas.transpose(2, 0, 1), None  # None: every row arrived
             if delivery is not None:
-                mask = delivery(k, mask.copy())
+                mask = delivery(k, fusion.all_rows.copy() if mask is None else mask.copy())
             out = fusion.step(k, y, mask)
             x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
             series.pos_true_m[k] = x[:, :3]

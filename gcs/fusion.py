@@ -65,6 +65,7 @@ class FusionCenter:
         )
         self.h = np.asarray(scenario.formation.H)  # (N, 3)
         self.alpha = np.asarray(scenario.formation.alpha)  # (N-3, 3)
+        self._alpha_t = np.ascontiguousarray(self.alpha.T)
         self.n_agents = scenario.formation.n_agents
         self.n_orders = len(scenario.measured_orders)
         self.n_rows = scenario.graph.n_rows
@@ -95,27 +96,30 @@ class FusionCenter:
             self.put(y, mask, agent, z)
         return y, mask
 
-    def step(self, k: int, y: np.ndarray, mask: np.ndarray) -> FusionOutput:
-        """Filter step k (time k·Δt) on the rows that arrived, then every vehicle's setpoint.
+    def step(self, k: int, y: np.ndarray, mask: np.ndarray | None) -> FusionOutput:
+        """Filter step k (time k·Δt) on the rows that arrived (mask; None: all of them), then
+        every vehicle's setpoint.
 
         Steps must come in order 0, 1, 2, … (the filter predicts with step k−1's input)."""
         t_s = k * self.scenario.dt_s
-        x = self.filter.step(self._lead_prev, y, mask)
+        x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
         lead = self.lead_all[k]
         ref = np.empty((self.n_agents, 5, 3))
         # leaders: the planned trajectory, orders 0..4
         ref[:3] = lead.transpose(2, 1, 0)
         # followers: Σ_j α_ij x̂_j for orders 0..3 from the estimated leaders; snap from the plan
-        ref[3:, :4, :] = np.einsum("fl,aol->foa", self.alpha, x[:, :, :3])
-        ref[3:, 4, :] = np.einsum("fl,al->fa", self.alpha, lead[:, 4, :])
+        ref[3:, :4, :] = (x[:, :, :3] @ self._alpha_t).transpose(2, 1, 0)
+        ref[3:, 4, :] = (lead[:, 4, :] @ self._alpha_t).T
         self._lead_prev = lead
+        # (2, N, 3): every vehicle's own estimated position and velocity, C-contiguous per order
+        own = to_wire_precision(np.ascontiguousarray(x[:, :2, :].transpose(1, 2, 0)))
         return FusionOutput(
             step=k,
             t_s=t_s,
-            estimate=x.copy(),
-            p_diag=self.filter.p_diag.copy(),
+            estimate=x,
+            p_diag=self.filter.p_diag,
             ref=to_wire_precision(ref),
-            fb_pos_m=to_wire_precision(x[:, 0, :].T),
-            fb_vel_m_s=to_wire_precision(x[:, 1, :].T),
+            fb_pos_m=own[0],
+            fb_vel_m_s=own[1],
             lead=lead,
         )

@@ -44,12 +44,12 @@ def _observe(
                     gone[i] = True
                     any_gone = True
     if any_gone:  # the run ends here; nothing is sensed
-        return truth, np.zeros((orders.size, owner.size, 3)), np.zeros((n, 3)), gone
+        return truth, np.zeros((orders.size, owner.size, 3)), np.zeros((n, 3)), gone, True
     meas, dist = _sense(
         rngs, offsets, owner, target, orders, meas_index, dist_index, _to_wire(truth), sig,
         sig_d, N_LEADERS,
     )  # fmt: skip
-    return truth, _to_wire(meas), dist, gone
+    return truth, _to_wire(meas), dist, gone, False
 
 
 @njit(cache=True)
@@ -96,10 +96,10 @@ class SwarmKernels:
 
     def observe(
         self, x: np.ndarray, sigma: float, sigma_d: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
         """truth (N, 4, 3); measurements (len(orders), m0, 3) in C0 row order, wire-rounded;
-        the step's disturbance (N, 3); and which vehicles left the wire's range (N,) bool
-        (then nothing is sensed and no generator is advanced)."""
+        the step's disturbance (N, 3); which vehicles left the wire's range (N,) bool, and
+        whether any did (then nothing is sensed and no generator is advanced)."""
         p = self._plan
         return _observe(
             x, self._pp, self._limit, self._rngs, p.offsets, p.row_owner, p.row_target,
