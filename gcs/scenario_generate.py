@@ -128,7 +128,7 @@ def _value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
-        return repr(round(v, 9)) if isinstance(v, float) else str(v)
+        return repr(float(f"{v:.12g}")) if isinstance(v, float) else str(v)
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):

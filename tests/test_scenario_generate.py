@@ -57,3 +57,11 @@ def test_cli_prints_a_valid_file(tmp_path) -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert bad.returncode == 2 and "--agents" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_everything_but_agents_graph_and_world_is_the_default() -> None:
+    base = load_scenario(None)
+    gen = parse_scenario(generate_scenario_text(32, 2.0), "gen32")
+    for name in ("seed", "dt_s", "quad", "gains", "yaw_gains", "filter", "noise", "safety"):
+        assert getattr(gen, name) == getattr(base, name), name
+    assert gen.filter.freeze_rtol == base.filter.freeze_rtol > 0.0
