@@ -187,6 +187,8 @@ class FixedGain:
             self._gam_t = np.ascontiguousarray((ikc @ g).T)
             self._k_t = np.ascontiguousarray(k_gain.T)
             self._ct = np.ascontiguousarray(c.T)
+            # [Φᵀ; Γᵀ; Kᵀ]: one product of [x u y] a step (fewer calls at small N)
+            self._stacked = np.vstack([self._phi_t, self._gam_t, self._k_t])
         else:
             self._f = scipy.sparse.csr_array(f)
             self._g = scipy.sparse.csr_array(g)
@@ -215,7 +217,7 @@ class FixedGain:
         yt (3, rows of c), or, with ``rows``, only those rows of c (the columns of K for them)
         with yt (3, len(rows))."""
         if rows is None and self.dense and ut is not None:
-            return xt @ self._phi_t + ut @ self._gam_t + yt @ self._k_t
+            return np.concatenate((xt, ut, yt), axis=1) @ self._stacked
         xp = self.prior(xt, ut)
         if self.dense:
             ct, kt = (self._ct, self._k_t) if rows is None else (self._ct[:, rows], self._k_t[rows])

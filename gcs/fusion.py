@@ -15,12 +15,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from estimator.kalman import make_filter
 from estimator.network import NetworkModel, build_network
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario
-from mavwire.codec import to_wire_precision
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,33 @@ def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
     return x0
 
 
+@njit(cache=True)
+def _setpoints(x, lead, alpha):  # pragma: no cover - compiled
+    """Every vehicle's setpoint (N, 5, 3) and own estimated position and velocity (2, N, 3),
+    rounded to the wire's float32. Leaders: the plan, orders 0..4. Followers: Σ_j α_ij x̂_j
+    over the *estimated* leaders for orders 0..3, the planned leaders' snap for order 4.
+    x (3, 4, N) estimate, lead (3, 5, 3) plan, alpha (N − 3, 3). One compiled pass: the
+    numpy version spent most of its time in call overhead."""
+    n = x.shape[2]
+    ref = np.empty((n, 5, 3))
+    own = np.empty((2, n, 3))
+    for a in range(3):
+        for i in range(3):
+            for o in range(5):
+                ref[i, o, a] = np.float32(lead[a, o, i])
+        for f in range(n - 3):
+            w0, w1, w2 = alpha[f, 0], alpha[f, 1], alpha[f, 2]
+            for o in range(4):
+                ref[3 + f, o, a] = np.float32(w0 * x[a, o, 0] + w1 * x[a, o, 1] + w2 * x[a, o, 2])
+            ref[3 + f, 4, a] = np.float32(
+                w0 * lead[a, 4, 0] + w1 * lead[a, 4, 1] + w2 * lead[a, 4, 2]
+            )
+        for i in range(n):
+            own[0, i, a] = np.float32(x[a, 0, i])
+            own[1, i, a] = np.float32(x[a, 1, i])
+    return ref, own
+
+
 class FusionCenter:
     """Runs the network Kalman filter and produces setpoints; one instance per run."""
 
@@ -65,7 +92,6 @@ class FusionCenter:
         )
         self.h = np.asarray(scenario.formation.H)  # (N, 3)
         self.alpha = np.asarray(scenario.formation.alpha)  # (N-3, 3)
-        self._alpha_t = np.ascontiguousarray(self.alpha.T)
         self.n_agents = scenario.formation.n_agents
         self.n_orders = len(scenario.measured_orders)
         self.n_rows = scenario.graph.n_rows
@@ -104,21 +130,14 @@ class FusionCenter:
         t_s = k * self.scenario.dt_s
         x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
         lead = self.lead_all[k]
-        ref = np.empty((self.n_agents, 5, 3))
-        # leaders: the planned trajectory, orders 0..4
-        ref[:3] = lead.transpose(2, 1, 0)
-        # followers: Σ_j α_ij x̂_j for orders 0..3 from the estimated leaders; snap from the plan
-        ref[3:, :4, :] = (x[:, :, :3] @ self._alpha_t).transpose(2, 1, 0)
-        ref[3:, 4, :] = (lead[:, 4, :] @ self._alpha_t).T
+        ref, own = _setpoints(x, lead, self.alpha)
         self._lead_prev = lead
-        # (2, N, 3): every vehicle's own estimated position and velocity, C-contiguous per order
-        own = to_wire_precision(np.ascontiguousarray(x[:, :2, :].transpose(1, 2, 0)))
         return FusionOutput(
             step=k,
             t_s=t_s,
             estimate=x,
             p_diag=self.filter.p_diag,
-            ref=to_wire_precision(ref),
+            ref=ref,
             fb_pos_m=own[0],
             fb_vel_m_s=own[1],
             lead=lead,
