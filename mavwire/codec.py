@@ -783,3 +783,83 @@ def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> Globa
     vel = frames.ned_to_enu(np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) / 100.0)
     yaw = None if msg.hdg == 65535 else frames.yaw_ned_to_enu(np.radians(msg.hdg / 100.0))
     return GlobalPosition(_src(msg), msg.time_boot_ms * 1000, pos, vel, yaw)
+
+
+# --- a fusion-center step for the whole swarm at once ------------------------------------
+
+_NED = (1, 0, 2)  # ENU axis order of NED axes n, e, d (d is then negated)
+_FLIP = np.array([1.0, 1.0, -1.0])
+_LIMITS = np.array(ABSURD_LIMIT)[:, None]
+
+
+def encode_swarm_step(
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> list[list[Message]]:
+    """Per vehicle, the frames ``encode_setpoint(Setpoint(i, t_us, ref[k]))`` followed by
+    ``encode_state_estimate(StateEstimate(i, t_us, pos_m[k], vel_m_s[k], pos_var_m2[k],
+    vel_var_m2_s2[k]))`` give, equal field for field, for agent ids ``agent_ids`` (K of them),
+    ``ref`` (K, 5, 3), the rest (K, 3): every setpoint order commanded, yaw and yaw rate not.
+    The NED conversion and the checks run once over the arrays, not per vehicle and field."""
+    ref = np.asarray(ref, dtype=np.float64)
+    own = np.stack([pos_m, vel_m_s], axis=1).astype(np.float64)  # (K, 2, 3)
+    var = np.stack([pos_var_m2, vel_var_m2_s2], axis=1).astype(np.float64)
+    for what, a, lim in (("Setpoint", ref, _LIMITS), ("StateEstimate", own, _LIMITS[:2])):
+        bad = ~(np.abs(a) <= lim).all(axis=(1, 2))  # NaN fails too
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise EncodeError(
+                _limit_text(f"{what} of agent {agent_ids[k]}", a[k], range(len(a[k])))
+            )
+    if not ((var >= 0.0) & np.isfinite(var)).all():
+        raise EncodeError(f"StateEstimate variances must be finite and >= 0, got {var.tolist()}")
+    ref_ned = (ref[:, :, _NED] * _FLIP).tolist()
+    own_ned = (own[:, :, _NED] * _FLIP).tolist()
+    var_ned = var[:, :, _NED].tolist()  # a variance has no sign
+    ms = _time_ms(t_us)
+    ignore = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    hi_mask = _orders_to_mask((3, 4))
+    nan = float("nan")
+    out = []
+    for k, i in enumerate(agent_ids):
+        check_agent_id("agent id", i)
+        r = ref_ned[k]
+        (p, v), (pv, vv) = own_ned[k], var_ned[k]
+        pose_cov = [0.0] * 21
+        vel_cov = [0.0] * 21
+        for c, idx in enumerate(_COV_DIAG_XYZ):
+            pose_cov[idx] = pv[c]
+            vel_cov[idx] = vv[c]
+        for idx in _COV_DIAG_ROT:
+            pose_cov[idx] = nan
+            vel_cov[idx] = nan
+        out.append(
+            [
+                mav.MAVLink_set_position_target_local_ned_message(
+                    ms, i, 1, mav.MAV_FRAME_LOCAL_NED, ignore, *r[0], *r[1], *r[2], 0.0, 0.0
+                ),
+                mav.MAVLink_mqs_setpoint_higher_order_message(t_us, i, 1, hi_mask, r[3], r[4]),
+                mav.MAVLink_odometry_message(
+                    t_us,
+                    mav.MAV_FRAME_LOCAL_NED,
+                    mav.MAV_FRAME_LOCAL_NED,
+                    *p,
+                    [nan, 0.0, 0.0, 0.0],
+                    *v,
+                    nan,
+                    nan,
+                    nan,
+                    pose_cov,
+                    vel_cov,
+                    0,
+                    mav.MAV_ESTIMATOR_TYPE_MOCAP,
+                    0,
+                ),
+            ]
+        )
+    return out

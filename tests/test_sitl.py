@@ -96,7 +96,7 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path):
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
     def kill_a_vehicle() -> None:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
             kids = sorted(set(_children_of(os.getpid())) - before)
             if len(kids) == scenario.n_agents + 1:
@@ -147,11 +147,14 @@ def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
     before = set(_children_of(os.getpid()))
 
     def kill_agent_8() -> None:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
             kids = sorted(set(_children_of(os.getpid())) - before)
             if len(kids) == scenario.n_agents + 1:
-                time.sleep(14.0)  # start-up takes several seconds: kill mid-flight
+                # kill mid-flight: start-up (imports, numba) takes seconds, more on a loaded
+                # machine, and a lockstep step costs vehicle 8 at least two sleeps in select
+                while _voluntary_switches(kids[-1]) < 1500 and time.monotonic() < deadline:
+                    time.sleep(0.1)
                 os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle 8
                 return
             time.sleep(0.1)
@@ -172,3 +175,15 @@ def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
     assert np.linalg.norm(est - truth, axis=1).max() < 1.0
     time.sleep(0.2)
     assert set(_children_of(os.getpid())) <= before
+
+
+def _voluntary_switches(pid: int) -> int:
+    """How often `pid` slept (voluntary context switches), from /proc; 0 once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("voluntary_ctxt_switches:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0

@@ -30,7 +30,7 @@ from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import SafetyMonitor, certificate_margin_m, reference_min_distance_m
 from gcs.scenario import Scenario
 from mavwire import codec
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Setpoint, StateEstimate, Tick
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
@@ -254,26 +254,20 @@ class FusionCenterProcess:
         appends MQS_TICK(k+1) and skips lost vehicles. Real time appends MQS_TICK(clock_step)
         (the step just filtered), so that a vehicle whose clock lags can catch up."""
         t_us = k * self.dt_us
-        for i, ls in self.links.items():
-            if tick and ls.lost_at_step is not None:
-                continue
-            a = i - 1
-            frames = codec.encode_setpoint(Setpoint(i, t_us, out.ref[a]))
-            frames.append(
-                codec.encode_state_estimate(
-                    StateEstimate(
-                        i,
-                        t_us,
-                        out.fb_pos_m[a],
-                        out.fb_vel_m_s[a],
-                        out.p_diag[:, 0, a],
-                        out.p_diag[:, 1, a],
-                    )
-                )
-            )
+        ids = [
+            i
+            for i, ls in self.links.items()
+            if ((ls.lost_at_step is None) if tick else (self.link.address_of(i) is not None))
+        ]
+        a = [i - 1 for i in ids]
+        p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
+        bundles = codec.encode_swarm_step(
+            t_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0], p_diag[:, 1]
+        )
+        for i, frames in zip(ids, bundles, strict=True):
             if tick:
                 self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
-            elif self.link.address_of(i) is not None:
+            else:
                 if clock_step is not None:
                     beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
                     frames.append(codec.encode_tick(beacon))
