@@ -1,12 +1,14 @@
 """Multi-process SITL throughput on loopback: steps/s, × real time, frames/s through the fusion
-center, per-step latency percentiles and CPU per process.
+center, per-step latency percentiles and CPU per process (ms per step, mid-flight).
 
 Baseline (same process, same scenario): the in-process engine (`gcs.engine.run_mission`);
-the "× engine" column is SITL wall time over the engine's. Rows: lockstep at N = 8 (the
-default swarm, a short straight path), and real time at speed-up 5 for N = 8 and for a
-4-vehicle swarm (3 leaders + 1 follower). N = 32 is not run: the embedded scenario's formation
-holds 8 agents, and a 32-agent one (its reference configuration and graph) is a scenario of
-its own. Run: ``.venv/bin/python bench/bench_sitl.py [--T SECONDS]``.
+the "× engine" column is SITL wall time over the engine's. Default rows: lockstep at N = 8
+(the default swarm), real time at speed-up 5 for N = 8 and for 4 vehicles (3 leaders + 1
+follower); other sizes are lattice swarms from `mqs scenario generate --agents N`. Every
+case flies a short straight path (no obstacles, goal 30 m east): a step's cost does not depend
+on the path. Signed like `mqs run` (``--no-signing`` to compare). To compare against another
+checkout, run this script from each (the children import from the working directory). Run:
+``.venv/bin/python bench/bench_sitl.py [--T S] [--cases lockstep:8,lockstep:32] [--repeat 3]``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from engine_scenarios import edited_default  # noqa: E402
 from gcs.engine import run_mission  # noqa: E402
 from gcs.planning.plan import plan_for_time, plan_path  # noqa: E402
 from gcs.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
+from gcs.scenario_generate import generate_scenario_text  # noqa: E402
 from gcs.sitl.launcher import launch_sitl  # noqa: E402
 from mavwire.signing import SigningKey  # noqa: E402
 
@@ -33,11 +36,27 @@ TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 SIGNING_KEY: SigningKey | None = None  # set in main()
 
 
+def shortened(text: str) -> str:
+    """A scenario's text with its obstacles dropped and its goal 30 m east of its start: the
+    throughput of a step does not depend on the path, and a short mission keeps runs short."""
+    if "[[obstacles]]" in text:
+        text = text[: text.index("[[obstacles]]")] + text[text.index("[tstar]") :]
+    start = re.search(r"(?m)^start_m = \[([^\]]*)\]", text)
+    x, y, z = (float(v) for v in start.group(1).split(","))
+    return re.sub(r"(?m)^goal_m = .*$", f"goal_m = [{x + 30.0}, {y}, {z}]", text)
+
+
 def scenario(n: int) -> Scenario:
-    text = edited_default()
-    if n == 4:
+    """N = 8: the default swarm; N = 4: its leaders and agent 4; else a generated lattice
+    swarm (`mqs scenario generate --agents N`). All on a short straight path."""
+    if n == 8:
+        text = edited_default()
+    elif n == 4:
+        text = edited_default()
         a, b = text.index("[[agents]]\nid = 5"), text.index("# Who measures whom")
         text = text[:a] + text[b:]
+    else:
+        text = shortened(generate_scenario_text(n))
     return parse_scenario(text, f"<{n} vehicles>")
 
 
@@ -141,7 +160,7 @@ def parse_case(text: str) -> tuple[int, str, float]:
     if parts[0] == "realtime" and len(parts) == 3:
         return int(parts[1]), "realtime", float(parts[2])
     raise argparse.ArgumentTypeError(
-        f"case {text!r}; valid: lockstep:N or realtime:N:SPEEDUP (N = 4 or 8, or --scenario's)"
+        f"case {text!r}; valid: lockstep:N or realtime:N:SPEEDUP (N = 4, 8 or a lattice size)"
     )
 
 
@@ -156,7 +175,7 @@ def main() -> None:
         help="comma-separated lockstep:N / realtime:N:SPEEDUP (default "
         "lockstep:8,realtime:8:5,realtime:4:5)",
     )
-    ap.add_argument("--scenario", type=Path, help="a scenario file (its N) instead of 4 / 8")
+    ap.add_argument("--scenario", type=Path, help="fly this scenario file (its N) in every case")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each case (default 1)")
     ap.add_argument("--no-signing", action="store_true", help="unsigned frames (default signed)")
     args = ap.parse_args()

@@ -15,6 +15,7 @@ import numpy as np
 
 from mavwire import codec
 from mavwire.domain import (
+    FlightMode,
     LeaderMeasurement,
     RelativeMeasurement,
     Setpoint,
@@ -64,7 +65,7 @@ def main() -> None:
         estimate = StateEstimate(4, 10_000, *rng.normal(size=(2, 3)), np.ones(3), np.ones(3))
         truth = Truth(4, 10_000, rng.normal(size=(4, 3)))
         tick = Tick(1, 10_000, 10_000)
-        status = VehicleStatus(4, True, 1)
+        status = VehicleStatus(4, True, FlightMode.GUIDED)
 
         cases: list[tuple[str, Callable[[], list]]] = [
             (

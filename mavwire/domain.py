@@ -239,10 +239,11 @@ class TickAck:
 
 
 class FlightMode(enum.IntEnum):
-    """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE)."""
+    """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED
+    numbers, which is how MAVProxy and other stations name a quadrotor's custom modes)."""
 
-    HOLD = 0
-    GUIDED = 1
+    HOLD = 5
+    GUIDED = 4
 
 
 @dataclass(frozen=True)

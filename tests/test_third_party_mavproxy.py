@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common
 
 from gcs.sitl.launcher import free_udp_ports
@@ -27,7 +28,7 @@ pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not instal
 
 SYSID = 4
 SPEEDUP = 5.0
-CUSTOM_GUIDED = 1  # MQS_CUSTOM_MODE
+CUSTOM_GUIDED = 4  # MQS_CUSTOM_MODE (ArduCopter's GUIDED number)
 
 DRIVER = '''
 """Feed MAVProxy commands from a file, one per line, as if typed at its prompt."""
@@ -130,16 +131,21 @@ def test_mavproxy_switches_to_guided_arms_takes_off_and_flies_to_a_position(flig
     say, w, procs = flight
     w.until(lambda m: m.get_type() == "HEARTBEAT", 40.0, "the vehicle's HEARTBEAT via MAVProxy")
     time.sleep(1.0)  # let MAVProxy pick its target from the heartbeat
-    # MAVProxy maps mode names with ArduCopter's table for a quadrotor, where GUIDED is 4; the
-    # mqs dialect's GUIDED is custom mode 1, so it is given by number
-    say("mode 1")
+    hb = w.until(lambda m: m.get_type() == "HEARTBEAT", 5.0, "a HEARTBEAT")
+    # MAVProxy names a quadrotor's custom modes with ArduCopter's table (pymavlink's
+    # mode_mapping_bynumber), whatever its autopilot: the mqs modes use those numbers
+    assert mavutil.mode_string_v10(hb) == "LOITER"  # HOLD, landed and disarmed
+    say("mode guided")
     ack = w.until(
         lambda m: m.get_type() == "COMMAND_ACK" and m.command == common.MAV_CMD_DO_SET_MODE,
         10.0,
         "DO_SET_MODE ack",
     )
     assert ack.result == common.MAV_RESULT_ACCEPTED
-    w.until(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == CUSTOM_GUIDED, 5.0, "GUIDED")
+    hb = w.until(
+        lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == CUSTOM_GUIDED, 5.0, "GUIDED"
+    )
+    assert mavutil.mode_string_v10(hb) == "GUIDED"
     say("arm throttle")
     ack = w.until(
         lambda m: (

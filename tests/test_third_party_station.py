@@ -23,7 +23,7 @@ from mavwire.signing import SigningKey
 
 SYSID = 3
 SPEEDUP = 5.0
-CUSTOM_HOLD, CUSTOM_GUIDED = 0, 1  # MQS_CUSTOM_MODE
+CUSTOM_HOLD, CUSTOM_GUIDED = 5, 4  # MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED numbers
 
 
 class Station:

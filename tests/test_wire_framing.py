@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from mavwire import codec
 from mavwire.domain import (
+    FlightMode,
     LeaderMeasurement,
     RelativeMeasurement,
     Setpoint,
@@ -38,7 +39,7 @@ def sample_messages() -> list[mav.MAVLink_message]:
         codec.encode_truth(Truth(3, 40_000, d[:4])),
         codec.encode_tick(Tick(7, 70_000, 10_000, 3)),
         codec.encode_tick_ack(TickAck(3, 7, 70_000)),
-        codec.encode_heartbeat(VehicleStatus(6, True, 1)),
+        codec.encode_heartbeat(VehicleStatus(6, True, FlightMode.GUIDED)),
         mav.MAVLink_actuator_output_status_message(5, 0b1111, [1.0, 2.0, 3.0, 4.0] + [0.0] * 28),
         mav.MAVLink_statustext_message(4, b"hold position", 0, 0),
         mav.MAVLink_command_ack_message(400, 0, 0, 0, 0, 0),  # payload all zeros

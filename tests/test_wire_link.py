@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavwire import codec
-from mavwire.domain import RelativeMeasurement, Tick, VehicleStatus
+from mavwire.domain import FlightMode, RelativeMeasurement, Tick, VehicleStatus
 from mavwire.endpoint import UdpEndpoint
 from mavwire.errors import SigningKeyError, WireError
 from mavwire.generated import mqs as mav
@@ -30,7 +30,7 @@ def sockets() -> Iterator[tuple[UdpEndpoint, UdpEndpoint]]:
 
 def frames_of(n: int = 3) -> list[mav.MAVLink_message]:
     rel = RelativeMeasurement(4, 1, 10_000, (0, 1), np.ones((2, 3)))
-    msgs = [codec.encode_heartbeat(VehicleStatus(4, True, 1))]
+    msgs = [codec.encode_heartbeat(VehicleStatus(4, True, FlightMode.GUIDED))]
     msgs += [codec.encode_relative_measurement(rel) for _ in range(n - 1)]
     return msgs
 
@@ -74,7 +74,9 @@ def test_unsigned_and_wrongly_signed_frames_are_dropped_and_counted(sockets) -> 
     # MAVLink 1 frames cannot be signed: unsigned as well
     v1 = mav.MAVLink(None, 4, 1)
     v1.WIRE_PROTOCOL_VERSION = "1.0"
-    hb = codec.encode_heartbeat(VehicleStatus(4, False, 0)).pack(v1, force_mavlink1=True)
+    hb = codec.encode_heartbeat(VehicleStatus(4, False, FlightMode.HOLD)).pack(
+        v1, force_mavlink1=True
+    )
     assert hb[0] == mav.PROTOCOL_MARKER_V1
     assert rx.parse_datagram(hb, FAR) == []
     assert rx.stats(FAR).unsigned == 4

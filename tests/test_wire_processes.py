@@ -16,7 +16,7 @@ CHILD = textwrap.dedent(
     """
     import sys
     from mavwire import codec
-    from mavwire.domain import Tick, TickAck, VehicleStatus
+    from mavwire.domain import FlightMode, Tick, TickAck, VehicleStatus
     from mavwire.endpoint import UdpEndpoint
     from mavwire.inbox import decode_inbound
     from mavwire.link import Link
@@ -25,7 +25,7 @@ CHILD = textwrap.dedent(
     fc = ("127.0.0.1", int(sys.argv[1]))
     with UdpEndpoint() as ep:
         link = Link(ep, 3, 1, SigningKey.from_env())
-        link.send([codec.encode_heartbeat(VehicleStatus(3, False, 0))], fc)
+        link.send([codec.encode_heartbeat(VehicleStatus(3, False, FlightMode.HOLD))], fc)
         for _ in range(100):
             if link.wait(0.05):
                 ticks = decode_inbound(link.receive()).of_type(Tick)

@@ -377,12 +377,12 @@ enums["MQS_ORDER_FLAGS"][17] = EnumEntry("MQS_ORDER_FLAGS_ENUM_END", """""")
 # MQS_CUSTOM_MODE
 enums["MQS_CUSTOM_MODE"] = Enum()
 enums["MQS_CUSTOM_MODE"].bitmask = False
-MQS_CUSTOM_MODE_HOLD = 0
-enums["MQS_CUSTOM_MODE"][0] = EnumEntry("MQS_CUSTOM_MODE_HOLD", """Hold the current position; setpoints are ignored.""")
-MQS_CUSTOM_MODE_GUIDED = 1
-enums["MQS_CUSTOM_MODE"][1] = EnumEntry("MQS_CUSTOM_MODE_GUIDED", """Track SET_POSITION_TARGET_LOCAL_NED setpoints (from the fusion center or any ground station).""")
-MQS_CUSTOM_MODE_ENUM_END = 2
-enums["MQS_CUSTOM_MODE"][2] = EnumEntry("MQS_CUSTOM_MODE_ENUM_END", """""")
+MQS_CUSTOM_MODE_GUIDED = 4
+enums["MQS_CUSTOM_MODE"][4] = EnumEntry("MQS_CUSTOM_MODE_GUIDED", """Track SET_POSITION_TARGET_LOCAL_NED setpoints (from the fusion center or any ground station).""")
+MQS_CUSTOM_MODE_HOLD = 5
+enums["MQS_CUSTOM_MODE"][5] = EnumEntry("MQS_CUSTOM_MODE_HOLD", """Hold the current position; setpoints are ignored.""")
+MQS_CUSTOM_MODE_ENUM_END = 6
+enums["MQS_CUSTOM_MODE"][6] = EnumEntry("MQS_CUSTOM_MODE_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
