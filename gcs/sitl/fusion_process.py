@@ -183,7 +183,11 @@ class FusionCenterProcess:
     # --- the lockstep loop -----------------------------------------------------------------
 
     def wait_for_vehicles(self) -> None:
-        """Block until every vehicle's HEARTBEAT arrived (their addresses are then known)."""
+        """Block until every vehicle's HEARTBEAT arrived (their addresses are then known).
+
+        Gives up once no new vehicle announced itself for ``connect_timeout_s``: a large swarm
+        on a loaded machine takes minutes to start (each vehicle loads its compiled kernels
+        before it announces itself), but it keeps making progress; a missing one does not."""
         deadline = time.monotonic() + self.connect_timeout_s
         heard: set[int] = set()
         while heard != set(self.links):
@@ -191,13 +195,16 @@ class FusionCenterProcess:
             if left <= 0:
                 missing = sorted(set(self.links) - heard)
                 raise MqsError(
-                    f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s"
+                    f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s "
+                    f"of the last one that did ({len(heard)} of {self.n} did)"
                 )
             self.link.wait(min(left, 0.1))
             frames = self.link.receive()
             self.note_heard(frames)
             for inbound in frames:
                 if inbound.msg.get_type() == "HEARTBEAT" and inbound.sysid in self.links:
+                    if inbound.sysid not in heard:
+                        deadline = time.monotonic() + self.connect_timeout_s
                     heard.add(inbound.sysid)
 
     def note_heard(self, frames) -> None:
