@@ -25,6 +25,7 @@ from mavwire.domain import (
     VehicleStatus,
 )
 from mavwire.endpoint import UdpEndpoint
+from mavwire.framing import pack_frame, parse_frames
 from mavwire.generated import mqs as mav
 from mavwire.link import Link
 from mavwire.signing import SigningKey
@@ -157,6 +158,60 @@ def main() -> None:
             f"{len(vehicle.pack(bundle)):6d} {rt:8.2f} {rt / base_encode:7.1f}"
         )
         assert fc.stats().dropped == 0, fc.stats()
+        framing_vs_pymavlink(key)
+
+
+def framing_vs_pymavlink(key: SigningKey, rounds: int = 7, n: int = 300) -> None:
+    """mavwire.framing against pymavlink's own pack / parse_buffer on the same signed frames
+    (an FC -> vehicle bundle), timed in alternating batches so that load affects both alike."""
+    rng = np.random.default_rng(1)
+    frames = codec.encode_setpoint(Setpoint(4, 10_000, rng.normal(size=(5, 3)))) + [
+        codec.encode_state_estimate(
+            StateEstimate(4, 10_000, *rng.normal(size=(2, 3)), np.ones(3), np.ones(3))
+        ),
+        codec.encode_tick(Tick(1, 10_000, 10_000, 4)),
+    ]
+
+    def signer() -> mav.MAVLink:
+        m = mav.MAVLink(None, 250, 190)
+        m.signing.secret_key, m.signing.sign_outgoing = key.secret, True
+        m.signing.timestamp = 10**12
+        return m
+
+    def receiver() -> mav.MAVLink:
+        m = mav.MAVLink(None, 4, 1)
+        m.robust_parsing = True
+        m.signing.secret_key, m.signing.timestamp = key.secret, 10**12
+        return m
+
+    ref_tx, our_tx = signer(), signer()
+    datagrams = [b"".join(f.pack(ref_tx) for f in frames) for _ in range(2 * rounds * n)]
+    it = iter(datagrams)
+    ref_rx, our_rx = receiver(), receiver()
+    t = {"pack_ref": 0.0, "pack_ours": 0.0, "parse_ref": 0.0, "parse_ours": 0.0}
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            b"".join(f.pack(ref_tx) for f in frames)
+        t1 = time.perf_counter()
+        for _ in range(n):
+            b"".join(pack_frame(f, 0, 250, 190, our_tx.signing) for f in frames)
+        t2 = time.perf_counter()
+        for _ in range(n):
+            ref_rx.parse_buffer(next(it))
+        t3 = time.perf_counter()
+        for _ in range(n):
+            parse_frames(our_rx, next(it))
+        t4 = time.perf_counter()
+        for k, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+            t[k] += dt
+    per = {k: 1e6 * v / (rounds * n) for k, v in t.items()}
+    print(
+        f"framing, FC -> vehicle bundle ({len(frames)} signed frames): pack {per['pack_ours']:.1f}"
+        f" us vs pymavlink {per['pack_ref']:.1f} us ({per['pack_ref'] / per['pack_ours']:.1f}x);"
+        f" parse {per['parse_ours']:.1f} us vs parse_buffer {per['parse_ref']:.1f} us"
+        f" ({per['parse_ref'] / per['parse_ours']:.1f}x)"
+    )
 
 
 if __name__ == "__main__":
