@@ -164,17 +164,13 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.sitl.launcher import launch_sitl
     from mavwire.signing import SigningKey
 
-    if args.view or args.serve:
-        raise MqsError(
-            "--view/--serve stream the in-process engine live: add --engine fast (same models "
-            "and numbers), or save the SITL run with --rrd FILE / open its log with mqs view LOG"
-        )
+    live = bool(args.view or args.serve)  # the fusion-center process streams the run
     if args.noise_free:
         raise MqsError(
             "--noise-free is for the in-process engine: add --engine fast, or set the "
             "[sensing] sigmas to 0 in the scenario for the SITL"
         )
-    if args.rrd and args.no_log:
+    if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd and not args.rrd.endswith(".rrd"):
         raise MqsError(f"--rrd {args.rrd!r} must end in .rrd")
@@ -206,6 +202,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         log_path=log_path,
         progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
+        fc_args=_live_view_args(args) if live else (),
     )
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
@@ -218,7 +215,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print("vehicles lost: " + (", ".join(lost) if lost else "none"))
         if log is not None:
             print(f"log: {log}")
-    if args.rrd:
+    if args.rrd and not live:
         from gcs.viz.from_log import inputs_from_log
         from gcs.viz.rerun_view import save_recording
 
@@ -226,6 +223,13 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"Rerun recording: {args.rrd}")
     return 0 if run["feasible"] else 1
+
+
+def _live_view_args(args: argparse.Namespace) -> list[str]:
+    """`mqs gcs` options for the live view of `mqs run --view/--serve [--rrd F]`."""
+    out = ["--view" if args.view else "--serve", "--grpc-port", str(args.grpc_port)]
+    out += [] if args.web_port is None else ["--web-port", str(args.web_port)]
+    return out + ([] if args.rrd is None else ["--rrd", str(args.rrd)])
 
 
 def scenario_stem(sc: Scenario) -> str:

@@ -133,20 +133,11 @@ class EngineLogObserver:
         log.desired(k, t_ns, data.desired, data.fusion.ref)
         if self.log_truth:
             self._truth(k, t_ns, data)
-            pos = data.truth[:, 0, :]
-            diff = pos[:, None, :] - pos[None, :, :]
-            dist = np.sqrt((diff**2).sum(axis=2))
-            np.fill_diagonal(dist, np.inf)
-            log.safety_step(
-                k,
-                t_ns,
-                np.linalg.norm(pos - data.desired, axis=1),
-                float(dist.min()),
-                data.rotor_speed_rad_s.max(axis=1),
-            )
 
     def _truth(self, k: int, t_ns: int, data: StepData) -> None:
-        self.log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s, data.state[:, EULER])
+        self.log.swarm_step(
+            k, t_ns, data.truth, data.desired, data.rotor_speed_rad_s, data.state[:, EULER]
+        )
 
     def finish(self, result: object = None) -> None:
         """Close the log with the run's result (the engine's `RunResult`)."""

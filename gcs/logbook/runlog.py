@@ -188,6 +188,14 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
             raise LogError(f"unknown run-log record {op!r}")
 
 
+def min_separation_m(pos_m: np.ndarray) -> float:
+    """Smallest distance between two of the agents at positions pos_m (N, 3), m."""
+    diff = pos_m[:, None, :] - pos_m[None, :, :]
+    dist = np.sqrt((diff**2).sum(axis=2))
+    np.fill_diagonal(dist, np.inf)
+    return float(dist.min())
+
+
 def frame_sysid(data: bytes) -> int:
     """Sender system id of a datagram's first frame (MAVLink 2 or 1), 0 if there is none."""
     if len(data) >= 6 and data[0] == 0xFD:
@@ -427,6 +435,28 @@ class RunLog:
             "max_rotor_speed_rad_s": max_rotor_speed_rad_s,
         }
         self._arrays(_SAFETY, step, t_sim_ns, named)
+
+    def swarm_step(
+        self,
+        step: int,
+        t_sim_ns: int,
+        derivs: np.ndarray,
+        desired_m: np.ndarray,
+        rotor_speed_rad_s: np.ndarray,
+        euler_rad: np.ndarray | None = None,
+    ) -> None:
+        """A step's truth (`truth`) and the safety metrics that follow from it (`safety_step`):
+        ‖r_i − r_i,d‖ against the planned desired positions (N, 3), the smallest pairwise
+        distance, each agent's fastest rotor. Both engines log a step's evaluation through it."""
+        pos = derivs[:, 0, :]
+        self.truth(step, t_sim_ns, derivs, rotor_speed_rad_s, euler_rad)
+        self.safety_step(
+            step,
+            t_sim_ns,
+            np.linalg.norm(pos - desired_m, axis=1),
+            min_separation_m(pos),
+            np.asarray(rotor_speed_rad_s).max(axis=1),
+        )
 
     def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
         """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record

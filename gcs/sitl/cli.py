@@ -226,20 +226,27 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
 
 
 def _close_log(log, run, dt_ns: int) -> None:
-    """Truth and rotor speeds from the evaluation port, link counters, the result; close."""
-    rotor = run.result.series.rotor_speed_rad_s
-    for k in range(len(run.truth)):
-        if np.isfinite(run.truth[k]).all():
-            log.truth(k, k * dt_ns, run.truth[k], rotor[k])
+    """Link counters and the result; close (truth and safety went in step by step)."""
     t_end = (len(run.truth) - 1) * dt_ns
     log.link_stats(t_end, {int(i): r.get("rejected", {}) for i, r in run.link_report.items()})
     log.close(run.result)
+
+
+def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
+    """The fusion center's live Rerun view: `--view`/`--serve` (saving to `--rrd` too), or
+    `--rrd` alone (a file written as the run flies); None without them."""
+    if not (args.view or args.serve or args.rrd):
+        return None
+    from gcs.viz.cli import live_view_from_args
+
+    return live_view_from_args(args, sc, plan, traj, file_only=True)
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
+    from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
 
     sc = load_scenario(args.scenario)
@@ -251,6 +258,16 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     log = _open_log(args, sc, key, plan, traj) if args.log else None
     dt_ns = int(round(sc.dt_s * 1e9))
     holder: dict = {}
+    view = _live_view(args, sc, plan, traj)
+    sinks = [] if log is None else [log_sink(log, dt_ns)]
+    sinks += [] if view is None else [view_sink(view)]
+    feed = EvaluationFeed(sinks)
+
+    def step_observer(k: int, out) -> None:
+        if log is not None:
+            log.estimate(k, k * dt_ns, out.estimate, out.p_diag)
+        feed.on_step(k, out)
+
     fc = FusionCenterProcess(
         sc,
         traj,
@@ -265,21 +282,22 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         observer=None
         if log is None
         else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
-        step_observer=None
-        if log is None
-        else (lambda k, out: log.estimate(k, k * dt_ns, out.estimate, out.p_diag)),
+        step_observer=step_observer if sinks else None,
     )
-    holder["fc"] = fc
+    holder["fc"] = feed.process = fc
     try:
         if not args.quiet:
             print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
         run = fc.run()
+        feed.finish()
     except BaseException as exc:
         if log is not None:
             log.close(status="aborted", error=f"{type(exc).__name__}: {exc}")
         raise
     finally:
         fc.close()
+        if view is not None:
+            view.close()
     if log is not None:
         _close_log(log, run, dt_ns)
     summary = {
@@ -345,6 +363,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
     g.add_argument("--log", metavar="FILE.mcap", help="write the run's MCAP log (a new file)")
     g.add_argument("--quiet", action="store_true", help="print nothing")
+    from gcs.viz.cli import add_view_args
+
+    add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process
     add_clock_args(g)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,6 +118,7 @@ def launch_sitl(
     log_path: Path | None = None,
     keep_going: bool = False,
     loss_timeout_s: float | None = None,
+    fc_args: Sequence[str] = (),
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
@@ -125,6 +126,7 @@ def launch_sitl(
     keep_going: a vehicle that dies does not stop the run; the fusion center marks it lost
       after `loss_timeout_s` of silence and flies on with the others, whose followers measure
       the in-neighbours still alive (the summary's `links` say who was lost and when).
+    fc_args: more `mqs gcs` options, e.g. `--serve` for a live Rerun view of the run.
     """
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
@@ -153,6 +155,7 @@ def launch_sitl(
             fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
         if log_path is not None:
             fc_cmd += ["--log", str(log_path)]
+        fc_cmd += list(fc_args)
         procs: list[tuple[str, subprocess.Popen]] = []
         old_int = signal.getsignal(signal.SIGINT)
         try:

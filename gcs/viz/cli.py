@@ -89,12 +89,22 @@ def certificate_series(
 
 
 def live_view_from_args(
-    args: argparse.Namespace, scenario: Any, plan: Any, trajectory: LeaderTrajectory
+    args: argparse.Namespace,
+    scenario: Any,
+    plan: Any,
+    trajectory: LeaderTrajectory,
+    *,
+    file_only: bool = False,
 ) -> LiveView | None:
-    """A `LiveView` for `--view` / `--serve` (saving to `--rrd` too), or None without them."""
+    """A `LiveView` for `--view` / `--serve` (saving to `--rrd` too), or None without them;
+    with `file_only`, `--rrd` alone streams the run to that file as it flies."""
     mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
+    if mode is None and file_only and args.rrd:
+        mode = LiveMode.FILE
     if mode is None:
         return None
+    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
+        raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
     rec, uri = open_live_stream(
         mode,
         rrd_path=args.rrd,

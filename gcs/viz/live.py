@@ -139,24 +139,51 @@ class LiveView:
         log_static_scene(recording, scene, leader_paths_m=leader_paths_m, options=self.options)
 
     def on_step(self, data: StepData) -> None:
+        """A step of the in-process engine (a `RunObserver`)."""
+        self.add(
+            step=data.step,
+            t_s=data.t_s,
+            pos_true_m=data.state[:, :3],
+            desired_m=data.desired,
+            pos_est_m=data.fusion.estimate[:, 0, :].T,
+            rotor_speed_rad_s=data.rotor_speed_rad_s,
+            euler_rad=data.state[:, EULER],
+            pos_var_m2=data.fusion.p_diag[:, 0, :].T,
+        )
+
+    def add(
+        self,
+        *,
+        step: int,
+        t_s: float,
+        pos_true_m: np.ndarray,
+        desired_m: np.ndarray,
+        pos_est_m: np.ndarray,
+        rotor_speed_rad_s: np.ndarray,
+        euler_rad: np.ndarray,
+        pos_var_m2: np.ndarray,
+    ) -> None:
+        """One step from any source (the SITL's evaluation feed): positions (N, 3) ENU m,
+        rotor speeds (N, 4) rad/s, φ θ ψ (N, 3) rad (NaN: unknown), the estimate's position
+        variances (N, 3) m²."""
         if self.closed:
             raise VizError("LiveView is closed; it cannot take more steps")
         if self._fill == 0:
-            self._step0 = data.step
-        elif data.step != self._step0 + self._fill:
+            self._step0 = step
+        elif step != self._step0 + self._fill:
             raise VizError(
-                f"LiveView expected step {self._step0 + self._fill}, got {data.step} "
+                f"LiveView expected step {self._step0 + self._fill}, got {step} "
                 "(steps must arrive in order, one at a time)"
             )
         # Copies only: every derived quantity is computed per block in flush().
         r, b = self._fill, self._buf
-        b.t_s[r] = data.t_s
-        b.pos_true_m[r] = data.state[:, :3]
-        b.pos_desired_m[r] = data.desired
-        b.pos_est_m[r] = data.fusion.estimate[:, 0, :].T
-        b.rotor_speed_rad_s[r] = data.rotor_speed_rad_s
-        b.euler_rad[r] = data.state[:, EULER]
-        self._var[r] = data.fusion.p_diag[:, 0, :].T
+        b.t_s[r] = t_s
+        b.pos_true_m[r] = pos_true_m
+        b.pos_desired_m[r] = desired_m
+        b.pos_est_m[r] = pos_est_m
+        b.rotor_speed_rad_s[r] = rotor_speed_rad_s
+        b.euler_rad[r] = euler_rad
+        self._var[r] = pos_var_m2
         self._fill += 1
         self.steps_seen += 1
         if (
