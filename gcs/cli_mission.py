@@ -202,7 +202,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         log_path=log_path,
         progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
-        fc_args=_live_view_args(args) if live else (),
+        fc_args=(_live_view_args(args) if live else []) + ["--decoded-log"] * args.decoded_log,
     )
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
@@ -335,7 +335,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument(
         "--decoded-log",
         action="store_true",
-        help="fast engine: also log every frame decoded as JSON (for Foxglove plots; slower)",
+        help="also log every frame decoded as JSON (for Foxglove plots; larger, slower)",
     )
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument(

@@ -315,67 +315,149 @@ class _BlockDecoder:
         size = self.size[msgid]
         return payload + bytes(size - len(payload)) if len(payload) <= size else None
 
-    def _frames(self, datagrams: list[bytes], lead: list, rel: list) -> int | None:
-        """Collect one step's measurement payloads (sender, bytes); None: the exact path."""
+    def _datagram(self, data: bytes, lead: list, rel: list) -> int | None:
+        """One datagram's measurement payloads (sender, bytes) and frame count; None: the
+        exact path. The general case; `_group` takes many datagrams of one layout at once."""
         lpn_id, hi_id, rel_id = self._LPN.id, self._HI.id, self._REL.id
-        n_frames = 0
-        for data in datagrams:
-            cuts = _cut_frames(data)
-            if cuts is None:
-                return None
-            n_frames += len(cuts)
-            j, n = 0, len(cuts)
-            while j < n:
-                start, end, msgid = cuts[j]
-                if msgid == lpn_id:
-                    if j + 1 >= n or cuts[j + 1][2] != hi_id:
-                        return None
-                    h_start, h_end, _ = cuts[j + 1]
-                    src = data[start + 5]
-                    if data[h_start + 5] != src or data[h_start + 6] != data[start + 6]:
-                        return None
-                    a = self._payload(data, start, end, lpn_id)
-                    b = self._payload(data, h_start, h_end, hi_id) if a is not None else None
-                    if b is None or not 1 <= src <= 3:
-                        return None
-                    lead.append((src, a, b))
-                    j += 2
-                    continue
-                if msgid == rel_id:
-                    r = self._payload(data, start, end, rel_id)
-                    if r is None:
-                        return None
-                    rel.append((data[start + 5], r))
-                elif msgid == hi_id:  # a companion without its LOCAL_POSITION_NED
+        cuts = _cut_frames(data)
+        if cuts is None:
+            return None
+        j, n = 0, len(cuts)
+        while j < n:
+            start, end, msgid = cuts[j]
+            if msgid == lpn_id:
+                if j + 1 >= n or cuts[j + 1][2] != hi_id:
                     return None
-                j += 1
-        return n_frames
+                h_start, h_end, _ = cuts[j + 1]
+                src = data[start + 5]
+                if data[h_start + 5] != src or data[h_start + 6] != data[start + 6]:
+                    return None
+                a = self._payload(data, start, end, lpn_id)
+                b = self._payload(data, h_start, h_end, hi_id) if a is not None else None
+                if b is None or not 1 <= src <= 3:
+                    return None
+                lead.append((src, a, b))
+                j += 2
+                continue
+            if msgid == rel_id:
+                r = self._payload(data, start, end, rel_id)
+                if r is None:
+                    return None
+                rel.append((data[start + 5], r))
+            elif msgid == hi_id:  # a companion without its LOCAL_POSITION_NED
+                return None
+            j += 1
+        return n
+
+    def _records(self, rows: np.ndarray, start: int, crc_at: int, msgid: int) -> np.ndarray:
+        """The payloads of one frame position of a group (G, L) as records (G,), zero-padded
+        to the message's full size as MAVLink 2 truncation requires."""
+        raw = np.zeros((len(rows), self.size[msgid]), dtype=np.uint8)
+        raw[:, : crc_at - start - 10] = rows[:, start + 10 : crc_at]
+        return raw.view(self.dtypes[msgid]).reshape(len(rows))
+
+    def _group(self, datas: list[bytes], idx: np.ndarray, exact: np.ndarray, parts: dict) -> list:
+        """Datagrams of one length from one sender (the normal case: the same frames every
+        step) checked and read column-wise: framing against the first one's layout, each
+        measurement frame's CRC, leader pairs. Returns the rows whose layout differs (for
+        `_datagram`); a CRC failure flags its step for the exact path, as `_datagram` does."""
+        cuts = _cut_frames(datas[0])
+        if cuts is None:
+            return list(range(len(datas)))
+        rows = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(datas), -1)
+        head = rows[0]
+        # every header byte but the sequence number: magic, length, flags, ids, message id
+        cols = np.concatenate([a + np.array([0, 1, 2, 3, 5, 6, 7, 8, 9]) for a, _e, _m in cuts])
+        same = (rows[:, cols] == head[cols]).all(axis=1)
+        lpn_id, hi_id, rel_id = self._LPN.id, self._HI.id, self._REL.id
+        ids = [m for _a, _e, m in cuts]
+        for start, end, m in cuts:
+            crc_at = end - 2 - (13 if head[start + 2] & 0x01 else 0)
+            if m in self.size and crc_at - start - 10 > self.size[m]:
+                return list(range(len(datas)))  # an oversized payload: _datagram refuses it
+        for j, m in enumerate(ids):
+            if m == lpn_id and (j + 1 >= len(ids) or ids[j + 1] != hi_id):
+                return list(range(len(datas)))  # not a leader pair: every row takes _datagram
+            if m == hi_id and (j == 0 or ids[j - 1] != lpn_id):
+                return list(range(len(datas)))
+        ok = same.copy()
+        mcrf, extra = self.mcrf4xx, self.extra
+        for start, end, m in cuts:
+            if m not in (lpn_id, hi_id, rel_id):
+                continue
+            crc_at = end - 2 - (13 if head[start + 2] & 0x01 else 0)
+            for g in np.flatnonzero(ok):
+                d = datas[g]
+                crc = mcrf(extra[m], mcrf(memoryview(d)[start + 1 : crc_at], 0xFFFF))
+                if crc != d[crc_at] | (d[crc_at + 1] << 8):
+                    exact[idx[g]] = True
+                    ok[g] = False
+        take = ok & ~exact[idx]
+        sel, at = rows[take], idx[take]
+        crc_at = [e - 2 - (13 if head[a + 2] & 0x01 else 0) for a, e, _m in cuts]
+        for j, (start, _end, m) in enumerate(cuts):
+            if m == lpn_id:
+                h_start = cuts[j + 1][0]
+                src = sel[:, start + 5]
+                good = (sel[:, h_start + 5] == src) & (sel[:, h_start + 6] == sel[:, start + 6])
+                good &= (src >= 1) & (src <= 3)
+                exact[at[~good]] = True
+                a = self._records(sel, start, crc_at[j], lpn_id)
+                h = self._records(sel, h_start, crc_at[j + 1], hi_id)
+                parts["lead"].append((at, src.astype(np.int64), a, h))
+            elif m == rel_id:
+                parts["rel"].append((at, sel[:, start + 5].astype(np.int64),
+                                     self._records(sel, start, crc_at[j], rel_id)))  # fmt: skip
+        parts["frames"].append((idx[same], len(cuts)))
+        return [g for g in range(len(datas)) if not same[g]]
+
+    def _step_parts(self, steps, exact: np.ndarray, frames: np.ndarray) -> dict:
+        """Every measurement of a block: {"lead": [(block index, sender, LPN records, companion
+        records)], "rel": [(block index, sender, records)]}, group by group."""
+        groups: dict[tuple[int, int], tuple[list, list]] = {}
+        for b, (_s, _ref, datagrams) in enumerate(steps):
+            for data in datagrams:
+                key = (len(data), data[5] if len(data) > 5 else -1)
+                g = groups.get(key)
+                if g is None:
+                    g = groups[key] = ([], [])
+                g[0].append(data)
+                g[1].append(b)
+        parts: dict[str, list] = {"lead": [], "rel": [], "frames": []}
+        lpn, hi, rel_t = (self.dtypes[c.id] for c in (self._LPN, self._HI, self._REL))
+        for datas, where in groups.values():
+            idx = np.asarray(where, dtype=np.int64)
+            for g in self._group(datas, idx, exact, parts):
+                lead: list = []
+                rel: list = []
+                n = self._datagram(datas[g], lead, rel)
+                b = idx[g : g + 1]
+                if n is None:
+                    exact[b] = True
+                    continue
+                frames[b] += n
+                for src, a, h in lead:
+                    pair = (np.frombuffer(a, dtype=lpn), np.frombuffer(h, dtype=hi))
+                    parts["lead"].append((b, np.asarray([src]), *pair))
+                for src, r in rel:
+                    parts["rel"].append((b, np.asarray([src]), np.frombuffer(r, dtype=rel_t)))
+        for at, count in parts.pop("frames"):
+            frames[at] += count  # a step has one datagram per sender and length
+        return parts
 
     def block(self, steps: list[tuple[int, Any, list[bytes]]]):
         """(y (B, 3, n_orders, m0), mask (B, m0), exact (B,) bool, frames (B,)) of a block."""
         nb = len(steps)
         exact = np.zeros(nb, dtype=bool)
         frames = np.zeros(nb, dtype=np.int64)
-        lead_step, lead, rel_step, rel = [], [], [], []
-        for b, (_s, _ref, datagrams) in enumerate(steps):
-            ld: list = []
-            rl: list = []
-            n = self._frames(datagrams, ld, rl)
-            if n is None:
-                exact[b] = True
-                continue
-            frames[b] = n
-            lead += ld
-            rel += rl
-            lead_step += [b] * len(ld)
-            rel_step += [b] * len(rl)
+        got = self._step_parts(steps, exact, frames)
         t_us = np.array([s for s, _r, _d in steps], dtype=np.uint64) * np.uint64(self.dt_us)
         parts = []  # (block index, row, ned (k, n_orders, 3), ok) per message kind
-        if lead:
-            ia = np.asarray(lead_step)
-            a = np.frombuffer(b"".join(x[1] for x in lead), dtype=self.dtypes[self._LPN.id])
-            h = np.frombuffer(b"".join(x[2] for x in lead), dtype=self.dtypes[self._HI.id])
-            src = np.array([x[0] for x in lead], dtype=np.int64)
+        if got["lead"]:
+            ia = np.concatenate([p[0] for p in got["lead"]])
+            src = np.concatenate([p[1] for p in got["lead"]])
+            a = np.concatenate([p[2] for p in got["lead"]])
+            h = np.concatenate([p[3] for p in got["lead"]])
             t_hi = h["time_usec"]
             ok = (t_hi == t_us[ia]) & (t_hi // np.uint64(1000) == a["time_boot_ms"])
             ok &= h["valid_orders"] == self.mask_bits
@@ -387,10 +469,10 @@ class _BlockDecoder:
             }
             ned = np.stack([by_order[o] for o in self.orders], axis=1).astype(np.float64)
             parts.append((ia, src - 1, ned, ok))
-        if rel:
-            ir = np.asarray(rel_step)
-            r = np.frombuffer(b"".join(x[1] for x in rel), dtype=self.dtypes[self._REL.id])
-            src = np.array([x[0] for x in rel], dtype=np.int64)
+        if got["rel"]:
+            ir = np.concatenate([p[0] for p in got["rel"]])
+            src = np.concatenate([p[1] for p in got["rel"]])
+            r = np.concatenate([p[2] for p in got["rel"]])
             row = self.row_of[src, r["neighbour_sysid"]]
             ok = (row >= 0) & (r["time_usec"] == t_us[ir]) & (r["valid_orders"] == self.mask_bits)
             names = ("pos_ned", "vel_ned", "acc_ned", "jerk_ned")
