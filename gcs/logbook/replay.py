@@ -8,7 +8,9 @@ leader's measurement on its row, a follower's relative measurement on the row of
 for the step's time and the scenario's orders. The estimates are compared with the logged ones.
 
 Speed: a clean measurement frame (the normal case) takes `_BlockDecoder`, which reads 256
-steps at once through each message's own pymavlink layout and applies the codec's checks
+steps at once: the datagrams of one sender and length (the same frames every step) as one
+byte matrix, checked column-wise against one layout, each measurement frame's CRC checked,
+payloads read through each message's own pymavlink layout and the codec's checks applied
 vectorised; anything it cannot take goes through the parser and `decode_inbound` above, and a
 test holds both paths to identical estimates (`exact_parser=True` forces the parser).
 

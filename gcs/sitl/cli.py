@@ -6,7 +6,9 @@ import argparse
 import json
 import math
 import os
+import resource
 import sys
+import time
 
 import numpy as np
 
@@ -310,6 +312,12 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         "step_latency_ms": run.step_latency_ms(),
         "truth_gaps": run.truth_gaps,
         "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
+        # CPU seconds of this process and of its finished children (the log's writer)
+        "cpu_s": {
+            "fusion_center": time.process_time(),
+            "children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+            + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime,
+        },
     }
     if args.result:
         np.savez(args.result, estimates=run.estimates, setpoints=run.setpoints, truth=run.truth)

@@ -1,0 +1,109 @@
+"""Benchmark: what the run log and a live Rerun view cost a lockstep SITL run, N = 8.
+
+Each configuration flies the same mission as 1 + 8 processes (unsigned, lockstep), in turns,
+`--repeats` times: no log and no view (the baseline), the run log (raw datagrams; the default),
+the log with every frame decoded (`--decoded-log`), the log plus a live view written to an .rrd
+(`--rrd`, the stream the viewer would get), and the log plus `--serve` with no client
+connected. Figures: the fusion center's lockstep wall time (its loop, without process start),
+its median step, and the CPU seconds of the fusion-center process and of its children (the
+log's writer), each against the baseline of the same repeat. Target: a live view slows the run
+by at most 20 %; the log costs the fusion center under 20 % of its step.
+
+Run: .venv/bin/python bench/bench_sitl_view.py [--T 15] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+import tempfile
+from pathlib import Path
+
+
+def short_scenario():
+    """The default scenario on a 30 m straight path without obstacles (as the SITL tests)."""
+    from gcs.scenario import default_scenario_text, parse_scenario
+
+    text = default_scenario_text()
+    text = text[: text.index("[[obstacles]]")] + text[text.index("[tstar]") :]
+    text = re.sub(r"(?m)^goal_m = .*$", "goal_m = [30.0, 0.0, 10.0]", text)
+    return parse_scenario(text, "<bench scenario>")
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--T", type=float, default=15.0, help="mission total time (s)")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    from gcs.sitl.launcher import launch_sitl
+
+    sc = short_scenario()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sitl_view_"))
+    configs = [
+        ("no log, no view (baseline)", False, []),
+        ("log (raw datagrams)", True, []),
+        ("log, every frame decoded", True, ["--decoded-log"]),
+        ("log + live view to .rrd", True, ["--rrd", "RRD"]),
+        ("log + --serve, no client", True, ["--serve", "--grpc-port", "PORT", "--web-port", "WEB"]),
+    ]
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); T = {args.T:g} s, "
+          f"{int(round(args.T / sc.dt_s)) + 1} steps, N = {sc.n_agents}")  # fmt: skip
+    results: dict[str, list[tuple[float, float, float, float]]] = {c[0]: [] for c in configs}
+    for r in range(args.repeats):
+        for label, logged, fc_args in configs:
+            fc_args = [
+                str(tmp / f"{r}-{len(results[label])}.rrd")
+                if a == "RRD"
+                else str(free_tcp_port())
+                if a in ("PORT", "WEB")
+                else a
+                for a in fc_args
+            ]
+            log = tmp / f"{label[:3]}-{r}.mcap" if logged else None
+            env_browser = os.environ.get("BROWSER")
+            os.environ["BROWSER"] = "true"  # --serve must not open a browser here
+            try:
+                out = launch_sitl(sc, args.T, key=None, log_path=log, fc_args=fc_args,
+                                  timeout_s=900)  # fmt: skip
+            finally:
+                if env_browser is None:
+                    os.environ.pop("BROWSER", None)
+                else:
+                    os.environ["BROWSER"] = env_browser
+            s = out.summary
+            results[label].append(
+                (
+                    s["run"]["wall_time_s"],
+                    s["step_latency_ms"]["p50"],
+                    s["cpu_s"]["fusion_center"],
+                    s["cpu_s"]["children"],
+                )
+            )
+            print(f"  repeat {r + 1}: {label:<30} {s['run']['wall_time_s']:7.2f} s", flush=True)
+    base = results[configs[0][0]]
+    print(f"\n{'configuration':<30} {'lockstep wall s':>16} {'x baseline':>12} "
+          f"{'p50 step ms':>12} {'FC cpu s':>9} {'x base':>8} {'writer cpu s':>13}")  # fmt: skip
+    for label, *_ in configs:
+        rows = results[label]
+        ratios = [w / b[0] for (w, *_), b in zip(rows, base, strict=True)]
+        cpu_ratios = [c / b[2] for (_w, _p, c, _ch), b in zip(rows, base, strict=True)]
+
+        def rng(xs, fmt):
+            return f"{min(xs):{fmt}}–{max(xs):{fmt}}"
+
+        print(f"{label:<30} {rng([x[0] for x in rows], '.2f'):>16} {rng(ratios, '.2f'):>12} "
+              f"{rng([x[1] for x in rows], '.2f'):>12} {rng([x[2] for x in rows], '.1f'):>9} "
+              f"{rng(cpu_ratios, '.2f'):>8} {rng([x[3] for x in rows], '.1f'):>13}")  # fmt: skip
+    print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
