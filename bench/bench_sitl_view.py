@@ -87,7 +87,9 @@ def main() -> None:
                     s["cpu_s"]["children"],
                 )
             )
-            print(f"  repeat {r + 1}: {label:<30} {s['run']['wall_time_s']:7.2f} s", flush=True)
+            size = f", log {log.stat().st_size / 1e6:.1f} MB" if log is not None else ""
+            print(f"  repeat {r + 1}: {label:<30} {s['run']['wall_time_s']:7.2f} s{size}",
+                  flush=True)  # fmt: skip
     base = results[configs[0][0]]
     print(f"\n{'configuration':<30} {'lockstep wall s':>16} {'x baseline':>12} "
           f"{'p50 step ms':>12} {'FC cpu s':>9} {'x base':>8} {'writer cpu s':>13}")  # fmt: skip

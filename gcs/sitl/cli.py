@@ -259,10 +259,10 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if plan.total_time_s is None:
         raise MqsError(f"no feasible total time for {sc.source}: {plan.tstar.reason}")
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
+    view = _live_view(args, sc, plan, traj)  # first: a bad --rrd or port leaves no log open
     log = _open_log(args, sc, key, plan, traj) if args.log else None
     dt_ns = int(round(sc.dt_s * 1e9))
     holder: dict = {}
-    view = _live_view(args, sc, plan, traj)
     sinks = [] if log is None else [log_sink(log, dt_ns)]
     sinks += [] if view is None else [view_sink(view)]
     feed = EvaluationFeed(sinks)

@@ -121,6 +121,7 @@ def run_realtime(
     last_sent = -SEND_EVERY_BEHIND
     t_prev = time.perf_counter()
     for k in range(n_steps):
+        fc.current_step = k  # the sim time of log records
         y, mask = inbox.arrays(k)
         close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
         close_at = time.monotonic() + close_s
@@ -139,6 +140,8 @@ def run_realtime(
         inbox.done(k)
         est[k] = out.estimate
         sps[k] = out.ref
+        if fc.step_observer is not None:
+            fc.step_observer(k, out)  # the run log's estimate, the evaluation feed
         now = time.monotonic()
         for i, ls in fc.links.items():
             if not mask[rows_of[i - 1]].all():
