@@ -58,7 +58,7 @@ def main() -> None:
           f"{int(round(args.T / sc.dt_s)) + 1} steps, N = {sc.n_agents}")  # fmt: skip
     results: dict[str, list[tuple[float, float, float, float]]] = {c[0]: [] for c in configs}
     for r in range(args.repeats):
-        for label, logged, fc_args in configs:
+        for c, (label, logged, fc_args) in enumerate(configs):
             fc_args = [
                 str(tmp / f"{r}-{len(results[label])}.rrd")
                 if a == "RRD"
@@ -67,7 +67,7 @@ def main() -> None:
                 else a
                 for a in fc_args
             ]
-            log = tmp / f"{label[:3]}-{r}.mcap" if logged else None
+            log = tmp / f"config{c}-{r}.mcap" if logged else None
             env_browser = os.environ.get("BROWSER")
             os.environ["BROWSER"] = "true"  # --serve must not open a browser here
             try:

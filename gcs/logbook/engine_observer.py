@@ -22,6 +22,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, StepData
+from gcs.logbook import frame_batch as fb
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.trajectory import LeaderTrajectory
@@ -42,7 +43,8 @@ from vehicle_sim.state import EULER
 
 class EngineLogObserver:
     """A `gcs.engine.RunObserver` writing each step to `log`; call `finish(result)` at the end
-    (closes the log with the result and the safety summary)."""
+    (closes the log with the result and the safety summary). `batch` frames a step's
+    datagrams through `frame_batch` (the same bytes as `inbound`/`outbound`, much faster)."""
 
     def __init__(
         self,
@@ -52,6 +54,7 @@ class EngineLogObserver:
         gcs_sysid: int = GCS_SYSID,
         gcs_compid: int = GCS_COMPID,
         log_truth: bool = True,
+        batch: bool = True,
     ) -> None:
         self.log = log
         self.sc = scenario
@@ -66,6 +69,8 @@ class EngineLogObserver:
         ]
         self._gcs = mav.MAVLink(None, srcSystem=gcs_sysid, srcComponent=gcs_compid)
         self.log_truth = log_truth
+        self.batch = batch
+        self.mask_bits = sum(1 << o for o in self.orders)
         self._started = False
 
     def _pack(self, link: mav.MAVLink, msgs: Sequence[mav.MAVLink_message]) -> bytes:
@@ -113,6 +118,73 @@ class EngineLogObserver:
         msgs.append(codec.encode_tick(Tick(step + 1, t_us + self.dt_us, self.dt_us, aid)))
         return self._pack(self._gcs, msgs)
 
+    def _inbound_fast(self, i: int, t_us: int, step: int, z: np.ndarray) -> bytes | None:
+        """`inbound`'s bytes through `frame_batch`; None where the codec would refuse."""
+        zt = z.transpose(1, 0, 2)  # (rows, orders, 3)
+        if not fb.rows_ok(zt, self.orders):
+            return None
+        link, aid = self._vehicles[i], i + 1
+        full = fb.ned(fb.full_rows(zt, self.orders, 4))  # (rows, 4, 3)
+        if i < N_LEADERS:
+            a = fb.LPN.empty(1)
+            a["time_boot_ms"] = t_us // 1000
+            for ax, name in enumerate("xyz"):
+                a[name] = full[0, 0, ax]
+                a["v" + name] = full[0, 1, ax]
+            h = fb.LEADER_HI.empty(1)
+            h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
+            h["acc_ned"], h["jerk_ned"] = full[0, 2], full[0, 3]
+            payloads = [(fb.LPN, a.tobytes()), (fb.LEADER_HI, h.tobytes())]
+        else:
+            r = fb.REL.empty(len(full))
+            r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
+            r["neighbour_sysid"] = self.nbr_ids[i]
+            for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
+                r[name] = full[:, o]
+            size = fb.REL.dtype.itemsize
+            raw = r.tobytes()
+            payloads = [(fb.REL, raw[j * size : (j + 1) * size]) for j in range(len(full))]
+        ack = fb.ACK.empty(1)
+        ack["time_usec"], ack["step"] = t_us, step
+        payloads.append((fb.ACK, ack.tobytes()))
+        return self._framed(link, aid, VEHICLE_COMPID, payloads)
+
+    def _outbound_fast(self, t_us: int, step: int, data: StepData) -> list[bytes] | None:
+        """`outbound`'s bytes for every vehicle through `frame_batch`; None where the codec
+        would refuse a value (then every vehicle takes `outbound`, in order)."""
+        out = data.fusion
+        p_var, v_var = out.p_diag[:, 0, :].T, out.p_diag[:, 1, :].T
+        if not (
+            fb.rows_ok(out.ref, range(5))
+            and fb.rows_ok(np.stack([out.fb_pos_m, out.fb_vel_m_s], axis=1), (0, 1))
+            and np.isfinite(p_var).all()
+            and np.isfinite(v_var).all()
+            and (p_var >= 0).all()
+            and (v_var >= 0).all()
+        ):
+            return None
+        sp, hi = fb.setpoint_payloads(t_us, out.ref)
+        od = fb.odometry_payloads(t_us, out.fb_pos_m, out.fb_vel_m_s, p_var, v_var)
+        tick = fb.TICK.empty(self.n)
+        tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
+        tick["target_system"] = np.arange(1, self.n + 1)
+        cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
+        raws = [(lay, arr.tobytes(), arr.dtype.itemsize) for lay, arr in cols]
+        gcs = self._gcs
+        return [
+            self._framed(gcs, gcs.srcSystem, gcs.srcComponent,
+                         [(lay, raw[i * size : (i + 1) * size]) for lay, raw, size in raws])
+            for i in range(self.n)
+        ]  # fmt: skip
+
+    @staticmethod
+    def _framed(link: mav.MAVLink, sysid: int, compid: int, payloads: list) -> bytes:
+        parts = []
+        for layout, payload in payloads:
+            parts.append(fb.frame(layout, payload, link.seq, sysid, compid))
+            link.seq = (link.seq + 1) % 256
+        return b"".join(parts)
+
     def on_step(self, data: StepData) -> None:
         k = data.step
         t_us = k * self.dt_us
@@ -126,10 +198,14 @@ class EngineLogObserver:
         for i in range(self.n):
             z = data.measurements.get(i)
             if z is not None:
-                log.datagram(Direction.IN, i + 1, self.inbound(i, t_us, k, z), t_ns)
+                fast = self._inbound_fast(i, t_us, k, z) if self.batch else None
+                dgram = self.inbound(i, t_us, k, z) if fast is None else fast
+                log.datagram(Direction.IN, i + 1, dgram, t_ns)
         log.estimate(k, t_ns, data.fusion.estimate, data.fusion.p_diag)
+        outs = self._outbound_fast(t_us, k, data) if self.batch else None
         for i in range(self.n):
-            log.datagram(Direction.OUT, i + 1, self.outbound(i, t_us, k, data), t_ns)
+            dgram = self.outbound(i, t_us, k, data) if outs is None else outs[i]
+            log.datagram(Direction.OUT, i + 1, dgram, t_ns)
         log.desired(k, t_ns, data.desired, data.fusion.ref)
         if self.log_truth:
             self._truth(k, t_ns, data)

@@ -1,0 +1,150 @@
+"""A step's MAVLink datagrams for every vehicle at once: the in-process engine's log, fast.
+
+`EngineLogObserver` logs the frames the SITL would put on the wire. Built one at a time through
+`mavwire.codec` and pymavlink's `pack`, the ~60 frames of a step cost ~25× the engine's own
+step; here each message type's payloads of a step are one numpy record array (the message's
+own pymavlink layout), filled with the codec's arithmetic (ENU → NED is a swap and a negation,
+float32 rounding is the cast pymavlink's struct packing does), then framed as pymavlink frames
+them (MAVLink 2, trailing zeros stripped, CRC-16/MCRF4XX with the message's crc_extra, one
+sequence number per frame of each sender). A test holds the bytes equal to the codec path.
+
+Values the codec would refuse (non-finite, beyond its limits, a negative variance) are not
+framed here: `frames_ok` says so and the caller takes the codec path, which raises as before.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+import numpy as np
+
+from mavwire.codec import ABSURD_LIMIT
+from mavwire.generated import mqs as mav
+
+_NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
+                "B": "u1", "b": "i1", "f": "<f4", "d": "<f8"}  # fmt: skip
+_COV_DIAG_XYZ = (0, 6, 11)  # as mavwire.codec: ODOMETRY's upper-triangle diagonal, x y z
+_COV_DIAG_ROT = (15, 18, 20)
+_NED = [1, 0, 2]  # ENU axis order read as NED (then z negated)
+
+
+def numpy_dtype(cls: type) -> np.dtype:
+    """The message's payload as a numpy record, from its own pymavlink unpacker format."""
+    tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
+    fields = []
+    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+        n = int(count or 1)
+        fields.append((name, _NUMPY_CODES[code], (n,)) if n > 1 else (name, _NUMPY_CODES[code]))
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a dialect change would show here
+        raise ValueError(f"{cls.msgname}: numpy layout {dt} does not match its unpacker")
+    return dt
+
+
+def ned(enu: np.ndarray) -> np.ndarray:
+    """ENU → NED on the last axis, exactly as the codec does: (y, x, −z)."""
+    out = enu[..., _NED].astype(np.float64)
+    out[..., 2] = np.negative(out[..., 2])
+    return out
+
+
+class _Layout:
+    def __init__(self, cls: type) -> None:
+        self.dtype = numpy_dtype(cls)
+        self.msgid = cls.id
+        self.extra = bytes((cls.crc_extra,))
+        self.id_bytes = bytes((cls.id & 0xFF, (cls.id >> 8) & 0xFF, cls.id >> 16))
+
+    def empty(self, k: int) -> np.ndarray:
+        return np.zeros(k, dtype=self.dtype)
+
+
+_crc = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what its x25crc calls)
+
+
+def frame(layout: _Layout, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
+    """One unsigned MAVLink 2 frame as pymavlink's `_pack` writes it."""
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    body = bytes((0xFD, plen, 0, 0, seq, sysid, compid)) + layout.id_bytes + payload[:plen]
+    crc = _crc(layout.extra, _crc(body[1:], 0xFFFF))
+    return body + bytes((crc & 0xFF, crc >> 8))
+
+
+LPN = _Layout(mav.MAVLink_local_position_ned_message)
+LEADER_HI = _Layout(mav.MAVLink_mqs_leader_higher_order_message)
+REL = _Layout(mav.MAVLink_mqs_relative_state_message)
+ACK = _Layout(mav.MAVLink_mqs_tick_ack_message)
+SET_TARGET = _Layout(mav.MAVLink_set_position_target_local_ned_message)
+SET_HI = _Layout(mav.MAVLink_mqs_setpoint_higher_order_message)
+ODOMETRY = _Layout(mav.MAVLink_odometry_message)
+TICK = _Layout(mav.MAVLink_mqs_tick_message)
+_SETPOINT_TYPE_MASK = (
+    mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
+_LIMITS = np.asarray(ABSURD_LIMIT)
+
+
+def rows_ok(values: np.ndarray, orders: Sequence[int]) -> bool:
+    """The codec's check of rows of derivative orders `orders` (…, len(orders), 3)."""
+    lim = _LIMITS[list(orders)][:, None]
+    return bool((np.abs(values) <= lim).all())  # False for NaN too
+
+
+def full_rows(values: np.ndarray, orders: Sequence[int], n: int) -> np.ndarray:
+    """(…, n, 3) with `values[..., k, :]` at row `orders[k]`, zeros elsewhere (the codec's)."""
+    out = np.zeros((*values.shape[:-2], n, 3))
+    out[..., list(orders), :] = values
+    return out
+
+
+def setpoint_payloads(t_us: int, ref: np.ndarray, compid: int = 1) -> tuple[np.ndarray, ...]:
+    """SET_POSITION_TARGET_LOCAL_NED and MQS_SETPOINT_HIGHER_ORDER of every vehicle (agent id
+    = index + 1) for `codec.encode_setpoint(Setpoint(id, t_us, ref[i]))`: all orders valid,
+    no yaw. ref (N, 5, 3) ENU."""
+    n = len(ref)
+    r = ned(ref)
+    sp = SET_TARGET.empty(n)
+    sp["time_boot_ms"] = t_us // 1000
+    sp["target_system"] = np.arange(1, n + 1)
+    sp["target_component"] = compid
+    sp["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+    sp["type_mask"] = _SETPOINT_TYPE_MASK
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
+        for a, name in enumerate(names):
+            sp[name] = r[:, o, a]
+    hi = SET_HI.empty(n)
+    hi["time_usec"] = t_us
+    hi["target_system"] = np.arange(1, n + 1)
+    hi["target_component"] = compid
+    hi["valid_orders"] = (1 << 3) | (1 << 4)
+    hi["jerk_ned"] = r[:, 3]
+    hi["snap_ned"] = r[:, 4]
+    return sp, hi
+
+
+def odometry_payloads(
+    t_us: int, pos_m: np.ndarray, vel_m_s: np.ndarray, pos_var: np.ndarray, vel_var: np.ndarray
+) -> np.ndarray:
+    """ODOMETRY of every vehicle as `codec.encode_state_estimate` writes it; arrays (N, 3)."""
+    n = len(pos_m)
+    od = ODOMETRY.empty(n)
+    od["time_usec"] = t_us
+    od["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    od["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    p, v = ned(pos_m), ned(vel_m_s)
+    for a, name in enumerate("xyz"):
+        od[name] = p[:, a]
+        od["v" + name] = v[:, a]
+    od["q"] = [np.nan, 0.0, 0.0, 0.0]
+    for name in ("rollspeed", "pitchspeed", "yawspeed"):
+        od[name] = np.nan
+    for field, var in (("pose_covariance", pos_var), ("velocity_covariance", vel_var)):
+        cov = np.zeros((n, 21))
+        cov[:, list(_COV_DIAG_XYZ)] = var[:, _NED]  # a variance has no sign: permuted only
+        cov[:, list(_COV_DIAG_ROT)] = np.nan
+        od[field] = cov
+    od["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+    return od
