@@ -25,7 +25,6 @@ import collections
 import dataclasses
 import itertools
 import json
-import re
 import struct
 import time
 from collections.abc import Callable, Mapping
@@ -39,6 +38,7 @@ from estimator.kalman import FilterSettings
 from gcs.errors import LogError
 from gcs.logbook import topics
 from gcs.logbook.encoding import decode_array
+from gcs.logbook.frame_batch import numpy_dtype
 from gcs.logbook.reader import LogReader, open_log
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.runlog import PLAN_METADATA, RunLog
@@ -255,23 +255,6 @@ def _cut_frames(data: bytes) -> list[tuple[int, int, int]] | None:
     return out
 
 
-_NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
-                "B": "u1", "b": "i1", "f": "<f4", "d": "<f8"}  # fmt: skip
-
-
-def _numpy_dtype(cls: type) -> np.dtype:
-    """The message's payload as a numpy record, from its own pymavlink unpacker format."""
-    tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
-    fields = []
-    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
-        n = int(count or 1)
-        fields.append((name, _NUMPY_CODES[code], (n,)) if n > 1 else (name, _NUMPY_CODES[code]))
-    dt = np.dtype(fields)
-    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a dialect change would show here
-        raise ReplayError(f"{cls.msgname}: numpy layout {dt} does not match its unpacker")
-    return dt
-
-
 class _BlockDecoder:
     """The measurement frames of a block of steps, straight into (y, mask) per step.
 
@@ -301,7 +284,7 @@ class _BlockDecoder:
         self.row_of = np.full((256, 256), -1, dtype=np.int64)  # [sender, neighbour] -> row
         for (i, j), row in edge_row.items():
             self.row_of[i + 1, j + 1] = row
-        self.dtypes = {c.id: _numpy_dtype(c) for c in (self._LPN, self._HI, self._REL)}
+        self.dtypes = {c.id: numpy_dtype(c) for c in (self._LPN, self._HI, self._REL)}
         self.size = {c.id: c.unpacker.size for c in (self._LPN, self._HI, self._REL)}
         self.extra = {c.id: bytes((c.crc_extra,)) for c in (self._LPN, self._HI, self._REL)}
         self.mcrf4xx = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what x25crc calls)
