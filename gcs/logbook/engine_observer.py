@@ -118,36 +118,58 @@ class EngineLogObserver:
         msgs.append(codec.encode_tick(Tick(step + 1, t_us + self.dt_us, self.dt_us, aid)))
         return self._pack(self._gcs, msgs)
 
-    def _inbound_fast(self, i: int, t_us: int, step: int, z: np.ndarray) -> bytes | None:
-        """`inbound`'s bytes through `frame_batch`; None where the codec would refuse."""
-        zt = z.transpose(1, 0, 2)  # (rows, orders, 3)
-        if not fb.rows_ok(zt, self.orders):
-            return None
-        link, aid = self._vehicles[i], i + 1
-        full = fb.ned(fb.full_rows(zt, self.orders, 4))  # (rows, 4, 3)
-        if i < N_LEADERS:
-            a = fb.LPN.empty(1)
+    def _inbound_fast(self, t_us: int, step: int, meas: dict[int, np.ndarray]) -> dict:
+        """`inbound`'s bytes of every vehicle with a measurement, through `frame_batch`, by
+        agent index; a vehicle whose values the codec would refuse is left out (the caller
+        takes `inbound` for it, which raises as before)."""
+        ids = [i for i in range(self.n) if i in meas]
+        if not ids:
+            return {}
+        # (rows, orders, 3) of every vehicle, stacked: leaders one row, followers one a neighbour
+        zt = [meas[i].transpose(1, 0, 2) for i in ids]
+        counts = [len(z) for z in zt]
+        allz = np.concatenate(zt)
+        good = (np.abs(allz) <= fb.order_limits(self.orders)).all(axis=(1, 2))
+        full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
+        ends = np.cumsum(counts)
+        first = ends - counts
+        lead = [b for b, i in enumerate(ids) if i < N_LEADERS]
+        fol = [b for b, i in enumerate(ids) if i >= N_LEADERS]
+        payloads: dict[int, list] = {}
+        if lead:
+            at = first[lead]
+            a = fb.LPN.empty(len(lead))
             a["time_boot_ms"] = t_us // 1000
             for ax, name in enumerate("xyz"):
-                a[name] = full[0, 0, ax]
-                a["v" + name] = full[0, 1, ax]
-            h = fb.LEADER_HI.empty(1)
+                a[name] = full[at, 0, ax]
+                a["v" + name] = full[at, 1, ax]
+            h = fb.LEADER_HI.empty(len(lead))
             h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
-            h["acc_ned"], h["jerk_ned"] = full[0, 2], full[0, 3]
-            payloads = [(fb.LPN, a.tobytes()), (fb.LEADER_HI, h.tobytes())]
-        else:
-            r = fb.REL.empty(len(full))
+            h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
+            pa, ph = fb.split(a), fb.split(h)
+            for j, b in enumerate(lead):
+                payloads[b] = [(fb.LPN, pa[j]), (fb.LEADER_HI, ph[j])]
+        if fol:
+            rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
+            r = fb.REL.empty(len(rows))
             r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
-            r["neighbour_sysid"] = self.nbr_ids[i]
+            r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
             for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
-                r[name] = full[:, o]
-            size = fb.REL.dtype.itemsize
-            raw = r.tobytes()
-            payloads = [(fb.REL, raw[j * size : (j + 1) * size]) for j in range(len(full))]
-        ack = fb.ACK.empty(1)
+                r[name] = full[rows, o]
+            pr = fb.split(r)
+            k = 0
+            for b in fol:
+                payloads[b] = [(fb.REL, p) for p in pr[k : k + counts[b]]]
+                k += counts[b]
+        ack = fb.ACK.empty(len(ids))
         ack["time_usec"], ack["step"] = t_us, step
-        payloads.append((fb.ACK, ack.tobytes()))
-        return self._framed(link, aid, VEHICLE_COMPID, payloads)
+        pk = fb.split(ack)
+        out = {}
+        for b, i in enumerate(ids):
+            if good[first[b] : ends[b]].all():
+                link = self._vehicles[i]
+                out[i] = self._framed(link, i + 1, VEHICLE_COMPID, [*payloads[b], (fb.ACK, pk[b])])
+        return out
 
     def _outbound_fast(self, t_us: int, step: int, data: StepData) -> list[bytes] | None:
         """`outbound`'s bytes for every vehicle through `frame_batch`; None where the codec
@@ -169,13 +191,12 @@ class EngineLogObserver:
         tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
         tick["target_system"] = np.arange(1, self.n + 1)
         cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
-        raws = [(lay, arr.tobytes(), arr.dtype.itemsize) for lay, arr in cols]
+        split = [(lay, fb.split(arr)) for lay, arr in cols]
         gcs = self._gcs
         return [
-            self._framed(gcs, gcs.srcSystem, gcs.srcComponent,
-                         [(lay, raw[i * size : (i + 1) * size]) for lay, raw, size in raws])
+            self._framed(gcs, gcs.srcSystem, gcs.srcComponent, [(lay, p[i]) for lay, p in split])
             for i in range(self.n)
-        ]  # fmt: skip
+        ]
 
     @staticmethod
     def _framed(link: mav.MAVLink, sysid: int, compid: int, payloads: list) -> bytes:
@@ -195,11 +216,11 @@ class EngineLogObserver:
             for i in range(self.n):
                 tick = codec.encode_tick(Tick(k, t_us, self.dt_us, i + 1))
                 log.datagram(Direction.OUT, i + 1, self._pack(self._gcs, [tick]), t_ns)
+        fast = self._inbound_fast(t_us, k, data.measurements) if self.batch else {}
         for i in range(self.n):
             z = data.measurements.get(i)
             if z is not None:
-                fast = self._inbound_fast(i, t_us, k, z) if self.batch else None
-                dgram = self.inbound(i, t_us, k, z) if fast is None else fast
+                dgram = fast.get(i) or self.inbound(i, t_us, k, z)
                 log.datagram(Direction.IN, i + 1, dgram, t_ns)
         log.estimate(k, t_ns, data.fusion.estimate, data.fusion.p_diag)
         outs = self._outbound_fast(t_us, k, data) if self.batch else None

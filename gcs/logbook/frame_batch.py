@@ -65,10 +65,8 @@ _crc = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what its x25crc calls)
 
 def frame(layout: _Layout, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
     """One unsigned MAVLink 2 frame as pymavlink's `_pack` writes it."""
-    plen = len(payload)
-    while plen > 1 and payload[plen - 1] == 0:
-        plen -= 1
-    body = bytes((0xFD, plen, 0, 0, seq, sysid, compid)) + layout.id_bytes + payload[:plen]
+    payload = payload.rstrip(b"\x00") or payload[:1]  # trailing zeros off, at least one byte
+    body = bytes((0xFD, len(payload), 0, 0, seq, sysid, compid)) + layout.id_bytes + payload
     crc = _crc(layout.extra, _crc(body[1:], 0xFFFF))
     return body + bytes((crc & 0xFF, crc >> 8))
 
@@ -87,10 +85,20 @@ _SETPOINT_TYPE_MASK = (
 _LIMITS = np.asarray(ABSURD_LIMIT)
 
 
+def order_limits(orders: Sequence[int]) -> np.ndarray:
+    """(len(orders), 1): the codec's largest magnitude per derivative order."""
+    return _LIMITS[list(orders)][:, None]
+
+
 def rows_ok(values: np.ndarray, orders: Sequence[int]) -> bool:
     """The codec's check of rows of derivative orders `orders` (…, len(orders), 3)."""
-    lim = _LIMITS[list(orders)][:, None]
-    return bool((np.abs(values) <= lim).all())  # False for NaN too
+    return bool((np.abs(values) <= order_limits(orders)).all())  # False for NaN too
+
+
+def split(records: np.ndarray) -> list[bytes]:
+    """Each record's payload bytes."""
+    raw, size = records.tobytes(), records.dtype.itemsize
+    return [raw[k : k + size] for k in range(0, len(raw), size)]
 
 
 def full_rows(values: np.ndarray, orders: Sequence[int], n: int) -> np.ndarray:
