@@ -25,7 +25,6 @@ from gcs.logbook.reader import open_log
 from gcs.sitl.launcher import LaunchError, launch_sitl
 from gcs.viz import entities as ent
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 T_S = 4.0
 
 
@@ -38,6 +37,8 @@ def _records(log, topic):
     return [json.loads(d) for _t, _lt, _pt, d in log.raw_messages([topic])]
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_a_live_recording_of_a_sitl_run_holds_every_step(scenario, tmp_path):
     rrd, log_path = tmp_path / "live.rrd", tmp_path / "run.mcap"
     out = launch_sitl(
@@ -73,6 +74,8 @@ def test_a_live_recording_of_a_sitl_run_holds_every_step(scenario, tmp_path):
     assert sep == pytest.approx(out.summary["run"]["safety"]["min_separation_m"], rel=1e-12)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_a_killed_fusion_center_leaves_truth_and_safety_up_to_the_crash(scenario, tmp_path):
     log_path = tmp_path / "crash.mcap"
     before = set(_children_of(os.getpid()))
@@ -112,3 +115,25 @@ def test_a_killed_fusion_center_leaves_truth_and_safety_up_to_the_crash(scenario
     assert len(truth) >= len(est) - 3
     assert [r["step"] for r in truth] == list(range(len(truth)))
     assert len(safety) == len(truth)
+
+
+@pytest.mark.parametrize(
+    ("argv", "passed"),
+    [
+        (["--serve"], ["--serve", "--grpc-port", "9876"]),
+        (["--view", "--rrd", "a.rrd"], ["--view", "--grpc-port", "9876", "--rrd", "a.rrd"]),
+        (
+            ["--serve", "--grpc-port", "9000", "--web-port", "9001"],
+            ["--serve", "--grpc-port", "9000", "--web-port", "9001"],
+        ),
+    ],
+)
+def test_mqs_run_passes_its_live_view_options_to_the_fusion_center(argv, passed):
+    from gcs.cli import build_parser
+    from gcs.cli_mission import _live_view_args
+
+    parser = build_parser()
+    assert _live_view_args(parser.parse_args(["run", *argv])) == passed
+    gcs_args = parser.parse_args(["gcs", *passed])  # the fusion center takes them as they are
+    assert (gcs_args.view, gcs_args.serve) == ("--view" in argv, "--serve" in argv)
+    assert gcs_args.rrd == ("a.rrd" if "--rrd" in argv else None)
