@@ -208,7 +208,7 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
     from gcs.logbook.runlog import RunLog
 
     # raw datagrams always; every frame decoded as JSON (Foxglove plots) only when asked: it
-    # makes the log ~2× larger and its writer ~3× busier (bench/bench_replay.py)
+    # makes the log ~2.5× larger and its writer ~4× busier (bench/bench_sitl_view.py)
     log = RunLog(args.log, offload=True, decode=None if args.decoded_log else ())
     info = RunInfo(
         sc.source,
@@ -243,7 +243,9 @@ def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
         return None
     from gcs.viz.cli import live_view_from_args
 
-    return live_view_from_args(args, sc, plan, traj, file_only=True)
+    # twice a second: the fusion center's CPU is the lockstep's critical path (a block costs
+    # ~5–15 ms of CPU, bench/bench_sitl_view.py)
+    return live_view_from_args(args, sc, plan, traj, file_only=True, flush_interval_s=0.5)
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:

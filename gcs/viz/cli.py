@@ -95,9 +95,11 @@ def live_view_from_args(
     trajectory: LeaderTrajectory,
     *,
     file_only: bool = False,
+    flush_interval_s: float = 0.25,
 ) -> LiveView | None:
     """A `LiveView` for `--view` / `--serve` (saving to `--rrd` too), or None without them;
-    with `file_only`, `--rrd` alone streams the run to that file as it flies."""
+    with `file_only`, `--rrd` alone streams the run to that file as it flies. The view sends
+    a block every `flush_interval_s` of wall clock (~5–15 ms of CPU a block here)."""
     mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
     if mode is None and file_only and args.rrd:
         mode = LiveMode.FILE
@@ -119,6 +121,7 @@ def live_view_from_args(
         scene,
         certificate_fn=certificate_series(trajectory, scene.d_min_m),
         leader_paths_m=leader_paths_m(trajectory),
+        flush_interval_s=flush_interval_s,
     )
 
 
