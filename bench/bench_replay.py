@@ -9,6 +9,7 @@ B. The in-process engine's observer (it encodes every frame itself): `run_missio
    default scenario for a few seconds, with and without `EngineLogObserver`.
 C. Replay of a 640 s, N = 8 log written by the in-process engine (default scenario, T = 640 s,
    64 001 steps): fast path, exact parser, and the bare filter loop over the same steps.
+D. The in-process engine's framing of a step's datagrams: codec + pymavlink vs `frame_batch`.
 Figures are wall and CPU (process) times; ratios against baselines measured in this process.
 
 Run: .venv/bin/python bench/bench_replay.py [--steps 2000] [--replay-T 640] [--skip-replay]
@@ -132,6 +133,42 @@ def part_b(total_time_s: float) -> tuple[float, float, int]:
     return w, c, res.steps_run
 
 
+def part_d(tmp: Path, n_steps: int = 1000) -> list[tuple[str, float]]:
+    """The in-process engine's frames of `n_steps` real steps: CPU µs a step to build a step's
+    16 datagrams through the codec + pymavlink, and through `frame_batch` (the same bytes)."""
+    from gcs.engine import run_mission
+    from gcs.logbook.engine_observer import EngineLogObserver
+    from gcs.logbook.runlog import RunLog
+    from gcs.planning.plan import make_plan
+    from gcs.scenario import load_scenario
+
+    sc = load_scenario(None)
+    steps = []
+
+    class Keep:
+        def on_step(self, data):
+            if len(steps) < n_steps:
+                steps.append(data)
+
+    run_mission(sc, make_plan(sc, 20.0).trajectory, record=False, observers=[Keep()])
+    rows = []
+    for label, batch in (("codec + pymavlink pack", False), ("frame_batch", True)):
+        obs = EngineLogObserver(RunLog(tmp / f"d-{batch}.mcap", decode=()), sc, batch=batch)
+        c0 = time.process_time()
+        for d in steps:
+            t_us = d.step * obs.dt_us
+            if batch:
+                obs._inbound_fast(t_us, d.step, d.measurements)
+                obs._outbound_fast(t_us, d.step, d)
+            else:
+                for i in range(sc.n_agents):
+                    obs.inbound(i, t_us, d.step, d.measurements[i])
+                    obs.outbound(i, t_us, d.step, d)
+        rows.append((label, (time.process_time() - c0) / len(steps)))
+        obs.log.close()
+    return rows
+
+
 def part_c(tmp: Path, total_time_s: float) -> tuple[list[tuple], Path, tuple]:
     import numpy as np
 
@@ -190,6 +227,11 @@ def main() -> None:
               f"{share * 100:7.1f}% {share_cpu * 100:20.1f}%  {note}")  # fmt: skip
     print("   (paced rows: wall = fusion step + log calls, the rest of the period is sleep; the\n"
           "    share is against the fusion step timed inside the same loop)")  # fmt: skip
+
+    print("\nD. framing a step's 16 datagrams (in-process engine), CPU per step")
+    d_rows = part_d(tmp)
+    for label, c in d_rows:
+        print(f"{label:<46} {c * 1e6:9.1f} us  ({d_rows[0][1] / c:.1f}x faster than the codec)")
 
     if not args.skip_replay:
         print(f"\nB/C. a T = {args.replay_T:g} s, N = 8 mission, logged by the in-process engine")
