@@ -19,13 +19,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mavwire.codec import ABSURD_LIMIT
+from mavwire.codec import _COV_DIAG_ROT, _COV_DIAG_XYZ, ABSURD_LIMIT  # the codec's own layout
 from mavwire.generated import mqs as mav
 
 _NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
                 "B": "u1", "b": "i1", "f": "<f4", "d": "<f8"}  # fmt: skip
-_COV_DIAG_XYZ = (0, 6, 11)  # as mavwire.codec: ODOMETRY's upper-triangle diagonal, x y z
-_COV_DIAG_ROT = (15, 18, 20)
 _NED = [1, 0, 2]  # ENU axis order read as NED (then z negated)
 
 
