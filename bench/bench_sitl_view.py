@@ -4,9 +4,10 @@ Each configuration flies the same mission as 1 + 8 processes (unsigned, lockstep
 `--repeats` times: no log and no view (the baseline), the run log (raw datagrams; the default),
 the log with every frame decoded (`--decoded-log`), the log plus a live view written to an .rrd
 (`--rrd`, the stream the viewer would get), and the log plus `--serve` with no client
-connected. Figures: the fusion center's lockstep wall time (its loop, without process start),
-its median step, and the CPU seconds of the fusion-center process and of its children (the
-log's writer), each against the baseline of the same repeat. Target: a live view slows the run
+connected; first, the CPU one live-view block costs. Figures: the fusion center's lockstep
+wall time (its loop, without process start), its median step, and the CPU seconds of the
+fusion-center process and of its children (the log's writer), each against the baseline of
+the same repeat. Target: a live view slows the run
 by at most 20 %; the log costs the fusion center under 20 % of its step.
 
 Run: .venv/bin/python bench/bench_sitl_view.py [--T 15] [--repeats 3]
@@ -38,10 +39,42 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+def block_cost_ms(sc, total_time_s: float, blocks: int = 40, steps: int = 25) -> float:
+    """CPU ms of one LiveView block (`steps` steps of N agents) written to an .rrd: what the
+    fusion center pays per flush of its live view."""
+    import time
+
+    import numpy as np
+
+    from gcs.planning.plan import plan_for_time, plan_path
+    from gcs.viz.cli import certificate_series, leader_paths_m
+    from gcs.viz.inputs import scene_from_scenario
+    from gcs.viz.live import LiveMode, LiveView, open_live_stream
+
+    path = plan_path(sc)
+    traj = plan_for_time(path, sc, total_time_s).trajectory
+    scene = scene_from_scenario(sc, path.waypoints_m, total_time_s)
+    rec, _ = open_live_stream(LiveMode.FILE, rrd_path=Path(tempfile.mkdtemp()) / "cost.rrd")
+    view = LiveView(rec, scene, certificate_fn=certificate_series(traj, scene.d_min_m),
+                    leader_paths_m=leader_paths_m(traj), block_steps=steps,
+                    flush_interval_s=1e9)  # fmt: skip
+    n = sc.n_agents
+    z3, w = np.zeros((n, 3)), np.full((n, 4), 600.0)
+    c0 = time.process_time()
+    for k in range(blocks * steps):
+        view.add(step=k, t_s=k * sc.dt_s, pos_true_m=z3 + k * 1e-3, desired_m=z3, pos_est_m=z3,
+                 rotor_speed_rad_s=w, euler_rad=np.full((n, 3), np.nan),
+                 pos_var_m2=z3 + 0.01)  # fmt: skip
+    view.close()
+    rec.disconnect()
+    return (time.process_time() - c0) / blocks * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--T", type=float, default=15.0, help="mission total time (s)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--block-cost-only", action="store_true", help="skip the SITL runs")
     args = ap.parse_args()
     from gcs.sitl.launcher import launch_sitl
 
@@ -56,6 +89,11 @@ def main() -> None:
     ]
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); T = {args.T:g} s, "
           f"{int(round(args.T / sc.dt_s)) + 1} steps, N = {sc.n_agents}")  # fmt: skip
+    costs = [block_cost_ms(sc, args.T) for _ in range(3)]
+    print(f"a live-view block of 25 steps to an .rrd: {min(costs):.1f}–{max(costs):.1f} ms CPU "
+          "(the fusion center sends one twice a second)")  # fmt: skip
+    if args.block_cost_only:
+        return
     results: dict[str, list[tuple[float, float, float, float]]] = {c[0]: [] for c in configs}
     for r in range(args.repeats):
         for c, (label, logged, fc_args) in enumerate(configs):
