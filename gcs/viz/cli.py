@@ -17,22 +17,18 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from gcs.engine import run_mission
-from gcs.mission import plan_mission
-from gcs.planning.plan import plan_for_time
-from gcs.planning.trajectory import LeaderTrajectory
-from gcs.safety import certificate_margin_m
-from gcs.scenario import load_scenario
 from gcs.viz.errors import VizError
-from gcs.viz.from_log import inputs_from_log, missing_series, write_log_report
-from gcs.viz.inputs import N_LEADERS, PositionSigmaRecorder, inputs_from_run, scene_from_scenario
-from gcs.viz.live import LiveMode, LiveView, open_live_stream
-from gcs.viz.report import write_report
-from gcs.viz.rerun_view import build_recording, save_recording
+
+if TYPE_CHECKING:
+    from gcs.planning.trajectory import LeaderTrajectory
+    from gcs.viz.live import LiveView
+
+# Rerun, matplotlib and the engine are imported where a command needs them: every `mqs`
+# process builds this parser, vehicle processes included, and those imports cost ~1 s.
 
 DEFAULT_REPORT_DIR = Path("logs") / "report"
 
@@ -71,6 +67,8 @@ def add_view_args(p: argparse.ArgumentParser) -> None:
 
 def leader_paths_m(trajectory: LeaderTrajectory, n_samples: int = 2000) -> np.ndarray:
     """The leaders' planned positions at `n_samples` times over [0, T]: (M, 3 leaders, 3)."""
+    from gcs.viz.inputs import N_LEADERS
+
     t = np.linspace(0.0, trajectory.total_time_s, n_samples)
     ref = trajectory.leader_reference_many(t)  # (M, axis, order, leader)
     return ref[:, :, 0, :N_LEADERS].transpose(0, 2, 1)
@@ -80,6 +78,7 @@ def certificate_series(
     trajectory: LeaderTrajectory, d_min_m: float
 ) -> Callable[[np.ndarray], np.ndarray]:
     """t_s (K,) → σ_min(Q(t))·d_min (K,), m: the collision certificate along `trajectory`."""
+    from gcs.safety import certificate_margin_m
 
     def certificate(t_s: np.ndarray) -> np.ndarray:
         q = trajectory.q_derivatives_many(np.asarray(t_s, dtype=float))[:, 0]
@@ -100,6 +99,9 @@ def live_view_from_args(
     """A `LiveView` for `--view` / `--serve` (saving to `--rrd` too), or None without them;
     with `file_only`, `--rrd` alone streams the run to that file as it flies. The view sends
     a block every `flush_interval_s` of wall clock (~5–15 ms of CPU a block here)."""
+    from gcs.viz.inputs import scene_from_scenario
+    from gcs.viz.live import LiveMode, LiveView, open_live_stream
+
     mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
     if mode is None and file_only and args.rrd:
         mode = LiveMode.FILE
@@ -126,6 +128,9 @@ def live_view_from_args(
 
 
 def _report_from_log(args: argparse.Namespace, out: Path) -> int:
+    from gcs.viz.from_log import inputs_from_log, write_log_report
+    from gcs.viz.rerun_view import save_recording
+
     given = [
         opt
         for opt, value in (
@@ -153,6 +158,14 @@ def _report_from_log(args: argparse.Namespace, out: Path) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from gcs.engine import run_mission
+    from gcs.mission import plan_mission
+    from gcs.planning.plan import plan_for_time
+    from gcs.scenario import load_scenario
+    from gcs.viz.inputs import PositionSigmaRecorder, inputs_from_run
+    from gcs.viz.report import write_report
+    from gcs.viz.rerun_view import save_recording
+
     out = Path(args.out)
     if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
         raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
@@ -186,6 +199,10 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
     """`mqs view LOG`: the log as a Rerun recording, saved and/or streamed to a viewer.
 
     `wait` blocks while a `--serve` viewer reads the recording (default: until Ctrl-C)."""
+    from gcs.viz.from_log import inputs_from_log, missing_series
+    from gcs.viz.live import LiveMode, open_live_stream
+    from gcs.viz.rerun_view import build_recording, save_recording
+
     mode = LiveMode.SPAWN if args.spawn else LiveMode.SERVE if args.serve else None
     rrd = args.rrd
     if rrd is None and mode is None:
