@@ -22,6 +22,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, StepData
+from gcs.logbook import frame_batch as fb
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.trajectory import LeaderTrajectory
@@ -42,7 +43,8 @@ from vehicle_sim.state import EULER
 
 class EngineLogObserver:
     """A `gcs.engine.RunObserver` writing each step to `log`; call `finish(result)` at the end
-    (closes the log with the result and the safety summary)."""
+    (closes the log with the result and the safety summary). `batch` frames a step's
+    datagrams through `frame_batch` (the same bytes as `inbound`/`outbound`, much faster)."""
 
     def __init__(
         self,
@@ -52,6 +54,7 @@ class EngineLogObserver:
         gcs_sysid: int = GCS_SYSID,
         gcs_compid: int = GCS_COMPID,
         log_truth: bool = True,
+        batch: bool = True,
     ) -> None:
         self.log = log
         self.sc = scenario
@@ -66,6 +69,8 @@ class EngineLogObserver:
         ]
         self._gcs = mav.MAVLink(None, srcSystem=gcs_sysid, srcComponent=gcs_compid)
         self.log_truth = log_truth
+        self.batch = batch
+        self.mask_bits = sum(1 << o for o in self.orders)
         self._started = False
 
     def _pack(self, link: mav.MAVLink, msgs: Sequence[mav.MAVLink_message]) -> bytes:
@@ -113,6 +118,94 @@ class EngineLogObserver:
         msgs.append(codec.encode_tick(Tick(step + 1, t_us + self.dt_us, self.dt_us, aid)))
         return self._pack(self._gcs, msgs)
 
+    def _inbound_fast(self, t_us: int, step: int, meas: dict[int, np.ndarray]) -> dict:
+        """`inbound`'s bytes of every vehicle with a measurement, through `frame_batch`, by
+        agent index; a vehicle whose values the codec would refuse is left out (the caller
+        takes `inbound` for it, which raises as before)."""
+        ids = [i for i in range(self.n) if i in meas]
+        if not ids:
+            return {}
+        # (rows, orders, 3) of every vehicle, stacked: leaders one row, followers one a neighbour
+        zt = [meas[i].transpose(1, 0, 2) for i in ids]
+        counts = [len(z) for z in zt]
+        allz = np.concatenate(zt)
+        good = (np.abs(allz) <= fb.order_limits(self.orders)).all(axis=(1, 2))
+        full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
+        ends = np.cumsum(counts)
+        first = ends - counts
+        lead = [b for b, i in enumerate(ids) if i < N_LEADERS]
+        fol = [b for b, i in enumerate(ids) if i >= N_LEADERS]
+        payloads: dict[int, list] = {}
+        if lead:
+            at = first[lead]
+            a = fb.LPN.empty(len(lead))
+            a["time_boot_ms"] = t_us // 1000
+            for ax, name in enumerate("xyz"):
+                a[name] = full[at, 0, ax]
+                a["v" + name] = full[at, 1, ax]
+            h = fb.LEADER_HI.empty(len(lead))
+            h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
+            h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
+            pa, ph = fb.split(a), fb.split(h)
+            for j, b in enumerate(lead):
+                payloads[b] = [(fb.LPN, pa[j]), (fb.LEADER_HI, ph[j])]
+        if fol:
+            rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
+            r = fb.REL.empty(len(rows))
+            r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
+            r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
+            for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
+                r[name] = full[rows, o]
+            pr = fb.split(r)
+            k = 0
+            for b in fol:
+                payloads[b] = [(fb.REL, p) for p in pr[k : k + counts[b]]]
+                k += counts[b]
+        ack = fb.ACK.empty(len(ids))
+        ack["time_usec"], ack["step"] = t_us, step
+        pk = fb.split(ack)
+        out = {}
+        for b, i in enumerate(ids):
+            if good[first[b] : ends[b]].all():
+                link = self._vehicles[i]
+                out[i] = self._framed(link, i + 1, VEHICLE_COMPID, [*payloads[b], (fb.ACK, pk[b])])
+        return out
+
+    def _outbound_fast(self, t_us: int, step: int, data: StepData) -> list[bytes] | None:
+        """`outbound`'s bytes for every vehicle through `frame_batch`; None where the codec
+        would refuse a value (then every vehicle takes `outbound`, in order)."""
+        out = data.fusion
+        p_var, v_var = out.p_diag[:, 0, :].T, out.p_diag[:, 1, :].T
+        if not (
+            fb.rows_ok(out.ref, range(5))
+            and fb.rows_ok(np.stack([out.fb_pos_m, out.fb_vel_m_s], axis=1), (0, 1))
+            and np.isfinite(p_var).all()
+            and np.isfinite(v_var).all()
+            and (p_var >= 0).all()
+            and (v_var >= 0).all()
+        ):
+            return None
+        sp, hi = fb.setpoint_payloads(t_us, out.ref)
+        od = fb.odometry_payloads(t_us, out.fb_pos_m, out.fb_vel_m_s, p_var, v_var)
+        tick = fb.TICK.empty(self.n)
+        tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
+        tick["target_system"] = np.arange(1, self.n + 1)
+        cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
+        split = [(lay, fb.split(arr)) for lay, arr in cols]
+        gcs = self._gcs
+        return [
+            self._framed(gcs, gcs.srcSystem, gcs.srcComponent, [(lay, p[i]) for lay, p in split])
+            for i in range(self.n)
+        ]
+
+    @staticmethod
+    def _framed(link: mav.MAVLink, sysid: int, compid: int, payloads: list) -> bytes:
+        parts = []
+        for layout, payload in payloads:
+            parts.append(fb.frame(layout, payload, link.seq, sysid, compid))
+            link.seq = (link.seq + 1) % 256
+        return b"".join(parts)
+
     def on_step(self, data: StepData) -> None:
         k = data.step
         t_us = k * self.dt_us
@@ -123,30 +216,25 @@ class EngineLogObserver:
             for i in range(self.n):
                 tick = codec.encode_tick(Tick(k, t_us, self.dt_us, i + 1))
                 log.datagram(Direction.OUT, i + 1, self._pack(self._gcs, [tick]), t_ns)
+        fast = self._inbound_fast(t_us, k, data.measurements) if self.batch else {}
         for i in range(self.n):
             z = data.measurements.get(i)
             if z is not None:
-                log.datagram(Direction.IN, i + 1, self.inbound(i, t_us, k, z), t_ns)
+                dgram = fast.get(i) or self.inbound(i, t_us, k, z)
+                log.datagram(Direction.IN, i + 1, dgram, t_ns)
         log.estimate(k, t_ns, data.fusion.estimate, data.fusion.p_diag)
+        outs = self._outbound_fast(t_us, k, data) if self.batch else None
         for i in range(self.n):
-            log.datagram(Direction.OUT, i + 1, self.outbound(i, t_us, k, data), t_ns)
+            dgram = self.outbound(i, t_us, k, data) if outs is None else outs[i]
+            log.datagram(Direction.OUT, i + 1, dgram, t_ns)
         log.desired(k, t_ns, data.desired, data.fusion.ref)
         if self.log_truth:
             self._truth(k, t_ns, data)
-            pos = data.truth[:, 0, :]
-            diff = pos[:, None, :] - pos[None, :, :]
-            dist = np.sqrt((diff**2).sum(axis=2))
-            np.fill_diagonal(dist, np.inf)
-            log.safety_step(
-                k,
-                t_ns,
-                np.linalg.norm(pos - data.desired, axis=1),
-                float(dist.min()),
-                data.rotor_speed_rad_s.max(axis=1),
-            )
 
     def _truth(self, k: int, t_ns: int, data: StepData) -> None:
-        self.log.truth(k, t_ns, data.truth, data.rotor_speed_rad_s, data.state[:, EULER])
+        self.log.swarm_step(
+            k, t_ns, data.truth, data.desired, data.rotor_speed_rad_s, data.state[:, EULER]
+        )
 
     def finish(self, result: object = None) -> None:
         """Close the log with the run's result (the engine's `RunResult`)."""

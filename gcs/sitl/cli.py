@@ -6,7 +6,9 @@ import argparse
 import json
 import math
 import os
+import resource
 import sys
+import time
 
 import numpy as np
 
@@ -205,7 +207,9 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
     from gcs.logbook.runinfo import RunInfo
     from gcs.logbook.runlog import RunLog
 
-    log = RunLog(args.log, offload=True)
+    # raw datagrams always; every frame decoded as JSON (Foxglove plots) only when asked: it
+    # makes the log ~2.5× larger and its writer ~4× busier (bench/bench_sitl_view.py)
+    log = RunLog(args.log, offload=True, decode=None if args.decoded_log else ())
     info = RunInfo(
         sc.source,
         sc.text,
@@ -226,20 +230,29 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
 
 
 def _close_log(log, run, dt_ns: int) -> None:
-    """Truth and rotor speeds from the evaluation port, link counters, the result; close."""
-    rotor = run.result.series.rotor_speed_rad_s
-    for k in range(len(run.truth)):
-        if np.isfinite(run.truth[k]).all():
-            log.truth(k, k * dt_ns, run.truth[k], rotor[k])
+    """Link counters and the result; close (truth and safety went in step by step)."""
     t_end = (len(run.truth) - 1) * dt_ns
     log.link_stats(t_end, {int(i): r.get("rejected", {}) for i, r in run.link_report.items()})
     log.close(run.result)
+
+
+def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
+    """The fusion center's live Rerun view: `--view`/`--serve` (saving to `--rrd` too), or
+    `--rrd` alone (a file written as the run flies); None without them."""
+    if not (args.view or args.serve or args.rrd):
+        return None
+    from gcs.viz.cli import live_view_from_args
+
+    # twice a second: the fusion center's CPU is the lockstep's critical path (a block costs
+    # ~5–15 ms of CPU, bench/bench_sitl_view.py)
+    return live_view_from_args(args, sc, plan, traj, file_only=True, flush_interval_s=0.5)
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
+    from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
 
     sc = load_scenario(args.scenario)
@@ -248,9 +261,19 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if plan.total_time_s is None:
         raise MqsError(f"no feasible total time for {sc.source}: {plan.tstar.reason}")
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
+    view = _live_view(args, sc, plan, traj)  # first: a bad --rrd or port leaves no log open
     log = _open_log(args, sc, key, plan, traj) if args.log else None
     dt_ns = int(round(sc.dt_s * 1e9))
     holder: dict = {}
+    sinks = [] if log is None else [log_sink(log, dt_ns)]
+    sinks += [] if view is None else [view_sink(view)]
+    feed = EvaluationFeed(sinks)
+
+    def step_observer(k: int, out) -> None:
+        if log is not None:
+            log.estimate(k, k * dt_ns, out.estimate, out.p_diag)
+        feed.on_step(k, out)
+
     fc = FusionCenterProcess(
         sc,
         traj,
@@ -265,21 +288,22 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         observer=None
         if log is None
         else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
-        step_observer=None
-        if log is None
-        else (lambda k, out: log.estimate(k, k * dt_ns, out.estimate, out.p_diag)),
+        step_observer=step_observer if sinks else None,
     )
-    holder["fc"] = fc
+    holder["fc"] = feed.process = fc
     try:
         if not args.quiet:
             print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
         run = fc.run()
+        feed.finish()
     except BaseException as exc:
         if log is not None:
             log.close(status="aborted", error=f"{type(exc).__name__}: {exc}")
         raise
     finally:
         fc.close()
+        if view is not None:
+            view.close()
     if log is not None:
         _close_log(log, run, dt_ns)
     summary = {
@@ -290,6 +314,12 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         "step_latency_ms": run.step_latency_ms(),
         "truth_gaps": run.truth_gaps,
         "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
+        # CPU seconds of this process and of its finished children (the log's writer)
+        "cpu_s": {
+            "fusion_center": time.process_time(),
+            "children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+            + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime,
+        },
     }
     if args.result:
         np.savez(args.result, estimates=run.estimates, setpoints=run.setpoints, truth=run.truth)
@@ -344,7 +374,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
     g.add_argument("--log", metavar="FILE.mcap", help="write the run's MCAP log (a new file)")
+    g.add_argument("--decoded-log", action="store_true",
+                   help="also log every frame decoded as JSON (for Foxglove plots)")  # fmt: skip
     g.add_argument("--quiet", action="store_true", help="print nothing")
+    from gcs.viz.cli import add_view_args
+
+    add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process
     add_clock_args(g)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)
