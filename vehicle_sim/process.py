@@ -214,7 +214,6 @@ class VehicleProcess:
             fb_vel_m_s=np.zeros(3),
         )
         self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
-        self.truth_log: list = []  # lockstep: evaluation frames not sent yet
         if cfg.backend == "numba":  # the in-process engine's numba path uses the same twin
             from vehicle_sim.numba_backend import output_derivatives_fast as outputs
         else:
@@ -256,16 +255,9 @@ class VehicleProcess:
                 self.link.send([self._heartbeat()], self.cfg.gcs_addr)
                 next_hb = now + 0.2
             if not self.link.wait(0.05):
-                self._flush_truth_log()
                 self._watchdog()
                 continue
             self._handle(self.link.receive())
-        self._flush_truth_log()
-
-    def _flush_truth_log(self) -> None:
-        if self.truth_log:
-            self.truth_link.send(self.truth_log, self.cfg.truth_log_addr)
-            self.truth_log = []
 
     def _stop(self, *_: object) -> None:
         self.running = False
@@ -630,16 +622,15 @@ class VehicleProcess:
         if cfg.truth_log_addr is not None:
             # evaluation only (the fusion center's filter never reads this port): the truth,
             # and the previous step's required ω² per rotor (rad²/s², ≤ 0 when infeasible);
-            # batched, since no one waits for it (flushed when the fusion center pauses)
-            self.truth_log.append(msg)
+            # every step, since the run's log and live view follow the flight step by step
+            log = [msg]
             if st.rotor_speed_sq is not None:
-                self.truth_log.append(
+                log.append(
                     mav.MAVLink_actuator_output_status_message(
                         st.rotor_t_us, 0b1111, [*map(float, st.rotor_speed_sq), *[0.0] * 28]
                     )
                 )
-            if len(self.truth_log) >= 2 * TRUTH_LOG_BATCH:
-                self._flush_truth_log()
+            self.truth_link.send(log, cfg.truth_log_addr)
         frames = []
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
