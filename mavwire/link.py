@@ -18,7 +18,7 @@ from types import TracebackType
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.generated import mqs as mav
-from mavwire.signing import SigningKey
+from mavwire.signing import DUPLICATE, REORDERED, REPLAYED, ReplayGuard, SigningKey
 
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400
@@ -44,6 +44,8 @@ class PeerStats:
     unsigned: int = 0
     bad_signature: int = 0
     replayed: int = 0
+    duplicate: int = 0  # signed: a byte-identical copy of a frame just accepted (dropped)
+    reordered: int = 0  # signed: accepted from behind the stream's newest (delivered)
     garbage: int = 0
     truncated: int = 0
     malformed: int = 0
@@ -52,7 +54,8 @@ class PeerStats:
     @property
     def dropped(self) -> int:
         """Every frame (or run of garbage bytes) received but not delivered."""
-        return sum(getattr(self, f.name) for f in fields(self)) - self.datagrams - self.received
+        total = sum(getattr(self, f.name) for f in fields(self))
+        return total - self.datagrams - self.received - self.reordered
 
     def copy(self) -> PeerStats:
         return PeerStats(**{f.name: getattr(self, f.name) for f in fields(self)})
@@ -78,11 +81,17 @@ class _SigningMAVLink(mav.MAVLink):
 
     pymavlink stores a stream's timestamp before comparing the signature, so one forged frame
     with a far-future timestamp would lock the genuine sender out; here the signature is
-    verified first and the timestamp rules (strictly increasing per stream; a new stream at
-    most one minute old) apply only to authentic frames.
+    verified first and the timestamp rules apply only to authentic frames: a new stream at most
+    one minute old; then `ReplayGuard`'s window (a network's duplicates and reordering are
+    told from replays).
     """
 
     last_reject: str = ""
+    reordered = 0  # authentic frames accepted from behind the stream's newest (ReplayGuard)
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.guard = ReplayGuard(new_stream_window=NEW_STREAM_WINDOW)
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
         secret = self.signing.secret_key
@@ -96,14 +105,13 @@ class _SigningMAVLink(mav.MAVLink):
         tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
         timestamp = tlow + (thigh << 32)
         stream_key = (msgbuf[-13], srcSystem, srcComponent)
-        last = self.signing.stream_timestamps.get(stream_key)
-        if last is not None and timestamp <= last:
-            self.last_reject = "replayed"
+        verdict = self.guard.check(
+            stream_key, timestamp, bytes(msgbuf[-6:]), self.signing.timestamp
+        )
+        if verdict in (DUPLICATE, REPLAYED):
+            self.last_reject = verdict
             return False
-        if last is None and timestamp + NEW_STREAM_WINDOW < self.signing.timestamp:
-            self.last_reject = "replayed"
-            return False
-        self.signing.stream_timestamps[stream_key] = timestamp
+        self.reordered += verdict == REORDERED
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         return True
 
@@ -201,6 +209,7 @@ class Link:
         st.datagrams += 1
         m = self._mav
         self._reset_parser()
+        reordered_before = m.reordered
         try:
             msgs = m.parse_buffer(data) or []
         except Exception:  # generated code: hostile bytes must never take a process down
@@ -210,6 +219,7 @@ class Link:
         if m.buf_len() > 0:  # a frame cut short by the datagram's end
             st.truncated += 1
             self._reset_parser()
+        st.reordered += m.reordered - reordered_before
         out: list[Inbound] = []
         for msg in msgs:
             kind = self._classify(msg)

@@ -3,6 +3,7 @@
 The 32-byte secret never appears in a repr, a log or an error message; only its SHA-256
 fingerprint does. ``from_passphrase`` derives the key as SHA-256 of the passphrase, the same
 rule as MAVProxy's ``signing setup <passphrase>``, so a third-party station can join a run.
+:class:`ReplayGuard` tells a network's duplicates and reordering from replays.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import os
 import secrets
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,3 +110,83 @@ class SigningKey:
 
     def __repr__(self) -> str:
         return str(self)
+
+
+# --- replay protection with a reordering window -------------------------------------------
+
+#: how far (in signing timestamps; a sender advances ≥ 1 per frame) behind a stream's newest
+#: frame a frame never seen before is still accepted, as reordered by the network
+REORDER_WINDOW = 256
+#: a byte-identical copy of an accepted frame that arrives within this many wall seconds of it
+#: is a network duplicate; later, it is a replay
+DUPLICATE_WINDOW_S = 1.0
+
+ACCEPTED = "accepted"
+REORDERED = "reordered"
+DUPLICATE = "duplicate"
+REPLAYED = "replayed"
+
+
+class ReplayGuard:
+    """Per-stream anti-replay over authentic (signature-checked) frames, with a sliding window
+    as IPsec's (RFC 4303 §3.4.3) instead of MAVLink's strict "timestamp must increase".
+
+    ``check`` classifies one frame of stream ``stream`` (link id, sysid, compid):
+
+    - ``accepted``: newer than the stream's newest (or the first of a new stream that is at
+      most ``new_stream_window`` older than the receiver's clock);
+    - ``reordered`` (also delivered): older than the newest but inside ``window`` and never
+      seen: the network reordered it;
+    - ``duplicate`` (dropped): a byte-identical copy (same timestamp and signature) of a frame
+      accepted less than ``duplicate_window_s`` ago: the network duplicated it;
+    - ``replayed`` (dropped): a seen frame again after that, or older than the window.
+
+    A frame that is never delivered can be injected by a recorder within the window: it is
+    still genuine and delivered once, and step-stamped receivers drop what is stale.
+    """
+
+    def __init__(
+        self,
+        *,
+        window: int = REORDER_WINDOW,
+        duplicate_window_s: float = DUPLICATE_WINDOW_S,
+        new_stream_window: int = 6000 * 1000,
+        time_fn: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.window = window
+        self.duplicate_window_s = duplicate_window_s
+        self.new_stream_window = new_stream_window
+        self._time = time_fn
+        self._newest: dict[tuple, int] = {}
+        self._seen: dict[tuple, dict[int, tuple[bytes, float]]] = {}
+
+    def newest(self, stream: tuple) -> int | None:
+        """The newest timestamp accepted on ``stream`` (None: a stream not seen yet)."""
+        return self._newest.get(stream)
+
+    def check(self, stream: tuple, timestamp: int, signature: bytes, receiver_ts: int) -> str:
+        """Classify one authentic frame (see the class); records what it delivers."""
+        newest = self._newest.get(stream)
+        now = self._time()
+        if newest is None:
+            if timestamp + self.new_stream_window < receiver_ts:
+                return REPLAYED
+            self._newest[stream] = timestamp
+            self._seen[stream] = {timestamp: (signature, now)}
+            return ACCEPTED
+        seen = self._seen[stream]
+        if timestamp > newest:
+            self._newest[stream] = timestamp
+            seen[timestamp] = (signature, now)
+            if len(seen) > 2 * self.window:  # forget what fell out of the window
+                floor = timestamp - self.window
+                self._seen[stream] = {t: v for t, v in seen.items() if t > floor}
+            return ACCEPTED
+        first = seen.get(timestamp)
+        if first is not None:
+            same = first[0] == signature
+            return DUPLICATE if same and now - first[1] <= self.duplicate_window_s else REPLAYED
+        if timestamp > newest - self.window:
+            seen[timestamp] = (signature, now)
+            return REORDERED
+        return REPLAYED

@@ -110,7 +110,8 @@ def test_hostile_datagrams_never_change_the_applied_setpoints():
     # (counters count frames: a setpoint datagram holds two)
     per_kind = n_steps // 8
     assert st.unsigned == 2 * per_kind
-    assert st.bad_signature >= 2 * per_kind and st.replayed >= 2 * per_kind
+    # a replay within a second of the original is counted as a network duplicate
+    assert st.bad_signature >= 2 * per_kind and st.replayed + st.duplicate >= 2 * per_kind
     assert st.dropped >= 6 * per_kind
     assert st.received == 2 * (n_steps + 2 * per_kind)
     assert foreign == [77] * per_kind

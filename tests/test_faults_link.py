@@ -1,6 +1,7 @@
 """Link faults on loopback: a seeded FaultyEndpoint's statistics match its FaultSpec, a seed
 fixes every fate, delayed datagrams leave on time, and what a receiver makes of the faults
-(signed duplicates and late frames refused as replays, step accounting, the filter's mask)."""
+(signed duplicates applied once and reordered frames delivered, step accounting, the filter's
+mask)."""
 
 from __future__ import annotations
 
@@ -238,20 +239,41 @@ def _send_ticks(spec: FaultSpec, key: SigningKey | None, n: int):
         return frames, ep.stats(), events["duplicated"], events["reordered"], alone, rx.stats()
 
 
-def test_signed_duplicates_and_reordered_frames_are_refused_as_replays():
+def test_signed_duplicates_are_applied_once_and_reordered_frames_delivered():
     key = SigningKey(bytes(range(32)))
     spec = FaultSpec(duplicate=0.3, reorder=0.1, seed=8)
     n = 600
     frames, fs, dup, held, alone, st = _send_ticks(spec, key, n)
     accepted = [codec.decode_tick(f.msg).step for f in frames]
     assert fs.duplicated > 0 and fs.reordered > 0
-    # each step at most once, in increasing order: the signing timestamps see to it
-    assert accepted == sorted(set(accepted))
-    # every late held copy and every trailing duplicate is a replay (a held step's duplicate
-    # went ahead on time and is the copy that counts)
-    assert st.replayed == (fs.duplicated - len(dup & held)) + (fs.reordered - alone)
-    # a held step still arrives if its duplicate went ahead on time
-    assert len(accepted) == n - len(held - dup) + alone
+    # every step exactly once: nothing was lost, duplicates are dropped, held frames arrive
+    assert sorted(accepted) == list(range(n))
+    assert st.duplicate == fs.duplicated  # each second copy (a held one's is the held copy)
+    # a held frame overtaken by a later one is reordered, not a replay
+    assert st.reordered == len(held - dup) - alone > 0
+    assert st.replayed == 0
+    assert accepted != sorted(accepted)
+
+
+def test_replay_guard_tells_duplicates_and_reordering_from_replays():
+    from mavwire.signing import REORDER_WINDOW, ReplayGuard
+
+    clock = FakeClock()
+    g = ReplayGuard(time_fn=clock)
+    s = (0, 4, 1)
+    assert g.check(s, 1000, b"a", 1000) == "accepted"
+    assert g.check(s, 1003, b"d", 1000) == "accepted"
+    assert g.check(s, 1001, b"b", 1000) == "reordered"  # behind the newest, never seen
+    assert g.check(s, 1001, b"b", 1000) == "duplicate"  # its copy, at once
+    assert g.check(s, 1001, b"x", 1000) == "replayed"  # same timestamp, other bytes
+    clock.t_s += 5.0
+    assert g.check(s, 1003, b"d", 1000) == "replayed"  # a seen frame, long after
+    assert g.check(s, 1002, b"c", 1000) == "reordered"  # still inside the window
+    assert g.check(s, 1003 + REORDER_WINDOW + 5, b"e", 1000) == "accepted"
+    assert g.check(s, 1004, b"f", 1000) == "replayed"  # fell out of the window
+    # a new stream far older than the receiver's clock is a recording
+    assert g.check((0, 5, 1), 10, b"g", 10 + 6000 * 1000 + 1) == "replayed"
+    assert g.newest((0, 5, 1)) is None and g.newest(s) == 1003 + REORDER_WINDOW + 5
 
 
 def test_unsigned_faults_classified_by_step_accounting():

@@ -86,13 +86,13 @@ def test_replayed_frames_are_rejected(sockets) -> None:
     rx = Link(b, 250, 190, KEY, time_fn=lambda: NOW_S)
     first = tx.pack(frames_of(2))
     assert len(rx.parse_datagram(first, FAR)) == 2
-    assert rx.parse_datagram(first, FAR) == []  # the same bytes again
-    assert rx.stats(FAR).replayed == 2
+    assert rx.parse_datagram(first, FAR) == []  # the same bytes again, at once: a duplicate
+    assert rx.stats(FAR).duplicate == 2
     assert len(rx.parse_datagram(tx.pack(frames_of(1)), FAR)) == 1  # fresh frames still pass
     # a recording from two minutes ago, on a stream this receiver never saw
     old = Link(a, 6, 1, KEY, time_fn=lambda: NOW_S - 120.0).pack(frames_of(1))
     assert rx.parse_datagram(old, FAR) == []
-    assert rx.stats(FAR).replayed == 3
+    assert rx.stats(FAR).replayed == 1
 
 
 def test_forged_future_timestamp_does_not_lock_out_the_genuine_sender(sockets) -> None:
