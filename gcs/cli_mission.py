@@ -15,6 +15,9 @@ from gcs.scenario import Scenario, load_scenario
 from gcs.tstar import Candidate
 
 PAPER_TSTAR_S = 640.0  # the paper's T* for its own (unpublished) scenario
+# mqs run (SITL): a vehicle silent this long (wall s) while the fusion center waits for its
+# step is lost; the others fly on (lockstep sim time stands still meanwhile)
+LOSS_TIMEOUT_S = 5.0
 
 
 def positive_float(text: str) -> float:
@@ -161,7 +164,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_run_sitl(args: argparse.Namespace) -> int:
-    from gcs.sitl.launcher import launch_sitl
+    from gcs.safety import EXIT_STOPPED, exit_status
+    from gcs.sitl.launcher import LaunchError, launch_sitl
     from mavwire.signing import SigningKey
 
     if args.view or args.serve:
@@ -198,24 +202,34 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.logbook.writer import default_log_path
 
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
-    out = launch_sitl(
-        sc,
-        plan.total_time_s,
-        key=key,
-        clock=args.clock,
-        speedup=args.speedup,
-        log_path=log_path,
-        progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
-    )
+    try:
+        out = launch_sitl(
+            sc,
+            plan.total_time_s,
+            key=key,
+            clock=args.clock,
+            speedup=args.speedup,
+            log_path=log_path,
+            progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
+            keep_going=not args.stop_on_loss,
+            loss_timeout_s=args.loss_timeout,
+            link_faults=args.link_faults,
+        )
+    except LaunchError as exc:
+        print(f"mqs run: {exc}", file=sys.stderr)
+        return EXIT_STOPPED
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
     if args.json:
         print(json.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
+                          "link_faults": out.summary.get("link_faults"),
                           "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
-        lost = [i for i, ls in out.summary["links"].items() if ls["lost_at_step"] is not None]
-        print("vehicles lost: " + (", ".join(lost) if lost else "none"))
+        print(format_lost(run.get("lost", [])))
+        faults = out.summary.get("link_faults") or {}
+        if faults.get("downlink") or any((faults.get("uplinks") or {}).values()):
+            print(format_faults(out.summary))
         if log is not None:
             print(f"log: {log}")
     if args.rrd:
@@ -225,7 +239,33 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         save_recording(inputs_from_log(log_path), args.rrd)
         if not args.json:
             print(f"Rerun recording: {args.rrd}")
-    return 0 if run["feasible"] else 1
+    return exit_status(run["feasible"], len(run.get("lost", [])))
+
+
+def format_lost(lost: list[dict]) -> str:
+    """`vehicles lost: none`, or one line per lost vehicle (`LostVehicle.describe`)."""
+    if not lost:
+        return "vehicles lost: none"
+    return "\n".join(["vehicles lost:"] + ["  " + v["detail"] for v in lost])
+
+
+def format_faults(summary: dict) -> str:
+    """Link faults that were on, and what each vehicle's uplink delivered to the filter."""
+    f = summary["link_faults"]
+    lines = [f"link faults: downlink {f['downlink'] or 'clean'}"]
+    ups = {s for s in f["uplinks"].values()}
+    if len(ups) == 1:
+        lines.append(f"             uplinks {ups.pop() or 'clean'} (each its own seed)")
+    else:
+        lines += [f"             uplink {i}: {s or 'clean'}" for i, s in f["uplinks"].items()]
+    lines.append(" agent  steps without its measurement  late  duplicate  retransmits")
+    for i, ls in summary["links"].items():
+        m = ls["measurements"]
+        lines.append(
+            f" {i:>5}  {m['steps_incomplete']:>29}  {m['late']:>4}  {m['duplicate']:>9}  "
+            f"{ls['retransmits']:>11}"
+        )
+    return "\n".join(lines)
 
 
 def scenario_stem(sc: Scenario) -> str:
@@ -344,6 +384,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--speedup", type=positive_float, default=1.0, metavar="X", help="SITL realtime: ×X"
     )
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
+    from gcs.sitl.cli import add_fault_args, positive
+
+    add_fault_args(run)
+    run.add_argument(
+        "--stop-on-loss",
+        action="store_true",
+        help="SITL: stop the whole run when a vehicle process dies (default: mark it lost "
+        "and fly on with the others; exit status 3)",
+    )
+    run.add_argument(
+        "--loss-timeout",
+        type=positive,
+        default=LOSS_TIMEOUT_S,
+        metavar="S",
+        help=f"SITL: a vehicle silent for S wall seconds is lost (default {LOSS_TIMEOUT_S:g})",
+    )
     run.add_argument(
         "--noise-free", action="store_true", help="fast engine: no sensor noise, no disturbance"
     )

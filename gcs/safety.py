@@ -10,13 +10,21 @@ the actual minimum inter-agent distance (> 2ε) and the obstacle clearance (> ε
 
 A monitor is fed one step at a time and keeps per-agent maxima and the first violation; it
 never stops the run itself (the engine decides).
+
+A vehicle *lost* mid-run (its process died; the fusion center heard nothing within its loss
+timeout) is not a violation of its own: from its loss on it is left out of every check (its
+truth is unknown), and `LostVehicle` records when it was lost and what that did to the
+measurement graph of the survivors.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from estimator.graph import MeasurementGraph, unanchored_agents
 
 #: condition names, as they appear in results, logs and the CLI
 ROTOR = "rotor_speed"
@@ -27,6 +35,20 @@ CERTIFICATE = "certificate"
 SINGULAR = "singularity"
 DIVERGED = "diverged"
 CONDITIONS = (ROTOR, TRACKING, SEPARATION, OBSTACLE, CERTIFICATE, SINGULAR, DIVERGED)
+LOST = "lost"  # a vehicle that fell silent: reported apart from the conditions above
+
+#: exit statuses of a run (`mqs run`, `mqs gcs`); 2 is bad input, 130 Ctrl-C
+EXIT_SAFE = 0
+EXIT_UNSAFE = 1  # a condition above failed (the run may have ended early: `diverged`)
+EXIT_LOST = 3  # safe among the survivors, but a vehicle was lost
+EXIT_STOPPED = 4  # the SITL could not finish (a process died with --stop-on-loss, a timeout)
+
+
+def exit_status(feasible: bool, n_lost: int) -> int:
+    """The exit status of a finished run."""
+    if not feasible:
+        return EXIT_UNSAFE
+    return EXIT_LOST if n_lost else EXIT_SAFE
 
 
 @dataclass(frozen=True)
@@ -57,6 +79,60 @@ class Violation:
             "limit": self.limit,
             "detail": self.detail,
         }
+
+
+@dataclass(frozen=True)
+class LostVehicle:
+    """A vehicle lost at ``step`` (t = ``t_s``), agent ids 1-based. ``followers`` lost it as
+    an in-neighbour: follower id -> the in-neighbours it still measures. ``unanchored``: the
+    survivors left without a chain of measurements to a living leader (the filter only
+    predicts them from then on)."""
+
+    agent_id: int
+    step: int
+    t_s: float
+    followers: dict[int, tuple[int, ...]]
+    unanchored: tuple[int, ...]
+
+    def describe(self) -> str:
+        what = [f"agent {self.agent_id} lost at t = {self.t_s:.2f} s (step {self.step})"]
+        for f, left in self.followers.items():
+            still = ", ".join(map(str, left)) if left else "nobody"
+            what.append(f"follower {f} lost an in-neighbour (still measures {still})")
+        if self.unanchored:
+            what.append(f"no longer anchored to a leader: {', '.join(map(str, self.unanchored))}")
+        return "; ".join(what)
+
+    def to_dict(self) -> dict:
+        return {
+            "condition": LOST,
+            "agent_id": self.agent_id,
+            "step": self.step,
+            "t_s": self.t_s,
+            "followers": {str(f): list(left) for f, left in self.followers.items()},
+            "unanchored": list(self.unanchored),
+            "detail": self.describe(),
+        }
+
+
+def lost_vehicles(graph: MeasurementGraph, lost_at_step: dict[int, int], dt_s: float) -> list:
+    """`LostVehicle` records, in order of loss, for ``lost_at_step`` (agent id -> step); each
+    describes the graph with every vehicle lost up to then taken out."""
+    out: list[LostVehicle] = []
+    gone: set[int] = set()  # 0-based
+    n = len(graph.in_neighbours)
+    for agent_id, step in sorted(lost_at_step.items(), key=lambda kv: (kv[1], kv[0])):
+        a = agent_id - 1
+        gone.add(a)
+        followers = {
+            f + 1: tuple(j + 1 for j in nbrs if j not in gone)
+            for f, nbrs in enumerate(graph.in_neighbours)
+            if a in nbrs and f not in gone
+        }
+        edges = [(i, j) for i, j in graph.edges if i not in gone and j not in gone]
+        loose = tuple(i + 1 for i in unanchored_agents(n, edges) if i not in gone)
+        out.append(LostVehicle(agent_id, int(step), step * dt_s, followers, loose))
+    return out
 
 
 def reference_min_distance_m(ref_xy_m: np.ndarray) -> float:
@@ -94,8 +170,10 @@ class SafetyMonitor:
     first: Violation | None = field(init=False, default=None)
     block_separation_m: np.ndarray | None = field(init=False, default=None)
     counts: dict[str, int] = field(init=False)
+    lost_from_s: np.ndarray = field(init=False)  # (N,) when each agent was lost (inf: never)
 
     def __post_init__(self) -> None:
+        self.lost_from_s = np.full(self.n_agents, np.inf)
         self.max_tracking_error_m = np.zeros(self.n_agents)
         self.max_rotor_speed_rad_s = np.zeros(self.n_agents)
         self.min_rotor_speed_sq = np.full(self.n_agents, np.inf)
@@ -108,6 +186,10 @@ class SafetyMonitor:
     @property
     def certificate_limit_m(self) -> float:
         return 2.0 * (self.delta_m + self.vehicle_radius_m)
+
+    def mark_lost(self, agents: Sequence[int], t_s: Sequence[float]) -> None:
+        """Leave ``agents`` (0-based) out of every check from ``t_s`` on (lost vehicles)."""
+        self.lost_from_s[np.asarray(agents, dtype=int)] = t_s
 
     def _flag(self, v: Violation) -> None:
         self.counts[v.condition] += 1
@@ -131,7 +213,16 @@ class SafetyMonitor:
         singular (C,N) bool, pos_m (C,N,3) true positions, obstacle_clearance_m (C,N) signed
         distance of every agent to the nearest obstacle, certificate_m (C,) σ_min(Q)·d_min.
         """
+        gone = t_s[:, None] >= self.lost_from_s[None, :]  # (C, N) lost vehicles, left out
+        lost = bool(gone.any())
+        if lost:  # values that pass every check and move no extremum
+            tracking_error_m = np.where(gone, 0.0, tracking_error_m)
+            rotor_speed_sq = np.where(gone[:, :, None], np.inf, rotor_speed_sq)
+            singular = singular & ~gone
+            obstacle_clearance_m = np.where(gone, np.inf, obstacle_clearance_m)
         omega = np.sqrt(np.maximum(rotor_speed_sq, 0.0))
+        if lost:
+            omega = np.where(gone[:, :, None], 0.0, omega)
         np.maximum(
             self.max_tracking_error_m, tracking_error_m.max(axis=0), out=self.max_tracking_error_m
         )
@@ -145,6 +236,8 @@ class SafetyMonitor:
         diff = pos_m[:, :, None, :] - pos_m[:, None, :, :]
         dist = np.sqrt(np.einsum("cijk,cijk->cij", diff, diff))
         dist[:, np.arange(n), np.arange(n)] = np.inf
+        if lost:
+            dist = np.where(gone[:, :, None] | gone[:, None, :], np.inf, dist)
         sep = dist.reshape(len(t_s), -1).min(axis=1)
         self.block_separation_m = sep  # the block's minimum distance per step, for the series
         clear = obstacle_clearance_m.min(axis=1)

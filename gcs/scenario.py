@@ -27,6 +27,7 @@ from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
 from gcs.errors import PlanningError, ScenarioError
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
+from mavwire.faults import FaultSpec, FaultSpecError, LinkFaultPlan
 from vehicle_sim.controller import YawGains
 from vehicle_sim.errors import VehicleError
 from vehicle_sim.params import QuadParams
@@ -81,6 +82,13 @@ class TStarSpec:
     noise_free: bool = False
 
 
+@dataclass(frozen=True)
+class SitlSpec:
+    """SITL-only settings: the link faults of every radio link (`[sitl.link_faults]`)."""
+
+    link_faults: LinkFaultPlan = LinkFaultPlan()
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A parsed, validated scenario. Agent order is id order (index i = id − 1, 0..2 leaders)."""
@@ -105,6 +113,7 @@ class Scenario:
     planning: PlanningSpec
     obstacles: tuple[Obstacle, ...]
     tstar: TStarSpec
+    sitl: SitlSpec = SitlSpec()
 
     @property
     def n_agents(self) -> int:
@@ -478,6 +487,32 @@ def _parse_tstar(root: _Table) -> TStarSpec:
     return spec
 
 
+def _parse_sitl(root: _Table, agents: _Agents) -> SitlSpec:
+    """`[sitl.link_faults]`: fault keys for every link, and `[sitl.link_faults.uplink.<id>]`
+    tables for one vehicle's uplink (keys there replace the shared ones)."""
+    t = root.table("sitl")
+    lf = t.table("link_faults")
+    shared = {k: lf.get(k) for k in list(lf.data) if k != "uplink"}
+    where = f"{root.source}: {lf.key}"
+    try:
+        base = FaultSpec.from_mapping(shared, where=where)
+    except FaultSpecError as exc:
+        raise ScenarioError(str(exc)) from None
+    up = lf.table("uplink")
+    uplinks = []
+    for key in list(up.data):
+        sub = up.table(key)
+        if not key.isdigit() or int(key) not in agents.ids:
+            raise up.error(key, sub.data, f"must be an agent id, one of {list(agents.ids)}")
+        try:
+            spec = FaultSpec.from_mapping({**shared, **sub.data}, where=f"{root.source}: {sub.key}")
+        except FaultSpecError as exc:
+            raise ScenarioError(str(exc)) from None
+        uplinks.append((int(key), spec))
+    t.finish()
+    return SitlSpec(LinkFaultPlan(base, tuple(sorted(uplinks))))
+
+
 def _parse(root: _Table, text: str) -> Scenario:
     seed = root.integer("seed", low=0)
     dt_s = root.number("dt_s", low=0.0)
@@ -494,6 +529,7 @@ def _parse(root: _Table, text: str) -> Scenario:
     obstacles = _parse_obstacles(root)
     planning = _parse_planning(root, obstacles)
     tstar = _parse_tstar(root)
+    sitl = _parse_sitl(root, agents)
     root.finish()  # every table above was read through root, so any other key is unknown
     return Scenario(
         source=root.source,
@@ -516,6 +552,7 @@ def _parse(root: _Table, text: str) -> Scenario:
         planning=planning,
         obstacles=obstacles,
         tstar=tstar,
+        sitl=sitl,
     )
 
 

@@ -144,6 +144,59 @@ class FaultSpec:
         return ",".join(parts + [f"seed={self.seed}"]).replace("_s=", "=")
 
 
+DOWNLINK_STREAM = 0  # the fusion center's sends; vehicle i's uplink is stream i (agent id)
+
+
+@dataclass(frozen=True)
+class LinkFaultPlan:
+    """Which faults every link of a SITL run suffers, from one spec and per-vehicle overrides.
+
+    ``base`` applies to every link: the fusion center's downlink (its sends to every vehicle,
+    one endpoint) and each vehicle's uplink (its sends to the fusion center). ``uplinks`` maps
+    an agent id to the spec of that vehicle's uplink instead (e.g. one bad radio). Each link
+    draws from its own stream, ``spec.derive(stream)`` (0: downlink, i: agent i), so every
+    process computes the same plan from the same scenario and command line, and links never
+    share random numbers. The truth and evaluation channels carry no faults: they stand in for
+    the followers' relative sensors and for the evaluation, not for radio links.
+    """
+
+    base: FaultSpec | None = None
+    uplinks: tuple[tuple[int, FaultSpec], ...] = ()
+
+    @property
+    def active(self) -> bool:
+        """True when some link has a fault enabled."""
+        specs = [self.base, *(s for _, s in self.uplinks)]
+        return any(s is not None and not s.is_clean for s in specs)
+
+    def downlink(self) -> FaultSpec | None:
+        """The fusion center's spec (None: a clean link)."""
+        return _live(self.base, DOWNLINK_STREAM)
+
+    def uplink(self, agent_id: int) -> FaultSpec | None:
+        """Vehicle ``agent_id``'s spec (None: a clean link)."""
+        return _live(dict(self.uplinks).get(agent_id, self.base), agent_id)
+
+    def max_delay_s(self) -> float:
+        """The longest delay any link adds to a datagram (latency + jitter), s."""
+        specs = [self.base, *(s for _, s in self.uplinks)]
+        return max((s.latency_s + s.jitter_s for s in specs if s is not None), default=0.0)
+
+    def describe(self, agent_ids: Sequence[int]) -> dict[str, object]:
+        """JSON-ready: each link's spec in ``--link-faults`` text (None: clean)."""
+        down = self.downlink()
+        return {
+            "downlink": None if down is None else down.to_text(),
+            "uplinks": {
+                str(i): None if (u := self.uplink(i)) is None else u.to_text() for i in agent_ids
+            },
+        }
+
+
+def _live(spec: FaultSpec | None, stream: int) -> FaultSpec | None:
+    return None if spec is None or spec.is_clean else spec.derive(stream)
+
+
 def parse_fault_spec(text: str) -> FaultSpec:
     """Parse ``--link-faults`` text: comma-separated ``key=value`` pairs, keys ``loss``,
     ``latency`` (s), ``jitter`` (s), ``duplicate`` (or ``dup``), ``reorder``, ``seed``;

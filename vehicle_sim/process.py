@@ -27,7 +27,6 @@ one vehicle, with its own generator, so both engines give the same numbers.
 
 from __future__ import annotations
 
-import select
 import signal
 import sys
 import time
@@ -58,12 +57,14 @@ from mavwire.domain import (
 )
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import UnsupportedError
+from mavwire.faults import FaultSpec, faulty, wait_readable
 from mavwire.frames import GeodeticOrigin
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link
 from mavwire.signing import SigningKey
+from mavwire.status import EXIT_DIVERGED, encode_diverged
 from vehicle_sim.controller import YawGains
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.errors import VehicleError
@@ -133,6 +134,7 @@ class VehicleConfig:
     backend: str = "numba"  # "numpy": the reference path (same numbers, slower)
     clock: str = "lockstep"  # or "realtime": free-run on the wall clock × speedup
     speedup: float = 1.0
+    link_faults: FaultSpec | None = None  # faults of this vehicle's uplink (mavwire.faults)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -194,13 +196,27 @@ class VehicleState:
     unsensed_steps: int = 0  # steps without a measurement (a neighbour's truth never came)
 
 
+class Diverged(VehicleError):
+    """The vehicle's state is beyond what the wire can carry: its closed loop diverged."""
+
+    def __init__(self, step: int, truth: np.ndarray) -> None:
+        super().__init__(f"diverged at step {step}: output derivatives {truth.tolist()}")
+        self.step = step
+
+
+# a state the wire cannot carry (mavwire.codec's limits on position … jerk)
+_TRUTH_LIMIT = np.asarray(codec.ABSURD_LIMIT[:4])[:, None]
+
+
 class VehicleProcess:
-    """The vehicle's loop; `run()` until SIGTERM/SIGINT."""
+    """The vehicle's loop; `run()` until SIGTERM/SIGINT (status 0), or until its state
+    diverges (it reports so to the fusion center; status `EXIT_DIVERGED`)."""
 
     def __init__(self, cfg: VehicleConfig) -> None:
         self.cfg = cfg
         self.rng = vehicle_generators(cfg.seed, cfg.n_agents)[cfg.agent_id - 1]
-        self.link = Link(UdpEndpoint(cfg.bind_host, 0), cfg.agent_id, 1, cfg.key)
+        endpoint = faulty(UdpEndpoint(cfg.bind_host, 0), cfg.link_faults)
+        self.link = Link(endpoint, cfg.agent_id, 1, cfg.key)
         truth_port = cfg.truth_addrs[cfg.agent_id][1]
         self.truth_link = Link(
             UdpEndpoint(cfg.bind_host, truth_port), cfg.agent_id, 1, cfg.key, link_id=1
@@ -233,10 +249,24 @@ class VehicleProcess:
                 )
             else:
                 self._run_lockstep()
+        except Diverged as exc:
+            self._say(f"{exc}; told the fusion center, stopping")
+            self.link.send([encode_diverged(exc.step)], self.cfg.gcs_addr)
+            flush = getattr(self.link.endpoint, "flush", None)
+            if flush is not None:
+                flush()  # a faulty uplink's queue: the report must not be discarded
+            return EXIT_DIVERGED
         finally:
             self.link.close()
             self.truth_link.close()
+            stats = getattr(self.link.endpoint, "stats", None)
+            if stats is not None:
+                self._say(f"uplink faults injected: {vars(stats())}")
         return 0
+
+    def _check_truth(self, truth: np.ndarray, step: int) -> None:
+        if not (np.abs(truth) <= _TRUTH_LIMIT).all():  # False for NaN too
+            raise Diverged(step, truth)
 
     def _run_lockstep(self) -> None:
         next_hb = 0.0
@@ -383,7 +413,8 @@ class VehicleProcess:
                 ):
                     self._enter_hold()
             timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
-            select.select([self.link.endpoint, self.truth_link.endpoint], [], [], timeout)
+            # a faulty uplink's delayed datagrams leave on time meanwhile
+            wait_readable([self.link.endpoint, self.truth_link.endpoint], timeout)
             self._rt_receive()
 
     def _shifted_time(self) -> float:
@@ -469,6 +500,7 @@ class VehicleProcess:
         self.emits += 1
         t_us = st.step * self.dt_us
         truth = output_derivatives(st.x, cfg.params)[0]
+        self._check_truth(truth, st.step)
         if cfg.out_neighbour_ids:
             msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
             for j in cfg.out_neighbour_ids:
@@ -569,15 +601,26 @@ class VehicleProcess:
         for inbound, obj in dec.items:
             if inbound.sysid != GCS_SYSID and not isinstance(obj, Setpoint):
                 continue
+            # the newest of each (a late or repeated datagram may share the batch)
             if isinstance(obj, Setpoint) and obj.agent_id == cfg.agent_id:
-                setpoint = obj
+                if setpoint is None or obj.t_us >= setpoint.t_us:
+                    setpoint = obj
             elif isinstance(obj, StateEstimate):
-                estimate = obj
+                if estimate is None or obj.t_us >= estimate.t_us:
+                    estimate = obj
             elif isinstance(obj, Tick) and obj.target_id in (0, cfg.agent_id):
-                tick = obj
+                if tick is None or obj.step >= tick.step:
+                    tick = obj
         if setpoint is None and estimate is None and tick is None:
             return
         st.last_fc_wall_s = time.monotonic()
+        if tick is not None and tick.step <= st.step:
+            # a step already flown, sent again (our ack was lost) or duplicated: acknowledge
+            # it once more, never integrate or sense twice (a lost measurement stays lost)
+            if tick.step == st.step:
+                ack = codec.encode_tick_ack(TickAck(cfg.agent_id, tick.step, tick.t_us))
+                self.link.send([ack], cfg.gcs_addr)
+            return
         if setpoint is not None:
             st.ref = setpoint.merged_into(st.ref)
         if estimate is not None:
@@ -609,6 +652,7 @@ class VehicleProcess:
         cfg, st = self.cfg, self.st
         st.step = tick.step
         truth = output_derivatives(st.x, cfg.params)[0]  # (4, 3)
+        self._check_truth(truth, tick.step)
         own = Truth(cfg.agent_id, tick.t_us, truth)
         msg = codec.encode_truth(own)
         for j in cfg.out_neighbour_ids:

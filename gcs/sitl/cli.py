@@ -106,6 +106,23 @@ def add_clock_args(p: argparse.ArgumentParser) -> None:
                    help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
 
 
+def add_fault_args(p: argparse.ArgumentParser) -> None:
+    from mavwire.faults import link_faults_arg
+
+    p.add_argument("--link-faults", type=link_faults_arg, metavar="SPEC",
+                   help="seeded faults on every radio link, replacing the scenario's "
+                        "[sitl.link_faults], e.g. loss=0.2,latency=0.01,jitter=0.005,"
+                        "duplicate=0.01,reorder=0.05,seed=3")  # fmt: skip
+
+
+def fault_plan(args: argparse.Namespace, sc: Scenario):
+    """The run's `LinkFaultPlan`: --link-faults on every link, else the scenario's."""
+    from mavwire.faults import LinkFaultPlan
+
+    spec = getattr(args, "link_faults", None)
+    return sc.sitl.link_faults if spec is None else LinkFaultPlan(spec)
+
+
 def start_position(scenario: Scenario, agent_id: int) -> tuple[float, float, float]:
     """Where agent `agent_id` starts: its place in the planned configuration at t = 0."""
     from gcs.planning.plan import plan_for_time, plan_path
@@ -195,11 +212,12 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         truth_timeout_s=args.truth_timeout,
         clock=args.clock,
         speedup=args.speedup,
+        link_faults=fault_plan(args, sc).uplink(args.sysid),
     )
     return run_vehicle(cfg)
 
 
-def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
+def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
     """The fusion center's run log: every datagram as it passes, estimates each step."""
     from gcs.engine import n_steps_for
     from gcs.logbook.runinfo import RunInfo
@@ -221,6 +239,7 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj):
         settle_s=args.settle,
         n_steps=n_steps_for(traj.total_time_s, sc.dt_s, args.settle),
         waypoints_m=plan.path.waypoints_m,
+        extra={"link_faults": json.dumps(faults.describe(sc.agent_ids))},
     )
     return log
 
@@ -232,14 +251,29 @@ def _close_log(log, run, dt_ns: int) -> None:
         if np.isfinite(run.truth[k]).all():
             log.truth(k, k * dt_ns, run.truth[k], rotor[k])
     t_end = (len(run.truth) - 1) * dt_ns
-    log.link_stats(t_end, {int(i): r.get("rejected", {}) for i, r in run.link_report.items()})
-    log.close(run.result)
+    log.link_stats(t_end, {int(i): _link_counters(r) for i, r in run.link_report.items()})
+    log.close(run_dict(run))
+
+
+def _link_counters(report: dict) -> dict[str, int]:
+    """A vehicle's link counters for the log (flat integers, as `mqs inspect` reads them)."""
+    out = dict(report.get("rejected", {}))
+    out["retransmits"] = report.get("retransmits", 0)
+    for name, n in report.get("measurements", {}).items():
+        out[f"measurements_{name}"] = n
+    return out
+
+
+def run_dict(run) -> dict:
+    """The run's result as JSON: `RunResult.to_dict()`, plus the vehicles lost (`lost`)."""
+    return run.result.to_dict() | {"lost": [v.to_dict() for v in run.lost]}
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
+    from gcs.safety import exit_status
     from gcs.sitl.fusion_process import FusionCenterProcess
 
     sc = load_scenario(args.scenario)
@@ -248,7 +282,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if plan.total_time_s is None:
         raise MqsError(f"no feasible total time for {sc.source}: {plan.tstar.reason}")
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
-    log = _open_log(args, sc, key, plan, traj) if args.log else None
+    faults = fault_plan(args, sc)
+    log = _open_log(args, sc, key, plan, traj, faults) if args.log else None
     dt_ns = int(round(sc.dt_s * 1e9))
     holder: dict = {}
     fc = FusionCenterProcess(
@@ -262,6 +297,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         step_timeout_s=args.step_timeout,
         clock=args.clock,
         speedup=args.speedup,
+        link_faults=faults,
         observer=None
         if log is None
         else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
@@ -283,7 +319,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if log is not None:
         _close_log(log, run, dt_ns)
     summary = {
-        "run": run.result.to_dict(),
+        "run": run_dict(run),
+        "link_faults": run.link_faults,
         "clock": {"mode": run.clock, "speedup": args.speedup},
         "links": run.link_report,
         "sends_skipped": run.sends_skipped,
@@ -298,7 +335,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             json.dump(summary, fh)
     if not args.quiet:
         print(format_run(sc, run.result))
-    return 0 if run.result.feasible else 1
+    return exit_status(run.result.feasible, len(run.lost))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -318,6 +355,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    metavar="LAT,LON,ALT",
                    help="standalone: geodetic origin (deg, deg, m AMSL)")  # fmt: skip
     add_clock_args(v)
+    add_fault_args(v)
     v.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
                    help="evaluation port recording truth (never read by the filter)")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
@@ -341,6 +379,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
     g.add_argument("--step-timeout", type=positive, default=30.0, metavar="S",
                    help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
+    add_fault_args(g)
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
     g.add_argument("--log", metavar="FILE.mcap", help="write the run's MCAP log (a new file)")

@@ -27,19 +27,35 @@ from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
 from gcs.errors import MqsError
 from gcs.fusion import FusionCenter
 from gcs.planning.trajectory import LeaderTrajectory
-from gcs.safety import SafetyMonitor, certificate_margin_m, reference_min_distance_m
+from gcs.safety import (
+    SafetyMonitor,
+    certificate_margin_m,
+    lost_vehicles,
+    reference_min_distance_m,
+)
 from gcs.scenario import Scenario
 from mavwire import codec
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Setpoint, StateEstimate, Tick
 from mavwire.endpoint import UdpEndpoint
+from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link, PeerStats
 from mavwire.signing import SigningKey
+from mavwire.status import diverged_step
 
 CLOCKS = ("lockstep", "realtime")
 _REJECTIONS = ("unsigned", "bad_signature", "replayed", "bad_crc", "garbage", "truncated")
-_REJECTIONS += ("malformed", "unknown")
+_REJECTIONS += ("malformed", "unknown", "duplicate")
+# Lockstep: a tick not acknowledged within this (wall s) is sent again, so a lost tick,
+# setpoint or acknowledgement costs wall time, never the run (the vehicle answers a repeated
+# tick with a bare acknowledgement; a lost measurement stays lost). With faults on it is short
+# (plus the links' own delays), on clean loopback long (only a stalled process needs it).
+RETRANSMIT_FAULTY_S = 0.03
+RETRANSMIT_CLEAN_S = 1.0
+# Lockstep: after a vehicle reported its divergence, how long (wall s) the others may take to
+# report theirs of the same step (the lowest agent id is the run's `diverged` violation)
+DIVERGED_GRACE_S = 0.5
 
 
 class SitlConfigError(MqsError, ValueError):
@@ -65,6 +81,8 @@ class LinkState:
     duplicate: int = 0  # a row already in for its step: applied once
     steps_incomplete: int = 0  # steps filtered without every row of this vehicle
     wrong_orders: int = 0  # measured orders other than the scenario's
+    retransmits: int = 0  # lockstep: ticks sent again (no acknowledgement in time)
+    diverged_at_step: int | None = None  # the vehicle reported its divergence at this step
 
     def heard(self, now: float) -> None:
         if self.first_heard_wall_s is None:
@@ -88,6 +106,8 @@ class SitlRun:
     sends_skipped: int = 0  # real time: steps whose setpoints were not sent (catching up)
     truth_gaps: int = 0  # real time: evaluation truth rows filled from the previous step
     step_wall_s: np.ndarray | None = None  # wall time of each step's loop iteration
+    link_faults: dict | None = None  # the plan's specs and what the downlink injected
+    lost: list = field(default_factory=list)  # gcs.safety.LostVehicle, in order of loss
 
     def step_latency_ms(self) -> dict[str, float] | None:
         """Percentiles of the per-step wall time (ms): lockstep's full round trip per step."""
@@ -117,6 +137,7 @@ class FusionCenterProcess:
         step_observer: Callable[[int, Any], None] | None = None,
         clock: str = "lockstep",
         speedup: float = 1.0,
+        link_faults: LinkFaultPlan | None = None,
     ) -> None:
         if clock not in CLOCKS:
             raise SitlConfigError(f"clock={clock!r}; valid: {CLOCKS}")
@@ -135,7 +156,13 @@ class FusionCenterProcess:
         self.n = scenario.n_agents
         self.n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
         self.dt_us = int(round(scenario.dt_s * 1e6))
-        self.link = Link(UdpEndpoint(host, port), GCS_SYSID, GCS_COMPID, key, observer=observer)
+        self.fault_plan = link_faults or LinkFaultPlan()
+        endpoint = faulty(UdpEndpoint(host, port), self.fault_plan.downlink())
+        self.link = Link(endpoint, GCS_SYSID, GCS_COMPID, key, observer=observer)
+        self.retransmit_s = RETRANSMIT_CLEAN_S
+        if self.fault_plan.active:
+            self.retransmit_s = RETRANSMIT_FAULTY_S + 2 * self.fault_plan.max_delay_s()
+        self._last_tick: dict[int, list] = {}  # agent id -> the last tick datagram's messages
         self.truth_link = Link(UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key)
         self.connect_timeout_s = connect_timeout_s
         self.step_timeout_s = step_timeout_s
@@ -143,6 +170,7 @@ class FusionCenterProcess:
         self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
         self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
         self.truth = np.full((self.n_steps, self.n, 4, 3), np.nan)
+        self.steps_run = self.n_steps  # lockstep: fewer when a vehicle diverged
         self.w2 = np.full((self.n_steps, self.n, 4), np.nan)
 
     @property
@@ -200,33 +228,59 @@ class FusionCenterProcess:
                     heard.add(inbound.sysid)
 
     def note_heard(self, frames) -> None:
-        """Count accepted frames per vehicle and when it was last heard."""
+        """Count accepted frames per vehicle and when it was last heard; note a vehicle's
+        report that it diverged."""
         now = time.monotonic()
         for inbound in frames:
             ls = self.links.get(inbound.sysid)
             if ls is not None:
                 ls.frames += 1
                 ls.heard(now)
+                if inbound.msg.get_type() == "STATUSTEXT" and ls.diverged_at_step is None:
+                    ls.diverged_at_step = diverged_step(inbound.msg)
+
+    @property
+    def diverged(self) -> dict[int, int]:
+        """Agent id -> step, for every vehicle that reported its divergence."""
+        return {
+            i: ls.diverged_at_step
+            for i, ls in self.links.items()
+            if ls.diverged_at_step is not None
+        }
 
     def _send_tick(self, agent_id: int, k: int, extra: list) -> None:
         tick = codec.encode_tick(Tick(k, k * self.dt_us, self.dt_us, agent_id))
-        self.link.send_to(agent_id, [*extra, tick])
+        msgs = self._last_tick[agent_id] = [*extra, tick]
+        self.link.send_to(agent_id, msgs)
+
+    def _retransmit(self, agent_ids) -> None:
+        """The last tick datagram again, to vehicles that have not acknowledged it."""
+        for i in agent_ids:
+            self.links[i].retransmits += 1
+            self.link.send_to(i, self._last_tick[i])
 
     def _gather(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Measurements of step k until every live vehicle acked it (or the step times out)."""
         y, mask = self.fusion.empty_measurements()
         t_us = k * self.dt_us
-        waiting = {i for i, ls in self.links.items() if ls.lost_at_step is None}
-        deadline = time.monotonic() + self.step_timeout_s
+        live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
+        waiting = set(live)
+        now = time.monotonic()
+        deadline = now + self.step_timeout_s
+        resend_at = now + self.retransmit_s
         while waiting:
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            left = deadline - now
             if left <= 0:
-                for i in waiting:
+                for i in waiting if not self.diverged else ():
                     ls = self.links[i]
                     ls.steps_missed += 1
                     ls.lost_at_step = k
                 break
-            if not self.link.wait(min(left, 0.5)):
+            if now >= resend_at:
+                self._retransmit(waiting)
+                resend_at = now + self.retransmit_s
+            if not self.link.wait(min(left, resend_at - now)):
                 continue
             frames = self.link.receive()
             self.note_heard(frames)
@@ -234,19 +288,50 @@ class FusionCenterProcess:
                 ls = self.links.get(inbound.sysid)
                 if ls is None:
                     continue
-                if isinstance(obj, LeaderMeasurement) and obj.t_us == t_us:
-                    i = obj.agent_id - 1
-                    if i < 3 and obj.orders == self.sc.measured_orders:
-                        self.fusion.put(y, mask, i, obj.values[:, None, :])
-                elif isinstance(obj, RelativeMeasurement) and obj.t_us == t_us:
-                    row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
-                    if row is not None and obj.orders == self.sc.measured_orders:
-                        y[:, :, row] = obj.values.T
-                        mask[row] = True
+                if isinstance(obj, LeaderMeasurement | RelativeMeasurement):
+                    self._put(y, mask, ls, obj, t_us)
                 elif type(obj).__name__ == "TickAck" and obj.step == k:
                     ls.steps_acked += 1
                     waiting.discard(obj.agent_id)
+            if self.diverged:
+                # the run ends at this step: wait only a moment for the others' reports
+                # (a follower of the diverged vehicle would wait for its truth in vain)
+                waiting -= self.diverged.keys()
+                deadline = min(deadline, time.monotonic() + DIVERGED_GRACE_S)
+                if time.monotonic() >= deadline:
+                    break
+        for i in live:
+            if not mask[self.fusion.rows[i - 1]].all():
+                self.links[i].steps_incomplete += 1
         return y, mask
+
+    def _put(self, y, mask, ls: LinkState, obj, t_us: int) -> None:
+        """One measurement into step t_us's rows: a frame of another step is late (counted,
+        not applied: the filter has moved on), a row already in is a duplicate (applied once)."""
+        if obj.orders != self.sc.measured_orders:
+            ls.wrong_orders += 1
+            return
+        if isinstance(obj, LeaderMeasurement):
+            i = obj.agent_id - 1
+            if i >= 3:
+                return
+            rows = self.fusion.rows[i]
+        else:
+            row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
+            if row is None:
+                return
+            rows = [row]
+        if obj.t_us != t_us:
+            ls.late += 1
+        elif mask[rows].all():
+            ls.duplicate += 1
+        else:
+            ls.on_time += 1
+            if isinstance(obj, LeaderMeasurement):
+                self.fusion.put(y, mask, i, obj.values[:, None, :])
+            else:
+                y[:, :, row] = obj.values.T
+                mask[row] = True
 
     def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
@@ -290,6 +375,10 @@ class FusionCenterProcess:
         for k in range(n_steps):
             self.current_step = k
             y, mask = self._gather(k)
+            if self.diverged:
+                # as the in-process engine: the run ends at the step a vehicle could not carry
+                self.steps_run = k
+                break
             out = self.fusion.step(k, y, mask)
             est[k] = out.estimate
             sps[k] = out.ref
@@ -315,7 +404,7 @@ class FusionCenterProcess:
             self.w2, _ = fill_gaps(self.w2)
         else:
             est, sps, wall = self._run_lockstep(progress)
-            self._drain_truth_until_complete(5.0)
+            self._drain_truth_until_complete(5.0, resend=self.steps_run == self.n_steps)
         return SitlRun(
             result=self._evaluate(est, wall),
             estimates=est,
@@ -328,11 +417,38 @@ class FusionCenterProcess:
             sends_skipped=self.sends_skipped,
             truth_gaps=truth_gaps,
             step_wall_s=self.step_wall_s.copy(),
+            link_faults=self.fault_report(),
+            lost=self.lost_vehicles(),
         )
 
-    def _drain_truth_until_complete(self, wait_s: float) -> None:
+    def fault_report(self) -> dict:
+        """The links' fault specs, and what the downlink injected (each vehicle's uplink counts
+        what it injected itself; here its arrivals are counted in `link_report`)."""
+        out: dict = self.fault_plan.describe(sorted(self.links))
+        ep = self.link.endpoint
+        out["downlink_injected"] = vars(ep.stats()) if isinstance(ep, FaultyEndpoint) else None
+        return out
+
+    def lost_vehicles(self) -> list:
+        """`gcs.safety.LostVehicle` records of the vehicles lost (lockstep: never back)."""
+        lost = {i: ls.lost_at_step for i, ls in self.links.items() if ls.lost_at_step is not None}
+        return lost_vehicles(self.sc.graph, lost, self.sc.dt_s)
+
+    def _drain_truth_until_complete(self, wait_s: float, resend: bool = False) -> None:
+        """Evaluation rows still on their way (of live vehicles, up to the last step run);
+        `resend`: lockstep's last tick again to the vehicles whose last row is missing (the
+        tick that makes them report it may have been lost)."""
         deadline = time.monotonic() + wait_s
-        while np.isnan(self.w2).any() and time.monotonic() < deadline:
+        resend_at = time.monotonic() + self.retransmit_s
+        live = [i - 1 for i, ls in self.links.items() if ls.lost_at_step is None]
+        while time.monotonic() < deadline:
+            missing = np.isnan(self.w2[: self.steps_run, live]).any(axis=(0, 2))
+            if not missing.any():
+                return
+            if resend and time.monotonic() >= resend_at:
+                last = np.isnan(self.w2[self.steps_run - 1, live]).any(axis=1)
+                self._retransmit([live[j] + 1 for j in np.flatnonzero(last)])
+                resend_at = time.monotonic() + self.retransmit_s
             self.truth_link.wait(0.05)
             self._drain_truth()
 
@@ -360,6 +476,8 @@ class FusionCenterProcess:
                 "steps_acked": ls.steps_acked,
                 "steps_missed": ls.steps_missed,
                 "lost_at_step": ls.lost_at_step,
+                "retransmits": ls.retransmits,
+                "diverged_at_step": ls.diverged_at_step,
                 "measurements": {
                     "on_time": ls.on_time,
                     "early": ls.early,
@@ -384,7 +502,16 @@ class FusionCenterProcess:
         series.certificate_m[:] = certificate_margin_m(
             self.traj.q_derivatives_many(t_all)[:, 0], d_min
         )
-        series.pos_true_m[:] = np.nan_to_num(self.truth[:, :, 0, :], nan=np.inf)
+        # missing truth is a violation (inf), except a lost vehicle's from its loss on (NaN:
+        # the monitor leaves it out)
+        lost_from = np.full(n, n_steps)
+        for i, ls in self.links.items():
+            if ls.lost_at_step is not None:
+                lost_from[i - 1] = ls.lost_at_step
+        gone = np.arange(n_steps)[:, None] >= lost_from[None, :]  # (K, N)
+        pos_true = np.nan_to_num(self.truth[:, :, 0, :], nan=np.inf)
+        pos_true[gone] = np.nan
+        series.pos_true_m[:] = pos_true
         series.pos_est_m[:] = est[:, :, 0, :].transpose(0, 2, 1)
         w2 = np.nan_to_num(self.w2, nan=0.0)
         monitor = SafetyMonitor(
@@ -394,21 +521,38 @@ class FusionCenterProcess:
             vehicle_radius_m=sc.safety.vehicle_radius_m,
             d_min_m=d_min,
         )
+        monitor.mark_lost(np.arange(n), lost_from * sc.dt_s)
         singular = np.zeros((n_steps, n), dtype=bool)
-        for a in range(0, n_steps, 250):
-            monitor_block(sc, monitor, series, w2, singular, a, min(a + 250, n_steps))
+        run = self.steps_run
+        diverged = self.diverged
+        for a in range(0, run, 250):
+            b = min(a + 250, run)
+            if diverged and b == run and b % 250:
+                self._flag_divergence(monitor, diverged)  # the engine flags it mid-block
+            monitor_block(sc, monitor, series, w2, singular, a, b)
+        if diverged and not run % 250:
+            self._flag_divergence(monitor, diverged)
         series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
-        err = series.estimation_error_m
+        err = np.where(gone, np.nan, series.estimation_error_m)[:run]
+        seen = ~np.isnan(err)
+        sq = np.where(seen, err, 0.0)
+        n_seen = np.maximum(seen.sum(axis=0), 1)
         return RunResult(
             total_time_s=self.traj.total_time_s,
             dt_s=sc.dt_s,
             n_steps=n_steps,
-            steps_run=n_steps,
+            steps_run=run,
             noise_free=False,
             first_violation=monitor.first,
             safety=monitor.summary(),
             wall_time_s=wall_s,
-            max_estimation_error_m=err.max(axis=0).tolist(),
-            rms_estimation_error_m=np.sqrt((err**2).mean(axis=0)).tolist(),
-            series=series,
+            max_estimation_error_m=sq.max(axis=0, initial=0.0).tolist(),
+            rms_estimation_error_m=np.sqrt((sq**2).sum(axis=0) / n_seen).tolist(),
+            series=series.truncate(run),
         )
+
+    def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:
+        """The first vehicle (lowest id) that reported divergence at the step the run ended."""
+        at_end = [i for i, k in diverged.items() if k == self.steps_run]
+        agent = min(at_end or diverged)
+        monitor.flag_divergence(self.steps_run * self.sc.dt_s, agent - 1)

@@ -1,8 +1,10 @@
 """`mqs run` for the multi-process SITL: plan, start the fusion center and N vehicle processes,
 supervise them, tear everything down, summarise.
 
-Every child is started by this process and ended by it: on completion, on Ctrl-C, or as soon as
-any child dies early. The signing key reaches children through the environment
+Every child is started by this process and ended by it: on completion, on Ctrl-C, or (with
+`keep_going=False`) as soon as any vehicle dies early. A vehicle that reports its divergence
+exits with `mavwire.status.EXIT_DIVERGED`: that is the run's result (the fusion center ends it
+with a `diverged` violation), not a death. The signing key reaches children through the environment
 (MQS_SIGNING_KEY), never a command line; logs keep only its fingerprint.
 """
 
@@ -23,9 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from gcs.errors import MqsError
+from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
 from gcs.scenario import Scenario
+from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 from mavwire.signing import SigningKey
+from mavwire.status import EXIT_DIVERGED
 
 
 class LaunchError(MqsError):
@@ -118,13 +123,17 @@ def launch_sitl(
     log_path: Path | None = None,
     keep_going: bool = False,
     loss_timeout_s: float | None = None,
+    link_faults: FaultSpec | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
 
     keep_going: a vehicle that dies does not stop the run; the fusion center marks it lost
       after `loss_timeout_s` of silence and flies on with the others, whose followers measure
-      the in-neighbours still alive (the summary's `links` say who was lost and when).
+      the in-neighbours still alive (the summary's `links` say who was lost and when, its
+      `run.lost` what that did to the survivors).
+    link_faults: faults on every radio link, replacing the scenario's [sitl.link_faults]
+      (each process derives its own link's stream from it, see `mavwire.faults`).
     """
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
@@ -144,6 +153,8 @@ def launch_sitl(
             common.append("--no-signing")
         if clock != "lockstep":
             common += ["--clock", clock, "--speedup", repr(float(speedup))]
+        if link_faults is not None:
+            common += ["--link-faults", link_faults.to_text()]
         env = _child_env(key)
         fc_cmd = [*py, "gcs", *common, "--port", str(gcs_port)]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
@@ -180,14 +191,16 @@ def launch_sitl(
             while True:
                 rc = fc.poll()
                 if rc is not None:
-                    # 0: safe run, 1: completed but unsafe; anything else is a failure
-                    if rc not in (0, 1) or not summary_path.exists():
+                    # safe, unsafe, or safe with a vehicle lost; anything else is a failure
+                    done = (EXIT_SAFE, EXIT_UNSAFE, EXIT_LOST)
+                    if rc not in done or not summary_path.exists():
                         raise LaunchError(f"the fusion center exited with status {rc}")
                     break
                 for name, p in procs[1:]:
-                    if p.poll() is not None and not keep_going:
+                    rc_v = p.poll()
+                    if rc_v is not None and rc_v != EXIT_DIVERGED and not keep_going:
                         raise LaunchError(
-                            f"{name} (pid {p.pid}) died early with status {p.returncode}; "
+                            f"{name} (pid {p.pid}) died early with status {rc_v}; "
                             "the run was stopped"
                         )
                 if timeout_s is not None and time.monotonic() - t0 > timeout_s:

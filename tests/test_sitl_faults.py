@@ -1,0 +1,188 @@
+"""Link faults, a vehicle's death and divergence in the multi-process SITL, on loopback.
+
+Lockstep with faults: the fusion center sends a tick again when it is not acknowledged, a
+vehicle answers a repeated tick with a bare acknowledgement and never flies a step twice, and
+the filter uses the measurements that arrived (late ones counted, duplicates applied once).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from engine_scenarios import edited_default, short_scenario
+from test_sitl import _children_of
+
+from gcs.engine import run_mission
+from gcs.planning.plan import plan_for_time, plan_path
+from gcs.scenario import parse_scenario
+from gcs.sitl.launcher import launch_sitl
+from mavwire.faults import FaultSpec
+from mavwire.signing import SigningKey
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+
+def _engine(sc, t_s):
+    traj = plan_for_time(plan_path(sc), sc, t_s).trajectory
+    est: list[np.ndarray] = []
+
+    class Collect:
+        def on_step(self, data) -> None:
+            est.append(data.fusion.estimate)
+
+    run = run_mission(sc, traj, observers=[Collect()])
+    return run, np.array(est)
+
+
+def test_duplicated_datagrams_are_applied_once_so_the_run_equals_the_engine():
+    """Duplicates on every link (unsigned: the fusion center and the vehicles dedupe them
+    themselves) change nothing: the same estimates as the in-process engine, bit for bit."""
+    sc = short_scenario()
+    t_s = 3.0
+    run, est = _engine(sc, t_s)
+    out = launch_sitl(
+        sc, t_s, key=None, timeout_s=240, link_faults=FaultSpec(duplicate=0.3, seed=2)
+    )
+    assert np.abs(out.estimates - est).max() <= 1e-9 * np.abs(est).max()
+    assert out.summary["run"]["feasible"] == run.feasible
+    links = out.summary["links"]
+    dups = sum(ls["measurements"]["duplicate"] for ls in links.values())
+    n_steps = est.shape[0]
+    # every vehicle sends one measurement datagram a step: ~30 % of them come twice
+    assert 0.2 * 8 * n_steps < dups / np.mean([len(sc.graph.rows_of(i)) for i in range(8)])
+    assert all(ls["measurements"]["steps_incomplete"] == 0 for ls in links.values())
+    assert out.summary["link_faults"]["downlink_injected"]["duplicated"] > 0.2 * 8 * n_steps
+
+
+def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_path):
+    sc = short_scenario()
+    t_s = 4.0
+    log = tmp_path / "lossy.mcap"
+    spec = FaultSpec(loss=0.2, duplicate=0.05, reorder=0.05, seed=11)
+    key = SigningKey.generate()
+    out = launch_sitl(sc, t_s, key=key, timeout_s=280, log_path=log, link_faults=spec)
+    n_steps = out.estimates.shape[0]
+    links = out.summary["links"]
+    assert all(ls["lost_at_step"] is None for ls in links.values()), links
+    for ls in links.values():
+        missing = ls["measurements"]["steps_incomplete"]
+        # lost or reordered behind its own bare acknowledgement: 20-25 %, within 5 sigma
+        p = 0.2
+        assert abs(missing - p * n_steps) <= 5 * np.sqrt(n_steps * p * (1 - p)) + 0.05 * n_steps
+        assert ls["retransmits"] > 0
+        assert ls["rejected"]["duplicate"] > 0 or ls["measurements"]["late"] >= 0
+    # the filter carried on with what arrived: estimates stay bounded
+    pos_err = np.linalg.norm(
+        out.estimates[:, :, 0, :].transpose(0, 2, 1) - out.truth[:, :, 0, :], axis=2
+    )
+    assert np.isfinite(pos_err).all() and pos_err.max() < 0.6
+    faults = out.summary["link_faults"]
+    assert faults["downlink"].startswith("loss=0.2,") and len(faults["uplinks"]) == 8
+    assert faults["downlink_injected"]["dropped"] > 0
+    # the log says which faults were on, and mqs inspect reads it
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    logged = json.loads(next(v["link_faults"] for v in meta.values() if "link_faults" in v))
+    assert logged["downlink"] == faults["downlink"]
+    r = subprocess.run([sys.executable, "-m", "gcs.cli", "inspect", str(log), "--json"],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report
+
+
+def _kill_last_child_after(pid_of_parent: int, before: set[int], n: int, delay_s: float) -> None:
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        kids = sorted(set(_children_of(pid_of_parent)) - before)
+        if len(kids) == n + 1:
+            time.sleep(delay_s)
+            os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle n
+            return
+        time.sleep(0.1)
+
+
+def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "25",
+           "--json", "--no-signing", "--loss-timeout", "2", "--out", str(tmp_path)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killer = threading.Thread(
+        target=_kill_last_child_after, args=(proc.pid, set(), 8, 12.0), daemon=True
+    )
+    killer.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=280)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 3, stderr[-2000:]
+    out = json.loads(stdout)
+    run = out["run"]
+    (lost,) = run["lost"]
+    assert lost["condition"] == "lost" and lost["agent_id"] == 8
+    assert 0 < lost["step"] < run["n_steps"]
+    assert lost["t_s"] == pytest.approx(lost["step"] * run["dt_s"])
+    sc = parse_scenario(edited_default(), "x")
+    followers = {f + 1 for f, nb in enumerate(sc.graph.in_neighbours) if 7 in nb}
+    assert {int(f) for f in lost["followers"]} == followers and followers
+    for f, left in lost["followers"].items():
+        assert 8 not in left and len(left) == len(sc.graph.in_neighbours[int(f) - 1]) - 1
+    # the lost vehicle is not a violation of its own: its missing truth is left out
+    assert run["feasible"] and run["first_violation"] is None
+    assert np.isfinite(run["safety"]["max_tracking_error_m"]).all()
+    assert run["safety"]["max_tracking_error_m"][7] < sc.safety.delta_m
+    assert out["links"]["8"]["lost_at_step"] == lost["step"]
+    r = subprocess.run([sys.executable, "-m", "gcs.cli", "inspect", out["log"]],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    time.sleep(0.3)
+    assert not _children_of(proc.pid)
+
+
+def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "60",
+           "--no-signing", "--no-log", "--stop-on-loss"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killer = threading.Thread(
+        target=_kill_last_child_after, args=(proc.pid, set(), 8, 3.0), daemon=True
+    )
+    killer.start()
+    try:
+        _, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 4, stderr[-2000:]
+    assert "vehicle 8" in stderr and "died early" in stderr
+
+
+def test_a_diverging_vehicle_is_reported_as_diverged_like_the_engine():
+    sc = short_scenario(extra={"disturbance_accel_sigma_m_s2": "1e3"})
+    t_s = 3.0
+    run, _ = _engine(sc, t_s)
+    assert run.first_violation is not None and run.first_violation.condition == "diverged"
+    out = launch_sitl(sc, t_s, key=SigningKey.generate(), timeout_s=200)
+    got = out.summary["run"]
+    want = run.first_violation.to_dict()
+    assert np.isnan(got["first_violation"].pop("value")) and np.isnan(want.pop("value"))
+    assert got["first_violation"] == want
+    assert got["steps_run"] == run.steps_run and not got["feasible"]
+    assert got["lost"] == []
+    agent = run.first_violation.agent_id
+    assert out.summary["links"][str(agent)]["diverged_at_step"] == run.steps_run
