@@ -101,25 +101,30 @@ def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_pa
     assert report
 
 
-def _kill_last_child_after(pid_of_parent: int, before: set[int], n: int, delay_s: float) -> None:
-    deadline = time.monotonic() + 90
+def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
+    """SIGKILL the last of the n + 1 children of `pid_of_parent` (vehicle n) once `flying()`."""
+    deadline = time.monotonic() + 150
     while time.monotonic() < deadline:
-        kids = sorted(set(_children_of(pid_of_parent)) - before)
-        if len(kids) == n + 1:
-            time.sleep(delay_s)
+        kids = sorted(_children_of(pid_of_parent))
+        if len(kids) == n + 1 and flying():
             os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle n
             return
         time.sleep(0.1)
 
 
+def _log_grew(folder, min_bytes: int):
+    """True once a run log in `folder` holds `min_bytes` (the flight is under way)."""
+    return lambda: any(p.stat().st_size >= min_bytes for p in folder.glob("*.mcap"))
+
+
 def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
     scen = tmp_path / "short.toml"
     scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "25",
-           "--json", "--no-signing", "--loss-timeout", "2", "--out", str(tmp_path)]  # fmt: skip
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
+           "--json", "--no-signing", "--out", str(tmp_path)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killer = threading.Thread(
-        target=_kill_last_child_after, args=(proc.pid, set(), 8, 12.0), daemon=True
+        target=_kill_last_child_when, args=(proc.pid, 8, _log_grew(tmp_path, 300_000)), daemon=True
     )
     killer.start()
     try:
@@ -128,7 +133,7 @@ def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-    assert proc.returncode == 3, stderr[-2000:]
+    assert proc.returncode == 3, (stderr[-2000:], stdout[-3000:])
     out = json.loads(stdout)
     run = out["run"]
     (lost,) = run["lost"]
@@ -159,7 +164,7 @@ def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
            "--no-signing", "--no-log", "--stop-on-loss"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killer = threading.Thread(
-        target=_kill_last_child_after, args=(proc.pid, set(), 8, 3.0), daemon=True
+        target=_kill_last_child_when, args=(proc.pid, 8, lambda: True), daemon=True
     )
     killer.start()
     try:

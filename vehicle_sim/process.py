@@ -248,6 +248,7 @@ class VehicleProcess:
                     f"{st.unsensed_steps} without neighbour truth, {st.stale_frames} stale frames"
                 )
             else:
+                self._warm_up()  # numba's first call: not in step 1, within a loss timeout
                 self._run_lockstep()
         except Diverged as exc:
             self._say(f"{exc}; told the fusion center, stopping")

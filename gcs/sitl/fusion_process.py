@@ -291,7 +291,7 @@ class FusionCenterProcess:
                 if isinstance(obj, LeaderMeasurement | RelativeMeasurement):
                     self._put(y, mask, ls, obj, t_us)
                 elif type(obj).__name__ == "TickAck" and obj.step == k:
-                    ls.steps_acked += 1
+                    ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
                     waiting.discard(obj.agent_id)
             if self.diverged:
                 # the run ends at this step: wait only a moment for the others' reports
@@ -505,9 +505,12 @@ class FusionCenterProcess:
         # missing truth is a violation (inf), except a lost vehicle's from its loss on (NaN:
         # the monitor leaves it out)
         lost_from = np.full(n, n_steps)
+        missing = np.isnan(self.truth).any(axis=(2, 3)) | np.isnan(self.w2).any(axis=2)
         for i, ls in self.links.items():
-            if ls.lost_at_step is not None:
-                lost_from[i - 1] = ls.lost_at_step
+            if ls.lost_at_step is not None:  # from its first step with a row missing on
+                a = i - 1
+                first = int(np.argmax(missing[:, a])) if missing[:, a].any() else n_steps
+                lost_from[a] = min(ls.lost_at_step, first)
         gone = np.arange(n_steps)[:, None] >= lost_from[None, :]  # (K, N)
         pos_true = np.nan_to_num(self.truth[:, :, 0, :], nan=np.inf)
         pos_true[gone] = np.nan
