@@ -141,24 +141,28 @@ def test_interrupting_the_launcher_leaves_no_process(tmp_path):
             proc.wait(timeout=10)
 
 
-def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
+def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario, tmp_path):
     """SIGKILL agent 8 (an in-neighbour of agent 7) mid-run with keep_going: the fusion center
     marks only 8 lost, agent 7 measures its other in-neighbours, the run completes."""
     before = set(_children_of(os.getpid()))
+    log = tmp_path / "run.mcap"
 
     def kill_agent_8() -> None:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
             kids = sorted(set(_children_of(os.getpid())) - before)
-            if len(kids) == scenario.n_agents + 1:
-                time.sleep(14.0)  # start-up takes several seconds: kill mid-flight
+            # kill mid-flight: once the log holds some steps (start-up takes seconds)
+            flying = log.exists() and log.stat().st_size > 300_000
+            if len(kids) == scenario.n_agents + 1 and flying:
                 os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle 8
                 return
             time.sleep(0.1)
 
     killer = threading.Thread(target=kill_agent_8, daemon=True)
     killer.start()
-    out = launch_sitl(scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=2.0)
+    out = launch_sitl(
+        scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=3.0, log_path=log
+    )
     killer.join(timeout=5)
     links = out.summary["links"]
     lost = {int(i): ls["lost_at_step"] for i, ls in links.items() if ls["lost_at_step"] is not None}
