@@ -1,17 +1,23 @@
 """How estimation and tracking errors grow with measurement loss, on the default scenario at T*.
 
-Loss is emulated at the fusion center, as a lossy link would deliver it: at each step each
-vehicle's measurement datagram is lost with probability p (a seeded generator of its own, one
-draw per vehicle per step, so every loss level sees the same sensor noise and disturbances),
-and a lost datagram loses every row of that vehicle (the filter's mask), through
-`run_mission`'s `delivery` hook; everything else is the in-process engine's run.
+Two ways. `--engine fast` (default): loss is emulated at the fusion center, as a lossy link
+would deliver it: at each step each vehicle's measurement datagram is lost with probability p
+(a seeded generator of its own, one draw per vehicle per step, so every loss level sees the
+same sensor noise and disturbances), and a lost datagram loses every row of that vehicle (the
+filter's mask), through `run_mission`'s `delivery` hook; everything else is the in-process
+engine's run.
+`--engine sitl`: the multi-process lockstep SITL, signed, with `--link-faults loss=p,seed=S` on
+every radio link (`mavwire.faults`): the uplinks lose measurement datagrams, the downlink's
+lost ticks are sent again (they cost wall time, not data). Delivered is then 1 − the fraction
+of steps filtered without all of a vehicle's rows.
 
 Columns: delivered = fraction of measurement datagrams the filter got; est max / est rms =
 max and RMS over agents and steps of ‖r̂ − r‖; track max = max ‖r − r_d‖ (δ = 0.5 m); ratios
 are against the 0 % row of the same run. Safety: the paper's conditions and the collision
 checks over the whole run, and the first violation if any.
 
-Run: .venv/bin/python bench/loss_table.py [--T SECONDS] [--levels 0,0.05,0.2,0.5] [--seed S]
+Run: .venv/bin/python bench/loss_table.py [--engine fast|sitl] [--T SECONDS]
+     [--levels 0,0.05,0.2,0.5] [--seed S]
 """
 
 from __future__ import annotations
@@ -71,11 +77,44 @@ def fly_with_loss(scenario: Scenario, trajectory, loss: float, loss_seed: int) -
     }
 
 
+def fly_sitl_with_loss(
+    scenario: Scenario, total_time_s: float, loss: float, loss_seed: int
+) -> dict[str, object]:
+    """The lockstep SITL with every radio link losing datagrams with probability ``loss``."""
+    from gcs.sitl.launcher import launch_sitl
+    from mavwire.faults import FaultSpec
+    from mavwire.signing import SigningKey
+
+    spec = FaultSpec(loss=loss, seed=loss_seed)
+    out = launch_sitl(
+        scenario, total_time_s, key=SigningKey.generate(), timeout_s=3600, link_faults=spec
+    )
+    run = out.summary["run"]
+    est = out.estimates[:, :, 0, :].transpose(0, 2, 1)
+    err = np.linalg.norm(est - out.truth[:, :, 0, :], axis=2)
+    links = out.summary["links"].values()
+    n_steps = est.shape[0]
+    missing = sum(ls["measurements"]["steps_incomplete"] for ls in links)
+    v = run["first_violation"]
+    return {
+        "loss": loss,
+        "delivered": 1.0 - missing / (n_steps * len(links)),
+        "est_max_m": float(err.max()),
+        "est_rms_m": float(np.sqrt((err**2).mean())),
+        "track_max_m": float(max(run["safety"]["max_tracking_error_m"])),
+        "feasible": run["feasible"],
+        "first_violation": None if v is None else f"{v['condition']} by agent {v['agent_id']}",
+        "steps": run["steps_run"],
+        "wall_s": out.wall_time_s,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--T", type=float, default=None, help="total time (default: T* search)")
     ap.add_argument("--levels", default=",".join(str(x) for x in LEVELS))
     ap.add_argument("--seed", type=int, default=1, help="seed of the loss draws")
+    ap.add_argument("--engine", choices=("fast", "sitl"), default="fast")
     args = ap.parse_args()
     levels = [float(x) for x in args.levels.split(",")]
     sc = load_scenario(None)
@@ -85,8 +124,14 @@ def main() -> None:
         raise SystemExit("no feasible T* on the default scenario")
     how = "given" if plan.tstar is None else f"T* search, {time.perf_counter() - t0:.1f} s"
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
-    print(f"default scenario, T = {plan.total_time_s:.3f} s ({how}), loss seed {args.seed}")
-    rows = [fly_with_loss(sc, traj, p, args.seed) for p in levels]
+    print(
+        f"default scenario, T = {plan.total_time_s:.3f} s ({how}), loss seed {args.seed}, "
+        f"engine {args.engine}"
+    )
+    if args.engine == "sitl":
+        rows = [fly_sitl_with_loss(sc, plan.total_time_s, p, args.seed) for p in levels]
+    else:
+        rows = [fly_with_loss(sc, traj, p, args.seed) for p in levels]
     base = rows[0]
     print(
         "| loss | delivered | est max (m) | est rms (m) | track max (m) | est rms × 0 % "
