@@ -99,6 +99,11 @@ def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_pa
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert report
+    # and replay through the same parser and filter gives the logged estimates bit for bit
+    from gcs.logbook.replay import replay
+
+    rep = replay(log)
+    assert rep.steps_compared == n_steps and rep.max_abs_diff == 0.0
 
 
 def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
