@@ -171,6 +171,7 @@ class FusionCenterProcess:
         self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
         self.truth = np.full((self.n_steps, self.n, 4, 3), np.nan)
         self.steps_run = self.n_steps  # lockstep: fewer when a vehicle diverged
+        self.any_diverged = False  # a vehicle reported its divergence (see `diverged`)
         self.w2 = np.full((self.n_steps, self.n, 4), np.nan)
 
     @property
@@ -238,6 +239,7 @@ class FusionCenterProcess:
                 ls.heard(now)
                 if inbound.msg.get_type() == "STATUSTEXT" and ls.diverged_at_step is None:
                     ls.diverged_at_step = diverged_step(inbound.msg)
+                    self.any_diverged = self.any_diverged or ls.diverged_at_step is not None
 
     @property
     def diverged(self) -> dict[int, int]:
@@ -272,7 +274,7 @@ class FusionCenterProcess:
             now = time.monotonic()
             left = deadline - now
             if left <= 0:
-                for i in waiting if not self.diverged else ():
+                for i in waiting if not self.any_diverged else ():
                     ls = self.links[i]
                     ls.steps_missed += 1
                     ls.lost_at_step = k
@@ -293,7 +295,7 @@ class FusionCenterProcess:
                 elif type(obj).__name__ == "TickAck" and obj.step == k:
                     ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
                     waiting.discard(obj.agent_id)
-            if self.diverged:
+            if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
                 waiting -= self.diverged.keys()
@@ -375,7 +377,7 @@ class FusionCenterProcess:
         for k in range(n_steps):
             self.current_step = k
             y, mask = self._gather(k)
-            if self.diverged:
+            if self.any_diverged:
                 # as the in-process engine: the run ends at the step a vehicle could not carry
                 self.steps_run = k
                 break
@@ -555,7 +557,8 @@ class FusionCenterProcess:
         )
 
     def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:
-        """The first vehicle (lowest id) that reported divergence at the step the run ended."""
-        at_end = [i for i, k in diverged.items() if k == self.steps_run]
-        agent = min(at_end or diverged)
-        monitor.flag_divergence(self.steps_run * self.sc.dt_s, agent - 1)
+        """The first divergence reported: its step, and the lowest agent id at that step (the
+        in-process engine's choice; lockstep's run ended at that step)."""
+        k = min(diverged.values())
+        agent = min(i for i, s in diverged.items() if s == k)
+        monitor.flag_divergence(k * self.sc.dt_s, agent - 1)
