@@ -212,7 +212,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             log_path=log_path,
             progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
             keep_going=not args.stop_on_loss,
-            loss_timeout_s=args.loss_timeout,
+            loss_timeout_s=args.loss_timeout or LOSS_TIMEOUT_S,
             link_faults=args.link_faults,
         )
     except LaunchError as exc:
@@ -276,6 +276,17 @@ def scenario_stem(sc: Scenario) -> str:
 
 
 def cmd_run_fast(args: argparse.Namespace) -> int:
+    sitl_only = {
+        "--link-faults": args.link_faults,
+        "--loss-timeout": args.loss_timeout,
+        "--stop-on-loss": args.stop_on_loss or None,
+    }
+    given = [flag for flag, value in sitl_only.items() if value is not None]
+    if given:
+        raise MqsError(
+            f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes); the "
+            "in-process engine's loss table is bench/loss_table.py"
+        )
     from gcs.logbook.engine_observer import run_logged
     from gcs.logbook.writer import default_log_path
     from gcs.planning.plan import plan_for_time
@@ -396,7 +407,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument(
         "--loss-timeout",
         type=positive,
-        default=LOSS_TIMEOUT_S,
         metavar="S",
         help=f"SITL: a vehicle silent for S wall seconds is lost (default {LOSS_TIMEOUT_S:g})",
     )

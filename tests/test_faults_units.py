@@ -211,3 +211,12 @@ def test_a_tick_received_twice_is_flown_once_and_answered_with_a_bare_ack():
         finally:
             v.link.close()
             v.truth_link.close()
+
+
+def test_sitl_only_flags_are_refused_by_the_in_process_engine():
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs.cli", "run", "--engine", "fast", "--link-faults", "loss=0.1"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "--link-faults" in r.stderr and "SITL" in r.stderr
