@@ -94,6 +94,12 @@ def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_pa
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
     logged = json.loads(next(v["link_faults"] for v in meta.values() if "link_faults" in v))
     assert logged["downlink"] == faults["downlink"]
+    from gcs.logbook import topics
+    from gcs.logbook.reader import open_log
+
+    with open_log(log) as rd:
+        (result,) = [j.obj for j in rd.json(topics.RUN_RESULT)]
+    assert result["link_faults"]["downlink_injected"] == faults["downlink_injected"]
     r = subprocess.run([sys.executable, "-m", "gcs.cli", "inspect", str(log), "--json"],
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr

@@ -252,7 +252,7 @@ def _close_log(log, run, dt_ns: int) -> None:
             log.truth(k, k * dt_ns, run.truth[k], rotor[k])
     t_end = (len(run.truth) - 1) * dt_ns
     log.link_stats(t_end, {int(i): _link_counters(r) for i, r in run.link_report.items()})
-    log.close(run_dict(run))
+    log.close(run_dict(run) | {"link_faults": run.link_faults})
 
 
 def _link_counters(report: dict) -> dict[str, int]:
