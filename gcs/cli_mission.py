@@ -252,12 +252,16 @@ def format_lost(lost: list[dict]) -> str:
 def format_faults(summary: dict) -> str:
     """Link faults that were on, and what each vehicle's uplink delivered to the filter."""
     f = summary["link_faults"]
-    lines = [f"link faults: downlink {f['downlink'] or 'clean'}"]
-    ups = {s for s in f["uplinks"].values()}
+
+    def unseeded(spec: str | None) -> str:
+        return "clean" if spec is None else spec.rsplit(",seed=", 1)[0]
+
+    lines = [f"link faults (each link its own seed): downlink {unseeded(f['downlink'])}"]
+    ups = {unseeded(s) for s in f["uplinks"].values()}
     if len(ups) == 1:
-        lines.append(f"             uplinks {ups.pop() or 'clean'} (each its own seed)")
+        lines.append(f"  uplinks {ups.pop()}")
     else:
-        lines += [f"             uplink {i}: {s or 'clean'}" for i, s in f["uplinks"].items()]
+        lines += [f"  uplink {i}: {unseeded(s)}" for i, s in f["uplinks"].items()]
     lines.append(" agent  steps without its measurement  late  duplicate  retransmits")
     for i, ls in summary["links"].items():
         m = ls["measurements"]
