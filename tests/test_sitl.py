@@ -96,7 +96,7 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path):
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
     def kill_a_vehicle() -> None:
-        deadline = time.monotonic() + 150
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             kids = sorted(set(_children_of(os.getpid())) - before)
             if len(kids) == scenario.n_agents + 1:
@@ -141,27 +141,28 @@ def test_interrupting_the_launcher_leaves_no_process(tmp_path):
             proc.wait(timeout=10)
 
 
-def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
+def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario, tmp_path):
     """SIGKILL agent 8 (an in-neighbour of agent 7) mid-run with keep_going: the fusion center
     marks only 8 lost, agent 7 measures its other in-neighbours, the run completes."""
     before = set(_children_of(os.getpid()))
+    log = tmp_path / "run.mcap"
 
     def kill_agent_8() -> None:
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
             kids = sorted(set(_children_of(os.getpid())) - before)
-            if len(kids) == scenario.n_agents + 1:
-                # kill mid-flight: start-up (imports, numba) takes seconds, more on a loaded
-                # machine, and a lockstep step costs vehicle 8 at least two sleeps in select
-                while _voluntary_switches(kids[-1]) < 1500 and time.monotonic() < deadline:
-                    time.sleep(0.1)
+            # kill mid-flight: once the log holds some steps (start-up takes seconds)
+            flying = log.exists() and log.stat().st_size > 300_000
+            if len(kids) == scenario.n_agents + 1 and flying:
                 os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle 8
                 return
             time.sleep(0.1)
 
     killer = threading.Thread(target=kill_agent_8, daemon=True)
     killer.start()
-    out = launch_sitl(scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=2.0)
+    out = launch_sitl(
+        scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=3.0, log_path=log
+    )
     killer.join(timeout=5)
     links = out.summary["links"]
     lost = {int(i): ls["lost_at_step"] for i, ls in links.items() if ls["lost_at_step"] is not None}
@@ -175,15 +176,3 @@ def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario):
     assert np.linalg.norm(est - truth, axis=1).max() < 1.0
     time.sleep(0.2)
     assert set(_children_of(os.getpid())) <= before
-
-
-def _voluntary_switches(pid: int) -> int:
-    """How often `pid` slept (voluntary context switches), from /proc; 0 once it is gone."""
-    try:
-        with open(f"/proc/{pid}/status") as fh:
-            for line in fh:
-                if line.startswith("voluntary_ctxt_switches:"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
