@@ -55,7 +55,8 @@ def build_log(path, *, steps: int = 7, close: bool = True) -> RunLog:
             tick = mav.MAVLink_mqs_tick_message((k + 1) * 10_000, k + 1, 10_000, i)
             log.datagram(Direction.OUT, i, _frames(gcs, [tick]), t, wall + 3 * DT_NS)
     log.link_stats((steps - 1) * DT_NS, {1: {"received": 10, "bad_signature": 3, "unsigned": 1},
-                                         2: {"received": 14, "replayed": 2}})  # fmt: skip
+                                         2: {"received": 14, "replayed": 2,
+                                             "duplicate": 4}})  # fmt: skip
     if close:
         result = {
             "steps_run": steps,
@@ -99,7 +100,7 @@ def test_numbers_of_a_hand_built_log(tmp_path):
     assert by_name[("out", "MQS_TICK")].rate_hz == pytest.approx(200.0)
     assert by_name[("in", "LOCAL_POSITION_NED")].vehicles == 2
     assert r.signing_rejections == {"bad_signature": 3, "unsigned": 1, "replayed": 2,
-                                    "bad_crc": 0, "malformed": 0}  # fmt: skip
+                                    "duplicate": 4, "bad_crc": 0, "malformed": 0}  # fmt: skip
     assert v1.link["bad_signature"] == 3
     assert r.first_violation["condition"] == "tracking_error" and r.feasible is False
     assert r.safety["max_tracking_error_m"] == [0.1, 0.7]

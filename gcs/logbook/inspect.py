@@ -10,7 +10,8 @@ Definitions (sim time = log time, wall time = publish time):
   (sysid, compid) (8-bit, wrapping).
 - latency: per inbound datagram, its wall time minus the wall time of the last datagram the
   fusion center sent to that vehicle (in lockstep: tick sent → measurement received).
-- signing rejections: the last `/link/stats` record (unsigned, bad signature, replayed, ...).
+- signing rejections: the last `/link/stats` record (unsigned, bad signature, replayed,
+  duplicate, ...).
 """
 
 from __future__ import annotations
@@ -207,7 +208,8 @@ def inspect_log(path: str | Path) -> InspectReport:
         sysid = int(sysid_s)
         v = vehicles.setdefault(sysid, VehicleStats(sysid))
         v.link = {k: int(x) for k, x in st.items()}
-        for k in ("unsigned", "bad_signature", "replayed", "bad_crc", "malformed"):
+        # a signed link's byte-identical copies of a frame are dropped as duplicates
+        for k in ("unsigned", "bad_signature", "replayed", "duplicate", "bad_crc", "malformed"):
             rejections[k] += int(st.get(k, 0))
     messages = [
         MessageStats(d, name, n, n / span_s if span_s > 0 else 0.0, len(msg_vehicles[(d, name)]))
