@@ -100,6 +100,9 @@ class FusionCenter:
         self.all_rows.setflags(write=False)
         x0 = initial_estimate(self.lead_all[0], self.h)
         self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
+        # load the compiled pass now: inside step 0 its first call (0.66 s here) would stall a
+        # real-time run while the vehicles fly on
+        _setpoints(x0, self.lead_all[0], self.alpha)
         self._lead_prev: np.ndarray | None = None
 
     def empty_measurements(self) -> tuple[np.ndarray, np.ndarray]:
