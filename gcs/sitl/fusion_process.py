@@ -321,27 +321,35 @@ class FusionCenterProcess:
         if obj.orders != self.sc.measured_orders:
             ls.wrong_orders += 1
             return
-        if isinstance(obj, LeaderMeasurement):
-            i = obj.agent_id - 1
-            if i >= 3:
-                return
-            rows = self.fusion.rows[i]
-        else:
-            row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
-            if row is None:
-                return
-            rows = [row]
+        placed = self.measurement_rows(obj)
+        if placed is None:
+            return
+        rows, values = placed
         if obj.t_us != t_us:
             ls.late += 1
         elif mask[rows].all():
             ls.duplicate += 1
         else:
             ls.on_time += 1
-            if isinstance(obj, LeaderMeasurement):
-                self.fusion.put(y, mask, i, obj.values[:, None, :])
-            else:
-                y[:, :, row] = obj.values.T
-                mask[row] = True
+            y[:, :, rows] = values
+            mask[rows] = True
+
+    def measurement_rows(self, obj) -> tuple[np.ndarray, np.ndarray] | None:
+        """The C0 rows a measurement fills and its values laid out for them, (3 axes, orders,
+        rows); None if it fills none (not a measurement, or a sender or edge the graph lacks)."""
+        if isinstance(obj, LeaderMeasurement):
+            i = obj.agent_id - 1
+            if i >= 3:
+                return None
+            rows = self.fusion.rows[i]
+        elif isinstance(obj, RelativeMeasurement):
+            row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
+            if row is None:
+                return None
+            rows = np.array([row])
+        else:
+            return None
+        return rows, obj.values[:, None, :].transpose(2, 0, 1)
 
     def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep

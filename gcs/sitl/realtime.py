@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mavwire.clock import RealTimeClock
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement
 from mavwire.inbox import decode_inbound
 
 if TYPE_CHECKING:
@@ -67,20 +66,10 @@ class StepInbox:
             ls = fc.links.get(inbound.sysid)
             if ls is None:
                 continue
-            if isinstance(obj, LeaderMeasurement):
-                i = obj.agent_id - 1
-                if i >= 3:
-                    continue
-                rows = fc.fusion.rows[i]
-                values = obj.values[:, None, :]
-            elif isinstance(obj, RelativeMeasurement):
-                row = fc.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
-                if row is None:
-                    continue
-                rows = np.array([row])
-                values = obj.values[:, None, :]
-            else:
+            placed = fc.measurement_rows(obj)
+            if placed is None:
                 continue
+            rows, values = placed
             if obj.orders != fc.sc.measured_orders:
                 ls.wrong_orders += 1
                 continue
@@ -94,7 +83,7 @@ class StepInbox:
             if mask[rows].all():
                 ls.duplicate += 1
                 continue
-            y[:, :, rows] = values.transpose(2, 0, 1)
+            y[:, :, rows] = values
             mask[rows] = True
             if s == k:
                 ls.on_time += 1
