@@ -5,7 +5,8 @@ followers measure against, sensing and the wire rounding of the measurements; `a
 controller then RK4 with the step's disturbance. They call the very kernels of
 `numba_backend` and `numba_sensing` in the engine's order (docs/conventions.md), so the numbers
 are bit-identical to calling those one by one; what goes is the Python between them (argument
-checks, parameter packing, result objects), about half of the vehicles' time at N = 8.
+checks, parameter packing, result objects): at N = 8 the two calls took 16 µs a step here,
+the separate calls with their checks about 40 µs (measured at somewhat different loads).
 Inputs are trusted: the engine builds them.
 """
 
