@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
+from numba import njit
 from scipy.linalg import lapack
 
 from estimator.errors import FilterError
@@ -140,6 +141,21 @@ class BaseFilter:
             )
         raise FilterError("the estimate became non-finite (covariance or state overflow)")
 
+    # ----- a compiled caller taking steps itself (gcs.compiled_loop) ----------------------
+    def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """([Φᵀ; Γᵀ; Kᵀ] (4N + 12 + rows, 4N), posterior (3, 4N)) when the next steps with
+        every row arrived are the fixed-gain product `stacked_posterior` (dense path), else
+        None. A caller that takes such steps itself reports them with
+        :meth:`commit_fixed_steps`."""
+        return None
+
+    def commit_fixed_steps(
+        self, n_steps: int, xt_prev: np.ndarray, ut: np.ndarray, yt: np.ndarray, xt: np.ndarray
+    ) -> None:
+        """Adopt `n_steps` fixed-gain steps taken outside: the last one went from posterior
+        xt_prev (3, 4N) with input ut (3, 12) and measurements yt (3, rows) to xt."""
+        raise FilterError(f"{type(self).__name__} has no fixed gain to take steps with")
+
     def _axis_rows(self, mask: np.ndarray | None) -> np.ndarray:
         """Indices into the per-axis output (order block, C0 row) of the rows that arrived."""
         key = b"all" if mask is None else mask.tobytes()
@@ -155,6 +171,30 @@ class BaseFilter:
         out = np.full((3, self.n_orders * self.m0), np.nan)
         out[:, rows] = values_t
         return out.reshape(3, self.n_orders, self.m0)
+
+
+@njit(cache=True)
+def stacked_posterior(xt, ut, yt, stacked):  # pragma: no cover - compiled
+    """x⁺ = [x u y] · [Φᵀ; Γᵀ; Kᵀ] for the three axes: xt (3, 4N), ut (3, 12), yt (3, rows),
+    stacked (4N + 12 + rows, 4N). Summed row by row in one fixed order, so a frozen step and the
+    engine's compiled loop (`gcs.compiled_loop`), which both call this, agree bit for bit; at
+    N = 8 it is ~2× faster than numpy's concatenate and matmul, whose cost is call overhead."""
+    n_x, n_u = xt.shape[1], ut.shape[1]
+    out = np.zeros((3, stacked.shape[1]))
+    for a in range(3):
+        _accumulate(out[a], xt[a], stacked, 0)
+        _accumulate(out[a], ut[a], stacked, n_x)
+        _accumulate(out[a], yt[a], stacked, n_x + n_u)
+    return out
+
+
+@njit(cache=True, inline="always")
+def _accumulate(out, v, stacked, base):  # pragma: no cover - compiled
+    for i in range(v.size):
+        vi = v[i]
+        row = stacked[base + i]
+        for j in range(out.size):
+            out[j] += vi * row[j]
 
 
 class FixedGain:
@@ -217,7 +257,7 @@ class FixedGain:
         yt (3, rows of c), or, with ``rows``, only those rows of c (the columns of K for them)
         with yt (3, len(rows))."""
         if rows is None and self.dense and ut is not None:
-            return np.concatenate((xt, ut, yt), axis=1) @ self._stacked
+            return stacked_posterior(xt, ut, yt, self._stacked)
         xp = self.prior(xt, ut)
         if self.dense:
             ct, kt = (self._ct, self._k_t) if rows is None else (self._ct[:, rows], self._k_t[rows])
@@ -392,6 +432,21 @@ class AxisFilter(BaseFilter):
         p_diag.setflags(write=False)
         return _Frozen(key, rows, pp, post, p_diag, fixed)
 
+    def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        fr = self._frozen
+        if fr is None or fr.key != b"all" or not fr.fixed.dense:
+            return None
+        return fr.fixed._stacked, self._xt
+
+    def commit_fixed_steps(
+        self, n_steps: int, xt_prev: np.ndarray, ut: np.ndarray, yt: np.ndarray, xt: np.ndarray
+    ) -> None:
+        if self.fixed_gain_state() is None:
+            raise FilterError("the covariance is not held for all rows: no fixed gain to adopt")
+        self._lazy = (xt_prev, ut, yt)
+        self._xt = xt
+        self.k += n_steps
+
     @property
     def frozen(self) -> bool:
         """Whether the covariance is frozen at its converged value for the current rows."""
@@ -564,6 +619,18 @@ class SteadyStateFilter(BaseFilter):
 
     def _prior_t(self, xt: np.ndarray, ut: np.ndarray | None) -> np.ndarray:
         return self._fixed.prior(xt, ut)
+
+    def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return (self._fixed._stacked, self._xt) if self.dense else None
+
+    def commit_fixed_steps(
+        self, n_steps: int, xt_prev: np.ndarray, ut: np.ndarray, yt: np.ndarray, xt: np.ndarray
+    ) -> None:
+        if not self.dense:
+            raise FilterError("the sparse steady form has no stacked gain to adopt")
+        self._prev = (xt_prev, ut, yt, self._axis_rows(None))
+        self._xt = xt
+        self.k += n_steps
 
     def step(
         self, lead_prev: np.ndarray | None, y: np.ndarray, mask: np.ndarray | None = None

@@ -18,6 +18,7 @@ from typing import Protocol
 import numpy as np
 
 from estimator.formation import N_LEADERS
+from gcs.compiled_loop import CompiledLoop
 from gcs.fusion import FusionCenter, FusionOutput
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
@@ -281,39 +282,62 @@ def run_mission(
     w2 = np.zeros((n_steps, n, 4))
     singular = np.zeros((n_steps, n), dtype=bool)
     x = hover_state(desired_all[0], scenario.quad)  # start hovering on the desired configuration
+    # nothing watches single steps: stretches with a held filter gain fly in compiled code
+    loop = (
+        CompiledLoop(
+            vehicles.kernels,
+            fusion,
+            sigma,
+            sigma_d,
+            series.pos_true_m,
+            series.pos_est_m,
+            series.euler_rad,
+            w2,
+            singular,
+        )  # fmt: skip
+        if isinstance(vehicles, _NumbaVehicles) and not observers and delivery is None
+        else None
+    )
     wall0 = time.perf_counter()
     steps_run = 0
     block0 = 0
     stop = False
-    for k in range(n_steps):
-        truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
-        # a state the wire could not carry (non-finite, or beyond the codec's limits) means the
-        # closed loop diverged: the SITL would refuse to send it, so the run ends here too
-        if meas is None:
-            monitor.flag_divergence(k * dt_s, int(np.argmax(gone)))
-            stop = True
-        else:
-            if isinstance(meas, dict):
-                y, mask = fusion.assemble(meas)
+    k = 0
+    while k < n_steps:
+        block_end = min(block0 + block_steps, n_steps)
+        if loop is not None:
+            k, x = loop.fly(k, block_end, x)
+            steps_run = k
+        if k < block_end:
+            truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
+            # a state the wire could not carry (non-finite, or beyond the codec's limits) means
+            # the closed loop diverged: the SITL would refuse to send it, so the run ends here
+            if meas is None:
+                monitor.flag_divergence(k * dt_s, int(np.argmax(gone)))
+                stop = True
             else:
-                y, mask = meas.transpose(2, 0, 1), None  # None: every row arrived
-            if delivery is not None:
-                mask = delivery(k, fusion.all_rows.copy() if mask is None else mask.copy())
-            out = fusion.step(k, y, mask)
-            x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
-            series.pos_true_m[k] = x[:, :3]
-            series.pos_est_m[k] = out.estimate[:, 0, :].T
-            series.euler_rad[k] = x[:, EULER]
-            if observers:
-                data = StepData(
-                    k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
-                    np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
-                )  # fmt: skip
-                for ob in observers:
-                    ob.on_step(data)
-            x = x_next
-            steps_run = k + 1
-        if stop or k + 1 - block0 == block_steps or k + 1 == n_steps:
+                if isinstance(meas, dict):
+                    y, mask = fusion.assemble(meas)
+                else:
+                    y, mask = meas.transpose(2, 0, 1), None  # None: every row arrived
+                if delivery is not None:
+                    mask = delivery(k, fusion.all_rows.copy() if mask is None else mask.copy())
+                out = fusion.step(k, y, mask)
+                x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
+                series.pos_true_m[k] = x[:, :3]
+                series.pos_est_m[k] = out.estimate[:, 0, :].T
+                series.euler_rad[k] = x[:, EULER]
+                if observers:
+                    data = StepData(
+                        k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
+                        np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
+                    )  # fmt: skip
+                    for ob in observers:
+                        ob.on_step(data)
+                x = x_next
+                k += 1
+                steps_run = k
+        if stop or k == block_end:
             hit = monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
             block0 = steps_run
             if progress is not None:

@@ -125,6 +125,11 @@ class FusionCenter:
             self.put(y, mask, agent, z)
         return y, mask
 
+    def advance_to(self, k: int) -> None:
+        """Steps before k were taken outside `step` (`gcs.compiled_loop`, with the filter told
+        through `commit_fixed_steps`): the next `step` is k."""
+        self._lead_prev = self.lead_all[k - 1]
+
     def step(self, k: int, y: np.ndarray, mask: np.ndarray | None) -> FusionOutput:
         """Filter step k (time k·Δt) on the rows that arrived (mask; None: all of them), then
         every vehicle's setpoint.

@@ -85,15 +85,21 @@ class SwarmKernels:
         truth_limit: Sequence[float],
     ) -> None:
         self._plan = plan
-        self._rngs = typed.List(rngs)
-        self._orders = np.array(plan.orders, dtype=np.int64)
-        self._pp = _pack_params(params)
-        self._kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=float)
-        self._yaw = (float(yaw_gains.k_psi1_rate), float(yaw_gains.k_psi2_angle))
-        self._snap_ff = bool(snap_feedforward)
-        self._margin = float(SingularityTolerance().min_margin)
-        self._dt_s = float(dt_s)
-        self._limit = np.asarray(truth_limit, dtype=float)[:4].copy()
+        pp = _pack_params(params)
+        kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=float)
+        limit = np.asarray(truth_limit, dtype=float)[:4].copy()
+        orders = np.array(plan.orders, dtype=np.int64)
+        #: `_observe`'s arguments after the state, before the noise σs
+        self.observe_args = (
+            pp, limit, typed.List(rngs), plan.offsets, plan.row_owner, plan.row_target, orders,
+            plan.meas_index, plan.dist_index,
+        )  # fmt: skip
+        #: `_act`'s arguments after the state and setpoint, before the disturbance
+        self.act_args = (
+            pp, kg, float(yaw_gains.k_psi1_rate), float(yaw_gains.k_psi2_angle),
+            bool(snap_feedforward), float(SingularityTolerance().min_margin),
+        )  # fmt: skip
+        self.dt_s = float(dt_s)
 
     def observe(
         self, x: np.ndarray, sigma: float, sigma_d: float
@@ -101,11 +107,7 @@ class SwarmKernels:
         """truth (N, 4, 3); measurements (len(orders), m0, 3) in C0 row order, wire-rounded;
         the step's disturbance (N, 3); which vehicles left the wire's range (N,) bool, and
         whether any did (then nothing is sensed and no generator is advanced)."""
-        p = self._plan
-        return _observe(
-            x, self._pp, self._limit, self._rngs, p.offsets, p.row_owner, p.row_target,
-            self._orders, p.meas_index, p.dist_index, float(sigma), float(sigma_d),
-        )  # fmt: skip
+        return _observe(x, *self.observe_args, float(sigma), float(sigma_d))
 
     def act(
         self,
@@ -116,7 +118,4 @@ class SwarmKernels:
         dist: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """next state (N, 14), required rotor speeds squared (N, 4), singular (N,)."""
-        return _act(
-            x, ref, fb_pos_m, fb_vel_m_s, self._pp, self._kg, self._yaw[0], self._yaw[1],
-            self._snap_ff, self._margin, dist, self._dt_s,
-        )  # fmt: skip
+        return _act(x, ref, fb_pos_m, fb_vel_m_s, *self.act_args, dist, self.dt_s)
