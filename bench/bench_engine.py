@@ -5,6 +5,9 @@ Each row flies the default scenario (or a generated N-agent one) with the paper'
 same process: the same engine with the covariance recomputed every step (freeze_rtol = 0,
 the plain time-varying Kalman filter), and the numpy reference backend (every vehicle through
 `vehicle_sim.onboard`, as a vehicle process runs it) on a shorter mission, scaled per step.
+Once the covariance is held, the engine flies whole blocks in one compiled call
+(`gcs.compiled_loop`); the "per-step path" row has an observer attached, which keeps every
+step in Python, as when a run is logged or viewed.
 Then a full T* search of the default scenario. numba's compile happens in a warm-up run
 before any timing (it is cached on disk; `bench/bench_vehicle.py` times a cold compile).
 
@@ -32,12 +35,22 @@ def _unfrozen(sc: Scenario) -> Scenario:
     return dataclasses.replace(sc, filter=dataclasses.replace(sc.filter, freeze_rtol=0.0))
 
 
-def fly(sc: Scenario, total_time_s: float, backend: str = "numba") -> tuple[float, int]:
+class _Watcher:
+    """An observer that looks at nothing: it keeps the engine on its per-step path."""
+
+    def on_step(self, data: object) -> None:
+        pass
+
+
+def fly(
+    sc: Scenario, total_time_s: float, backend: str = "numba", watched: bool = False
+) -> tuple[float, int]:
     """Wall time (s) of one run of the mission loop, and its steps."""
     path = plan_path(sc)
+    obs = [_Watcher()] if watched else []
     run_mission(sc, plan_for_time(path, sc, 1.0).trajectory, record=False, backend=backend)
     traj = plan_for_time(path, sc, total_time_s).trajectory
-    res = run_mission(sc, traj, record=False, backend=backend)
+    res = run_mission(sc, traj, record=False, backend=backend, observers=obs)
     if res.steps_run != res.n_steps:
         raise SystemExit(f"the {total_time_s:g} s mission stopped early: {res.first_violation}")
     return res.wall_time_s, res.steps_run
@@ -63,7 +76,9 @@ def main() -> None:
     w, n = fly(_unfrozen(sc), t8)
     base = row("N = 8, covariance recomputed (baseline)", w, n, sc.dt_s, None)
     w, n = fly(sc, t8)
-    row("N = 8, numba, covariance held once converged", w, n, sc.dt_s, base)
+    row("N = 8, numba, held covariance, compiled loop", w, n, sc.dt_s, base)
+    w, n = fly(sc, t8, watched=True)
+    row("N = 8, numba, held covariance, per-step path", w, n, sc.dt_s, base)
     w, n = fly(sc, 30.0, backend="numpy")
     row("N = 8, numpy reference backend (30 s)", w, n, sc.dt_s, base)
     if args.quick:
