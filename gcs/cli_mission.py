@@ -6,13 +6,15 @@ import argparse
 import json
 import math
 import sys
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
-from gcs.engine import RunResult, run_mission
 from gcs.errors import MqsError
-from gcs.mission import MissionPlan, MissionResult, plan_mission
-from gcs.scenario import Scenario, load_scenario
-from gcs.tstar import Candidate
+
+if TYPE_CHECKING:  # the engine, planner and numba load only when a mission command runs
+    from gcs.engine import RunResult
+    from gcs.mission import MissionPlan
+    from gcs.scenario import Scenario
+    from gcs.tstar import Candidate
 
 PAPER_TSTAR_S = 640.0  # the paper's T* for its own (unpublished) scenario
 # mqs run (SITL): a vehicle silent this long (wall s) while the fusion center waits for its
@@ -147,8 +149,12 @@ def format_run_dict(sc: Scenario, run: dict) -> str:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    from gcs.scenario import load_scenario
+
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
+    from gcs.mission import plan_mission
+
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if args.json:
         print(json.dumps(plan.to_dict(), indent=2))
@@ -178,8 +184,12 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd and not args.rrd.endswith(".rrd"):
         raise MqsError(f"--rrd {args.rrd!r} must end in .rrd")
+    from gcs.scenario import load_scenario
+
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
+    from gcs.mission import plan_mission
+
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:
         print(format_plan(sc, plan))
@@ -295,9 +305,12 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
             f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes); the "
             "in-process engine's loss table is bench/loss_table.py"
         )
+    from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
     from gcs.logbook.writer import default_log_path
+    from gcs.mission import MissionResult, plan_mission
     from gcs.planning.plan import plan_for_time
+    from gcs.scenario import load_scenario
     from gcs.viz.cli import live_view_from_args
 
     sc = load_scenario(args.scenario)

@@ -11,6 +11,14 @@ A log reader only has to produce a `VizInputs` to get the same recording and fig
 """
 
 from gcs.viz.errors import VizError
-from gcs.viz.inputs import SceneInfo, VizInputs, inputs_from_run, scene_from_scenario
 
 __all__ = ["SceneInfo", "VizError", "VizInputs", "inputs_from_run", "scene_from_scenario"]
+
+
+def __getattr__(name: str) -> object:
+    # `inputs` pulls in the engine (and numba): load it on first use, not for every `mqs` command
+    if name in __all__:
+        from gcs.viz import inputs
+
+        return getattr(inputs, name)
+    raise AttributeError(f"module 'gcs.viz' has no attribute {name!r}")
