@@ -369,7 +369,7 @@ def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) ->
     """Measurements by agent index, whichever form the backend produced."""
     if isinstance(meas, dict):
         return meas
-    return {i: meas[:, list(rows), :] for i, rows in enumerate(fusion.rows)}
+    return {i: meas[:, rows, :] for i, rows in enumerate(fusion.row_slices)}
 
 
 def monitor_block(

@@ -96,6 +96,12 @@ class FusionCenter:
         self.n_orders = len(scenario.measured_orders)
         self.n_rows = scenario.graph.n_rows
         self.rows = [np.asarray(scenario.graph.rows_of(i)) for i in range(self.n_agents)]
+        # the same rows as slices where they are consecutive (they are, in C0's order):
+        # a slice gives a view, ~100× cheaper than indexing with a list
+        self.row_slices = [
+            slice(int(r[0]), int(r[-1]) + 1) if r.size and (np.diff(r) == 1).all() else r
+            for r in self.rows
+        ]
         self.all_rows = np.ones(self.n_rows, dtype=bool)
         self.all_rows.setflags(write=False)
         x0 = initial_estimate(self.lead_all[0], self.h)
