@@ -189,7 +189,12 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
 
 
 def min_separation_m(pos_m: np.ndarray) -> float:
-    """Smallest distance between two of the agents at positions pos_m (N, 3), m."""
+    """Smallest distance between two of the agents at positions pos_m (N, 3), m; rows that are
+    not finite (a lost vehicle) are left out (inf if fewer than two agents remain)."""
+    pos_m = np.asarray(pos_m)
+    pos_m = pos_m[np.isfinite(pos_m).all(axis=1)]
+    if len(pos_m) < 2:
+        return float("inf")
     diff = pos_m[:, None, :] - pos_m[None, :, :]
     dist = np.sqrt((diff**2).sum(axis=2))
     np.fill_diagonal(dist, np.inf)

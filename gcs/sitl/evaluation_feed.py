@@ -6,9 +6,11 @@ tick k and the ω² of step k − 1 with it, so in lockstep a step is complete t
 `EvaluationFeed` is the fusion center's `step_observer`: it keeps each step's estimate and
 hands every step to its sinks, in step order, as soon as its truth and rotor speeds are in
 (a run log's truth and safety records, a live Rerun view). A step still incomplete
-`max_lag_steps` later (a lost frame in real time, a dead vehicle) goes out with the missing
-vehicles' rows carried from the previous step, the rule `realtime.fill_gaps` applies to the
-whole run at its end; `finish()` hands over the rest once the run has drained its truth.
+`max_lag_steps` later (a lost frame in real time) goes out with the missing vehicles' rows
+carried from the previous step, the rule `realtime.fill_gaps` applies to the whole run at its
+end; a vehicle the fusion center has marked lost (`lost_at_step`, a dead vehicle) is not carried
+but left NaN, as `FusionCenterProcess._evaluate` leaves it out of the safety monitors.
+`finish()` hands over the rest once the run has drained its truth.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class EvaluationStep:
     rotor_speed_rad_s: np.ndarray  # (N, 4), 0 where the required ω² was ≤ 0
     desired_m: np.ndarray  # (N, 3) planned desired position r_i,d = H S_L
     carried: bool  # some rows were carried from the previous step (never came in time)
+    lost: np.ndarray | None = None  # (N,) bool: a lost vehicle's missing rows, left NaN
 
 
 class EvaluationFeed:
@@ -82,9 +85,9 @@ class EvaluationFeed:
             if not complete and k is not None and j > k - self.max_lag_steps:
                 return  # wait for the evaluation port
             est, p_diag = self._pending.pop(j)
-            carried = not complete
+            carried, lost = not complete, None
             if carried:
-                derivs, w2 = self._carry(derivs, w2)
+                derivs, w2, lost = self._carry(derivs, w2)
                 self.steps_carried += 1
             self._last_derivs, self._last_w2 = derivs, w2
             step = EvaluationStep(
@@ -96,19 +99,33 @@ class EvaluationFeed:
                 rotor_speed_rad_s=np.sqrt(np.maximum(w2, 0.0)),
                 desired_m=self._desired(j),
                 carried=carried,
+                lost=lost,
             )
             for sink in self.sinks:
                 sink(step)
             self.steps_out += 1
             self._next = j + 1
 
-    def _carry(self, derivs: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _carry(self, derivs: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The missing rows carried from the previous step, except a lost vehicle's (NaN:
+        frozen at its last truth it would pass for flying); the lost vehicles' mask."""
         derivs, w2 = derivs.copy(), w2.copy()
+        links = getattr(self.process, "links", None) or {}
+        gone = np.zeros(len(derivs), dtype=bool)
+        for agent_id, ls in links.items():
+            if ls.lost_at_step is not None and 1 <= agent_id <= len(gone):
+                gone[agent_id - 1] = True
+        missing = ~(
+            np.isfinite(derivs).reshape(len(derivs), -1).all(axis=1)
+            & np.isfinite(w2).reshape(len(w2), -1).all(axis=1)
+        )
+        lost = missing & gone
         for new, last in ((derivs, self._last_derivs), (w2, self._last_w2)):
-            rows = ~np.isfinite(new).reshape(len(new), -1).all(axis=1)
+            rows = ~np.isfinite(new).reshape(len(new), -1).all(axis=1) & ~lost
             if last is not None:
                 new[rows] = last[rows]
-        return derivs, w2
+            new[lost] = np.nan
+        return derivs, w2, lost
 
     def _desired(self, j: int) -> np.ndarray:
         fc = self.process
@@ -122,7 +139,10 @@ def log_sink(log: Any, dt_ns: int) -> Callable[[EvaluationStep], None]:
     """Writes each complete step's truth and safety metrics to a `RunLog` (`swarm_step`)."""
 
     def write(s: EvaluationStep) -> None:
-        if np.isfinite(s.derivs).all():  # rows before a vehicle's first frame stay NaN
+        # rows before a vehicle's first frame stay NaN (no record); a lost vehicle's rows are
+        # NaN in the truth record and left out of the safety metrics (`RunLog.swarm_step`)
+        kept = np.ones(len(s.derivs), dtype=bool) if s.lost is None else ~s.lost
+        if kept.any() and np.isfinite(s.derivs[kept]).all():
             log.swarm_step(s.step, s.step * dt_ns, s.derivs, s.desired_m, s.rotor_speed_rad_s)
 
     return write
