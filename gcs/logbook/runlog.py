@@ -35,6 +35,7 @@ import numpy as np
 
 from gcs.errors import LogError
 from gcs.logbook import topics
+from gcs.logbook.mavjson import FrameJson
 from gcs.logbook.offload import LogbookProcess
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
@@ -118,54 +119,18 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
 
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
                     t_wall: int, decode: frozenset[str] | None) -> None:  # fmt: skip
-    global _FIELDS
-    lb.raw(
-        topics.datagram_topic(direction, sysid),
-        topics.RAW_ENCODING,
-        data,
-        t_sim,
-        t_wall,
-        {"direction": direction.value, "sysid": str(sysid), "content": "one datagram per message"},
-    )
+    global _FRAME_JSON
+    decoded: list[tuple[str, bytes]] = []
     if decode is None or decode:
-        if _FIELDS is None:
-            _FIELDS = _FrameFields()
-        for name, fields in _FIELDS.frames(data):
-            if decode is None or name in decode:
-                topic = topics.decoded_topic(direction, sysid, name)
-                lb.json(topic, f"mavlink.{name}", fields, t_sim, t_wall)
+        if _FRAME_JSON is None:
+            _FRAME_JSON = FrameJson()
+        decoded = _FRAME_JSON.datagram(data)
+        if decode is not None:
+            decoded = [d for d in decoded if d[0] in decode]
+    lb.datagram(direction, sysid, data, t_sim, t_wall, decoded)
 
 
-class _FrameFields:
-    """Splits a datagram into decoded frames (pymavlink, the project's dialect)."""
-
-    def __init__(self) -> None:
-        from mavwire.generated import mqs as mav
-
-        self._mav_mod = mav
-        self._mav = mav.MAVLink(None)
-        self._mav.robust_parsing = True
-
-    def frames(self, data: bytes) -> list[tuple[str, dict[str, Any]]]:
-        m = self._mav
-        m.buf = bytearray()
-        m.buf_index = 0
-        m.expected_length = self._mav_mod.HEADER_LEN_V1 + 2
-        m.have_prefix_error = False
-        try:
-            msgs = m.parse_buffer(data) or []
-        except Exception:  # a datagram that does not parse is still logged raw
-            return []
-        out = []
-        for msg in msgs:
-            name = msg.get_type()
-            if name in ("BAD_DATA", "UNKNOWN") or name.startswith("UNKNOWN_"):
-                continue
-            out.append((name, msg.to_dict()))
-        return out
-
-
-_FIELDS: _FrameFields | None = None
+_FRAME_JSON: FrameJson | None = None
 
 
 def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None) -> None:

@@ -14,12 +14,13 @@ mcap's default, kept nothing at all of 8200 messages in the same test (DESIGN.md
 
 from __future__ import annotations
 
+import json
 import operator
 import os
 import re
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -168,6 +169,8 @@ class Logbook(TypedRecords):
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._frame_channels: dict[tuple[Direction, int, str], tuple[int, int]] = {}
+        self._datagram_channels: dict[tuple[Direction, int], int] = {}
+        self._decoded_channels: dict[tuple[Direction, int, str], int] = {}
         self._seq: dict[int, int] = {}
         self._topic_of: dict[int, str] = {}
         self._closed = False
@@ -317,6 +320,38 @@ class Logbook(TypedRecords):
             self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
             self._maybe_flush()
 
+    def datagram(
+        self,
+        direction: Direction,
+        sysid: int,
+        data: bytes,
+        t_sim_ns: int,
+        t_wall_ns: int,
+        decoded: Sequence[tuple[str, bytes]] = (),
+    ) -> None:
+        """One whole datagram on `/mavlink/<dir>/<sysid>` and its frames' decoded JSON
+        (`mavjson.FrameJson`'s (message name, JSON bytes)) on `/decoded/<dir>/<sysid>/<MSG>`.
+
+        The fast path of `RunLog`'s records (~one mcap `add_message` a message): the caller has
+        checked the key and the times (`RunLog.datagram`)."""
+        with self._lock:
+            self._check_open()
+            chan = self._datagram_channels.get((direction, sysid))
+            if chan is None:
+                chan = self._datagram_channel(direction, sysid)
+            seq, add = self._seq, self._writer.add_message
+            n = seq[chan]
+            seq[chan] = n + 1
+            add(chan, t_sim_ns, data, t_wall_ns, n)
+            for name, text in decoded:
+                chan = self._decoded_channels.get((direction, sysid, name))
+                if chan is None:
+                    chan = self._decoded_channel(direction, sysid, name, text)
+                n = seq[chan]
+                seq[chan] = n + 1
+                add(chan, t_sim_ns, text, t_wall_ns, n)
+            self._maybe_flush()
+
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """An MCAP Metadata record; values that are not strings are written as JSON."""
         if not isinstance(name, str) or not name:
@@ -400,6 +435,25 @@ class Logbook(TypedRecords):
             dec_c = self._channel(dec_t, topics.JSON_ENCODING, name, schema)
         self._frame_channels[key] = (raw_c, dec_c)
         return raw_c, dec_c
+
+    def _datagram_channel(self, direction: Direction, sysid: int) -> int:
+        topic = topics.datagram_topic(direction, sysid)
+        chan = self._channels.get(topic)
+        if chan is None:
+            meta = {"direction": direction.value, "sysid": str(sysid),
+                    "content": "one datagram per message"}  # fmt: skip
+            chan = self._channel(topic, topics.RAW_ENCODING, "", None, meta)
+        self._datagram_channels[(direction, sysid)] = chan
+        return chan
+
+    def _decoded_channel(self, direction: Direction, sysid: int, name: str, text: bytes) -> int:
+        topic = topics.decoded_topic(direction, sysid, name)
+        chan = self._channels.get(topic)
+        if chan is None:
+            schema = schema_bytes(f"mavlink.{name}", json.loads(text))
+            chan = self._channel(topic, topics.JSON_ENCODING, f"mavlink.{name}", schema)
+        self._decoded_channels[(direction, sysid, name)] = chan
+        return chan
 
     def _maybe_flush(self) -> None:
         if self._clock() - self._last_flush_s >= self._interval_s:
