@@ -11,34 +11,46 @@ from engine_scenarios import short_scenario
 
 from gcs.logbook import open_log, topics
 from gcs.logbook.encoding import decode_array
-from gcs.logbook.engine_observer import run_logged
+from gcs.logbook.engine_observer import EngineLogObserver, run_logged
 from gcs.logbook.inspect import frame_headers, message_name
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.plan import plan_for_time, plan_path
 
 
-@pytest.fixture(scope="module")
-def logged_run(tmp_path_factory):
-    """A short logged run, with every datagram the observer handed to the RunLog recorded."""
+class _Sent:
+    """Records the datagrams of the codec path (`EngineLogObserver(batch=False)`): what the
+    fusion center would have sent and received; everything else it is handed is dropped."""
+
+    def __init__(self):
+        self.sent: list[tuple[Direction, int, bytes, int]] = []
+
+    def datagram(self, direction, sysid, data, t_sim_ns, t_wall_ns=None):
+        self.sent.append((direction, sysid, data, t_sim_ns))
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+@pytest.fixture(scope="module", params=[True, False], ids=["offload", "in-process"])
+def logged_run(request, tmp_path_factory):
+    """A short logged run (the writer in a child process or not), with every datagram of the
+    same run as the codec path frames it, one at a time, beside it."""
     sc = short_scenario()
     path_plan = plan_path(sc)
     traj = plan_for_time(path_plan, sc, 8.0).trajectory
-    sent: list[tuple[Direction, int, bytes, int]] = []
-    original = RunLog.datagram
-
-    def spy(self, direction, sysid, data, t_sim_ns, t_wall_ns=None):
-        sent.append((direction, sysid, data, t_sim_ns))
-        return original(self, direction, sysid, data, t_sim_ns, t_wall_ns)
-
+    ref = _Sent()
     path = tmp_path_factory.mktemp("runlog") / "run.mcap"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(RunLog, "datagram", spy)
-    try:
-        result = run_logged(sc, traj, path, waypoints_m=path_plan.waypoints_m, argv=("test",))
-    finally:
-        mp.undo()
-    return sc, result, path, sent
+    result = run_logged(
+        sc,
+        traj,
+        path,
+        waypoints_m=path_plan.waypoints_m,
+        argv=("test",),
+        offload=request.param,
+        observers=[EngineLogObserver(ref, sc, batch=False)],
+    )
+    return sc, result, path, ref.sent
 
 
 def test_every_datagram_is_in_the_log_exactly_once_bit_exact(logged_run):

@@ -22,7 +22,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, StepData
-from gcs.logbook import frame_batch as fb
+from gcs.logbook.engine_frames import StepFramer
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.trajectory import LeaderTrajectory
@@ -43,8 +43,9 @@ from vehicle_sim.state import EULER
 
 class EngineLogObserver:
     """A `gcs.engine.RunObserver` writing each step to `log`; call `finish(result)` at the end
-    (closes the log with the result and the safety summary). `batch` frames a step's
-    datagrams through `frame_batch` (the same bytes as `inbound`/`outbound`, much faster)."""
+    (closes the log with the result and the safety summary). `batch` hands a step's arrays
+    to the log, whose writer frames them (`engine_frames`: the same bytes as `inbound` /
+    `outbound`, much faster, and off the engine's step when the log is offloaded)."""
 
     def __init__(
         self,
@@ -70,7 +71,11 @@ class EngineLogObserver:
         self._gcs = mav.MAVLink(None, srcSystem=gcs_sysid, srcComponent=gcs_compid)
         self.log_truth = log_truth
         self.batch = batch
-        self.mask_bits = sum(1 << o for o in self.orders)
+        self.framer = StepFramer(
+            self.n, N_LEADERS, self.orders, self.nbr_ids, self.dt_us, gcs_sysid, gcs_compid,
+            VEHICLE_COMPID,
+        )  # fmt: skip
+        self._frames_in = [self.framer.frames_in(i) for i in range(self.n)]
         self._started = False
 
     def _pack(self, link: mav.MAVLink, msgs: Sequence[mav.MAVLink_message]) -> bytes:
@@ -118,94 +123,6 @@ class EngineLogObserver:
         msgs.append(codec.encode_tick(Tick(step + 1, t_us + self.dt_us, self.dt_us, aid)))
         return self._pack(self._gcs, msgs)
 
-    def _inbound_fast(self, t_us: int, step: int, meas: dict[int, np.ndarray]) -> dict:
-        """`inbound`'s bytes of every vehicle with a measurement, through `frame_batch`, by
-        agent index; a vehicle whose values the codec would refuse is left out (the caller
-        takes `inbound` for it, which raises as before)."""
-        ids = [i for i in range(self.n) if i in meas]
-        if not ids:
-            return {}
-        # (rows, orders, 3) of every vehicle, stacked: leaders one row, followers one a neighbour
-        zt = [meas[i].transpose(1, 0, 2) for i in ids]
-        counts = [len(z) for z in zt]
-        allz = np.concatenate(zt)
-        good = (np.abs(allz) <= fb.order_limits(self.orders)).all(axis=(1, 2))
-        full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
-        ends = np.cumsum(counts)
-        first = ends - counts
-        lead = [b for b, i in enumerate(ids) if i < N_LEADERS]
-        fol = [b for b, i in enumerate(ids) if i >= N_LEADERS]
-        payloads: dict[int, list] = {}
-        if lead:
-            at = first[lead]
-            a = fb.LPN.empty(len(lead))
-            a["time_boot_ms"] = t_us // 1000
-            for ax, name in enumerate("xyz"):
-                a[name] = full[at, 0, ax]
-                a["v" + name] = full[at, 1, ax]
-            h = fb.LEADER_HI.empty(len(lead))
-            h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
-            h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
-            pa, ph = fb.split(a), fb.split(h)
-            for j, b in enumerate(lead):
-                payloads[b] = [(fb.LPN, pa[j]), (fb.LEADER_HI, ph[j])]
-        if fol:
-            rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
-            r = fb.REL.empty(len(rows))
-            r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
-            r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
-            for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
-                r[name] = full[rows, o]
-            pr = fb.split(r)
-            k = 0
-            for b in fol:
-                payloads[b] = [(fb.REL, p) for p in pr[k : k + counts[b]]]
-                k += counts[b]
-        ack = fb.ACK.empty(len(ids))
-        ack["time_usec"], ack["step"] = t_us, step
-        pk = fb.split(ack)
-        out = {}
-        for b, i in enumerate(ids):
-            if good[first[b] : ends[b]].all():
-                link = self._vehicles[i]
-                out[i] = self._framed(link, i + 1, VEHICLE_COMPID, [*payloads[b], (fb.ACK, pk[b])])
-        return out
-
-    def _outbound_fast(self, t_us: int, step: int, data: StepData) -> list[bytes] | None:
-        """`outbound`'s bytes for every vehicle through `frame_batch`; None where the codec
-        would refuse a value (then every vehicle takes `outbound`, in order)."""
-        out = data.fusion
-        p_var, v_var = out.p_diag[:, 0, :].T, out.p_diag[:, 1, :].T
-        if not (
-            fb.rows_ok(out.ref, range(5))
-            and fb.rows_ok(np.stack([out.fb_pos_m, out.fb_vel_m_s], axis=1), (0, 1))
-            and np.isfinite(p_var).all()
-            and np.isfinite(v_var).all()
-            and (p_var >= 0).all()
-            and (v_var >= 0).all()
-        ):
-            return None
-        sp, hi = fb.setpoint_payloads(t_us, out.ref)
-        od = fb.odometry_payloads(t_us, out.fb_pos_m, out.fb_vel_m_s, p_var, v_var)
-        tick = fb.TICK.empty(self.n)
-        tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
-        tick["target_system"] = np.arange(1, self.n + 1)
-        cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
-        split = [(lay, fb.split(arr)) for lay, arr in cols]
-        gcs = self._gcs
-        return [
-            self._framed(gcs, gcs.srcSystem, gcs.srcComponent, [(lay, p[i]) for lay, p in split])
-            for i in range(self.n)
-        ]
-
-    @staticmethod
-    def _framed(link: mav.MAVLink, sysid: int, compid: int, payloads: list) -> bytes:
-        parts = []
-        for layout, payload in payloads:
-            parts.append(fb.frame(layout, payload, link.seq, sysid, compid))
-            link.seq = (link.seq + 1) % 256
-        return b"".join(parts)
-
     def on_step(self, data: StepData) -> None:
         k = data.step
         t_us = k * self.dt_us
@@ -213,23 +130,45 @@ class EngineLogObserver:
         log = self.log
         if not self._started:
             self._started = True
+            if self.batch:
+                log.engine_spec(self.framer.spec())
             for i in range(self.n):
                 tick = codec.encode_tick(Tick(k, t_us, self.dt_us, i + 1))
                 log.datagram(Direction.OUT, i + 1, self._pack(self._gcs, [tick]), t_ns)
-        fast = self._inbound_fast(t_us, k, data.measurements) if self.batch else {}
-        for i in range(self.n):
-            z = data.measurements.get(i)
-            if z is not None:
-                dgram = fast.get(i) or self.inbound(i, t_us, k, z)
-                log.datagram(Direction.IN, i + 1, dgram, t_ns)
-        log.estimate(k, t_ns, data.fusion.estimate, data.fusion.p_diag)
-        outs = self._outbound_fast(t_us, k, data) if self.batch else None
-        for i in range(self.n):
-            dgram = self.outbound(i, t_us, k, data) if outs is None else outs[i]
-            log.datagram(Direction.OUT, i + 1, dgram, t_ns)
-        log.desired(k, t_ns, data.desired, data.fusion.ref)
+        meas = data.measurements
+        ids = [i for i in range(self.n) if i in meas]
+        if not (self.batch and ids and self._ship_in(k, t_ns, ids, meas)):
+            for i in ids:
+                log.datagram(Direction.IN, i + 1, self.inbound(i, t_us, k, meas[i]), t_ns)
+        out = data.fusion
+        log.estimate(k, t_ns, out.estimate, out.p_diag)
+        if self.batch and self.framer.outbound_ok(
+            out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag
+        ):
+            gcs = self._gcs
+            log.engine_frames_out(k, t_ns, out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag,
+                                  gcs.seq)  # fmt: skip
+            gcs.seq = (gcs.seq + 4 * self.n) % 256
+        else:
+            for i in range(self.n):
+                log.datagram(Direction.OUT, i + 1, self.outbound(i, t_us, k, data), t_ns)
+        log.desired(k, t_ns, data.desired, out.ref)
         if self.log_truth:
             self._truth(k, t_ns, data)
+
+    def _ship_in(self, k: int, t_ns: int, ids: list[int], meas: dict[int, np.ndarray]) -> bool:
+        """Hand the step's measurements to the log as arrays (the writer frames them); False
+        if the codec would refuse a value (the caller then takes `inbound`, which raises)."""
+        allz = np.concatenate([meas[i].transpose(1, 0, 2) for i in ids])  # (rows, orders, 3)
+        if not self.framer.inbound_ok(allz):
+            return False
+        seqs = []
+        for i in ids:
+            link = self._vehicles[i]
+            seqs.append(link.seq)
+            link.seq = (link.seq + self._frames_in[i]) % 256
+        self.log.engine_frames_in(k, t_ns, allz, ids, seqs)
+        return True
 
     def _truth(self, k: int, t_ns: int, data: StepData) -> None:
         self.log.swarm_step(

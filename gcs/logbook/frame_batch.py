@@ -69,6 +69,19 @@ def frame(layout: _Layout, payload: bytes, seq: int, sysid: int, compid: int) ->
     return body + bytes((crc & 0xFF, crc >> 8))
 
 
+def frames(payloads: Sequence[tuple[_Layout, bytes]], seq: int, sysid: int, compid: int) -> bytes:
+    """One sender's datagram: `frame` of each (layout, payload), sequence numbers from `seq`."""
+    parts = []
+    crc = _crc
+    for layout, payload in payloads:
+        p = payload.rstrip(b"\x00") or payload[:1]
+        body = bytes((0xFD, len(p), 0, 0, seq, sysid, compid)) + layout.id_bytes + p
+        parts.append(body)
+        parts.append(crc(layout.extra, crc(body[1:], 0xFFFF)).to_bytes(2, "little"))
+        seq = (seq + 1) & 0xFF
+    return b"".join(parts)
+
+
 LPN = _Layout(mav.MAVLink_local_position_ned_message)
 LEADER_HI = _Layout(mav.MAVLink_mqs_leader_higher_order_message)
 REL = _Layout(mav.MAVLink_mqs_relative_state_message)

@@ -35,6 +35,7 @@ import numpy as np
 
 from gcs.errors import LogError
 from gcs.logbook import topics
+from gcs.logbook.engine_frames import StepFramer
 from gcs.logbook.mavjson import FrameJson
 from gcs.logbook.offload import LogbookProcess
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
@@ -59,7 +60,7 @@ _KINDS = (
     (topics.TRUTH_SWARM, "mqs.SwarmTruth"),
     (topics.SAFETY_STEP, "mqs.SafetyStep"),
 )
-_ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)
+_ESTIMATE, _DESIRED, _TRUTH, _SAFETY, _FRAMES_IN, _FRAMES_OUT = range(6)  # the last two: framed
 _NAMES = (
     "x",
     "p_diag",
@@ -71,6 +72,11 @@ _NAMES = (
     "min_separation_m",
     "max_rotor_speed_rad_s",
     "euler_rad",
+    "z",
+    "ids",
+    "seq",
+    "fb_pos_m",
+    "fb_vel_m_s",
 )  # fmt: skip (append only)
 _NAME_ID = {n: i for i, n in enumerate(_NAMES)}
 
@@ -111,10 +117,34 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
                 size = 8 * int(np.prod(shape))
                 obj[_NAMES[name]] = np.frombuffer(blob, "<f8", size // 8, pos).reshape(shape)
                 pos += size
+            if kind >= _FRAMES_IN:
+                _write_engine_frames(lb, kind, obj, t_sim, t_wall, decode)
+                continue
             topic, schema = _KINDS[kind]
             lb.json(topic, schema, obj, t_sim, t_wall)
         else:  # pragma: no cover - written only by RunLog
             raise LogError(f"run-log record buffer is corrupt at byte {pos} (op {op})")
+
+
+def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: int,
+                         decode: frozenset[str] | None) -> None:  # fmt: skip
+    """An in-process engine step's datagrams, framed here from its arrays (`StepFramer`)."""
+    framer = lb.engine_framer
+    if framer is None:  # pragma: no cover - RunLog sends the spec first
+        raise LogError("engine frames before the engine's framing spec")
+    t_us, step = t_sim // 1000, obj["step"]
+    if kind == _FRAMES_IN:
+        ids = obj["ids"].astype(int).tolist()
+        seqs = obj["seq"].astype(int).tolist()
+        dgrams = framer.inbound(t_us, step, obj["z"], ids, seqs)
+        direction = Direction.IN
+    else:
+        seq = int(obj["seq"][0])
+        dgrams = framer.outbound(t_us, step, obj["ref"], obj["fb_pos_m"], obj["fb_vel_m_s"],
+                                 obj["p_diag"], seq)  # fmt: skip
+        direction = Direction.OUT
+    for sysid, data in dgrams:
+        _write_datagram(lb, direction, sysid, data, t_sim, t_wall, decode)
 
 
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
@@ -145,6 +175,8 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
         elif op == "j":
             _, topic, schema_name, obj, t_sim, t_wall = rec
             lb.json(topic, schema_name, obj, t_sim, t_wall)
+        elif op == "e":
+            lb.engine_framer = StepFramer(**rec[1])
         elif op == "m":
             lb.metadata(rec[1], rec[2])
         elif op == "t":
@@ -361,6 +393,33 @@ class RunLog:
         if type(data) is not bytes:
             raise LogError(f"datagram data must be bytes, got {type(data).__name__}")
         return data
+
+    def engine_spec(self, spec: Mapping[str, Any]) -> None:
+        """How the in-process engine's steps are framed (`StepFramer.spec()`), before them."""
+        self._push(("e", dict(spec)))
+
+    def engine_frames_in(
+        self, step: int, t_sim_ns: int, allz: np.ndarray, ids: Any, seqs: Any
+    ) -> None:
+        """The step's datagrams from the vehicles `ids`, as arrays (`StepFramer.inbound`): the
+        writer frames them. One record a step instead of one a vehicle."""
+        named = {"z": allz, "ids": ids, "seq": seqs}
+        self._arrays(_FRAMES_IN, step, t_sim_ns, named)
+
+    def engine_frames_out(
+        self,
+        step: int,
+        t_sim_ns: int,
+        ref: np.ndarray,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        p_diag: np.ndarray,
+        seq: int,
+    ) -> None:
+        """The step's datagrams to every vehicle, as arrays (`StepFramer.outbound`)."""
+        named = {"ref": ref, "fb_pos_m": pos_m, "fb_vel_m_s": vel_m_s, "p_diag": p_diag,
+                 "seq": (seq,)}  # fmt: skip
+        self._arrays(_FRAMES_OUT, step, t_sim_ns, named)
 
     def estimate(self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray) -> None:
         """The filter's posterior `x` (3, 4, N) and covariance diagonal (3, 4, N) of a step."""

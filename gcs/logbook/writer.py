@@ -171,6 +171,7 @@ class Logbook(TypedRecords):
         self._frame_channels: dict[tuple[Direction, int, str], tuple[int, int]] = {}
         self._datagram_channels: dict[tuple[Direction, int], int] = {}
         self._decoded_channels: dict[tuple[Direction, int, str], int] = {}
+        self.engine_framer: Any = None  # the in-process engine's `StepFramer` (RunLog's records)
         self._seq: dict[int, int] = {}
         self._topic_of: dict[int, str] = {}
         self._closed = False

@@ -1,0 +1,153 @@
+"""`StepFramer`: a step's MAVLink datagrams of the in-process engine, from its arrays.
+
+`EngineLogObserver` hands a step's arrays (measurements, setpoints, estimates) and each
+sender's first sequence number to the `RunLog`; the writer (the offload child, off the
+engine's step) frames them here into the datagrams the SITL would send, through `frame_batch`
+(the codec's arithmetic in numpy record arrays, framed as pymavlink frames them). The bytes
+equal the codec path's (tests/test_frame_batch.py). The observer checks the values first: a
+value the codec would refuse never reaches this module (the codec path raises instead).
+
+Per step, as in `gcs.sitl.fusion_process` and `vehicle_sim.process`: in, from vehicle i
+(sysid i + 1): [measurement frames…, MQS_TICK_ACK], a leader's LOCAL_POSITION_NED +
+MQS_LEADER_HIGHER_ORDER, a follower's MQS_RELATIVE_STATE per in-neighbour; out, to vehicle i:
+[SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER, ODOMETRY, MQS_TICK of step k + 1].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from gcs.logbook import frame_batch as fb
+
+SPEC_KEYS = ("n", "n_leaders", "orders", "nbr_ids", "dt_us", "gcs_sysid", "gcs_compid",
+             "vehicle_compid")  # fmt: skip
+
+
+class StepFramer:
+    """Frames the in-process engine's steps; built from `spec()` (plain values, picklable)."""
+
+    def __init__(
+        self,
+        n: int,
+        n_leaders: int,
+        orders: Sequence[int],
+        nbr_ids: Sequence[Sequence[int]],
+        dt_us: int,
+        gcs_sysid: int,
+        gcs_compid: int,
+        vehicle_compid: int,
+    ) -> None:
+        self.n, self.n_leaders = int(n), int(n_leaders)
+        self.orders = tuple(int(o) for o in orders)
+        self.nbr_ids = [tuple(int(j) for j in nb) for nb in nbr_ids]
+        self.dt_us = int(dt_us)
+        self.gcs_sysid, self.gcs_compid = int(gcs_sysid), int(gcs_compid)
+        self.vehicle_compid = int(vehicle_compid)
+        self.mask_bits = sum(1 << o for o in self.orders)
+        self.limits = fb.order_limits(self.orders)
+
+    def spec(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in SPEC_KEYS}
+
+    def frames_in(self, i: int) -> int:
+        """Frames in vehicle i's datagram of a step."""
+        return (2 if i < self.n_leaders else len(self.nbr_ids[i])) + 1
+
+    # -- checks (the observer's, before anything is handed over) ----------------------------
+
+    def inbound_ok(self, allz: np.ndarray) -> bool:
+        """The codec accepts every row of the stacked measurements (rows, orders, 3)."""
+        return bool((np.abs(allz) <= self.limits).all())  # False for NaN too
+
+    @staticmethod
+    def outbound_ok(ref: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, p_diag) -> bool:
+        """The codec accepts every setpoint and estimate (`codec.encode_setpoint`,
+        `encode_state_estimate`): finite, within its limits, variances >= 0."""
+        var = p_diag[:, :2, :]
+        return (
+            fb.rows_ok(ref, range(5))
+            and fb.rows_ok(np.stack([pos_m, vel_m_s], axis=1), (0, 1))
+            and bool(np.isfinite(var).all())
+            and bool((var >= 0).all())
+        )
+
+    # -- framing --------------------------------------------------------------------------
+
+    def inbound(
+        self, t_us: int, step: int, allz: np.ndarray, ids: Sequence[int], seqs: Sequence[int]
+    ) -> list[tuple[int, bytes]]:
+        """(sysid, datagram) of each vehicle in `ids` (agent indices, ascending) whose rows,
+        stacked in `allz` (rows, orders, 3) in that order, are the step's measurements;
+        `seqs[b]`: the sequence number of vehicle ids[b]'s first frame."""
+        ids = [int(i) for i in ids]
+        counts = [1 if i < self.n_leaders else len(self.nbr_ids[i]) for i in ids]
+        full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
+        ends = np.cumsum(counts)
+        first = ends - counts
+        lead = [b for b, i in enumerate(ids) if i < self.n_leaders]
+        fol = [b for b, i in enumerate(ids) if i >= self.n_leaders]
+        payloads: dict[int, list] = {}
+        if lead:
+            at = first[lead]
+            a = fb.LPN.empty(len(lead))
+            a["time_boot_ms"] = t_us // 1000
+            for ax, name in enumerate("xyz"):
+                a[name] = full[at, 0, ax]
+                a["v" + name] = full[at, 1, ax]
+            h = fb.LEADER_HI.empty(len(lead))
+            h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
+            h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
+            pa, ph = fb.split(a), fb.split(h)
+            for j, b in enumerate(lead):
+                payloads[b] = [(fb.LPN, pa[j]), (fb.LEADER_HI, ph[j])]
+        if fol:
+            rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
+            r = fb.REL.empty(len(rows))
+            r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
+            r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
+            for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
+                r[name] = full[rows, o]
+            pr = fb.split(r)
+            k = 0
+            for b in fol:
+                payloads[b] = [(fb.REL, p) for p in pr[k : k + counts[b]]]
+                k += counts[b]
+        ack = fb.ACK.empty(len(ids))
+        ack["time_usec"], ack["step"] = t_us, step
+        pk = fb.split(ack)
+        comp = self.vehicle_compid
+        return [
+            (i + 1, fb.frames([*payloads[b], (fb.ACK, pk[b])], int(seqs[b]), i + 1, comp))
+            for b, i in enumerate(ids)
+        ]
+
+    def outbound(
+        self,
+        t_us: int,
+        step: int,
+        ref: np.ndarray,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        p_diag: np.ndarray,
+        seq: int,
+    ) -> list[tuple[int, bytes]]:
+        """(sysid, datagram) to every vehicle: setpoint (ref (N, 5, 3)), own estimate (N, 3)
+        with variances from p_diag (3, 4, N), the tick of step + 1; `seq`: the first frame's
+        sequence number (the fusion center's, four frames a vehicle)."""
+        n = self.n
+        p_var, v_var = p_diag[:, 0, :].T, p_diag[:, 1, :].T
+        sp, hi = fb.setpoint_payloads(t_us, ref)
+        od = fb.odometry_payloads(t_us, pos_m, vel_m_s, p_var, v_var)
+        tick = fb.TICK.empty(n)
+        tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
+        tick["target_system"] = np.arange(1, n + 1)
+        cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
+        split = [(lay, fb.split(arr)) for lay, arr in cols]
+        sysid, comp = self.gcs_sysid, self.gcs_compid
+        return [
+            (i + 1, fb.frames([(lay, p[i]) for lay, p in split], (seq + 4 * i) % 256, sysid, comp))
+            for i in range(n)
+        ]
