@@ -48,3 +48,50 @@ def test_a_value_the_codec_refuses_still_raises_its_error(tmp_path):
         # the codec path's own refusal (its domain type), not a frame with a NaN in it
         with pytest.raises(WireError, match="RelativeMeasurement.values must be finite"):
             run_mission(sc, traj, observers=[Poison(), obs])
+
+
+def test_the_outbound_check_refuses_exactly_what_the_codec_refuses():
+    from gcs.logbook.engine_frames import StepFramer
+    from mavwire import codec
+    from mavwire.domain import Setpoint, StateEstimate
+
+    n = 4
+    fr = StepFramer(n, 3, (0, 1, 2, 3), [(), (), (), (1, 2)], 10_000, 250, 190, 1)
+    rng = np.random.default_rng(2)
+    poisons = [
+        None,
+        ("ref", (1, 0, 0), np.nan),
+        ("ref", (2, 4, 1), 2e7),  # snap beyond the codec's limit
+        ("ref", (0, 3, 2), -2e6),
+        ("pos", (3, 1), np.inf),
+        ("pos", (0, 0), 2e6),
+        ("vel", (2, 2), -2e4),
+        ("p_diag", (1, 0, 3), -1e-9),  # a negative position variance
+        ("p_diag", (2, 1, 0), np.nan),
+        ("p_diag", (0, 1, 2), np.inf),
+        ("p_diag", (0, 3, 2), np.nan),  # a variance the wire does not carry
+    ]
+    for poison in poisons:
+        arrs = {
+            "ref": rng.uniform(-50, 50, (n, 5, 3)),
+            "pos": rng.uniform(-50, 50, (n, 3)),
+            "vel": rng.uniform(-5, 5, (n, 3)),
+            "p_diag": rng.uniform(0, 1, (3, 4, n)),
+        }
+        if poison is not None:
+            arrs[poison[0]][poison[1]] = poison[2]
+        ok = fr.outbound_ok(arrs["ref"], arrs["pos"], arrs["vel"], arrs["p_diag"])
+        try:
+            for i in range(n):
+                codec.encode_setpoint(Setpoint(i + 1, 0, arrs["ref"][i]))
+                pd = arrs["p_diag"]
+                codec.encode_state_estimate(
+                    StateEstimate(
+                        i + 1, 0, arrs["pos"][i], arrs["vel"][i], pd[:, 0, i], pd[:, 1, i]
+                    )
+                )
+            codec_ok = True
+        except (WireError, ValueError):
+            codec_ok = False
+        carried = poison is None or (poison[0] == "p_diag" and poison[1][1] == 3)
+        assert ok == codec_ok == carried, poison

@@ -48,6 +48,7 @@ class StepFramer:
         self.vehicle_compid = int(vehicle_compid)
         self.mask_bits = sum(1 << o for o in self.orders)
         self.limits = fb.order_limits(self.orders)
+        self._out_limits = fb.order_limits(range(5))[:, 0]
 
     def spec(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in SPEC_KEYS}
@@ -62,16 +63,18 @@ class StepFramer:
         """The codec accepts every row of the stacked measurements (rows, orders, 3)."""
         return bool((np.abs(allz) <= self.limits).all())  # False for NaN too
 
-    @staticmethod
-    def outbound_ok(ref: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, p_diag) -> bool:
+    def outbound_ok(self, ref: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, p_diag) -> bool:
         """The codec accepts every setpoint and estimate (`codec.encode_setpoint`,
-        `encode_state_estimate`): finite, within its limits, variances >= 0."""
+        `encode_state_estimate`): finite, within its limits, variances >= 0. (max and min
+        propagate NaN, and a comparison with NaN is False.)"""
         var = p_diag[:, :2, :]
-        return (
-            fb.rows_ok(ref, range(5))
-            and fb.rows_ok(np.stack([pos_m, vel_m_s], axis=1), (0, 1))
-            and bool(np.isfinite(var).all())
-            and bool((var >= 0).all())
+        lim = self._out_limits
+        return bool(
+            (np.abs(ref).max(axis=(0, 2)) <= lim).all()
+            and np.abs(pos_m).max() <= lim[0]
+            and np.abs(vel_m_s).max() <= lim[1]
+            and var.min() >= 0.0
+            and var.max() < np.inf
         )
 
     # -- framing --------------------------------------------------------------------------

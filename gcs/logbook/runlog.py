@@ -22,6 +22,7 @@ The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 
 from __future__ import annotations
 
+import math
 import queue
 import struct
 import threading
@@ -114,7 +115,7 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
                 pos += _ARRAY.size
                 shape = struct.unpack_from(f"<{ndim}H", blob, pos)
                 pos += 2 * ndim
-                size = 8 * int(np.prod(shape))
+                size = 8 * math.prod(shape)
                 obj[_NAMES[name]] = np.frombuffer(blob, "<f8", size // 8, pos).reshape(shape)
                 pos += size
             if kind >= _FRAMES_IN:
