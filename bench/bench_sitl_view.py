@@ -1,8 +1,9 @@
 """Benchmark: what the run log and a live Rerun view cost a lockstep SITL run, N = 8.
 
 Each configuration flies the same mission as 1 + 8 processes (unsigned, lockstep), in turns,
-`--repeats` times: no log and no view (the baseline), the run log (raw datagrams; the default),
-the log with every frame decoded (`--decoded-log`), the log plus a live view written to an .rrd
+`--repeats` times: no log and no view (the baseline), the run log of raw datagrams only
+(`--no-decoded-log`), the log with every frame decoded (the default), the log plus a live view
+written to an .rrd
 (`--rrd`, the stream the viewer would get), and the log plus `--serve` with no client
 connected; first, the CPU one live-view block costs. Figures: the fusion center's lockstep
 wall time (its loop, without process start), its median step, and the CPU seconds of the
@@ -75,6 +76,7 @@ def main() -> None:
     ap.add_argument("--T", type=float, default=15.0, help="mission total time (s)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--block-cost-only", action="store_true", help="skip the SITL runs")
+    ap.add_argument("--log-only", action="store_true", help="only the baseline and log rows")
     args = ap.parse_args()
     from gcs.sitl.launcher import launch_sitl
 
@@ -82,11 +84,13 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_sitl_view_"))
     configs = [
         ("no log, no view (baseline)", False, []),
-        ("log (raw datagrams)", True, []),
-        ("log, every frame decoded", True, ["--decoded-log"]),
+        ("log (raw datagrams)", True, ["--no-decoded-log"]),
+        ("log, every frame decoded", True, []),
         ("log + live view to .rrd", True, ["--rrd", "RRD"]),
         ("log + --serve, no client", True, ["--serve", "--grpc-port", "PORT", "--web-port", "WEB"]),
     ]
+    if args.log_only:
+        configs = configs[:3]
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); T = {args.T:g} s, "
           f"{int(round(args.T / sc.dt_s)) + 1} steps, N = {sc.n_agents}")  # fmt: skip
     costs = [block_cost_ms(sc, args.T) for _ in range(3)]

@@ -210,7 +210,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             keep_going=not args.stop_on_loss,
             loss_timeout_s=args.loss_timeout or LOSS_TIMEOUT_S,
             link_faults=args.link_faults,
-            fc_args=(_live_view_args(args) if live else []) + ["--decoded-log"] * args.decoded_log,
+            fc_args=(_live_view_args(args) if live else [])
+            + ([] if args.decoded_log else ["--no-decoded-log"]),
         )
     except LaunchError as exc:
         print(f"mqs run: {exc}", file=sys.stderr)
@@ -328,9 +329,10 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
                 log_path,
                 argv=sys.argv,
                 waypoints_m=plan.path.waypoints_m,
-                # raw frames always; decoded JSON per message only on request: decoding ~60
-                # frames a step costs the in-process engine ~10× its own step time
+                # raw frames and (unless --no-decoded-log) each frame decoded as JSON, all
+                # framed, decoded and written by a child process, off the engine's step
                 decode=None if args.decoded_log else (),
+                offload=True,
                 noise_free=args.noise_free,
                 observers=observers,
                 progress=prog.steps,
@@ -389,8 +391,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--no-log", action="store_true", help="write no MCAP log")
     run.add_argument(
         "--decoded-log",
-        action="store_true",
-        help="also log every frame decoded as JSON (for Foxglove plots; larger, slower)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="log every frame decoded as JSON too, for Foxglove plots (default; "
+        "--no-decoded-log: raw frames only, a smaller log and a less busy writer)",
     )
     run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument(

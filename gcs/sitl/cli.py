@@ -225,8 +225,8 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
     from gcs.logbook.runinfo import RunInfo
     from gcs.logbook.runlog import RunLog
 
-    # raw datagrams always; every frame decoded as JSON (Foxglove plots) only when asked: it
-    # makes the log ~2.5× larger and its writer ~4× busier (bench/bench_sitl_view.py)
+    # raw datagrams, and each frame decoded as JSON (Foxglove plots) unless --no-decoded-log;
+    # the offload child decodes and writes, off the fusion center's step
     log = RunLog(args.log, offload=True, decode=None if args.decoded_log else ())
     info = RunInfo(
         sc.source,
@@ -413,8 +413,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")
     g.add_argument("--log", metavar="FILE.mcap", help="write the run's MCAP log (a new file)")
-    g.add_argument("--decoded-log", action="store_true",
-                   help="also log every frame decoded as JSON (for Foxglove plots)")  # fmt: skip
+    g.add_argument("--decoded-log", action=argparse.BooleanOptionalAction, default=True,
+                   help="log each frame decoded as JSON too (default; Foxglove plots)")  # fmt: skip
     g.add_argument("--quiet", action="store_true", help="print nothing")
     from gcs.viz.cli import add_view_args
 
