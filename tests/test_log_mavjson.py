@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -35,6 +36,22 @@ def _frame(cls, payload: bytes, seq: int = 7, sysid: int = 3) -> bytes:
     return fb.frame(fb._Layout(cls), payload, seq, sysid, 1)
 
 
+def _conforms(value, schema) -> bool:
+    """`value` fits the (subset of) JSON schema the log writes."""
+    kinds = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+    ok = {
+        "integer": lambda v: type(v) is int,
+        "number": lambda v: type(v) in (int, float),
+        "null": lambda v: v is None,
+        "string": lambda v: type(v) is str,
+        "array": lambda v: type(v) is list and all(_conforms(x, schema["items"]) for x in v),
+        "object": lambda v: (
+            type(v) is dict and all(_conforms(v[k], sub) for k, sub in schema["properties"].items())
+        ),
+    }
+    return any(ok[k](value) for k in kinds)
+
+
 NUMERIC = [c for _, c in sorted(mav.mavlink_map.items()) if _Template.usable(c)]
 
 
@@ -50,7 +67,10 @@ def test_every_numeric_message_of_the_dialect_decodes_as_pymavlink_does():
                 payload = payload[:cut] + bytes(cls.unpacker.size - cut)
             data = _frame(cls, payload)
             got, want = _fast(fj, data), _reference(data)
+            # equal values (an integral float may read back as an int: 2 == 2.0, same double)
             assert len(want) == 1 and got == want, cls.msgname
+            schema = json.loads(fj.schema(cls.msgname, b""))
+            assert set(schema["properties"]) == set(got[0][1]) and _conforms(got[0][1], schema)
 
 
 def test_a_datagram_of_many_frames_and_the_awkward_ones():
@@ -93,13 +113,14 @@ def test_nonfinite_values_are_null_and_keys_keep_their_names():
     link = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     nan, inf = float("nan"), float("inf")
     od = mav.MAVLink_odometry_message(
-        5, 1, 1, 1.5, -inf, inf, [nan, 0, 0, 0], 0.25, 0, 0, nan, nan, nan, [nan] * 21, [0.0] * 21,
-        0, 0, 0,
+        5, 1, 1, 1.5, -inf, inf, [nan, 0, 0, -0.0], -0.0, 0, 0, nan, nan, nan, [nan] * 21,
+        [0.0] * 21, 0, 0, 0,
     )  # fmt: skip
     [(name, text)] = fj.datagram(bytes(od.pack(link)))
     obj = json.loads(text)
     assert name == "ODOMETRY" and obj["x"] == 1.5 and obj["y"] is None and obj["z"] is None
     assert obj["q"] == [None, 0.0, 0.0, 0.0] and obj["pose_covariance"] == [None] * 21
+    assert math.copysign(1.0, obj["vx"]) == -1.0 and math.copysign(1.0, obj["q"][3]) == -1.0
     assert b"nan" not in text and b"inf" not in text
 
 

@@ -4,10 +4,13 @@ What the log's `/decoded/<dir>/<sysid>/<MSG>` topics hold is each frame's fields
 decodes them (`msg.to_dict()`, non-finite floats as null). pymavlink's decode, `to_dict` and a
 JSON encoder cost ~40 µs a frame, ~2 ms a step for the ~60 frames of N = 8, so here a frame is
 read with its message's own pymavlink unpacker (the payload zero-padded as MAVLink 2 truncates
-it) and written through a `%` template of its fields, floats as `repr` (what `json` writes):
-~3 µs. Messages with text fields, MAVLink 1 frames and anything that does not check out (bad
-magic, length or CRC) take pymavlink's path, so the output is the same for every datagram
-(tests/test_log_mavjson.py holds the two equal for every message of the dialect).
+it) and written through a `%` template of its fields. Floats are written `%.17g`, which parses
+back to the very same double (`repr`'s shortest form costs 3× more: float formatting is most of
+the time here); so an integral float may read back as an int (2 for 2.0), and the channel's JSON
+schema comes from the message definition (`number` for every float field), not from the first
+message. Messages with text fields, MAVLink 1 frames and anything that does not check out (bad
+magic, length or CRC) take pymavlink's path. tests/test_log_mavjson.py holds the values equal
+to pymavlink's decode for every message of the dialect.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import re
 from typing import Any
 
 from gcs.errors import LogError
-from gcs.logbook.encoding import JsonPayloads
+from gcs.logbook.encoding import JsonPayloads, schema_bytes
 
 DIALECT = "mavwire.generated.mqs"
 _V2, _SIGNED = 0xFD, 0x01
@@ -42,14 +45,21 @@ class _Template:
         tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
         parts = [f'"mavpackettype":"{self.name}"']
         for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
-            one = "%d" if code in _INT_CODES else "%r"
+            one = "%d" if code in _INT_CODES else "%.17g"
             if count and int(count) > 1:
                 parts.append(f'"{name}":[' + ",".join([one] * int(count)) + "]")
             else:
                 parts.append(f'"{name}":{one}')
         self.text = "{" + ",".join(parts) + "}"
-        keys = self.text.replace("%r", "").replace("%d", "")
+        keys = self.text.replace("%.17g", "").replace("%d", "")
         self.plain_nonfinite = "nan" not in keys and "inf" not in keys
+        props: dict[str, Any] = {"mavpackettype": {"type": "string"}}
+        for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+            one = {"type": "integer"} if code in _INT_CODES else {"type": ["number", "null"]}
+            props[name] = {"type": "array", "items": one} if count and int(count) > 1 else one
+        doc = {"$schema": "https://json-schema.org/draft/2020-12/schema",
+               "title": f"mavlink.{self.name}", "type": "object", "properties": props}  # fmt: skip
+        self.schema = json.dumps(doc, separators=(",", ":")).encode()
 
     def nulls(self, text: str) -> str:
         """`text` with its non-finite floats as JSON null (what `JsonPayloads` writes)."""
@@ -88,6 +98,15 @@ class FrameJson:
             self._types[msgid] = t
             return t
 
+    def schema(self, name: str, text: bytes) -> bytes:
+        """The JSON schema of message `name`'s channel: from its definition, or (a message
+        with text fields) inferred from one decoded frame `text`."""
+        cls = self._mod.mavlink_map.get(getattr(self._mod, f"MAVLINK_MSG_ID_{name}", -1))
+        t = self._type(cls.id) if cls is not None else None
+        if t is not None:
+            return t.schema
+        return schema_bytes(f"mavlink.{name}", json.loads(text))
+
     def datagram(self, data: bytes) -> list[tuple[str, bytes]]:
         crc = self._crc
         out = []
@@ -111,6 +130,8 @@ class FrameJson:
             text = t.text % values
             if "nan" in text or "inf" in text:
                 text = t.nulls(text)
+            if "-0" in text:  # %g writes -0.0 as -0, which JSON reads as the integer 0
+                text = text.replace("-0,", "-0.0,").replace("-0]", "-0.0]").replace("-0}", "-0.0}")
             out.append((t.name, text.encode()))
             pos = stop
         return out
@@ -136,8 +157,3 @@ class FrameJson:
                 continue
             out.append((name, self._json.dumps(msg.to_dict(), name)))
         return out
-
-
-def fields(text: bytes) -> dict[str, Any]:
-    """A decoded frame's JSON back as a dict (for schemas and tests)."""
-    return json.loads(text)

@@ -158,7 +158,8 @@ def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, 
         decoded = _FRAME_JSON.datagram(data)
         if decode is not None:
             decoded = [d for d in decoded if d[0] in decode]
-    lb.datagram(direction, sysid, data, t_sim, t_wall, decoded)
+    lb.datagram(direction, sysid, data, t_sim, t_wall, decoded,
+                None if _FRAME_JSON is None else _FRAME_JSON.schema)  # fmt: skip
 
 
 _FRAME_JSON: FrameJson | None = None

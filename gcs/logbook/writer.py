@@ -329,9 +329,11 @@ class Logbook(TypedRecords):
         t_sim_ns: int,
         t_wall_ns: int,
         decoded: Sequence[tuple[str, bytes]] = (),
+        schema: Callable[[str, bytes], bytes] | None = None,
     ) -> None:
         """One whole datagram on `/mavlink/<dir>/<sysid>` and its frames' decoded JSON
-        (`mavjson.FrameJson`'s (message name, JSON bytes)) on `/decoded/<dir>/<sysid>/<MSG>`.
+        (`mavjson.FrameJson`'s (message name, JSON bytes)) on `/decoded/<dir>/<sysid>/<MSG>`;
+        `schema(name, json)` gives a new decoded channel's JSON schema (else inferred).
 
         The fast path of `RunLog`'s records (~one mcap `add_message` a message): the caller has
         checked the key and the times (`RunLog.datagram`)."""
@@ -347,7 +349,7 @@ class Logbook(TypedRecords):
             for name, text in decoded:
                 chan = self._decoded_channels.get((direction, sysid, name))
                 if chan is None:
-                    chan = self._decoded_channel(direction, sysid, name, text)
+                    chan = self._decoded_channel(direction, sysid, name, text, schema)
                 n = seq[chan]
                 seq[chan] = n + 1
                 add(chan, t_sim_ns, text, t_wall_ns, n)
@@ -447,11 +449,16 @@ class Logbook(TypedRecords):
         self._datagram_channels[(direction, sysid)] = chan
         return chan
 
-    def _decoded_channel(self, direction: Direction, sysid: int, name: str, text: bytes) -> int:
+    def _decoded_channel(
+        self, direction: Direction, sysid: int, name: str, text: bytes, schema_of=None
+    ) -> int:
         topic = topics.decoded_topic(direction, sysid, name)
         chan = self._channels.get(topic)
         if chan is None:
-            schema = schema_bytes(f"mavlink.{name}", json.loads(text))
+            if schema_of is not None:
+                schema = schema_of(name, text)
+            else:
+                schema = schema_bytes(f"mavlink.{name}", json.loads(text))
             chan = self._channel(topic, topics.JSON_ENCODING, f"mavlink.{name}", schema)
         self._decoded_channels[(direction, sysid, name)] = chan
         return chan
