@@ -61,7 +61,8 @@ _KINDS = (
     (topics.TRUTH_SWARM, "mqs.SwarmTruth"),
     (topics.SAFETY_STEP, "mqs.SafetyStep"),
 )
-_ESTIMATE, _DESIRED, _TRUTH, _SAFETY, _FRAMES_IN, _FRAMES_OUT = range(6)  # the last two: framed
+_ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)  # JSON records as they come
+_FRAMES_IN, _FRAMES_OUT, _SWARM = range(4, 7)  # framed, or evaluated, by the writer
 _NAMES = (
     "x",
     "p_diag",
@@ -118,6 +119,9 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
                 size = 8 * math.prod(shape)
                 obj[_NAMES[name]] = np.frombuffer(blob, "<f8", size // 8, pos).reshape(shape)
                 pos += size
+            if kind == _SWARM:
+                _write_swarm_step(lb, obj, t_sim, t_wall)
+                continue
             if kind >= _FRAMES_IN:
                 _write_engine_frames(lb, kind, obj, t_sim, t_wall, decode)
                 continue
@@ -125,6 +129,23 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
             lb.json(topic, schema, obj, t_sim, t_wall)
         else:  # pragma: no cover - written only by RunLog
             raise LogError(f"run-log record buffer is corrupt at byte {pos} (op {op})")
+
+
+def _write_swarm_step(lb: Logbook, obj: dict, t_sim: int, t_wall: int) -> None:
+    """A step's truth record and the safety metrics that follow from it (`RunLog.swarm_step`),
+    computed here, in the writer: ‖r_i − r_i,d‖, the smallest pairwise distance (lost
+    vehicles, NaN rows, left out), each agent's fastest rotor."""
+    derivs, desired, rotor = obj["derivs"], obj.pop("pos_m"), obj["rotor_speed_rad_s"]
+    lb.json(topics.TRUTH_SWARM, "mqs.SwarmTruth", obj, t_sim, t_wall)
+    pos = derivs[:, 0, :]
+    safety = {
+        "step": obj["step"],
+        "t_s": obj["t_s"],
+        "tracking_error_m": np.linalg.norm(pos - desired, axis=1),
+        "min_separation_m": np.asarray([min_separation_m(pos)], dtype=float),
+        "max_rotor_speed_rad_s": rotor.max(axis=1),
+    }
+    lb.json(topics.SAFETY_STEP, "mqs.SafetyStep", safety, t_sim, t_wall)
 
 
 def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: int,
@@ -478,16 +499,14 @@ class RunLog:
     ) -> None:
         """A step's truth (`truth`) and the safety metrics that follow from it (`safety_step`):
         ‖r_i − r_i,d‖ against the planned desired positions (N, 3), the smallest pairwise
-        distance, each agent's fastest rotor. Both engines log a step's evaluation through it."""
-        pos = derivs[:, 0, :]
-        self.truth(step, t_sim_ns, derivs, rotor_speed_rad_s, euler_rad)
-        self.safety_step(
-            step,
-            t_sim_ns,
-            np.linalg.norm(pos - desired_m, axis=1),
-            min_separation_m(pos),
-            np.asarray(rotor_speed_rad_s).max(axis=1),
-        )
+        distance, each agent's fastest rotor. Both engines log a step's evaluation through it;
+        the arrays go to the writer as one record and the metrics are computed there (off the
+        fusion center's step when the log is offloaded)."""
+        named = {"derivs": derivs, "rotor_speed_rad_s": rotor_speed_rad_s}
+        if euler_rad is not None:
+            named["euler_rad"] = euler_rad
+        named["pos_m"] = desired_m
+        self._arrays(_SWARM, step, t_sim_ns, named)
 
     def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
         """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record
