@@ -146,3 +146,11 @@ def test_bad_datagram_calls_name_the_field(tmp_path):
             log.datagram(Direction.IN, 1, "text", 0)
     with pytest.raises(LogError, match="closed"):
         log.datagram(Direction.IN, 1, b"\xfd", 0)
+
+
+def test_a_bad_bound_on_pending_batches_is_refused(tmp_path):
+    from gcs.errors import LogError
+
+    with pytest.raises(LogError, match="max_pending 0"):
+        RunLog(tmp_path / "x.mcap", offload=True, max_pending=0)
+    assert not (tmp_path / "x.mcap").exists()

@@ -6,10 +6,14 @@ Per step k (t_us = k·Δt in µs), as in `gcs.sitl.fusion_process` and `vehicle_
   in-neighbour in `scenario.graph.in_neighbours[i]` order;
 - out, to vehicle i: [SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER, ODOMETRY,
   MQS_TICK of step k + 1]; before step 0 each vehicle gets [MQS_TICK of step 0].
-Frames are encoded by `mavwire.codec` and packed by one pymavlink `MAVLink` per sender (sequence
-numbers advance as on the wire; unsigned, as the in-process engine has no key). The estimate,
-desired trajectory, truth and safety metrics (tracking error, smallest separation, fastest
-rotor) of each step go to the `RunLog` too.
+Frames are those `mavwire.codec` encodes and pymavlink packs, one sender's sequence numbers
+advancing as on the wire (unsigned, as the in-process engine has no key). With `batch` (the
+default) the observer only checks the values as the codec would and hands the step's arrays
+and each sender's first sequence number to the `RunLog`, whose writer frames them
+(`engine_frames.StepFramer`, the same bytes): with `run_logged(offload=True)` (what `mqs run
+--engine fast` does) framing, decoding and writing all run in the writer's child process.
+The estimate, desired trajectory, truth and safety metrics (tracking error, smallest
+separation, fastest rotor) of each step go to the `RunLog` too.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ from mavwire.domain import (
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from vehicle_sim.state import EULER
+
+MAX_PENDING_BATCHES = 32
 
 
 class EngineLogObserver:
@@ -201,7 +207,9 @@ def run_logged(
 
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
-    with RunLog(path, offload=offload, decode=decode) as log:
+    # offloaded, the engine outruns its writer: a bound on the batches waiting for the child
+    # (~20 steps each) keeps the engine's memory flat; the wall time is the writer's either way
+    with RunLog(path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES) as log:
         log.start(
             info,
             dt_s=scenario.dt_s,

@@ -3,18 +3,20 @@
 Layout (topics in `topics`): every datagram into and out of the fusion center is one raw
 message on `/mavlink/<in|out>/<sysid>` (its frames concatenated, bit-exact, message encoding
 `mavlink2`; the frames' message names are in their headers, see `frames`); decoded frames are
-JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default);
-the estimate `x` (3, 4, N) and covariance diagonal one record per step on `/fc/estimate`
-(float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole swarm per step
-on `/truth/swarm`; link counters on `/link/stats`; the plan on `/plan` and in the `mqs.plan`
-metadata; the result and safety summary on `/run/result` and `/safety` at close.
+JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default,
+`mavjson`); the estimate `x` (3, 4, N) and covariance diagonal one record per step on
+`/fc/estimate` (float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole
+swarm per step on `/truth/swarm` and its safety metrics on `/safety/step`; link counters on
+`/link/stats`; the plan on `/plan` and in the `mqs.plan` metadata; the result and safety summary
+on `/run/result` and `/safety` at close.
 
-Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~0.7 µs and ~4 µs
-a call here); batches go to the writer, in this process (`offload=False`: mcap's writer costs
-~4 µs a message, more than the fusion center's step budget) or, through a sender thread, to a
-child process (`offload=True`, `LogbookProcess`) that builds the JSON, decodes frames and
-writes MCAP off the fusion center's step (bench/bench_replay.py has the figures). Log time is
-sim time (step · Δt in ns), publish time the wall time at the call.
+Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a
+call); batches go to the writer, in this process (`offload=False`) or, through a sender thread,
+to a child process (`offload=True`, `LogbookProcess`). The writer does everything costly: the
+in-process engine's frames are built there from the step's arrays (`engine_frames`), frames
+are decoded to JSON there, the safety metrics computed there, and mcap's writer (~5 µs a
+message, ~80 messages a step at N = 8 with decoded JSON) runs there. Log time is sim time
+(step · Δt in ns), publish time the wall time at the call.
 
 The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 `mavwire.link.Link` observer; the in-process engine through `EngineLogObserver`.
@@ -235,8 +237,11 @@ class RunLog:
 
     `path` must not exist. `offload=True` writes in a child process (the caller then pays only
     for queueing); `decode` limits the decoded JSON topics to these message names (None: all;
-    empty: none). `wall_clock_ns` stamps publish times (injected for tests). Other keyword
-    arguments go to `Logbook` (chunk_size, flush_interval_s, compression, fsync).
+    empty: none). `wall_clock_ns` stamps publish times (injected for tests). `max_pending`
+    (offload only): batches that may wait for the child before a flush blocks the caller (None:
+    no bound, so a real-time caller never waits; the in-process engine, faster than its
+    writer, sets one so that its backlog stays small). Other keyword arguments go to
+    `Logbook` (chunk_size, flush_interval_s, compression, fsync).
     """
 
     def __init__(
@@ -248,8 +253,11 @@ class RunLog:
         wall_clock_ns: Callable[[], int] = time.time_ns,
         batch_records: int = DEFAULT_BATCH_RECORDS,
         batch_interval_s: float = DEFAULT_BATCH_INTERVAL_S,
+        max_pending: int | None = None,
         **logbook_kwargs: Any,
     ) -> None:
+        if max_pending is not None and (not isinstance(max_pending, int) or max_pending < 1):
+            raise LogError(f"max_pending {max_pending!r} must be None or an integer >= 1")
         if not isinstance(batch_records, int) or batch_records < 1:
             raise LogError(f"batch_records {batch_records!r} must be an integer >= 1")
         if not batch_interval_s > 0:
@@ -261,14 +269,14 @@ class RunLog:
         # ~25k, whose index the reader must parse before the first message.
         logbook_kwargs.setdefault("chunk_size", DEFAULT_CHUNK_SIZE)
         self._sink: Logbook | LogbookProcess
-        self._queue: queue.SimpleQueue | None = None
+        self._queue: queue.Queue | None = None
         self._sender: threading.Thread | None = None
         self._sender_error: BaseException | None = None
         if offload:
             self._sink = LogbookProcess(self.path, **logbook_kwargs)
             # a thread hands the batches to the child: a pipe write that waits for the child
             # to drain it (it releases the GIL) never holds up the fusion center's loop
-            self._queue = queue.SimpleQueue()
+            self._queue = queue.Queue(max_pending or 0)
             self._sender = threading.Thread(
                 target=self._send_loop, name=f"runlog-send:{self.path.name}", daemon=True
             )
