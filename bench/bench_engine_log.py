@@ -57,7 +57,7 @@ def main() -> None:
     ]
     if args.compression:
         for comp in (CompressionType.LZ4, CompressionType.NONE):
-            kw = {"offload": False, "decode": None, "compression": comp}
+            kw = {"offload": False, "decode": None, "logbook": {"compression": comp}}
             configs.append((f"log, in-process, decoded, {comp.name.lower()}", kw))
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores); T = {args.T:g} s, "
           f"N = {sc.n_agents}, {args.repeats} repeats")  # fmt: skip

@@ -18,7 +18,7 @@ separation, fastest rotor) of each step go to the `RunLog` too.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -196,12 +196,14 @@ def run_logged(
     settle_s: float = 0.0,
     offload: bool = False,
     decode: Collection[str] | None = None,
+    logbook: Mapping[str, Any] | None = None,
     **run_kwargs: Any,
 ) -> RunResult:
     """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
 
     The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
-    end, the result; an exception leaves a valid log marked aborted."""
+    end, the result; an exception leaves a valid log marked aborted. `logbook`: keyword
+    arguments for the writer (`Logbook`: compression, chunk_size, ...)."""
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
@@ -209,7 +211,9 @@ def run_logged(
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
     # offloaded, the engine outruns its writer: a bound on the batches waiting for the child
     # (~20 steps each) keeps the engine's memory flat; the wall time is the writer's either way
-    with RunLog(path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES) as log:
+    with RunLog(
+        path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES, **dict(logbook or {})
+    ) as log:
         log.start(
             info,
             dt_s=scenario.dt_s,
