@@ -136,6 +136,8 @@ def part_b(total_time_s: float) -> tuple[float, float, int]:
 def part_d(tmp: Path, n_steps: int = 1000) -> list[tuple[str, float]]:
     """The in-process engine's frames of `n_steps` real steps: CPU µs a step to build a step's
     16 datagrams through the codec + pymavlink, and through `frame_batch` (the same bytes)."""
+    import numpy as np
+
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import EngineLogObserver
     from gcs.logbook.runlog import RunLog
@@ -152,14 +154,19 @@ def part_d(tmp: Path, n_steps: int = 1000) -> list[tuple[str, float]]:
 
     run_mission(sc, make_plan(sc, 20.0).trajectory, record=False, observers=[Keep()])
     rows = []
-    for label, batch in (("codec + pymavlink pack", False), ("frame_batch", True)):
+    for label, batch in (("codec + pymavlink pack", False), ("StepFramer (frame_batch)", True)):
         obs = EngineLogObserver(RunLog(tmp / f"d-{batch}.mcap", decode=()), sc, batch=batch)
         c0 = time.process_time()
         for d in steps:
             t_us = d.step * obs.dt_us
-            if batch:
-                obs._inbound_fast(t_us, d.step, d.measurements)
-                obs._outbound_fast(t_us, d.step, d)
+            if batch:  # what the writer does with the observer's arrays (engine_frames)
+                ids = [i for i in range(sc.n_agents) if i in d.measurements]
+                allz = np.concatenate([d.measurements[i].transpose(1, 0, 2) for i in ids])
+                obs.framer.inbound(t_us, d.step, allz, ids, [0] * len(ids))
+                out = d.fusion
+                obs.framer.outbound(
+                    t_us, d.step, out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag, 0
+                )
             else:
                 for i in range(sc.n_agents):
                     obs.inbound(i, t_us, d.step, d.measurements[i])
