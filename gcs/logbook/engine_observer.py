@@ -44,7 +44,10 @@ from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from vehicle_sim.state import EULER
 
-MAX_PENDING_BATCHES = 32
+# offloaded, the engine outruns its writer (~20 steps a batch, ~1–2 ms a step to write): 8
+# batches waiting keep its memory flat and what a SIGKILL of the engine loses well under the
+# last second of writing; the child always has work queued, so the wall time is unchanged
+MAX_PENDING_BATCHES = 8
 
 
 class EngineLogObserver:
@@ -209,8 +212,6 @@ def run_logged(
 
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
-    # offloaded, the engine outruns its writer: a bound on the batches waiting for the child
-    # (~20 steps each) keeps the engine's memory flat; the wall time is the writer's either way
     with RunLog(
         path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES, **dict(logbook or {})
     ) as log:
