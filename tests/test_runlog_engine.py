@@ -154,3 +154,28 @@ def test_a_bad_bound_on_pending_batches_is_refused(tmp_path):
     with pytest.raises(LogError, match="max_pending 0"):
         RunLog(tmp_path / "x.mcap", offload=True, max_pending=0)
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_the_official_reader_reads_the_log_and_its_decoded_frames_fit_their_schemas(logged_run):
+    from mcap.reader import make_reader
+    from test_log_mavjson import _conforms
+
+    sc, result, path, sent = logged_run
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        counted: collections.Counter = collections.Counter()
+        checked: set[str] = set()
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            counted[channel.id] += 1
+            if channel.topic.startswith(topics.DECODED_PREFIX) and counted[channel.id] <= 3:
+                assert schema.encoding == topics.JSONSCHEMA_ENCODING
+                assert _conforms(json.loads(message.data), json.loads(schema.data))
+                checked.add(channel.topic)
+    st = summary.statistics
+    assert dict(st.channel_message_counts) == dict(counted)
+    assert st.message_count == sum(counted.values())
+    n_frames = sum(len(frame_headers(d)) for _d, _s, d, _t in sent)
+    decoded = sum(c for cid, c in counted.items() if cid in summary.channels
+                  and summary.channels[cid].topic.startswith(topics.DECODED_PREFIX))  # fmt: skip
+    assert decoded == n_frames and len(checked) >= 2 * sc.n_agents
