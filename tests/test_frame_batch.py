@@ -95,3 +95,37 @@ def test_the_outbound_check_refuses_exactly_what_the_codec_refuses():
             codec_ok = False
         carried = poison is None or (poison[0] == "p_diag" and poison[1][1] == 3)
         assert ok == codec_ok == carried, poison
+
+
+def test_engine_frames_decode_from_their_records_as_from_their_bytes():
+    from gcs.logbook.mavjson import FrameJson
+
+    sc = short_scenario()
+    traj = plan_for_time(plan_path(sc), sc, T_S).trajectory
+    steps = []
+
+    class Keep:
+        def on_step(self, data):
+            if data.step % 7 == 0:
+                steps.append(data)
+
+    run_mission(sc, traj, observers=[Keep()])
+
+    class Null:
+        def __getattr__(self, name):
+            return lambda *a, **k: None
+
+    fr, fj = EngineLogObserver(Null(), sc).framer, FrameJson()
+    n_frames = 0
+    for d in steps:
+        t_us = d.step * fr.dt_us
+        ids = sorted(d.measurements)
+        allz = np.concatenate([d.measurements[i].transpose(1, 0, 2) for i in ids])
+        out = d.fusion
+        dgrams = fr.inbound(t_us, d.step, allz, ids, [d.step % 256] * len(ids), fj)
+        dgrams += fr.outbound(t_us, d.step, out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag,
+                              d.step % 256, fj)  # fmt: skip
+        for _sysid, data, decoded in dgrams:
+            assert decoded == fj.datagram(data)
+            n_frames += len(decoded)
+    assert n_frames > 20 * len(steps)

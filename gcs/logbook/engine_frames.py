@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from gcs.logbook import frame_batch as fb
+from gcs.logbook.mavjson import FrameJson
 
 SPEC_KEYS = ("n", "n_leaders", "orders", "nbr_ids", "dt_us", "gcs_sysid", "gcs_compid",
              "vehicle_compid")  # fmt: skip
@@ -80,11 +81,19 @@ class StepFramer:
     # -- framing --------------------------------------------------------------------------
 
     def inbound(
-        self, t_us: int, step: int, allz: np.ndarray, ids: Sequence[int], seqs: Sequence[int]
-    ) -> list[tuple[int, bytes]]:
-        """(sysid, datagram) of each vehicle in `ids` (agent indices, ascending) whose rows,
-        stacked in `allz` (rows, orders, 3) in that order, are the step's measurements;
-        `seqs[b]`: the sequence number of vehicle ids[b]'s first frame."""
+        self,
+        t_us: int,
+        step: int,
+        allz: np.ndarray,
+        ids: Sequence[int],
+        seqs: Sequence[int],
+        frame_json: FrameJson | None = None,
+    ) -> list[tuple[int, bytes, list]]:
+        """(sysid, datagram, decoded) of each vehicle in `ids` (agent indices, ascending)
+        whose rows, stacked in `allz` (rows, orders, 3) in that order, are the step's
+        measurements; `seqs[b]`: the sequence number of vehicle ids[b]'s first frame.
+        `decoded`: with `frame_json`, its frames' (name, JSON) as `frame_json.datagram` would
+        decode the datagram (from the records it was framed from), else []."""
         ids = [int(i) for i in ids]
         counts = [1 if i < self.n_leaders else len(self.nbr_ids[i]) for i in ids]
         full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
@@ -104,8 +113,9 @@ class StepFramer:
             h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
             h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
             pa, ph = fb.split(a), fb.split(h)
+            ja, jh = _json(frame_json, fb.LPN, a), _json(frame_json, fb.LEADER_HI, h)
             for j, b in enumerate(lead):
-                payloads[b] = [(fb.LPN, pa[j]), (fb.LEADER_HI, ph[j])]
+                payloads[b] = [(fb.LPN, pa[j], ja[j]), (fb.LEADER_HI, ph[j], jh[j])]
         if fol:
             rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
             r = fb.REL.empty(len(rows))
@@ -113,19 +123,21 @@ class StepFramer:
             r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
             for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
                 r[name] = full[rows, o]
-            pr = fb.split(r)
+            pr, jr = fb.split(r), _json(frame_json, fb.REL, r)
             k = 0
             for b in fol:
-                payloads[b] = [(fb.REL, p) for p in pr[k : k + counts[b]]]
+                payloads[b] = [(fb.REL, pr[j], jr[j]) for j in range(k, k + counts[b])]
                 k += counts[b]
         ack = fb.ACK.empty(len(ids))
         ack["time_usec"], ack["step"] = t_us, step
-        pk = fb.split(ack)
+        pk, jk = fb.split(ack), _json(frame_json, fb.ACK, ack)
         comp = self.vehicle_compid
-        return [
-            (i + 1, fb.frames([*payloads[b], (fb.ACK, pk[b])], int(seqs[b]), i + 1, comp))
-            for b, i in enumerate(ids)
-        ]
+        out = []
+        for b, i in enumerate(ids):
+            frames = [*payloads[b], (fb.ACK, pk[b], jk[b])]
+            data = fb.frames([(lay, p) for lay, p, _ in frames], int(seqs[b]), i + 1, comp)
+            out.append((i + 1, data, _decoded(frame_json, frames)))
+        return out
 
     def outbound(
         self,
@@ -136,10 +148,12 @@ class StepFramer:
         vel_m_s: np.ndarray,
         p_diag: np.ndarray,
         seq: int,
-    ) -> list[tuple[int, bytes]]:
-        """(sysid, datagram) to every vehicle: setpoint (ref (N, 5, 3)), own estimate (N, 3)
-        with variances from p_diag (3, 4, N), the tick of step + 1; `seq`: the first frame's
-        sequence number (the fusion center's, four frames a vehicle)."""
+        frame_json: FrameJson | None = None,
+    ) -> list[tuple[int, bytes, list]]:
+        """(sysid, datagram, decoded) to every vehicle: setpoint (ref (N, 5, 3)), own estimate
+        (N, 3) with variances from p_diag (3, 4, N), the tick of step + 1; `seq`: the first
+        frame's sequence number (the fusion center's, four frames a vehicle); `decoded` as
+        `inbound`'s."""
         n = self.n
         p_var, v_var = p_diag[:, 0, :].T, p_diag[:, 1, :].T
         sp, hi = fb.setpoint_payloads(t_us, ref)
@@ -148,9 +162,22 @@ class StepFramer:
         tick["time_usec"], tick["step"], tick["dt_usec"] = t_us + self.dt_us, step + 1, self.dt_us
         tick["target_system"] = np.arange(1, n + 1)
         cols = [(fb.SET_TARGET, sp), (fb.SET_HI, hi), (fb.ODOMETRY, od), (fb.TICK, tick)]
-        split = [(lay, fb.split(arr)) for lay, arr in cols]
+        split = [(lay, fb.split(arr), _json(frame_json, lay, arr)) for lay, arr in cols]
         sysid, comp = self.gcs_sysid, self.gcs_compid
-        return [
-            (i + 1, fb.frames([(lay, p[i]) for lay, p in split], (seq + 4 * i) % 256, sysid, comp))
-            for i in range(n)
-        ]
+        out = []
+        for i in range(n):
+            frames = [(lay, p[i], j[i]) for lay, p, j in split]
+            data = fb.frames([(lay, p) for lay, p, _ in frames], (seq + 4 * i) % 256, sysid, comp)
+            out.append((i + 1, data, _decoded(frame_json, frames)))
+        return out
+
+
+def _json(frame_json: FrameJson | None, layout: Any, records: np.ndarray) -> Sequence:
+    """Each record's decoded JSON, or Nones when nothing is decoded."""
+    if frame_json is None:
+        return [None] * len(records)
+    return frame_json.records(layout.msgid, records)
+
+
+def _decoded(frame_json: FrameJson | None, frames: list) -> list[tuple[str, bytes]]:
+    return [] if frame_json is None else [(lay.name, j) for lay, _p, j in frames]

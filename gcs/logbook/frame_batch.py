@@ -51,6 +51,7 @@ class _Layout:
     def __init__(self, cls: type) -> None:
         self.dtype = numpy_dtype(cls)
         self.msgid = cls.id
+        self.name = cls.msgname
         self.extra = bytes((cls.crc_extra,))
         self.id_bytes = bytes((cls.id & 0xFF, (cls.id >> 8) & 0xFF, cls.id >> 16))
 

@@ -20,6 +20,8 @@ import json
 import re
 from typing import Any
 
+import numpy as np
+
 from gcs.errors import LogError
 from gcs.logbook.encoding import JsonPayloads, schema_bytes
 
@@ -73,6 +75,21 @@ class _Template:
         return codes <= _INT_CODES | _FLOAT_CODES
 
 
+def _flat_dtype(dt: np.dtype) -> np.dtype:
+    """`dt` with each array field's elements as fields of their own (same offsets), so that
+    `tolist()` gives one flat tuple a record, as the message's struct unpacker does."""
+    names, formats, offsets = [], [], []
+    for name in dt.names:
+        sub, off = dt.fields[name][:2]
+        base, shape = (sub.base, sub.shape) if sub.shape else (sub, ())
+        for k in range(int(np.prod(shape)) if shape else 1):
+            names.append(f"{name}_{k}" if shape else name)
+            formats.append(base)
+            offsets.append(off + k * base.itemsize)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                     "itemsize": dt.itemsize})  # fmt: skip
+
+
 class FrameJson:
     """`datagram(data)`: [(message name, JSON bytes)] of each frame of a datagram that decodes
     (frames that do not are left out, as pymavlink's parser skips them)."""
@@ -88,6 +105,7 @@ class FrameJson:
         self._types: dict[int, _Template | None] = {}
         self._slow = None
         self._json = JsonPayloads()
+        self._flat: dict[int, np.dtype] = {}
 
     def _type(self, msgid: int) -> _Template | None:
         try:
@@ -106,6 +124,24 @@ class FrameJson:
         if t is not None:
             return t.schema
         return schema_bytes(f"mavlink.{name}", json.loads(text))
+
+    def records(self, msgid: int, records: np.ndarray) -> list[bytes]:
+        """The JSON of each frame whose payload is one record of `records` (the message's
+        numpy layout, `frame_batch.numpy_dtype`), as `datagram` writes it for the framed bytes:
+        the in-process engine's frames, decoded from the arrays they were framed from."""
+        t = self._type(msgid)
+        flat = self._flat.get(msgid)
+        if flat is None:
+            flat = self._flat[msgid] = _flat_dtype(records.dtype)
+        out = []
+        for values in records.view(flat).tolist():  # wire order, arrays expanded: the template's
+            text = t.text % values
+            if "nan" in text or "inf" in text:
+                text = t.nulls(text)
+            if "-0" in text:
+                text = text.replace("-0,", "-0.0,").replace("-0]", "-0.0]").replace("-0}", "-0.0}")
+            out.append(text.encode())
+        return out
 
     def datagram(self, data: bytes) -> list[tuple[str, bytes]]:
         crc = self._crc

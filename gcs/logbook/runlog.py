@@ -152,23 +152,33 @@ def _write_swarm_step(lb: Logbook, obj: dict, t_sim: int, t_wall: int) -> None:
 
 def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: int,
                          decode: frozenset[str] | None) -> None:  # fmt: skip
-    """An in-process engine step's datagrams, framed here from its arrays (`StepFramer`)."""
+    """An in-process engine step's datagrams, framed here from its arrays (`StepFramer`), and
+    their frames decoded from the same arrays (the JSON `FrameJson.datagram` would give)."""
+    global _FRAME_JSON
     framer = lb.engine_framer
     if framer is None:  # pragma: no cover - RunLog sends the spec first
         raise LogError("engine frames before the engine's framing spec")
+    fj = None
+    if decode is None or decode:
+        if _FRAME_JSON is None:
+            _FRAME_JSON = FrameJson()
+        fj = _FRAME_JSON
     t_us, step = t_sim // 1000, obj["step"]
     if kind == _FRAMES_IN:
         ids = obj["ids"].astype(int).tolist()
         seqs = obj["seq"].astype(int).tolist()
-        dgrams = framer.inbound(t_us, step, obj["z"], ids, seqs)
+        dgrams = framer.inbound(t_us, step, obj["z"], ids, seqs, fj)
         direction = Direction.IN
     else:
         seq = int(obj["seq"][0])
         dgrams = framer.outbound(t_us, step, obj["ref"], obj["fb_pos_m"], obj["fb_vel_m_s"],
-                                 obj["p_diag"], seq)  # fmt: skip
+                                 obj["p_diag"], seq, fj)  # fmt: skip
         direction = Direction.OUT
-    for sysid, data in dgrams:
-        _write_datagram(lb, direction, sysid, data, t_sim, t_wall, decode)
+    schema = None if fj is None else fj.schema
+    for sysid, data, decoded in dgrams:
+        if decode is not None and decoded:
+            decoded = [d for d in decoded if d[0] in decode]
+        lb.datagram(direction, sysid, data, t_sim, t_wall, decoded, schema)
 
 
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
