@@ -272,3 +272,24 @@ def test_foxglove_topics_use_the_well_known_schema_names(tmp_path):
     assert np.array_equal(got, pos)
     (cyl,) = scene["entities"][0]["cylinders"]
     assert cyl["size"] == {"x": 2.0, "y": 2.0, "z": 20.0}
+
+
+def test_flat_records_are_written_as_the_json_encoder_writes_them():
+    from gcs.logbook.encoding import JsonPayloads, flat_arrays_json
+
+    rng = np.random.default_rng(8)
+    for list_max in (16, 4):
+        enc = JsonPayloads(list_max)
+        for _ in range(50):
+            obj = {"step": int(rng.integers(0, 10**6)), "t_s": float(rng.random() * 600)}
+            for name in ("x", "p_diag", "min_separation_m"):
+                shape = tuple(int(s) for s in rng.integers(0, 5, int(rng.integers(0, 4))))
+                a = np.asarray(rng.standard_normal(shape) * 10.0 ** float(rng.integers(-20, 20)))
+                if a.size and rng.random() < 0.4:
+                    a.flat[int(rng.integers(0, a.size))] = rng.choice([np.nan, np.inf, -0.0])
+                obj[name] = a
+            assert flat_arrays_json(obj, list_max) == enc.dumps(obj)
+    # anything else is left to the encoder
+    for other in ({"a": [1.0]}, {"a": np.float64(1.0)}, {"a": float("nan")}, {"a": True},
+                  {"a b": 1}, {"a": np.zeros(3, dtype=np.float32)}):  # fmt: skip
+        assert flat_arrays_json(other) is None

@@ -81,6 +81,36 @@ def _nonfinite_to_none(o: Any) -> Any:
     return o
 
 
+_F8 = np.dtype("<f8")
+_float_repr = float.__repr__
+
+
+def flat_arrays_json(obj: Mapping[str, Any], list_max: int = LIST_MAX_ELEMENTS) -> bytes | None:
+    """`JsonPayloads(list_max).dumps(obj)` byte for byte, written directly, for a flat dict of
+    ints, finite floats and float64 arrays (a step's record: ~3× faster); None for anything
+    else (the caller takes `dumps`)."""
+    parts = []
+    for k, v in obj.items():
+        t = type(v)
+        if t is int:
+            parts.append(f'"{k}":{v}')
+        elif t is float and math.isfinite(v):
+            parts.append(f'"{k}":{_float_repr(v)}')
+        elif t is np.ndarray and v.dtype == _F8:
+            shape = ",".join([str(d) for d in v.shape])
+            if v.size <= list_max and np.isfinite(v).all():
+                data = ",".join([_float_repr(x) for x in v.ravel().tolist()])
+                parts.append(f'"{k}":{{"shape":[{shape}],"data":[{data}]}}')
+            else:
+                b64 = base64.b64encode(v.tobytes()).decode("ascii")
+                parts.append(f'"{k}":{{"shape":[{shape}],"dtype":"<f8","b64":"{b64}"}}')
+        else:
+            return None
+        if not (type(k) is str and k.isidentifier()):  # no escaping needed in the key
+            return None
+    return ("{" + ",".join(parts) + "}").encode()
+
+
 class JsonPayloads:
     """Serialises log payloads to compact UTF-8 JSON; one instance per writer."""
 

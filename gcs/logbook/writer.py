@@ -31,7 +31,12 @@ from mcap.writer import CompressionType, Writer
 from gcs import __version__
 from gcs.errors import LogError
 from gcs.logbook import foxglove, topics
-from gcs.logbook.encoding import LIST_MAX_ELEMENTS, JsonPayloads, schema_bytes
+from gcs.logbook.encoding import (
+    LIST_MAX_ELEMENTS,
+    JsonPayloads,
+    flat_arrays_json,
+    schema_bytes,
+)
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 
@@ -165,6 +170,7 @@ class Logbook(TypedRecords):
         self._interval_s = float(flush_interval_s)
         self._fsync = fsync
         self._json = JsonPayloads(array_list_max)
+        self._list_max = array_list_max
         self._lock = threading.RLock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -286,7 +292,9 @@ class Logbook(TypedRecords):
         if not isinstance(topic, str) or not topic.startswith("/"):
             raise LogError(f"topic {topic!r} must be a string starting with '/'")
         t_sim = _ns(t_sim_ns, "t_sim_ns")
-        data = self._json.dumps(obj)
+        data = flat_arrays_json(obj, self._list_max) if type(obj) is dict else None
+        if data is None:  # not a flat record of numbers and float64 arrays
+            data = self._json.dumps(obj)
         with self._lock:
             self._check_open()
             chan = self._channels.get(topic)
