@@ -50,6 +50,28 @@ class StepFramer:
         self.mask_bits = sum(1 << o for o in self.orders)
         self.limits = fb.order_limits(self.orders)
         self._out_limits = fb.order_limits(range(5))[:, 0]
+        self._plans: dict[tuple[int, ...], dict[str, Any]] = {}
+
+    def _plan(self, ids: list[int]) -> dict[str, Any]:
+        """Where each vehicle of `ids` sits in the stacked rows, and the step's records with
+        their constant fields set (one plan a set of vehicles: nearly always all of them)."""
+        counts = [1 if i < self.n_leaders else len(self.nbr_ids[i]) for i in ids]
+        ends = np.cumsum(counts)
+        first = ends - counts
+        lead = [b for b, i in enumerate(ids) if i < self.n_leaders]
+        fol = [b for b, i in enumerate(ids) if i >= self.n_leaders]
+        plan: dict[str, Any] = {"counts": counts, "lead": lead, "fol": fol, "at": first[lead]}
+        plan["lpn"] = fb.LPN.empty(len(lead))
+        plan["hi"] = fb.LEADER_HI.empty(len(lead))
+        plan["hi"]["valid_orders"] = self.mask_bits
+        rows = [np.arange(first[b], ends[b]) for b in fol]
+        plan["rows"] = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
+        plan["rel"] = fb.REL.empty(len(plan["rows"]))
+        plan["rel"]["valid_orders"] = self.mask_bits
+        if fol:
+            plan["rel"]["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
+        self._plans[tuple(ids)] = plan
+        return plan
 
     def spec(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in SPEC_KEYS}
@@ -95,32 +117,32 @@ class StepFramer:
         `decoded`: with `frame_json`, its frames' (name, JSON) as `frame_json.datagram` would
         decode the datagram (from the records it was framed from), else []."""
         ids = [int(i) for i in ids]
-        counts = [1 if i < self.n_leaders else len(self.nbr_ids[i]) for i in ids]
+        plan = self._plans.get(tuple(ids)) or self._plan(ids)
+        counts, lead, fol, at, rows = (
+            plan["counts"],
+            plan["lead"],
+            plan["fol"],
+            plan["at"],
+            plan["rows"],
+        )
         full = fb.ned(fb.full_rows(allz, self.orders, 4))  # (rows, 4, 3)
-        ends = np.cumsum(counts)
-        first = ends - counts
-        lead = [b for b, i in enumerate(ids) if i < self.n_leaders]
-        fol = [b for b, i in enumerate(ids) if i >= self.n_leaders]
         payloads: dict[int, list] = {}
         if lead:
-            at = first[lead]
-            a = fb.LPN.empty(len(lead))
+            a = plan["lpn"].copy()
             a["time_boot_ms"] = t_us // 1000
             for ax, name in enumerate("xyz"):
                 a[name] = full[at, 0, ax]
                 a["v" + name] = full[at, 1, ax]
-            h = fb.LEADER_HI.empty(len(lead))
-            h["time_usec"], h["valid_orders"] = t_us, self.mask_bits
+            h = plan["hi"].copy()
+            h["time_usec"] = t_us
             h["acc_ned"], h["jerk_ned"] = full[at, 2], full[at, 3]
             pa, ph = fb.split(a), fb.split(h)
             ja, jh = _json(frame_json, fb.LPN, a), _json(frame_json, fb.LEADER_HI, h)
             for j, b in enumerate(lead):
                 payloads[b] = [(fb.LPN, pa[j], ja[j]), (fb.LEADER_HI, ph[j], jh[j])]
         if fol:
-            rows = np.concatenate([np.arange(first[b], ends[b]) for b in fol])
-            r = fb.REL.empty(len(rows))
-            r["time_usec"], r["valid_orders"] = t_us, self.mask_bits
-            r["neighbour_sysid"] = np.concatenate([self.nbr_ids[ids[b]] for b in fol])
+            r = plan["rel"].copy()
+            r["time_usec"] = t_us
             for o, name in enumerate(("pos_ned", "vel_ned", "acc_ned", "jerk_ned")):
                 r[name] = full[rows, o]
             pr, jr = fb.split(r), _json(frame_json, fb.REL, r)

@@ -126,20 +126,13 @@ def setpoint_payloads(t_us: int, ref: np.ndarray, compid: int = 1) -> tuple[np.n
     no yaw. ref (N, 5, 3) ENU."""
     n = len(ref)
     r = ned(ref)
-    sp = SET_TARGET.empty(n)
+    sp, hi = _setpoint_templates(n, compid)
+    sp, hi = sp.copy(), hi.copy()
     sp["time_boot_ms"] = t_us // 1000
-    sp["target_system"] = np.arange(1, n + 1)
-    sp["target_component"] = compid
-    sp["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
-    sp["type_mask"] = _SETPOINT_TYPE_MASK
     for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
         for a, name in enumerate(names):
             sp[name] = r[:, o, a]
-    hi = SET_HI.empty(n)
     hi["time_usec"] = t_us
-    hi["target_system"] = np.arange(1, n + 1)
-    hi["target_component"] = compid
-    hi["valid_orders"] = (1 << 3) | (1 << 4)
     hi["jerk_ned"] = r[:, 3]
     hi["snap_ned"] = r[:, 4]
     return sp, hi
@@ -150,21 +143,50 @@ def odometry_payloads(
 ) -> np.ndarray:
     """ODOMETRY of every vehicle as `codec.encode_state_estimate` writes it; arrays (N, 3)."""
     n = len(pos_m)
-    od = ODOMETRY.empty(n)
+    od = _odometry_template(n).copy()
     od["time_usec"] = t_us
-    od["frame_id"] = mav.MAV_FRAME_LOCAL_NED
-    od["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
     p, v = ned(pos_m), ned(vel_m_s)
     for a, name in enumerate("xyz"):
         od[name] = p[:, a]
         od["v" + name] = v[:, a]
-    od["q"] = [np.nan, 0.0, 0.0, 0.0]
-    for name in ("rollspeed", "pitchspeed", "yawspeed"):
-        od[name] = np.nan
     for field, var in (("pose_covariance", pos_var), ("velocity_covariance", vel_var)):
-        cov = np.zeros((n, 21))
-        cov[:, list(_COV_DIAG_XYZ)] = var[:, _NED]  # a variance has no sign: permuted only
-        cov[:, list(_COV_DIAG_ROT)] = np.nan
-        od[field] = cov
-    od["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+        od[field][:, _COV_XYZ] = var[:, _NED]  # a variance has no sign: permuted only
     return od
+
+
+_COV_XYZ = list(_COV_DIAG_XYZ)
+_TEMPLATES: dict[tuple, np.ndarray] = {}
+
+
+def _setpoint_templates(n: int, compid: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fields of `setpoint_payloads` that do not change from step to step, set once."""
+    key = ("setpoint", n, compid)
+    if key not in _TEMPLATES:
+        sp = SET_TARGET.empty(n)
+        sp["target_system"] = np.arange(1, n + 1)
+        sp["target_component"] = compid
+        sp["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+        sp["type_mask"] = _SETPOINT_TYPE_MASK
+        hi = SET_HI.empty(n)
+        hi["target_system"] = np.arange(1, n + 1)
+        hi["target_component"] = compid
+        hi["valid_orders"] = (1 << 3) | (1 << 4)
+        _TEMPLATES[key] = (sp, hi)
+    return _TEMPLATES[key]
+
+
+def _odometry_template(n: int) -> np.ndarray:
+    """The fields of `odometry_payloads` that do not change from step to step, set once."""
+    key = ("odometry", n)
+    if key not in _TEMPLATES:
+        od = ODOMETRY.empty(n)
+        od["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        od["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        od["q"] = [np.nan, 0.0, 0.0, 0.0]
+        for name in ("rollspeed", "pitchspeed", "yawspeed"):
+            od[name] = np.nan
+        for field in ("pose_covariance", "velocity_covariance"):
+            od[field][:, list(_COV_DIAG_ROT)] = np.nan
+        od["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+        _TEMPLATES[key] = od
+    return _TEMPLATES[key]
