@@ -191,3 +191,19 @@ def test_decoding_in_a_worker_process_gives_the_same_replay(log_path, tmp_path):
         replay(damaged, workers=w, on_step=lambda st, seen=seen: seen.append(st.estimate))
         est[w] = np.stack(seen)
     assert np.array_equal(est[False], est[True])
+
+
+def test_the_message_indexes_give_the_records_a_full_scan_gives(tmp_path, monkeypatch):
+    from gcs.logbook.reader import LogReader
+
+    sc = short_scenario()
+    traj = plan_for_time(plan_path(sc), sc, 2.0).trajectory
+    path = tmp_path / "decoded.mcap"
+    run_logged(sc, traj, path)  # every frame decoded too: ~5 messages a datagram
+    with open_log(path) as log:
+        wanted = [t for t in log.topics() if t.startswith("/mavlink/in/")]
+        indexed = list(log.raw_messages(wanted))
+        with monkeypatch.context() as m:
+            m.setattr(LogReader, "_indexed_offsets", lambda self, ci, chans: None)
+            scanned = list(log.raw_messages(wanted))
+    assert indexed == scanned and len(indexed) == 8 * 201

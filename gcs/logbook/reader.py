@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, make_reader
 from mcap.stream_reader import MAGIC_SIZE
@@ -101,7 +102,7 @@ class LogReader:
         self.path = check_mcap_file(path)
         self._file: BinaryIO = open(self.path, "rb")  # closed in close()
         try:
-            size = self.path.stat().st_size
+            size = self._size = self.path.stat().st_size
             if not is_complete(self._file, size):
                 raise LogError(
                     f"log {self.path} is truncated (no footer: the writer did not close it); "
@@ -238,6 +239,27 @@ class LogReader:
             if ci.message_index_offsets and not any(c in ci.message_index_offsets for c in chans):
                 continue
             records = self._chunk_records(ci)
+            at = self._indexed_offsets(ci, chans)
+            if at is not None:  # the chunk's message indexes: read only the wanted records
+                end = len(records)
+                for pos in at:
+                    body = pos + _RECORD_HEAD.size
+                    op, length = unpack_head(records, pos) if body <= end else (0, end)
+                    if op != 0x05 or length < _MESSAGE_HEAD.size or body + length > end:
+                        raise LogError(
+                            f"log {self.path} is corrupt: a message index of the chunk at "
+                            f"byte {ci.chunk_start_offset} points at no message (byte {pos})"
+                        )
+                    cid, _seq, log_time, pub_time = unpack_msg(records, body)
+                    topic = chans.get(cid)
+                    if topic is not None:
+                        yield (
+                            topic,
+                            log_time,
+                            pub_time,
+                            records[body + _MESSAGE_HEAD.size : body + length],
+                        )
+                continue
             pos, end = 0, len(records)
             while pos < end:
                 body = pos + _RECORD_HEAD.size
@@ -258,6 +280,40 @@ class LogReader:
                             records[body + _MESSAGE_HEAD.size : body + length],
                         )
                 pos = body + length
+
+    def _indexed_offsets(self, ci: Any, chans: dict[int, str]) -> list[int] | None:
+        """Offsets in the chunk's records of the wanted channels' messages, in file order,
+        from the message index records after the chunk; None if the chunk has none (then
+        the caller scans every record). A log with decoded JSON has ~5 messages for every
+        raw datagram replay reads: the indexes spare it scanning them."""
+        offsets = ci.message_index_offsets
+        if not offsets or not ci.message_index_length:
+            return None
+        base = ci.chunk_start_offset + ci.chunk_length
+        if base + ci.message_index_length > self._size:
+            raise LogError(f"log {self.path} is corrupt: a chunk's message index runs past its end")
+        try:
+            self._file.seek(base)
+            block = self._file.read(ci.message_index_length)
+            parts = []
+            for cid in chans:
+                off = offsets.get(cid)
+                if off is None:
+                    continue
+                pos = off - base
+                if pos < 0:
+                    raise ValueError(f"message index of channel {cid} before its chunk's end")
+                op, _length = _RECORD_HEAD.unpack_from(block, pos)
+                chan, n_bytes = struct.unpack_from("<HI", block, pos + _RECORD_HEAD.size)
+                if op != 0x07 or chan != cid or n_bytes % 16:
+                    raise ValueError(f"no message index of channel {cid} at byte {off}")
+                pairs = np.frombuffer(block, "<u8", n_bytes // 8, pos + _RECORD_HEAD.size + 6)
+                parts.append(pairs[1::2])
+        except (ValueError, struct.error, OverflowError) as exc:
+            raise LogError(f"log {self.path} is corrupt: {exc}") from exc
+        if not parts:
+            return []
+        return np.sort(np.concatenate(parts)).tolist()
 
     def _chunk_records(self, ci: Any) -> bytes:
         try:
