@@ -11,34 +11,46 @@ from engine_scenarios import short_scenario
 
 from gcs.logbook import open_log, topics
 from gcs.logbook.encoding import decode_array
-from gcs.logbook.engine_observer import run_logged
+from gcs.logbook.engine_observer import EngineLogObserver, run_logged
 from gcs.logbook.inspect import frame_headers, message_name
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
 from gcs.planning.plan import plan_for_time, plan_path
 
 
-@pytest.fixture(scope="module")
-def logged_run(tmp_path_factory):
-    """A short logged run, with every datagram the observer handed to the RunLog recorded."""
+class _Sent:
+    """Records the datagrams of the codec path (`EngineLogObserver(batch=False)`): what the
+    fusion center would have sent and received; everything else it is handed is dropped."""
+
+    def __init__(self):
+        self.sent: list[tuple[Direction, int, bytes, int]] = []
+
+    def datagram(self, direction, sysid, data, t_sim_ns, t_wall_ns=None):
+        self.sent.append((direction, sysid, data, t_sim_ns))
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+@pytest.fixture(scope="module", params=[True, False], ids=["offload", "in-process"])
+def logged_run(request, tmp_path_factory):
+    """A short logged run (the writer in a child process or not), with every datagram of the
+    same run as the codec path frames it, one at a time, beside it."""
     sc = short_scenario()
     path_plan = plan_path(sc)
     traj = plan_for_time(path_plan, sc, 8.0).trajectory
-    sent: list[tuple[Direction, int, bytes, int]] = []
-    original = RunLog.datagram
-
-    def spy(self, direction, sysid, data, t_sim_ns, t_wall_ns=None):
-        sent.append((direction, sysid, data, t_sim_ns))
-        return original(self, direction, sysid, data, t_sim_ns, t_wall_ns)
-
+    ref = _Sent()
     path = tmp_path_factory.mktemp("runlog") / "run.mcap"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(RunLog, "datagram", spy)
-    try:
-        result = run_logged(sc, traj, path, waypoints_m=path_plan.waypoints_m, argv=("test",))
-    finally:
-        mp.undo()
-    return sc, result, path, sent
+    result = run_logged(
+        sc,
+        traj,
+        path,
+        waypoints_m=path_plan.waypoints_m,
+        argv=("test",),
+        offload=request.param,
+        observers=[EngineLogObserver(ref, sc, batch=False)],
+    )
+    return sc, result, path, ref.sent
 
 
 def test_every_datagram_is_in_the_log_exactly_once_bit_exact(logged_run):
@@ -134,3 +146,36 @@ def test_bad_datagram_calls_name_the_field(tmp_path):
             log.datagram(Direction.IN, 1, "text", 0)
     with pytest.raises(LogError, match="closed"):
         log.datagram(Direction.IN, 1, b"\xfd", 0)
+
+
+def test_a_bad_bound_on_pending_batches_is_refused(tmp_path):
+    from gcs.errors import LogError
+
+    with pytest.raises(LogError, match="max_pending 0"):
+        RunLog(tmp_path / "x.mcap", offload=True, max_pending=0)
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_the_official_reader_reads_the_log_and_its_decoded_frames_fit_their_schemas(logged_run):
+    from mcap.reader import make_reader
+    from test_log_mavjson import _conforms
+
+    sc, result, path, sent = logged_run
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        counted: collections.Counter = collections.Counter()
+        checked: set[str] = set()
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            counted[channel.id] += 1
+            if channel.topic.startswith(topics.DECODED_PREFIX) and counted[channel.id] <= 3:
+                assert schema.encoding == topics.JSONSCHEMA_ENCODING
+                assert _conforms(json.loads(message.data), json.loads(schema.data))
+                checked.add(channel.topic)
+    st = summary.statistics
+    assert dict(st.channel_message_counts) == dict(counted)
+    assert st.message_count == sum(counted.values())
+    n_frames = sum(len(frame_headers(d)) for _d, _s, d, _t in sent)
+    decoded = sum(c for cid, c in counted.items() if cid in summary.channels
+                  and summary.channels[cid].topic.startswith(topics.DECODED_PREFIX))  # fmt: skip
+    assert decoded == n_frames and len(checked) >= 2 * sc.n_agents

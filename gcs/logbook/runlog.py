@@ -3,18 +3,20 @@
 Layout (topics in `topics`): every datagram into and out of the fusion center is one raw
 message on `/mavlink/<in|out>/<sysid>` (its frames concatenated, bit-exact, message encoding
 `mavlink2`; the frames' message names are in their headers, see `frames`); decoded frames are
-JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default);
-the estimate `x` (3, 4, N) and covariance diagonal one record per step on `/fc/estimate`
-(float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole swarm per step
-on `/truth/swarm`; link counters on `/link/stats`; the plan on `/plan` and in the `mqs.plan`
-metadata; the result and safety summary on `/run/result` and `/safety` at close.
+JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default,
+`mavjson`); the estimate `x` (3, 4, N) and covariance diagonal one record per step on
+`/fc/estimate` (float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole
+swarm per step on `/truth/swarm` and its safety metrics on `/safety/step`; link counters on
+`/link/stats`; the plan on `/plan` and in the `mqs.plan` metadata; the result and safety summary
+on `/run/result` and `/safety` at close.
 
-Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~0.7 µs and ~4 µs
-a call here); batches go to the writer, in this process (`offload=False`: mcap's writer costs
-~4 µs a message, more than the fusion center's step budget) or, through a sender thread, to a
-child process (`offload=True`, `LogbookProcess`) that builds the JSON, decodes frames and
-writes MCAP off the fusion center's step (bench/bench_replay.py has the figures). Log time is
-sim time (step · Δt in ns), publish time the wall time at the call.
+Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a
+call); batches go to the writer, in this process (`offload=False`) or, through a sender thread,
+to a child process (`offload=True`, `LogbookProcess`). The writer does everything costly: the
+in-process engine's frames are built there from the step's arrays (`engine_frames`), frames
+are decoded to JSON there, the safety metrics computed there, and mcap's writer (~5 µs a
+message, ~80 messages a step at N = 8 with decoded JSON) runs there. Log time is sim time
+(step · Δt in ns), publish time the wall time at the call.
 
 The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 `mavwire.link.Link` observer; the in-process engine through `EngineLogObserver`.
@@ -22,6 +24,7 @@ The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 
 from __future__ import annotations
 
+import math
 import queue
 import struct
 import threading
@@ -35,6 +38,8 @@ import numpy as np
 
 from gcs.errors import LogError
 from gcs.logbook import topics
+from gcs.logbook.engine_frames import StepFramer
+from gcs.logbook.mavjson import FrameJson
 from gcs.logbook.offload import LogbookProcess
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
@@ -58,7 +63,8 @@ _KINDS = (
     (topics.TRUTH_SWARM, "mqs.SwarmTruth"),
     (topics.SAFETY_STEP, "mqs.SafetyStep"),
 )
-_ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)
+_ESTIMATE, _DESIRED, _TRUTH, _SAFETY = range(4)  # JSON records as they come
+_FRAMES_IN, _FRAMES_OUT, _SWARM = range(4, 7)  # framed, or evaluated, by the writer
 _NAMES = (
     "x",
     "p_diag",
@@ -70,6 +76,11 @@ _NAMES = (
     "min_separation_m",
     "max_rotor_speed_rad_s",
     "euler_rad",
+    "z",
+    "ids",
+    "seq",
+    "fb_pos_m",
+    "fb_vel_m_s",
 )  # fmt: skip (append only)
 _NAME_ID = {n: i for i, n in enumerate(_NAMES)}
 
@@ -107,65 +118,84 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
                 pos += _ARRAY.size
                 shape = struct.unpack_from(f"<{ndim}H", blob, pos)
                 pos += 2 * ndim
-                size = 8 * int(np.prod(shape))
+                size = 8 * math.prod(shape)
                 obj[_NAMES[name]] = np.frombuffer(blob, "<f8", size // 8, pos).reshape(shape)
                 pos += size
+            if kind == _SWARM:
+                _write_swarm_step(lb, obj, t_sim, t_wall)
+                continue
+            if kind >= _FRAMES_IN:
+                _write_engine_frames(lb, kind, obj, t_sim, t_wall, decode)
+                continue
             topic, schema = _KINDS[kind]
             lb.json(topic, schema, obj, t_sim, t_wall)
         else:  # pragma: no cover - written only by RunLog
             raise LogError(f"run-log record buffer is corrupt at byte {pos} (op {op})")
 
 
+def _write_swarm_step(lb: Logbook, obj: dict, t_sim: int, t_wall: int) -> None:
+    """A step's truth record and the safety metrics that follow from it (`RunLog.swarm_step`),
+    computed here, in the writer: ‖r_i − r_i,d‖, the smallest pairwise distance (lost
+    vehicles, NaN rows, left out), each agent's fastest rotor."""
+    derivs, desired, rotor = obj["derivs"], obj.pop("pos_m"), obj["rotor_speed_rad_s"]
+    lb.json(topics.TRUTH_SWARM, "mqs.SwarmTruth", obj, t_sim, t_wall)
+    pos = derivs[:, 0, :]
+    safety = {
+        "step": obj["step"],
+        "t_s": obj["t_s"],
+        "tracking_error_m": np.linalg.norm(pos - desired, axis=1),
+        "min_separation_m": np.asarray([min_separation_m(pos)], dtype=float),
+        "max_rotor_speed_rad_s": rotor.max(axis=1),
+    }
+    lb.json(topics.SAFETY_STEP, "mqs.SafetyStep", safety, t_sim, t_wall)
+
+
+def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: int,
+                         decode: frozenset[str] | None) -> None:  # fmt: skip
+    """An in-process engine step's datagrams, framed here from its arrays (`StepFramer`), and
+    their frames decoded from the same arrays (the JSON `FrameJson.datagram` would give)."""
+    global _FRAME_JSON
+    framer = lb.engine_framer
+    if framer is None:  # pragma: no cover - RunLog sends the spec first
+        raise LogError("engine frames before the engine's framing spec")
+    fj = None
+    if decode is None or decode:
+        if _FRAME_JSON is None:
+            _FRAME_JSON = FrameJson()
+        fj = _FRAME_JSON
+    t_us, step = t_sim // 1000, obj["step"]
+    if kind == _FRAMES_IN:
+        ids = obj["ids"].astype(int).tolist()
+        seqs = obj["seq"].astype(int).tolist()
+        dgrams = framer.inbound(t_us, step, obj["z"], ids, seqs, fj)
+        direction = Direction.IN
+    else:
+        seq = int(obj["seq"][0])
+        dgrams = framer.outbound(t_us, step, obj["ref"], obj["fb_pos_m"], obj["fb_vel_m_s"],
+                                 obj["p_diag"], seq, fj)  # fmt: skip
+        direction = Direction.OUT
+    schema = None if fj is None else fj.schema
+    for sysid, data, decoded in dgrams:
+        if decode is not None and decoded:
+            decoded = [d for d in decoded if d[0] in decode]
+        lb.datagram(direction, sysid, data, t_sim, t_wall, decoded, schema)
+
+
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
                     t_wall: int, decode: frozenset[str] | None) -> None:  # fmt: skip
-    global _FIELDS
-    lb.raw(
-        topics.datagram_topic(direction, sysid),
-        topics.RAW_ENCODING,
-        data,
-        t_sim,
-        t_wall,
-        {"direction": direction.value, "sysid": str(sysid), "content": "one datagram per message"},
-    )
+    global _FRAME_JSON
+    decoded: list[tuple[str, bytes]] = []
     if decode is None or decode:
-        if _FIELDS is None:
-            _FIELDS = _FrameFields()
-        for name, fields in _FIELDS.frames(data):
-            if decode is None or name in decode:
-                topic = topics.decoded_topic(direction, sysid, name)
-                lb.json(topic, f"mavlink.{name}", fields, t_sim, t_wall)
+        if _FRAME_JSON is None:
+            _FRAME_JSON = FrameJson()
+        decoded = _FRAME_JSON.datagram(data)
+        if decode is not None:
+            decoded = [d for d in decoded if d[0] in decode]
+    lb.datagram(direction, sysid, data, t_sim, t_wall, decoded,
+                None if _FRAME_JSON is None else _FRAME_JSON.schema)  # fmt: skip
 
 
-class _FrameFields:
-    """Splits a datagram into decoded frames (pymavlink, the project's dialect)."""
-
-    def __init__(self) -> None:
-        from mavwire.generated import mqs as mav
-
-        self._mav_mod = mav
-        self._mav = mav.MAVLink(None)
-        self._mav.robust_parsing = True
-
-    def frames(self, data: bytes) -> list[tuple[str, dict[str, Any]]]:
-        m = self._mav
-        m.buf = bytearray()
-        m.buf_index = 0
-        m.expected_length = self._mav_mod.HEADER_LEN_V1 + 2
-        m.have_prefix_error = False
-        try:
-            msgs = m.parse_buffer(data) or []
-        except Exception:  # a datagram that does not parse is still logged raw
-            return []
-        out = []
-        for msg in msgs:
-            name = msg.get_type()
-            if name in ("BAD_DATA", "UNKNOWN") or name.startswith("UNKNOWN_"):
-                continue
-            out.append((name, msg.to_dict()))
-        return out
-
-
-_FIELDS: _FrameFields | None = None
+_FRAME_JSON: FrameJson | None = None
 
 
 def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None) -> None:
@@ -180,6 +210,8 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
         elif op == "j":
             _, topic, schema_name, obj, t_sim, t_wall = rec
             lb.json(topic, schema_name, obj, t_sim, t_wall)
+        elif op == "e":
+            lb.engine_framer = StepFramer(**rec[1])
         elif op == "m":
             lb.metadata(rec[1], rec[2])
         elif op == "t":
@@ -189,7 +221,12 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
 
 
 def min_separation_m(pos_m: np.ndarray) -> float:
-    """Smallest distance between two of the agents at positions pos_m (N, 3), m."""
+    """Smallest distance between two of the agents at positions pos_m (N, 3), m; rows that are
+    not finite (a lost vehicle) are left out (inf if fewer than two agents remain)."""
+    pos_m = np.asarray(pos_m)
+    pos_m = pos_m[np.isfinite(pos_m).all(axis=1)]
+    if len(pos_m) < 2:
+        return float("inf")
     diff = pos_m[:, None, :] - pos_m[None, :, :]
     dist = np.sqrt((diff**2).sum(axis=2))
     np.fill_diagonal(dist, np.inf)
@@ -210,8 +247,11 @@ class RunLog:
 
     `path` must not exist. `offload=True` writes in a child process (the caller then pays only
     for queueing); `decode` limits the decoded JSON topics to these message names (None: all;
-    empty: none). `wall_clock_ns` stamps publish times (injected for tests). Other keyword
-    arguments go to `Logbook` (chunk_size, flush_interval_s, compression, fsync).
+    empty: none). `wall_clock_ns` stamps publish times (injected for tests). `max_pending`
+    (offload only): batches that may wait for the child before a flush blocks the caller (None:
+    no bound, so a real-time caller never waits; the in-process engine, faster than its
+    writer, sets one so that its backlog stays small). Other keyword arguments go to
+    `Logbook` (chunk_size, flush_interval_s, compression, fsync).
     """
 
     def __init__(
@@ -223,8 +263,11 @@ class RunLog:
         wall_clock_ns: Callable[[], int] = time.time_ns,
         batch_records: int = DEFAULT_BATCH_RECORDS,
         batch_interval_s: float = DEFAULT_BATCH_INTERVAL_S,
+        max_pending: int | None = None,
         **logbook_kwargs: Any,
     ) -> None:
+        if max_pending is not None and (not isinstance(max_pending, int) or max_pending < 1):
+            raise LogError(f"max_pending {max_pending!r} must be None or an integer >= 1")
         if not isinstance(batch_records, int) or batch_records < 1:
             raise LogError(f"batch_records {batch_records!r} must be an integer >= 1")
         if not batch_interval_s > 0:
@@ -236,14 +279,14 @@ class RunLog:
         # ~25k, whose index the reader must parse before the first message.
         logbook_kwargs.setdefault("chunk_size", DEFAULT_CHUNK_SIZE)
         self._sink: Logbook | LogbookProcess
-        self._queue: queue.SimpleQueue | None = None
+        self._queue: queue.Queue | None = None
         self._sender: threading.Thread | None = None
         self._sender_error: BaseException | None = None
         if offload:
             self._sink = LogbookProcess(self.path, **logbook_kwargs)
             # a thread hands the batches to the child: a pipe write that waits for the child
             # to drain it (it releases the GIL) never holds up the fusion center's loop
-            self._queue = queue.SimpleQueue()
+            self._queue = queue.Queue(max_pending or 0)
             self._sender = threading.Thread(
                 target=self._send_loop, name=f"runlog-send:{self.path.name}", daemon=True
             )
@@ -392,6 +435,33 @@ class RunLog:
             raise LogError(f"datagram data must be bytes, got {type(data).__name__}")
         return data
 
+    def engine_spec(self, spec: Mapping[str, Any]) -> None:
+        """How the in-process engine's steps are framed (`StepFramer.spec()`), before them."""
+        self._push(("e", dict(spec)))
+
+    def engine_frames_in(
+        self, step: int, t_sim_ns: int, allz: np.ndarray, ids: Any, seqs: Any
+    ) -> None:
+        """The step's datagrams from the vehicles `ids`, as arrays (`StepFramer.inbound`): the
+        writer frames them. One record a step instead of one a vehicle."""
+        named = {"z": allz, "ids": ids, "seq": seqs}
+        self._arrays(_FRAMES_IN, step, t_sim_ns, named)
+
+    def engine_frames_out(
+        self,
+        step: int,
+        t_sim_ns: int,
+        ref: np.ndarray,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        p_diag: np.ndarray,
+        seq: int,
+    ) -> None:
+        """The step's datagrams to every vehicle, as arrays (`StepFramer.outbound`)."""
+        named = {"ref": ref, "fb_pos_m": pos_m, "fb_vel_m_s": vel_m_s, "p_diag": p_diag,
+                 "seq": (seq,)}  # fmt: skip
+        self._arrays(_FRAMES_OUT, step, t_sim_ns, named)
+
     def estimate(self, step: int, t_sim_ns: int, x: np.ndarray, p_diag: np.ndarray) -> None:
         """The filter's posterior `x` (3, 4, N) and covariance diagonal (3, 4, N) of a step."""
         self._arrays(_ESTIMATE, step, t_sim_ns, {"x": x, "p_diag": p_diag})
@@ -447,16 +517,14 @@ class RunLog:
     ) -> None:
         """A step's truth (`truth`) and the safety metrics that follow from it (`safety_step`):
         ‖r_i − r_i,d‖ against the planned desired positions (N, 3), the smallest pairwise
-        distance, each agent's fastest rotor. Both engines log a step's evaluation through it."""
-        pos = derivs[:, 0, :]
-        self.truth(step, t_sim_ns, derivs, rotor_speed_rad_s, euler_rad)
-        self.safety_step(
-            step,
-            t_sim_ns,
-            np.linalg.norm(pos - desired_m, axis=1),
-            min_separation_m(pos),
-            np.asarray(rotor_speed_rad_s).max(axis=1),
-        )
+        distance, each agent's fastest rotor. Both engines log a step's evaluation through it;
+        the arrays go to the writer as one record and the metrics are computed there (off the
+        fusion center's step when the log is offloaded)."""
+        named = {"derivs": derivs, "rotor_speed_rad_s": rotor_speed_rad_s}
+        if euler_rad is not None:
+            named["euler_rad"] = euler_rad
+        named["pos_m"] = desired_m
+        self._arrays(_SWARM, step, t_sim_ns, named)
 
     def link_stats(self, t_sim_ns: int, stats: Mapping[int, Any]) -> None:
         """Per-vehicle link counters (e.g. `mavwire.link.PeerStats`) by sysid; the last record

@@ -14,12 +14,13 @@ mcap's default, kept nothing at all of 8200 messages in the same test (DESIGN.md
 
 from __future__ import annotations
 
+import json
 import operator
 import os
 import re
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -30,7 +31,12 @@ from mcap.writer import CompressionType, Writer
 from gcs import __version__
 from gcs.errors import LogError
 from gcs.logbook import foxglove, topics
-from gcs.logbook.encoding import LIST_MAX_ELEMENTS, JsonPayloads, schema_bytes
+from gcs.logbook.encoding import (
+    LIST_MAX_ELEMENTS,
+    JsonPayloads,
+    flat_arrays_json,
+    schema_bytes,
+)
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 
@@ -164,10 +170,14 @@ class Logbook(TypedRecords):
         self._interval_s = float(flush_interval_s)
         self._fsync = fsync
         self._json = JsonPayloads(array_list_max)
+        self._list_max = array_list_max
         self._lock = threading.RLock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._frame_channels: dict[tuple[Direction, int, str], tuple[int, int]] = {}
+        self._datagram_channels: dict[tuple[Direction, int], int] = {}
+        self._decoded_channels: dict[tuple[Direction, int, str], int] = {}
+        self.engine_framer: Any = None  # the in-process engine's `StepFramer` (RunLog's records)
         self._seq: dict[int, int] = {}
         self._topic_of: dict[int, str] = {}
         self._closed = False
@@ -282,7 +292,9 @@ class Logbook(TypedRecords):
         if not isinstance(topic, str) or not topic.startswith("/"):
             raise LogError(f"topic {topic!r} must be a string starting with '/'")
         t_sim = _ns(t_sim_ns, "t_sim_ns")
-        data = self._json.dumps(obj)
+        data = flat_arrays_json(obj, self._list_max) if type(obj) is dict else None
+        if data is None:  # not a flat record of numbers and float64 arrays
+            data = self._json.dumps(obj)
         with self._lock:
             self._check_open()
             chan = self._channels.get(topic)
@@ -315,6 +327,40 @@ class Logbook(TypedRecords):
             if chan is None:
                 chan = self._channel(topic, encoding, "", None, channel_metadata)
             self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
+            self._maybe_flush()
+
+    def datagram(
+        self,
+        direction: Direction,
+        sysid: int,
+        data: bytes,
+        t_sim_ns: int,
+        t_wall_ns: int,
+        decoded: Sequence[tuple[str, bytes]] = (),
+        schema: Callable[[str, bytes], bytes] | None = None,
+    ) -> None:
+        """One whole datagram on `/mavlink/<dir>/<sysid>` and its frames' decoded JSON
+        (`mavjson.FrameJson`'s (message name, JSON bytes)) on `/decoded/<dir>/<sysid>/<MSG>`;
+        `schema(name, json)` gives a new decoded channel's JSON schema (else inferred).
+
+        The fast path of `RunLog`'s records (~one mcap `add_message` a message): the caller has
+        checked the key and the times (`RunLog.datagram`)."""
+        with self._lock:
+            self._check_open()
+            chan = self._datagram_channels.get((direction, sysid))
+            if chan is None:
+                chan = self._datagram_channel(direction, sysid)
+            seq, add = self._seq, self._writer.add_message
+            n = seq[chan]
+            seq[chan] = n + 1
+            add(chan, t_sim_ns, data, t_wall_ns, n)
+            for name, text in decoded:
+                chan = self._decoded_channels.get((direction, sysid, name))
+                if chan is None:
+                    chan = self._decoded_channel(direction, sysid, name, text, schema)
+                n = seq[chan]
+                seq[chan] = n + 1
+                add(chan, t_sim_ns, text, t_wall_ns, n)
             self._maybe_flush()
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
@@ -400,6 +446,30 @@ class Logbook(TypedRecords):
             dec_c = self._channel(dec_t, topics.JSON_ENCODING, name, schema)
         self._frame_channels[key] = (raw_c, dec_c)
         return raw_c, dec_c
+
+    def _datagram_channel(self, direction: Direction, sysid: int) -> int:
+        topic = topics.datagram_topic(direction, sysid)
+        chan = self._channels.get(topic)
+        if chan is None:
+            meta = {"direction": direction.value, "sysid": str(sysid),
+                    "content": "one datagram per message"}  # fmt: skip
+            chan = self._channel(topic, topics.RAW_ENCODING, "", None, meta)
+        self._datagram_channels[(direction, sysid)] = chan
+        return chan
+
+    def _decoded_channel(
+        self, direction: Direction, sysid: int, name: str, text: bytes, schema_of=None
+    ) -> int:
+        topic = topics.decoded_topic(direction, sysid, name)
+        chan = self._channels.get(topic)
+        if chan is None:
+            if schema_of is not None:
+                schema = schema_of(name, text)
+            else:
+                schema = schema_bytes(f"mavlink.{name}", json.loads(text))
+            chan = self._channel(topic, topics.JSON_ENCODING, f"mavlink.{name}", schema)
+        self._decoded_channels[(direction, sysid, name)] = chan
+        return chan
 
     def _maybe_flush(self) -> None:
         if self._clock() - self._last_flush_s >= self._interval_s:
