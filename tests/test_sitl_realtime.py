@@ -2,12 +2,14 @@
 as lockstep; the link report accounts for every measurement frame; watchdog and bad settings.
 
 Real-time runs depend on the machine's load: they run a 4-vehicle swarm (3 leaders and one
-follower measuring them) so that one fusion center keeps up at speed-up 5 on 2 cores.
+follower measuring them) so that one fusion center keeps up at speed-up 5 on 2 cores, and at a
+speed-up the machine can hold right now: the lockstep run just before measures how fast the
+machine flies this swarm (sim seconds per wall second), and real time asks at most half that.
+A loaded machine then flies slower in wall time, never off its clock, so the test runs (and can
+fail) at any load.
 """
 
 from __future__ import annotations
-
-import os
 
 import numpy as np
 import pytest
@@ -26,7 +28,10 @@ from vehicle_sim.process import ProcessConfigError, VehicleConfig, taylor
 
 T_S = 8.0
 SPEEDUP = 5.0
-MAX_LOAD = 3.0  # 1-minute load average above which the real-time run is skipped
+# Real time asks at most 1/HEADROOM of the speed the lockstep run reached: per step it costs
+# the machine about what lockstep costs, and it must have time to spare to keep the clock.
+HEADROOM = 2.0
+MIN_SPEEDUP = 0.5  # a machine slower than this (lockstep < 1x) still runs the test, slowly
 
 
 def four_vehicles(dt_s: float = 0.01):
@@ -48,25 +53,23 @@ def small_coarse():
 
 @pytest.mark.slow
 def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coarse) -> None:
-    load = os.getloadavg()[0]
-    if load > MAX_LOAD:
-        # a real-time run needs the CPU it asks for: on 2 cores shared with other jobs the
-        # fusion center falls behind and the vehicles hold (measured: load 6 → 1-2 m errors)
-        pytest.skip(f"load average {load:.1f} > {MAX_LOAD}: the clock cannot be kept here now")
     sc = small_coarse
     lock = launch_sitl(sc, T_S, key=None, timeout_s=180)
-    rt = launch_sitl(sc, T_S, key=None, timeout_s=180, clock="realtime", speedup=SPEEDUP)
-    assert rt.summary["clock"] == {"mode": "realtime", "speedup": SPEEDUP}
+    capacity = lock.summary["run"]["speed_vs_real_time"]  # what the machine holds right now
+    speedup = float(min(SPEEDUP, max(MIN_SPEEDUP, capacity / HEADROOM)))
+    rt = launch_sitl(sc, T_S, key=None, timeout_s=180, clock="realtime", speedup=speedup)
+    assert rt.summary["clock"] == {"mode": "realtime", "speedup": speedup}
     run = rt.summary["run"]
     assert run["steps_run"] == lock.summary["run"]["steps_run"]
-    # the loop ran on the scaled clock (on an idle machine it keeps it: ~4.99x; a loaded one
-    # makes it lag, which real time tolerates)
-    assert run["speed_vs_real_time"] > 1.0
+    # the loop kept its clock (a stall, e.g. a kernel compiled inside step 0, makes it lag)
+    why = f"speed-up {speedup:g} (lockstep flew at {capacity:.2f}x)"
+    assert run["speed_vs_real_time"] >= 0.9 * speedup, (run["speed_vs_real_time"], why)
     e_rt = np.array(run["safety"]["max_tracking_error_m"])
     e_ls = np.array(lock.summary["run"]["safety"]["max_tracking_error_m"])
-    assert np.all(e_rt < 3.0 * e_ls + 0.05), (e_rt, e_ls, run["speed_vs_real_time"])
+    assert np.all(e_rt < 3.0 * e_ls + 0.05), (e_rt, e_ls, why)
     est_rt = np.array(run["max_estimation_error_m"])
-    assert np.all(est_rt < 3.0 * np.array(lock.summary["run"]["max_estimation_error_m"]))
+    est_ls = np.array(lock.summary["run"]["max_estimation_error_m"])
+    assert np.all(est_rt < 3.0 * est_ls), (est_rt, est_ls, why)
     assert run["feasible"]
     n_steps = run["n_steps"]
     for agent, link in rt.summary["links"].items():
@@ -75,7 +78,8 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
         rows = 1 if int(agent) <= 3 else 3
         applied = m["on_time"] + m["early"]
         assert applied <= rows * n_steps
-        assert m["steps_incomplete"] <= n_steps
+        # on a kept clock nearly every step is complete (a stall costs whole seconds of them)
+        assert m["steps_incomplete"] <= 0.1 * n_steps, (agent, m, why)
         assert applied >= rows * (n_steps - m["steps_incomplete"])  # complete steps had all
         assert link["frames_in"] >= applied + m["late"] + m["duplicate"]
         assert link["last_heard_s_ago"] is not None and link["frame_rate_hz"] > 0

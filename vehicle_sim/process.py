@@ -136,10 +136,18 @@ class VehicleConfig:
     clock: str = "lockstep"  # or "realtime": free-run on the wall clock × speedup
     speedup: float = 1.0
     link_faults: FaultSpec | None = None  # faults of this vehicle's uplink (mavwire.faults)
+    # lockstep on one host: the truth channel (neighbours and evaluation) through this
+    # shared-memory board (mavwire.truth_board) instead of MQS_TRUTH datagrams
+    truth_board: str | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ProcessConfigError(f"VehicleConfig.clock={self.clock!r}; valid: {CLOCKS}")
+        if self.truth_board is not None and self.clock != "lockstep":
+            raise ProcessConfigError(
+                f"VehicleConfig.truth_board={self.truth_board!r} needs clock='lockstep' "
+                f"(real time sends its truth as datagrams), got clock={self.clock!r}"
+            )
         if not (isinstance(self.speedup, int | float) and 0 < self.speedup < float("inf")):
             raise ProcessConfigError(
                 f"VehicleConfig.speedup={self.speedup!r}; valid: a finite number > 0"
@@ -230,6 +238,11 @@ class VehicleProcess:
             fb_vel_m_s=np.zeros(3),
         )
         self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
+        self.board = None
+        if cfg.truth_board is not None:
+            from mavwire.truth_board import TruthBoard
+
+            self.board = TruthBoard(cfg.truth_board, cfg.n_agents)
         if cfg.backend == "numba":  # the in-process engine's numba path uses the same twin
             from vehicle_sim.numba_backend import output_derivatives_fast as outputs
         else:
@@ -266,6 +279,8 @@ class VehicleProcess:
         finally:
             self.link.close()
             self.truth_link.close()
+            if self.board is not None:
+                self.board.close()
             stats = getattr(self.link.endpoint, "stats", None)
             if stats is not None:
                 self._say(f"uplink faults injected: {vars(stats())}")
@@ -660,21 +675,11 @@ class VehicleProcess:
         st.step = tick.step
         truth = self._outputs(st.x, cfg.params)[0]  # (4, 3)
         self._check_truth(truth, tick.step)
-        own = Truth(cfg.agent_id, tick.t_us, truth)
-        msg = codec.encode_truth(own)
-        self.truth_link.send_many([msg], self.out_addrs)  # one signed datagram for all
-        if cfg.truth_log_addr is not None:
-            # evaluation only (the fusion center's filter never reads this port): the truth,
-            # and the previous step's required ω² per rotor (rad²/s², ≤ 0 when infeasible);
-            # every step, since the run's log and live view follow the flight step by step
-            log = [msg]
-            if st.rotor_speed_sq is not None:
-                log.append(
-                    mav.MAVLink_actuator_output_status_message(
-                        st.rotor_t_us, 0b1111, [*map(float, st.rotor_speed_sq), *[0.0] * 28]
-                    )
-                )
-            self.truth_link.send(log, cfg.truth_log_addr)
+        if self.board is not None:
+            # same host: to the out-neighbours and the evaluation at once, no datagram
+            self.board.write(cfg.agent_id, tick.step, truth, st.rotor_t_us, st.rotor_speed_sq)
+        else:
+            self._send_truth(tick, truth)
         frames = []
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
@@ -682,7 +687,7 @@ class VehicleProcess:
                 LeaderMeasurement(cfg.agent_id, tick.t_us, cfg.orders, z[:, 0, :])
             )
         else:
-            have = self._neighbour_truth(tick.t_us)
+            have = self._neighbour_truth(tick.step, tick.t_us)
             ids = [j for j in cfg.in_neighbour_ids if j in have]
             if ids:
                 # measure the in-neighbours whose truth came (all of them, unless one died)
@@ -699,8 +704,27 @@ class VehicleProcess:
         frames.append(codec.encode_tick_ack(TickAck(cfg.agent_id, tick.step, tick.t_us)))
         self.link.send(frames, cfg.gcs_addr)
 
-    def _neighbour_truth(self, t_us: int) -> dict[int, np.ndarray]:
-        """The in-neighbours' truth of time t_us that came, {agent id: (4, 3)}.
+    def _send_truth(self, tick: Tick, truth: np.ndarray) -> None:
+        """The truth channel as datagrams: MQS_TRUTH to the out-neighbours, and with the ω²
+        to the evaluation port."""
+        cfg, st = self.cfg, self.st
+        msg = codec.encode_truth(Truth(cfg.agent_id, tick.t_us, truth))
+        self.truth_link.send_many([msg], self.out_addrs)  # one signed datagram for all
+        if cfg.truth_log_addr is not None:
+            # evaluation only (the fusion center's filter never reads this port): the truth,
+            # and the previous step's required ω² per rotor (rad²/s², ≤ 0 when infeasible);
+            # every step, since the run's log and live view follow the flight step by step
+            log = [msg]
+            if st.rotor_speed_sq is not None:
+                log.append(
+                    mav.MAVLink_actuator_output_status_message(
+                        st.rotor_t_us, 0b1111, [*map(float, st.rotor_speed_sq), *[0.0] * 28]
+                    )
+                )
+            self.truth_link.send(log, cfg.truth_log_addr)
+
+    def _neighbour_truth(self, step: int, t_us: int) -> dict[int, np.ndarray]:
+        """The in-neighbours' truth of step `step` (time t_us) that came, {agent id: (4, 3)}.
 
         Waits for every in-neighbour not known to be silent, at most `truth_timeout_s`; one
         that misses that deadline is silent from then on (a dead vehicle must not stall its
@@ -708,6 +732,17 @@ class VehicleProcess:
         all in-neighbours, so a lockstep step senses exactly as the in-process engine does.
         """
         cfg, st = self.cfg, self.st
+        if self.board is not None:
+            want = [j for j in cfg.in_neighbour_ids if j not in st.silent]
+            have = self.board.wait_truths(want, step, cfg.truth_timeout_s, lambda: self.running)
+            # a silent neighbour's truth is looked for without waiting: it may have come back
+            for j in st.silent - set(want):
+                t = self.board.truth(j, step)
+                if t is not None:
+                    have[j] = t
+            st.silent -= have.keys()
+            self._note_missing(set(want) - have.keys())
+            return have
         deadline = time.monotonic() + cfg.truth_timeout_s
         while True:
             for inbound in self.truth_link.receive():
@@ -719,19 +754,20 @@ class VehicleProcess:
             st.silent -= have.keys()
             want = set(cfg.in_neighbour_ids) - st.silent
             if want <= have.keys() or time.monotonic() >= deadline or not self.running:
-                missing = want - have.keys()
-                if missing:
-                    st.silent |= missing
-                    print(
-                        f"vehicle {cfg.agent_id}: no truth from in-neighbour(s) "
-                        f"{sorted(missing)} for {cfg.truth_timeout_s:g} s; measuring the others",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+                self._note_missing(want - have.keys())
                 for old in [t for t in st.truths if t <= t_us]:
                     del st.truths[old]
                 return dict(have)
             self.truth_link.wait(max(0.0, min(deadline - time.monotonic(), 0.05)))
+
+    def _note_missing(self, missing: set[int]) -> None:
+        """In-neighbours whose truth did not come within the timeout: silent from now on."""
+        if missing:
+            self.st.silent |= missing
+            self._say(
+                f"no truth from in-neighbour(s) {sorted(missing)} for "
+                f"{self.cfg.truth_timeout_s:g} s; measuring the others"
+            )
 
 
 _FC_STEP_FRAMES = ("SET_POSITION_TARGET_LOCAL_NED", "MQS_TICK")

@@ -215,6 +215,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         clock=args.clock,
         speedup=args.speedup,
         link_faults=fault_plan(args, sc).uplink(args.sysid),
+        truth_board=args.truth_board,
     )
     return run_vehicle(cfg)
 
@@ -321,6 +322,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         clock=args.clock,
         speedup=args.speedup,
         link_faults=faults,
+        truth_board=args.truth_board,
         observer=None
         if log is None
         else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
@@ -388,6 +390,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_fault_args(v)
     v.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
                    help="evaluation port recording truth (never read by the filter)")  # fmt: skip
+    v.add_argument("--truth-board", metavar="FILE",
+                   help="lockstep, every vehicle on this host: the truth channel through this "
+                        "shared-memory board (mqs run makes one) instead of datagrams")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
                    help="start position, m ENU (default: its planned place at t=0)")  # fmt: skip
     v.add_argument("--truth-timeout", type=positive, default=30.0, metavar="S",
@@ -407,6 +412,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
     g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
+    g.add_argument("--truth-board", metavar="FILE",
+                   help="lockstep: also read the evaluation truth from the vehicles' "
+                        "shared-memory board")  # fmt: skip
     g.add_argument("--step-timeout", type=positive, default=30.0, metavar="S",
                    help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
     add_fault_args(g)

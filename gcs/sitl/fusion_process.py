@@ -10,8 +10,10 @@ still arrive.
 Real time (`clock="realtime"`): the loop of `gcs.sitl.realtime` steps on the wall clock ×
 speed-up and filters whatever arrived for the current step; vehicles free-run.
 
-Ground truth reaches this process only on a separate evaluation port (`truth_log`), which the
-filter never reads: it feeds the safety monitors and the log, as an observer of the run.
+Ground truth reaches this process only on a separate evaluation channel, which the filter
+never reads: the evaluation port (`truth_log`), or in a lockstep run on one host the vehicles'
+shared-memory truth board (`mavwire.truth_board`); it feeds the safety monitors and the log,
+as an observer of the run.
 """
 
 from __future__ import annotations
@@ -139,6 +141,7 @@ class FusionCenterProcess:
         clock: str = "lockstep",
         speedup: float = 1.0,
         link_faults: LinkFaultPlan | None = None,
+        truth_board: str | None = None,
     ) -> None:
         if clock not in CLOCKS:
             raise SitlConfigError(f"clock={clock!r}; valid: {CLOCKS}")
@@ -174,6 +177,15 @@ class FusionCenterProcess:
         self.steps_run = self.n_steps  # lockstep: fewer when a vehicle diverged
         self.any_diverged = False  # a vehicle reported its divergence (see `diverged`)
         self.w2 = np.full((self.n_steps, self.n, 4), np.nan)
+        self.board = None
+        if truth_board is not None:
+            if clock != "lockstep":
+                raise SitlConfigError(
+                    f"truth_board={truth_board!r} needs clock='lockstep', got {clock!r}"
+                )
+            from mavwire.truth_board import TruthBoard
+
+            self.board = TruthBoard(truth_board, self.n)
 
     @property
     def port(self) -> int:
@@ -186,6 +198,8 @@ class FusionCenterProcess:
     def close(self) -> None:
         self.link.close()
         self.truth_link.close()
+        if self.board is not None:
+            self.board.close()
 
     # --- evaluation channel ----------------------------------------------------------------
 
@@ -208,6 +222,17 @@ class FusionCenterProcess:
                 k = inbound.msg.time_usec // self.dt_us
                 if 0 <= k < self.n_steps:
                     self.w2[k, i] = inbound.msg.actuator[:4]
+
+    def _read_board(self, k: int) -> None:
+        """Lockstep with a truth board: every vehicle's slot of step k (its truth of step k and
+        the ω² of step k − 1), complete once the vehicle acknowledged step k."""
+        present, truth, rotor_t_us, w2 = self.board.rows(k)
+        if k < self.n_steps:
+            self.truth[k, present] = truth[present]
+        has_w2 = present & (rotor_t_us >= 0)
+        steps = rotor_t_us // self.dt_us
+        for i in np.flatnonzero(has_w2 & (steps < self.n_steps)):
+            self.w2[steps[i], i] = w2[i]
 
     # --- the lockstep loop -----------------------------------------------------------------
 
@@ -396,6 +421,8 @@ class FusionCenterProcess:
             sps[k] = out.ref
             if self.step_observer is not None:
                 self.step_observer(k, out)
+            if self.board is not None:
+                self._read_board(k)
             self.send_step(k, out, tick=True)
             self._drain_truth()
             t_now = time.perf_counter()
@@ -461,7 +488,12 @@ class FusionCenterProcess:
                 last = np.isnan(self.w2[self.steps_run - 1, live]).any(axis=1)
                 self._retransmit([live[j] + 1 for j in np.flatnonzero(last)])
                 resend_at = time.monotonic() + self.retransmit_s
-            self.truth_link.wait(0.05)
+            if self.board is not None:
+                # the last step's ω² is in the slot of the tick after it
+                self._read_board(self.steps_run)
+                time.sleep(0.005)
+            else:
+                self.truth_link.wait(0.05)
             self._drain_truth()
 
     def link_report(self) -> dict[int, dict]:

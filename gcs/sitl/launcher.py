@@ -31,6 +31,7 @@ from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 from mavwire.signing import SigningKey
 from mavwire.status import EXIT_DIVERGED
+from mavwire.truth_board import create_board_file
 
 
 class LaunchError(MqsError):
@@ -161,6 +162,11 @@ def launch_sitl(
         fc_cmd = [*py, "gcs", *common, "--port", str(gcs_port)]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
+        board: Path | None = None
+        if clock == "lockstep":
+            # every process on this host: the truth channel through shared memory
+            board = create_board_file(n)
+            fc_cmd += ["--truth-board", str(board)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
         if loss_timeout_s is not None:
             fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
@@ -175,6 +181,8 @@ def launch_sitl(
                 cmd = [*py, "vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
+                if board is not None:
+                    cmd += ["--truth-board", str(board)]
                 if loss_timeout_s is not None:
                     # half the fusion center's: a follower that waited for a dead neighbour
                     # still answers before the fusion center would give up on it too
@@ -213,6 +221,8 @@ def launch_sitl(
         finally:
             signal.signal(signal.SIGINT, old_int)
             _teardown(procs)
+            if board is not None:
+                board.unlink(missing_ok=True)
         summary = json.loads(summary_path.read_text())
         arrays = np.load(result_path)
         return SitlOutcome(

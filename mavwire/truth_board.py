@@ -1,0 +1,177 @@
+"""The truth channel on one host: a shared-memory board instead of MQS_TRUTH datagrams.
+
+In a lockstep run every vehicle sends its true output derivatives to each out-neighbour and
+to the fusion center's evaluation port every step: at N = 8 about 30 signed datagrams a step,
+each packed, sent, received, verified and decoded, for a channel the filter never reads (it
+stands in for the followers' relative sensors and for the evaluation). When every vehicle and
+the fusion center run on one host (`mqs run`), they share this board instead: one file
+mapped by all of them, a ring of `SLOTS` slots per vehicle, slot k % SLOTS holding step k:
+
+    [step, truth (4 orders × 3 axes, ENU), rotor_t_us, ω² of the 4 rotors]  (float64)
+
+Values are stored at wire precision (`codec.to_wire_precision`), so a reader sees exactly
+what a decoded MQS_TRUTH / ACTUATOR_OUTPUT_STATUS would have given. A writer marks the slot
+invalid (step −1), writes the values, then the step; a reader copies the slot and reads the
+step again, and takes it only if both say the step it wants (a seqlock: on x86, stores become
+visible in program order, so a reader never takes a half-written slot). The file is created
+0600 (the key-holding user's only), in /dev/shm when that exists.
+
+Lockstep keeps its determinism: a follower waits until each in-neighbour's slot holds step k
+(polling with `os.sched_yield`, then short sleeps, so it never spins while the neighbour it
+waits for needs the CPU); the fusion center reads a vehicle's slot k after that vehicle
+acknowledged step k, when it is complete.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mavwire.codec import to_wire_precision
+from mavwire.errors import WireError
+
+SLOTS = 64  # ring per vehicle: a reader may lag its writer by up to SLOTS − 1 steps
+_STEP, _TRUTH, _ROTOR_T, _W2 = 0, slice(1, 13), 13, slice(14, 18)
+FIELDS = 18
+_MAGIC = np.float64(0x4D51_5354)  # "MQST": header word 0
+_HEADER = 2  # magic, n_agents
+
+
+class TruthBoardError(WireError):
+    """The truth board cannot be created, opened or used as asked."""
+
+
+def _size_bytes(n_agents: int) -> int:
+    return 8 * (_HEADER + n_agents * SLOTS * FIELDS)
+
+
+def create_board_file(n_agents: int, directory: Path | None = None) -> Path:
+    """A new zeroed board for ``n_agents`` vehicles (mode 0600, in /dev/shm if it exists);
+    the caller removes it when the run is over."""
+    if not 1 <= n_agents <= 255:
+        raise TruthBoardError(f"n_agents={n_agents}; valid: 1..255")
+    where = directory or (Path("/dev/shm") if Path("/dev/shm").is_dir() else None)
+    fd, name = tempfile.mkstemp(prefix="mqs-truth-", suffix=".board", dir=where)
+    try:
+        os.ftruncate(fd, _size_bytes(n_agents))
+        with mmap.mmap(fd, _size_bytes(n_agents)) as mm:
+            head = np.frombuffer(mm, dtype=np.float64, count=_HEADER)
+            head[:] = (_MAGIC, n_agents)
+            rows = np.frombuffer(mm, dtype=np.float64, offset=8 * _HEADER)
+            rows[_STEP::FIELDS] = -1.0  # every slot empty
+            del head, rows  # release the buffer before the map closes
+    finally:
+        os.close(fd)
+    return Path(name)
+
+
+class TruthBoard:
+    """A mapped board (see the module docstring); ``close()`` when done."""
+
+    def __init__(self, path: Path | str, n_agents: int) -> None:
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except OSError as e:
+            raise TruthBoardError(f"cannot open truth board {path}: {e.strerror}") from e
+        try:
+            size = os.fstat(fd).st_size
+            if size != _size_bytes(n_agents):
+                raise TruthBoardError(
+                    f"truth board {path} has {size} bytes; a board for {n_agents} vehicles "
+                    f"has {_size_bytes(n_agents)}"
+                )
+            self._mm = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        head = np.frombuffer(self._mm, dtype=np.float64, count=_HEADER)
+        if head[0] != _MAGIC or head[1] != n_agents:
+            raise TruthBoardError(f"{path} is not a truth board for {n_agents} vehicles")
+        self.n = n_agents
+        self.path = Path(path)
+        self._rows = np.frombuffer(self._mm, dtype=np.float64, offset=8 * _HEADER).reshape(
+            n_agents, SLOTS, FIELDS
+        )
+
+    def close(self) -> None:
+        rows, self._rows = self._rows, None
+        del rows
+        if not self._mm.closed:
+            self._mm.close()
+
+    # --- writing (a vehicle, its own row) -------------------------------------------------
+
+    def write(
+        self,
+        agent_id: int,
+        step: int,
+        truth: np.ndarray,
+        rotor_t_us: int | None = None,
+        rotor_speed_sq: np.ndarray | None = None,
+    ) -> None:
+        """Vehicle ``agent_id``'s truth (4, 3) of ``step`` and, if known, the ω² (4,) of the
+        control step at ``rotor_t_us`` that led to it."""
+        slot = self._rows[agent_id - 1, step % SLOTS]
+        slot[_STEP] = -1.0  # invalid while being written
+        slot[_TRUTH] = to_wire_precision(np.asarray(truth, dtype=np.float64)).ravel()
+        if rotor_speed_sq is None:
+            slot[_ROTOR_T] = -1.0
+            slot[_W2] = np.nan
+        else:
+            slot[_ROTOR_T] = rotor_t_us
+            slot[_W2] = to_wire_precision(np.asarray(rotor_speed_sq, dtype=np.float64))
+        slot[_STEP] = step
+
+    # --- reading --------------------------------------------------------------------------
+
+    def truth(self, agent_id: int, step: int) -> np.ndarray | None:
+        """Vehicle ``agent_id``'s truth (4, 3) of ``step``, or None if not (or no longer)
+        on the board."""
+        slot = self._rows[agent_id - 1, step % SLOTS]
+        if slot[_STEP] != step:
+            return None
+        values = slot[_TRUTH].copy()
+        if slot[_STEP] != step:  # overwritten while copied
+            return None
+        return values.reshape(4, 3)
+
+    def wait_truths(
+        self, agent_ids, step: int, timeout_s: float, running=lambda: True
+    ) -> dict[int, np.ndarray]:
+        """The truths of ``step`` of those of ``agent_ids`` that reach the board within
+        ``timeout_s`` (wall); returns as soon as all are in. Polls with `os.sched_yield`
+        for the first ~0.2 ms (a neighbour a few µs behind), then every ~0.2 ms."""
+        have: dict[int, np.ndarray] = {}
+        want = list(agent_ids)
+        start = time.monotonic()
+        deadline = start + timeout_s
+        spin_until = start + 2e-4
+        while True:
+            for j in want:
+                if j not in have:
+                    t = self.truth(j, step)
+                    if t is not None:
+                        have[j] = t
+            if len(have) == len(want) or not running():
+                return have
+            now = time.monotonic()
+            if now >= deadline:
+                return have
+            if now < spin_until:
+                os.sched_yield()
+            else:
+                time.sleep(2e-4)
+
+    def rows(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every vehicle's slot of ``step``: present (N,) bool, truth (N, 4, 3), rotor_t_us
+        (N,) int (−1: no ω² in the slot) and ω² (N, 4); rows not present hold NaN / −1."""
+        block = self._rows[:, step % SLOTS].copy()
+        present = (block[:, _STEP] == step) & (self._rows[:, step % SLOTS, _STEP] == step)
+        truth = np.where(present[:, None], block[:, _TRUTH], np.nan).reshape(self.n, 4, 3)
+        w2 = np.where(present[:, None], block[:, _W2], np.nan)
+        rotor_t_us = np.where(present, block[:, _ROTOR_T], -1.0).astype(np.int64)
+        return present, truth, rotor_t_us, w2
