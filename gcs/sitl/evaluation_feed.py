@@ -1,8 +1,9 @@
 """Per-step evaluation of a SITL run while it flies: truth, rotor speeds, safety metrics.
 
 The fusion center's filter never reads the truth; it reaches the fusion-center process on the
-evaluation port (`FusionCenterProcess._drain_truth`): a vehicle sends its truth of step k at
-tick k and the ω² of step k − 1 with it, so in lockstep a step is complete two steps later.
+evaluation port (`FusionCenterProcess._drain_truth`) or, in a lockstep run on one host, on the
+vehicles' truth board (`_read_board`): a vehicle gives its truth of step k at tick k and the ω²
+of step k − 1 with it, so in lockstep a step is complete one (board) or two (port) steps later.
 `EvaluationFeed` is the fusion center's `step_observer`: it keeps each step's estimate and
 hands every step to its sinks, in step order, as soon as its truth and rotor speeds are in
 (a run log's truth and safety records, a live Rerun view). A step still incomplete

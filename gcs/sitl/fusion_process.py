@@ -416,13 +416,13 @@ class FusionCenterProcess:
                 # as the in-process engine: the run ends at the step a vehicle could not carry
                 self.steps_run = k
                 break
+            if self.board is not None:
+                self._read_board(k)  # every live vehicle acknowledged k: its slot is written
             out = self.fusion.step(k, y, mask)
             est[k] = out.estimate
             sps[k] = out.ref
             if self.step_observer is not None:
                 self.step_observer(k, out)
-            if self.board is not None:
-                self._read_board(k)
             self.send_step(k, out, tick=True)
             self._drain_truth()
             t_now = time.perf_counter()
