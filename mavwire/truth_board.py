@@ -144,12 +144,14 @@ class TruthBoard:
     ) -> dict[int, np.ndarray]:
         """The truths of ``step`` of those of ``agent_ids`` that reach the board within
         ``timeout_s`` (wall); returns as soon as all are in. Polls with `os.sched_yield`
-        for the first ~0.2 ms (a neighbour a few µs behind), then every ~0.2 ms."""
+        for the first ~0.2 ms (a neighbour a few µs behind), then every ~0.2 ms, and after
+        5 ms every 1 ms (a dead or stalled neighbour must not cost a core)."""
         have: dict[int, np.ndarray] = {}
         want = list(agent_ids)
         start = time.monotonic()
         deadline = start + timeout_s
         spin_until = start + 2e-4
+        patient_after = start + 5e-3
         while True:
             for j in want:
                 if j not in have:
@@ -164,7 +166,7 @@ class TruthBoard:
             if now < spin_until:
                 os.sched_yield()
             else:
-                time.sleep(2e-4)
+                time.sleep(2e-4 if now < patient_after else 1e-3)
 
     def rows(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every vehicle's slot of ``step``: present (N,) bool, truth (N, 4, 3), rotor_t_us
