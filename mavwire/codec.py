@@ -106,7 +106,14 @@ def _orders_to_mask(orders: Sequence[int]) -> int:
     return sum(1 << o for o in orders)
 
 
+_MASK_ORDERS: dict[tuple[int, tuple[int, ...]], tuple[int, ...]] = {}  # valid masks seen
+
+
 def _mask_to_orders(mask: int, allowed: Sequence[int], what: str) -> tuple[int, ...]:
+    key = (mask, tuple(allowed))
+    orders = _MASK_ORDERS.get(key)
+    if orders is not None:
+        return orders
     orders = tuple(o for o in range(8) if mask & (1 << o))
     bad = [o for o in orders if o not in allowed]
     if bad or not orders:
@@ -114,6 +121,7 @@ def _mask_to_orders(mask: int, allowed: Sequence[int], what: str) -> tuple[int, 
             f"{what}.valid_orders=0x{mask:02x} names orders {orders}; valid: a non-empty subset "
             f"of {tuple(allowed)}"
         )
+    _MASK_ORDERS[key] = orders  # a uint8 mask: at most 256 entries per allowed set
     return orders
 
 

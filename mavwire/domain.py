@@ -22,6 +22,8 @@ MAX_T_US = 2**63 - 1
 
 def check_agent_id(name: str, value: int) -> int:
     """``value`` as an agent id (MAVLink sysid 1..255) or WireError naming ``name``."""
+    if type(value) is int and 1 <= value <= 255:  # the common case, decided cheaply
+        return value
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 1 <= value <= 255:
         raise WireError(f"{name}={value!r} is not an agent id (an integer sysid in 1..255)")
     return int(value)
@@ -29,6 +31,8 @@ def check_agent_id(name: str, value: int) -> int:
 
 def check_t_us(name: str, value: int) -> int:
     """``value`` as a non-negative integer microsecond time or WireError naming ``name``."""
+    if type(value) is int and 0 <= value <= MAX_T_US:  # the common case, decided cheaply
+        return value
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise WireError(f"{name}={value!r} must be an integer number of microseconds")
     if not 0 <= value <= MAX_T_US:
@@ -36,14 +40,27 @@ def check_t_us(name: str, value: int) -> int:
     return int(value)
 
 
+# (orders, max_order) -> the canonical int tuple, for tuples already checked once: a step
+# checks the same few order sets thousands of times (keys compare equal exactly when the rule
+# gives the same tuple, e.g. (0.0, 1) and (0, 1))
+_CHECKED_ORDERS: dict[tuple, tuple[int, ...]] = {}
+
+
 def check_orders(name: str, orders: tuple[int, ...], max_order: int) -> tuple[int, ...]:
     """A non-empty, sorted, duplicate-free tuple of derivative orders in 0..max_order."""
+    if type(orders) is tuple:
+        try:
+            return _CHECKED_ORDERS[orders, max_order]
+        except (KeyError, TypeError):  # TypeError: an unhashable entry, refused below
+            pass
     t = tuple(int(o) for o in orders)
     if not t or list(t) != sorted(set(t)) or t[0] < 0 or t[-1] > max_order:
         raise WireError(
             f"{name}={orders!r} must be a non-empty sorted tuple of distinct orders in "
             f"0..{max_order}, e.g. (0, 1, 2, 3) or (0,)"
         )
+    if type(orders) is tuple and len(_CHECKED_ORDERS) < 1024:
+        _CHECKED_ORDERS[orders, max_order] = t
     return t
 
 

@@ -359,7 +359,7 @@ class FusionCenterProcess:
             y[:, :, rows] = values
             mask[rows] = True
 
-    def measurement_rows(self, obj) -> tuple[np.ndarray, np.ndarray] | None:
+    def measurement_rows(self, obj) -> tuple[np.ndarray | slice, np.ndarray] | None:
         """The C0 rows a measurement fills and its values laid out for them, (3 axes, orders,
         rows); None if it fills none (not a measurement, or a sender or edge the graph lacks)."""
         if isinstance(obj, LeaderMeasurement):
@@ -371,7 +371,7 @@ class FusionCenterProcess:
             row = self.edge_row.get((obj.agent_id - 1, obj.neighbour_id - 1))
             if row is None:
                 return None
-            rows = np.array([row])
+            rows = slice(row, row + 1)  # one row: basic indexing, cheaper than an index array
         else:
             return None
         return rows, obj.values[:, None, :].transpose(2, 0, 1)
