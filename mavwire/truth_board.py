@@ -55,7 +55,8 @@ def create_board_file(n_agents: int, directory: Path | None = None) -> Path:
     the caller removes it when the run is over."""
     if not 1 <= n_agents <= 255:
         raise TruthBoardError(f"n_agents={n_agents}; valid: 1..255")
-    where = directory or (Path("/dev/shm") if Path("/dev/shm").is_dir() else None)
+    shm = Path("/dev/shm")
+    where = directory or (shm if shm.is_dir() and os.access(shm, os.W_OK) else None)
     fd, name = tempfile.mkstemp(prefix="mqs-truth-", suffix=".board", dir=where)
     try:
         os.ftruncate(fd, _size_bytes(n_agents))
