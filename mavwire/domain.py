@@ -8,6 +8,7 @@ microseconds. Equality is by identity (arrays inside): compare fields in tests.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,12 +65,17 @@ def check_orders(name: str, orders: tuple[int, ...], max_order: int) -> tuple[in
     return t
 
 
+_add_reduce = np.add.reduce
+
+
 def frozen_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.float64]:
     """A read-only float64 copy of ``value`` with exactly ``shape`` and finite entries."""
     a = np.array(value, dtype=np.float64)
     if a.shape != shape:
         raise WireError(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():  # the method: np.all's dispatch costs more than the test
+    # a finite sum means every entry is finite (one reduction, cheaper than isfinite + all);
+    # a non-finite one may still be an overflow of finite entries: then the full test decides
+    if not math.isfinite(_add_reduce(a, axis=None)) and not np.isfinite(a).all():
         raise WireError(f"{name} must be finite, got {a.tolist()}")
     a.setflags(write=False)
     return a

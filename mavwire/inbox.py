@@ -40,6 +40,19 @@ _COMPANIONS = {
 }
 
 
+# decoders that need nothing but the frame (built once: a step decodes several batches)
+_SINGLE: dict[str, Callable[[Inbound], object]] = {
+    "MQS_RELATIVE_STATE": lambda f: codec.decode_relative_measurement(f.msg),
+    "MQS_TRUTH": lambda f: codec.decode_truth(f.msg),
+    "MQS_TICK": lambda f: codec.decode_tick(f.msg),
+    "MQS_TICK_ACK": lambda f: codec.decode_tick_ack(f.msg),
+    "HEARTBEAT": lambda f: codec.decode_heartbeat(f.msg),
+    "ATTITUDE": lambda f: codec.decode_attitude(f.msg),
+    "COMMAND_LONG": lambda f: codec.decode_command(f.msg),
+    "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
+}
+
+
 def decode_inbound(
     frames: Sequence[Inbound],
     *,
@@ -54,20 +67,13 @@ def decode_inbound(
     rejected. A LOCAL_POSITION_NED without its companion is unhandled (a plain position report);
     a SET_POSITION_TARGET_LOCAL_NED without one decodes with jerk and snap kept current.
     """
-    single: dict[str, Callable[[Inbound], object]] = {
-        "MQS_RELATIVE_STATE": lambda f: codec.decode_relative_measurement(f.msg),
-        "MQS_TRUTH": lambda f: codec.decode_truth(f.msg),
-        "MQS_TICK": lambda f: codec.decode_tick(f.msg),
-        "MQS_TICK_ACK": lambda f: codec.decode_tick_ack(f.msg),
-        "HEARTBEAT": lambda f: codec.decode_heartbeat(f.msg),
-        "ATTITUDE": lambda f: codec.decode_attitude(f.msg),
-        "COMMAND_LONG": lambda f: codec.decode_command(f.msg),
-        "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
-    }
-    if own_id is not None:
-        single["ODOMETRY"] = lambda f: codec.decode_state_estimate(f.msg, own_id)
-    if origin is not None:
-        single["GLOBAL_POSITION_INT"] = lambda f: codec.decode_global_position(f.msg, origin)
+    single = _SINGLE
+    if own_id is not None or origin is not None:
+        single = dict(_SINGLE)
+        if own_id is not None:
+            single["ODOMETRY"] = lambda f: codec.decode_state_estimate(f.msg, own_id)
+        if origin is not None:
+            single["GLOBAL_POSITION_INT"] = lambda f: codec.decode_global_position(f.msg, origin)
 
     out = Decoded()
     used: set[int] = set()
