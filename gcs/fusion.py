@@ -96,6 +96,12 @@ class FusionCenter:
         self.n_orders = len(scenario.measured_orders)
         self.n_rows = scenario.graph.n_rows
         self.rows = [np.asarray(scenario.graph.rows_of(i)) for i in range(self.n_agents)]
+        # the same rows as slices where they are consecutive (they are, in C0's order):
+        # a slice gives a view, ~100× cheaper than indexing with a list
+        self.row_slices = [
+            slice(int(r[0]), int(r[-1]) + 1) if r.size and (np.diff(r) == 1).all() else r
+            for r in self.rows
+        ]
         self.all_rows = np.ones(self.n_rows, dtype=bool)
         self.all_rows.setflags(write=False)
         x0 = initial_estimate(self.lead_all[0], self.h)
@@ -124,6 +130,11 @@ class FusionCenter:
         for agent, z in measurements.items():
             self.put(y, mask, agent, z)
         return y, mask
+
+    def advance_to(self, k: int) -> None:
+        """Steps before k were taken outside `step` (`gcs.compiled_loop`, with the filter told
+        through `commit_fixed_steps`): the next `step` is k."""
+        self._lead_prev = self.lead_all[k - 1]
 
     def step(self, k: int, y: np.ndarray, mask: np.ndarray | None) -> FusionOutput:
         """Filter step k (time k·Δt) on the rows that arrived (mask; None: all of them), then
