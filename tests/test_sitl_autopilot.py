@@ -9,7 +9,7 @@ from gcs.scenario import load_scenario
 from mavwire.domain import ArmCommand, FlightMode, SetModeCommand, Setpoint, TakeoffCommand
 from mavwire.frames import GeodeticOrigin
 from mavwire.generated import mqs as mav
-from vehicle_sim.process import Autopilot, StandaloneConfig, StandaloneError
+from vehicle_sim.standalone import Autopilot, StandaloneConfig, StandaloneError
 
 SC = load_scenario(None)
 ID = 3

@@ -151,7 +151,7 @@ def parse_origin(text: str) -> tuple[float, float, float]:
 
 def cmd_standalone(args: argparse.Namespace, sc: Scenario) -> int:
     from mavwire.frames import GeodeticOrigin
-    from vehicle_sim.process import StandaloneConfig, run_standalone
+    from vehicle_sim.standalone import StandaloneConfig, run_standalone
 
     start = args.start or (0.0, 0.0, 0.0)
     if start[2] != 0.0:

@@ -1,0 +1,361 @@
+"""One quadcopter without a fusion center, flown by any MAVLink ground station.
+
+`mqs vehicle --standalone`: a third-party station that knows only common.xml (MAVProxy,
+QGroundControl, a pymavlink script) sees it (HEARTBEAT, positions, attitude, the ArduCopter
+mode numbers), arms it, switches modes, takes off and moves it with
+SET_POSITION_TARGET_LOCAL_NED; `Autopilot` is the vehicle side of that conversation and
+`StandaloneVehicle` its process loop on the wall clock. It flies the same `vehicle_sim.onboard`
+code as a swarm vehicle (`vehicle_sim.process`), with GPS-like feedback of its own state.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.gains import OuterLoopGains
+from mavwire import codec
+from mavwire.clock import RealTimeClock
+from mavwire.domain import (
+    ArmCommand,
+    Attitude,
+    CommandAck,
+    FlightMode,
+    LeaderMeasurement,
+    SetModeCommand,
+    Setpoint,
+    TakeoffCommand,
+    VehicleCommand,
+    VehiclePose,
+    VehicleStatus,
+)
+from mavwire.endpoint import Address, UdpEndpoint
+from mavwire.errors import UnsupportedError
+from mavwire.frames import GeodeticOrigin
+from mavwire.generated import mqs as mav
+from mavwire.ids import GCS_SYSID
+from mavwire.inbox import decode_inbound
+from mavwire.link import Link
+from mavwire.signing import SigningKey
+from vehicle_sim.controller import YawGains
+from vehicle_sim.dynamics import output_derivatives
+from vehicle_sim.onboard import act
+from vehicle_sim.params import QuadParams
+from vehicle_sim.process import HEARTBEAT_PERIOD_S, MAX_CATCH_UP_STEPS, ProcessConfigError
+from vehicle_sim.state import EULER, POS, RATES, THRUST, THRUST_RATE, VEL, hover_state
+
+TELEMETRY_HZ = 10.0
+LANDED_HEIGHT_M = 0.02  # at or below this height, with a reference on the ground: touched down
+ACCEPTED = mav.MAV_RESULT_ACCEPTED
+DENIED = mav.MAV_RESULT_DENIED
+UNSUPPORTED = mav.MAV_RESULT_UNSUPPORTED
+
+
+class StandaloneError(ProcessConfigError):
+    """A standalone vehicle's setting is not valid."""
+
+
+@dataclass(frozen=True)
+class StandaloneConfig:
+    """A vehicle flown by a third-party ground station (MAVProxy, QGroundControl, a script).
+
+    No fusion center, no truth channel: it flies on its own inertial truth (the stand-in for an
+    onboard estimator, since nothing else estimates it). It starts landed and disarmed in HOLD
+    at ``start_xy_m`` (ENU, z = 0 on the ground) and steps on the wall clock × ``speedup``.
+    Telemetry goes to ``station_addr`` and to every address a frame was accepted from.
+    """
+
+    agent_id: int
+    params: QuadParams
+    gains: OuterLoopGains
+    yaw_gains: YawGains
+    dt_s: float
+    station_addr: Address
+    origin: GeodeticOrigin
+    start_xy_m: tuple[float, float] = (0.0, 0.0)
+    bind_host: str = "127.0.0.1"
+    bind_port: int = 0
+    key: SigningKey | None = None
+    speedup: float = 1.0
+    telemetry_hz: float = TELEMETRY_HZ  # wall clock; HEARTBEAT is 1 Hz wall
+    backend: str = "numba"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.agent_id <= 255 or self.agent_id == GCS_SYSID:
+            raise StandaloneError(
+                f"StandaloneConfig.agent_id={self.agent_id}; valid: 1..255 except {GCS_SYSID} "
+                "(the fusion center's sysid)"
+            )
+        for name in ("dt_s", "speedup", "telemetry_hz"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise StandaloneError(f"StandaloneConfig.{name}={v!r}; valid: a finite number > 0")
+        if not 0 <= self.bind_port <= 65535:
+            raise StandaloneError(f"StandaloneConfig.bind_port={self.bind_port}; valid: 0..65535")
+        if not all(np.isfinite(self.start_xy_m)) or len(self.start_xy_m) != 2:
+            raise StandaloneError(
+                f"StandaloneConfig.start_xy_m={self.start_xy_m!r}; valid: two finite metres"
+            )
+
+
+class Autopilot:
+    """The standalone vehicle's flight logic, free of I/O: commands, setpoints, ground, steps.
+
+    - Landed: on the ground (z = 0, level, at rest, rotors idle: thrust 0), whatever it is told.
+    - Takeoff (armed, GUIDED, landed): rotors spin up to hover thrust, the reference becomes the
+      ground point at the takeoff height; the paper's controller flies it there.
+    - HOLD: the reference is where the vehicle was when HOLD began, at rest; setpoints ignored.
+    - GUIDED: SET_POSITION_TARGET_LOCAL_NED per axis: the components it gives replace the
+      reference; orders above the lowest given one that it ignores get no feed-forward (0);
+      orders below it (e.g. position under a velocity-only setpoint) integrate from where the
+      vehicle was, so a velocity command moves the reference.
+    - Touchdown: at or below LANDED_HEIGHT_M with the reference on the ground, or any ground
+      contact while disarmed; below ground is clamped (z = 0, no downward velocity).
+    - A forced disarm in the air stops the rotors: the vehicle falls to the ground.
+    Yaw targets are not tracked: the paper's yaw loop regulates ψ to 0 (ENU east).
+    """
+
+    def __init__(self, cfg: StandaloneConfig) -> None:
+        self.cfg = cfg
+        self.step = 0  # steps integrated; the state is that of t = step · dt
+        self.armed = False
+        self.mode = FlightMode.HOLD
+        self.landed = True
+        self.x = hover_state(np.array([[*cfg.start_xy_m, 0.0]]), cfg.params)
+        self.ref = np.zeros((5, 3))
+        self.lowest = np.zeros(3, dtype=int)  # lowest order the station drives, per axis
+        self.rng = np.random.default_rng(0)  # disturbance-free (σ = 0): never shifts a result
+        self._rest_on_ground()
+
+    # --- state -------------------------------------------------------------------------------
+
+    @property
+    def t_us(self) -> int:
+        return self.step * int(round(self.cfg.dt_s * 1e6))
+
+    def pose(self) -> VehiclePose:
+        return VehiclePose(self.x[0, POS].copy(), float(self.x[0, EULER][2]))
+
+    def truth(self) -> np.ndarray:
+        """Position … jerk (4, 3) ENU; on the ground the ground holds it: all but position 0."""
+        if self.landed:
+            return np.vstack([self.x[0, POS], np.zeros((3, 3))])
+        return output_derivatives(self.x, self.cfg.params)[0]
+
+    def _rest_on_ground(self) -> None:
+        x = self.x[0]
+        x[POS.stop - 1] = 0.0
+        x[VEL] = 0.0
+        x[EULER.start : EULER.start + 2] = 0.0  # level; heading kept
+        x[RATES] = 0.0
+        x[THRUST] = 0.0  # rotors idle
+        x[THRUST_RATE] = 0.0
+        self.landed = True
+        self._hold_here()
+
+    def _hold_here(self) -> None:
+        self.ref = np.vstack([self.x[0, POS], np.zeros((4, 3))])
+        self.lowest[:] = 0
+
+    # --- commands and setpoints ------------------------------------------------------------
+
+    def command(self, cmd: VehicleCommand) -> int:
+        """Apply a command; the MAV_RESULT to acknowledge it with."""
+        if isinstance(cmd, ArmCommand):
+            if cmd.arm:
+                self.armed = True
+                return ACCEPTED
+            if not self.landed and not cmd.force:
+                return DENIED  # disarming in the air needs the force flag (it falls)
+            self.armed = False
+            if not self.landed:
+                self.x[0, THRUST] = 0.0
+                self.x[0, THRUST_RATE] = 0.0
+            return ACCEPTED
+        if isinstance(cmd, TakeoffCommand):
+            if not self.armed or self.mode != FlightMode.GUIDED or not self.landed:
+                return DENIED  # needs: armed, GUIDED, on the ground
+            self.landed = False
+            self.x[0, THRUST] = self.cfg.params.hover_thrust_n  # spin up
+            self.ref = np.vstack([[*self.x[0, :2], cmd.height_m], np.zeros((4, 3))])
+            self.lowest[:] = 0
+            return ACCEPTED
+        if isinstance(cmd, SetModeCommand):
+            if cmd.mode == FlightMode.HOLD and self.mode != FlightMode.HOLD:
+                self._hold_here()
+            self.mode = cmd.mode
+            return ACCEPTED
+        return UNSUPPORTED
+
+    def setpoint(self, sp: Setpoint) -> bool:
+        """Apply a setpoint; False (ignored) unless armed, airborne and GUIDED."""
+        if self.mode != FlightMode.GUIDED or self.landed or not self.armed:
+            return False
+        valid = sp.ref_valid
+        ref = sp.merged_into(self.ref)
+        for a in range(3):
+            given = np.flatnonzero(valid[:, a])
+            if given.size == 0:
+                continue
+            low = int(given[0])
+            ref[low + 1 :, a] = np.where(valid[low + 1 :, a], ref[low + 1 :, a], 0.0)
+            if low > 0 and self.lowest[a] == 0:
+                # a rate command starts from where the vehicle is, not from an old target
+                ref[0, a] = self.x[0, a]
+                if low > 1:
+                    ref[1, a] = self.x[0, VEL.start + a]
+            self.lowest[a] = low
+        self.ref = ref
+        return True
+
+    # --- one step ----------------------------------------------------------------------------
+
+    def advance(self) -> None:
+        """Integrate one Δt (on the ground: stay)."""
+        cfg = self.cfg
+        dt = cfg.dt_s
+        if not self.landed:
+            if self.armed:
+                for a in range(3):
+                    for o in range(int(self.lowest[a]) - 1, -1, -1):
+                        self.ref[o, a] += self.ref[o + 1, a] * dt
+                out = act(
+                    self.x,
+                    self.ref[None],
+                    self.x[:, POS],
+                    self.x[:, VEL],
+                    cfg.params,
+                    cfg.gains,
+                    cfg.yaw_gains,
+                    dt,
+                    0.0,
+                    [self.rng],
+                    backend=cfg.backend,
+                )
+                self.x = out.next_state
+            else:  # rotors stopped in the air: ballistic
+                x = self.x[0]
+                x[VEL.stop - 1] -= cfg.params.gravity_m_s2 * dt
+                x[POS] += x[VEL] * dt
+            self._ground_contact()
+        self.step += 1
+
+    def _ground_contact(self) -> None:
+        x = self.x[0]
+        z = x[POS.stop - 1]
+        if z <= 0.0:
+            x[POS.stop - 1] = 0.0
+            x[VEL.stop - 1] = max(0.0, x[VEL.stop - 1])
+        if z <= LANDED_HEIGHT_M and (not self.armed or self.ref[0, 2] <= LANDED_HEIGHT_M):
+            self._rest_on_ground()
+
+    # --- telemetry ---------------------------------------------------------------------------
+
+    def heartbeat(self) -> mav.MAVLink_message:
+        return codec.encode_heartbeat(VehicleStatus(self.cfg.agent_id, self.armed, self.mode))
+
+    def telemetry(self) -> list[mav.MAVLink_message]:
+        """LOCAL_POSITION_NED (+ its higher-order companion), GLOBAL_POSITION_INT, ATTITUDE."""
+        cfg, t_us = self.cfg, self.t_us
+        d = self.truth()
+        yaw = float(self.x[0, EULER][2])
+        frames = codec.encode_leader_measurement(
+            LeaderMeasurement(cfg.agent_id, t_us, (0, 1, 2, 3), d)
+        )
+        frames.append(codec.encode_global_position(cfg.origin, t_us, d[0], d[1], yaw))
+        frames.append(
+            codec.encode_attitude(Attitude(cfg.agent_id, t_us, self.x[0, EULER], self.x[0, RATES]))
+        )
+        return frames
+
+
+class StandaloneVehicle:
+    """The standalone vehicle's I/O loop: real-time steps, commands, acks, telemetry."""
+
+    def __init__(self, cfg: StandaloneConfig, time_fn=time.monotonic) -> None:
+        self.cfg = cfg
+        self.pilot = Autopilot(cfg)
+        self.link = Link(UdpEndpoint(cfg.bind_host, cfg.bind_port), cfg.agent_id, 1, cfg.key)
+        self.stations: set[Address] = {cfg.station_addr}
+        self.time_fn = time_fn
+        self.running = True
+        self.skipped_steps = 0
+
+    @property
+    def address(self) -> Address:
+        return self.link.endpoint.address
+
+    def stop(self, *_: object) -> None:
+        self.running = False
+
+    def run(self) -> int:
+        cfg, pilot = self.cfg, self.pilot
+        clock = RealTimeClock(int(round(cfg.dt_s * 1e6)), cfg.speedup, self.time_fn)
+        next_hb = next_tel = self.time_fn()
+        try:
+            while self.running:
+                k_now = clock.current_step()
+                if k_now - pilot.step > MAX_CATCH_UP_STEPS:
+                    # the machine fell far behind: jump sim time rather than spiral
+                    self.skipped_steps += k_now - pilot.step - 1
+                    pilot.step = k_now - 1
+                while pilot.step < k_now:
+                    pilot.advance()
+                now = self.time_fn()
+                if now >= next_hb:
+                    self._broadcast([pilot.heartbeat()])
+                    next_hb = now + HEARTBEAT_PERIOD_S
+                if now >= next_tel:
+                    self._broadcast(pilot.telemetry())
+                    next_tel = now + 1.0 / cfg.telemetry_hz
+                wait = min(clock.wall_until_step_s(pilot.step + 1), next_hb - now, next_tel - now)
+                if self.link.wait(max(0.0, wait)):
+                    self.handle(self.link.receive())
+        finally:
+            self.link.close()
+        return 0
+
+    def _broadcast(self, msgs: list) -> None:
+        for addr in self.stations:
+            self.link.send(msgs, addr)
+
+    def handle(self, frames) -> None:
+        """Commands (answered with COMMAND_ACK to the sender) and setpoints addressed to us."""
+        cfg, pilot = self.cfg, self.pilot
+        dec = decode_inbound(frames, pose=pilot.pose())
+        for inbound, obj in dec.items:
+            self.stations.add(inbound.addr)
+            if isinstance(obj, ArmCommand | TakeoffCommand | SetModeCommand):
+                if obj.target_id == cfg.agent_id:
+                    self._ack(inbound, pilot.command(obj), obj)
+            elif isinstance(obj, Setpoint) and obj.agent_id == cfg.agent_id:
+                pilot.setpoint(obj)
+        for inbound, err in dec.rejected:
+            self.stations.add(inbound.addr)
+            msg = inbound.msg
+            if getattr(msg, "target_system", cfg.agent_id) != cfg.agent_id:
+                continue
+            print(f"vehicle {cfg.agent_id}: refused {msg.get_type()}: {err}", file=sys.stderr)
+            if msg.get_type() == "COMMAND_LONG":
+                result = UNSUPPORTED if isinstance(err, UnsupportedError) else DENIED
+                self._ack(inbound, result, None)
+
+    def _ack(self, inbound, result: int, cmd: object) -> None:
+        ack = CommandAck(self.cfg.agent_id, inbound.sysid, inbound.msg.command, result)
+        self.link.send([codec.encode_command_ack(ack)], inbound.addr)
+        if cmd is not None:
+            verdict = "accepted" if result == ACCEPTED else f"refused (MAV_RESULT {result})"
+            print(f"vehicle {self.cfg.agent_id}: {cmd} {verdict}", file=sys.stderr, flush=True)
+
+
+def run_standalone(cfg: StandaloneConfig) -> int:
+    """Run a standalone vehicle until SIGTERM/SIGINT."""
+    v = StandaloneVehicle(cfg)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, v.stop)
+    print(f"vehicle {cfg.agent_id} standalone on {v.address[0]}:{v.address[1]}", flush=True)
+    return v.run()
