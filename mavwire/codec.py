@@ -710,15 +710,7 @@ def decode_command(msg: Message) -> VehicleCommand:
             raise DecodeError(f"COMMAND_LONG TAKEOFF: {e}") from e
     if msg.command == mav.MAV_CMD_DO_SET_MODE:
         base = int(_checked("DO_SET_MODE param1", msg.param1, 0))
-        if base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            try:
-                mode = FlightMode(int(_checked("DO_SET_MODE param2", msg.param2, 0)))
-            except ValueError as e:
-                valid = {m.name: int(m) for m in FlightMode}
-                raise DecodeError(f"DO_SET_MODE param2={msg.param2}; valid: {valid}") from e
-        else:
-            guided = base & mav.MAV_MODE_FLAG_GUIDED_ENABLED
-            mode = FlightMode.GUIDED if guided else FlightMode.HOLD
+        mode = _flight_mode(base, msg.param2, "DO_SET_MODE param2")
         try:
             return SetModeCommand(target, mode)
         except WireError as e:
@@ -728,6 +720,31 @@ def decode_command(msg: Message) -> VehicleCommand:
         f"{mav.MAV_CMD_COMPONENT_ARM_DISARM} ARM_DISARM, {mav.MAV_CMD_NAV_TAKEOFF} TAKEOFF, "
         f"{mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE"
     )
+
+
+def _flight_mode(base_mode: int, custom_mode: float, what: str) -> FlightMode:
+    """The FlightMode a mode request asks for: with CUSTOM_MODE_ENABLED in base_mode, the
+    custom mode (ArduCopter's numbers); without it, GUIDED_ENABLED selects GUIDED, else HOLD."""
+    if base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        try:
+            return FlightMode(int(_checked(what, custom_mode, 0)))
+        except ValueError as e:
+            valid = {m.name: int(m) for m in FlightMode}
+            raise DecodeError(f"{what}={custom_mode}; valid: {valid}") from e
+    return FlightMode.GUIDED if base_mode & mav.MAV_MODE_FLAG_GUIDED_ENABLED else FlightMode.HOLD
+
+
+@_decoder
+def decode_set_mode(msg: Message) -> SetModeCommand:
+    """SET_MODE (the plain message, deprecated in favour of DO_SET_MODE but still what some
+    tools send) -> SetModeCommand; the same mode rules as DO_SET_MODE. A vehicle answers it
+    with COMMAND_ACK whose command is SET_MODE's message id (11), as ArduPilot does."""
+    _type(msg, "SET_MODE")
+    mode = _flight_mode(int(msg.base_mode), msg.custom_mode, "SET_MODE custom_mode")
+    try:
+        return SetModeCommand(msg.target_system, mode)
+    except WireError as e:
+        raise DecodeError(f"SET_MODE: {e}") from e
 
 
 def encode_command_ack(ack: CommandAck) -> Message:

@@ -49,6 +49,7 @@ _SINGLE: dict[str, Callable[[Inbound], object]] = {
     "HEARTBEAT": lambda f: codec.decode_heartbeat(f.msg),
     "ATTITUDE": lambda f: codec.decode_attitude(f.msg),
     "COMMAND_LONG": lambda f: codec.decode_command(f.msg),
+    "SET_MODE": lambda f: codec.decode_set_mode(f.msg),
     "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
 }
 

@@ -135,6 +135,7 @@ def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
         codec.encode_command(ArmCommand(4, True)),
         codec.encode_command(TakeoffCommand(4, 5.0, 0.2)),
         codec.encode_command(SetModeCommand(4, FlightMode.HOLD)),
+        mav.MAVLink_set_mode_message(4, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4),
         codec.encode_command_ack(CommandAck(4, 250, 400, 0)),
         codec.encode_global_position(ORIGIN, 120_000, z(3), z(3), 0.4),
     ]
@@ -326,6 +327,7 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
         "decode_attitude": (codec.decode_attitude, ["ATTITUDE"]),
         "decode_command": (codec.decode_command, ["COMMAND_LONG"]),
         "decode_command_ack": (codec.decode_command_ack, ["COMMAND_ACK"]),
+        "decode_set_mode": (codec.decode_set_mode, ["SET_MODE"]),
         "decode_global_position": (
             lambda m: codec.decode_global_position(m, ORIGIN),
             ["GLOBAL_POSITION_INT"],

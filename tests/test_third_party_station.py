@@ -176,6 +176,28 @@ def test_a_common_xml_station_flies_a_standalone_vehicle(unsigned) -> None:
     assert proc.poll() is None
 
 
+def test_the_plain_set_mode_message_switches_modes_and_is_acked_like_ardupilot(unsigned) -> None:
+    st, _ = unsigned
+    st.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_HOLD), 30.0, "HOLD HEARTBEAT")
+    set_mode_id = common.MAVLINK_MSG_ID_SET_MODE
+
+    def set_mode(custom: int, expect: int) -> None:
+        st.send(common.MAVLink_set_mode_message(SYSID, common.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                custom))  # fmt: skip
+        ack = st.until(
+            lambda m: m.get_type() == "COMMAND_ACK" and m.command == set_mode_id, 5.0, "ack"
+        )
+        assert ack.result == expect
+
+    set_mode(CUSTOM_GUIDED, common.MAV_RESULT_ACCEPTED)
+    st.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_GUIDED), 5.0, "GUIDED HEARTBEAT")
+    set_mode(99, common.MAV_RESULT_DENIED)  # no such mode: refused, the mode stays
+    st.poll(1.2)
+    assert st.last["HEARTBEAT"].custom_mode == CUSTOM_GUIDED
+    set_mode(CUSTOM_HOLD, common.MAV_RESULT_ACCEPTED)
+    st.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_HOLD), 5.0, "HOLD HEARTBEAT again")
+
+
 def test_signed_vehicle_obeys_only_signed_commands() -> None:
     key = SigningKey.generate()
     port = free_udp_ports(1)[0]

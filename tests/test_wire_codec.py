@@ -195,6 +195,22 @@ def test_set_mode_from_a_station_without_custom_modes() -> None:
     assert codec.decode_command(msg) == SetModeCommand(2, FlightMode.GUIDED)
 
 
+def test_the_plain_set_mode_message_follows_the_do_set_mode_rules() -> None:
+    custom = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for base, mode, want in (
+        (custom, int(FlightMode.GUIDED), FlightMode.GUIDED),
+        (custom, int(FlightMode.HOLD), FlightMode.HOLD),
+        (mav.MAV_MODE_GUIDED_ARMED, 0, FlightMode.GUIDED),
+        (mav.MAV_MODE_FLAG_SAFETY_ARMED, 0, FlightMode.HOLD),
+    ):
+        msg = mav.MAVLink_set_mode_message(3, base, mode)
+        assert codec.decode_set_mode(msg) == SetModeCommand(3, want)
+    with pytest.raises(DecodeError, match="SET_MODE custom_mode=99"):
+        codec.decode_set_mode(mav.MAVLink_set_mode_message(3, custom, 99))
+    with pytest.raises(DecodeError, match="SET_MODE"):
+        codec.decode_set_mode(mav.MAVLink_set_mode_message(0, custom, int(FlightMode.GUIDED)))
+
+
 def test_command_ack_round_trip(endpoints) -> None:
     ack = CommandAck(5, FC_ID, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_ACCEPTED)
     (msg,) = wire(endpoints, [codec.encode_command_ack(ack)], sender_id=5)

@@ -340,12 +340,15 @@ class StandaloneVehicle:
             if getattr(msg, "target_system", cfg.agent_id) != cfg.agent_id:
                 continue
             print(f"vehicle {cfg.agent_id}: refused {msg.get_type()}: {err}", file=sys.stderr)
-            if msg.get_type() == "COMMAND_LONG":
+            if msg.get_type() in ("COMMAND_LONG", "SET_MODE"):
                 result = UNSUPPORTED if isinstance(err, UnsupportedError) else DENIED
                 self._ack(inbound, result, None)
 
     def _ack(self, inbound, result: int, cmd: object) -> None:
-        ack = CommandAck(self.cfg.agent_id, inbound.sysid, inbound.msg.command, result)
+        msg = inbound.msg
+        # SET_MODE has no command field: ArduPilot acks it with the message's id instead
+        command = msg.command if msg.get_type() == "COMMAND_LONG" else msg.get_msgId()
+        ack = CommandAck(self.cfg.agent_id, inbound.sysid, command, result)
         self.link.send([codec.encode_command_ack(ack)], inbound.addr)
         if cmd is not None:
             verdict = "accepted" if result == ACCEPTED else f"refused (MAV_RESULT {result})"
