@@ -100,6 +100,20 @@ def format_plan(sc: Scenario, plan: MissionPlan) -> str:
     return "\n".join(lines)
 
 
+def format_clock(summary: dict) -> str | None:
+    """A line for a real-time SITL run that did not keep its clock (`summary["clock"]`), else
+    None: its safety figures then reflect an overloaded machine as much as the method."""
+    clock = summary.get("clock") or {}
+    if clock.get("kept") is not False:
+        return None
+    return (
+        f"real time: asked ×{clock['speedup']:g}, made ×{clock['achieved_speedup']:.2f}: the "
+        "fusion center could not keep the clock, so the vehicles flew on late setpoints "
+        f"({summary.get('sends_skipped', 0)} steps' setpoints not sent); lower --speedup, or "
+        "fly --clock lockstep"
+    )
+
+
 def format_run(sc: Scenario, run: RunResult) -> str:
     return format_run_dict(sc, run.to_dict())
 
@@ -234,6 +248,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
                           "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
+        if (warning := format_clock(out.summary)) is not None:
+            print(warning)
         print(format_lost(run.get("lost", [])))
         faults = out.summary.get("link_faults") or {}
         if faults.get("downlink") or any((faults.get("uplinks") or {}).values()):

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 from engine_scenarios import edited_default
 
+from gcs.cli_mission import format_clock
 from gcs.planning.plan import plan_for_time, plan_path
 from gcs.scenario import parse_scenario
 from gcs.sitl.fusion_process import FusionCenterProcess, SitlConfigError
 from gcs.sitl.launcher import launch_sitl
-from gcs.sitl.realtime import StepInbox, fill_gaps
+from gcs.sitl.realtime import StepInbox, clock_report, fill_gaps
 from mavwire import codec
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement
 from mavwire.endpoint import UdpEndpoint
@@ -58,12 +59,15 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
     capacity = lock.summary["run"]["speed_vs_real_time"]  # what the machine holds right now
     speedup = float(min(SPEEDUP, max(MIN_SPEEDUP, capacity / HEADROOM)))
     rt = launch_sitl(sc, T_S, key=None, timeout_s=180, clock="realtime", speedup=speedup)
-    assert rt.summary["clock"] == {"mode": "realtime", "speedup": speedup}
+    clock = rt.summary["clock"]
+    assert (clock["mode"], clock["speedup"]) == ("realtime", speedup)
     run = rt.summary["run"]
     assert run["steps_run"] == lock.summary["run"]["steps_run"]
     # the loop kept its clock (a stall, e.g. a kernel compiled inside step 0, makes it lag)
     why = f"speed-up {speedup:g} (lockstep flew at {capacity:.2f}x)"
     assert run["speed_vs_real_time"] >= 0.9 * speedup, (run["speed_vs_real_time"], why)
+    assert clock["kept"] and clock["achieved_speedup"] == pytest.approx(run["speed_vs_real_time"])
+    assert format_clock(rt.summary) is None  # no warning printed
     e_rt = np.array(run["safety"]["max_tracking_error_m"])
     e_ls = np.array(lock.summary["run"]["safety"]["max_tracking_error_m"])
     assert np.all(e_rt < 3.0 * e_ls + 0.05), (e_rt, e_ls, why)
@@ -200,3 +204,13 @@ def test_watchdog_timeouts_scale_with_the_clock(small) -> None:
     assert rt.hold_after_s == 2.0 and rt.hold_after_wall_s == pytest.approx(0.4)
     ls = VehicleConfig(**base, setpoint_timeout_s=30.0)
     assert ls.hold_after_wall_s == 30.0  # lockstep: sim time stands still, the timeout is wall
+
+
+def test_a_run_that_lost_its_clock_says_so() -> None:
+    kept = clock_report(5.0, 8.0, 1.65)
+    assert kept["kept"] and kept["achieved_speedup"] == pytest.approx(8.0 / 1.65)
+    behind = {"clock": {"mode": "realtime"} | clock_report(5.0, 8.0, 5.0), "sends_skipped": 37}
+    assert not behind["clock"]["kept"]
+    line = format_clock(behind)
+    assert "asked ×5, made ×1.60" in line and "37 steps" in line and "--speedup" in line
+    assert format_clock({"clock": {"mode": "lockstep", "speedup": 1.0}}) is None

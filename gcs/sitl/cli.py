@@ -283,12 +283,13 @@ def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
-    from gcs.cli_mission import format_run
+    from gcs.cli_mission import format_clock, format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.safety import exit_status
     from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
+    from gcs.sitl.realtime import clock_report
 
     sc = load_scenario(args.scenario)
     key = signing_key(args)  # before planning: a bad key file fails at once
@@ -347,7 +348,12 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     summary = {
         "run": run_dict(run),
         "link_faults": run.link_faults,
-        "clock": {"mode": run.clock, "speedup": args.speedup},
+        "clock": {"mode": run.clock, "speedup": args.speedup}
+        | (
+            clock_report(args.speedup, run.result.sim_time_s, run.result.wall_time_s)
+            if run.clock == "realtime"
+            else {}
+        ),
         "links": run.link_report,
         "sends_skipped": run.sends_skipped,
         "step_latency_ms": run.step_latency_ms(),
@@ -367,6 +373,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             json.dump(summary, fh)
     if not args.quiet:
         print(format_run(sc, run.result))
+        if (warning := format_clock(summary)) is not None:
+            print(warning)
     return exit_status(run.result.feasible, len(run.lost))
 
 

@@ -37,6 +37,19 @@ MAX_EARLY_STEPS = 1000  # a frame stamped further ahead than this is not kept
 # Behind the clock, setpoints still go out every this many steps: vehicles carry them forward
 # by their derivatives, and never go a watchdog period without one.
 SEND_EVERY_BEHIND = 10
+# A run that made less than this fraction of its speed-up did not keep its clock: its vehicles
+# flew on late setpoints and estimates, so its safety figures say more about the machine
+CLOCK_KEPT_FRACTION = 0.9
+
+
+def clock_report(speedup: float, sim_s: float, wall_s: float) -> dict:
+    """What a real-time run made of its clock: asked speed-up, achieved, whether it was kept."""
+    achieved = sim_s / wall_s if wall_s > 0 else 0.0
+    return {
+        "speedup": speedup,
+        "achieved_speedup": achieved,
+        "kept": achieved >= CLOCK_KEPT_FRACTION * speedup,
+    }
 
 
 class StepInbox:
