@@ -188,6 +188,19 @@ def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
     assert "vehicle 8" in stderr and "died early" in stderr
 
 
+def test_a_real_time_run_that_diverges_ends_as_diverged_not_as_a_crash():
+    # real time has no lockstep to stop the swarm at the step that diverged: vehicles and the
+    # fusion center each meet values beyond the wire's range (own truth, a neighbour's
+    # carried-forward truth, an estimate) and must report them, not exit with a codec error
+    sc = short_scenario(extra={"disturbance_accel_sigma_m_s2": "1e3"})
+    out = launch_sitl(sc, 3.0, key=None, timeout_s=200, clock="realtime", speedup=1.0)
+    run = out.summary["run"]
+    assert run["safety"]["violation_counts"].get("diverged", 0) >= 1, run["safety"]
+    assert 0 < run["steps_run"] < run["n_steps"] and not run["feasible"]
+    reported = [v["diverged_at_step"] for v in out.summary["links"].values()]
+    assert min(s for s in reported if s is not None) == run["steps_run"]
+
+
 def test_a_diverging_vehicle_is_reported_as_diverged_like_the_engine():
     sc = short_scenario(extra={"disturbance_accel_sigma_m_s2": "1e3"})
     t_s = 3.0

@@ -50,6 +50,7 @@ from mavwire.domain import (
     VehicleStatus,
 )
 from mavwire.endpoint import Address, UdpEndpoint
+from mavwire.errors import WireError
 from mavwire.faults import FaultSpec, faulty, wait_readable
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
@@ -201,8 +202,8 @@ class VehicleState:
 class Diverged(VehicleError):
     """The vehicle's state is beyond what the wire can carry: its closed loop diverged."""
 
-    def __init__(self, step: int, truth: np.ndarray) -> None:
-        super().__init__(f"diverged at step {step}: output derivatives {truth.tolist()}")
+    def __init__(self, step: int, values: np.ndarray, what: str = "output derivatives") -> None:
+        super().__init__(f"diverged at step {step}: {what} {values.tolist()}")
         self.step = step
 
 
@@ -494,6 +495,7 @@ class VehicleProcess:
         """Evaluation frames of the current step: MQS_TRUTH, and the ω² that produced it."""
         st = self.st
         truth = self._outputs(st.x, self.cfg.params)[0]
+        self._check_truth(truth, st.step)  # beyond the wire's range: report it, do not crash
         frames = [codec.encode_truth(Truth(self.cfg.agent_id, st.step * self.dt_us, truth))]
         if st.rotor_speed_sq is not None:
             frames.append(
@@ -538,12 +540,15 @@ class VehicleProcess:
                 ]
             )
             z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
-            for r, j in enumerate(cfg.in_neighbour_ids):
-                frames.append(
-                    codec.encode_relative_measurement(
-                        RelativeMeasurement(cfg.agent_id, j, t_us, cfg.orders, z[:, r, :])
+            try:
+                for r, j in enumerate(cfg.in_neighbour_ids):
+                    frames.append(
+                        codec.encode_relative_measurement(
+                            RelativeMeasurement(cfg.agent_id, j, t_us, cfg.orders, z[:, r, :])
+                        )
                     )
-                )
+            except WireError as exc:  # a neighbour's carried-forward truth left the wire's range
+                raise Diverged(st.step, z, "relative measurement beyond the wire's range") from exc
             st.last_sent_t_us = t_us
         else:
             st.unsensed_steps += 1

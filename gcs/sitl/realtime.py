@@ -20,6 +20,7 @@ caught up; the steps not sent are counted as `sends_skipped`.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -27,6 +28,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mavwire.clock import RealTimeClock
+from mavwire.codec import ABSURD_LIMIT
+from mavwire.errors import EncodeError
 from mavwire.inbox import decode_inbound
 
 if TYPE_CHECKING:
@@ -138,6 +141,11 @@ def run_realtime(
                 break
             if fc.link.wait(left):
                 inbox.route(fc.link.receive(), k)
+        if fc.any_diverged:
+            # a vehicle reported that its state left the wire's range (at its own step): the
+            # run ends there, as lockstep ends it
+            fc.steps_run = min(k, *fc.diverged.values())
+            break
         out = fc.fusion.step(k, y, mask)
         inbox.done(k)
         est[k] = out.estimate
@@ -154,7 +162,23 @@ def run_realtime(
                 ls.lost_at_step = None  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
-            fc.send_step(k, out, tick=False, clock_step=k)
+            try:
+                fc.send_step(k, out, tick=False, clock_step=k)
+            except EncodeError:
+                # what the vehicles should fly left the wire's range: the closed loop diverged
+                # (a run far behind its clock flies on late setpoints). End it as lockstep ends
+                # a reported divergence: a `diverged` violation at this step, not a crash.
+                agent = _beyond_the_wire(out)
+                fc.links[agent].diverged_at_step = k
+                fc.any_diverged = True
+                fc.steps_run = k
+                print(
+                    f"fusion center: the setpoint or estimate of vehicle {agent} left the "
+                    f"wire's range at step {k}: the closed loop diverged; stopping",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                break
             last_sent = k
         else:
             fc.sends_skipped += 1
@@ -164,6 +188,16 @@ def run_realtime(
         if progress is not None and (k % 500 == 0 or k == n_steps - 1):
             progress(k + 1, n_steps)
     return est, sps, time.perf_counter() - wall0
+
+
+def _beyond_the_wire(out) -> int:
+    """The lowest agent id whose setpoint (orders 0..3) or own estimate exceeds the codec's
+    limits or is not finite (1 if none does: the codec refused something else)."""
+    lim = np.asarray(ABSURD_LIMIT[:4])[None, :, None]
+    ok = (np.abs(out.ref[:, :4]) <= lim).all(axis=(1, 2))
+    ok &= (np.abs(out.fb_pos_m) <= ABSURD_LIMIT[0]).all(axis=1)
+    ok &= (np.abs(out.fb_vel_m_s) <= ABSURD_LIMIT[1]).all(axis=1)
+    return int(np.argmin(ok)) + 1 if not ok.all() else 1
 
 
 def fill_gaps(a: np.ndarray) -> tuple[np.ndarray, int]:
