@@ -128,22 +128,27 @@ def _log_grew(folder, min_bytes: int):
     return lambda: any(p.stat().st_size >= min_bytes for p in folder.glob("*.mcap"))
 
 
+def _run_killing_vehicle_8(cmd: list[str], flying, timeout_s: float):
+    """Run `cmd` (an 8-vehicle `mqs run`), SIGKILL its vehicle 8 once `flying()`; (process,
+    stdout, stderr). The run is killed if it outlives `timeout_s`."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killer = threading.Thread(target=_kill_last_child_when, args=(proc.pid, 8, flying), daemon=True)
+    killer.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    return proc, stdout, stderr
+
+
 def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
     scen = tmp_path / "short.toml"
     scen.write_text(edited_default())
     cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
            "--json", "--no-signing", "--out", str(tmp_path)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    killer = threading.Thread(
-        target=_kill_last_child_when, args=(proc.pid, 8, _log_grew(tmp_path, 300_000)), daemon=True
-    )
-    killer.start()
-    try:
-        stdout, stderr = proc.communicate(timeout=280)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
+    proc, stdout, stderr = _run_killing_vehicle_8(cmd, _log_grew(tmp_path, 300_000), 280)
     assert proc.returncode == 3, (stderr[-2000:], stdout[-3000:])
     out = json.loads(stdout)
     run = out["run"]
@@ -173,17 +178,7 @@ def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
     scen.write_text(edited_default())
     cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "60",
            "--no-signing", "--no-log", "--stop-on-loss"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    killer = threading.Thread(
-        target=_kill_last_child_when, args=(proc.pid, 8, lambda: True), daemon=True
-    )
-    killer.start()
-    try:
-        _, stderr = proc.communicate(timeout=200)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
+    proc, _, stderr = _run_killing_vehicle_8(cmd, lambda: True, 200)
     assert proc.returncode == 4, stderr[-2000:]
     assert "vehicle 8" in stderr and "died early" in stderr
 
