@@ -233,53 +233,54 @@ class LogReader:
             for _schema, channel, msg in self._iter(sorted(wanted), False):
                 yield channel.topic, msg.log_time, msg.publish_time, msg.data
             return
-        unpack_head = _RECORD_HEAD.unpack_from
         unpack_msg = _MESSAGE_HEAD.unpack_from
         for ci in chunks:
             if ci.message_index_offsets and not any(c in ci.message_index_offsets for c in chans):
                 continue
             records = self._chunk_records(ci)
-            at = self._indexed_offsets(ci, chans)
-            if at is not None:  # the chunk's message indexes: read only the wanted records
-                end = len(records)
-                for pos in at:
-                    body = pos + _RECORD_HEAD.size
-                    op, length = unpack_head(records, pos) if body <= end else (0, end)
-                    if op != 0x05 or length < _MESSAGE_HEAD.size or body + length > end:
-                        raise LogError(
-                            f"log {self.path} is corrupt: a message index of the chunk at "
-                            f"byte {ci.chunk_start_offset} points at no message (byte {pos})"
-                        )
-                    cid, _seq, log_time, pub_time = unpack_msg(records, body)
-                    topic = chans.get(cid)
-                    if topic is not None:
-                        yield (
-                            topic,
-                            log_time,
-                            pub_time,
-                            records[body + _MESSAGE_HEAD.size : body + length],
-                        )
-                continue
-            pos, end = 0, len(records)
-            while pos < end:
+            for body, length in self._message_records(ci, records, chans):
+                cid, _seq, log_time, pub_time = unpack_msg(records, body)
+                topic = chans.get(cid)
+                if topic is not None:
+                    yield (
+                        topic,
+                        log_time,
+                        pub_time,
+                        records[body + _MESSAGE_HEAD.size : body + length],
+                    )
+
+    def _message_records(
+        self, ci: Any, records: bytes, chans: dict[int, str]
+    ) -> Iterator[tuple[int, int]]:
+        """(body offset, body length) of the chunk's Message records: through its message
+        indexes when it has them (only the wanted channels' records), else by scanning every
+        record. A record that does not fit the chunk is a LogError."""
+        unpack_head = _RECORD_HEAD.unpack_from
+        end = len(records)
+        at = self._indexed_offsets(ci, chans)
+        if at is not None:
+            for pos in at:
                 body = pos + _RECORD_HEAD.size
                 op, length = unpack_head(records, pos) if body <= end else (0, end)
-                if body + length > end or (op == 0x05 and length < _MESSAGE_HEAD.size):
+                if op != 0x05 or length < _MESSAGE_HEAD.size or body + length > end:
                     raise LogError(
-                        f"log {self.path} is corrupt: a record at byte {pos} of the chunk at "
-                        f"byte {ci.chunk_start_offset} runs past the chunk's end"
+                        f"log {self.path} is corrupt: a message index of the chunk at "
+                        f"byte {ci.chunk_start_offset} points at no message (byte {pos})"
                     )
-                if op == 0x05:  # Message
-                    cid, _seq, log_time, pub_time = unpack_msg(records, body)
-                    topic = chans.get(cid)
-                    if topic is not None:
-                        yield (
-                            topic,
-                            log_time,
-                            pub_time,
-                            records[body + _MESSAGE_HEAD.size : body + length],
-                        )
-                pos = body + length
+                yield body, length
+            return
+        pos = 0
+        while pos < end:
+            body = pos + _RECORD_HEAD.size
+            op, length = unpack_head(records, pos) if body <= end else (0, end)
+            if body + length > end or (op == 0x05 and length < _MESSAGE_HEAD.size):
+                raise LogError(
+                    f"log {self.path} is corrupt: a record at byte {pos} of the chunk at "
+                    f"byte {ci.chunk_start_offset} runs past the chunk's end"
+                )
+            if op == 0x05:  # Message
+                yield body, length
+            pos = body + length
 
     def _indexed_offsets(self, ci: Any, chans: dict[int, str]) -> list[int] | None:
         """Offsets in the chunk's records of the wanted channels' messages, in file order,
