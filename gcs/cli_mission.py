@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from typing import TYPE_CHECKING, TextIO
 
+from gcs import json_out
 from gcs.errors import MqsError
 
 if TYPE_CHECKING:  # the engine, planner and numba load only when a mission command runs
@@ -144,9 +144,13 @@ def format_run_dict(sc: Scenario, run: dict) -> str:
         verdict = "safe: yes"
     elif v is not None:
         who = f"agent {v['agent_id']}" if v["agent_id"] else "swarm"
+        # a divergence has no value against a limit, only its detail
+        value = "" if v["condition"] == "diverged" else (
+            f"(value {v['value']:.6g}, limit {v['limit']:.6g}) "
+        )  # fmt: skip
         verdict = (
             f"safe: NO — first violation: {v['condition']} by {who} at t = {v['t_s']:.2f} s "
-            f"(value {v['value']:.6g}, limit {v['limit']:.6g}) {v['detail']}"
+            f"{value}{v['detail']}"
         )
     else:
         verdict = "safe: run incomplete"
@@ -171,7 +175,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if args.json:
-        print(json.dumps(plan.to_dict(), indent=2))
+        print(json_out.dumps(plan.to_dict()))
     else:
         print(format_plan(sc, plan))
     return 0 if plan.total_time_s is not None else 1
@@ -243,9 +247,9 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
     if args.json:
-        print(json.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
-                          "link_faults": out.summary.get("link_faults"),
-                          "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
+        print(json_out.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
+                              "link_faults": out.summary.get("link_faults"),
+                              "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
         if (warning := format_clock(out.summary)) is not None:
@@ -338,7 +342,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         print()
     if plan.total_time_s is None:
         if args.json:
-            print(json.dumps(MissionResult(plan, None).to_dict(), indent=2))
+            print(json_out.dumps(MissionResult(plan, None).to_dict()))
         else:
             print("no run: no feasible total time was found")
         return 1
@@ -377,7 +381,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     if args.json:
         out = MissionResult(plan, run).to_dict()
         out["log"] = None if log_path is None else str(log_path)
-        print(json.dumps(out, indent=2))
+        print(json_out.dumps(out))
     else:
         print(format_run(sc, run))
         if log_path is not None:

@@ -20,23 +20,25 @@ from numba import njit
 from estimator.errors import FilterError
 from estimator.filters import stacked_posterior
 from estimator.network import N_ORDERS
-from gcs.fusion import FusionCenter, _setpoints
+from gcs.fusion import WIRE_LIMITS, FusionCenter, _setpoints, first_beyond_wire
 from vehicle_sim.numba_swarm import SwarmKernels, _act, _observe
 from vehicle_sim.state import EULER
 
 #: `_fly` outcomes
-_DONE, _GONE, _NON_FINITE = 0, 1, 2
+_DONE, _GONE, _NON_FINITE, _ESCAPED = 0, 1, 2, 3
 
 
 @njit(cache=True)
 def _fly(
     k0, k1, x, xt, lead_all, stacked, alpha, observe_args, act_args, sig, sig_d, dt, e0,
-    pos_true, pos_est, euler, w2, singular,
+    limits, pos_true, pos_est, euler, w2, singular,
 ):  # pragma: no cover - compiled  # fmt: skip
     """Steps k0 … k1−1 (k0 ≥ 1). Returns (status, step reached, state, posterior, and the last
-    step's previous posterior, input and measurements). On _GONE the step reached was not
-    flown and no generator was advanced for it; on _NON_FINITE its posterior was not kept.
-    observe_args, act_args: `SwarmKernels`'s."""
+    step's previous posterior, input and measurements, and the agent beyond the wire).
+    On _GONE the step reached was not flown and no generator was advanced for it; on
+    _NON_FINITE its posterior was not kept; on _ESCAPED (a setpoint or own estimate beyond the
+    wire's `limits`, as `first_beyond_wire` says for the per-step path) it was not flown either
+    and the run ends there. observe_args, act_args: `SwarmKernels`'s."""
     n = x.shape[0]
     n_orders = observe_args[6].size
     m0 = observe_args[4].size
@@ -46,7 +48,7 @@ def _fly(
     for k in range(k0, k1):
         truth, meas, dist, gone, any_gone = _observe(x, *observe_args, sig, sig_d)
         if any_gone:
-            return _GONE, k, x, xt, xt_prev, ut, yt
+            return _GONE, k, x, xt, xt_prev, ut, yt, -1
         # the filter's layouts: u (3, order·3 + leader), y (3, order·m0 + row)
         lead_prev = lead_all[k - 1]
         u_k = np.empty((3, N_ORDERS * 3))
@@ -61,9 +63,12 @@ def _fly(
                     y_k[a, o * m0 + r] = meas[o, r, a]
         post = stacked_posterior(xt, u_k, y_k, stacked)
         if not np.isfinite(post).all():
-            return _NON_FINITE, k, x, xt, xt_prev, ut, yt
+            return _NON_FINITE, k, x, xt, xt_prev, ut, yt, -1
         est = post.reshape((3, N_ORDERS, n))
         ref, own = _setpoints(est, lead_all[k], alpha)
+        escaped = first_beyond_wire(ref, own[0], own[1], limits)
+        if escaped >= 0:
+            return _ESCAPED, k, x, xt, xt_prev, ut, yt, escaped
         x_next, w2_k, sing_k = _act(x, ref, own[0], own[1], *act_args, dist, dt)
         for i in range(n):
             for a in range(3):
@@ -76,7 +81,7 @@ def _fly(
         xt_prev, ut, yt = xt, u_k, y_k
         xt = post
         x = x_next
-    return _DONE, k1, x, xt, xt_prev, ut, yt
+    return _DONE, k1, x, xt, xt_prev, ut, yt, -1
 
 
 class CompiledLoop:
@@ -101,22 +106,24 @@ class CompiledLoop:
         self.sigma, self.sigma_d = float(sigma), float(sigma_d)
         self._out = (pos_true_m, pos_est_m, euler_rad, w2, singular)
 
-    def fly(self, k0: int, k1: int, x: np.ndarray) -> tuple[int, np.ndarray]:
+    def fly(self, k0: int, k1: int, x: np.ndarray) -> tuple[int, np.ndarray, int | None]:
         """Fly steps k0 … k1−1 if the filter's gain is fixed for all rows; returns the first step
-        not flown (k0 when none was) and the state there. The per-step path then carries on
-        from that step exactly as if it had flown the ones before."""
+        not flown (k0 when none was), the state there, and the 0-based agent whose setpoint or
+        estimate of that step the wire could not carry (None if none: the per-step path then
+        carries on from that step exactly as if it had flown the ones before; else the closed
+        loop diverged there and the run ends)."""
         fusion = self.fusion
         state = fusion.filter.fixed_gain_state()
         if state is None or k0 < 1 or k1 <= k0:
-            return k0, x
+            return k0, x, None
         kn = self.kernels
-        status, k, x, xt, xt_prev, ut, yt = _fly(
+        status, k, x, xt, xt_prev, ut, yt, escaped = _fly(
             k0, k1, x, state[1], fusion.lead_all, state[0], fusion.alpha, kn.observe_args,
-            kn.act_args, self.sigma, self.sigma_d, kn.dt_s, EULER.start, *self._out,
+            kn.act_args, self.sigma, self.sigma_d, kn.dt_s, EULER.start, WIRE_LIMITS, *self._out,
         )  # fmt: skip
         if k > k0:
             fusion.filter.commit_fixed_steps(k - k0, xt_prev, ut, yt, xt)
             fusion.advance_to(k)
         if status == _NON_FINITE:
             raise FilterError("the estimate became non-finite (covariance or state overflow)")
-        return k, x
+        return k, x, (int(escaped) if status == _ESCAPED else None)

@@ -19,7 +19,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.compiled_loop import CompiledLoop
-from gcs.fusion import FusionCenter, FusionOutput
+from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
     SafetyMonitor,
@@ -306,9 +306,12 @@ def run_mission(
     while k < n_steps:
         block_end = min(block0 + block_steps, n_steps)
         if loop is not None:
-            k, x = loop.fly(k, block_end, x)
+            k, x, escaped = loop.fly(k, block_end, x)
             steps_run = k
-        if k < block_end:
+            if escaped is not None:  # as the per-step check below
+                monitor.flag_divergence(k * dt_s, escaped)
+                stop = True
+        if k < block_end and not stop:
             truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
             # a state the wire could not carry (non-finite, or beyond the codec's limits) means
             # the closed loop diverged: the SITL would refuse to send it, so the run ends here
@@ -323,20 +326,25 @@ def run_mission(
                 if delivery is not None:
                     mask = delivery(k, fusion.all_rows.copy() if mask is None else mask.copy())
                 out = fusion.step(k, y, mask)
-                x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
-                series.pos_true_m[k] = x[:, :3]
-                series.pos_est_m[k] = out.estimate[:, 0, :].T
-                series.euler_rad[k] = x[:, EULER]
-                if observers:
-                    data = StepData(
-                        k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
-                        np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
-                    )  # fmt: skip
-                    for ob in observers:
-                        ob.on_step(data)
-                x = x_next
-                k += 1
-                steps_run = k
+                escaped = escaped_agent(out)
+                if escaped is not None:  # a setpoint or estimate the wire could not carry
+                    monitor.flag_divergence(k * dt_s, escaped)
+                    stop = True
+                else:
+                    x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
+                    series.pos_true_m[k] = x[:, :3]
+                    series.pos_est_m[k] = out.estimate[:, 0, :].T
+                    series.euler_rad[k] = x[:, EULER]
+                    if observers:
+                        data = StepData(
+                            k, k * dt_s, _by_agent(fusion, meas), out, truth, x,
+                            np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
+                        )  # fmt: skip
+                        for ob in observers:
+                            ob.on_step(data)
+                    x = x_next
+                    k += 1
+                    steps_run = k
         if stop or k == block_end:
             hit = monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
             block0 = steps_run

@@ -21,6 +21,10 @@ from estimator.kalman import make_filter
 from estimator.network import NetworkModel, build_network
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario
+from mavwire.codec import ABSURD_LIMIT
+
+# What the wire carries per derivative order (m … m/s⁴): the codec's limits, as one array
+WIRE_LIMITS = np.asarray(ABSURD_LIMIT, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,33 @@ def _setpoints(x, lead, alpha):  # pragma: no cover - compiled
     return ref, own
 
 
+@njit(cache=True)
+def first_beyond_wire(ref, pos_m, vel_m_s, limits):  # pragma: no cover - compiled
+    """The lowest vehicle index whose setpoint ref (N, 5, 3) or own estimated position and
+    velocity (N, 3 each) is non-finite or beyond the wire's limits (per order, `WIRE_LIMITS`);
+    −1 if none is. Such a step cannot be sent: the closed loop diverged, and both engines end
+    the run there (the truth's own check comes first, in the vehicles' `observe`)."""
+    for i in range(ref.shape[0]):
+        for a in range(3):
+            for o in range(ref.shape[1]):
+                if not abs(ref[i, o, a]) <= limits[o]:  # NaN fails too
+                    return i
+            if not (abs(pos_m[i, a]) <= limits[0] and abs(vel_m_s[i, a]) <= limits[1]):
+                return i
+    return -1
+
+
+def escaped_agent(out: FusionOutput, agents: np.ndarray | None = None) -> int | None:
+    """The lowest 0-based agent (among `agents`, default all) whose setpoint or own estimate
+    of this step the wire cannot carry (`first_beyond_wire`), or None."""
+    if agents is None:
+        i = first_beyond_wire(out.ref, out.fb_pos_m, out.fb_vel_m_s, WIRE_LIMITS)
+        return None if i < 0 else int(i)
+    a = np.asarray(agents, dtype=np.int64)
+    i = first_beyond_wire(out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], WIRE_LIMITS)
+    return None if i < 0 else int(a[i])
+
+
 class FusionCenter:
     """Runs the network Kalman filter and produces setpoints; one instance per run."""
 
@@ -108,7 +139,8 @@ class FusionCenter:
         self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
         # load the compiled pass now: inside step 0 its first call (0.66 s here) would stall a
         # real-time run while the vehicles fly on
-        _setpoints(x0, self.lead_all[0], self.alpha)
+        ref0, own0 = _setpoints(x0, self.lead_all[0], self.alpha)
+        first_beyond_wire(ref0, own0[0], own0[1], WIRE_LIMITS)
         self._lead_prev: np.ndarray | None = None
 
     def empty_measurements(self) -> tuple[np.ndarray, np.ndarray]:

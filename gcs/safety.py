@@ -328,12 +328,15 @@ class SafetyMonitor:
         )
 
     def flag_divergence(self, t_s: float, agent: int) -> None:
-        """The truth of `agent` (0-based) became non-finite: the closed loop diverged."""
+        """The closed loop diverged at t_s: the true state of `agent` (0-based), or the setpoint
+        or estimate the fusion center would send it, is non-finite or beyond the wire's range."""
         self.counts[DIVERGED] += 1
         if self.first is None:
             self.first = Violation(
-                DIVERGED, agent + 1, t_s, float("nan"), 0.0, "state became non-finite"
-            )
+                DIVERGED, agent + 1, t_s, float("nan"), 0.0,
+                "(its state, estimate or setpoint left the wire's range: the closed loop "
+                "diverged)",
+            )  # fmt: skip
 
     def summary(self) -> dict:
         return {

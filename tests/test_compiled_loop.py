@@ -33,9 +33,9 @@ def flown(monkeypatch):
     fly = compiled_loop.CompiledLoop.fly
 
     def counting(self, k0, k1, x):
-        k, x = fly(self, k0, k1, x)
+        k, x, escaped = fly(self, k0, k1, x)
         steps.append(k - k0)
-        return k, x
+        return k, x, escaped
 
     monkeypatch.setattr(compiled_loop.CompiledLoop, "fly", counting)
     return steps

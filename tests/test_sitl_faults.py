@@ -193,12 +193,26 @@ def test_a_real_time_run_that_diverges_ends_as_diverged_not_as_a_crash():
     assert run["safety"]["violation_counts"].get("diverged", 0) >= 1, run["safety"]
     assert 0 < run["steps_run"] < run["n_steps"] and not run["feasible"]
     reported = [v["diverged_at_step"] for v in out.summary["links"].values()]
-    assert min(s for s in reported if s is not None) == run["steps_run"]
+    first = min(s for s in reported if s is not None)
+    # the run ends where the fusion center was: at the reported step, or before it when the
+    # fusion center lagged the free-running vehicles (a loaded machine)
+    assert first >= run["steps_run"]
+    assert run["first_violation"]["t_s"] == pytest.approx(first * sc.dt_s)
 
 
-def test_a_diverging_vehicle_is_reported_as_diverged_like_the_engine():
-    sc = short_scenario(extra={"disturbance_accel_sigma_m_s2": "1e3"})
-    t_s = 3.0
+@pytest.mark.parametrize(
+    "extra, t_s",
+    [
+        # the disturbance throws a vehicle's true state beyond the wire: the vehicle reports it
+        ({"disturbance_accel_sigma_m_s2": "1e3"}, 3.0),
+        # far too short a mission: the fusion center's own setpoint or estimate of a vehicle
+        # leaves the wire's range first, while every truth is still tens of metres out
+        ({}, 1.0),
+    ],
+    ids=["truth", "estimate"],
+)
+def test_a_diverging_run_ends_as_diverged_like_the_engine(extra, t_s):
+    sc = short_scenario(extra=extra)
     run, _ = _engine(sc, t_s)
     assert run.first_violation is not None and run.first_violation.condition == "diverged"
     out = launch_sitl(sc, t_s, key=SigningKey.generate(), timeout_s=200)

@@ -8,9 +8,9 @@ one line with exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
+from gcs import json_out
 from gcs.logbook.recover import recover
 
 
@@ -39,7 +39,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     speed = 1.0 if args.realtime and args.speed is None else args.speed
     rep = replay(args.log, filter_settings=args.estimator or None, out_path=args.out, speed=speed)
     if args.json:
-        print(json.dumps(rep.to_dict(), indent=2))
+        print(json_out.dumps(rep.to_dict()))
     else:
         what = "bit for bit" if rep.bit_exact else "NOT bit for bit"
         first = (

@@ -16,12 +16,12 @@ Definitions (sim time = log time, wall time = publish time):
 
 from __future__ import annotations
 
-import json
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gcs import json_out
 from gcs.logbook import topics
 from gcs.logbook.reader import open_log
 from gcs.logbook.recover import RECOVERED_METADATA
@@ -305,17 +305,7 @@ def _num(value: Any, fmt: str) -> str:
 
 def report_json(r: InspectReport) -> str:
     """`--json` output (NaN/inf written as null)."""
-    return json.dumps(_finite(r.to_dict()), indent=2)
-
-
-def _finite(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if o == o and abs(o) != float("inf") else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [_finite(v) for v in o]
-    return o
+    return json_out.dumps(r.to_dict())
 
 
 __all__ = ["InspectReport", "MessageStats", "VehicleStats", "format_report", "inspect_log"]

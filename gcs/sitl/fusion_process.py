@@ -18,6 +18,7 @@ as an observer of the run.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ import numpy as np
 
 from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
 from gcs.errors import MqsError
-from gcs.fusion import FusionCenter
+from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
     SafetyMonitor,
@@ -381,11 +382,7 @@ class FusionCenterProcess:
         appends MQS_TICK(k+1) and skips lost vehicles. Real time appends MQS_TICK(clock_step)
         (the step just filtered), so that a vehicle whose clock lags can catch up."""
         t_us = k * self.dt_us
-        ids = [
-            i
-            for i, ls in self.links.items()
-            if ((ls.lost_at_step is None) if tick else (self.link.address_of(i) is not None))
-        ]
+        ids = self._receivers(tick)
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
         bundles = codec.encode_swarm_step(
@@ -399,6 +396,34 @@ class FusionCenterProcess:
                     beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
                     frames.append(codec.encode_tick(beacon))
                 self.link.send_to(i, frames)
+
+    def _receivers(self, lockstep: bool) -> list[int]:
+        """The agent ids a step's setpoints go to: lockstep, the vehicles not lost; real time,
+        every vehicle heard from (it has an address)."""
+        return [
+            i
+            for i, ls in self.links.items()
+            if ((ls.lost_at_step is None) if lockstep else (self.link.address_of(i) is not None))
+        ]
+
+    def stop_if_escaped(self, k: int, out: FusionOutput, *, lockstep: bool) -> bool:
+        """True if step k's setpoint or own estimate of a vehicle it goes to is beyond what
+        the wire carries (`gcs.fusion.escaped_agent`): the closed loop diverged. It is recorded
+        as that vehicle's divergence at step k and the run ends there, as the in-process engine
+        ends it, before the step is logged or sent."""
+        escaped = escaped_agent(out, [i - 1 for i in self._receivers(lockstep)])
+        if escaped is None:
+            return False
+        self.links[escaped + 1].diverged_at_step = k
+        self.any_diverged = True
+        self.steps_run = k
+        print(
+            f"fusion center: the setpoint or estimate of vehicle {escaped + 1} left the wire's "
+            f"range at step {k}: the closed loop diverged; stopping",
+            file=sys.stderr,
+            flush=True,
+        )
+        return True
 
     def _run_lockstep(self, progress: Callable[[int, int], None] | None) -> tuple:
         n, n_steps = self.n, self.n_steps
@@ -419,6 +444,8 @@ class FusionCenterProcess:
             if self.board is not None:
                 self._read_board(k)  # every live vehicle acknowledged k: its slot is written
             out = self.fusion.step(k, y, mask)
+            if self.stop_if_escaped(k, out, lockstep=True):
+                break
             est[k] = out.estimate
             sps[k] = out.ref
             if self.step_observer is not None:

@@ -20,7 +20,6 @@ caught up; the steps not sent are counted as `sends_skipped`.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -28,8 +27,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mavwire.clock import RealTimeClock
-from mavwire.codec import ABSURD_LIMIT
-from mavwire.errors import EncodeError
 from mavwire.inbox import decode_inbound
 
 if TYPE_CHECKING:
@@ -147,6 +144,8 @@ def run_realtime(
             fc.steps_run = min(k, *fc.diverged.values())
             break
         out = fc.fusion.step(k, y, mask)
+        if fc.stop_if_escaped(k, out, lockstep=False):
+            break
         inbox.done(k)
         est[k] = out.estimate
         sps[k] = out.ref
@@ -162,23 +161,7 @@ def run_realtime(
                 ls.lost_at_step = None  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
-            try:
-                fc.send_step(k, out, tick=False, clock_step=k)
-            except EncodeError:
-                # what the vehicles should fly left the wire's range: the closed loop diverged
-                # (a run far behind its clock flies on late setpoints). End it as lockstep ends
-                # a reported divergence: a `diverged` violation at this step, not a crash.
-                agent = _beyond_the_wire(out)
-                fc.links[agent].diverged_at_step = k
-                fc.any_diverged = True
-                fc.steps_run = k
-                print(
-                    f"fusion center: the setpoint or estimate of vehicle {agent} left the "
-                    f"wire's range at step {k}: the closed loop diverged; stopping",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                break
+            fc.send_step(k, out, tick=False, clock_step=k)
             last_sent = k
         else:
             fc.sends_skipped += 1
@@ -188,16 +171,6 @@ def run_realtime(
         if progress is not None and (k % 500 == 0 or k == n_steps - 1):
             progress(k + 1, n_steps)
     return est, sps, time.perf_counter() - wall0
-
-
-def _beyond_the_wire(out) -> int:
-    """The lowest agent id whose setpoint (orders 0..3) or own estimate exceeds the codec's
-    limits or is not finite (1 if none does: the codec refused something else)."""
-    lim = np.asarray(ABSURD_LIMIT[:4])[None, :, None]
-    ok = (np.abs(out.ref[:, :4]) <= lim).all(axis=(1, 2))
-    ok &= (np.abs(out.fb_pos_m) <= ABSURD_LIMIT[0]).all(axis=1)
-    ok &= (np.abs(out.fb_vel_m_s) <= ABSURD_LIMIT[1]).all(axis=1)
-    return int(np.argmin(ok)) + 1 if not ok.all() else 1
 
 
 def fill_gaps(a: np.ndarray) -> tuple[np.ndarray, int]:
