@@ -13,10 +13,11 @@ from estimator.errors import FilterError
 from estimator.filters import AxisFilter, SteadyStateFilter, stacked_posterior
 from estimator.kalman import FilterSettings
 from estimator.network import build_network
-from gcs import compiled_loop
+from gcs import compiled_loop, fusion
 from gcs.engine import run_mission
 from gcs.planning.plan import plan_for_time, plan_path
 from gcs.scenario import load_scenario
+from mavwire.codec import ABSURD_LIMIT
 
 
 class _Watcher:
@@ -85,6 +86,26 @@ def test_a_divergence_inside_a_compiled_stretch_ends_the_run_at_the_same_step(fl
     assert fast.first_violation.condition == "diverged"
     assert 0 < sum(flown) < fast.steps_run  # it diverged after the filter froze
     _assert_same_run(fast, slow)
+
+
+@pytest.mark.parametrize("limit_m", [12.0, 20.0])
+def test_an_escape_inside_a_compiled_stretch_ends_where_the_per_step_path_ends(
+    flown, monkeypatch, limit_m
+):
+    # a tighter position limit on what the fusion center sends (not on the truth): the
+    # setpoints cross it mid-mission, after the filter froze, so the compiled loop meets it
+    limits = np.array([limit_m, *ABSURD_LIMIT[1:]])
+    monkeypatch.setattr(fusion, "WIRE_LIMITS", limits)
+    monkeypatch.setattr(compiled_loop, "WIRE_LIMITS", limits)
+    sc = short_scenario()
+    fast, slow = _both(sc, 8.0)
+    assert fast.first_violation.condition == "diverged"
+    assert 250 < fast.steps_run < fast.n_steps
+    # the compiled loop flew every step of the second block (from 250) up to the one it refused
+    assert flown[-1] == fast.steps_run - 250
+    _assert_same_run(fast, slow)
+    est_m = np.abs(fast.series.pos_est_m).max()
+    assert est_m <= limit_m + 0.5  # the last step flown was still inside (plus tracking error)
 
 
 def test_a_recomputed_covariance_never_flies_compiled(flown):

@@ -1,21 +1,21 @@
 """A closed loop that diverges ends the run with a `diverged` violation, in the in-process
-engine whichever path flies the step (compiled, per step, logged), at the step where a true
-state or the fusion center's setpoint or estimate of a vehicle leaves what the wire carries
-(the SITL ends at the same step: tests/test_sitl_faults.py)."""
+engine logged or not, at the step where a true state or the fusion center's setpoint or
+estimate of a vehicle leaves what the wire carries (inside a compiled stretch:
+tests/test_compiled_loop.py; the SITL ends at the same step: tests/test_sitl_faults.py)."""
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-from engine_scenarios import short_scenario
-from test_compiled_loop import _assert_same_run, _both, flown  # noqa: F401 - a fixture
+import json
 
-from gcs import compiled_loop, fusion
+import numpy as np
+from engine_scenarios import edited_default, short_scenario
+
+from gcs import json_out
+from gcs.cli import main
 from gcs.engine import run_mission
 from gcs.logbook.engine_observer import run_logged
 from gcs.logbook.inspect import inspect_log
 from gcs.planning.plan import plan_for_time, plan_path
-from mavwire.codec import ABSURD_LIMIT
 
 
 def test_a_too_short_mission_ends_as_diverged_logged_or_not(tmp_path):
@@ -37,21 +37,26 @@ def test_a_too_short_mission_ends_as_diverged_logged_or_not(tmp_path):
     assert rep.first_violation["condition"] == "diverged"
 
 
-@pytest.mark.parametrize("limit_m", [12.0, 20.0])
-def test_an_escape_inside_a_compiled_stretch_ends_where_the_per_step_path_ends(
-    flown, monkeypatch, limit_m
-):
-    # a tighter position limit on what the fusion center sends (not on the truth): the
-    # setpoints cross it mid-mission, after the filter froze, so the compiled loop meets it
-    limits = np.array([limit_m, *ABSURD_LIMIT[1:]])
-    monkeypatch.setattr(fusion, "WIRE_LIMITS", limits)
-    monkeypatch.setattr(compiled_loop, "WIRE_LIMITS", limits)
-    sc = short_scenario()
-    fast, slow = _both(sc, 8.0)
-    assert fast.first_violation.condition == "diverged"
-    assert 250 < fast.steps_run < fast.n_steps
-    # the compiled loop flew every step of the second block (from 250) up to the one it refused
-    assert flown[-1] == fast.steps_run - 250
-    _assert_same_run(fast, slow)
-    est_m = np.abs(fast.series.pos_est_m).max()
-    assert est_m <= limit_m + 0.5  # the last step flown was still inside (plus tracking error)
+def _strict(text: str):
+    """json.loads that refuses NaN and Infinity, as standard JSON parsers (jq) do."""
+
+    def refuse(name: str):
+        raise ValueError(f"not standard JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_mqs_run_json_of_a_diverged_run_is_standard_json(tmp_path, capsys):
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(edited_default(), encoding="utf-8")  # no obstacles: clearance is inf
+    argv = ["run", "--engine", "fast", "--scenario", str(scenario), "--T", "1", "--no-log"]
+    assert main([*argv, "--json"]) == 1  # unsafe, not a crash (2) nor safe (0)
+    out = _strict(capsys.readouterr().out)
+    assert out["run"]["first_violation"]["condition"] == "diverged"
+    assert out["run"]["first_violation"]["value"] is None
+    assert out["run"]["safety"]["min_obstacle_clearance_m"] is None
+
+
+def test_json_out_turns_every_non_finite_number_into_null():
+    obj = {"a": [1.0, float("nan"), (float("inf"), -float("inf"))], "b": {"c": 2, "d": "x"}}
+    assert _strict(json_out.dumps(obj)) == {"a": [1.0, None, [None, None]], "b": {"c": 2, "d": "x"}}
