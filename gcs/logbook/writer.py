@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from gcs import __version__
 from gcs.errors import LogError
@@ -37,6 +37,7 @@ from gcs.logbook.encoding import (
     flat_arrays_json,
     schema_bytes,
 )
+from gcs.logbook.mcap_fast import FastWriter
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 
@@ -164,7 +165,7 @@ class Logbook(TypedRecords):
             ) from None
         except (FileNotFoundError, NotADirectoryError):
             raise LogError(f"log folder {self.path.parent} does not exist") from None
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer = FastWriter(self._file, chunk_size=chunk_size, compression=compression)
         self._writer.start(profile="", library=library_string())
         self._clock = wall_clock
         self._interval_s = float(flush_interval_s)
