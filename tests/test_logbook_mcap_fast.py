@@ -12,8 +12,11 @@ from mcap.writer import CompressionType, Writer
 from gcs.logbook.mcap_fast import FastWriter
 
 
-def _write(cls: type, rng_seed: int, compression: CompressionType, chunk_size: int) -> bytes:
-    """A seeded sequence of every call a run log makes, through writer class `cls`."""
+def _write(
+    cls: type, rng_seed: int, compression: CompressionType, chunk_size: int, batched: bool = False
+) -> bytes:
+    """A seeded sequence of every call a run log makes, through writer class `cls`
+    (`batched`: each group of messages through `FastWriter.add_messages`)."""
     rng = np.random.default_rng(rng_seed)
     out = io.BytesIO()
     w = cls(out, chunk_size=chunk_size, compression=compression)
@@ -32,11 +35,18 @@ def _write(cls: type, rng_seed: int, compression: CompressionType, chunk_size: i
         if k == 1500:  # a channel registered mid-run
             chans.append(w.register_channel("/late", "json", sid))
             seqs[chans[-1]] = 0
-        c = chans[int(rng.integers(len(chans)))]
         t = max(0, t + int(rng.integers(-3, 10)))  # log times not always increasing
-        data = rng.bytes(int(rng.integers(0, 300)))
-        w.add_message(c, t, data, int(rng.integers(0, 2**63)), seqs[c])
-        seqs[c] += 1
+        t_pub = int(rng.integers(0, 2**63))
+        group = []  # a datagram: its messages share their times
+        for _ in range(int(rng.integers(1, 6))):
+            c = chans[int(rng.integers(len(chans)))]
+            group.append((c, seqs[c], rng.bytes(int(rng.integers(0, 300)))))
+            seqs[c] += 1
+        if batched:
+            w.add_messages(t, t_pub, group)
+        else:
+            for c, seq, data in group:
+                w.add_message(c, t, data, t_pub, seq)
     w.finish()
     return out.getvalue()
 
@@ -45,9 +55,10 @@ def _write(cls: type, rng_seed: int, compression: CompressionType, chunk_size: i
                                          CompressionType.NONE])  # fmt: skip
 @pytest.mark.parametrize("chunk_size", [1024, 256 * 1024])
 def test_same_bytes_as_mcap_writer(compression, chunk_size):
-    fast = _write(FastWriter, 7, compression, chunk_size)
     assert FastWriter(io.BytesIO()).fast  # the installed mcap is the layout the fast path knows
-    assert fast == _write(Writer, 7, compression, chunk_size)
+    stock = _write(Writer, 7, compression, chunk_size)
+    assert _write(FastWriter, 7, compression, chunk_size) == stock
+    assert _write(FastWriter, 7, compression, chunk_size, batched=True) == stock
 
 
 def test_official_reader_reads_it_with_right_statistics():
@@ -55,7 +66,7 @@ def test_official_reader_reads_it_with_right_statistics():
     reader = make_reader(io.BytesIO(data))
     stats = reader.get_summary().statistics
     msgs = list(reader.iter_messages())
-    assert stats.message_count == len(msgs) == 3000
+    assert stats.message_count == len(msgs) > 3000
     assert stats.message_start_time == min(m.log_time for _, _, m in msgs)
     assert stats.message_end_time == max(m.log_time for _, _, m in msgs)
     counts: dict[int, int] = {}
@@ -75,6 +86,11 @@ def test_falls_back_to_the_package_path_when_unchunked():
     w.start(profile="", library="test")
     ch = w.register_channel("/x", "json", 0)
     w.add_message(ch, 1, b"{}", 2, 0)
+    w.add_messages(3, 4, [(ch, 1, b"[]"), (ch, 2, b"1")])
     w.finish()
     msgs = list(make_reader(io.BytesIO(out.getvalue())).iter_messages())
-    assert [m.data for _, _, m in msgs] == [b"{}"]
+    assert [(m.data, m.log_time, m.sequence) for _, _, m in msgs] == [
+        (b"{}", 1, 0),
+        (b"[]", 3, 1),
+        (b"1", 3, 2),
+    ]

@@ -97,6 +97,45 @@ class FastWriter(Writer):
         if buf.tell() > self._limit:
             self._finalize()
 
+    def add_messages(
+        self, log_time: int, publish_time: int, messages: list[tuple[int, int, bytes]]
+    ) -> None:
+        """`add_message(channel, log_time, data, publish_time, sequence)` for each (channel,
+        sequence, data) of `messages` in turn (one datagram's messages share their times)."""
+        if not self.fast:
+            for channel_id, sequence, data in messages:
+                self.add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        st, cb = self._stats, self._chunk
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.message_count += len(messages)
+        counts, limit, pack = st.channel_message_counts, self._limit, _MESSAGE.pack
+        buf = cb.record_writer._buffer
+        for channel_id, sequence, data in messages:
+            counts[channel_id] += 1
+            if cb.num_messages == 0:
+                cb.message_start_time = log_time
+            elif log_time < cb.message_start_time:
+                cb.message_start_time = log_time
+            if log_time > cb.message_end_time:
+                cb.message_end_time = log_time
+            index = cb.message_indices.get(channel_id)
+            if index is None:
+                index = cb.message_indices[channel_id] = _Index(channel_id=channel_id, records=[])
+            index.records.append((log_time, buf.tell()))
+            cb.num_messages += 1
+            buf.write(pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS + len(data), channel_id, sequence,
+                           log_time, publish_time))  # fmt: skip
+            buf.write(data)
+            if buf.tell() > limit:
+                self._finalize()
+                buf = cb.record_writer._buffer  # the next chunk's
+
 
 _STATS = ("message_count", "message_start_time", "message_end_time", "channel_message_counts")
 _CHUNK = ("num_messages", "message_start_time", "message_end_time", "message_indices")

@@ -177,7 +177,9 @@ class Logbook(TypedRecords):
         self._channels: dict[str, int] = {}
         self._frame_channels: dict[tuple[Direction, int, str], tuple[int, int]] = {}
         self._datagram_channels: dict[tuple[Direction, int], int] = {}
-        self._decoded_channels: dict[tuple[Direction, int, str], int] = {}
+        # a datagram channel's decoded channels by message name (keyed by the channel id: an
+        # enum in a key costs a Python-level hash, ~70 a step)
+        self._decoded_channels: dict[int, dict[str, int]] = {}
         self.engine_framer: Any = None  # the in-process engine's `StepFramer` (RunLog's records)
         self._seq: dict[int, int] = {}
         self._topic_of: dict[int, str] = {}
@@ -351,17 +353,18 @@ class Logbook(TypedRecords):
             chan = self._datagram_channels.get((direction, sysid))
             if chan is None:
                 chan = self._datagram_channel(direction, sysid)
-            seq, add = self._seq, self._writer.add_message
+            seq, of_link = self._seq, self._decoded_channels[chan]
             n = seq[chan]
             seq[chan] = n + 1
-            add(chan, t_sim_ns, data, t_wall_ns, n)
+            msgs = [(chan, n, data)]
             for name, text in decoded:
-                chan = self._decoded_channels.get((direction, sysid, name))
-                if chan is None:
-                    chan = self._decoded_channel(direction, sysid, name, text, schema)
-                n = seq[chan]
-                seq[chan] = n + 1
-                add(chan, t_sim_ns, text, t_wall_ns, n)
+                dec = of_link.get(name)
+                if dec is None:
+                    dec = self._decoded_channel(direction, sysid, name, text, schema)
+                n = seq[dec]
+                seq[dec] = n + 1
+                msgs.append((dec, n, text))
+            self._writer.add_messages(t_sim_ns, t_wall_ns, msgs)
             self._maybe_flush()
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
@@ -456,6 +459,7 @@ class Logbook(TypedRecords):
                     "content": "one datagram per message"}  # fmt: skip
             chan = self._channel(topic, topics.RAW_ENCODING, "", None, meta)
         self._datagram_channels[(direction, sysid)] = chan
+        self._decoded_channels.setdefault(chan, {})
         return chan
 
     def _decoded_channel(
@@ -469,7 +473,7 @@ class Logbook(TypedRecords):
             else:
                 schema = schema_bytes(f"mavlink.{name}", json.loads(text))
             chan = self._channel(topic, topics.JSON_ENCODING, f"mavlink.{name}", schema)
-        self._decoded_channels[(direction, sysid, name)] = chan
+        self._decoded_channels[self._datagram_channels[(direction, sysid)]][name] = chan
         return chan
 
     def _maybe_flush(self) -> None:
