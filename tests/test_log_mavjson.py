@@ -129,3 +129,25 @@ def test_an_unknown_dialect_is_one_clear_error():
 
     with pytest.raises(LogError, match="no_such_dialect"):
         FrameJson("no_such_dialect")
+
+
+def test_records_of_a_batch_give_each_frame_s_own_json():
+    """`records` (every record's text in one pass) equals `datagram` of each record framed
+    alone, for every numeric message: random payload bytes (NaN, inf, subnormals, any int),
+    and rows of the awkward floats (-0.0, integral, tiny, huge, non-finite), seeded."""
+    rng = np.random.default_rng(5)
+    fj = FrameJson()
+    awkward = np.array([-0.0, 0.0, 2.0, -3.0, 1e-5, -3e38, 1e-45, np.nan, np.inf, -np.inf])
+    for cls in NUMERIC:
+        layout = fb._Layout(cls)
+        k = 12
+        recs = np.frombuffer(rng.bytes(k * layout.dtype.itemsize), layout.dtype).copy()
+        for name in layout.dtype.names:
+            if layout.dtype[name].base.kind == "f" and rng.random() < 0.7:
+                col = recs[name]
+                col[: k // 2] = rng.choice(awkward, size=col[: k // 2].shape)
+        texts = fj.records(cls.id, recs)
+        assert len(texts) == k
+        for rec, text in zip(fb.split(recs), texts, strict=True):
+            assert [(cls.msgname, text)] == fj.datagram(_frame(cls, rec)), cls.msgname
+    assert fj.records(NUMERIC[0].id, fb._Layout(NUMERIC[0]).empty(0)) == []

@@ -18,6 +18,7 @@ from __future__ import annotations
 import importlib
 import json
 import re
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,7 @@ class _Template:
             else:
                 parts.append(f'"{name}":{one}')
         self.text = "{" + ",".join(parts) + "}"
+        self.line = self.text + "\n"
         keys = self.text.replace("%.17g", "").replace("%d", "")
         self.plain_nonfinite = "nan" not in keys and "inf" not in keys
         props: dict[str, Any] = {"mavpackettype": {"type": "string"}}
@@ -133,15 +135,17 @@ class FrameJson:
         flat = self._flat.get(msgid)
         if flat is None:
             flat = self._flat[msgid] = _flat_dtype(records.dtype)
-        out = []
-        for values in records.view(flat).tolist():  # wire order, arrays expanded: the template's
-            text = t.text % values
-            if "nan" in text or "inf" in text:
-                text = t.nulls(text)
-            if "-0" in text:
-                text = text.replace("-0,", "-0.0,").replace("-0]", "-0.0]").replace("-0}", "-0.0}")
-            out.append(text.encode())
-        return out
+        rows = records.view(flat).tolist()  # wire order, arrays expanded: the template's
+        if not rows:
+            return []
+        # every record's text at once, one a line (the text has no newline): one `%` and one
+        # pass of each fix-up over the whole batch instead of one a record
+        text = (t.line * len(rows)) % tuple(chain.from_iterable(rows))
+        if "nan" in text or "inf" in text:
+            text = t.nulls(text)
+        if "-0" in text:
+            text = text.replace("-0,", "-0.0,").replace("-0]", "-0.0]").replace("-0}", "-0.0}")
+        return text.encode().split(b"\n")[:-1]
 
     def datagram(self, data: bytes) -> list[tuple[str, bytes]]:
         crc = self._crc
