@@ -32,10 +32,16 @@ class _Sent:
         return lambda *a, **k: None
 
 
-@pytest.fixture(scope="module", params=[True, False], ids=["offload", "in-process"])
+@pytest.fixture(
+    scope="module",
+    params=[(True, None), (True, ()), (False, None), (False, (Direction.IN,))],
+    ids=["offload", "offload-framed-by-writer", "in-process", "in-process-in-framed-here"],
+)
 def logged_run(request, tmp_path_factory):
-    """A short logged run (the writer in a child process or not), with every datagram of the
-    same run as the codec path frames it, one at a time, beside it."""
+    """A short logged run (the writer in a child process or not; the datagrams framed in the
+    engine's process or the writer's), with every datagram of the same run as the codec path
+    frames it, one at a time, beside it."""
+    offload, frame_here = request.param
     sc = short_scenario()
     path_plan = plan_path(sc)
     traj = plan_for_time(path_plan, sc, 8.0).trajectory
@@ -47,7 +53,8 @@ def logged_run(request, tmp_path_factory):
         path,
         waypoints_m=path_plan.waypoints_m,
         argv=("test",),
-        offload=request.param,
+        offload=offload,
+        frame_here=frame_here,
         observers=[EngineLogObserver(ref, sc, batch=False)],
     )
     return sc, result, path, ref.sent
@@ -179,3 +186,28 @@ def test_the_official_reader_reads_the_log_and_its_decoded_frames_fit_their_sche
     decoded = sum(c for cid, c in counted.items() if cid in summary.channels
                   and summary.channels[cid].topic.startswith(topics.DECODED_PREFIX))  # fmt: skip
     assert decoded == n_frames and len(checked) >= 2 * sc.n_agents
+
+
+def test_where_the_frames_are_built_does_not_change_the_log(tmp_path):
+    """Framed in the engine's process or by the writer child, raw frames only or decoded:
+    the same messages on the same topics, in the same order, with the same log times."""
+    sc = short_scenario()
+    traj = plan_for_time(plan_path(sc), sc, 3.0).trajectory
+
+    def messages(frame_here, decode):
+        path = tmp_path / f"{len(frame_here)}-{decode is None}.mcap"
+        run_logged(sc, traj, path, offload=True, frame_here=frame_here, decode=decode)
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            return [
+                (ch.topic, m.log_time, m.sequence, m.data)
+                for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)
+                if ch.topic != topics.RUN_RESULT  # its wall times differ
+            ]
+
+    for decode in (None, ("ODOMETRY", "MQS_TICK_ACK")):
+        here = messages((Direction.IN, Direction.OUT), decode)
+        assert messages((), decode) == here
+        decoded = {t.split("/")[-1] for t, *_ in here if t.startswith(topics.DECODED_PREFIX)}
+        assert decoded == (set(decode) if decode else decoded) and len(decoded) >= 2

@@ -48,6 +48,7 @@ from vehicle_sim.state import EULER
 # batches waiting keep its memory flat and what a SIGKILL of the engine loses well under the
 # last second of writing; the child always has work queued, so the wall time is unchanged
 MAX_PENDING_BATCHES = 8
+FRAME_HERE = (Direction.IN, Direction.OUT)
 
 
 class EngineLogObserver:
@@ -200,20 +201,30 @@ def run_logged(
     offload: bool = False,
     decode: Collection[str] | None = None,
     logbook: Mapping[str, Any] | None = None,
+    frame_here: Collection[Direction] | None = None,
     **run_kwargs: Any,
 ) -> RunResult:
     """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
 
     The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
     end, the result; an exception leaves a valid log marked aborted. `logbook`: keyword
-    arguments for the writer (`Logbook`: compression, chunk_size, ...)."""
+    arguments for the writer (`Logbook`: compression, chunk_size, ...). `frame_here`: the
+    directions whose datagrams are framed and decoded in this process (`RunLog`); None: as
+    `FRAME_HERE` when offloaded, so that both cores share the work."""
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
+    if frame_here is None:
+        frame_here = FRAME_HERE if offload else ()
     with RunLog(
-        path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES, **dict(logbook or {})
+        path,
+        offload=offload,
+        decode=decode,
+        max_pending=MAX_PENDING_BATCHES,
+        frame_here=frame_here,
+        **dict(logbook or {}),
     ) as log:
         log.start(
             info,

@@ -154,15 +154,10 @@ def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: 
                          decode: frozenset[str] | None) -> None:  # fmt: skip
     """An in-process engine step's datagrams, framed here from its arrays (`StepFramer`), and
     their frames decoded from the same arrays (the JSON `FrameJson.datagram` would give)."""
-    global _FRAME_JSON
     framer = lb.engine_framer
     if framer is None:  # pragma: no cover - RunLog sends the spec first
         raise LogError("engine frames before the engine's framing spec")
-    fj = None
-    if decode is None or decode:
-        if _FRAME_JSON is None:
-            _FRAME_JSON = FrameJson()
-        fj = _FRAME_JSON
+    fj = _decoder(decode)
     t_us, step = t_sim // 1000, obj["step"]
     if kind == _FRAMES_IN:
         ids = obj["ids"].astype(int).tolist()
@@ -176,26 +171,38 @@ def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: 
         direction = Direction.OUT
     schema = None if fj is None else fj.schema
     for sysid, data, decoded in dgrams:
-        if decode is not None and decoded:
-            decoded = [d for d in decoded if d[0] in decode]
-        lb.datagram(direction, sysid, data, t_sim, t_wall, decoded, schema)
+        lb.datagram(direction, sysid, data, t_sim, t_wall, _kept(decoded, decode), schema)
 
 
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
                     t_wall: int, decode: frozenset[str] | None) -> None:  # fmt: skip
-    global _FRAME_JSON
-    decoded: list[tuple[str, bytes]] = []
-    if decode is None or decode:
-        if _FRAME_JSON is None:
-            _FRAME_JSON = FrameJson()
-        decoded = _FRAME_JSON.datagram(data)
-        if decode is not None:
-            decoded = [d for d in decoded if d[0] in decode]
+    fj = _decoder(decode)
+    decoded = [] if fj is None else _kept(fj.datagram(data), decode)
     lb.datagram(direction, sysid, data, t_sim, t_wall, decoded,
                 None if _FRAME_JSON is None else _FRAME_JSON.schema)  # fmt: skip
 
 
 _FRAME_JSON: FrameJson | None = None
+
+
+def _frame_json() -> FrameJson:
+    """This process's `FrameJson` (made once)."""
+    global _FRAME_JSON
+    if _FRAME_JSON is None:
+        _FRAME_JSON = FrameJson()
+    return _FRAME_JSON
+
+
+def _decoder(decode: frozenset[str] | None) -> FrameJson | None:
+    """The `FrameJson` that decodes frames, None when no frame is decoded."""
+    return _frame_json() if decode is None or decode else None
+
+
+def _kept(decoded: list[tuple[str, bytes]], decode: frozenset[str] | None) -> list:
+    """The decoded frames whose message names are in `decode` (None: all)."""
+    if decode is None or not decoded:
+        return decoded
+    return [d for d in decoded if d[0] in decode]
 
 
 def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None) -> None:
@@ -210,6 +217,11 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
         elif op == "j":
             _, topic, schema_name, obj, t_sim, t_wall = rec
             lb.json(topic, schema_name, obj, t_sim, t_wall)
+        elif op == "D":  # an engine step's datagrams, framed by the caller (`frame_here`)
+            _, d, t_sim, t_wall, dgrams = rec
+            schema = _frame_json().schema
+            for sysid, data, decoded in dgrams:
+                lb.datagram(_DIRECTIONS[d], sysid, data, t_sim, t_wall, decoded, schema)
         elif op == "e":
             lb.engine_framer = StepFramer(**rec[1])
         elif op == "m":
@@ -250,8 +262,11 @@ class RunLog:
     empty: none). `wall_clock_ns` stamps publish times (injected for tests). `max_pending`
     (offload only): batches that may wait for the child before a flush blocks the caller (None:
     no bound, so a real-time caller never waits; the in-process engine, faster than its
-    writer, sets one so that its backlog stays small). Other keyword arguments go to
-    `Logbook` (chunk_size, flush_interval_s, compression, fsync).
+    writer, sets one so that its backlog stays small). `frame_here`: the directions whose
+    in-process engine datagrams (`engine_frames_in`/`_out`) are framed and decoded in the
+    caller's process instead of the writer's (offloaded, the caller's core does part of the
+    writer's work). Other keyword arguments go to `Logbook` (chunk_size, flush_interval_s,
+    compression, fsync).
     """
 
     def __init__(
@@ -264,6 +279,7 @@ class RunLog:
         batch_records: int = DEFAULT_BATCH_RECORDS,
         batch_interval_s: float = DEFAULT_BATCH_INTERVAL_S,
         max_pending: int | None = None,
+        frame_here: Collection[Direction] = (),
         **logbook_kwargs: Any,
     ) -> None:
         if max_pending is not None and (not isinstance(max_pending, int) or max_pending < 1):
@@ -304,6 +320,8 @@ class RunLog:
         self._closed = False
         self._dt_ns = 0
         self._peer_sysid: dict[Any, int] = {}
+        self._frame_here = frozenset(Direction(d) for d in frame_here)
+        self._framer: StepFramer | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -438,12 +456,21 @@ class RunLog:
     def engine_spec(self, spec: Mapping[str, Any]) -> None:
         """How the in-process engine's steps are framed (`StepFramer.spec()`), before them."""
         self._push(("e", dict(spec)))
+        if self._frame_here:
+            self._framer = StepFramer(**spec)
 
     def engine_frames_in(
         self, step: int, t_sim_ns: int, allz: np.ndarray, ids: Any, seqs: Any
     ) -> None:
         """The step's datagrams from the vehicles `ids`, as arrays (`StepFramer.inbound`): the
-        writer frames them. One record a step instead of one a vehicle."""
+        writer frames them (or this process, with `frame_here`). One record a step instead of
+        one a vehicle."""
+        if self._framer is not None and Direction.IN in self._frame_here:
+            fj = _decoder(self._decode)
+            ids, seqs = [int(i) for i in ids], [int(q) for q in seqs]
+            dgrams = self._framer.inbound(t_sim_ns // 1000, step, allz, ids, seqs, fj)
+            self._built(Direction.IN, t_sim_ns, dgrams)
+            return
         named = {"z": allz, "ids": ids, "seq": seqs}
         self._arrays(_FRAMES_IN, step, t_sim_ns, named)
 
@@ -458,6 +485,12 @@ class RunLog:
         seq: int,
     ) -> None:
         """The step's datagrams to every vehicle, as arrays (`StepFramer.outbound`)."""
+        if self._framer is not None and Direction.OUT in self._frame_here:
+            fj = _decoder(self._decode)
+            dgrams = self._framer.outbound(t_sim_ns // 1000, step, ref, pos_m, vel_m_s, p_diag,
+                                           int(seq), fj)  # fmt: skip
+            self._built(Direction.OUT, t_sim_ns, dgrams)
+            return
         named = {"ref": ref, "fb_pos_m": pos_m, "fb_vel_m_s": vel_m_s, "p_diag": p_diag,
                  "seq": (seq,)}  # fmt: skip
         self._arrays(_FRAMES_OUT, step, t_sim_ns, named)
@@ -602,6 +635,13 @@ class RunLog:
         self._n += 1
         if self._n >= self._batch_max:
             self.flush()
+
+    def _built(self, direction: Direction, t_sim_ns: int, dgrams: list) -> None:
+        """Queue a step's framed datagrams (`StepFramer`'s (sysid, data, decoded)) as one
+        record: a list of bytes pickles at C speed, the child writes each as it is."""
+        if self._decode is not None:
+            dgrams = [(sysid, data, _kept(dec, self._decode)) for sysid, data, dec in dgrams]
+        self._push(("D", _DIR[direction], int(t_sim_ns), self._clock(), dgrams))
 
     def _push(self, rec: tuple) -> None:
         if self._closed:
