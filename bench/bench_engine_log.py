@@ -3,12 +3,14 @@
 Each repeat flies the default scenario's mission (T = 64 s by default, 6401 steps) unlogged
 (the baseline: `run_mission`, record=False, as `bench/bench_engine.py` flies it) and then
 logged through `run_logged` in each configuration, interleaved: the writer in a child process
-(`offload`, what `mqs run --engine fast` does) with every frame decoded (the default) or raw
-frames only (`--no-decoded-log`), and the writer in the engine's own process. Figures: wall
-time of the whole logged run (including waiting for the writer to finish the file) against
-the baseline of the same repeat, the engine process's CPU seconds and the writer child's.
-On 2 cores the engine and the child run side by side, so the wall time is the slower of
-the two. `--compression` adds in-process rows per mcap compression (write speed vs size).
+(`offload`, what `mqs run --engine fast` does: the engine's process frames and decodes its
+datagrams, the child writes) with every frame decoded (the default) or raw frames only
+(`--no-decoded-log`), the same with the framing left to the child ("framed by the writer"),
+and the writer in the engine's own process. Figures: wall time of the whole logged run
+(including waiting for the writer to finish the file) against the baseline of the same
+repeat, the engine process's CPU seconds and the writer child's (also per step). On 2 cores
+the engine and the child run side by side, so the wall time is the slower of the two.
+`--compression` adds in-process rows per mcap compression (write speed vs size).
 
 Run: .venv/bin/python bench/bench_engine_log.py [--T 64] [--repeats 3] [--compression]
 """
@@ -52,6 +54,7 @@ def main() -> None:
         ("no log (baseline)", None),
         ("log, offload, decoded (the default)", {"offload": True, "decode": None}),
         ("log, offload, raw only", {"offload": True, "decode": ()}),
+        ("log, offload, decoded, framed by the writer", {"offload": True, "frame_here": ()}),
         ("log, in-process, decoded", {"offload": False, "decode": None}),
         ("log, in-process, raw only", {"offload": False, "decode": ()}),
     ]
@@ -86,13 +89,15 @@ def main() -> None:
         return f"{min(xs):{fmt}}–{max(xs):{fmt}}"
 
     print(f"\n{'configuration':<44} {'wall s':>12} {'x baseline':>12} {'µs/step':>14} "
-          f"{'engine cpu s':>13} {'writer cpu s':>13} {'log MB':>7}")  # fmt: skip
+          f"{'engine cpu s':>13} {'writer cpu s':>13} {'writer µs/step':>15} "
+          f"{'log MB':>7}")  # fmt: skip
     for label, _kw in configs:
         rows = results[label]
         ratios = [w / b[0] for (w, *_), b in zip(rows, base, strict=True)]
         print(f"{label:<44} {rng([x[0] for x in rows], '.2f'):>12} {rng(ratios, '.1f'):>12} "
               f"{rng([x[0] / steps * 1e6 for x in rows], '.0f'):>14} "
               f"{rng([x[1] for x in rows], '.2f'):>13} {rng([x[2] for x in rows], '.2f'):>13} "
+              f"{rng([x[2] / steps * 1e6 for x in rows], '.0f'):>15} "
               f"{rows[0][3] / 1e6:7.1f}")  # fmt: skip
     print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
 
