@@ -15,6 +15,7 @@ framed here: `frames_ok` says so and the caller takes the codec path, which rais
 from __future__ import annotations
 
 import re
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -73,14 +74,18 @@ def frame(layout: _Layout, payload: bytes, seq: int, sysid: int, compid: int) ->
 def frames(payloads: Sequence[tuple[_Layout, bytes]], seq: int, sysid: int, compid: int) -> bytes:
     """One sender's datagram: `frame` of each (layout, payload), sequence numbers from `seq`."""
     parts = []
-    crc = _crc
+    crc, head = _crc, _HEAD.pack
     for layout, payload in payloads:
         p = payload.rstrip(b"\x00") or payload[:1]
-        body = bytes((0xFD, len(p), 0, 0, seq, sysid, compid)) + layout.id_bytes + p
+        body = head(len(p), 0, 0, seq, sysid, compid) + layout.id_bytes + p
+        parts.append(b"\xfd")
         parts.append(body)
-        parts.append(crc(layout.extra, crc(body[1:], 0xFFFF)).to_bytes(2, "little"))
+        parts.append(crc(layout.extra, crc(body, 0xFFFF)).to_bytes(2, "little"))
         seq = (seq + 1) & 0xFF
     return b"".join(parts)
+
+
+_HEAD = struct.Struct("<6B")  # a MAVLink 2 header after the magic: len, flags, seq, ids
 
 
 LPN = _Layout(mav.MAVLink_local_position_ned_message)
