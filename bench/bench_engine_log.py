@@ -13,6 +13,7 @@ the engine and the child run side by side, so the wall time is the slower of the
 `--compression` adds in-process rows per mcap compression (write speed vs size).
 
 Run: .venv/bin/python bench/bench_engine_log.py [--T 64] [--repeats 3] [--compression]
+     [--only default]  (the baseline and the default configuration only, e.g. with --T 640)
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def main() -> None:
     ap.add_argument("--T", type=float, default=64.0, help="mission total time (s)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compression", action="store_true", help="add in-process rows per codec")
+    ap.add_argument("--only", choices=["default"], help="the baseline and the default only")
     args = ap.parse_args()
     from mcap.writer import CompressionType
 
@@ -58,6 +60,8 @@ def main() -> None:
         ("log, in-process, decoded", {"offload": False, "decode": None}),
         ("log, in-process, raw only", {"offload": False, "decode": ()}),
     ]
+    if args.only == "default":
+        configs = configs[:2]
     if args.compression:
         for comp in (CompressionType.LZ4, CompressionType.NONE):
             kw = {"offload": False, "decode": None, "logbook": {"compression": comp}}
