@@ -9,9 +9,12 @@ Per step k (t_us = k·Δt in µs), as in `gcs.sitl.fusion_process` and `vehicle_
 Frames are those `mavwire.codec` encodes and pymavlink packs, one sender's sequence numbers
 advancing as on the wire (unsigned, as the in-process engine has no key). With `batch` (the
 default) the observer only checks the values as the codec would and hands the step's arrays
-and each sender's first sequence number to the `RunLog`, whose writer frames them
-(`engine_frames.StepFramer`, the same bytes): with `run_logged(offload=True)` (what `mqs run
---engine fast` does) framing, decoding and writing all run in the writer's child process.
+and each sender's first sequence number to the `RunLog`, which frames them
+(`engine_frames.StepFramer`, the same bytes) where `frame_here` says: with
+`run_logged(offload=True)` (what `mqs run --engine fast` does) the engine's process frames and
+decodes its datagrams and the writer's child process writes them (mcap's writer, chunking,
+compression), so the two share both cores (bench/bench_engine_log.py); without `frame_here`
+the writer frames them too.
 The estimate, desired trajectory, truth and safety metrics (tracking error, smallest
 separation, fastest rotor) of each step go to the `RunLog` too.
 """
@@ -44,10 +47,12 @@ from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from vehicle_sim.state import EULER
 
-# offloaded, the engine outruns its writer (~20 steps a batch, ~1–2 ms a step to write): 8
+# offloaded, the engine may outrun its writer (~25 steps a batch, ~1 ms a step to write): 8
 # batches waiting keep its memory flat and what a SIGKILL of the engine loses well under the
 # last second of writing; the child always has work queued, so the wall time is unchanged
 MAX_PENDING_BATCHES = 8
+# offloaded, the engine's process frames and decodes both directions: then it and the writer
+# child each take about half of a logged step's CPU (framing + JSON vs. mcap's writer)
 FRAME_HERE = (Direction.IN, Direction.OUT)
 
 
