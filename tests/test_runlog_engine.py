@@ -189,14 +189,15 @@ def test_the_official_reader_reads_the_log_and_its_decoded_frames_fit_their_sche
 
 
 def test_where_the_frames_are_built_does_not_change_the_log(tmp_path):
-    """Framed in the engine's process or by the writer child, raw frames only or decoded:
-    the same messages on the same topics, in the same order, with the same log times."""
+    """Framed (and decoded) in the engine's process or by the writer child, raw frames only or
+    decoded: the same messages on the same topics, in the same order, with the same log times."""
     sc = short_scenario()
     traj = plan_for_time(plan_path(sc), sc, 3.0).trajectory
 
-    def messages(frame_here, decode):
-        path = tmp_path / f"{len(frame_here)}-{decode is None}.mcap"
-        run_logged(sc, traj, path, offload=True, frame_here=frame_here, decode=decode)
+    def messages(frame_here, decode, decode_here=None):
+        path = tmp_path / f"{len(frame_here)}-{decode is None}-{decode_here}.mcap"
+        run_logged(sc, traj, path, offload=True, frame_here=frame_here, decode=decode,
+                   decode_here=decode_here)  # fmt: skip
         from mcap.reader import make_reader
 
         with open(path, "rb") as f:
@@ -209,5 +210,7 @@ def test_where_the_frames_are_built_does_not_change_the_log(tmp_path):
     for decode in (None, ("ODOMETRY", "MQS_TICK_ACK")):
         here = messages((Direction.IN, Direction.OUT), decode)
         assert messages((), decode) == here
+        # framed here, the outbound frames decoded by the writer from their bytes
+        assert messages((Direction.IN, Direction.OUT), decode, (Direction.IN,)) == here
         decoded = {t.split("/")[-1] for t, *_ in here if t.startswith(topics.DECODED_PREFIX)}
         assert decoded == (set(decode) if decode else decoded) and len(decoded) >= 2

@@ -54,6 +54,7 @@ MAX_PENDING_BATCHES = 8
 # offloaded, the engine's process frames and decodes both directions: then it and the writer
 # child each take about half of a logged step's CPU (framing + JSON vs. mcap's writer)
 FRAME_HERE = (Direction.IN, Direction.OUT)
+DECODE_HERE = (Direction.IN, Direction.OUT)
 
 
 class EngineLogObserver:
@@ -207,6 +208,7 @@ def run_logged(
     decode: Collection[str] | None = None,
     logbook: Mapping[str, Any] | None = None,
     frame_here: Collection[Direction] | None = None,
+    decode_here: Collection[Direction] | None = None,
     **run_kwargs: Any,
 ) -> RunResult:
     """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
@@ -214,8 +216,9 @@ def run_logged(
     The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
     end, the result; an exception leaves a valid log marked aborted. `logbook`: keyword
     arguments for the writer (`Logbook`: compression, chunk_size, ...). `frame_here`: the
-    directions whose datagrams are framed and decoded in this process (`RunLog`); None: as
-    `FRAME_HERE` when offloaded, so that both cores share the work."""
+    directions whose datagrams are framed in this process and `decode_here` those decoded
+    here too (`RunLog`); None: as `FRAME_HERE` and `DECODE_HERE` when offloaded, so that
+    both cores share the work."""
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
@@ -223,12 +226,14 @@ def run_logged(
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
     if frame_here is None:
         frame_here = FRAME_HERE if offload else ()
+        decode_here = DECODE_HERE if offload and decode_here is None else decode_here
     with RunLog(
         path,
         offload=offload,
         decode=decode,
         max_pending=MAX_PENDING_BATCHES,
         frame_here=frame_here,
+        decode_here=decode_here,
         **dict(logbook or {}),
     ) as log:
         log.start(

@@ -224,6 +224,10 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
             schema = _frame_json().schema
             for sysid, data, decoded in dgrams:
                 lb.datagram(_DIRECTIONS[d], sysid, data, t_sim, t_wall, decoded, schema)
+        elif op == "d":  # the same, with their frames decoded here, from their bytes
+            _, d, t_sim, t_wall, dgrams = rec
+            for sysid, data, _none in dgrams:
+                _write_datagram(lb, _DIRECTIONS[d], sysid, data, t_sim, t_wall, decode)
         elif op == "e":
             lb.engine_framer = StepFramer(**rec[1])
         elif op == "m":
@@ -267,7 +271,9 @@ class RunLog:
     writer, sets one so that its backlog stays small). `frame_here`: the directions whose
     in-process engine datagrams (`engine_frames_in`/`_out`) are framed and decoded in the
     caller's process instead of the writer's (offloaded, the caller's core does part of the
-    writer's work). Other keyword arguments go to `Logbook` (chunk_size, flush_interval_s,
+    writer's work); `decode_here`: of those, the directions whose frames are decoded to JSON
+    here too (None: all of them; the others are decoded by the writer from their bytes, as
+    the SITL's are). Other keyword arguments go to `Logbook` (chunk_size, flush_interval_s,
     compression, fsync).
     """
 
@@ -282,6 +288,7 @@ class RunLog:
         batch_interval_s: float = DEFAULT_BATCH_INTERVAL_S,
         max_pending: int | None = None,
         frame_here: Collection[Direction] = (),
+        decode_here: Collection[Direction] | None = None,
         **logbook_kwargs: Any,
     ) -> None:
         if max_pending is not None and (not isinstance(max_pending, int) or max_pending < 1):
@@ -323,6 +330,11 @@ class RunLog:
         self._dt_ns = 0
         self._peer_sysid: dict[Any, int] = {}
         self._frame_here = frozenset(Direction(d) for d in frame_here)
+        self._decode_here = (
+            self._frame_here
+            if decode_here is None
+            else frozenset(Direction(d) for d in decode_here) & self._frame_here
+        )
         self._framer: StepFramer | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
@@ -468,7 +480,7 @@ class RunLog:
         writer frames them (or this process, with `frame_here`). One record a step instead of
         one a vehicle."""
         if self._framer is not None and Direction.IN in self._frame_here:
-            fj = _decoder(self._decode)
+            fj = _decoder(self._decode) if Direction.IN in self._decode_here else None
             ids, seqs = [int(i) for i in ids], [int(q) for q in seqs]
             dgrams = self._framer.inbound(t_sim_ns // 1000, step, allz, ids, seqs, fj)
             self._built(Direction.IN, t_sim_ns, dgrams)
@@ -488,7 +500,7 @@ class RunLog:
     ) -> None:
         """The step's datagrams to every vehicle, as arrays (`StepFramer.outbound`)."""
         if self._framer is not None and Direction.OUT in self._frame_here:
-            fj = _decoder(self._decode)
+            fj = _decoder(self._decode) if Direction.OUT in self._decode_here else None
             dgrams = self._framer.outbound(t_sim_ns // 1000, step, ref, pos_m, vel_m_s, p_diag,
                                            int(seq), fj)  # fmt: skip
             self._built(Direction.OUT, t_sim_ns, dgrams)
@@ -640,7 +652,11 @@ class RunLog:
 
     def _built(self, direction: Direction, t_sim_ns: int, dgrams: list) -> None:
         """Queue a step's framed datagrams (`StepFramer`'s (sysid, data, decoded)) as one
-        record: a list of bytes pickles at C speed, the child writes each as it is."""
+        record: a list of bytes pickles at C speed, the child writes each as it is (and, for
+        a direction not in `decode_here`, decodes its frames from their bytes)."""
+        if direction not in self._decode_here:
+            self._push(("d", _DIR[direction], int(t_sim_ns), self._clock(), dgrams))
+            return
         if self._decode is not None:
             dgrams = [(sysid, data, _kept(dec, self._decode)) for sysid, data, dec in dgrams]
         self._push(("D", _DIR[direction], int(t_sim_ns), self._clock(), dgrams))
