@@ -359,7 +359,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
                 argv=sys.argv,
                 waypoints_m=plan.path.waypoints_m,
                 # raw frames and (unless --no-decoded-log) each frame decoded as JSON: framed
-                # and decoded in this process, written by a child process (both cores)
+                # here, decoded and written partly here, partly by a child process (both cores)
                 decode=None if args.decoded_log else (),
                 offload=True,
                 noise_free=args.noise_free,

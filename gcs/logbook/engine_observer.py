@@ -11,10 +11,10 @@ advancing as on the wire (unsigned, as the in-process engine has no key). With `
 default) the observer only checks the values as the codec would and hands the step's arrays
 and each sender's first sequence number to the `RunLog`, which frames them
 (`engine_frames.StepFramer`, the same bytes) where `frame_here` says: with
-`run_logged(offload=True)` (what `mqs run --engine fast` does) the engine's process frames and
-decodes its datagrams and the writer's child process writes them (mcap's writer, chunking,
-compression), so the two share both cores (bench/bench_engine_log.py); without `frame_here`
-the writer frames them too.
+`run_logged(offload=True)` (what `mqs run --engine fast` does) the engine's process frames its
+datagrams and decodes the inbound ones, and the writer's child process decodes the outbound
+ones and writes (mcap's writer, chunking, compression), so the two share both cores
+(bench/bench_engine_log.py); without `frame_here` the writer frames them too.
 The estimate, desired trajectory, truth and safety metrics (tracking error, smallest
 separation, fastest rotor) of each step go to the `RunLog` too.
 """
@@ -51,10 +51,11 @@ from vehicle_sim.state import EULER
 # batches waiting keep its memory flat and what a SIGKILL of the engine loses well under the
 # last second of writing; the child always has work queued, so the wall time is unchanged
 MAX_PENDING_BATCHES = 8
-# offloaded, the engine's process frames and decodes both directions: then it and the writer
-# child each take about half of a logged step's CPU (framing + JSON vs. mcap's writer)
+# offloaded, the engine's process frames both directions and decodes its inbound frames, the
+# writer child decodes the outbound ones (from their bytes) and writes: each then takes about
+# half of a logged step's CPU (measured: bench/bench_engine_log.py, README)
 FRAME_HERE = (Direction.IN, Direction.OUT)
-DECODE_HERE = (Direction.IN, Direction.OUT)
+DECODE_HERE = (Direction.IN,)
 
 
 class EngineLogObserver:
