@@ -9,9 +9,12 @@ Per step k (t_us = k·Δt in µs), as in `gcs.sitl.fusion_process` and `vehicle_
 Frames are those `mavwire.codec` encodes and pymavlink packs, one sender's sequence numbers
 advancing as on the wire (unsigned, as the in-process engine has no key). With `batch` (the
 default) the observer only checks the values as the codec would and hands the step's arrays
-and each sender's first sequence number to the `RunLog`, whose writer frames them
-(`engine_frames.StepFramer`, the same bytes): with `run_logged(offload=True)` (what `mqs run
---engine fast` does) framing, decoding and writing all run in the writer's child process.
+and each sender's first sequence number to the `RunLog`, which frames them
+(`engine_frames.StepFramer`, the same bytes) where `frame_here` says: with
+`run_logged(offload=True)` (what `mqs run --engine fast` does) the engine's process frames its
+datagrams and decodes the inbound ones, and the writer's child process decodes the outbound
+ones and writes (mcap's writer, chunking, compression), so the two share both cores
+(bench/bench_engine_log.py); without `frame_here` the writer frames them too.
 The estimate, desired trajectory, truth and safety metrics (tracking error, smallest
 separation, fastest rotor) of each step go to the `RunLog` too.
 """
@@ -44,10 +47,15 @@ from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from vehicle_sim.state import EULER
 
-# offloaded, the engine outruns its writer (~20 steps a batch, ~1–2 ms a step to write): 8
+# offloaded, the engine may outrun its writer (~25 steps a batch, ~1 ms a step to write): 8
 # batches waiting keep its memory flat and what a SIGKILL of the engine loses well under the
 # last second of writing; the child always has work queued, so the wall time is unchanged
 MAX_PENDING_BATCHES = 8
+# offloaded, the engine's process frames both directions and decodes its inbound frames, the
+# writer child decodes the outbound ones (from their bytes) and writes: each then takes about
+# half of a logged step's CPU (measured: bench/bench_engine_log.py, README)
+FRAME_HERE = (Direction.IN, Direction.OUT)
+DECODE_HERE = (Direction.IN,)
 
 
 class EngineLogObserver:
@@ -200,20 +208,34 @@ def run_logged(
     offload: bool = False,
     decode: Collection[str] | None = None,
     logbook: Mapping[str, Any] | None = None,
+    frame_here: Collection[Direction] | None = None,
+    decode_here: Collection[Direction] | None = None,
     **run_kwargs: Any,
 ) -> RunResult:
     """`gcs.engine.run_mission` with its log written to the new file `path`; the `RunResult`.
 
     The log holds the run metadata and plan, every step (see `EngineLogObserver`) and, at the
     end, the result; an exception leaves a valid log marked aborted. `logbook`: keyword
-    arguments for the writer (`Logbook`: compression, chunk_size, ...)."""
+    arguments for the writer (`Logbook`: compression, chunk_size, ...). `frame_here`: the
+    directions whose datagrams are framed in this process and `decode_here` those decoded
+    here too (`RunLog`); None: as `FRAME_HERE` and `DECODE_HERE` when offloaded, so that
+    both cores share the work."""
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
+    if frame_here is None:
+        frame_here = FRAME_HERE if offload else ()
+        decode_here = DECODE_HERE if offload and decode_here is None else decode_here
     with RunLog(
-        path, offload=offload, decode=decode, max_pending=MAX_PENDING_BATCHES, **dict(logbook or {})
+        path,
+        offload=offload,
+        decode=decode,
+        max_pending=MAX_PENDING_BATCHES,
+        frame_here=frame_here,
+        decode_here=decode_here,
+        **dict(logbook or {}),
     ) as log:
         log.start(
             info,
