@@ -219,7 +219,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print()
         sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
         print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, lockstep, {sig}")
-    from gcs.logbook.writer import default_log_path
+    from gcs.logbook.writer import default_log_path, release_unused_log_path
 
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
     try:
@@ -240,6 +240,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     except LaunchError as exc:
         print(f"mqs run: {exc}", file=sys.stderr)
         return EXIT_STOPPED
+    finally:
+        release_unused_log_path(log_path)
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
     if args.json:
@@ -324,7 +326,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         )
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
-    from gcs.logbook.writer import default_log_path
+    from gcs.logbook.writer import default_log_path, release_unused_log_path
     from gcs.mission import MissionResult, plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.scenario import load_scenario
@@ -367,6 +369,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
                 progress=prog.steps,
             )
     finally:
+        release_unused_log_path(log_path)
         if view is not None:
             view.close()
     if args.rrd and view is None:

@@ -193,3 +193,27 @@ def test_console_script_gives_one_line_and_status_2(bad, argv):
     out = subprocess.run([str(SCRIPT), *argv], capture_output=True, text=True, timeout=60)
     _check_one_line(out.returncode, out.stderr, argv)
     assert out.stdout == ""
+
+
+def test_sitl_run_that_cannot_start_leaves_no_empty_log(tmp_path, monkeypatch, capsys):
+    """The log name is reserved (an empty file) before the launch; a launch that fails takes
+    the reservation back instead of leaving an empty .mcap in the log folder."""
+    from gcs.sitl import launcher
+
+    def fail(*_a, **_k):
+        raise launcher.LaunchError("vehicle 3 did not start")
+
+    monkeypatch.setattr(launcher, "launch_sitl", fail)
+    out = tmp_path / "logs"
+    assert main(["run", "--T", "50", "--no-signing", "--json", "--out", str(out)]) == 4
+    assert "vehicle 3 did not start" in capsys.readouterr().err
+    assert out.is_dir() and list(out.iterdir()) == []
+
+
+def test_out_that_is_a_file_is_one_line_and_kept(tmp_path, capsys):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me")
+    argv = ["run", "--engine", "fast", "--T", "50", "--out", str(a_file)]
+    code = main(argv)
+    _check_one_line(code, capsys.readouterr().err, argv)
+    assert a_file.read_text() == "keep me"

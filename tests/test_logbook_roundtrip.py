@@ -189,9 +189,24 @@ def test_never_overwrites_and_default_names_are_unique(tmp_path):
 
     now = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
     p1 = default_log_path(tmp_path / "logs", "my scenario", now)
-    p1.touch()
+    # Reserved (created empty) at once, so two runs started in the same second, each still
+    # before its writer opens the file, never get the same name.
     p2 = default_log_path(tmp_path / "logs", "my scenario", now)
-    assert p1.name == "my_scenario-20260102T030405Z.mcap" and p2 != p1 and not p2.exists()
+    assert p1.name == "my_scenario-20260102T030405Z.mcap" and p2 != p1
+    assert p1.stat().st_size == 0 and p2.stat().st_size == 0
+    with Logbook(p2):  # the writer takes its reserved, empty file
+        pass
+    assert p2.stat().st_size > 0
+    with pytest.raises(LogError, match="already exists"):  # but never a written one
+        Logbook(p2)
+
+
+def test_default_log_path_refuses_a_file_as_the_folder(tmp_path):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me")
+    with pytest.raises(LogError, match="notes.txt"):
+        default_log_path(a_file, "default")
+    assert a_file.read_text() == "keep me"
 
 
 def test_open_chunk_reaches_disk_after_flush_interval(tmp_path):

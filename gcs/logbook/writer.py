@@ -14,6 +14,7 @@ mcap's default, kept nothing at all of 8200 messages in the same test (DESIGN.md
 
 from __future__ import annotations
 
+import itertools
 import json
 import operator
 import os
@@ -61,17 +62,49 @@ def library_string() -> str:
 
 
 def default_log_path(out_dir: str | Path, scenario_name: str, now: datetime | None = None) -> Path:
-    """A new, unused path `out_dir/<scenario>-<UTC timestamp>.mcap` (creating `out_dir`)."""
+    """A new path `out_dir/<scenario>-<UTC timestamp>[-n].mcap` (creating `out_dir`), reserved
+    by creating it empty: runs started in the same second each get their own name even before
+    their writers open them (`Logbook` takes an empty file)."""
     stamp = (now or datetime.now(UTC)).astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario_name).strip("._") or "run"
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{safe}-{stamp}.mcap"
-    n = 1
-    while path.exists():
-        path = out / f"{safe}-{stamp}-{n}.mcap"
-        n += 1
-    return path
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(f"log folder {out}: cannot create it: {exc.strerror}") from None
+    for n in itertools.count():
+        path = out / (f"{safe}-{stamp}.mcap" if n == 0 else f"{safe}-{stamp}-{n}.mcap")
+        try:
+            with open(path, "xb"):
+                return path
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise LogError(f"log folder {out}: cannot create {path.name}: {exc.strerror}") from None
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def release_unused_log_path(path: Path | None) -> None:
+    """Remove a path `default_log_path` reserved if the run wrote nothing there (it failed
+    before its writer opened the file), so no empty .mcap is left behind."""
+    if path is None:
+        return
+    try:
+        if path.stat().st_size == 0:
+            path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _open_new(path: Path) -> BinaryIO:
+    """Open `path` for a new log: a file that does not exist yet, or an empty one (reserved by
+    `default_log_path`); anything with content raises FileExistsError."""
+    try:
+        return open(path, "xb")
+    except FileExistsError:
+        if not path.is_file() or path.stat().st_size != 0:
+            raise
+        return open(path, "r+b")
 
 
 def _ns(value: Any, name: str) -> int:
@@ -156,7 +189,7 @@ class Logbook(TypedRecords):
         if self.path.is_dir():
             raise LogError(f"log path {self.path} is a directory; give a file name")
         try:
-            self._file: BinaryIO = open(self.path, "xb")  # closed in close()
+            self._file: BinaryIO = _open_new(self.path)  # closed in close()
         except FileExistsError:
             raise LogError(
                 f"log {self.path} already exists; a log is never overwritten (choose another "
