@@ -206,6 +206,20 @@ def discretise_matrices(
     raise ModelError(f"discretisation method {method!r} is unknown; use one of {DISCRETISATIONS}")
 
 
+def check_euler_step(gains: OuterLoopGains, dt_s: float) -> None:
+    """Raise ModelError if a forward-Euler step of ``dt_s`` makes the stable per-axis model
+    unstable (the scenario checks this at load time, `discretise` again when it builds F)."""
+    dt = check_dt(dt_s)
+    # L's eigenvalues are all −1, so A's are the gains' characteristic roots and F's 1 + λΔt.
+    radius = float(np.max(np.abs(1.0 + gains.characteristic_roots() * dt)))
+    if radius >= 1.0:
+        raise ModelError(
+            f"dt_s={dt} is too large for forward Euler with these gains: the discrete "
+            f"model's spectral radius is {radius:.4g} ≥ 1 (the continuous one is stable); "
+            "use a smaller step or the 'exact' discretisation"
+        )
+
+
 def discretise(model: NetworkModel, dt_s: float, method: str = "euler") -> DiscreteModel:
     """Discretise the per-axis model at step ``dt_s`` (s).
 
@@ -218,15 +232,7 @@ def discretise(model: NetworkModel, dt_s: float, method: str = "euler") -> Discr
             f"discretisation method {method!r} is unknown; use one of {DISCRETISATIONS}"
         )
     if method == "euler":
-        # L's eigenvalues are all −1, so A's are the gains' characteristic roots and
-        # F's are 1 + λΔt.
-        radius = float(np.max(np.abs(1.0 + model.gains.characteristic_roots() * dt)))
-        if radius >= 1.0:
-            raise ModelError(
-                f"dt_s={dt} is too large for forward Euler with these gains: the discrete "
-                f"model's spectral radius is {radius:.4g} ≥ 1 (the continuous one is "
-                "stable); use a smaller step or method='exact'"
-            )
+        check_euler_step(model.gains, dt)
     f, g = discretise_matrices(model.a_axis, model.b_axis, dt, method)
     f.setflags(write=False)
     g.setflags(write=False)

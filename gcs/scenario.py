@@ -25,6 +25,7 @@ from estimator.formation import N_LEADERS, Formation, build_formation
 from estimator.gains import OuterLoopGains
 from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
+from estimator.network import check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
 from mavwire.faults import FaultSpec, FaultSpecError, LinkFaultPlan
@@ -340,6 +341,7 @@ def _parse_sensing(root: _Table) -> tuple[tuple[int, ...], NoiseSpec]:
             "must be a non-empty sorted list of distinct orders from [0, 1, 2, 3] "
             "(0 position … 3 jerk), e.g. [0, 1, 2, 3], [0] or [0, 1]",
         )
+    _build(t.source, f"sensing.measured_orders = {orders}", lambda: check_orders(orders))
     noise = NoiseSpec(
         measurement_sigma=t.number("measurement_sigma", 0.1, low=0.0, low_open=False),
         disturbance_accel_sigma_m_s2=t.number(
@@ -526,6 +528,9 @@ def _parse(root: _Table, text: str) -> Scenario:
     gains, yaw_gains, snap_ff = _parse_control(root)
     orders, noise = _parse_sensing(root)
     filt = _parse_filter(root)
+    if filt.discretisation == "euler":
+        key = f"dt_s = {dt_s} with filter.discretisation = 'euler'"
+        _build(root.source, key, lambda: check_euler_step(gains, dt_s))
     safety = _parse_safety(root, quad)
     _check_min_distance(root, agents, safety)
     obstacles = _parse_obstacles(root)

@@ -130,6 +130,17 @@ BAD = [
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [1, 0]", ["measured_orders = [1, 0]"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [0, 4]", ["sorted list"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = []", ["measured_orders = []"]),
+    # `mqs scenario check` passed these and `mqs run` then refused them (exit 2, no key named)
+    (
+        "measured_orders = [0, 1, 2, 3]",
+        "measured_orders = [1, 2, 3]",
+        ["sensing.measured_orders = [1, 2, 3]", "0 (position)"],
+    ),
+    (
+        "dt_s = 0.01",
+        "dt_s = 1.0",
+        ["dt_s = 1.0", "filter.discretisation = 'euler'", "spectral radius", "'exact'"],
+    ),
     (
         "delta_m = 0.5",
         "delta_m = 1.0",
