@@ -206,8 +206,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
 
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:
-        print(format_plan(sc, plan))
-        return 1
+        return _no_feasible_time(sc, plan, args.json)
     if args.no_signing:
         key = None
     elif args.key_file:
@@ -312,6 +311,19 @@ def scenario_stem(sc: Scenario) -> str:
     return "default" if sc.source.startswith("<") else Path(sc.source).stem
 
 
+def _no_feasible_time(sc: Scenario, plan: MissionPlan, as_json: bool) -> int:
+    """Either engine, when the T* search found no feasible T: the plan (JSON or text), exit 1."""
+    from gcs.mission import MissionResult
+
+    if as_json:
+        print(json.dumps(MissionResult(plan, None).to_dict(), indent=2))
+    else:
+        print(format_plan(sc, plan))
+        print()
+        print("no run: no feasible total time was found")
+    return 1
+
+
 def cmd_run_fast(args: argparse.Namespace) -> int:
     sitl_only = {
         "--link-faults": args.link_faults,
@@ -335,15 +347,11 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+    if plan.total_time_s is None:
+        return _no_feasible_time(sc, plan, args.json)
     if not args.json:
         print(format_plan(sc, plan))
         print()
-    if plan.total_time_s is None:
-        if args.json:
-            print(json.dumps(MissionResult(plan, None).to_dict(), indent=2))
-        else:
-            print("no run: no feasible total time was found")
-        return 1
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
     view = live_view_from_args(args, sc, plan, traj)
     observers = [view] if view is not None else []

@@ -8,6 +8,7 @@ parser class prints as one line too.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -217,3 +218,18 @@ def test_out_that_is_a_file_is_one_line_and_kept(tmp_path, capsys):
     code = main(argv)
     _check_one_line(code, capsys.readouterr().err, argv)
     assert a_file.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("engine", ["sitl", "fast"])
+def test_run_json_without_a_feasible_time_prints_json(tmp_path, capsys, engine):
+    """No feasible T in the bracket: exit 1 and, with --json, the plan as JSON on stdout (the
+    SITL engine printed the text plan instead)."""
+    from gcs.scenario import default_scenario_text
+
+    path = tmp_path / "short.toml"
+    path.write_text(default_scenario_text().replace("t_max_s = 2000.0", "t_max_s = 30.0"))
+    argv = ["run", "--engine", engine, "--json", "--no-log", "--scenario", str(path)]
+    assert main(argv) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["plan"]["total_time_s"] is None and out["run"] is None
+    assert out["plan"]["tstar"]["t_star_s"] is None
