@@ -22,6 +22,7 @@ from gcs import __version__  # noqa: E402
 from gcs.errors import MqsError  # noqa: E402
 
 Handler = Callable[[argparse.Namespace], int]
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader left
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -122,7 +123,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return handler(args)
+        status = handler(args)
+        sys.stdout.flush()  # inside the try: a closed pipe shows here, not at exit
+        return status
+    except BrokenPipeError:
+        # The reader went away (`mqs inspect LOG | head`): stop writing, no traceback.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_BROKEN_PIPE
     except _user_errors() as exc:
         print(f"mqs {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -233,3 +233,22 @@ def test_run_json_without_a_feasible_time_prints_json(tmp_path, capsys, engine):
     out = json.loads(capsys.readouterr().out)
     assert out["plan"]["total_time_s"] is None and out["run"] is None
     assert out["plan"]["tstar"]["t_star_s"] is None
+
+
+def test_a_reader_that_goes_away_is_not_a_traceback():
+    """`mqs scenario show | head -1`: the reader closes the pipe before mqs writes; mqs ends
+    quietly with 141 (128 + SIGPIPE, what a shell reports) instead of a BrokenPipeError
+    traceback."""
+    proc = subprocess.Popen(
+        [str(SCRIPT), "scenario", "generate", "--agents", "64"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # before the interpreter has even started
+    try:
+        err = proc.stderr.read().decode()
+        code = proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    assert code == 141 and err == "", (code, err)
