@@ -196,8 +196,10 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         )
     if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
-    if args.rrd and not args.rrd.endswith(".rrd"):
-        raise MqsError(f"--rrd {args.rrd!r} must end in .rrd")
+    if args.rrd:
+        from gcs.viz.errors import check_rrd_path
+
+        check_rrd_path(args.rrd)
     from gcs.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
@@ -344,6 +346,10 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     from gcs.scenario import load_scenario
     from gcs.viz.cli import live_view_from_args
 
+    if args.rrd:
+        from gcs.viz.errors import check_rrd_path
+
+        check_rrd_path(args.rrd)
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)

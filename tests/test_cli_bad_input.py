@@ -252,3 +252,34 @@ def test_a_reader_that_goes_away_is_not_a_traceback():
         proc.kill()
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
     assert code == 141 and err == "", (code, err)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--engine", "fast", "--no-log"],
+        ["run", "--engine", "fast"],
+        ["run", "--no-signing"],
+        ["report"],
+    ],
+)
+def test_rrd_in_a_missing_folder_is_refused_before_flying(tmp_path, monkeypatch, capsys, argv):
+    """`--rrd` into a folder that does not exist: one line and status 2 before anything flies
+    (it was refused only after the whole run, whose result was then lost)."""
+    from gcs import engine
+    from gcs.sitl import launcher
+
+    def flew(*_a, **_k):
+        raise AssertionError("flew before checking --rrd")
+
+    monkeypatch.setattr(engine, "run_mission", flew)
+    monkeypatch.setattr(launcher, "launch_sitl", flew)
+    rrd = str(tmp_path / "no" / "such" / "x.rrd")
+    full = [*argv, "--T", "20", "--rrd", rrd]
+    if "--out" not in full and argv[0] == "run":
+        full += ["--out", str(tmp_path / "logs")]
+    code = main(full)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, full)
+    assert str(tmp_path / "no" / "such") in err
+    assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from gcs.viz.errors import VizError
+from gcs.viz.errors import VizError, check_rrd_path
 
 if TYPE_CHECKING:
     from gcs.planning.trajectory import LeaderTrajectory
@@ -107,8 +107,8 @@ def live_view_from_args(
         mode = LiveMode.FILE
     if mode is None:
         return None
-    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
-        raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
+    if args.rrd is not None:
+        check_rrd_path(args.rrd)
     rec, uri = open_live_stream(
         mode,
         rrd_path=args.rrd,
@@ -167,8 +167,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from gcs.viz.rerun_view import save_recording
 
     out = Path(args.out)
-    if args.rrd is not None and Path(args.rrd).suffix != ".rrd":
-        raise VizError(f"--rrd {args.rrd!r} must end in .rrd")
+    if args.rrd is not None:
+        check_rrd_path(args.rrd)
     if args.log is not None:
         return _report_from_log(args, out)
     scenario = load_scenario(args.scenario)
@@ -208,10 +208,7 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
     if rrd is None and mode is None:
         rrd = str(default_rrd_path(args.log))
     if rrd is not None:
-        if Path(rrd).suffix != ".rrd":
-            raise VizError(f"--rrd {rrd!r} must end in .rrd")
-        if not Path(rrd).parent.is_dir():
-            raise VizError(f"--rrd {rrd!r}: folder {str(Path(rrd).parent)!r} does not exist")
+        check_rrd_path(rrd)
     inputs = inputs_from_log(args.log)
     for name in missing_series(inputs):
         print(f"note: the log has no {name}: its plots stay empty", file=sys.stderr)

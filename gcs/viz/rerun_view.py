@@ -13,7 +13,7 @@ import rerun as rr
 
 from gcs.viz.blueprint import default_blueprint
 from gcs.viz.columns import ViewOptions, log_static_scene, send_series
-from gcs.viz.errors import VizError
+from gcs.viz.errors import check_rrd_path
 from gcs.viz.inputs import N_LEADERS, VizInputs
 
 APPLICATION_ID = "mqs"
@@ -58,11 +58,7 @@ def save_recording(
     recording_id: str | None = None,
 ) -> Path:
     """Write the recording of `inputs` to the `.rrd` file `path` (headless) and return it."""
-    out = Path(path)
-    if out.suffix != ".rrd":
-        raise VizError(f"recording path {str(out)!r} must end in .rrd")
-    if not out.parent.is_dir():
-        raise VizError(f"recording folder {str(out.parent)!r} does not exist")
+    out = check_rrd_path(path, "recording path")
     rec = new_stream(recording_id)
     rec.save(out)
     try:
