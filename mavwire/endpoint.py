@@ -38,6 +38,11 @@ class UdpEndpoint:
         self.address: Address = self._sock.getsockname()[:2]
         self.send_errors = 0
 
+    @property
+    def port(self) -> int:
+        """The bound port (the OS's choice when constructed with port 0)."""
+        return self.address[1]
+
     def send(self, data: bytes, addr: Address) -> bool:
         """Send one datagram; False (and counted in ``send_errors``) if the OS refused it
         (buffer full, peer port closed): UDP is lossy and the caller tolerates it."""
