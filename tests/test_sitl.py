@@ -176,3 +176,91 @@ def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario, tmp_path)
     assert np.linalg.norm(est - truth, axis=1).max() < 1.0
     time.sleep(0.2)
     assert set(_children_of(os.getpid())) <= before
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _fly_by_hand(tmp_path, *, truth_log_for: set[int]) -> tuple[int, str, str, dict]:
+    """`mqs gcs` (not --quiet) and one `mqs vehicle` per agent on ports of our choosing, as the
+    README's by-hand SITL; vehicles in `truth_log_for` report truth to the evaluation port.
+    Returns the gcs's status, stdout, stderr and summary."""
+    import json
+
+    from engine_scenarios import edited_default
+
+    path = tmp_path / "short.toml"
+    path.write_text(edited_default())
+    mqs = [sys.executable, "-m", "gcs.cli"]
+    gcs_port, truth_log_port, *truth = _free_udp_ports(10)
+    summary = tmp_path / "summary.json"
+    fc = subprocess.Popen(
+        [*mqs, "gcs", "--scenario", str(path), "--T", str(T_S), "--no-signing"]
+        + ["--port", str(gcs_port), "--truth-log-port", str(truth_log_port)]
+        + ["--summary", str(summary)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    vehicles = []
+    try:
+        first = fc.stdout.readline()
+        expected = (
+            f"fusion center listening on 127.0.0.1:{gcs_port}; evaluation truth on "
+            f"127.0.0.1:{truth_log_port} (mqs vehicle --truth-log)\n"
+        )
+        assert first == expected, first + fc.stderr.read() if fc.poll() is not None else first
+        ports = ",".join(map(str, truth))
+        for i in range(1, 9):
+            cmd = [*mqs, "vehicle", "--sysid", str(i), "--truth-ports", ports]
+            cmd += ["--gcs", f"127.0.0.1:{gcs_port}", "--no-signing", "--scenario", str(path)]
+            if i in truth_log_for:
+                cmd += ["--truth-log", f"127.0.0.1:{truth_log_port}"]
+            vehicles.append(
+                subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            )
+        out, err = fc.communicate(timeout=200)
+        for v in vehicles:  # a vehicle outlives its fusion center (it holds position) until
+            v.terminate()  # it is told to stop, as `mqs run` does with SIGTERM
+        for v in vehicles:
+            v.wait(timeout=30)
+            assert "Traceback" not in v.stderr.read()
+        return fc.returncode, first + out, err, json.loads(summary.read_text())
+    finally:
+        for p in [fc, *vehicles]:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+
+
+@pytest.mark.timeout(240)
+def test_gcs_and_vehicles_started_by_hand_fly_and_say_where_they_listen(tmp_path):
+    """`mqs gcs` crashed on its first line (UdpEndpoint had no `port`) before anything flew."""
+    code, out, err, summary = _fly_by_hand(tmp_path, truth_log_for=set(range(1, 9)))
+    assert code == 0 and "safe: yes" in out and "Traceback" not in err, (out, err)
+    run = summary["run"]
+    assert run["feasible"] and run["steps_run"] == run["n_steps"]
+    assert summary["truth_missing"] == []
+
+
+@pytest.mark.timeout(240)
+def test_a_vehicle_without_truth_log_is_not_judged_unsafe(tmp_path):
+    """A vehicle started without --truth-log: the gcs has no truth for it, so its safety is
+    unknown. It said `safe: NO` (tracking error inf at t = 0); now one line naming the agent
+    and the port, status 4 (the SITL could not finish its evaluation), no verdict."""
+    code, out, err, summary = _fly_by_hand(tmp_path, truth_log_for=set(range(1, 8)))
+    assert code == 4, (code, out, err)
+    assert "safe:" not in out and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.startswith("mqs gcs:")]
+    assert len(lines) == 1 and "agents [8]" in lines[0] and "--truth-log 127.0.0.1:" in lines[0]
+    assert summary["truth_missing"] == [8]

@@ -286,7 +286,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_clock, format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
-    from gcs.safety import exit_status
+    from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
     from gcs.sitl.realtime import clock_report
@@ -332,7 +332,11 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     holder["fc"] = feed.process = fc
     try:
         if not args.quiet:
-            print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
+            print(
+                f"fusion center listening on {args.host}:{fc.port}; evaluation truth on "
+                f"{args.host}:{fc.truth_log_port} (mqs vehicle --truth-log)",
+                flush=True,
+            )
         run = fc.run()
         feed.finish()
     except BaseException as exc:
@@ -345,8 +349,17 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             view.close()
     if log is not None:
         _close_log(log, run, dt_ns)
+    # Agents (not lost) whose truth never reached the evaluation port: their safety is
+    # unknown, not failed (vehicles started by hand without --truth-log).
+    lost_ids = {v.agent_id for v in run.lost}
+    no_truth = [
+        i + 1
+        for i in range(sc.n_agents)
+        if i + 1 not in lost_ids and np.isnan(run.truth[:, i]).all()
+    ]
     summary = {
         "run": run_dict(run),
+        "truth_missing": no_truth,
         "link_faults": run.link_faults,
         "clock": {"mode": run.clock, "speedup": args.speedup}
         | (
@@ -371,6 +384,14 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if args.summary:
         with open(args.summary, "w") as fh:
             json.dump(summary, fh)
+    if no_truth:
+        where = f"{args.host}:{fc.truth_log_port}"
+        print(
+            f"mqs gcs: no truth from agents {no_truth} reached the evaluation port {where}, "
+            f"so the run's safety cannot be judged; start each vehicle with --truth-log {where}",
+            file=sys.stderr,
+        )
+        return EXIT_STOPPED
     if not args.quiet:
         print(format_run(sc, run.result))
         if (warning := format_clock(summary)) is not None:
