@@ -133,3 +133,29 @@ def test_block_min_pairwise_distance_equals_a_brute_force_loop():
     pos = np.random.default_rng(5).standard_normal((6, 8, 3))
     want = [min(np.linalg.norm(p[a] - p[b]) for a, b in combinations(range(8), 2)) for p in pos]
     assert np.allclose(min_pairwise_distance_m(pos), want, rtol=1e-14)
+
+
+def test_the_viewer_is_found_beside_python_when_the_venv_is_not_on_path(monkeypatch):
+    """The README runs `.venv/bin/mqs run` without activating the venv: rerun-sdk's `rerun`
+    viewer sits beside that Python, not on PATH, and `--view` crashed with rerun's
+    'Failed to find Rerun Viewer executable in PATH' traceback."""
+    import sys
+    from pathlib import Path
+
+    from gcs.viz import live
+
+    beside = Path(sys.executable).with_name("rerun")
+    assert beside.is_file(), "rerun-sdk installs its viewer launcher beside Python"
+    monkeypatch.setenv("PATH", "/nonexistent")
+    assert live.viewer_executable() == str(beside)
+
+
+def test_no_viewer_anywhere_is_one_line_and_status_2(monkeypatch, capsys):
+    from gcs.cli import main
+    from gcs.viz import live
+
+    monkeypatch.setattr(live, "viewer_executable", lambda: None)
+    code = main(["run", "--engine", "fast", "--T", "20", "--no-log", "--view"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("mqs run: error: --view") and "--serve" in err and "--rrd" in err

@@ -13,6 +13,9 @@ port, or only write a file; any of them can also save an `.rrd`.
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
 import time
 from collections.abc import Callable
 from enum import Enum
@@ -66,7 +69,18 @@ def open_live_stream(
     sinks: list = []
     uri: str | None = None
     if mode is LiveMode.SPAWN:
-        rr.spawn(port=grpc_port, connect=False, recording=rec)
+        exe = viewer_executable()
+        if exe is None:
+            raise VizError(
+                "--view needs the Rerun viewer: no `rerun` executable on PATH or beside "
+                f"{sys.executable}; install rerun-sdk there, or use --serve (web viewer) or "
+                "--rrd FILE (open it later)"
+            )
+        try:
+            rr.spawn(port=grpc_port, connect=False, recording=rec, executable_path=exe)
+        except RuntimeError as exc:
+            why = str(exc).strip().splitlines()[0]
+            raise VizError(f"--view: cannot start the Rerun viewer {exe}: {why}") from None
         uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         sinks.append(rr.GrpcSink(uri))
     elif mode is LiveMode.SERVE:
@@ -79,6 +93,16 @@ def open_live_stream(
     if mode is LiveMode.SERVE:
         rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=uri)
     return rec, uri
+
+
+def viewer_executable() -> str | None:
+    """The `rerun` viewer: on PATH, else beside this Python (a venv run without activating it,
+    as `.venv/bin/mqs run --view`); None if neither has it."""
+    found = shutil.which("rerun")
+    if found is not None:
+        return found
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
 
 
 def min_pairwise_distance_m(pos_m: np.ndarray) -> np.ndarray:
