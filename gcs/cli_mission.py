@@ -194,6 +194,9 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             "--noise-free is for the in-process engine: add --engine fast, or set the "
             "[sensing] sigmas to 0 in the scenario for the SITL"
         )
+    from gcs.sitl.cli import check_clock_args
+
+    check_clock_args(argparse.Namespace(clock=args.clock, speedup=args.speedup or 1.0))
     if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd:
@@ -229,7 +232,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             plan.total_time_s,
             key=key,
             clock=args.clock,
-            speedup=args.speedup,
+            speedup=args.speedup or 1.0,
             log_path=log_path,
             progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
             keep_going=not args.stop_on_loss,
@@ -331,12 +334,16 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         "--link-faults": args.link_faults,
         "--loss-timeout": args.loss_timeout,
         "--stop-on-loss": args.stop_on_loss or None,
+        "--clock realtime": True if args.clock == "realtime" else None,
+        "--speedup": args.speedup,
+        "--key-file": args.key_file,
     }
     given = [flag for flag, value in sitl_only.items() if value is not None]
     if given:
         raise MqsError(
-            f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes); the "
-            "in-process engine's loss table is bench/loss_table.py"
+            f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes, its "
+            "clock); the in-process engine flies as fast as it can, and its loss table is "
+            "bench/loss_table.py"
         )
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
@@ -450,7 +457,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="SITL clock: lockstep (deterministic, default) or realtime (wall × --speedup)",
     )
     run.add_argument(
-        "--speedup", type=positive_float, default=1.0, metavar="X", help="SITL realtime: ×X"
+        "--speedup", type=positive_float, metavar="X", help="SITL realtime: ×X (default 1)"
     )
     run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     from gcs.sitl.cli import add_fault_args, positive

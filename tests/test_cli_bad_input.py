@@ -283,3 +283,30 @@ def test_rrd_in_a_missing_folder_is_refused_before_flying(tmp_path, monkeypatch,
     _check_one_line(code, err, full)
     assert str(tmp_path / "no" / "such") in err
     assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--speedup", "5"],  # lockstep has no speed-up: it was silently ignored
+        ["run", "--engine", "fast", "--speedup", "5"],
+        ["run", "--engine", "fast", "--clock", "realtime"],
+        ["run", "--engine", "fast", "--key-file", "k.key"],
+        ["gcs", "--speedup", "5"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--speedup", "5"],
+    ],
+)
+def test_options_the_chosen_clock_or_engine_ignores_are_refused(monkeypatch, capsys, argv):
+    from gcs import engine
+    from gcs.sitl import launcher
+
+    def flew(*_a, **_k):
+        raise AssertionError("flew with an option it ignores")
+
+    monkeypatch.setattr(engine, "run_mission", flew)
+    monkeypatch.setattr(launcher, "launch_sitl", flew)
+    full = [*argv, "--no-signing"] + (["--T", "20", "--no-log"] if argv[0] == "run" else [])
+    code = main(full)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, full)
+    assert ("--speedup" in err) if "--speedup" in argv else True, err

@@ -108,6 +108,15 @@ def add_clock_args(p: argparse.ArgumentParser) -> None:
                    help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
 
 
+def check_clock_args(args: argparse.Namespace) -> None:
+    """`--speedup` other than 1 only with `--clock realtime` (lockstep has no speed-up)."""
+    if args.clock == "lockstep" and args.speedup != 1.0:
+        raise MqsError(
+            f"--speedup {args.speedup:g} needs --clock realtime (lockstep has no speed-up: it "
+            "steps as fast as the processes answer)"
+        )
+
+
 def add_fault_args(p: argparse.ArgumentParser) -> None:
     from mavwire.faults import link_faults_arg
 
@@ -177,6 +186,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_sim.process import VehicleConfig, run_vehicle
 
     sc = load_scenario(args.scenario)
+    if not args.standalone:
+        check_clock_args(args)
     if args.standalone:
         return cmd_standalone(args, sc)
     if args.truth_ports is None:
@@ -291,6 +302,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.sitl.fusion_process import FusionCenterProcess
     from gcs.sitl.realtime import clock_report
 
+    check_clock_args(args)
     sc = load_scenario(args.scenario)
     key = signing_key(args)  # before planning: a bad key file fails at once
     plan = plan_mission(sc, args.total_time)
