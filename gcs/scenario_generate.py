@@ -95,8 +95,14 @@ def _in_neighbours(ref_xy_m: np.ndarray, n_neighbours: int) -> dict[str, list[in
 
 def generate_scenario_text(n_agents: int, spacing_m: float = 2.0) -> str:
     """A complete scenario TOML for N agents (see the module docstring)."""
-    ref_xy_m, radius_m = lattice_formation(n_agents, spacing_m)
     data = tomllib.loads(default_scenario_text())
+    touch_m = 2.0 * (data["safety"]["delta_m"] + data["safety"]["vehicle_radius_m"])
+    if math.isfinite(spacing_m) and 0.0 < spacing_m <= touch_m:  # the spacing is d_min
+        raise ScenarioError(
+            f"--spacing-m {spacing_m:g} must exceed 2(δ + ε) = {touch_m:g} m (the default "
+            "[safety]), or two vehicles could touch"
+        )
+    ref_xy_m, radius_m = lattice_formation(n_agents, spacing_m)
     scale = max(1.0, radius_m / BASE_RADIUS_M)
     plan = data["planning"]
     for key in ("start_m", "goal_m", "bounds_min_m", "bounds_max_m"):

@@ -37,7 +37,13 @@ def test_world_is_scaled_with_the_formation_and_a_star_finds_a_path() -> None:
 
 @pytest.mark.parametrize(
     ("args", "field"),
-    [((3, 2.0), "--agents"), ((5000, 2.0), "--agents"), ((8, 0.0), "--spacing-m")],
+    [
+        ((3, 2.0), "--agents"),
+        ((5000, 2.0), "--agents"),
+        ((8, 0.0), "--spacing-m"),
+        # closer than 2(δ + ε): it failed on the generated file's agents.ref_xy_m instead
+        ((8, 0.1), r"--spacing-m 0.1 must exceed 2\(δ \+ ε\) = 1.4 m"),
+    ],
 )
 def test_bad_arguments_are_named(args, field) -> None:
     with pytest.raises(ScenarioError, match=field):
