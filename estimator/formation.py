@@ -123,7 +123,7 @@ def build_formation(ref_xy_m: object, *, allow_negative_alpha: bool = False) -> 
                 raise FormationError(
                     f"follower {agent} at {ref[row + N_LEADERS].tolist()} m lies outside the "
                     f"leaders' triangle: α = {np.round(a, 6).tolist()} has a negative weight; "
-                    "move it inside or pass allow_negative_alpha=True"
+                    "move it strictly inside the triangle"
                 )
     w = np.zeros((n, n))
     w[N_LEADERS:, :N_LEADERS] = w0

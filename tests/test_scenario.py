@@ -122,7 +122,12 @@ BAD = [
         "ref_xy_m = [0.0, -2.5]",
         ["agents.ref_xy_m: leaders 1, 2, 3 are collinear"],
     ),
-    ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [6.0, 2.3]", ["agents.ref_xy_m: follower 8", "outside"]),
+    # (the message named allow_negative_alpha=True, a Python argument no scenario can pass)
+    (
+        "ref_xy_m = [0.6, 2.3]",
+        "ref_xy_m = [6.0, 2.3]",
+        ["agents.ref_xy_m: follower 8", "outside", "move it strictly inside the triangle"],
+    ),
     ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [0.6, 2.3, 0.0]", ["agents[7].ref_xy_m", "2 numbers"]),
     ("id = 8\n", "id = 7\n", ["agents[7].id = 7", "unique"]),
     ("id = 8\n", "id = 9\n", ["ids must be 1..8", "missing [8]"]),
