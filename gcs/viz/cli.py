@@ -242,7 +242,7 @@ def _wait_for_interrupt() -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `mqs report` and `mqs view` to the `mqs` subcommands."""
     v = sub.add_parser("view", help="convert a run log (MCAP) to a Rerun recording, or view it")
-    v.add_argument("log", metavar="LOG", help="run log (.mcap) written by mqs run --engine fast")
+    v.add_argument("log", metavar="LOG", help="run log (.mcap) of either engine")
     v.add_argument("--rrd", metavar="FILE", help="save the recording here (default: LOG.rrd)")
     g = v.add_mutually_exclusive_group()
     g.add_argument("--spawn", action="store_true", help="stream to a spawned native viewer")
