@@ -449,7 +449,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="log every frame decoded as JSON too, for Foxglove plots (default; "
         "--no-decoded-log: raw frames only, a smaller log and a less busy writer)",
     )
-    run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
+    signing = run.add_mutually_exclusive_group()  # both given: which one was meant?
+    signing.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument(
         "--clock",
         choices=["lockstep", "realtime"],
@@ -459,7 +460,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument(
         "--speedup", type=positive_float, metavar="X", help="SITL realtime: ×X (default 1)"
     )
-    run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
+    signing.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     from gcs.sitl.cli import add_fault_args, positive
 
     add_fault_args(run)

@@ -89,6 +89,7 @@ ARGPARSE_CASES = {
         ["run", "--T", "inf"],
         ["run", "--engine", "warp"],
         ["run", "--engine", "fast", "--grpc-port", "70000"],
+        ["run", "--T", "50", "--no-signing", "--key-file", "k.key"],
     ],
     "report": [["report", "--T", "-1e9"], ["report", "--T", "abc"]],
     "scenario": [["scenario", "show", "extra"], ["scenario", "check"]],
@@ -97,8 +98,13 @@ ARGPARSE_CASES = {
         ["vehicle", "--sysid", "1", "--truth-ports", "0,1"],
         ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--gcs", "host:99999"],
         ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--start", "1,2,nan"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--no-signing", "--key-file", "k"],
     ],
-    "gcs": [["gcs", "--port", "many"], ["gcs", "--T", "soon"]],
+    "gcs": [
+        ["gcs", "--port", "many"],
+        ["gcs", "--T", "soon"],
+        ["gcs", "--no-signing", "--key-file", "k.key"],  # the key file was silently ignored
+    ],
     "replay": [["replay", "x.mcap", "--speed", "-2"]],
     "inspect": [["inspect"]],
     "log": [["log", "recover", "only-one"]],
@@ -305,7 +311,8 @@ def test_options_the_chosen_clock_or_engine_ignores_are_refused(monkeypatch, cap
 
     monkeypatch.setattr(engine, "run_mission", flew)
     monkeypatch.setattr(launcher, "launch_sitl", flew)
-    full = [*argv, "--no-signing"] + (["--T", "20", "--no-log"] if argv[0] == "run" else [])
+    full = [*argv] + ([] if "--key-file" in argv else ["--no-signing"])
+    full += ["--T", "20", "--no-log"] if argv[0] == "run" else []
     code = main(full)
     err = capsys.readouterr().err
     _check_one_line(code, err, full)

@@ -86,8 +86,9 @@ def signing_key(args: argparse.Namespace):
 
 
 def add_signing_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--key-file", metavar="FILE", help=f"signing key file (default: ${KEY_ENV})")
-    p.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
+    g = p.add_mutually_exclusive_group()  # both given: which one was meant?
+    g.add_argument("--key-file", metavar="FILE", help=f"signing key file (default: ${KEY_ENV})")
+    g.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
 
 
 def parse_speedup(text: str) -> float:
