@@ -214,3 +214,27 @@ def test_a_run_that_lost_its_clock_says_so() -> None:
     line = format_clock(behind)
     assert "asked ×5, made ×1.60" in line and "37 steps" in line and "--speedup" in line
     assert format_clock({"clock": {"mode": "lockstep", "speedup": 1.0}}) is None
+
+
+@pytest.mark.timeout(60)
+def test_vehicles_signing_with_another_key_are_named_as_such(small) -> None:
+    """A vehicle with the wrong key: its HEARTBEATs fail the signature check, and the fusion
+    center's connect timeout says so (it only said that no HEARTBEAT came)."""
+    from gcs.errors import MqsError
+    from mavwire.domain import FlightMode, VehicleStatus
+    from mavwire.signing import SigningKey
+
+    traj = plan_for_time(plan_path(small), small, 2.0).trajectory
+    fc = FusionCenterProcess(small, traj, key=SigningKey.generate(), connect_timeout_s=0.5)
+    try:
+        with UdpEndpoint() as ep:
+            other = Link(ep, 1, 1, SigningKey.generate())
+            hb = codec.encode_heartbeat(VehicleStatus(1, False, FlightMode.HOLD))
+            other.send([hb], ("127.0.0.1", fc.port))
+            with pytest.raises(MqsError) as exc:
+                fc.wait_for_vehicles()
+    finally:
+        fc.close()
+    msg = str(exc.value)
+    assert "sent no HEARTBEAT" in msg and "failed the signature check" in msg, msg
+    assert "key" in msg

@@ -248,9 +248,19 @@ class FusionCenterProcess:
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = sorted(set(self.links) - heard)
+                refused = self.link.stats()  # frames that came but were not accepted: why
+                why = (
+                    f"; {refused.bad_signature} frames failed the signature check: do the "
+                    "vehicles use this run's key?"
+                    if refused.bad_signature
+                    else f"; {refused.unsigned} unsigned frames were refused: give the vehicles "
+                    "this run's key, or every process --no-signing"
+                    if refused.unsigned
+                    else ""
+                )
                 raise MqsError(
                     f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s "
-                    f"of the last one that did ({len(heard)} of {self.n} did)"
+                    f"of the last one that did ({len(heard)} of {self.n} did){why}"
                 )
             self.link.wait(min(left, 0.1))
             frames = self.link.receive()
