@@ -198,10 +198,15 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             "--noise-free is for the in-process engine: add --engine fast, or set the "
             "[sensing] sigmas to 0 in the scenario for the SITL"
         )
+    from gcs.sitl.cli import check_clock_args
+
+    check_clock_args(argparse.Namespace(clock=args.clock, speedup=args.speedup or 1.0))
     if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
-    if args.rrd and not args.rrd.endswith(".rrd"):
-        raise MqsError(f"--rrd {args.rrd!r} must end in .rrd")
+    if args.rrd:
+        from gcs.viz.errors import check_rrd_path
+
+        check_rrd_path(args.rrd)
     from gcs.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
@@ -210,8 +215,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
 
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:
-        print(format_plan(sc, plan))
-        return 1
+        return _no_feasible_time(sc, plan, args.json)
     if args.no_signing:
         key = None
     elif args.key_file:
@@ -223,7 +227,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print()
         sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
         print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, lockstep, {sig}")
-    from gcs.logbook.writer import default_log_path
+    from gcs.logbook.writer import default_log_path, release_unused_log_path
 
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
     try:
@@ -232,7 +236,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             plan.total_time_s,
             key=key,
             clock=args.clock,
-            speedup=args.speedup,
+            speedup=args.speedup or 1.0,
             log_path=log_path,
             progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
             keep_going=not args.stop_on_loss,
@@ -244,6 +248,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     except LaunchError as exc:
         print(f"mqs run: {exc}", file=sys.stderr)
         return EXIT_STOPPED
+    finally:
+        release_unused_log_path(log_path)
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
     if args.json:
@@ -314,38 +320,55 @@ def scenario_stem(sc: Scenario) -> str:
     return "default" if sc.source.startswith("<") else Path(sc.source).stem
 
 
+def _no_feasible_time(sc: Scenario, plan: MissionPlan, as_json: bool) -> int:
+    """Either engine, when the T* search found no feasible T: the plan (JSON or text), exit 1."""
+    from gcs.mission import MissionResult
+
+    if as_json:
+        print(json_out.dumps(MissionResult(plan, None).to_dict()))
+    else:
+        print(format_plan(sc, plan))
+        print()
+        print("no run: no feasible total time was found")
+    return 1
+
+
 def cmd_run_fast(args: argparse.Namespace) -> int:
     sitl_only = {
         "--link-faults": args.link_faults,
         "--loss-timeout": args.loss_timeout,
         "--stop-on-loss": args.stop_on_loss or None,
+        "--clock realtime": True if args.clock == "realtime" else None,
+        "--speedup": args.speedup,
+        "--key-file": args.key_file,
     }
     given = [flag for flag, value in sitl_only.items() if value is not None]
     if given:
         raise MqsError(
-            f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes); the "
-            "in-process engine's loss table is bench/loss_table.py"
+            f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes, its "
+            "clock); the in-process engine flies as fast as it can, and its loss table is "
+            "bench/loss_table.py"
         )
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
-    from gcs.logbook.writer import default_log_path
+    from gcs.logbook.writer import default_log_path, release_unused_log_path
     from gcs.mission import MissionResult, plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.scenario import load_scenario
     from gcs.viz.cli import live_view_from_args
 
+    if args.rrd:
+        from gcs.viz.errors import check_rrd_path
+
+        check_rrd_path(args.rrd)
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+    if plan.total_time_s is None:
+        return _no_feasible_time(sc, plan, args.json)
     if not args.json:
         print(format_plan(sc, plan))
         print()
-    if plan.total_time_s is None:
-        if args.json:
-            print(json_out.dumps(MissionResult(plan, None).to_dict()))
-        else:
-            print("no run: no feasible total time was found")
-        return 1
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
     view = live_view_from_args(args, sc, plan, traj)
     observers = [view] if view is not None else []
@@ -371,6 +394,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
                 progress=prog.steps,
             )
     finally:
+        release_unused_log_path(log_path)
         if view is not None:
             view.close()
     if args.rrd and view is None:
@@ -429,7 +453,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="log every frame decoded as JSON too, for Foxglove plots (default; "
         "--no-decoded-log: raw frames only, a smaller log and a less busy writer)",
     )
-    run.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
+    signing = run.add_mutually_exclusive_group()  # both given: which one was meant?
+    signing.add_argument("--no-signing", action="store_true", help="SITL: unsigned MAVLink frames")
     run.add_argument(
         "--clock",
         choices=["lockstep", "realtime"],
@@ -437,9 +462,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="SITL clock: lockstep (deterministic, default) or realtime (wall × --speedup)",
     )
     run.add_argument(
-        "--speedup", type=positive_float, default=1.0, metavar="X", help="SITL realtime: ×X"
+        "--speedup", type=positive_float, metavar="X", help="SITL realtime: ×X (default 1)"
     )
-    run.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
+    signing.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     from gcs.sitl.cli import add_fault_args, positive
 
     add_fault_args(run)

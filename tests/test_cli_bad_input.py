@@ -8,6 +8,7 @@ parser class prints as one line too.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -88,6 +89,7 @@ ARGPARSE_CASES = {
         ["run", "--T", "inf"],
         ["run", "--engine", "warp"],
         ["run", "--engine", "fast", "--grpc-port", "70000"],
+        ["run", "--T", "50", "--no-signing", "--key-file", "k.key"],
     ],
     "report": [["report", "--T", "-1e9"], ["report", "--T", "abc"]],
     "scenario": [["scenario", "show", "extra"], ["scenario", "check"]],
@@ -96,8 +98,13 @@ ARGPARSE_CASES = {
         ["vehicle", "--sysid", "1", "--truth-ports", "0,1"],
         ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--gcs", "host:99999"],
         ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--start", "1,2,nan"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--no-signing", "--key-file", "k"],
     ],
-    "gcs": [["gcs", "--port", "many"], ["gcs", "--T", "soon"]],
+    "gcs": [
+        ["gcs", "--port", "many"],
+        ["gcs", "--T", "soon"],
+        ["gcs", "--no-signing", "--key-file", "k.key"],  # the key file was silently ignored
+    ],
     "replay": [["replay", "x.mcap", "--speed", "-2"]],
     "inspect": [["inspect"]],
     "log": [["log", "recover", "only-one"]],
@@ -193,3 +200,120 @@ def test_console_script_gives_one_line_and_status_2(bad, argv):
     out = subprocess.run([str(SCRIPT), *argv], capture_output=True, text=True, timeout=60)
     _check_one_line(out.returncode, out.stderr, argv)
     assert out.stdout == ""
+
+
+def test_sitl_run_that_cannot_start_leaves_no_empty_log(tmp_path, monkeypatch, capsys):
+    """The log name is reserved (an empty file) before the launch; a launch that fails takes
+    the reservation back instead of leaving an empty .mcap in the log folder."""
+    from gcs.sitl import launcher
+
+    def fail(*_a, **_k):
+        raise launcher.LaunchError("vehicle 3 did not start")
+
+    monkeypatch.setattr(launcher, "launch_sitl", fail)
+    out = tmp_path / "logs"
+    assert main(["run", "--T", "50", "--no-signing", "--json", "--out", str(out)]) == 4
+    assert "vehicle 3 did not start" in capsys.readouterr().err
+    assert out.is_dir() and list(out.iterdir()) == []
+
+
+def test_out_that_is_a_file_is_one_line_and_kept(tmp_path, capsys):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me")
+    argv = ["run", "--engine", "fast", "--T", "50", "--out", str(a_file)]
+    code = main(argv)
+    _check_one_line(code, capsys.readouterr().err, argv)
+    assert a_file.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("engine", ["sitl", "fast"])
+def test_run_json_without_a_feasible_time_prints_json(tmp_path, capsys, engine):
+    """No feasible T in the bracket: exit 1 and, with --json, the plan as JSON on stdout (the
+    SITL engine printed the text plan instead)."""
+    from gcs.scenario import default_scenario_text
+
+    path = tmp_path / "short.toml"
+    path.write_text(default_scenario_text().replace("t_max_s = 2000.0", "t_max_s = 30.0"))
+    argv = ["run", "--engine", engine, "--json", "--no-log", "--scenario", str(path)]
+    assert main(argv) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["plan"]["total_time_s"] is None and out["run"] is None
+    assert out["plan"]["tstar"]["t_star_s"] is None
+
+
+def test_a_reader_that_goes_away_is_not_a_traceback():
+    """`mqs scenario show | head -1`: the reader closes the pipe before mqs writes; mqs ends
+    quietly with 141 (128 + SIGPIPE, what a shell reports) instead of a BrokenPipeError
+    traceback."""
+    proc = subprocess.Popen(
+        [str(SCRIPT), "scenario", "generate", "--agents", "64"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # before the interpreter has even started
+    try:
+        err = proc.stderr.read().decode()
+        code = proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    assert code == 141 and err == "", (code, err)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--engine", "fast", "--no-log"],
+        ["run", "--engine", "fast"],
+        ["run", "--no-signing"],
+        ["report"],
+    ],
+)
+def test_rrd_in_a_missing_folder_is_refused_before_flying(tmp_path, monkeypatch, capsys, argv):
+    """`--rrd` into a folder that does not exist: one line and status 2 before anything flies
+    (it was refused only after the whole run, whose result was then lost)."""
+    from gcs import engine
+    from gcs.sitl import launcher
+
+    def flew(*_a, **_k):
+        raise AssertionError("flew before checking --rrd")
+
+    monkeypatch.setattr(engine, "run_mission", flew)
+    monkeypatch.setattr(launcher, "launch_sitl", flew)
+    rrd = str(tmp_path / "no" / "such" / "x.rrd")
+    full = [*argv, "--T", "20", "--rrd", rrd]
+    if "--out" not in full and argv[0] == "run":
+        full += ["--out", str(tmp_path / "logs")]
+    code = main(full)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, full)
+    assert str(tmp_path / "no" / "such") in err
+    assert not (tmp_path / "logs").exists() or list((tmp_path / "logs").iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--speedup", "5"],  # lockstep has no speed-up: it was silently ignored
+        ["run", "--engine", "fast", "--speedup", "5"],
+        ["run", "--engine", "fast", "--clock", "realtime"],
+        ["run", "--engine", "fast", "--key-file", "k.key"],
+        ["gcs", "--speedup", "5"],
+        ["vehicle", "--sysid", "1", "--truth-ports", TRUTH, "--speedup", "5"],
+    ],
+)
+def test_options_the_chosen_clock_or_engine_ignores_are_refused(monkeypatch, capsys, argv):
+    from gcs import engine
+    from gcs.sitl import launcher
+
+    def flew(*_a, **_k):
+        raise AssertionError("flew with an option it ignores")
+
+    monkeypatch.setattr(engine, "run_mission", flew)
+    monkeypatch.setattr(launcher, "launch_sitl", flew)
+    full = [*argv] + ([] if "--key-file" in argv else ["--no-signing"])
+    full += ["--T", "20", "--no-log"] if argv[0] == "run" else []
+    code = main(full)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, full)
+    assert ("--speedup" in err) if "--speedup" in argv else True, err

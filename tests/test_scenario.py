@@ -122,7 +122,12 @@ BAD = [
         "ref_xy_m = [0.0, -2.5]",
         ["agents.ref_xy_m: leaders 1, 2, 3 are collinear"],
     ),
-    ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [6.0, 2.3]", ["agents.ref_xy_m: follower 8", "outside"]),
+    # (the message named allow_negative_alpha=True, a Python argument no scenario can pass)
+    (
+        "ref_xy_m = [0.6, 2.3]",
+        "ref_xy_m = [6.0, 2.3]",
+        ["agents.ref_xy_m: follower 8", "outside", "move it strictly inside the triangle"],
+    ),
     ("ref_xy_m = [0.6, 2.3]", "ref_xy_m = [0.6, 2.3, 0.0]", ["agents[7].ref_xy_m", "2 numbers"]),
     ("id = 8\n", "id = 7\n", ["agents[7].id = 7", "unique"]),
     ("id = 8\n", "id = 9\n", ["ids must be 1..8", "missing [8]"]),
@@ -130,6 +135,17 @@ BAD = [
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [1, 0]", ["measured_orders = [1, 0]"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = [0, 4]", ["sorted list"]),
     ("measured_orders = [0, 1, 2, 3]", "measured_orders = []", ["measured_orders = []"]),
+    # `mqs scenario check` passed these and `mqs run` then refused them (exit 2, no key named)
+    (
+        "measured_orders = [0, 1, 2, 3]",
+        "measured_orders = [1, 2, 3]",
+        ["sensing.measured_orders = [1, 2, 3]", "0 (position)"],
+    ),
+    (
+        "dt_s = 0.01",
+        "dt_s = 1.0",
+        ["dt_s = 1.0", "filter.discretisation = 'euler'", "spectral radius", "'exact'"],
+    ),
     (
         "delta_m = 0.5",
         "delta_m = 1.0",

@@ -86,8 +86,9 @@ def signing_key(args: argparse.Namespace):
 
 
 def add_signing_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--key-file", metavar="FILE", help=f"signing key file (default: ${KEY_ENV})")
-    p.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
+    g = p.add_mutually_exclusive_group()  # both given: which one was meant?
+    g.add_argument("--key-file", metavar="FILE", help=f"signing key file (default: ${KEY_ENV})")
+    g.add_argument("--no-signing", action="store_true", help="send and accept unsigned frames")
 
 
 def parse_speedup(text: str) -> float:
@@ -106,6 +107,15 @@ def add_clock_args(p: argparse.ArgumentParser) -> None:
                    help="lockstep (deterministic, as fast as possible) or realtime")  # fmt: skip
     p.add_argument("--speedup", type=parse_speedup, default=1.0, metavar="X",
                    help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
+
+
+def check_clock_args(args: argparse.Namespace) -> None:
+    """`--speedup` other than 1 only with `--clock realtime` (lockstep has no speed-up)."""
+    if args.clock == "lockstep" and args.speedup != 1.0:
+        raise MqsError(
+            f"--speedup {args.speedup:g} needs --clock realtime (lockstep has no speed-up: it "
+            "steps as fast as the processes answer)"
+        )
 
 
 def add_fault_args(p: argparse.ArgumentParser) -> None:
@@ -177,6 +187,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_sim.process import VehicleConfig, run_vehicle
 
     sc = load_scenario(args.scenario)
+    if not args.standalone:
+        check_clock_args(args)
     if args.standalone:
         return cmd_standalone(args, sc)
     if args.truth_ports is None:
@@ -286,11 +298,12 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.cli_mission import format_clock, format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
-    from gcs.safety import exit_status
+    from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
     from gcs.sitl.realtime import clock_report
 
+    check_clock_args(args)
     sc = load_scenario(args.scenario)
     key = signing_key(args)  # before planning: a bad key file fails at once
     plan = plan_mission(sc, args.total_time)
@@ -332,7 +345,11 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     holder["fc"] = feed.process = fc
     try:
         if not args.quiet:
-            print(f"fusion center listening on {args.host}:{fc.port}", flush=True)
+            print(
+                f"fusion center listening on {args.host}:{fc.port}; evaluation truth on "
+                f"{args.host}:{fc.truth_log_port} (mqs vehicle --truth-log)",
+                flush=True,
+            )
         run = fc.run()
         feed.finish()
     except BaseException as exc:
@@ -345,8 +362,17 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             view.close()
     if log is not None:
         _close_log(log, run, dt_ns)
+    # Agents (not lost) whose truth never reached the evaluation port: their safety is
+    # unknown, not failed (vehicles started by hand without --truth-log).
+    lost_ids = {v.agent_id for v in run.lost}
+    no_truth = [
+        i + 1
+        for i in range(sc.n_agents)
+        if i + 1 not in lost_ids and np.isnan(run.truth[:, i]).all()
+    ]
     summary = {
         "run": run_dict(run),
+        "truth_missing": no_truth,
         "link_faults": run.link_faults,
         "clock": {"mode": run.clock, "speedup": args.speedup}
         | (
@@ -371,6 +397,14 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     if args.summary:
         with open(args.summary, "w") as fh:
             json.dump(summary, fh)
+    if no_truth:
+        where = f"{args.host}:{fc.truth_log_port}"
+        print(
+            f"mqs gcs: no truth from agents {no_truth} reached the evaluation port {where}, "
+            f"so the run's safety cannot be judged; start each vehicle with --truth-log {where}",
+            file=sys.stderr,
+        )
+        return EXIT_STOPPED
     if not args.quiet:
         print(format_run(sc, run.result))
         if (warning := format_clock(summary)) is not None:
