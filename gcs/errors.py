@@ -1,8 +1,11 @@
-"""Errors the ground station raises for bad input; the CLI turns each into one line and exit 2."""
+"""Errors the ground station raises for bad input; the CLI turns each into one line and exit 2
+(`exit_status`: a `RunStopped` is 4, the run could not finish)."""
 
 
 class MqsError(Exception):
     """Base of every user-facing error of the ground station (bad scenario, bad file, bad value)."""
+
+    exit_status = 2
 
 
 class ScenarioError(MqsError, ValueError):
@@ -15,3 +18,9 @@ class LogError(MqsError, ValueError):
 
 class PlanningError(MqsError, ValueError):
     """No admissible plan: start or goal blocked, no grid path, or a degenerate trajectory."""
+
+
+class RunStopped(MqsError):
+    """The input was fine but the run could not finish (vehicles that never connected)."""
+
+    exit_status = 4  # gcs.safety.EXIT_STOPPED

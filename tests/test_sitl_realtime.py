@@ -238,3 +238,4 @@ def test_vehicles_signing_with_another_key_are_named_as_such(small) -> None:
     msg = str(exc.value)
     assert "sent no HEARTBEAT" in msg and "failed the signature check" in msg, msg
     assert "key" in msg
+    assert exc.value.exit_status == 4  # mqs gcs: the run could not finish, not bad input

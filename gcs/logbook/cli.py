@@ -78,7 +78,8 @@ def register_replay(subparsers: argparse._SubParsersAction) -> argparse.Argument
         description=(
             "Feed the logged measurement frames through the same parser and filter and compare "
             "with the logged estimates (exit 1 unless bit for bit). With --estimator, re-run "
-            "with other filter settings and write a new log."
+            "with other filter settings and write a new log (exit 0: a what-if run is not "
+            "expected to match)."
         ),
     )
     p.add_argument("log", metavar="LOG", help="an mqs .mcap run log")

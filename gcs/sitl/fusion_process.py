@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
-from gcs.errors import MqsError
+from gcs.errors import MqsError, RunStopped
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
@@ -259,7 +259,7 @@ class FusionCenterProcess:
                     if refused.unsigned
                     else ""
                 )
-                raise MqsError(
+                raise RunStopped(
                     f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s "
                     f"of the last one that did ({len(heard)} of {self.n} did){why}"
                 )
