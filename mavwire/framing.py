@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from typing import NamedTuple
 
 from mavwire.generated import mqs as mav
 
@@ -65,11 +66,35 @@ def pack_frame(
     """One MAVLink 2 frame of ``msg``, byte for byte what ``msg.pack(mav)`` gives for a MAVLink
     with that seq, identity and signing state (``signing`` None or not signing: unsigned).
     A signed frame advances ``signing.timestamp`` by one, as pymavlink does."""
-    payload = payload_of(msg)
+    # msg._header.msgId, not msg.id: a field may be called "id" (STATUSTEXT)
+    return pack_payload(
+        msg._header.msgId, msg.crc_extra, payload_of(msg), seq, sysid, compid, signing
+    )
+
+
+class RawPayload(NamedTuple):
+    """A message as its id, its class's crc_extra and its full payload: what ``Link.pack``
+    frames without a message object (a hot path builds the payload with the class's own
+    generated ``unpacker``, see :func:`payload_slots`)."""
+
+    msgid: int
+    crc_extra: int
+    payload: bytes
+
+
+def pack_payload(
+    msgid: int,
+    crc_extra: int,
+    payload: bytes,
+    seq: int,
+    sysid: int,
+    compid: int,
+    signing: mav.MAVLinkSigning | None,
+) -> bytes:
+    """The frame :func:`pack_frame` gives, from a message's id, crc_extra and full payload."""
     # MAVLink 2 drops trailing zero bytes of the payload (at least one byte stays)
     stripped = payload.rstrip(b"\0") or payload[:1]
     signed = signing is not None and signing.sign_outgoing
-    msgid = msg._header.msgId  # not msg.id: a field may be called "id" (STATUSTEXT)
     header = _HEADER.pack(
         _V2,
         len(stripped),
@@ -82,12 +107,30 @@ def pack_frame(
         msgid >> 16,
     )
     body = header + stripped
-    frame = body + _CRC.pack(_crc16(body[1:] + _EXTRA[msg.crc_extra], 0xFFFF))
+    frame = body + _CRC.pack(_crc16(body[1:] + _EXTRA[crc_extra], 0xFFFF))
     if not signed:
         return frame
     tail = _SIGN_TAIL.pack(signing.link_id, signing.timestamp)[:7]
     signing.timestamp += 1
     return frame + tail + hashlib.sha256(signing.secret_key + frame + tail).digest()[:6]
+
+
+def payload_slots(cls: type) -> dict[str, tuple[int, int]]:
+    """Where each field of ``cls`` sits among the arguments of its generated ``unpacker``
+    (name -> (first argument, count)), from the generated field order and lengths: a hot
+    path fills a template list there and calls ``cls.unpacker.pack(*args)``, the very call
+    the generated ``pack`` makes."""
+    out, at = {}, 0
+    for name, n in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
+        out[name] = (at, n)
+        at += n
+    return out
+
+
+def signature_ok(secret: bytes, frame: bytes | bytearray) -> bool:
+    """Whether a signed frame's 6-byte signature is SHA-256(secret + frame up to it)'s start
+    (MAVLink 2 signing's rule; the timestamp rules are the receiver's, apart)."""
+    return hashlib.sha256(secret + frame[:-6]).digest()[:6] == frame[-6:]
 
 
 def parse_frames(parser: mav.MAVLink, data: bytes) -> tuple[list[mav.MAVLink_message], bool]:
@@ -156,6 +199,15 @@ def decode_frame(parser: mav.MAVLink, frame: bytearray) -> mav.MAVLink_message:
             sign.badsig_count += 1
             raise mav.MAVError("Invalid signature")
         sign.goodsig_count += 1
+    return build_message(cls, frame, end, crc, sig_ok)
+
+
+def build_message(
+    cls: type, frame: bytearray, end: int, crc: int, sig_ok: bool
+) -> mav.MAVLink_message:
+    """The message object ``MAVLink.decode`` makes of a frame whose CRC and signature passed
+    (``end``: where its CRC starts); MAVError("Unable to instantiate ...") as there."""
+    msgid = frame[7] | frame[8] << 8 | frame[9] << 16
     plan = _PLANS.get(msgid)
     if plan is None:
         plan = _PLANS[msgid] = _decode_plan(cls)
@@ -182,6 +234,62 @@ def decode_frame(parser: mav.MAVLink, frame: bytearray) -> mav.MAVLink_message:
     m._payload = frame[6:end]
     m._crc = crc
     m._header = mav.MAVLink_header(
-        msgid, frame[2], frame[3], frame[1], frame[4], src_system, src_component
+        msgid, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6]
     )
     return m
+
+
+# --- the batch receive path: a datagram of clean frames, checked without side effects ------
+
+
+class CleanFrame(NamedTuple):
+    """One frame of a datagram :func:`scan_clean` passed: where it is, its id and class."""
+
+    start: int
+    end: int  # one past its last byte (signature included)
+    msgid: int
+    cls: type
+    crc: int
+
+
+def scan_clean(data: bytes, secret: bytes | None) -> list[CleanFrame] | None:
+    """The frames of a datagram made only of well-formed MAVLink 2 frames of known ids, each
+    with a right CRC and, with ``secret``, signed with a right signature (without: unsigned);
+    None for anything else (unknown id, bad CRC or signature, MAVLink 1, garbage, a frame cut
+    short, odd flags), which :func:`parse_frames` then takes, counting as it always does.
+    It only looks: nothing is counted or recorded (the replay rules are the receiver's)."""
+    if mav.MAVLINK_IGNORE_CRC:
+        return None
+    out = []
+    n = len(data)
+    off = 0
+    flags = _SIGNED if secret is not None else 0
+    tail = _SIG_LEN if secret is not None else 0
+    classes = mav.mavlink_map
+    while off < n:
+        if n - off < _MIN_FRAME or data[off] != _V2 or data[off + 2] != flags:
+            return None
+        end = off + data[off + 1] + _MIN_FRAME + tail
+        if end > n:
+            return None
+        msgid = data[off + 7] | data[off + 8] << 8 | data[off + 9] << 16
+        cls = classes.get(msgid)
+        if cls is None:
+            return None
+        at = end - tail - 2
+        crc = data[at] | data[at + 1] << 8
+        if crc != _crc16(data[off + 1 : at] + _EXTRA[cls.crc_extra], 0xFFFF):
+            return None
+        if secret is not None and not signature_ok(secret, data[off:end]):
+            return None
+        out.append(CleanFrame(off, end, msgid, cls, crc))
+        off = end
+    return out
+
+
+def full_payload(cls: type, frame: bytes, end: int) -> bytes:
+    """A frame's payload (``frame[10:end]``) with the trailing zeros MAVLink 2 stripped put
+    back: ``cls.unpacker.size`` bytes, what its generated ``unpacker`` reads."""
+    size = cls.unpacker.size
+    body = frame[10:end]
+    return body + bytes(size - len(body)) if len(body) < size else body[:size]

@@ -9,15 +9,24 @@ a fresh timestamp: unsigned, wrongly signed and replayed frames are dropped and 
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 from types import TracebackType
+from typing import NamedTuple
 
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
-from mavwire.framing import pack_frame, parse_frames
+from mavwire.framing import (
+    RawPayload,
+    build_message,
+    full_payload,
+    pack_frame,
+    pack_payload,
+    parse_frames,
+    scan_clean,
+    signature_ok,
+)
 from mavwire.generated import mqs as mav
 from mavwire.signing import DUPLICATE, REORDERED, REPLAYED, ReplayGuard, SigningKey
 
@@ -25,6 +34,9 @@ from mavwire.signing import DUPLICATE, REORDERED, REPLAYED, ReplayGuard, Signing
 SIGNING_EPOCH_UNIX_S = 1420070400
 # An observer of raw traffic (e.g. the MCAP logbook): (direction "in" | "out", datagram, peer).
 DatagramObserver = Callable[[str, bytes, "Address"], None]
+
+# What Link.pack frames: a message object, or a message's id, crc_extra and payload.
+Outgoing = mav.MAVLink_message | RawPayload
 
 # pymavlink accepts a new signed stream at most one minute behind its own timestamp.
 NEW_STREAM_WINDOW = 6000 * 1000
@@ -97,12 +109,14 @@ class _SigningMAVLink(mav.MAVLink):
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
         secret = self.signing.secret_key
         assert secret is not None
-        h = hashlib.new("sha256")
-        h.update(secret)
-        h.update(msgbuf[:-6])
-        if h.digest()[:6] != bytes(msgbuf[-6:]):
+        if not signature_ok(secret, msgbuf):
             self.last_reject = "bad_signature"
             return False
+        return self.admit(msgbuf, srcSystem, srcComponent)
+
+    def admit(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """The timestamp rules for an authentic frame (its signature checked): False (and
+        ``last_reject`` says why) for a duplicate or a replay."""
         tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
         timestamp = tlow + (thigh << 32)
         stream_key = (msgbuf[-13], srcSystem, srcComponent)
@@ -115,6 +129,28 @@ class _SigningMAVLink(mav.MAVLink):
         self.reordered += verdict == REORDERED
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         return True
+
+
+class HotFrame(NamedTuple):
+    """An accepted frame of a message id the receiver asked for raw (``Link.receive(hot)``):
+    no message object, its full payload for the class's generated ``unpacker``, and the frame
+    itself (``message_of`` makes the object the exact path would have)."""
+
+    msgid: int
+    sysid: int
+    compid: int
+    addr: Address
+    payload: bytes
+    frame: bytes
+
+
+def message_of(hot: HotFrame) -> mav.MAVLink_message:
+    """The message object ``Link.receive()`` would have delivered for ``hot``."""
+    frame = bytearray(hot.frame)
+    signed = bool(frame[2] & mav.MAVLINK_IFLAG_SIGNED)
+    end = len(frame) - (mav.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0) - 2
+    crc = frame[end] | frame[end + 1] << 8
+    return build_message(mav.mavlink_map[hot.msgid], frame, end, crc, signed)
 
 
 class Link:
@@ -160,22 +196,26 @@ class Link:
 
     # --- sending ---------------------------------------------------------------------------
 
-    def pack(self, msgs: Iterable[mav.MAVLink_message]) -> bytes:
+    def pack(self, msgs: Iterable[Outgoing]) -> bytes:
         """Frames of ``msgs`` (signed if keyed), concatenated in order; each frame takes the
-        next sequence number, as pymavlink's own ``send`` does (receivers count drops by it)."""
+        next sequence number, as pymavlink's own ``send`` does (receivers count drops by it).
+        A :class:`RawPayload` is framed as its message would be."""
         mv = self._mav
         sysid, compid, signing = self.sysid, self.compid, mv.signing
         out = []
         for m in msgs:
-            out.append(pack_frame(m, mv.seq, sysid, compid, signing))
+            if type(m) is RawPayload:
+                out.append(pack_payload(*m, mv.seq, sysid, compid, signing))
+            else:
+                out.append(pack_frame(m, mv.seq, sysid, compid, signing))
             mv.seq = (mv.seq + 1) % 256
         return b"".join(out)
 
-    def send(self, msgs: Iterable[mav.MAVLink_message], addr: Address) -> bool:
+    def send(self, msgs: Iterable[Outgoing], addr: Address) -> bool:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
         return self._send(self.pack(msgs), addr)
 
-    def send_many(self, msgs: Iterable[mav.MAVLink_message], addrs: Iterable[Address]) -> int:
+    def send_many(self, msgs: Iterable[Outgoing], addrs: Iterable[Address]) -> int:
         """Send the same datagram of ``msgs`` (packed and signed once) to every address in
         ``addrs``; the number the OS accepted."""
         data = self.pack(msgs)
@@ -186,7 +226,7 @@ class Link:
             self._observer("out", data, addr)
         return self.endpoint.send(data, addr)
 
-    def send_to(self, sysid: int, msgs: Iterable[mav.MAVLink_message]) -> bool:
+    def send_to(self, sysid: int, msgs: Iterable[Outgoing]) -> bool:
         """Send ``msgs`` as one datagram to where ``sysid``'s frames come from (routing by
         sysid on a shared port); WireError if no frame from ``sysid`` was accepted yet."""
         addr = self._peers.get(sysid)
@@ -198,24 +238,36 @@ class Link:
 
     # --- receiving -------------------------------------------------------------------------
 
-    def receive(self) -> list[Inbound]:
-        """Every accepted frame of every datagram queued now, in arrival order."""
-        out: list[Inbound] = []
+    def receive(self, hot: frozenset[int] = frozenset()) -> list[Inbound | HotFrame]:
+        """Every accepted frame of every datagram queued now, in arrival order (message ids in
+        ``hot`` as a :class:`HotFrame` where the datagram is clean, see ``parse_datagram``)."""
+        out: list[Inbound | HotFrame] = []
         for data, addr in self.endpoint.recv_all():
-            out.extend(self.parse_datagram(data, addr))
+            out.extend(self.parse_datagram(data, addr, hot))
         return out
 
     def wait(self, timeout_s: float) -> bool:
         """Block at most ``timeout_s`` until a datagram is readable."""
         return self.endpoint.wait(timeout_s)
 
-    def parse_datagram(self, data: bytes, addr: Address) -> list[Inbound]:
-        """Parse one datagram from ``addr``; count what is rejected; never raises on content."""
+    def parse_datagram(
+        self, data: bytes, addr: Address, hot: frozenset[int] = frozenset()
+    ) -> list[Inbound | HotFrame]:
+        """Parse one datagram from ``addr``; count what is rejected; never raises on content.
+
+        A datagram of clean frames (``framing.scan_clean``: the common case) is taken in one
+        pass: each frame's timestamp rules, then its message object, or for a message id in
+        ``hot`` a :class:`HotFrame` (no object: the caller decodes the payloads as arrays).
+        Anything else goes through ``framing.parse_frames`` frame by frame (hot ids too)."""
         if self._observer is not None:
             self._observer("in", data, addr)
         st = self._stats.setdefault(addr, PeerStats())
         st.datagrams += 1
         m = self._mav
+        if m.signing.allow_unsigned_callback is None:
+            spans = scan_clean(data, m.signing.secret_key)
+            if spans is not None:
+                return self._take_clean(data, addr, spans, hot, st)
         self._reset_parser()
         reordered_before = m.reordered
         try:
@@ -228,7 +280,7 @@ class Link:
             st.truncated += 1
             self._reset_parser()
         st.reordered += m.reordered - reordered_before
-        out: list[Inbound] = []
+        out: list[Inbound | HotFrame] = []
         for msg in msgs:
             kind = self._classify(msg)
             if kind:
@@ -238,6 +290,47 @@ class Link:
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
             self._peers[sysid] = addr
             out.append(Inbound(msg, sysid, compid, addr))
+        return out
+
+    def _take_clean(
+        self, data: bytes, addr: Address, spans: list, hot: frozenset[int], st: PeerStats
+    ) -> list[Inbound | HotFrame]:
+        """``parse_datagram`` of a datagram ``scan_clean`` passed: the same counts as the
+        frame-by-frame path (``decode_frame``'s signing counters, the replay rules, a message
+        that cannot be made is malformed), without re-checking what the scan checked."""
+        m = self._mav
+        sign = m.signing
+        keyed = sign.secret_key is not None
+        reordered_before = m.reordered
+        out: list[Inbound | HotFrame] = []
+        for start, end, msgid, cls, crc in spans:
+            frame = data[start:end]
+            sysid, compid = frame[5], frame[6]
+            if keyed:
+                sign.sig_count += 1
+                if not m.admit(frame, sysid, compid):
+                    sign.badsig_count += 1
+                    m.total_receive_errors += 1
+                    setattr(st, m.last_reject, getattr(st, m.last_reject) + 1)
+                    continue
+                sign.goodsig_count += 1
+            at = end - start - (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) - 2
+            if msgid in hot:
+                item: Inbound | HotFrame = HotFrame(
+                    msgid, sysid, compid, addr, full_payload(cls, frame, at), frame
+                )
+            else:
+                try:
+                    msg = build_message(cls, bytearray(frame), at, crc, keyed)
+                except mav.MAVError:
+                    m.total_receive_errors += 1
+                    st.malformed += 1
+                    continue
+                item = Inbound(msg, sysid, compid, addr)
+            st.received += 1
+            self._peers[sysid] = addr
+            out.append(item)
+        st.reordered += m.reordered - reordered_before
         return out
 
     def _classify(self, msg: mav.MAVLink_message) -> str:
