@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -22,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from mavwire import frames
 from mavwire.domain import (
     MAX_ORDER_SETPOINT,
+    MAX_T_US,
     ArmCommand,
     Attitude,
     CommandAck,
@@ -888,3 +890,68 @@ def encode_swarm_step(
             ]
         )
     return out
+
+
+# --- a fusion-center step's relative measurements at once --------------------------------
+
+
+def record_dtype(cls: type) -> np.dtype:
+    """The payload layout of a generated message class as a numpy record: field names, types
+    and array lengths from the generated class (its ``native_format``, ``ordered_fieldnames``
+    and ``array_lengths``), checked against its ``unpacker``'s size."""
+    fmt = cls.native_format.decode()
+    if fmt[0] != "<":
+        raise WireError(f"{cls.msgname}: unexpected generated format {fmt!r}")
+    parts = [
+        (name, "<" + code, (n,) if n else ())
+        for name, code, n in zip(cls.ordered_fieldnames, fmt[1:], cls.array_lengths, strict=True)
+    ]
+    dtype = np.dtype(parts)
+    if dtype.itemsize != cls.unpacker.size:
+        size = cls.unpacker.size
+        raise WireError(f"{cls.msgname}: record of {dtype.itemsize} bytes, payload of {size}")
+    return dtype
+
+
+_RELATIVE_DTYPE = record_dtype(mav.MAVLink_mqs_relative_state_message)
+_RELATIVE_ORDERS = ("pos_ned", "vel_ned", "acc_ned", "jerk_ned")
+
+
+@dataclass(frozen=True)
+class RelativeBatch:
+    """MQS_RELATIVE_STATE payloads decoded at once (see :func:`decode_relative_batch`)."""
+
+    ok: NDArray[np.bool_]  # (K,) rows decoded here; the others must take the exact way
+    neighbour_id: NDArray[np.int64]  # (K,)
+    t_us: NDArray[np.uint64]  # (K,)
+    values: NDArray[np.float64]  # (K, len(orders), 3) ENU, as RelativeMeasurement.values
+
+
+def decode_relative_batch(
+    payloads: Sequence[bytes], sender_ids: Sequence[int], orders: Sequence[int]
+) -> RelativeBatch:
+    """Full MQS_RELATIVE_STATE payloads (frames from ``sender_ids``) measuring ``orders``,
+    decoded as arrays, with one check per array instead of per frame. Where ``ok``, row k is
+    what :func:`decode_relative_measurement` gives for its frame (same float32 values, same
+    NED -> ENU swap and sign): its valid_orders names exactly ``orders``, those rows are within
+    ABSURD_LIMIT, its sender and neighbour are agent ids and differ, its time is one
+    ``RelativeMeasurement`` takes. Rows not ``ok`` promise nothing: give their frames to
+    ``decode_relative_measurement``, which accepts or refuses them with its own message."""
+    orders = tuple(orders)
+    mask = _orders_to_mask(orders)
+    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
+    ned = np.stack([rec[name] for name in _RELATIVE_ORDERS], axis=1)[:, list(orders)]
+    ned = ned.astype(np.float64)  # (K, len(orders), 3), float32 exactly
+    lim = _LIMITS[list(orders)][None]
+    sender = np.asarray(sender_ids, dtype=np.int64)
+    nbr = rec["neighbour_sysid"].astype(np.int64)
+    ok = (np.abs(ned) <= lim).all(axis=(1, 2))  # False for NaN too
+    ok &= (rec["valid_orders"] == mask) & (nbr >= 1) & (nbr != sender) & (sender >= 1)
+    ok &= (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
+    try:
+        same = _mask_to_orders(mask, (0, 1, 2, 3), "MQS_RELATIVE_STATE") == orders
+    except DecodeError:
+        same = False
+    if not same:
+        ok[:] = False  # orders the exact way would not give back as they are: it decides
+    return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)

@@ -39,10 +39,12 @@ from gcs.scenario import Scenario
 from mavwire import codec
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
+from mavwire.errors import WireError
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
+from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
-from mavwire.link import Link, PeerStats
+from mavwire.link import HotFrame, Link, PeerStats, message_of
 from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import diverged_step
@@ -59,6 +61,29 @@ RETRANSMIT_CLEAN_S = 1.0
 # Lockstep: after a vehicle reported its divergence, how long (wall s) the others may take to
 # report theirs of the same step (the lowest agent id is the run's `diverged` violation)
 DIVERGED_GRACE_S = 0.5
+
+
+# frames the lockstep gather decodes as arrays (Link.receive(hot)), and their exact decoders
+_RELATIVE = mav.MAVLINK_MSG_ID_MQS_RELATIVE_STATE
+_EXACT = {
+    _RELATIVE: codec.decode_relative_measurement,
+    mav.MAVLINK_MSG_ID_MQS_TICK_ACK: codec.decode_tick_ack,
+}
+_HOT = frozenset(_EXACT)
+
+
+@dataclass(frozen=True)
+class _Row:
+    """A relative measurement the batch check passed, laid out for its C0 row."""
+
+    rows: slice
+    values: np.ndarray
+    t_us: int
+
+
+def _layout(values: np.ndarray) -> np.ndarray:
+    """A measurement's (orders, 3 axes) values laid out as the filter's y is: (axes, orders, 1)."""
+    return values[:, None, :].transpose(2, 0, 1)
 
 
 class SitlConfigError(MqsError, ValueError):
@@ -270,7 +295,11 @@ class FusionCenterProcess:
             if ls is not None:
                 ls.frames += 1
                 ls.heard(now)
-                if inbound.msg.get_type() == "STATUSTEXT" and ls.diverged_at_step is None:
+                if (
+                    type(inbound) is not HotFrame
+                    and inbound.msg.get_type() == "STATUSTEXT"
+                    and ls.diverged_at_step is None
+                ):
                     ls.diverged_at_step = diverged_step(inbound.msg)
                     self.any_diverged = self.any_diverged or ls.diverged_at_step is not None
 
@@ -317,14 +346,13 @@ class FusionCenterProcess:
                 resend_at = now + self.retransmit_s
             if not self.link.wait(min(left, resend_at - now)):
                 continue
-            frames = self.link.receive()
+            frames = self.link.receive(_HOT)
             self.note_heard(frames)
-            for inbound, obj in decode_inbound(frames).items:
-                ls = self.links.get(inbound.sysid)
-                if ls is None:
-                    continue
+            for ls, obj in self._decoded(frames):
                 if isinstance(obj, LeaderMeasurement | RelativeMeasurement):
                     self._put(y, mask, ls, obj, t_us)
+                elif isinstance(obj, _Row):
+                    self._place(y, mask, ls, obj.rows, obj.values, obj.t_us, t_us)
                 elif type(obj).__name__ == "TickAck" and obj.step == k:
                     ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
                     waiting.discard(obj.agent_id)
@@ -340,9 +368,51 @@ class FusionCenterProcess:
                 self.links[i].steps_incomplete += 1
         return y, mask
 
+    def _decoded(self, frames) -> list[tuple[LinkState, object]]:
+        """(link of a known vehicle, what its frame decodes to), in arrival order. Hot frames
+        (relative measurements, acknowledgements) are decoded as arrays: a relative one the
+        batch check passes becomes a `_Row` (already placed in its C0 row), one it does not
+        takes the exact decoder (which accepts or refuses it); the rest go to `decode_inbound`."""
+        exact = [f for f in frames if type(f) is not HotFrame]
+        objs = {id(f): obj for f, obj in decode_inbound(exact).items} if exact else {}
+        rel = [f for f in frames if type(f) is HotFrame and f.msgid == _RELATIVE]
+        batch = None
+        if rel:
+            senders = [f.sysid for f in rel]
+            batch = codec.decode_relative_batch(
+                [f.payload for f in rel], senders, self.sc.measured_orders
+            )
+        out: list[tuple[LinkState, object]] = []
+        r = 0
+        for f in frames:
+            ls = self.links.get(f.sysid)
+            if type(f) is not HotFrame:
+                obj = objs.get(id(f))
+                if ls is not None and obj is not None:
+                    out.append((ls, obj))
+                continue
+            if f.msgid == _RELATIVE:
+                r += 1
+                if ls is None:
+                    continue
+                if batch.ok[r - 1]:
+                    row = self.edge_row.get((f.sysid - 1, int(batch.neighbour_id[r - 1]) - 1))
+                    if row is not None:
+                        values = _layout(batch.values[r - 1])
+                        out.append((ls, _Row(slice(row, row + 1), values, int(batch.t_us[r - 1]))))
+                    continue
+            if ls is None:
+                continue
+            try:
+                obj = _EXACT[f.msgid](message_of(f))
+            except WireError:
+                continue  # refused, as decode_inbound would
+            out.append((ls, obj))
+        return out
+
     def _put(self, y, mask, ls: LinkState, obj, t_us: int) -> None:
-        """One measurement into step t_us's rows: a frame of another step is late (counted,
-        not applied: the filter has moved on), a row already in is a duplicate (applied once)."""
+        """One measurement into step t_us's rows (see `_place`); measured orders other than the
+        scenario's are counted, not applied."""
         if obj.orders != self.sc.measured_orders:
             ls.wrong_orders += 1
             return
@@ -350,7 +420,13 @@ class FusionCenterProcess:
         if placed is None:
             return
         rows, values = placed
-        if obj.t_us != t_us:
+        self._place(y, mask, ls, rows, values, obj.t_us, t_us)
+
+    def _place(self, y, mask, ls: LinkState, rows, values, obj_t_us: int, t_us: int) -> None:
+        """Values laid out for their rows into step t_us's: a frame of another step is late
+        (counted, not applied: the filter has moved on), a row already in is a duplicate
+        (applied once)."""
+        if obj_t_us != t_us:
             ls.late += 1
         elif mask[rows].all():
             ls.duplicate += 1
@@ -374,7 +450,7 @@ class FusionCenterProcess:
             rows = slice(row, row + 1)  # one row: basic indexing, cheaper than an index array
         else:
             return None
-        return rows, obj.values[:, None, :].transpose(2, 0, 1)
+        return rows, _layout(obj.values)
 
     def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
