@@ -44,6 +44,7 @@ from mavwire.domain import (
     check_agent_id,
 )
 from mavwire.errors import DecodeError, EncodeError, UnsupportedError, WireError
+from mavwire.framing import RawPayload, payload_slots
 from mavwire.generated import mqs as mav
 
 Message = mav.MAVLink_message
@@ -210,9 +211,12 @@ def _decoder(fn: _F) -> _F:
 
 
 def _src(msg: Message) -> int:
-    sysid = msg.get_srcSystem()
+    return _sender(msg.get_type(), msg.get_srcSystem())
+
+
+def _sender(kind: str, sysid: int) -> int:
     if not 1 <= sysid <= 255:
-        raise DecodeError(f"{msg.get_type()} has sender sysid {sysid}; an agent id is 1..255")
+        raise DecodeError(f"{kind} has sender sysid {sysid}; an agent id is 1..255")
     return sysid
 
 
@@ -362,6 +366,19 @@ def decode_tick_ack(msg: Message) -> TickAck:
     """MQS_TICK_ACK -> TickAck (agent id from the sender sysid)."""
     _type(msg, "MQS_TICK_ACK")
     return TickAck(_src(msg), msg.step, msg.time_usec)
+
+
+_TICK_ACK = mav.MAVLink_mqs_tick_ack_message
+_TICK_ACK_AT = payload_slots(_TICK_ACK)
+
+
+@_decoder
+def decode_tick_ack_payload(sysid: int, payload: bytes) -> TickAck:
+    """:func:`decode_tick_ack` of a frame from ``sysid`` with this full payload, without
+    its message object (the fields read by the class's generated ``unpacker``)."""
+    f = _TICK_ACK.unpacker.unpack(payload)
+    step, t_us = f[_TICK_ACK_AT["step"][0]], f[_TICK_ACK_AT["time_usec"][0]]
+    return TickAck(_sender("MQS_TICK_ACK", sysid), step, t_us)
 
 
 # --- own estimate: ODOMETRY ---------------------------------------------------------------
@@ -819,6 +836,38 @@ _FLIP = np.array([1.0, 1.0, -1.0])
 _LIMITS = np.array(ABSURD_LIMIT)[:, None]
 
 
+# a swarm step's setpoints: yaw and yaw rate not commanded, jerk and snap in the companion
+_SWARM_TYPE_MASK = (
+    mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
+_SWARM_HIGHER_ORDERS = _orders_to_mask((3, 4))
+
+
+def _swarm_step_checked(
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """A swarm step's (ref, (pos, vel), (pos var, vel var)) as float64 arrays, checked as
+    ``encode_setpoint`` and ``encode_state_estimate`` check them (EncodeError)."""
+    ref = np.asarray(ref, dtype=np.float64)
+    own = np.stack([pos_m, vel_m_s], axis=1).astype(np.float64)  # (K, 2, 3)
+    var = np.stack([pos_var_m2, vel_var_m2_s2], axis=1).astype(np.float64)
+    for what, a, lim in (("Setpoint", ref, _LIMITS), ("StateEstimate", own, _LIMITS[:2])):
+        bad = ~(np.abs(a) <= lim).all(axis=(1, 2))  # NaN fails too
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise EncodeError(
+                _limit_text(f"{what} of agent {agent_ids[k]}", a[k], range(len(a[k])))
+            )
+    if not ((var >= 0.0) & np.isfinite(var)).all():
+        raise EncodeError(f"StateEstimate variances must be finite and >= 0, got {var.tolist()}")
+    return ref, own, var
+
+
 def encode_swarm_step(
     t_us: int,
     agent_ids: Sequence[int],
@@ -833,24 +882,12 @@ def encode_swarm_step(
     vel_var_m2_s2[k]))`` give, equal field for field, for agent ids ``agent_ids`` (K of them),
     ``ref`` (K, 5, 3), the rest (K, 3): every setpoint order commanded, yaw and yaw rate not.
     The NED conversion and the checks run once over the arrays, not per vehicle and field."""
-    ref = np.asarray(ref, dtype=np.float64)
-    own = np.stack([pos_m, vel_m_s], axis=1).astype(np.float64)  # (K, 2, 3)
-    var = np.stack([pos_var_m2, vel_var_m2_s2], axis=1).astype(np.float64)
-    for what, a, lim in (("Setpoint", ref, _LIMITS), ("StateEstimate", own, _LIMITS[:2])):
-        bad = ~(np.abs(a) <= lim).all(axis=(1, 2))  # NaN fails too
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise EncodeError(
-                _limit_text(f"{what} of agent {agent_ids[k]}", a[k], range(len(a[k])))
-            )
-    if not ((var >= 0.0) & np.isfinite(var)).all():
-        raise EncodeError(f"StateEstimate variances must be finite and >= 0, got {var.tolist()}")
+    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
     ref_ned = (ref[:, :, _NED] * _FLIP).tolist()
     own_ned = (own[:, :, _NED] * _FLIP).tolist()
     var_ned = var[:, :, _NED].tolist()  # a variance has no sign
     ms = _time_ms(t_us)
-    ignore = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-    hi_mask = _orders_to_mask((3, 4))
+    ignore, hi_mask = _SWARM_TYPE_MASK, _SWARM_HIGHER_ORDERS
     nan = float("nan")
     out = []
     for k, i in enumerate(agent_ids):
@@ -955,3 +992,94 @@ def decode_relative_batch(
     if not same:
         ok[:] = False  # orders the exact way would not give back as they are: it decides
     return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)
+
+
+# --- a fusion-center step's frames as payloads, without message objects -----------------
+
+_SPT = mav.MAVLink_set_position_target_local_ned_message
+_SHO = mav.MAVLink_mqs_setpoint_higher_order_message
+_ODOM = mav.MAVLink_odometry_message
+_TICK = mav.MAVLink_mqs_tick_message
+_SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
+_TICK_AT = payload_slots(_TICK)
+
+
+def _payloads(cls: type, rec: np.ndarray) -> list[RawPayload]:
+    raw, size = rec.tobytes(), rec.dtype.itemsize
+    return [RawPayload(cls.id, cls.crc_extra, raw[k : k + size]) for k in range(0, len(raw), size)]
+
+
+def encode_swarm_step_payloads(
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> list[list[Message | RawPayload]]:
+    """:func:`encode_swarm_step`'s frames as ``RawPayload`` s (``Link.pack`` frames them),
+    each byte for byte what its message's generated ``pack`` gives: the payloads are numpy
+    records of the generated layouts (:func:`record_dtype`), one fill per field for the whole
+    swarm. Same checks, same errors; a variance float32 cannot hold gets the message objects
+    (whose packing refuses it, as ever)."""
+    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    ms = _time_ms(t_us)
+    ids = [check_agent_id("agent id", i) for i in agent_ids]
+    with np.errstate(over="ignore"):
+        overflow = np.isinf(var.astype(np.float32)).any()
+    if overflow:
+        return encode_swarm_step(t_us, ids, ref, own[:, 0], own[:, 1], var[:, 0], var[:, 1])
+    n = len(ids)
+    ref_ned = ref[:, :, _NED] * _FLIP
+    own_ned = own[:, :, _NED] * _FLIP
+    var_ned = var[:, :, _NED]  # a variance has no sign
+    spt = np.zeros(n, _SWARM_DTYPES[_SPT])
+    spt["time_boot_ms"] = ms
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
+        for c, name in enumerate(names):
+            spt[name] = ref_ned[:, o, c]
+    spt["type_mask"] = _SWARM_TYPE_MASK
+    spt["target_system"] = ids
+    spt["target_component"] = 1
+    spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+    sho = np.zeros(n, _SWARM_DTYPES[_SHO])
+    sho["time_usec"] = t_us
+    sho["jerk_ned"] = ref_ned[:, 3]
+    sho["snap_ned"] = ref_ned[:, 4]
+    sho["target_system"] = ids
+    sho["target_component"] = 1
+    sho["valid_orders"] = _SWARM_HIGHER_ORDERS
+    odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
+    odom["time_usec"] = t_us
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
+        for c, name in enumerate(names):
+            odom[name] = own_ned[:, o, c]
+    odom["q"] = [np.nan, 0.0, 0.0, 0.0]
+    for name in ("rollspeed", "pitchspeed", "yawspeed"):
+        odom[name] = np.nan
+    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
+        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
+        odom[name][:, list(_COV_DIAG_ROT)] = np.nan
+    odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+    return [
+        list(f)
+        for f in zip(
+            _payloads(_SPT, spt), _payloads(_SHO, sho), _payloads(_ODOM, odom), strict=True
+        )
+    ]
+
+
+def encode_tick_payload(t: Tick) -> RawPayload:
+    """:func:`encode_tick` as a ``RawPayload`` (its generated ``unpacker``, no message)."""
+    args = [0] * len(_TICK_AT)
+    for name, value in (
+        ("time_usec", t.t_us),
+        ("step", t.step),
+        ("dt_usec", t.dt_us),
+        ("target_system", t.target_id),
+    ):
+        args[_TICK_AT[name][0]] = value
+    return RawPayload(_TICK.id, _TICK.crc_extra, _TICK.unpacker.pack(*args))

@@ -302,6 +302,7 @@ class Link:
         sign = m.signing
         keyed = sign.secret_key is not None
         reordered_before = m.reordered
+        refused = 0
         out: list[Inbound | HotFrame] = []
         for start, end, msgid, cls, crc in spans:
             frame = data[start:end]
@@ -311,7 +312,7 @@ class Link:
                 if not m.admit(frame, sysid, compid):
                     sign.badsig_count += 1
                     m.total_receive_errors += 1
-                    setattr(st, m.last_reject, getattr(st, m.last_reject) + 1)
+                    refused += 1
                     continue
                 sign.goodsig_count += 1
             at = end - start - (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) - 2
@@ -331,6 +332,8 @@ class Link:
             self._peers[sysid] = addr
             out.append(item)
         st.reordered += m.reordered - reordered_before
+        if refused:  # as `_classify` counts them: every one by the datagram's last reason
+            setattr(st, m.last_reject, getattr(st, m.last_reject) + refused)
         return out
 
     def _classify(self, msg: mav.MAVLink_message) -> str:

@@ -149,3 +149,66 @@ def test_parse_of_damaged_datagrams_equals_pymavlink(key) -> None:
 def test_parse_of_arbitrary_bytes_equals_pymavlink(data: bytes) -> None:
     assert_same_as_parse_buffer(data, KEY)
     assert_same_as_parse_buffer(b"\xfd" + data, None)
+
+
+# --- the batch receive path: Link.parse_datagram on a clean datagram ------------------------
+
+
+def _links_fed(datagrams, key, hot, exact: bool, monkeypatch) -> tuple:
+    """A fresh Link's deliveries and counters after ``datagrams`` (from two addresses); with
+    ``exact`` the clean-datagram pass is off (every datagram frame by frame)."""
+    from mavwire import link as link_mod
+    from mavwire.endpoint import UdpEndpoint
+
+    clean = []
+    scan = link_mod.scan_clean
+    with monkeypatch.context() as mp:
+        if exact:
+            mp.setattr(link_mod, "scan_clean", lambda data, secret: None)
+        else:  # count the datagrams the one pass takes
+            mp.setattr(link_mod, "scan_clean", lambda d, s: clean.append(scan(d, s)) or clean[-1])
+        with UdpEndpoint() as ep:
+            rx = link_mod.Link(ep, 250, 190, key, time_fn=lambda: T0 / 100_000 + 1420070400)
+            clock = [0.0]
+            rx._mav.guard._time = lambda: clock[0]  # duplicate vs replay: by this clock
+            got = []
+            for k, data in enumerate(datagrams):
+                clock[0] = k * 0.02  # a datagram again after 50 others is a replay
+                addr = ("127.0.0.1", 1000 + k % 2)
+                for f in rx.parse_datagram(data, addr, hot):
+                    if isinstance(f, link_mod.HotFrame):
+                        msg = link_mod.message_of(f)
+                        assert f.payload == payload_of(msg)
+                    else:
+                        msg = f.msg
+                    got.append((f.sysid, f.compid, f.addr, msg.get_type(), bytes(msg.get_msgbuf())))
+                    got[-1] += (payload_of(msg), msg._signed, msg.get_seq())
+            s = rx._mav.signing
+            counters = (s.sig_count, s.goodsig_count, s.badsig_count, rx._mav.total_receive_errors)
+            taken = sum(c is not None for c in clean)
+            assert exact or taken > 120  # most datagrams are clean
+            return got, rx.peer_addresses, counters, rx._mav.guard._newest, s.timestamp
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("hot", [frozenset(), frozenset({60101, 60106, 0})], ids=["objects", "hot"])
+def test_clean_datagrams_taken_in_one_pass_count_as_frame_by_frame(key, hot, monkeypatch):
+    rng = random.Random(12)
+    datagrams = []
+    for trial in range(300):
+        data = signed_datagram(rng, key, rng.randint(1, 5))
+        damage = trial % 7
+        if damage == 1:
+            data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        elif damage == 2:
+            data = data[: rng.randrange(1, len(data))]
+        elif damage == 3 and datagrams:  # a whole earlier datagram again (replay, duplicate)
+            data = bytearray(datagrams[rng.randrange(len(datagrams))])
+        elif damage == 4:  # a frame of another key, or unsigned, in front
+            other = signed_datagram(rng, SigningKey.from_passphrase("o") if key else KEY, 1)
+            data = other + data
+        datagrams.append(bytes(data))
+    fast = _links_fed(datagrams, key, hot, False, monkeypatch)
+    exact = _links_fed(datagrams, key, hot, True, monkeypatch)
+    assert len(fast[0]) > 300
+    assert fast == exact

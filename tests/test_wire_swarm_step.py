@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mavwire import codec
-from mavwire.domain import Setpoint, StateEstimate
-from mavwire.errors import EncodeError
+from mavwire.domain import Setpoint, StateEstimate, Tick
+from mavwire.errors import EncodeError, WireError
 from mavwire.framing import payload_of
 
 
@@ -48,3 +48,45 @@ def test_refuses_what_the_per_vehicle_encoders_refuse(bad) -> None:
         codec.encode_swarm_step(0, [7, 8], ref, own, own, own, own)
     with pytest.raises(EncodeError, match="variances"):
         codec.encode_swarm_step(0, [7, 8], np.zeros((2, 5, 3)), own, own, own - 1.0, own)
+
+
+def test_payloads_equal_the_messages_payloads_byte_for_byte() -> None:
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        n = 1 + trial % 9
+        ids = list(rng.choice(np.arange(1, 250), size=n, replace=False).tolist())
+        ref = rng.normal(scale=10.0 ** rng.integers(-3, 3), size=(n, 5, 3))
+        ref[0, 2, 1] = 0.0
+        ref[-1, 4, 2] = -0.0
+        pos, vel = rng.normal(size=(2, n, 3)) * 50
+        pvar, vvar = rng.uniform(0, 1, size=(2, n, 3))
+        pvar[0, 0] = 3.0e38  # rounds to float32's largest, does not overflow
+        t_us = int(rng.integers(0, 10**9))
+        want = codec.encode_swarm_step(t_us, ids, ref, pos, vel, pvar, vvar)
+        got = codec.encode_swarm_step_payloads(t_us, ids, ref, pos, vel, pvar, vvar)
+        for fg, fw in zip(got, want, strict=True):
+            assert [p.msgid for p in fg] == [m.id for m in fw]
+            assert [p.crc_extra for p in fg] == [m.crc_extra for m in fw]
+            assert [p.payload for p in fg] == [payload_of(m) for m in fw]
+
+
+def test_payloads_refuse_what_the_messages_refuse() -> None:
+    ref = np.zeros((2, 5, 3))
+    own = np.zeros((2, 3))
+    ref[1, 0, 2] = np.nan
+    with pytest.raises(EncodeError, match="agent 8"):
+        codec.encode_swarm_step_payloads(0, [7, 8], ref, own, own, own, own)
+    for encode in (codec.encode_swarm_step, codec.encode_swarm_step_payloads):
+        with pytest.raises(WireError, match="agent id=0"):
+            encode(0, [7, 0], np.zeros((2, 5, 3)), own, own, own, own)
+    huge = own + 1e39  # finite, beyond float32: the message objects, whose packing refuses it
+    got = codec.encode_swarm_step_payloads(0, [7, 8], np.zeros((2, 5, 3)), own, own, huge, own)
+    with pytest.raises(OverflowError):
+        payload_of(got[0][2])
+
+
+def test_tick_payload_equals_the_message_payload() -> None:
+    for tick in (Tick(0, 0, 10_000, 0), Tick(2**32 - 1, (2**32 - 1) * 7, 7, 255)):
+        raw = codec.encode_tick_payload(tick)
+        msg = codec.encode_tick(tick)
+        assert (raw.msgid, raw.crc_extra, raw.payload) == (msg.id, msg.crc_extra, payload_of(msg))

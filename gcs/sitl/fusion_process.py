@@ -37,7 +37,7 @@ from gcs.safety import (
 )
 from gcs.scenario import Scenario
 from mavwire import codec
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick, TickAck
 from mavwire.endpoint import UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
@@ -63,22 +63,9 @@ RETRANSMIT_CLEAN_S = 1.0
 DIVERGED_GRACE_S = 0.5
 
 
-# frames the lockstep gather decodes as arrays (Link.receive(hot)), and their exact decoders
+# frames the lockstep gather takes raw (Link.receive(hot)): relative measurements, acks
 _RELATIVE = mav.MAVLINK_MSG_ID_MQS_RELATIVE_STATE
-_EXACT = {
-    _RELATIVE: codec.decode_relative_measurement,
-    mav.MAVLINK_MSG_ID_MQS_TICK_ACK: codec.decode_tick_ack,
-}
-_HOT = frozenset(_EXACT)
-
-
-@dataclass(frozen=True)
-class _Row:
-    """A relative measurement the batch check passed, laid out for its C0 row."""
-
-    rows: slice
-    values: np.ndarray
-    t_us: int
+_HOT = frozenset({_RELATIVE, mav.MAVLINK_MSG_ID_MQS_TICK_ACK})
 
 
 def _layout(values: np.ndarray) -> np.ndarray:
@@ -313,7 +300,7 @@ class FusionCenterProcess:
         }
 
     def _send_tick(self, agent_id: int, k: int, extra: list) -> None:
-        tick = codec.encode_tick(Tick(k, k * self.dt_us, self.dt_us, agent_id))
+        tick = codec.encode_tick_payload(Tick(k, k * self.dt_us, self.dt_us, agent_id))
         msgs = self._last_tick[agent_id] = [*extra, tick]
         self.link.send_to(agent_id, msgs)
 
@@ -329,6 +316,7 @@ class FusionCenterProcess:
         t_us = k * self.dt_us
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
+        pending: list = []  # the step's measurements in arrival order, placed at its end
         now = time.monotonic()
         deadline = now + self.step_timeout_s
         resend_at = now + self.retransmit_s
@@ -349,13 +337,12 @@ class FusionCenterProcess:
             frames = self.link.receive(_HOT)
             self.note_heard(frames)
             for ls, obj in self._decoded(frames):
-                if isinstance(obj, LeaderMeasurement | RelativeMeasurement):
-                    self._put(y, mask, ls, obj, t_us)
-                elif isinstance(obj, _Row):
-                    self._place(y, mask, ls, obj.rows, obj.values, obj.t_us, t_us)
-                elif type(obj).__name__ == "TickAck" and obj.step == k:
-                    ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
-                    waiting.discard(obj.agent_id)
+                if isinstance(obj, TickAck):
+                    if obj.step == k:
+                        ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
+                        waiting.discard(obj.agent_id)
+                elif isinstance(obj, LeaderMeasurement | RelativeMeasurement | HotFrame):
+                    pending.append((ls, obj))
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -363,52 +350,68 @@ class FusionCenterProcess:
                 deadline = min(deadline, time.monotonic() + DIVERGED_GRACE_S)
                 if time.monotonic() >= deadline:
                     break
+        self._place_all(y, mask, pending, t_us)
         for i in live:
             if not mask[self.fusion.rows[i - 1]].all():
                 self.links[i].steps_incomplete += 1
         return y, mask
 
     def _decoded(self, frames) -> list[tuple[LinkState, object]]:
-        """(link of a known vehicle, what its frame decodes to), in arrival order. Hot frames
-        (relative measurements, acknowledgements) are decoded as arrays: a relative one the
-        batch check passes becomes a `_Row` (already placed in its C0 row), one it does not
-        takes the exact decoder (which accepts or refuses it); the rest go to `decode_inbound`."""
+        """(link of a known vehicle, what its frame decodes to), in arrival order: relative
+        measurements that came as hot frames stay raw (`_place_all` decodes them at once), a
+        hot acknowledgement is decoded from its payload, the rest by `decode_inbound`."""
         exact = [f for f in frames if type(f) is not HotFrame]
         objs = {id(f): obj for f, obj in decode_inbound(exact).items} if exact else {}
-        rel = [f for f in frames if type(f) is HotFrame and f.msgid == _RELATIVE]
-        batch = None
-        if rel:
-            senders = [f.sysid for f in rel]
-            batch = codec.decode_relative_batch(
-                [f.payload for f in rel], senders, self.sc.measured_orders
-            )
         out: list[tuple[LinkState, object]] = []
-        r = 0
         for f in frames:
             ls = self.links.get(f.sysid)
-            if type(f) is not HotFrame:
-                obj = objs.get(id(f))
-                if ls is not None and obj is not None:
-                    out.append((ls, obj))
-                continue
-            if f.msgid == _RELATIVE:
-                r += 1
-                if ls is None:
-                    continue
-                if batch.ok[r - 1]:
-                    row = self.edge_row.get((f.sysid - 1, int(batch.neighbour_id[r - 1]) - 1))
-                    if row is not None:
-                        values = _layout(batch.values[r - 1])
-                        out.append((ls, _Row(slice(row, row + 1), values, int(batch.t_us[r - 1]))))
-                    continue
             if ls is None:
                 continue
+            if type(f) is not HotFrame:
+                obj = objs.get(id(f))
+                if obj is not None:
+                    out.append((ls, obj))
+            elif f.msgid == _RELATIVE:
+                out.append((ls, f))
+            else:
+                try:
+                    out.append((ls, codec.decode_tick_ack_payload(f.sysid, f.payload)))
+                except WireError:
+                    continue  # refused, as decode_inbound would
+        return out
+
+    def _place_all(self, y, mask, pending: list, t_us: int) -> None:
+        """The step's measurements into its rows, in arrival order. The relative ones that came
+        as hot frames are decoded and checked as arrays at once (`codec.decode_relative_batch`);
+        one the batch check does not pass takes the exact decoder, which accepts or refuses it."""
+        hot = [obj for _, obj in pending if type(obj) is HotFrame]
+        if hot:
+            batch = codec.decode_relative_batch(
+                [f.payload for f in hot], [f.sysid for f in hot], self.sc.measured_orders
+            )
+            ok, nbr, times, values = (
+                batch.ok.tolist(),
+                batch.neighbour_id.tolist(),
+                batch.t_us.tolist(),
+                batch.values,
+            )
+        r = -1
+        for ls, obj in pending:
+            if type(obj) is not HotFrame:
+                self._put(y, mask, ls, obj, t_us)
+                continue
+            r += 1
+            if ok[r]:
+                row = self.edge_row.get((obj.sysid - 1, nbr[r] - 1))
+                if row is not None:
+                    rows = slice(row, row + 1)
+                    self._place(y, mask, ls, rows, _layout(values[r]), times[r], t_us)
+                continue
             try:
-                obj = _EXACT[f.msgid](message_of(f))
+                m = codec.decode_relative_measurement(message_of(obj))
             except WireError:
                 continue  # refused, as decode_inbound would
-            out.append((ls, obj))
-        return out
+            self._put(y, mask, ls, m, t_us)
 
     def _put(self, y, mask, ls: LinkState, obj, t_us: int) -> None:
         """One measurement into step t_us's rows (see `_place`); measured orders other than the
@@ -464,7 +467,7 @@ class FusionCenterProcess:
         ]
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
-        bundles = codec.encode_swarm_step(
+        bundles = codec.encode_swarm_step_payloads(
             t_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0], p_diag[:, 1]
         )
         for i, frames in zip(ids, bundles, strict=True):

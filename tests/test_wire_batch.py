@@ -1,0 +1,102 @@
+"""The fusion center's batch decoders accept only what the exact decoders accept, and give
+the same values: codec.decode_relative_batch and codec.decode_tick_ack_payload."""
+
+import numpy as np
+import pytest
+
+from mavwire import codec
+from mavwire.errors import WireError
+from mavwire.framing import pack_frame, payload_of
+from mavwire.generated import mqs as mav
+from mavwire.signing import SigningKey
+
+KEY = SigningKey.from_passphrase("test-batch")
+
+
+def _as_received(msg: mav.MAVLink_message, sysid: int) -> mav.MAVLink_message:
+    """``msg`` as a receiver decodes it from a frame of ``sysid``."""
+    tx = mav.MAVLink(None, sysid, 1)
+    return mav.MAVLink(None, 250, 190).decode(bytearray(pack_frame(msg, 0, sysid, 1, tx.signing)))
+
+
+def _relative_cases(
+    rng: np.random.Generator, orders: tuple[int, ...]
+) -> list[tuple[int, mav.MAVLink_message]]:
+    """(sender, MQS_RELATIVE_STATE): good ones and every way one is refused or differs."""
+    out = []
+    for k in range(300):
+        sender = int(rng.integers(1, 256))
+        nbr = int(rng.integers(1, 256))
+        mask = sum(1 << o for o in orders)
+        t_us = int(rng.integers(0, 10**12))
+        rows = rng.normal(scale=10.0 ** rng.integers(-3, 5), size=(4, 3))
+        bad = k % 10
+        if bad == 1:
+            rows[int(rng.integers(4)), int(rng.integers(3))] = rng.choice([np.nan, np.inf, -2e6])
+        elif bad == 2:
+            mask = int(rng.integers(0, 256))  # other or invalid orders
+        elif bad == 3:
+            nbr = rng.choice([0, sender])
+        elif bad == 4:
+            sender = 0
+        elif bad == 5:
+            t_us = 2**63 + int(rng.integers(0, 2**62))
+        elif bad == 6:
+            unmeasured = [o for o in range(4) if o not in orders] or [3]
+            rows[unmeasured[0]] = np.nan  # an order not measured: never read
+        ned = rows.tolist()
+        msg = mav.MAVLink_mqs_relative_state_message(t_us, nbr, mask, *ned)
+        out.append((sender, _as_received(msg, sender)))
+    return out
+
+
+@pytest.mark.parametrize("orders", [(0, 1, 2, 3), (0, 1, 2), (0, 2), (3,)])
+def test_relative_batch_accepts_only_what_the_exact_decoder_accepts_with_its_values(orders):
+    cases = _relative_cases(np.random.default_rng(len(orders)), orders)
+    batch = codec.decode_relative_batch(
+        [payload_of(m) for _, m in cases], [s for s, _ in cases], orders
+    )
+    assert batch.ok.sum() > 20 and (~batch.ok).sum() > 20
+    for k, (sender, msg) in enumerate(cases):
+        try:
+            want = codec.decode_relative_measurement(msg)
+        except WireError:
+            assert not batch.ok[k]  # refused there: never accepted here
+            continue
+        if not batch.ok[k]:
+            assert want.orders != orders  # accepted there, left to it here: other orders
+            continue
+        assert want.orders == orders
+        assert (want.agent_id, want.neighbour_id, want.t_us) == (
+            sender,
+            batch.neighbour_id[k],
+            batch.t_us[k],
+        )
+        assert np.array_equal(batch.values[k], want.values)
+        assert np.array_equal(np.signbit(batch.values[k]), np.signbit(want.values))
+
+
+def test_relative_batch_layout_comes_from_the_generated_class():
+    cls = mav.MAVLink_mqs_relative_state_message
+    dtype = codec.record_dtype(cls)
+    assert dtype.itemsize == cls.unpacker.size
+    assert list(dtype.names) == cls.ordered_fieldnames
+
+
+def test_tick_ack_payload_decodes_as_the_message():
+    for sysid, step, t_us in (
+        (1, 0, 0),
+        (255, 2**32 - 1, 2**63 - 1),
+        (0, 3, 30),
+        (4, 5, 2**64 - 1),
+    ):
+        msg = _as_received(mav.MAVLink_mqs_tick_ack_message(t_us, step), sysid)
+        try:
+            want: object = codec.decode_tick_ack(msg)
+        except WireError as e:
+            want = type(e)
+        try:
+            got: object = codec.decode_tick_ack_payload(sysid, payload_of(msg))
+        except WireError as e:
+            got = type(e)
+        assert got == want
