@@ -245,15 +245,41 @@ def _pair_time(what: str, time_boot_ms: int, time_usec: int) -> None:
 def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
     """[LOCAL_POSITION_NED (position, velocity), MQS_LEADER_HIGHER_ORDER (acc, jerk, orders,
     µs time)]; orders not measured travel as zeros."""
+    return [cls(**f) for cls, f in _leader_fields(m)]
+
+
+def encode_leader_measurement_payloads(m: LeaderMeasurement) -> list[RawPayload]:
+    """:func:`encode_leader_measurement` as ``RawPayload`` s (same checks, same bytes)."""
+    return [_fields_payload(cls, f) for cls, f in _leader_fields(m)]
+
+
+def _leader_fields(m: LeaderMeasurement) -> list[tuple[type, dict]]:
     full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"LeaderMeasurement of agent {m.agent_id}", full, range(4))
-    lpn = mav.MAVLink_local_position_ned_message(
-        time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2]
-    )
-    hi = mav.MAVLink_mqs_leader_higher_order_message(
-        time_usec=m.t_us, valid_orders=_orders_to_mask(m.orders), acc_ned=a, jerk_ned=j
-    )
-    return [lpn, hi]
+    lpn = dict(time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2])
+    hi = dict(time_usec=m.t_us, valid_orders=_orders_to_mask(m.orders), acc_ned=a, jerk_ned=j)
+    return [
+        (mav.MAVLink_local_position_ned_message, lpn),
+        (mav.MAVLink_mqs_leader_higher_order_message, hi),
+    ]
+
+
+_SLOTS: dict[type, dict[str, tuple[int, int]]] = {}
+
+
+def _fields_payload(cls: type, fields: dict) -> RawPayload:
+    """The payload ``cls(**fields)``'s generated ``pack`` gives: the same ``unpacker`` call
+    with the same arguments in the generated order, without the message object."""
+    slots = _SLOTS.get(cls)
+    if slots is None:
+        slots = _SLOTS[cls] = payload_slots(cls)
+    args: list = [0] * sum(cls.lengths)
+    for name, (at, n) in slots.items():
+        if n == 1:
+            args[at] = fields[name]
+        else:
+            args[at : at + n] = fields[name][:n]
+    return RawPayload(cls.id, cls.crc_extra, cls.unpacker.pack(*args))
 
 
 @_decoder
@@ -284,9 +310,18 @@ def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasuremen
 
 def encode_relative_measurement(m: RelativeMeasurement) -> Message:
     """One MQS_RELATIVE_STATE (sender = the follower, neighbour_sysid = the in-neighbour)."""
+    return mav.MAVLink_mqs_relative_state_message(**_relative_fields(m))
+
+
+def encode_relative_payload(m: RelativeMeasurement) -> RawPayload:
+    """:func:`encode_relative_measurement` as a ``RawPayload`` (same checks, same bytes)."""
+    return _fields_payload(mav.MAVLink_mqs_relative_state_message, _relative_fields(m))
+
+
+def _relative_fields(m: RelativeMeasurement) -> dict:
     full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"RelativeMeasurement of agent {m.agent_id}", full, range(4))
-    return mav.MAVLink_mqs_relative_state_message(
+    return dict(
         time_usec=m.t_us,
         neighbour_sysid=m.neighbour_id,
         valid_orders=_orders_to_mask(m.orders),
@@ -336,9 +371,11 @@ def decode_truth(msg: Message) -> Truth:
 
 def encode_tick(t: Tick) -> Message:
     """MQS_TICK (fusion center -> vehicles)."""
-    return mav.MAVLink_mqs_tick_message(
-        time_usec=t.t_us, step=t.step, dt_usec=t.dt_us, target_system=t.target_id
-    )
+    return mav.MAVLink_mqs_tick_message(**_tick_fields(t))
+
+
+def _tick_fields(t: Tick) -> dict:
+    return dict(time_usec=t.t_us, step=t.step, dt_usec=t.dt_us, target_system=t.target_id)
 
 
 @_decoder
@@ -359,6 +396,11 @@ def decode_tick(msg: Message) -> Tick:
 def encode_tick_ack(a: TickAck) -> Message:
     """MQS_TICK_ACK (vehicle -> fusion center)."""
     return mav.MAVLink_mqs_tick_ack_message(time_usec=a.t_us, step=a.step)
+
+
+def encode_tick_ack_payload(a: TickAck) -> RawPayload:
+    """:func:`encode_tick_ack` as a ``RawPayload`` (same bytes)."""
+    return _fields_payload(mav.MAVLink_mqs_tick_ack_message, dict(time_usec=a.t_us, step=a.step))
 
 
 @_decoder
@@ -1001,7 +1043,6 @@ _SHO = mav.MAVLink_mqs_setpoint_higher_order_message
 _ODOM = mav.MAVLink_odometry_message
 _TICK = mav.MAVLink_mqs_tick_message
 _SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
-_TICK_AT = payload_slots(_TICK)
 
 
 def _payloads(cls: type, rec: np.ndarray) -> list[RawPayload]:
@@ -1073,13 +1114,5 @@ def encode_swarm_step_payloads(
 
 
 def encode_tick_payload(t: Tick) -> RawPayload:
-    """:func:`encode_tick` as a ``RawPayload`` (its generated ``unpacker``, no message)."""
-    args = [0] * len(_TICK_AT)
-    for name, value in (
-        ("time_usec", t.t_us),
-        ("step", t.step),
-        ("dt_usec", t.dt_us),
-        ("target_system", t.target_id),
-    ):
-        args[_TICK_AT[name][0]] = value
-    return RawPayload(_TICK.id, _TICK.crc_extra, _TICK.unpacker.pack(*args))
+    """:func:`encode_tick` as a ``RawPayload`` (same bytes)."""
+    return _fields_payload(_TICK, _tick_fields(t))

@@ -16,6 +16,7 @@ pymavlink's and the parse results equal to ``parse_buffer``'s.
 from __future__ import annotations
 
 import hashlib
+import operator
 import struct
 from typing import NamedTuple
 
@@ -164,7 +165,11 @@ def _decode_plan(cls: type) -> tuple:
     lens = cls.lengths
     tips = [sum(lens[:o]) for o in range(len(lens))]
     fields = [(tips[o], lens[o]) for o in cls.orders]
-    return cls.unpacker, fields, "char" in cls.fieldtypes
+    has_char = "char" in cls.fieldtypes
+    # scalar fields only: the arguments are items of the tuple, picked in one call
+    scalars = len(fields) > 1 and not has_char and all(n == 1 for _, n in fields)
+    pick = operator.itemgetter(*(tip for tip, _ in fields)) if scalars else None
+    return cls.unpacker, fields, has_char, pick
 
 
 _PLANS: dict[int, tuple] = {}
@@ -211,16 +216,19 @@ def build_message(
     plan = _PLANS.get(msgid)
     if plan is None:
         plan = _PLANS[msgid] = _decode_plan(cls)
-    unpacker, fields, has_char = plan
+    unpacker, fields, has_char, pick = plan
     size = unpacker.size
     body = bytes(frame[10:end])
     if len(body) < size:
         body += bytes(size - len(body))  # MAVLink 2 strips trailing zeros: put them back
     t = unpacker.unpack(body[:size])
-    args = [
-        t[tip] if n == 1 or isinstance(t[tip], bytes) else list(t[tip : tip + n])
-        for tip, n in fields
-    ]
+    if pick is not None:
+        args = pick(t)
+    else:
+        args = [
+            t[tip] if n == 1 or isinstance(t[tip], bytes) else list(t[tip : tip + n])
+            for tip, n in fields
+        ]
     if has_char:
         args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
     try:

@@ -100,3 +100,42 @@ def test_tick_ack_payload_decodes_as_the_message():
         except WireError as e:
             got = type(e)
         assert got == want
+
+
+def test_payload_encoders_give_the_message_encoders_bytes():
+    from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick, TickAck
+
+    rng = np.random.default_rng(8)
+    for k in range(50):
+        orders = ((0, 1, 2, 3), (0, 2), (1,), (0, 1, 3))[k % 4]
+        values = rng.normal(scale=10.0 ** rng.integers(-3, 3), size=(len(orders), 3))
+        values[0, 0] = -0.0 if k % 2 else 0.0
+        t_us = int(rng.integers(0, 10**12))
+        rel = RelativeMeasurement(4 + k % 5, 1 + k % 3, t_us, orders, values)
+        lead = LeaderMeasurement(1 + k % 3, t_us, orders, values)
+        pairs = [
+            ([codec.encode_relative_payload(rel)], [codec.encode_relative_measurement(rel)]),
+            (codec.encode_leader_measurement_payloads(lead), codec.encode_leader_measurement(lead)),
+            (
+                [codec.encode_tick_ack_payload(TickAck(3, k, t_us))],
+                [codec.encode_tick_ack(TickAck(3, k, t_us))],
+            ),
+            (
+                [codec.encode_tick_payload(Tick(k, k * 7, 7, k % 9))],
+                [codec.encode_tick(Tick(k, k * 7, 7, k % 9))],
+            ),
+        ]
+        for raws, msgs in pairs:
+            assert [(r.msgid, r.crc_extra, r.payload) for r in raws] == [
+                (m.id, m.crc_extra, payload_of(m)) for m in msgs
+            ]
+
+
+def test_payload_encoders_refuse_what_the_message_encoders_refuse():
+    from mavwire.domain import RelativeMeasurement
+    from mavwire.errors import EncodeError
+
+    rel = RelativeMeasurement(4, 1, 0, (0, 1), np.array([[1.0, 2.0, 3.0], [2e4, 0.0, 0.0]]))
+    for encode in (codec.encode_relative_measurement, codec.encode_relative_payload):
+        with pytest.raises(EncodeError, match="exceed the limits"):
+            encode(rel)

@@ -681,7 +681,7 @@ class VehicleProcess:
         frames = []
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
-            frames += codec.encode_leader_measurement(
+            frames += codec.encode_leader_measurement_payloads(
                 LeaderMeasurement(cfg.agent_id, tick.t_us, cfg.orders, z[:, 0, :])
             )
         else:
@@ -693,13 +693,13 @@ class VehicleProcess:
                 z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
                 for r, j in enumerate(ids):
                     frames.append(
-                        codec.encode_relative_measurement(
+                        codec.encode_relative_payload(
                             RelativeMeasurement(cfg.agent_id, j, tick.t_us, cfg.orders, z[:, r, :])
                         )
                     )
         if tick.step % self.steps_per_heartbeat == 0:
             frames.append(self._heartbeat())
-        frames.append(codec.encode_tick_ack(TickAck(cfg.agent_id, tick.step, tick.t_us)))
+        frames.append(codec.encode_tick_ack_payload(TickAck(cfg.agent_id, tick.step, tick.t_us)))
         self.link.send(frames, cfg.gcs_addr)
 
     def _send_truth(self, tick: Tick, truth: np.ndarray) -> None:
