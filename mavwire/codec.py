@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavwire import frames
 from mavwire.domain import (
+    MAX_ORDER_MEASURED,
     MAX_ORDER_SETPOINT,
     MAX_T_US,
     ArmCommand,
@@ -42,6 +43,8 @@ from mavwire.domain import (
     VehiclePose,
     VehicleStatus,
     check_agent_id,
+    check_orders,
+    check_t_us,
 )
 from mavwire.errors import DecodeError, EncodeError, UnsupportedError, WireError
 from mavwire.framing import RawPayload, payload_slots
@@ -1116,3 +1119,44 @@ def encode_swarm_step_payloads(
 def encode_tick_payload(t: Tick) -> RawPayload:
     """:func:`encode_tick` as a ``RawPayload`` (same bytes)."""
     return _fields_payload(_TICK, _tick_fields(t))
+
+
+def encode_relative_payloads(
+    agent_id: int,
+    neighbour_ids: Sequence[int],
+    t_us: int,
+    orders: Sequence[int],
+    values: NDArray[np.float64],
+) -> list[RawPayload]:
+    """A follower's measurement bundle, ``encode_relative_payload(RelativeMeasurement(agent_id,
+    neighbour_ids[r], t_us, orders, values[:, r, :]))`` for every r, byte for byte, built as one
+    numpy record of the generated layout (``values``: (len(orders), len(neighbour_ids), 3)
+    ENU). The domain rules are checked once for the bundle; anything they or the limits would
+    refuse takes the per-measurement way, which refuses it with its own error."""
+    z = np.asarray(values, dtype=np.float64)
+    orders = tuple(orders)
+    n = len(neighbour_ids)
+    try:
+        check_agent_id("agent id", agent_id)
+        check_t_us("t_us", t_us)
+        same = check_orders("orders", orders, MAX_ORDER_MEASURED) == orders
+        ids = [check_agent_id("neighbour id", j) for j in neighbour_ids]
+    except WireError:
+        same = False
+    ok = same and z.shape == (len(orders), n, 3) and agent_id not in ids
+    ok = ok and bool((np.abs(z) <= _LIMITS[list(orders)][:, :, None]).all())  # NaN fails too
+    if not ok:
+        return [
+            encode_relative_payload(RelativeMeasurement(agent_id, j, t_us, orders, z[:, r, :]))
+            for r, j in enumerate(neighbour_ids)
+        ]
+    full = np.zeros((n, 4, 3))
+    full[:, list(orders)] = z.transpose(1, 0, 2)
+    ned = full[:, :, _NED] * _FLIP  # unmeasured rows: zeros, their down axis -0.0 as ever
+    rec = np.zeros(n, _RELATIVE_DTYPE)
+    rec["time_usec"] = t_us
+    for o, name in enumerate(_RELATIVE_ORDERS):
+        rec[name] = ned[:, o]
+    rec["neighbour_sysid"] = ids
+    rec["valid_orders"] = _orders_to_mask(orders)
+    return _payloads(mav.MAVLink_mqs_relative_state_message, rec)

@@ -139,3 +139,48 @@ def test_payload_encoders_refuse_what_the_message_encoders_refuse():
     for encode in (codec.encode_relative_measurement, codec.encode_relative_payload):
         with pytest.raises(EncodeError, match="exceed the limits"):
             encode(rel)
+
+
+def test_a_bundle_of_relative_payloads_equals_the_per_measurement_payloads():
+    from mavwire.domain import RelativeMeasurement
+
+    rng = np.random.default_rng(9)
+    for k in range(60):
+        orders = ((0, 1, 2, 3), (0, 2), (1,), (0, 1, 3))[k % 4]
+        ids = [int(j) for j in rng.choice(np.arange(1, 30), size=1 + k % 4, replace=False)]
+        agent = 30 + k
+        z = rng.normal(scale=10.0 ** rng.integers(-3, 3), size=(len(orders), len(ids), 3))
+        z[0, 0, 0] = -0.0 if k % 2 else 0.0
+        t_us = int(rng.integers(0, 10**12))
+        got = codec.encode_relative_payloads(agent, ids, t_us, orders, z)
+        want = [
+            codec.encode_relative_payload(RelativeMeasurement(agent, j, t_us, orders, z[:, r]))
+            for r, j in enumerate(ids)
+        ]
+        assert got == want
+
+
+@pytest.mark.parametrize(
+    "agent, ids, t_us, orders, bad",
+    [
+        (5, [1, 5], 0, (0, 1), None),  # measures itself
+        (5, [1, 0], 0, (0, 1), None),  # not an agent id
+        (5, [1, 2], -1, (0, 1), None),  # time
+        (5, [1, 2], 0, (1, 0), None),  # orders not sorted
+        (5, [1, 2], 0, (0, 4), None),  # order beyond jerk
+        (5, [1, 2], 0, (0, 1), np.nan),
+        (5, [1, 2], 0, (0, 1), 2e4),  # velocity beyond its limit
+    ],
+)
+def test_a_bundle_refuses_what_the_per_measurement_way_refuses(agent, ids, t_us, orders, bad):
+    from mavwire.domain import RelativeMeasurement
+
+    z = np.ones((len(orders), len(ids), 3))
+    if bad is not None:
+        z[-1, -1, 2] = bad
+    with pytest.raises(WireError) as want:
+        for r, j in enumerate(ids):
+            codec.encode_relative_payload(RelativeMeasurement(agent, j, t_us, orders, z[:, r]))
+    with pytest.raises(WireError) as got:
+        codec.encode_relative_payloads(agent, ids, t_us, orders, z)
+    assert (type(got.value), str(got.value)) == (type(want.value), str(want.value))

@@ -691,12 +691,9 @@ class VehicleProcess:
                 # measure the in-neighbours whose truth came (all of them, unless one died)
                 nbr = np.stack([have[j] for j in ids])
                 z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
-                for r, j in enumerate(ids):
-                    frames.append(
-                        codec.encode_relative_payload(
-                            RelativeMeasurement(cfg.agent_id, j, tick.t_us, cfg.orders, z[:, r, :])
-                        )
-                    )
+                frames += codec.encode_relative_payloads(
+                    cfg.agent_id, ids, tick.t_us, cfg.orders, z
+                )
         if tick.step % self.steps_per_heartbeat == 0:
             frames.append(self._heartbeat())
         frames.append(codec.encode_tick_ack_payload(TickAck(cfg.agent_id, tick.step, tick.t_us)))
