@@ -35,6 +35,7 @@ from mavwire.domain import (
 )
 from mavwire.errors import DecodeError, WireError
 from mavwire.frames import GeodeticOrigin
+from mavwire.framing import pack_frame, payload_of
 from mavwire.generated import mqs as mav
 from mavwire.inbox import decode_inbound
 from mavwire.link import Link
@@ -332,7 +333,51 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
             lambda m: codec.decode_global_position(m, ORIGIN),
             ["GLOBAL_POSITION_INT"],
         ),
+        "decode_relative_batch": (_relative_batch, ["MQS_RELATIVE_STATE"]),
+        "decode_tick_ack_payload": (_tick_ack_payload, ["MQS_TICK_ACK"]),
     }
+
+
+class _Unpackable(WireError):
+    """Values pymavlink cannot pack (counted as refused): they never reach a receiver."""
+
+
+def _on_the_wire(msg: mav.MAVLink_message) -> mav.MAVLink_message:
+    """``msg`` as a receiver decodes it (float32 fields rounded, the header's sysid)."""
+    try:
+        frame = pack_frame(msg, 0, msg.get_srcSystem(), 1, None)
+    except Exception as e:
+        raise _Unpackable(str(e)) from e
+    return mav.MAVLink(None, 250, 190).decode(bytearray(frame))
+
+
+def _relative_batch(msg: mav.MAVLink_message) -> object:
+    """The batch decoder on one frame: what it accepts, the exact decoder accepts with the
+    same values; the exact decoder's result (or refusal) is the answer."""
+    w = _on_the_wire(msg)
+    b = codec.decode_relative_batch([payload_of(w)], [w.get_srcSystem()], (0, 1, 2, 3))
+    try:
+        want = codec.decode_relative_measurement(w)
+    except WireError:
+        assert not b.ok[0]
+        raise
+    if b.ok[0]:
+        assert (b.neighbour_id[0], b.t_us[0]) == (want.neighbour_id, want.t_us)
+        assert np.array_equal(b.values[0], want.values)
+    return want
+
+
+def _tick_ack_payload(msg: mav.MAVLink_message) -> object:
+    """The payload decoder gives what the message decoder gives, and refuses what it does."""
+    w = _on_the_wire(msg)
+    try:
+        want = codec.decode_tick_ack(w)
+    except WireError:
+        with pytest.raises(WireError):
+            codec.decode_tick_ack_payload(w.get_srcSystem(), payload_of(w))
+        raise
+    assert codec.decode_tick_ack_payload(w.get_srcSystem(), payload_of(w)) == want
+    return want
 
 
 def test_every_codec_decoder_is_fuzzed():
