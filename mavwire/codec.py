@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -21,7 +22,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from mavwire import frames
 from mavwire.domain import (
+    MAX_ORDER_MEASURED,
     MAX_ORDER_SETPOINT,
+    MAX_T_US,
     ArmCommand,
     Attitude,
     CommandAck,
@@ -40,8 +43,11 @@ from mavwire.domain import (
     VehiclePose,
     VehicleStatus,
     check_agent_id,
+    check_orders,
+    check_t_us,
 )
 from mavwire.errors import DecodeError, EncodeError, UnsupportedError, WireError
+from mavwire.framing import RawPayload, payload_slots
 from mavwire.generated import mqs as mav
 
 Message = mav.MAVLink_message
@@ -208,9 +214,12 @@ def _decoder(fn: _F) -> _F:
 
 
 def _src(msg: Message) -> int:
-    sysid = msg.get_srcSystem()
+    return _sender(msg.get_type(), msg.get_srcSystem())
+
+
+def _sender(kind: str, sysid: int) -> int:
     if not 1 <= sysid <= 255:
-        raise DecodeError(f"{msg.get_type()} has sender sysid {sysid}; an agent id is 1..255")
+        raise DecodeError(f"{kind} has sender sysid {sysid}; an agent id is 1..255")
     return sysid
 
 
@@ -239,15 +248,41 @@ def _pair_time(what: str, time_boot_ms: int, time_usec: int) -> None:
 def encode_leader_measurement(m: LeaderMeasurement) -> list[Message]:
     """[LOCAL_POSITION_NED (position, velocity), MQS_LEADER_HIGHER_ORDER (acc, jerk, orders,
     µs time)]; orders not measured travel as zeros."""
+    return [cls(**f) for cls, f in _leader_fields(m)]
+
+
+def encode_leader_measurement_payloads(m: LeaderMeasurement) -> list[RawPayload]:
+    """:func:`encode_leader_measurement` as ``RawPayload`` s (same checks, same bytes)."""
+    return [_fields_payload(cls, f) for cls, f in _leader_fields(m)]
+
+
+def _leader_fields(m: LeaderMeasurement) -> list[tuple[type, dict]]:
     full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"LeaderMeasurement of agent {m.agent_id}", full, range(4))
-    lpn = mav.MAVLink_local_position_ned_message(
-        time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2]
-    )
-    hi = mav.MAVLink_mqs_leader_higher_order_message(
-        time_usec=m.t_us, valid_orders=_orders_to_mask(m.orders), acc_ned=a, jerk_ned=j
-    )
-    return [lpn, hi]
+    lpn = dict(time_boot_ms=_time_ms(m.t_us), x=p[0], y=p[1], z=p[2], vx=v[0], vy=v[1], vz=v[2])
+    hi = dict(time_usec=m.t_us, valid_orders=_orders_to_mask(m.orders), acc_ned=a, jerk_ned=j)
+    return [
+        (mav.MAVLink_local_position_ned_message, lpn),
+        (mav.MAVLink_mqs_leader_higher_order_message, hi),
+    ]
+
+
+_SLOTS: dict[type, dict[str, tuple[int, int]]] = {}
+
+
+def _fields_payload(cls: type, fields: dict) -> RawPayload:
+    """The payload ``cls(**fields)``'s generated ``pack`` gives: the same ``unpacker`` call
+    with the same arguments in the generated order, without the message object."""
+    slots = _SLOTS.get(cls)
+    if slots is None:
+        slots = _SLOTS[cls] = payload_slots(cls)
+    args: list = [0] * sum(cls.lengths)
+    for name, (at, n) in slots.items():
+        if n == 1:
+            args[at] = fields[name]
+        else:
+            args[at : at + n] = fields[name][:n]
+    return RawPayload(cls.id, cls.crc_extra, cls.unpacker.pack(*args))
 
 
 @_decoder
@@ -278,9 +313,18 @@ def decode_leader_measurement(lpn: Message, higher: Message) -> LeaderMeasuremen
 
 def encode_relative_measurement(m: RelativeMeasurement) -> Message:
     """One MQS_RELATIVE_STATE (sender = the follower, neighbour_sysid = the in-neighbour)."""
+    return mav.MAVLink_mqs_relative_state_message(**_relative_fields(m))
+
+
+def encode_relative_payload(m: RelativeMeasurement) -> RawPayload:
+    """:func:`encode_relative_measurement` as a ``RawPayload`` (same checks, same bytes)."""
+    return _fields_payload(mav.MAVLink_mqs_relative_state_message, _relative_fields(m))
+
+
+def _relative_fields(m: RelativeMeasurement) -> dict:
     full = _full_rows(m.orders, m.values, 4)
     p, v, a, j = _encode_rows(f"RelativeMeasurement of agent {m.agent_id}", full, range(4))
-    return mav.MAVLink_mqs_relative_state_message(
+    return dict(
         time_usec=m.t_us,
         neighbour_sysid=m.neighbour_id,
         valid_orders=_orders_to_mask(m.orders),
@@ -330,9 +374,11 @@ def decode_truth(msg: Message) -> Truth:
 
 def encode_tick(t: Tick) -> Message:
     """MQS_TICK (fusion center -> vehicles)."""
-    return mav.MAVLink_mqs_tick_message(
-        time_usec=t.t_us, step=t.step, dt_usec=t.dt_us, target_system=t.target_id
-    )
+    return mav.MAVLink_mqs_tick_message(**_tick_fields(t))
+
+
+def _tick_fields(t: Tick) -> dict:
+    return dict(time_usec=t.t_us, step=t.step, dt_usec=t.dt_us, target_system=t.target_id)
 
 
 @_decoder
@@ -355,11 +401,29 @@ def encode_tick_ack(a: TickAck) -> Message:
     return mav.MAVLink_mqs_tick_ack_message(time_usec=a.t_us, step=a.step)
 
 
+def encode_tick_ack_payload(a: TickAck) -> RawPayload:
+    """:func:`encode_tick_ack` as a ``RawPayload`` (same bytes)."""
+    return _fields_payload(mav.MAVLink_mqs_tick_ack_message, dict(time_usec=a.t_us, step=a.step))
+
+
 @_decoder
 def decode_tick_ack(msg: Message) -> TickAck:
     """MQS_TICK_ACK -> TickAck (agent id from the sender sysid)."""
     _type(msg, "MQS_TICK_ACK")
     return TickAck(_src(msg), msg.step, msg.time_usec)
+
+
+_TICK_ACK = mav.MAVLink_mqs_tick_ack_message
+_TICK_ACK_AT = payload_slots(_TICK_ACK)
+
+
+@_decoder
+def decode_tick_ack_payload(sysid: int, payload: bytes) -> TickAck:
+    """:func:`decode_tick_ack` of a frame from ``sysid`` with this full payload, without
+    its message object (the fields read by the class's generated ``unpacker``)."""
+    f = _TICK_ACK.unpacker.unpack(payload)
+    step, t_us = f[_TICK_ACK_AT["step"][0]], f[_TICK_ACK_AT["time_usec"][0]]
+    return TickAck(_sender("MQS_TICK_ACK", sysid), step, t_us)
 
 
 # --- own estimate: ODOMETRY ---------------------------------------------------------------
@@ -817,6 +881,38 @@ _FLIP = np.array([1.0, 1.0, -1.0])
 _LIMITS = np.array(ABSURD_LIMIT)[:, None]
 
 
+# a swarm step's setpoints: yaw and yaw rate not commanded, jerk and snap in the companion
+_SWARM_TYPE_MASK = (
+    mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
+_SWARM_HIGHER_ORDERS = _orders_to_mask((3, 4))
+
+
+def _swarm_step_checked(
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """A swarm step's (ref, (pos, vel), (pos var, vel var)) as float64 arrays, checked as
+    ``encode_setpoint`` and ``encode_state_estimate`` check them (EncodeError)."""
+    ref = np.asarray(ref, dtype=np.float64)
+    own = np.stack([pos_m, vel_m_s], axis=1).astype(np.float64)  # (K, 2, 3)
+    var = np.stack([pos_var_m2, vel_var_m2_s2], axis=1).astype(np.float64)
+    for what, a, lim in (("Setpoint", ref, _LIMITS), ("StateEstimate", own, _LIMITS[:2])):
+        bad = ~(np.abs(a) <= lim).all(axis=(1, 2))  # NaN fails too
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise EncodeError(
+                _limit_text(f"{what} of agent {agent_ids[k]}", a[k], range(len(a[k])))
+            )
+    if not ((var >= 0.0) & np.isfinite(var)).all():
+        raise EncodeError(f"StateEstimate variances must be finite and >= 0, got {var.tolist()}")
+    return ref, own, var
+
+
 def encode_swarm_step(
     t_us: int,
     agent_ids: Sequence[int],
@@ -831,24 +927,12 @@ def encode_swarm_step(
     vel_var_m2_s2[k]))`` give, equal field for field, for agent ids ``agent_ids`` (K of them),
     ``ref`` (K, 5, 3), the rest (K, 3): every setpoint order commanded, yaw and yaw rate not.
     The NED conversion and the checks run once over the arrays, not per vehicle and field."""
-    ref = np.asarray(ref, dtype=np.float64)
-    own = np.stack([pos_m, vel_m_s], axis=1).astype(np.float64)  # (K, 2, 3)
-    var = np.stack([pos_var_m2, vel_var_m2_s2], axis=1).astype(np.float64)
-    for what, a, lim in (("Setpoint", ref, _LIMITS), ("StateEstimate", own, _LIMITS[:2])):
-        bad = ~(np.abs(a) <= lim).all(axis=(1, 2))  # NaN fails too
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise EncodeError(
-                _limit_text(f"{what} of agent {agent_ids[k]}", a[k], range(len(a[k])))
-            )
-    if not ((var >= 0.0) & np.isfinite(var)).all():
-        raise EncodeError(f"StateEstimate variances must be finite and >= 0, got {var.tolist()}")
+    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
     ref_ned = (ref[:, :, _NED] * _FLIP).tolist()
     own_ned = (own[:, :, _NED] * _FLIP).tolist()
     var_ned = var[:, :, _NED].tolist()  # a variance has no sign
     ms = _time_ms(t_us)
-    ignore = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-    hi_mask = _orders_to_mask((3, 4))
+    ignore, hi_mask = _SWARM_TYPE_MASK, _SWARM_HIGHER_ORDERS
     nan = float("nan")
     out = []
     for k, i in enumerate(agent_ids):
@@ -888,3 +972,191 @@ def encode_swarm_step(
             ]
         )
     return out
+
+
+# --- a fusion-center step's relative measurements at once --------------------------------
+
+
+def record_dtype(cls: type) -> np.dtype:
+    """The payload layout of a generated message class as a numpy record: field names, types
+    and array lengths from the generated class (its ``native_format``, ``ordered_fieldnames``
+    and ``array_lengths``), checked against its ``unpacker``'s size."""
+    fmt = cls.native_format.decode()
+    if fmt[0] != "<":
+        raise WireError(f"{cls.msgname}: unexpected generated format {fmt!r}")
+    parts = [
+        (name, "<" + code, (n,) if n else ())
+        for name, code, n in zip(cls.ordered_fieldnames, fmt[1:], cls.array_lengths, strict=True)
+    ]
+    dtype = np.dtype(parts)
+    if dtype.itemsize != cls.unpacker.size:
+        size = cls.unpacker.size
+        raise WireError(f"{cls.msgname}: record of {dtype.itemsize} bytes, payload of {size}")
+    return dtype
+
+
+_RELATIVE_DTYPE = record_dtype(mav.MAVLink_mqs_relative_state_message)
+_RELATIVE_ORDERS = ("pos_ned", "vel_ned", "acc_ned", "jerk_ned")
+
+
+@dataclass(frozen=True)
+class RelativeBatch:
+    """MQS_RELATIVE_STATE payloads decoded at once (see :func:`decode_relative_batch`)."""
+
+    ok: NDArray[np.bool_]  # (K,) rows decoded here; the others must take the exact way
+    neighbour_id: NDArray[np.int64]  # (K,)
+    t_us: NDArray[np.uint64]  # (K,)
+    values: NDArray[np.float64]  # (K, len(orders), 3) ENU, as RelativeMeasurement.values
+
+
+def decode_relative_batch(
+    payloads: Sequence[bytes], sender_ids: Sequence[int], orders: Sequence[int]
+) -> RelativeBatch:
+    """Full MQS_RELATIVE_STATE payloads (frames from ``sender_ids``) measuring ``orders``,
+    decoded as arrays, with one check per array instead of per frame. Where ``ok``, row k is
+    what :func:`decode_relative_measurement` gives for its frame (same float32 values, same
+    NED -> ENU swap and sign): its valid_orders names exactly ``orders``, those rows are within
+    ABSURD_LIMIT, its sender and neighbour are agent ids and differ, its time is one
+    ``RelativeMeasurement`` takes. Rows not ``ok`` promise nothing: give their frames to
+    ``decode_relative_measurement``, which accepts or refuses them with its own message."""
+    orders = tuple(orders)
+    mask = _orders_to_mask(orders)
+    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
+    ned = np.stack([rec[name] for name in _RELATIVE_ORDERS], axis=1)[:, list(orders)]
+    ned = ned.astype(np.float64)  # (K, len(orders), 3), float32 exactly
+    lim = _LIMITS[list(orders)][None]
+    sender = np.asarray(sender_ids, dtype=np.int64)
+    nbr = rec["neighbour_sysid"].astype(np.int64)
+    ok = (np.abs(ned) <= lim).all(axis=(1, 2))  # False for NaN too
+    ok &= (rec["valid_orders"] == mask) & (nbr >= 1) & (nbr != sender) & (sender >= 1)
+    ok &= (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
+    try:
+        same = _mask_to_orders(mask, (0, 1, 2, 3), "MQS_RELATIVE_STATE") == orders
+    except DecodeError:
+        same = False
+    if not same:
+        ok[:] = False  # orders the exact way would not give back as they are: it decides
+    return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)
+
+
+# --- a fusion-center step's frames as payloads, without message objects -----------------
+
+_SPT = mav.MAVLink_set_position_target_local_ned_message
+_SHO = mav.MAVLink_mqs_setpoint_higher_order_message
+_ODOM = mav.MAVLink_odometry_message
+_TICK = mav.MAVLink_mqs_tick_message
+_SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
+
+
+def _payloads(cls: type, rec: np.ndarray) -> list[RawPayload]:
+    raw, size = rec.tobytes(), rec.dtype.itemsize
+    return [RawPayload(cls.id, cls.crc_extra, raw[k : k + size]) for k in range(0, len(raw), size)]
+
+
+def encode_swarm_step_payloads(
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> list[list[Message | RawPayload]]:
+    """:func:`encode_swarm_step`'s frames as ``RawPayload`` s (``Link.pack`` frames them),
+    each byte for byte what its message's generated ``pack`` gives: the payloads are numpy
+    records of the generated layouts (:func:`record_dtype`), one fill per field for the whole
+    swarm. Same checks, same errors; a variance float32 cannot hold gets the message objects
+    (whose packing refuses it, as ever)."""
+    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    ms = _time_ms(t_us)
+    ids = [check_agent_id("agent id", i) for i in agent_ids]
+    with np.errstate(over="ignore"):
+        overflow = np.isinf(var.astype(np.float32)).any()
+    if overflow:
+        return encode_swarm_step(t_us, ids, ref, own[:, 0], own[:, 1], var[:, 0], var[:, 1])
+    n = len(ids)
+    ref_ned = ref[:, :, _NED] * _FLIP
+    own_ned = own[:, :, _NED] * _FLIP
+    var_ned = var[:, :, _NED]  # a variance has no sign
+    spt = np.zeros(n, _SWARM_DTYPES[_SPT])
+    spt["time_boot_ms"] = ms
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
+        for c, name in enumerate(names):
+            spt[name] = ref_ned[:, o, c]
+    spt["type_mask"] = _SWARM_TYPE_MASK
+    spt["target_system"] = ids
+    spt["target_component"] = 1
+    spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+    sho = np.zeros(n, _SWARM_DTYPES[_SHO])
+    sho["time_usec"] = t_us
+    sho["jerk_ned"] = ref_ned[:, 3]
+    sho["snap_ned"] = ref_ned[:, 4]
+    sho["target_system"] = ids
+    sho["target_component"] = 1
+    sho["valid_orders"] = _SWARM_HIGHER_ORDERS
+    odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
+    odom["time_usec"] = t_us
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
+        for c, name in enumerate(names):
+            odom[name] = own_ned[:, o, c]
+    odom["q"] = [np.nan, 0.0, 0.0, 0.0]
+    for name in ("rollspeed", "pitchspeed", "yawspeed"):
+        odom[name] = np.nan
+    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
+        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
+        odom[name][:, list(_COV_DIAG_ROT)] = np.nan
+    odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+    odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+    return [
+        list(f)
+        for f in zip(
+            _payloads(_SPT, spt), _payloads(_SHO, sho), _payloads(_ODOM, odom), strict=True
+        )
+    ]
+
+
+def encode_tick_payload(t: Tick) -> RawPayload:
+    """:func:`encode_tick` as a ``RawPayload`` (same bytes)."""
+    return _fields_payload(_TICK, _tick_fields(t))
+
+
+def encode_relative_payloads(
+    agent_id: int,
+    neighbour_ids: Sequence[int],
+    t_us: int,
+    orders: Sequence[int],
+    values: NDArray[np.float64],
+) -> list[RawPayload]:
+    """A follower's measurement bundle, ``encode_relative_payload(RelativeMeasurement(agent_id,
+    neighbour_ids[r], t_us, orders, values[:, r, :]))`` for every r, byte for byte, built as one
+    numpy record of the generated layout (``values``: (len(orders), len(neighbour_ids), 3)
+    ENU). The domain rules are checked once for the bundle; anything they or the limits would
+    refuse takes the per-measurement way, which refuses it with its own error."""
+    z = np.asarray(values, dtype=np.float64)
+    orders = tuple(orders)
+    n = len(neighbour_ids)
+    try:
+        check_agent_id("agent id", agent_id)
+        check_t_us("t_us", t_us)
+        same = check_orders("orders", orders, MAX_ORDER_MEASURED) == orders
+        ids = [check_agent_id("neighbour id", j) for j in neighbour_ids]
+    except WireError:
+        same = False
+    ok = same and z.shape == (len(orders), n, 3) and agent_id not in ids
+    ok = ok and bool((np.abs(z) <= _LIMITS[list(orders)][:, :, None]).all())  # NaN fails too
+    if not ok:
+        return [
+            encode_relative_payload(RelativeMeasurement(agent_id, j, t_us, orders, z[:, r, :]))
+            for r, j in enumerate(neighbour_ids)
+        ]
+    full = np.zeros((n, 4, 3))
+    full[:, list(orders)] = z.transpose(1, 0, 2)
+    ned = full[:, :, _NED] * _FLIP  # unmeasured rows: zeros, their down axis -0.0 as ever
+    rec = np.zeros(n, _RELATIVE_DTYPE)
+    rec["time_usec"] = t_us
+    for o, name in enumerate(_RELATIVE_ORDERS):
+        rec[name] = ned[:, o]
+    rec["neighbour_sysid"] = ids
+    rec["valid_orders"] = _orders_to_mask(orders)
+    return _payloads(mav.MAVLink_mqs_relative_state_message, rec)

@@ -38,12 +38,14 @@ from gcs.safety import (
 )
 from gcs.scenario import Scenario
 from mavwire import codec
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick, TickAck
 from mavwire.endpoint import UdpEndpoint
+from mavwire.errors import WireError
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
+from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.inbox import decode_inbound
-from mavwire.link import Link, PeerStats
+from mavwire.link import HotFrame, Link, PeerStats, message_of
 from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import diverged_step
@@ -60,6 +62,16 @@ RETRANSMIT_CLEAN_S = 1.0
 # Lockstep: after a vehicle reported its divergence, how long (wall s) the others may take to
 # report theirs of the same step (the lowest agent id is the run's `diverged` violation)
 DIVERGED_GRACE_S = 0.5
+
+
+# frames the lockstep gather takes raw (Link.receive(hot)): relative measurements, acks
+_RELATIVE = mav.MAVLINK_MSG_ID_MQS_RELATIVE_STATE
+_HOT = frozenset({_RELATIVE, mav.MAVLINK_MSG_ID_MQS_TICK_ACK})
+
+
+def _layout(values: np.ndarray) -> np.ndarray:
+    """A measurement's (orders, 3 axes) values laid out as the filter's y is: (axes, orders, 1)."""
+    return values[:, None, :].transpose(2, 0, 1)
 
 
 class SitlConfigError(MqsError, ValueError):
@@ -281,7 +293,11 @@ class FusionCenterProcess:
             if ls is not None:
                 ls.frames += 1
                 ls.heard(now)
-                if inbound.msg.get_type() == "STATUSTEXT" and ls.diverged_at_step is None:
+                if (
+                    type(inbound) is not HotFrame
+                    and inbound.msg.get_type() == "STATUSTEXT"
+                    and ls.diverged_at_step is None
+                ):
                     ls.diverged_at_step = diverged_step(inbound.msg)
                     self.any_diverged = self.any_diverged or ls.diverged_at_step is not None
 
@@ -295,7 +311,7 @@ class FusionCenterProcess:
         }
 
     def _send_tick(self, agent_id: int, k: int, extra: list) -> None:
-        tick = codec.encode_tick(Tick(k, k * self.dt_us, self.dt_us, agent_id))
+        tick = codec.encode_tick_payload(Tick(k, k * self.dt_us, self.dt_us, agent_id))
         msgs = self._last_tick[agent_id] = [*extra, tick]
         self.link.send_to(agent_id, msgs)
 
@@ -311,6 +327,7 @@ class FusionCenterProcess:
         t_us = k * self.dt_us
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
+        pending: list = []  # the step's measurements in arrival order, placed at its end
         now = time.monotonic()
         deadline = now + self.step_timeout_s
         resend_at = now + self.retransmit_s
@@ -328,17 +345,15 @@ class FusionCenterProcess:
                 resend_at = now + self.retransmit_s
             if not self.link.wait(min(left, resend_at - now)):
                 continue
-            frames = self.link.receive()
+            frames = self.link.receive(_HOT)
             self.note_heard(frames)
-            for inbound, obj in decode_inbound(frames).items:
-                ls = self.links.get(inbound.sysid)
-                if ls is None:
-                    continue
-                if isinstance(obj, LeaderMeasurement | RelativeMeasurement):
-                    self._put(y, mask, ls, obj, t_us)
-                elif type(obj).__name__ == "TickAck" and obj.step == k:
-                    ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
-                    waiting.discard(obj.agent_id)
+            for ls, obj in self._decoded(frames):
+                if isinstance(obj, TickAck):
+                    if obj.step == k:
+                        ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
+                        waiting.discard(obj.agent_id)
+                elif isinstance(obj, LeaderMeasurement | RelativeMeasurement | HotFrame):
+                    pending.append((ls, obj))
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -346,14 +361,72 @@ class FusionCenterProcess:
                 deadline = min(deadline, time.monotonic() + DIVERGED_GRACE_S)
                 if time.monotonic() >= deadline:
                     break
+        self._place_all(y, mask, pending, t_us)
         for i in live:
             if not mask[self.fusion.rows[i - 1]].all():
                 self.links[i].steps_incomplete += 1
         return y, mask
 
+    def _decoded(self, frames) -> list[tuple[LinkState, object]]:
+        """(link of a known vehicle, what its frame decodes to), in arrival order: relative
+        measurements that came as hot frames stay raw (`_place_all` decodes them at once), a
+        hot acknowledgement is decoded from its payload, the rest by `decode_inbound`."""
+        exact = [f for f in frames if type(f) is not HotFrame]
+        objs = {id(f): obj for f, obj in decode_inbound(exact).items} if exact else {}
+        out: list[tuple[LinkState, object]] = []
+        for f in frames:
+            ls = self.links.get(f.sysid)
+            if ls is None:
+                continue
+            if type(f) is not HotFrame:
+                obj = objs.get(id(f))
+                if obj is not None:
+                    out.append((ls, obj))
+            elif f.msgid == _RELATIVE:
+                out.append((ls, f))
+            else:
+                try:
+                    out.append((ls, codec.decode_tick_ack_payload(f.sysid, f.payload)))
+                except WireError:
+                    continue  # refused, as decode_inbound would
+        return out
+
+    def _place_all(self, y, mask, pending: list, t_us: int) -> None:
+        """The step's measurements into its rows, in arrival order. The relative ones that came
+        as hot frames are decoded and checked as arrays at once (`codec.decode_relative_batch`);
+        one the batch check does not pass takes the exact decoder, which accepts or refuses it."""
+        hot = [obj for _, obj in pending if type(obj) is HotFrame]
+        if hot:
+            batch = codec.decode_relative_batch(
+                [f.payload for f in hot], [f.sysid for f in hot], self.sc.measured_orders
+            )
+            ok, nbr, times, values = (
+                batch.ok.tolist(),
+                batch.neighbour_id.tolist(),
+                batch.t_us.tolist(),
+                batch.values,
+            )
+        r = -1
+        for ls, obj in pending:
+            if type(obj) is not HotFrame:
+                self._put(y, mask, ls, obj, t_us)
+                continue
+            r += 1
+            if ok[r]:
+                row = self.edge_row.get((obj.sysid - 1, nbr[r] - 1))
+                if row is not None:
+                    rows = slice(row, row + 1)
+                    self._place(y, mask, ls, rows, _layout(values[r]), times[r], t_us)
+                continue
+            try:
+                m = codec.decode_relative_measurement(message_of(obj))
+            except WireError:
+                continue  # refused, as decode_inbound would
+            self._put(y, mask, ls, m, t_us)
+
     def _put(self, y, mask, ls: LinkState, obj, t_us: int) -> None:
-        """One measurement into step t_us's rows: a frame of another step is late (counted,
-        not applied: the filter has moved on), a row already in is a duplicate (applied once)."""
+        """One measurement into step t_us's rows (see `_place`); measured orders other than the
+        scenario's are counted, not applied."""
         if obj.orders != self.sc.measured_orders:
             ls.wrong_orders += 1
             return
@@ -361,7 +434,13 @@ class FusionCenterProcess:
         if placed is None:
             return
         rows, values = placed
-        if obj.t_us != t_us:
+        self._place(y, mask, ls, rows, values, obj.t_us, t_us)
+
+    def _place(self, y, mask, ls: LinkState, rows, values, obj_t_us: int, t_us: int) -> None:
+        """Values laid out for their rows into step t_us's: a frame of another step is late
+        (counted, not applied: the filter has moved on), a row already in is a duplicate
+        (applied once)."""
+        if obj_t_us != t_us:
             ls.late += 1
         elif mask[rows].all():
             ls.duplicate += 1
@@ -385,7 +464,7 @@ class FusionCenterProcess:
             rows = slice(row, row + 1)  # one row: basic indexing, cheaper than an index array
         else:
             return None
-        return rows, obj.values[:, None, :].transpose(2, 0, 1)
+        return rows, _layout(obj.values)
 
     def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
@@ -395,7 +474,7 @@ class FusionCenterProcess:
         ids = self._receivers(tick)
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
-        bundles = codec.encode_swarm_step(
+        bundles = codec.encode_swarm_step_payloads(
             t_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0], p_diag[:, 1]
         )
         for i, frames in zip(ids, bundles, strict=True):
