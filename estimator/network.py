@@ -211,8 +211,9 @@ def check_euler_step(gains: OuterLoopGains, dt_s: float) -> None:
     unstable (the scenario checks this at load time, `discretise` again when it builds F)."""
     dt = check_dt(dt_s)
     # L's eigenvalues are all −1, so A's are the gains' characteristic roots and F's 1 + λΔt.
-    radius = float(np.max(np.abs(1.0 + gains.characteristic_roots() * dt)))
-    if radius >= 1.0:
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd gains: inf or NaN, refused
+        radius = float(np.max(np.abs(1.0 + gains.characteristic_roots() * dt)))
+    if not radius < 1.0:  # NaN too
         raise ModelError(
             f"dt_s={dt} is too large for forward Euler with these gains: the discrete "
             f"model's spectral radius is {radius:.4g} ≥ 1 (the continuous one is stable); "

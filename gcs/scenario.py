@@ -463,7 +463,8 @@ def _parse_planning(root: _Table, obstacles: tuple[Obstacle, ...]) -> PlanningSp
         raise t.error("goal_m", spec.goal_m.tolist(), "must differ from start_m")
     planar = spec.start_m[2] == spec.goal_m[2]
     extent = (hi - lo)[: 2 if planar else 3]
-    nodes = float(np.prod(np.floor(extent / spec.grid_resolution_m) + 1))
+    with np.errstate(over="ignore"):  # absurd bounds: inf nodes, refused just below
+        nodes = float(np.prod(np.floor(extent / spec.grid_resolution_m) + 1))
     if nodes > MAX_GRID_NODES:
         raise t.error(
             "grid_resolution_m",
