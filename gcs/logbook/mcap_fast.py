@@ -70,32 +70,7 @@ class FastWriter(Writer):
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
         """As `Writer.add_message` (chunked): one Message record into the open chunk."""
-        st, cb = self._stats, self._chunk
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        index = cb.message_indices.get(channel_id)
-        if index is None:
-            index = cb.message_indices[channel_id] = _Index(channel_id=channel_id, records=[])
-        buf = cb.record_writer._buffer
-        index.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS + len(data), channel_id,
-                                sequence, log_time, publish_time))  # fmt: skip
-        buf.write(data)
-        if buf.tell() > self._limit:
-            self._finalize()
+        self.add_messages(log_time, publish_time, [(channel_id, sequence, data)])
 
     def add_messages(
         self, log_time: int, publish_time: int, messages: list[tuple[int, int, bytes]]
@@ -104,7 +79,7 @@ class FastWriter(Writer):
         sequence, data) of `messages` in turn (one datagram's messages share their times)."""
         if not self.fast:
             for channel_id, sequence, data in messages:
-                self.add_message(channel_id, log_time, data, publish_time, sequence)
+                super().add_message(channel_id, log_time, data, publish_time, sequence)
             return
         st, cb = self._stats, self._chunk
         if st.message_count == 0:
