@@ -15,16 +15,17 @@ from dataclasses import dataclass, fields
 from types import TracebackType
 from typing import NamedTuple
 
+import numpy as np
+
+from mavwire import frame_kernels as fk
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.framing import (
     RawPayload,
     build_message,
-    full_payload,
     pack_frame,
     pack_payload,
     parse_frames,
-    scan_clean,
     signature_ok,
 )
 from mavwire.generated import mqs as mav
@@ -131,6 +132,25 @@ class _SigningMAVLink(mav.MAVLink):
         return True
 
 
+class RawBatch(NamedTuple):
+    """What ``Link.receive_batch`` took: the accepted frames of clean datagrams as arrays, no
+    object per frame, and the frames of the other datagrams as the exact path parses them."""
+
+    table: np.ndarray  # int64 (n, frame_kernels.N_COLUMNS), arrival order; ADDR indexes addrs
+    payloads: np.ndarray  # uint8: frame r's full payload starts at table[r, PAYLOAD_AT]
+    addrs: list[Address]
+    slow: list[tuple[int, Inbound]]  # (table rows that arrived before it, frame)
+
+    def records(self, cls: type) -> tuple[np.ndarray, np.ndarray]:
+        """(table rows, records) of the frames of message class ``cls``, see
+        :func:`frame_kernels.records`."""
+        return fk.records(self.table, self.payloads, cls)
+
+
+_NO_ROWS = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+_NO_BYTES = np.zeros(0, dtype=np.uint8)
+
+
 class HotFrame(NamedTuple):
     """An accepted frame of a message id the receiver asked for raw (``Link.receive(hot)``):
     no message object, its full payload for the class's generated ``unpacker``, and the frame
@@ -221,6 +241,35 @@ class Link:
         data = self.pack(msgs)
         return sum(self._send(data, addr) for addr in addrs)
 
+    def pack_payloads(self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray) -> bytes:
+        """The frames ``pack`` gives for messages ``msgids[j]`` (int64) with full payloads
+        ``payloads[offsets[j]:offsets[j + 1]]`` (uint8; offsets int64, k + 1 of them), built in
+        one compiled call (``frame_kernels.build``), no message object."""
+        mv = self._mav
+        sign = mv.signing
+        signed = sign.secret_key is not None and sign.sign_outgoing
+        data = fk.build(
+            payloads,
+            offsets,
+            msgids,
+            mv.seq,
+            self.sysid,
+            self.compid,
+            sign.secret_key if signed else None,
+            sign.link_id,
+            sign.timestamp,
+        )
+        mv.seq = (mv.seq + len(msgids)) % 256
+        if signed:
+            sign.timestamp += len(msgids)
+        return data
+
+    def send_payloads(
+        self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray, addr: Address
+    ) -> bool:
+        """Send :meth:`pack_payloads` as one datagram to ``addr``; False if the OS dropped it."""
+        return self._send(self.pack_payloads(msgids, payloads, offsets), addr)
+
     def _send(self, data: bytes, addr: Address) -> bool:
         if self._observer is not None:
             self._observer("out", data, addr)
@@ -246,6 +295,43 @@ class Link:
             out.extend(self.parse_datagram(data, addr, hot))
         return out
 
+    def receive_batch(self) -> RawBatch:
+        """Every datagram queued now, as :meth:`receive` takes them (same checks, same counts),
+        with the accepted frames of clean datagrams as one table and one payload buffer."""
+        return self.parse_batch(self.endpoint.recv_all())
+
+    def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
+        """:meth:`receive_batch` of these (datagram, sender) pairs, in order."""
+        tables, payloads, addrs, slow = [], [], [], []
+        where: dict[Address, int] = {}
+        n_rows = n_bytes = 0
+        for data, addr in datagrams:
+            st = self._note_datagram(data, addr)
+            got = self._scan(data)
+            if got is None:
+                slow.extend((n_rows, item) for item in self._parse_exact(data, addr, st))
+                continue
+            table = self._admit_clean(data, got[0], st)
+            if not len(table):
+                continue
+            self._deliver(table, addr, st)
+            ai = where.get(addr)
+            if ai is None:
+                ai = where[addr] = len(addrs)
+                addrs.append(addr)
+            table[:, fk.ADDR] = ai
+            if n_bytes:
+                table[:, fk.PAYLOAD_AT] += n_bytes
+            tables.append(table)
+            payloads.append(got[1])
+            n_rows += len(table)
+            n_bytes += len(got[1])
+        if not tables:
+            return RawBatch(_NO_ROWS, _NO_BYTES, addrs, slow)
+        if len(tables) == 1:
+            return RawBatch(tables[0], payloads[0], addrs, slow)
+        return RawBatch(np.concatenate(tables), np.concatenate(payloads), addrs, slow)
+
     def wait(self, timeout_s: float) -> bool:
         """Block at most ``timeout_s`` until a datagram is readable."""
         return self.endpoint.wait(timeout_s)
@@ -255,19 +341,62 @@ class Link:
     ) -> list[Inbound | HotFrame]:
         """Parse one datagram from ``addr``; count what is rejected; never raises on content.
 
-        A datagram of clean frames (``framing.scan_clean``: the common case) is taken in one
-        pass: each frame's timestamp rules, then its message object, or for a message id in
-        ``hot`` a :class:`HotFrame` (no object: the caller decodes the payloads as arrays).
-        Anything else goes through ``framing.parse_frames`` frame by frame (hot ids too)."""
+        A datagram of clean frames (``frame_kernels.scan``: the common case) is taken in one
+        pass: the timestamp rules (for a run of one stream at once), then each frame's message
+        object, or for a message id in ``hot`` a :class:`HotFrame` (no object: the caller
+        decodes the payloads as arrays). Anything else goes through ``framing.parse_frames``
+        frame by frame (hot ids too)."""
+        st = self._note_datagram(data, addr)
+        got = self._scan(data)
+        if got is None:
+            return self._parse_exact(data, addr, st)
+        table = self._admit_clean(data, got[0], st)
+        payloads = got[1]
+        keyed = self._mav.signing.secret_key is not None
+        out: list[Inbound | HotFrame] = []
+        for start, end, msgid, crc, at in table[
+            :, [fk.START, fk.END, fk.MSGID, fk.CRC, fk.PAYLOAD_AT]
+        ].tolist():
+            frame = data[start:end]
+            cls = mav.mavlink_map[msgid]
+            if msgid in hot:
+                payload = payloads[at : at + cls.unpacker.size].tobytes()
+                item: Inbound | HotFrame = HotFrame(msgid, frame[5], frame[6], addr, payload, frame)
+            else:
+                crc_at = end - start - (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) - 2
+                try:
+                    msg = build_message(cls, bytearray(frame), crc_at, crc, keyed)
+                except mav.MAVError:
+                    self._mav.total_receive_errors += 1
+                    st.malformed += 1
+                    continue
+                item = Inbound(msg, frame[5], frame[6], addr)
+            st.received += 1
+            self._peers[frame[5]] = addr
+            out.append(item)
+        return out
+
+    def _note_datagram(self, data: bytes, addr: Address) -> PeerStats:
+        """A datagram came from ``addr``: the observer sees it, its peer's counter goes up."""
         if self._observer is not None:
             self._observer("in", data, addr)
-        st = self._stats.setdefault(addr, PeerStats())
+        st = self._stats.get(addr)
+        if st is None:
+            st = self._stats[addr] = PeerStats()
         st.datagrams += 1
+        return st
+
+    def _scan(self, data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+        """``frame_kernels.scan`` under this link's key; None for a custom signing policy."""
+        sign = self._mav.signing
+        if sign.allow_unsigned_callback is not None:
+            return None
+        return fk.scan(data, sign.secret_key)
+
+    def _parse_exact(self, data: bytes, addr: Address, st: PeerStats) -> list[Inbound]:
+        """A datagram the scan did not pass, through pymavlink's decoder frame by frame, every
+        rejection counted by its reason."""
         m = self._mav
-        if m.signing.allow_unsigned_callback is None:
-            spans = scan_clean(data, m.signing.secret_key)
-            if spans is not None:
-                return self._take_clean(data, addr, spans, hot, st)
         self._reset_parser()
         reordered_before = m.reordered
         try:
@@ -280,7 +409,7 @@ class Link:
             st.truncated += 1
             self._reset_parser()
         st.reordered += m.reordered - reordered_before
-        out: list[Inbound | HotFrame] = []
+        out: list[Inbound] = []
         for msg in msgs:
             kind = self._classify(msg)
             if kind:
@@ -292,49 +421,49 @@ class Link:
             out.append(Inbound(msg, sysid, compid, addr))
         return out
 
-    def _take_clean(
-        self, data: bytes, addr: Address, spans: list, hot: frozenset[int], st: PeerStats
-    ) -> list[Inbound | HotFrame]:
-        """``parse_datagram`` of a datagram ``scan_clean`` passed: the same counts as the
-        frame-by-frame path (``decode_frame``'s signing counters, the replay rules, a message
-        that cannot be made is malformed), without re-checking what the scan checked."""
+    def _admit_clean(self, data: bytes, table: np.ndarray, st: PeerStats) -> np.ndarray:
+        """The rows of a scanned datagram whose frames pass the timestamp rules, with the
+        frame-by-frame path's signing counters; a datagram of one stream newer than its newest
+        frame (the common case) is admitted at once (``ReplayGuard.accept_run``)."""
         m = self._mav
         sign = m.signing
-        keyed = sign.secret_key is not None
+        if sign.secret_key is None or not len(table):
+            return table
+        n = len(table)
+        sign.sig_count += n
+        ids = table[:, [fk.LINK_ID, fk.SYSID, fk.COMPID]]
+        if n == 1 or (ids == ids[0]).all():
+            stamps = table[:, fk.TIMESTAMP].tolist()
+            sigs = [data[e - 6 : e] for e in table[:, fk.END].tolist()]
+            if m.guard.accept_run(tuple(ids[0].tolist()), stamps, sigs):
+                sign.goodsig_count += n
+                sign.timestamp = max(sign.timestamp, stamps[-1])
+                return table
         reordered_before = m.reordered
-        refused = 0
-        out: list[Inbound | HotFrame] = []
-        for start, end, msgid, cls, crc in spans:
+        keep = []
+        for r, (start, end) in enumerate(table[:, :2].tolist()):
             frame = data[start:end]
-            sysid, compid = frame[5], frame[6]
-            if keyed:
-                sign.sig_count += 1
-                if not m.admit(frame, sysid, compid):
-                    sign.badsig_count += 1
-                    m.total_receive_errors += 1
-                    refused += 1
-                    continue
+            if m.admit(frame, frame[5], frame[6]):
                 sign.goodsig_count += 1
-            at = end - start - (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) - 2
-            if msgid in hot:
-                item: Inbound | HotFrame = HotFrame(
-                    msgid, sysid, compid, addr, full_payload(cls, frame, at), frame
-                )
+                keep.append(r)
             else:
-                try:
-                    msg = build_message(cls, bytearray(frame), at, crc, keyed)
-                except mav.MAVError:
-                    m.total_receive_errors += 1
-                    st.malformed += 1
-                    continue
-                item = Inbound(msg, sysid, compid, addr)
-            st.received += 1
-            self._peers[sysid] = addr
-            out.append(item)
+                sign.badsig_count += 1
+                m.total_receive_errors += 1
         st.reordered += m.reordered - reordered_before
+        refused = n - len(keep)
         if refused:  # as `_classify` counts them: every one by the datagram's last reason
             setattr(st, m.last_reject, getattr(st, m.last_reject) + refused)
-        return out
+        return table[keep] if refused else table
+
+    def _deliver(self, table: np.ndarray, addr: Address, st: PeerStats) -> None:
+        """Admitted frames of one datagram: counted, and their senders routed to ``addr``."""
+        st.received += len(table)
+        senders = table[:, fk.SYSID]
+        if (senders == senders[0]).all():
+            self._peers[int(senders[0])] = addr
+        else:
+            for sysid in senders.tolist():
+                self._peers[sysid] = addr
 
     def _classify(self, msg: mav.MAVLink_message) -> str:
         """'' for a deliverable frame, else the PeerStats counter it belongs to."""

@@ -190,3 +190,24 @@ class ReplayGuard:
             seen[timestamp] = (signature, now)
             return REORDERED
         return REPLAYED
+
+    def accept_run(self, stream: tuple, timestamps: list[int], signatures: list[bytes]) -> bool:
+        """Record a run of frames of one known ``stream`` (a datagram's frames, in order) when
+        :meth:`check` would accept every one in turn without forgetting anything: each newer
+        than the last, the window not yet full. False (nothing recorded): check them one by
+        one."""
+        newest = self._newest.get(stream)
+        if newest is None:
+            return False
+        seen = self._seen[stream]
+        if len(seen) + len(timestamps) > 2 * self.window:
+            return False
+        for t in timestamps:
+            if t <= newest:
+                return False
+            newest = t
+        now = self._time()
+        for t, sig in zip(timestamps, signatures, strict=True):
+            seen[t] = (sig, now)
+        self._newest[stream] = newest
+        return True

@@ -161,12 +161,12 @@ def _links_fed(datagrams, key, hot, exact: bool, monkeypatch) -> tuple:
     from mavwire.endpoint import UdpEndpoint
 
     clean = []
-    scan = link_mod.scan_clean
+    scan = link_mod.fk.scan
     with monkeypatch.context() as mp:
         if exact:
-            mp.setattr(link_mod, "scan_clean", lambda data, secret: None)
+            mp.setattr(link_mod.fk, "scan", lambda data, secret: None)
         else:  # count the datagrams the one pass takes
-            mp.setattr(link_mod, "scan_clean", lambda d, s: clean.append(scan(d, s)) or clean[-1])
+            mp.setattr(link_mod.fk, "scan", lambda d, s: clean.append(scan(d, s)) or clean[-1])
         with UdpEndpoint() as ep:
             rx = link_mod.Link(ep, 250, 190, key, time_fn=lambda: T0 / 100_000 + 1420070400)
             clock = [0.0]

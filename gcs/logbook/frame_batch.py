@@ -14,31 +14,16 @@ framed here: `frames_ok` says so and the caller takes the codec path, which rais
 
 from __future__ import annotations
 
-import re
 import struct
 from collections.abc import Sequence
 
 import numpy as np
 
 from mavwire.codec import _COV_DIAG_ROT, _COV_DIAG_XYZ, ABSURD_LIMIT  # the codec's own layout
+from mavwire.frame_kernels import record_dtype
 from mavwire.generated import mqs as mav
 
-_NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
-                "B": "u1", "b": "i1", "f": "<f4", "d": "<f8"}  # fmt: skip
 _NED = [1, 0, 2]  # ENU axis order read as NED (then z negated)
-
-
-def numpy_dtype(cls: type) -> np.dtype:
-    """The message's payload as a numpy record, from its own pymavlink unpacker format."""
-    tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
-    fields = []
-    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
-        n = int(count or 1)
-        fields.append((name, _NUMPY_CODES[code], (n,)) if n > 1 else (name, _NUMPY_CODES[code]))
-    dt = np.dtype(fields)
-    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a dialect change would show here
-        raise ValueError(f"{cls.msgname}: numpy layout {dt} does not match its unpacker")
-    return dt
 
 
 def ned(enu: np.ndarray) -> np.ndarray:
@@ -50,7 +35,7 @@ def ned(enu: np.ndarray) -> np.ndarray:
 
 class _Layout:
     def __init__(self, cls: type) -> None:
-        self.dtype = numpy_dtype(cls)
+        self.dtype = record_dtype(cls)
         self.msgid = cls.id
         self.name = cls.msgname
         self.extra = bytes((cls.crc_extra,))

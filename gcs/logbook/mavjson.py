@@ -129,7 +129,7 @@ class FrameJson:
 
     def records(self, msgid: int, records: np.ndarray) -> list[bytes]:
         """The JSON of each frame whose payload is one record of `records` (the message's
-        numpy layout, `frame_batch.numpy_dtype`), as `datagram` writes it for the framed bytes:
+        numpy layout, `frame_kernels.record_dtype`), as `datagram` writes it for the framed bytes:
         the in-process engine's frames, decoded from the arrays they were framed from."""
         t = self._type(msgid)
         flat = self._flat.get(msgid)

@@ -38,12 +38,12 @@ from estimator.kalman import FilterSettings
 from gcs.errors import LogError
 from gcs.logbook import topics
 from gcs.logbook.encoding import decode_array
-from gcs.logbook.frame_batch import numpy_dtype
 from gcs.logbook.reader import LogReader, open_log
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.runlog import PLAN_METADATA, RunLog
 from gcs.logbook.topics import Direction
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement
+from mavwire.frame_kernels import record_dtype
 from mavwire.generated import mqs as mav
 from mavwire.inbox import decode_inbound
 from mavwire.link import Inbound
@@ -284,7 +284,7 @@ class _BlockDecoder:
         self.row_of = np.full((256, 256), -1, dtype=np.int64)  # [sender, neighbour] -> row
         for (i, j), row in edge_row.items():
             self.row_of[i + 1, j + 1] = row
-        self.dtypes = {c.id: numpy_dtype(c) for c in (self._LPN, self._HI, self._REL)}
+        self.dtypes = {c.id: record_dtype(c) for c in (self._LPN, self._HI, self._REL)}
         self.size = {c.id: c.unpacker.size for c in (self._LPN, self._HI, self._REL)}
         self.extra = {c.id: bytes((c.crc_extra,)) for c in (self._LPN, self._HI, self._REL)}
         self.mcrf4xx = mav.mcrf4xx  # pymavlink's C CRC-16/MCRF4XX (what x25crc calls)

@@ -1,0 +1,251 @@
+"""MAVLink 2 framing of whole datagrams in compiled code: cut and check, or build, every frame
+of a datagram in one call, so a step's traffic costs no Python per frame beyond SHA-256.
+
+What stays with the libraries: the message layouts (each class's generated ``unpacker``, read
+as a numpy record by :func:`record_dtype`), the CRC_EXTRA seeds and ids (pymavlink's generated
+``mavlink_map``) and SHA-256 (hashlib). What is compiled is the frame arithmetic of the MAVLink 2
+specification: the 10-byte header, trailing-zero truncation of the payload, the X.25 CRC
+(CRC-16/MCRF4XX, the accumulate of pymavlink's ``x25crc``, seeded 0xFFFF, the message's
+CRC_EXTRA last) and the 13-byte signature block (link id, 48-bit timestamp, signature).
+``tests/test_wire_frame_kernels.py`` holds the bytes equal to pymavlink's ``pack`` and the cuts
+equal to ``framing.parse_frames`` on clean, damaged and foreign datagrams.
+
+Table columns of :func:`scan` (one row per frame, int64): START, END (one past the signature),
+DATA_AT (start of its payload) and DATA_LEN (as sent: trailing zeros stripped), all in the
+datagram; MSGID, SYSID, COMPID, SEQ, CRC, LINK_ID, TIMESTAMP (signing, 10 µs units); PAYLOAD_AT,
+where its full payload (zeros put back, the class's ``unpacker.size`` bytes) starts in the
+payload buffer :func:`scan` returns with the table; ADDR, free for the receiver (which sender).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+
+import numpy as np
+from numba import njit
+
+from mavwire.generated import mqs as mav
+
+START, END, DATA_AT, DATA_LEN, MSGID, SYSID, COMPID, SEQ, CRC, LINK_ID, TIMESTAMP = range(11)
+PAYLOAD_AT, ADDR = 11, 12
+N_COLUMNS = 13
+
+_V2 = mav.PROTOCOL_MARKER_V2
+_SIGNED = mav.MAVLINK_IFLAG_SIGNED
+_SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN  # 13: link id, timestamp (6), signature (6)
+_HEADER_LEN = mav.HEADER_LEN_V2  # 10, the magic byte included
+_MIN_FRAME = _HEADER_LEN + 2
+
+_IDS = np.array(sorted(mav.mavlink_map), dtype=np.int64)
+#: per message id: its CRC_EXTRA, and its full payload size (0: an id this dialect lacks)
+CRC_EXTRA = np.zeros(int(_IDS[-1]) + 1, dtype=np.int64)
+FULL_SIZE = np.zeros(int(_IDS[-1]) + 1, dtype=np.int64)
+for _id in _IDS:
+    CRC_EXTRA[_id] = mav.mavlink_map[int(_id)].crc_extra
+    FULL_SIZE[_id] = mav.mavlink_map[int(_id)].unpacker.size
+
+_NUMPY_CODES = {"Q": "<u8", "q": "<i8", "I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2",
+                "B": "u1", "b": "i1", "c": "S1", "f": "<f4", "d": "<f8"}  # fmt: skip
+
+
+_DTYPES: dict[int, np.dtype] = {}
+
+
+def record_dtype(cls: type) -> np.dtype:
+    """The message's full payload as a numpy record, from its own generated unpacker format."""
+    dt = _DTYPES.get(cls.id)
+    if dt is None:
+        dt = _DTYPES[cls.id] = _record_dtype(cls)
+    return dt
+
+
+def _record_dtype(cls: type) -> np.dtype:
+    tokens = re.findall(r"(\d*)([A-Za-z])", cls.unpacker.format.lstrip("<"))
+    fields = []
+    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+        n = int(count or 1)
+        if code == "s":  # a char[n] field: one fixed-length byte string
+            fields.append((name, f"S{n}"))
+        else:
+            fields.append((name, _NUMPY_CODES[code], (n,)) if n > 1 else (name, _NUMPY_CODES[code]))
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:  # pragma: no cover - a dialect change would show here
+        raise ValueError(f"{cls.msgname}: numpy layout {dt} does not match its unpacker")
+    return dt
+
+
+@njit(cache=True)
+def _x25(buf, a, b, crc):  # pragma: no cover - compiled
+    """CRC-16/MCRF4XX of buf[a:b] continued from ``crc`` (pymavlink's x25crc.accumulate)."""
+    for i in range(a, b):
+        tmp = (buf[i] ^ (crc & 0xFF)) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+@njit(cache=True)
+def _crc_extra(crc, extra):  # pragma: no cover - compiled
+    tmp = (extra ^ (crc & 0xFF)) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+@njit(cache=True)
+def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
+    """(clean, table, full payloads): see the module docstring; clean False as soon as one
+    frame is not a well-formed MAVLink 2 frame of a known id with the right CRC and flags
+    (exactly the signed flag with a key, none without)."""
+    n = buf.size
+    flags = _SIGNED if signed else 0
+    tail = _SIG_LEN if signed else 0
+    rows = np.zeros((n // _MIN_FRAME + 1, N_COLUMNS), dtype=np.int64)
+    k = 0
+    off = 0
+    full_total = 0
+    while off < n:
+        if n - off < _MIN_FRAME or buf[off] != _V2 or buf[off + 2] != flags:
+            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+        plen = np.int64(buf[off + 1])
+        end = off + plen + _MIN_FRAME + tail
+        if end > n:
+            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+        msgid = np.int64(buf[off + 7]) | np.int64(buf[off + 8]) << 8 | np.int64(buf[off + 9]) << 16
+        if msgid >= full_size.size or full_size[msgid] == 0:
+            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+        at = off + _HEADER_LEN + plen
+        crc = np.int64(buf[at]) | np.int64(buf[at + 1]) << 8
+        if crc != _crc_extra(_x25(buf, off + 1, at, 0xFFFF), crc_extra[msgid]):
+            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+        r = rows[k]
+        r[START], r[END], r[MSGID] = off, end, msgid
+        r[SYSID], r[COMPID], r[SEQ] = buf[off + 5], buf[off + 6], buf[off + 4]
+        r[DATA_AT], r[DATA_LEN], r[CRC] = off + _HEADER_LEN, plen, crc
+        if signed:
+            r[LINK_ID] = buf[at + 2]
+            ts = np.int64(0)
+            for b in range(6):
+                ts |= np.int64(buf[at + 3 + b]) << (8 * b)
+            r[TIMESTAMP] = ts
+        r[PAYLOAD_AT] = full_total
+        full_total += full_size[msgid]
+        k += 1
+        off = end
+    full = np.zeros(full_total, dtype=np.uint8)
+    for j in range(k):
+        r = rows[j]
+        m = min(r[DATA_LEN], full_size[r[MSGID]])  # a longer payload: extensions cut off
+        full[r[PAYLOAD_AT] : r[PAYLOAD_AT] + m] = buf[r[DATA_AT] : r[DATA_AT] + m]
+    return True, rows[:k], full
+
+
+def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(table, payloads) of a datagram made only of well-formed MAVLink 2 frames of known
+    ids, each with the right CRC and, with ``secret``, a right signature (without: unsigned);
+    None for anything else (the caller then parses it frame by frame, counting what fails).
+    It only looks: the replay rules are the receiver's."""
+    if mav.MAVLINK_IGNORE_CRC:
+        return None
+    clean, table, payloads = _scan(
+        np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE
+    )
+    if not clean:
+        return None
+    if secret is not None:
+        sha = hashlib.sha256
+        for s, e in table[:, :2].tolist():
+            if sha(secret + data[s : e - 6]).digest()[:6] != data[e - 6 : e]:
+                return None
+    return table, payloads
+
+
+@njit(cache=True)
+def _build(
+    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, signed, link_id, ts0
+):  # pragma: no cover - compiled
+    """Every frame of one datagram, the signature bytes left zero; with each frame's end."""
+    k = msgids.size
+    tail = _SIG_LEN if signed else 0
+    out = np.zeros(int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail), dtype=np.uint8)
+    ends = np.zeros(k, dtype=np.int64)
+    at = 0
+    for j in range(k):
+        a, b = offsets[j], offsets[j + 1]
+        while b - a > 1 and payloads[b - 1] == 0:  # MAVLink 2 strips trailing zero bytes
+            b -= 1
+        plen = b - a
+        msgid = msgids[j]
+        out[at] = _V2
+        out[at + 1] = plen
+        out[at + 2] = _SIGNED if signed else 0
+        out[at + 3] = 0
+        out[at + 4] = (seq0 + j) & 0xFF
+        out[at + 5] = sysid
+        out[at + 6] = compid
+        out[at + 7] = msgid & 0xFF
+        out[at + 8] = (msgid >> 8) & 0xFF
+        out[at + 9] = (msgid >> 16) & 0xFF
+        body = at + _HEADER_LEN
+        out[body : body + plen] = payloads[a:b]
+        c = _crc_extra(_x25(out, at + 1, body + plen, 0xFFFF), crc_extra[msgid])
+        out[body + plen] = c & 0xFF
+        out[body + plen + 1] = c >> 8
+        at = body + plen + 2
+        if signed:
+            out[at] = link_id
+            ts = ts0 + j
+            for i in range(6):
+                out[at + 1 + i] = (ts >> (8 * i)) & 0xFF
+            at += _SIG_LEN
+        ends[j] = at
+    return out[:at], ends
+
+
+def build(
+    payloads: np.ndarray,
+    offsets: np.ndarray,
+    msgids: np.ndarray,
+    seq0: int,
+    sysid: int,
+    compid: int,
+    secret: bytes | None,
+    link_id: int = 0,
+    timestamp0: int = 0,
+) -> bytes:
+    """One datagram of messages ``msgids[j]`` with full payloads
+    ``payloads[offsets[j]:offsets[j+1]]``: sequence numbers from ``seq0``, signed with
+    ``secret`` (None: unsigned) on ``link_id`` with timestamps ``timestamp0``, +1, …"""
+    if payloads.dtype != np.uint8 or offsets.dtype != np.int64 or msgids.dtype != np.int64:
+        raise TypeError(
+            f"frame_kernels.build: payloads uint8, offsets and msgids int64; got "
+            f"{payloads.dtype}, {offsets.dtype}, {msgids.dtype}"
+        )
+    if len(offsets) != len(msgids) + 1:
+        raise ValueError(f"frame_kernels.build: {len(msgids)} messages need {len(msgids) + 1} "
+                         f"offsets, got {len(offsets)}")  # fmt: skip
+    out, ends = _build(
+        payloads, offsets, msgids, CRC_EXTRA, seq0, sysid, compid, secret is not None, link_id,
+        timestamp0,
+    )  # fmt: skip
+    raw = out.tobytes()
+    if secret is None:
+        return raw
+    sha = hashlib.sha256
+    parts = []
+    start = 0
+    for e in ends.tolist():
+        body = raw[start : e - 6]
+        parts.append(body)
+        parts.append(sha(secret + body).digest()[:6])
+        start = e
+    return b"".join(parts)
+
+
+def records(table: np.ndarray, payloads: np.ndarray, cls: type) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, recs): the table rows of message class ``cls``, and their full payloads as
+    records of its layout (:func:`record_dtype`), e.g. ``recs["x"]``."""
+    rows = np.flatnonzero(table[:, MSGID] == cls.id)
+    dt = record_dtype(cls)
+    idx = table[rows, PAYLOAD_AT][:, None] + np.arange(dt.itemsize)
+    return rows, payloads[idx].view(dt).reshape(-1)
