@@ -100,19 +100,26 @@ class _SigningMAVLink(mav.MAVLink):
     told from replays).
     """
 
-    last_reject: str = ""
+    last_reject: str = ""  # why the last frame was refused
     reordered = 0  # authentic frames accepted from behind the stream's newest (ReplayGuard)
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.guard = ReplayGuard(new_stream_window=NEW_STREAM_WINDOW)
+        #: why each frame of the datagram being parsed was refused, by its bytes: pymavlink's parser
+        #: hands back only "Invalid signature", and a datagram may mix replays and forgeries
+        self.rejects: dict[bytes, str] = {}
+
+    def _refuse(self, msgbuf: bytes | bytearray, reason: str) -> bool:
+        self.last_reject = reason
+        self.rejects[bytes(msgbuf)] = reason
+        return False
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
         secret = self.signing.secret_key
         assert secret is not None
         if not signature_ok(secret, msgbuf):
-            self.last_reject = "bad_signature"
-            return False
+            return self._refuse(msgbuf, "bad_signature")
         return self.admit(msgbuf, srcSystem, srcComponent)
 
     def admit(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:
@@ -125,8 +132,7 @@ class _SigningMAVLink(mav.MAVLink):
             stream_key, timestamp, bytes(msgbuf[-6:]), self.signing.timestamp
         )
         if verdict in (DUPLICATE, REPLAYED):
-            self.last_reject = verdict
-            return False
+            return self._refuse(msgbuf, verdict)
         self.reordered += verdict == REORDERED
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         return True
@@ -380,6 +386,7 @@ class Link:
         """A datagram came from ``addr``: the observer sees it, its peer's counter goes up."""
         if self._observer is not None:
             self._observer("in", data, addr)
+        self._mav.rejects.clear()
         st = self._stats.get(addr)
         if st is None:
             st = self._stats[addr] = PeerStats()
@@ -446,14 +453,12 @@ class Link:
             if m.admit(frame, frame[5], frame[6]):
                 sign.goodsig_count += 1
                 keep.append(r)
-            else:
+            else:  # a duplicate or a replay, counted as such
                 sign.badsig_count += 1
                 m.total_receive_errors += 1
+                setattr(st, m.last_reject, getattr(st, m.last_reject) + 1)
         st.reordered += m.reordered - reordered_before
-        refused = n - len(keep)
-        if refused:  # as `_classify` counts them: every one by the datagram's last reason
-            setattr(st, m.last_reject, getattr(st, m.last_reject) + refused)
-        return table[keep] if refused else table
+        return table[keep] if len(keep) < n else table
 
     def _deliver(self, table: np.ndarray, addr: Address, st: PeerStats) -> None:
         """Admitted frames of one datagram: counted, and their senders routed to ``addr``."""
@@ -476,7 +481,7 @@ class Link:
             if reason == "Invalid signature":
                 raw = bytes(msg.data)
                 signed = raw[:1] == b"\xfd" and len(raw) > 2 and raw[2] & mav.MAVLINK_IFLAG_SIGNED
-                return self._mav.last_reject if signed else "unsigned"
+                return self._mav.rejects.get(raw, "bad_signature") if signed else "unsigned"
             return "malformed"
         if isinstance(msg, mav.MAVLink_unknown):
             return "unknown"

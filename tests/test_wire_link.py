@@ -97,6 +97,30 @@ def test_replayed_frames_are_rejected(sockets) -> None:
     assert rx.stats(FAR).replayed == 1
 
 
+@pytest.mark.parametrize("forged", [False, True], ids=["clean", "with-a-forgery"])
+def test_each_refused_frame_is_counted_by_its_own_reason(sockets, forged) -> None:
+    """A datagram mixing a duplicate, a replay (and a forgery) counts each under its reason,
+    whether it takes the one-pass path (all signatures right) or frame by frame."""
+    a, b = sockets
+    tx = Link(a, 4, 1, KEY, time_fn=lambda: NOW_S)
+    rx = Link(b, 250, 190, KEY, time_fn=lambda: NOW_S)
+    clock = [0.0]
+    rx._mav.guard._time = lambda: clock[0]
+    replay = tx.pack(frames_of(1))
+    assert len(rx.parse_datagram(replay, FAR)) == 1
+    clock[0] = 5.0  # past the duplicate window: that frame again is a replay
+    dup = tx.pack(frames_of(1))
+    assert len(rx.parse_datagram(dup, FAR)) == 1
+    fresh = tx.pack(frames_of(1))
+    mixed = dup + replay + fresh
+    if forged:
+        mixed += Link(a, 4, 1, OTHER_KEY, time_fn=lambda: NOW_S).pack(frames_of(1))
+    clock[0] = 5.5  # `dup` again within the window, `replay` again after it
+    assert len(rx.parse_datagram(mixed, FAR)) == 1
+    s = rx.stats(FAR)
+    assert (s.duplicate, s.replayed, s.bad_signature) == (1, 1, int(forged))
+
+
 def test_forged_future_timestamp_does_not_lock_out_the_genuine_sender(sockets) -> None:
     a, b = sockets
     rx = Link(b, 250, 190, KEY, time_fn=lambda: NOW_S)
