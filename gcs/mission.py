@@ -10,6 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from gcs.engine import RunResult
+from gcs.errors import PlanningError
 from gcs.planning.plan import PlannedPath, plan_path
 from gcs.scenario import Scenario
 from gcs.tstar import Candidate, TStarResult, find_tstar
@@ -41,8 +42,14 @@ def plan_mission(
     progress: Callable[[Candidate], None] | None = None,
 ) -> MissionPlan:
     """A* path, then T*: the given T, the scenario's mission.total_time_s, or a bisection."""
-    path = plan_path(scenario)
     t = total_time_s if total_time_s is not None else scenario.total_time_s
+    if t is not None and not t >= scenario.dt_s:  # not >=: NaN is refused too
+        given = "--T" if total_time_s is not None else "mission.total_time_s"
+        raise PlanningError(
+            f"{given} = {t:g} s is shorter than one control step (dt_s = {scenario.dt_s:g} s); "
+            f"valid: a total time of at least {scenario.dt_s:g} s"
+        )
+    path = plan_path(scenario)
     if t is not None:
         return MissionPlan(path, t, None)
     ts = find_tstar(scenario, path, progress=progress)

@@ -49,8 +49,10 @@ def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
     return {
         "view": [["view", bad[k]] for k in FILE_KINDS]
         + [["view", bad["garbage"], "--rrd", "x.txt"]],
-        "plan": [["plan", *a] for a in scen],
-        "run": [["run", *a] for a in scen] + [["run", "--T", "50", *a] for a in keys],
+        "plan": [["plan", *a] for a in scen] + [["plan", "--T", "0.005"]],  # under one step
+        "run": [["run", *a] for a in scen]
+        + [["run", "--T", "50", *a] for a in keys]
+        + [["run", "--T", "0.001"], ["run", "--engine", "fast", "--T", "0.009"]],
         "report": [["report", *a] for a in scen]
         + [["report", "--T", "50", "--out", bad["garbage"]], ["report", "--rrd", "x.txt"]],
         "scenario": [["scenario", "check", bad[k]] for k in FILE_KINDS],
@@ -67,7 +69,7 @@ def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
         # --T: without it the T* search (~20 s) runs before the key is read (reported)
         + [["gcs", "--T", "50", *a] for a in keys]
         + [
-            ["gcs", "--no-signing", "--T", "-1"],
+            ["gcs", "--no-signing", "--T", "0.001"],
             ["gcs", "--no-signing", "--T", "50", "--port", "70000"],
             ["gcs", "--no-signing", "--T", "50", "--truth-log-port", "-5"],
         ],
@@ -103,6 +105,7 @@ ARGPARSE_CASES = {
     "gcs": [
         ["gcs", "--port", "many"],
         ["gcs", "--T", "soon"],
+        ["gcs", "--no-signing", "--T", "-1"],
         ["gcs", "--no-signing", "--key-file", "k.key"],  # the key file was silently ignored
     ],
     "replay": [["replay", "x.mcap", "--speed", "-2"]],

@@ -447,7 +447,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     g = sub.add_parser("gcs", help="run the fusion center (a SITL ground-station process)")
     g.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
-    g.add_argument("--T", dest="total_time", type=float, metavar="SECONDS",
+    g.add_argument("--T", dest="total_time", type=positive, metavar="SECONDS",
                    help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
     g.add_argument("--settle", type=non_negative, default=0.0, metavar="S",
                    help="extra hover time after the trajectory")  # fmt: skip
