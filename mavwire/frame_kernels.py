@@ -94,9 +94,10 @@ def _crc_extra(crc, extra):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
-    """(clean, table, full payloads): see the module docstring; clean False as soon as one
-    frame is not a well-formed MAVLink 2 frame of a known id with the right CRC and flags
-    (exactly the signed flag with a key, none without)."""
+    """(clean, table, full payloads, one run): see the module docstring; clean False as soon
+    as one frame is not a well-formed MAVLink 2 frame of a known id with the right CRC and
+    flags (exactly the signed flag with a key, none without); one run: every frame from one
+    sender (link id, sysid, compid) and, signed, each timestamp above the one before."""
     n = buf.size
     flags = _SIGNED if signed else 0
     tail = _SIG_LEN if signed else 0
@@ -104,20 +105,21 @@ def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
     k = 0
     off = 0
     full_total = 0
+    one_run = True
     while off < n:
         if n - off < _MIN_FRAME or buf[off] != _V2 or buf[off + 2] != flags:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
         plen = np.int64(buf[off + 1])
         end = off + plen + _MIN_FRAME + tail
         if end > n:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
         msgid = np.int64(buf[off + 7]) | np.int64(buf[off + 8]) << 8 | np.int64(buf[off + 9]) << 16
         if msgid >= full_size.size or full_size[msgid] == 0:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
         at = off + _HEADER_LEN + plen
         crc = np.int64(buf[at]) | np.int64(buf[at + 1]) << 8
         if crc != _crc_extra(_x25(buf, off + 1, at, 0xFFFF), crc_extra[msgid]):
-            return False, rows[:0], np.zeros(0, dtype=np.uint8)
+            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
         r = rows[k]
         r[START], r[END], r[MSGID] = off, end, msgid
         r[SYSID], r[COMPID], r[SEQ] = buf[off + 5], buf[off + 6], buf[off + 4]
@@ -130,6 +132,19 @@ def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
             r[TIMESTAMP] = ts
         r[PAYLOAD_AT] = full_total
         full_total += full_size[msgid]
+        if k:
+            p = rows[k - 1]
+            one_run = (
+                one_run
+                and (
+                    r[SYSID] == p[SYSID]
+                    and r[COMPID] == p[COMPID]
+                    and r[LINK_ID] == p[LINK_ID]
+                    and r[TIMESTAMP] > p[TIMESTAMP]
+                )
+                if signed
+                else one_run and r[SYSID] == p[SYSID] and r[COMPID] == p[COMPID]
+            )
         k += 1
         off = end
     full = np.zeros(full_total, dtype=np.uint8)
@@ -137,17 +152,18 @@ def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
         r = rows[j]
         m = min(r[DATA_LEN], full_size[r[MSGID]])  # a longer payload: extensions cut off
         full[r[PAYLOAD_AT] : r[PAYLOAD_AT] + m] = buf[r[DATA_AT] : r[DATA_AT] + m]
-    return True, rows[:k], full
+    return True, rows[:k], full, one_run
 
 
-def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(table, payloads) of a datagram made only of well-formed MAVLink 2 frames of known
-    ids, each with the right CRC and, with ``secret``, a right signature (without: unsigned);
-    None for anything else (the caller then parses it frame by frame, counting what fails).
-    It only looks: the replay rules are the receiver's."""
+def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """(table, payloads, one run) of a datagram made only of well-formed MAVLink 2 frames of
+    known ids, each with the right CRC and, with ``secret``, a right signature (without:
+    unsigned); None for anything else (the caller then parses it frame by frame, counting what
+    fails). One run: one sender's frames, signed in increasing timestamps (what a sender's own
+    datagram is). It only looks: the replay rules are the receiver's."""
     if mav.MAVLINK_IGNORE_CRC:
         return None
-    clean, table, payloads = _scan(
+    clean, table, payloads, one_run = _scan(
         np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE
     )
     if not clean:
@@ -157,7 +173,7 @@ def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray] | N
         for s, e in table[:, :2].tolist():
             if sha(secret + data[s : e - 6]).digest()[:6] != data[e - 6 : e]:
                 return None
-    return table, payloads
+    return table, payloads, one_run
 
 
 @njit(cache=True)

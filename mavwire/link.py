@@ -317,10 +317,10 @@ class Link:
             if got is None:
                 slow.extend((n_rows, item) for item in self._parse_exact(data, addr, st))
                 continue
-            table = self._admit_clean(data, got[0], st)
+            table = self._admit_clean(data, got, st)
             if not len(table):
                 continue
-            self._deliver(table, addr, st)
+            self._deliver(table, got[2], addr, st)
             ai = where.get(addr)
             if ai is None:
                 ai = where[addr] = len(addrs)
@@ -356,7 +356,7 @@ class Link:
         got = self._scan(data)
         if got is None:
             return self._parse_exact(data, addr, st)
-        table = self._admit_clean(data, got[0], st)
+        table = self._admit_clean(data, got, st)
         payloads = got[1]
         keyed = self._mav.signing.secret_key is not None
         out: list[Inbound | HotFrame] = []
@@ -393,7 +393,7 @@ class Link:
         st.datagrams += 1
         return st
 
-    def _scan(self, data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+    def _scan(self, data: bytes) -> tuple[np.ndarray, np.ndarray, bool] | None:
         """``frame_kernels.scan`` under this link's key; None for a custom signing policy."""
         sign = self._mav.signing
         if sign.allow_unsigned_callback is not None:
@@ -428,23 +428,26 @@ class Link:
             out.append(Inbound(msg, sysid, compid, addr))
         return out
 
-    def _admit_clean(self, data: bytes, table: np.ndarray, st: PeerStats) -> np.ndarray:
+    def _admit_clean(self, data: bytes, scanned: tuple, st: PeerStats) -> np.ndarray:
         """The rows of a scanned datagram whose frames pass the timestamp rules, with the
-        frame-by-frame path's signing counters; a datagram of one stream newer than its newest
-        frame (the common case) is admitted at once (``ReplayGuard.accept_run``)."""
+        frame-by-frame path's signing counters; a datagram of one run newer than its stream's
+        newest frame (the common case) is admitted at once (``ReplayGuard.accept_run``)."""
+        table, _, one_run = scanned
         m = self._mav
         sign = m.signing
-        if sign.secret_key is None or not len(table):
-            return table
         n = len(table)
+        if sign.secret_key is None or not n:
+            return table
         sign.sig_count += n
-        ids = table[:, [fk.LINK_ID, fk.SYSID, fk.COMPID]]
-        if n == 1 or (ids == ids[0]).all():
+        if one_run:
+            first = table[0].tolist()
+            stream = (first[fk.LINK_ID], first[fk.SYSID], first[fk.COMPID])  # as `admit` keys it
             stamps = table[:, fk.TIMESTAMP].tolist()
             sigs = [data[e - 6 : e] for e in table[:, fk.END].tolist()]
-            if m.guard.accept_run(tuple(ids[0].tolist()), stamps, sigs):
+            if m.guard.accept_run(stream, stamps, sigs):
                 sign.goodsig_count += n
-                sign.timestamp = max(sign.timestamp, stamps[-1])
+                if stamps[-1] > sign.timestamp:
+                    sign.timestamp = stamps[-1]
                 return table
         reordered_before = m.reordered
         keep = []
@@ -460,14 +463,13 @@ class Link:
         st.reordered += m.reordered - reordered_before
         return table[keep] if len(keep) < n else table
 
-    def _deliver(self, table: np.ndarray, addr: Address, st: PeerStats) -> None:
+    def _deliver(self, table: np.ndarray, one_run: bool, addr: Address, st: PeerStats) -> None:
         """Admitted frames of one datagram: counted, and their senders routed to ``addr``."""
         st.received += len(table)
-        senders = table[:, fk.SYSID]
-        if (senders == senders[0]).all():
-            self._peers[int(senders[0])] = addr
+        if one_run:
+            self._peers[int(table[0, fk.SYSID])] = addr
         else:
-            for sysid in senders.tolist():
+            for sysid in table[:, fk.SYSID].tolist():
                 self._peers[sysid] = addr
 
     def _classify(self, msg: mav.MAVLink_message) -> str:

@@ -46,7 +46,8 @@ def test_build_equals_pymavlink_pack_byte_for_byte(key, seq) -> None:
 def test_scan_cuts_what_the_parser_decodes(key) -> None:
     msgs = sample_messages()
     data = _packed(msgs, reference_mav(7, 9, 2, key))
-    table, payloads = fk.scan(data, key and key.secret)
+    table, payloads, one_run = fk.scan(data, key and key.secret)
+    assert one_run
     parsed, _ = parse_frames(fresh_parser(key), data)
     assert len(table) == len(parsed) == len(msgs)
     for row, msg in zip(table, parsed, strict=True):
@@ -93,7 +94,7 @@ def test_scan_passes_only_datagrams_the_parser_takes_whole(key) -> None:
 
 def test_records_read_the_fields_pymavlink_decodes() -> None:
     msgs = sample_messages()
-    table, payloads = fk.scan(_packed(msgs, reference_mav(0, 3, 1, None)), None)
+    table, payloads, _ = fk.scan(_packed(msgs, reference_mav(0, 3, 1, None)), None)
     for cls in {type(m) for m in msgs}:
         rows, recs = fk.records(table, payloads, cls)
         mine = [m for m in msgs if type(m) is cls]
