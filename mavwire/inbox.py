@@ -121,3 +121,27 @@ def _find_companion(frames: Sequence[Inbound], k: int, used: set[int]) -> int | 
         if f.msg.get_type() == main.msg.get_type():
             return None  # the next main frame came first: this one has no companion
     return None
+
+
+def inbound_of_batch(batch, data: bytes, keyed: bool) -> list[Inbound]:
+    """The frames ``Link.receive()`` delivers for one datagram ``data`` that
+    ``Link.parse_batch`` took into ``batch`` (a receiver that looked at the arrays and wants the
+    exact path after all): the rows' message objects, built from the datagram's frames as the
+    link builds them, or the datagram's slow frames. ``keyed``: the link verifies signatures."""
+    if batch.slow:
+        return [f for _, f in batch.slow]
+    from mavwire import frame_kernels as fk
+    from mavwire.framing import build_message
+    from mavwire.generated import mqs as mav
+
+    tail = (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) + 2
+    cols = [fk.START, fk.END, fk.MSGID, fk.CRC, fk.ADDR]
+    out = []
+    for start, end, msgid, crc, ai in batch.table[:, cols].tolist():
+        frame = bytearray(data[start:end])
+        try:
+            msg = build_message(mav.mavlink_map[msgid], frame, end - start - tail, crc, keyed)
+        except mav.MAVError:  # the link counted it: a clean frame pymavlink cannot instantiate
+            continue
+        out.append(Inbound(msg, frame[5], frame[6], batch.addrs[ai]))
+    return out

@@ -31,15 +31,36 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from mavwire.codec import to_wire_precision
 from mavwire.errors import WireError
 
 SLOTS = 64  # ring per vehicle: a reader may lag its writer by up to SLOTS − 1 steps
 _STEP, _TRUTH, _ROTOR_T, _W2 = 0, slice(1, 13), 13, slice(14, 18)
+_TRUTH_AT = 1
 FIELDS = 18
 _MAGIC = np.float64(0x4D51_5354)  # "MQST": header word 0
 _HEADER = 2  # magic, n_agents
+
+
+@njit(cache=True)
+def _peek(rows, agent_ids, step, out, present):  # pragma: no cover - compiled
+    """The seqlock read of :meth:`TruthBoard.truth` for several vehicles: each slot of
+    ``step`` not yet ``present`` is copied into ``out`` and taken if its step still reads
+    ``step`` after the copy (stores to ``out`` may alias the board for the compiler, so the
+    second load is not folded into the first); the number present."""
+    slot = step % rows.shape[1]
+    n = 0
+    for r in range(agent_ids.size):
+        if not present[r]:
+            row = rows[agent_ids[r] - 1, slot]
+            if row[_STEP] == step:
+                for i in range(12):
+                    out[r, i // 3, i % 3] = row[_TRUTH_AT + i]
+                present[r] = row[_STEP] == step
+        n += present[r]
+    return n
 
 
 class TruthBoardError(WireError):
@@ -144,30 +165,45 @@ class TruthBoard:
         self, agent_ids, step: int, timeout_s: float, running=lambda: True
     ) -> dict[int, np.ndarray]:
         """The truths of ``step`` of those of ``agent_ids`` that reach the board within
-        ``timeout_s`` (wall); returns as soon as all are in. Polls with `os.sched_yield`
-        for the first ~0.2 ms (a neighbour a few µs behind), then every ~0.2 ms, and after
-        5 ms every 1 ms (a dead or stalled neighbour must not cost a core)."""
-        have: dict[int, np.ndarray] = {}
-        want = list(agent_ids)
+        ``timeout_s`` (wall); returns as soon as all are in (see :meth:`wait_truths_into`)."""
+        ids = list(agent_ids)
+        out = np.empty((len(ids), 4, 3))
+        present = np.zeros(len(ids), dtype=np.bool_)
+        self.wait_truths_into(np.array(ids, dtype=np.int64), step, out, present, timeout_s, running)
+        return {j: out[r].copy() for r, j in enumerate(ids) if present[r]}
+
+    def wait_truths_into(
+        self,
+        agent_ids: np.ndarray,
+        step: int,
+        out: np.ndarray,
+        present: np.ndarray,
+        timeout_s: float,
+        running=lambda: True,
+    ) -> bool:
+        """Copy the truths of ``step`` of vehicles ``agent_ids`` (int64 (k,)) into ``out``
+        (k, 4, 3) as they reach the board, ``present[r]`` True for each one in (rows already
+        present are kept), within ``timeout_s`` (wall); True as soon as all are in. Polls with
+        `os.sched_yield` for the first ~0.2 ms (a neighbour a few µs behind), then every
+        ~0.2 ms, and after 5 ms every 1 ms (a dead or stalled neighbour must not cost a core)."""
+        rows, k = self._rows, len(agent_ids)
+        if _peek(rows, agent_ids, step, out, present) == k:  # the common case: all there
+            return True
         start = time.monotonic()
         deadline = start + timeout_s
         spin_until = start + 2e-4
         patient_after = start + 5e-3
-        while True:
-            for j in want:
-                if j not in have:
-                    t = self.truth(j, step)
-                    if t is not None:
-                        have[j] = t
-            if len(have) == len(want) or not running():
-                return have
+        while running():
             now = time.monotonic()
             if now >= deadline:
-                return have
+                break
             if now < spin_until:
                 os.sched_yield()
             else:
                 time.sleep(2e-4 if now < patient_after else 1e-3)
+            if _peek(rows, agent_ids, step, out, present) == k:
+                return True
+        return False
 
     def rows(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every vehicle's slot of ``step``: present (N,) bool, truth (N, 4, 3), rotor_t_us

@@ -54,7 +54,7 @@ from mavwire.errors import WireError
 from mavwire.faults import FaultSpec, faulty, wait_readable
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
-from mavwire.inbox import decode_inbound
+from mavwire.inbox import decode_inbound, inbound_of_batch
 from mavwire.link import Link
 from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
@@ -245,6 +245,8 @@ class VehicleProcess:
         self.running = True
         self.dt_us = int(round(cfg.dt_s * 1e6))
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
+        self.fast = self._fast_kernels()
+        self._is_running = lambda: self.running
 
     # --- the loop --------------------------------------------------------------------------
 
@@ -296,7 +298,7 @@ class VehicleProcess:
             if not self.link.wait(0.05):
                 self._watchdog()
                 continue
-            self._handle(self.link.receive())
+            self._receive_lockstep()
 
     def _stop(self, *_: object) -> None:
         self.running = False
@@ -460,6 +462,8 @@ class VehicleProcess:
         truth = self._outputs(st.x, cfg.params)[0]
         sense(truth, None if cfg.is_leader else truth[None], cfg.orders, 0.0, rng)
         taylor(truth, 0.0)
+        if self.fast is not None:
+            self.fast.warm_up(st.x, self.board)
 
     def _rt_advance(self) -> None:
         """Step 4 from x_k to x_{k+1} (k = st.step) on the latest setpoint and estimate."""
@@ -612,6 +616,89 @@ class VehicleProcess:
     def _heartbeat(self):
         return codec.encode_heartbeat(VehicleStatus(self.cfg.agent_id, self.st.armed, self.st.mode))
 
+    def _fast_kernels(self):
+        """The compiled lockstep step (vehicle_sim.fast_step), where it gives the exact path's
+        numbers: the numba backend, lockstep, and a follower's bundle the codec takes as one."""
+        cfg = self.cfg
+        if cfg.backend != "numba" or cfg.clock != "lockstep":
+            return None
+        ids = cfg.in_neighbour_ids
+        if not cfg.is_leader and (not ids or cfg.agent_id in ids or len(set(ids)) < len(ids)):
+            return None
+        from vehicle_sim.fast_step import VehicleKernels
+
+        return VehicleKernels(
+            cfg.agent_id, ids, cfg.is_leader, cfg.params, cfg.gains, cfg.yaw_gains,
+            cfg.snap_feedforward, cfg.dt_s, cfg.orders, cfg.measurement_sigma,
+            cfg.disturbance_sigma_m_s2, self.rng, self.steps_per_heartbeat,
+        )  # fmt: skip
+
+    def _receive_lockstep(self) -> None:
+        """A lockstep wake-up: the fusion center's common datagram takes the compiled step
+        (`_fast_step`), anything else the exact path (`_handle`), with the same frames."""
+        link = self.link
+        datagrams = link.endpoint.recv_all()
+        if self.fast is None or len(datagrams) != 1:
+            self._handle([f for data, addr in datagrams for f in link.parse_datagram(data, addr)])
+            return
+        batch = link.parse_batch(datagrams)
+        if batch.slow or not self._fast_step(batch):
+            self._handle(inbound_of_batch(batch, datagrams[0][0], self.cfg.key is not None))
+
+    def _fast_step(self, batch) -> bool:
+        """`_handle` + `_on_tick` of the fusion center's common datagram in compiled code
+        (vehicle_sim.fast_step); False, with nothing done, for any other batch."""
+        cfg, st, fast = self.cfg, self.st, self.fast
+        hb = fast.heartbeat(st.armed, st.mode)
+        status, step, t_us, with_hb = fast.advance(batch.table, batch.payloads, st.step, st.x, hb)
+        if status == 0:
+            return False
+        st.last_fc_wall_s = time.monotonic()
+        st.ref, st.x, st.rotor_speed_sq = fast.ref, fast.x, fast.w2
+        st.fb_pos_m, st.fb_vel_m_s = fast.est[0], fast.est[1]
+        st.rotor_t_us = st.step * self.dt_us
+        st.step = step
+        truth = fast.truth
+        if status == 2:
+            raise Diverged(step, truth.copy())
+        self._publish_truth(step, t_us, truth)
+        if cfg.is_leader:
+            if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
+                self._send_step(step, t_us, self._leader_frames(t_us, fast.z))
+                return True
+        elif not self._fast_neighbours(step, t_us, truth):
+            return True
+        elif not fast.sense_relative(hb, with_hb, step, t_us):
+            frames = codec.encode_relative_payloads(
+                cfg.agent_id, cfg.in_neighbour_ids, t_us, cfg.orders, fast.z
+            )
+            self._send_step(step, t_us, frames)
+            return True
+        self.link.send_payloads(fast.msgids[with_hb], fast.buf, fast.offsets[with_hb], cfg.gcs_addr)
+        return True
+
+    def _fast_neighbours(self, step: int, t_us: int, truth: np.ndarray) -> bool:
+        """Every in-neighbour's truth of ``step`` into ``fast.nbr`` (True), as
+        `_neighbour_truth` waits for it; when one is missing, the exact path measures the
+        others and sends the step (False)."""
+        cfg, st, fast = self.cfg, self.st, self.fast
+        if self.board is not None and not st.silent:
+            fast.present[:] = False
+            if self.board.wait_truths_into(
+                fast.nbr_ids, step, fast.nbr, fast.present, cfg.truth_timeout_s, self._is_running
+            ):
+                return True
+            ids = cfg.in_neighbour_ids
+            have = {j: fast.nbr[r].copy() for r, j in enumerate(ids) if fast.present[r]}
+            self._note_missing(set(ids) - have.keys())
+        else:
+            have = self._neighbour_truth(step, t_us)
+            if len(have) == len(cfg.in_neighbour_ids):
+                fast.nbr[:] = [have[j] for j in cfg.in_neighbour_ids]
+                return True
+        self._send_step(step, t_us, self._relative_frames(t_us, truth, have))
+        return False
+
     def _handle(self, frames) -> None:
         cfg, st = self.cfg, self.st
         dec = decode_inbound(frames, own_id=cfg.agent_id, pose=self._pose())
@@ -673,37 +760,52 @@ class VehicleProcess:
         st.step = tick.step
         truth = self._outputs(st.x, cfg.params)[0]  # (4, 3)
         self._check_truth(truth, tick.step)
-        if self.board is not None:
-            # same host: to the out-neighbours and the evaluation at once, no datagram
-            self.board.write(cfg.agent_id, tick.step, truth, st.rotor_t_us, st.rotor_speed_sq)
-        else:
-            self._send_truth(tick, truth)
-        frames = []
+        self._publish_truth(tick.step, tick.t_us, truth)
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
-            frames += codec.encode_leader_measurement_payloads(
-                LeaderMeasurement(cfg.agent_id, tick.t_us, cfg.orders, z[:, 0, :])
-            )
+            frames = self._leader_frames(tick.t_us, z)
         else:
             have = self._neighbour_truth(tick.step, tick.t_us)
-            ids = [j for j in cfg.in_neighbour_ids if j in have]
-            if ids:
-                # measure the in-neighbours whose truth came (all of them, unless one died)
-                nbr = np.stack([have[j] for j in ids])
-                z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
-                frames += codec.encode_relative_payloads(
-                    cfg.agent_id, ids, tick.t_us, cfg.orders, z
-                )
-        if tick.step % self.steps_per_heartbeat == 0:
+            frames = self._relative_frames(tick.t_us, truth, have)
+        self._send_step(tick.step, tick.t_us, frames)
+
+    def _publish_truth(self, step: int, t_us: int, truth: np.ndarray) -> None:
+        if self.board is not None:
+            # same host: to the out-neighbours and the evaluation at once, no datagram
+            st = self.st
+            self.board.write(self.cfg.agent_id, step, truth, st.rotor_t_us, st.rotor_speed_sq)
+        else:
+            self._send_truth(t_us, truth)
+
+    def _leader_frames(self, t_us: int, z: np.ndarray) -> list:
+        cfg = self.cfg
+        return codec.encode_leader_measurement_payloads(
+            LeaderMeasurement(cfg.agent_id, t_us, cfg.orders, z[:, 0, :])
+        )
+
+    def _relative_frames(self, t_us: int, truth: np.ndarray, have: dict[int, np.ndarray]) -> list:
+        """Measure the in-neighbours whose truth came (all of them, unless one died)."""
+        cfg = self.cfg
+        ids = [j for j in cfg.in_neighbour_ids if j in have]
+        if not ids:
+            return []
+        nbr = np.stack([have[j] for j in ids])
+        z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
+        return codec.encode_relative_payloads(cfg.agent_id, ids, t_us, cfg.orders, z)
+
+    def _send_step(self, step: int, t_us: int, frames: list) -> None:
+        """The step's measurement frames, the HEARTBEAT (1 Hz sim time), the MQS_TICK_ACK."""
+        cfg = self.cfg
+        if step % self.steps_per_heartbeat == 0:
             frames.append(self._heartbeat())
-        frames.append(codec.encode_tick_ack_payload(TickAck(cfg.agent_id, tick.step, tick.t_us)))
+        frames.append(codec.encode_tick_ack_payload(TickAck(cfg.agent_id, step, t_us)))
         self.link.send(frames, cfg.gcs_addr)
 
-    def _send_truth(self, tick: Tick, truth: np.ndarray) -> None:
+    def _send_truth(self, t_us: int, truth: np.ndarray) -> None:
         """The truth channel as datagrams: MQS_TRUTH to the out-neighbours, and with the ω²
         to the evaluation port."""
         cfg, st = self.cfg, self.st
-        msg = codec.encode_truth(Truth(cfg.agent_id, tick.t_us, truth))
+        msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
         self.truth_link.send_many([msg], self.out_addrs)  # one signed datagram for all
         if cfg.truth_log_addr is not None:
             # evaluation only (the fusion center's filter never reads this port): the truth,

@@ -1,0 +1,179 @@
+"""The vehicle process's compiled lockstep step (vehicle_sim.fast_step) is its exact path.
+
+Two vehicle processes with the same configuration, seed and signing state get the same
+datagrams from a fusion-center link: one takes every batch through the exact path
+(`_handle`: decode_inbound, the codec, onboard.act / sense), the other through
+`_receive_lockstep`, which takes the fusion center's common datagram through the compiled
+step. After every step their states, generators and truth-board slots must be bit-equal and
+the datagrams they answer with byte-equal; batches not in the common form (a re-sent tick,
+another type_mask, a refused estimate, a foreign sender, a missing neighbour) must go the
+exact way in both.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from gcs.sitl.launcher import free_udp_ports
+from mavwire import codec
+from mavwire.domain import Setpoint, StateEstimate, Tick
+from mavwire.endpoint import UdpEndpoint
+from mavwire.ids import GCS_SYSID
+from mavwire.link import Link
+from mavwire.signing import SigningKey
+from mavwire.truth_board import TruthBoard, create_board_file
+from vehicle_sim.process import VehicleConfig, VehicleProcess
+from vehicle_sim.state import hover_state
+
+pytestmark = pytest.mark.timeout(300)
+
+N_AGENTS = 8
+DT_US = 10_000
+START = (2.0, -1.0, 10.0)
+ODD_CASES = (
+    "yaw", "nan_estimate", "no_estimate", "foreign", "resend", "missing_neighbour", "other_target"
+)  # fmt: skip
+
+
+def _vehicle(sc, agent_id, nbrs, fc_addr, board, key, truth_timeout_s) -> VehicleProcess:
+    ports = free_udp_ports(N_AGENTS)
+    cfg = VehicleConfig(
+        agent_id=agent_id, n_agents=N_AGENTS, in_neighbour_ids=nbrs, out_neighbour_ids=(),
+        params=sc.quad, gains=sc.gains, yaw_gains=sc.yaw_gains, snap_feedforward=True,
+        dt_s=DT_US * 1e-6, orders=(0, 1, 2, 3), measurement_sigma=0.1,
+        disturbance_sigma_m_s2=0.2, seed=11, start_pos_m=START, gcs_addr=fc_addr,
+        truth_addrs={i + 1: ("127.0.0.1", p) for i, p in enumerate(ports)}, key=key,
+        truth_board=str(board), truth_timeout_s=truth_timeout_s,
+    )  # fmt: skip
+    v = VehicleProcess(cfg)
+    v.link._mav.signing.timestamp = 10**12  # both sign alike: their datagrams compare bytes
+    return v
+
+
+def _deliver(v: VehicleProcess, exact: bool) -> None:
+    assert v.link.wait(2.0)
+    time.sleep(0.002)
+    if exact:
+        v._handle(v.link.receive())
+    else:
+        v._receive_lockstep()
+
+
+def _answers(fc: Link, vs) -> dict:
+    """The raw datagrams each vehicle sent the fusion center since the last call."""
+    time.sleep(0.01)
+    got: dict = {v.link.endpoint.address: [] for v in vs}
+    for data, addr in fc.endpoint.recv_all():
+        got[addr].append(data)
+    return [got[v.link.endpoint.address] for v in vs]
+
+
+def _step_payloads(rng, agent_id, k, x):
+    """The fusion center's frames of step k for one vehicle: a seeded random setpoint near
+    hover and an estimate near its true position, as encode_swarm_step_payloads sends them."""
+    ref = np.zeros((1, 5, 3))
+    ref[0, 0] = x[0, :3] + rng.normal(0.0, 0.3, 3)
+    ref[0, 1:] = rng.normal(0.0, 0.3, (4, 3))
+    pos = x[:, :3] + rng.normal(0.0, 0.05, (1, 3))
+    vel = x[:, 3:6] + rng.normal(0.0, 0.05, (1, 3))
+    var = rng.uniform(0.0, 0.1, (2, 1, 3))
+    return codec.encode_swarm_step_payloads(k * DT_US, [agent_id], ref, pos, vel, *var)[0]
+
+
+def _odd_step(rng, case, agent_id, k, x):
+    """Step frames the compiled step must leave to the exact path."""
+    t_us = k * DT_US
+    est = StateEstimate(agent_id, t_us, x[0, :3], x[0, 3:6], np.ones(3), np.ones(3))
+    ref = np.vstack([x[0, :3] + rng.normal(0.0, 0.3, 3), np.zeros((4, 3))])
+    if case == "yaw":  # another type_mask: yaw commanded
+        return [*codec.encode_setpoint(Setpoint(agent_id, t_us, ref, yaw_rad=0.3)),
+                codec.encode_state_estimate(est)]  # fmt: skip
+    frames = _step_payloads(rng, agent_id, k, x)
+    if case == "nan_estimate":  # the estimate is refused, the setpoint still flown
+        bad = StateEstimate(agent_id, t_us, x[0, :3], x[0, 3:6], np.ones(3), np.ones(3))
+        msg = codec.encode_state_estimate(bad)
+        msg.x = float("nan")
+        frames[2] = msg
+    elif case == "no_estimate":
+        frames = frames[:2]
+    return frames
+
+
+@pytest.mark.parametrize("agent_id, nbrs", [(1, ()), (5, (1, 4)), (7, (2, 5, 6))])
+def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
+    from engine_scenarios import short_scenario
+
+    sc = short_scenario()
+    key = SigningKey.generate()
+    rng = np.random.default_rng(20261218 + agent_id)
+    boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)]
+    readers = [TruthBoard(b, N_AGENTS) for b in boards]
+    with Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc:
+        vs = [_vehicle(sc, agent_id, nbrs, fc.endpoint.address, b, key, 0.05) for b in boards]
+        fast_steps = []
+        orig = vs[1]._fast_step
+        vs[1]._fast_step = lambda batch: fast_steps.append(orig(batch)) or fast_steps[-1]
+        try:
+            x = hover_state(np.array([START]), sc.quad)
+            expect_fast = 0
+            for k in range(60):
+                odd = None if k % 7 else ODD_CASES[k // 7 % len(ODD_CASES)]
+                if k == 0:
+                    frames = []
+                elif odd in ("yaw", "nan_estimate", "no_estimate"):
+                    frames = _odd_step(rng, odd, agent_id, k - 1, x)
+                else:
+                    frames = _step_payloads(rng, agent_id, k - 1, x)
+                target = agent_id + 1 if odd == "other_target" else agent_id
+                tick = codec.encode_tick_payload(Tick(k, k * DT_US, DT_US, target))
+                truths = rng.normal(0.0, 1.0, (N_AGENTS, 4, 3))
+                truths[:, 0] += x[0, :3]
+                for j in nbrs:
+                    if not (odd == "missing_neighbour" and j == nbrs[0]):
+                        for b in readers:
+                            b.write(j, k, truths[j - 1])
+                if odd == "foreign":  # another station's frames in the same wake-up
+                    with Link(UdpEndpoint(), 9, 190, key) as other:
+                        for v in vs:
+                            other.send([codec.encode_tick(Tick(k, k * DT_US, DT_US, 0))],
+                                       v.link.endpoint.address)  # fmt: skip
+                prev_step = vs[0].st.step
+                data = fc.pack([*frames, tick])
+                for v in vs:
+                    fc.endpoint.send(data, v.link.endpoint.address)
+                _deliver(vs[0], exact=True)
+                _deliver(vs[1], exact=False)
+                if odd == "resend":  # the same tick again, packed anew: a bare ack, once
+                    data = fc.pack([*frames, tick])
+                    for v in vs:
+                        fc.endpoint.send(data, v.link.endpoint.address)
+                    _deliver(vs[0], exact=True)
+                    _deliver(vs[1], exact=False)
+                # the fusion center's common datagram for the next step: compiled
+                common = odd in (None, "resend", "missing_neighbour") and prev_step == k - 1
+                expect_fast += k > 0 and common
+                a, b = _answers(fc, vs)
+                assert a == b, f"step {k} ({odd}): the answers differ"
+                assert a or odd == "other_target"
+                sa, sb = vs[0].st, vs[1].st
+                assert sa.step == sb.step
+                for name in ("x", "ref", "fb_pos_m", "fb_vel_m_s", "rotor_speed_sq"):
+                    va, vb = getattr(sa, name), getattr(sb, name)
+                    assert (va is None and vb is None) or np.array_equal(va, vb), (k, odd, name)
+                assert (sa.rotor_t_us, sa.silent) == (sb.rotor_t_us, sb.silent)
+                assert vs[0].rng.bit_generator.state == vs[1].rng.bit_generator.state
+                ra, rb = (r.rows(sa.step) for r in readers)
+                for u, w in zip(ra, rb, strict=True):
+                    assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
+                x = sa.x.copy()
+            assert sum(fast_steps) == expect_fast > 30
+        finally:
+            for v in vs:
+                v.link.close()
+                v.truth_link.close()
+                v.board.close()
+            for r in readers:
+                r.close()
