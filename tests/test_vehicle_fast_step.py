@@ -137,9 +137,9 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
                             b.write(j, k, truths[j - 1])
                 if odd == "foreign":  # another station's frames in the same wake-up
                     with Link(UdpEndpoint(), 9, 190, key) as other:
-                        for v in vs:
-                            other.send([codec.encode_tick(Tick(k, k * DT_US, DT_US, 0))],
-                                       v.link.endpoint.address)  # fmt: skip
+                        foreign = other.pack([codec.encode_tick(Tick(k, k * DT_US, DT_US, 0))])
+                        for v in vs:  # the same bytes to both (a link adopts newer stamps)
+                            other.endpoint.send(foreign, v.link.endpoint.address)
                 prev_step = vs[0].st.step
                 data = fc.pack([*frames, tick])
                 for v in vs:
