@@ -495,3 +495,23 @@ class VehicleKernels:
         if board is not None:
             present = np.zeros(self.nbr_ids.size, dtype=np.bool_)
             board.wait_truths_into(self.nbr_ids, -2, self.nbr.copy(), present, 0.0)
+
+
+def precompile() -> None:
+    """Compile the kernels into numba's on-disk cache with the types a vehicle process calls
+    them with (the SITL launcher does, before N vehicles would each compile them at once)."""
+    from estimator.gains import OuterLoopGains
+    from mavwire.truth_board import FIELDS, SLOTS, _peek
+    from vehicle_sim.controller import YawGains
+    from vehicle_sim.params import QuadParams
+    from vehicle_sim.state import hover_state
+
+    params = QuadParams()
+    for leader, nbrs in ((True, ()), (False, (1, 2))):
+        k = VehicleKernels(
+            4, nbrs, leader, params, OuterLoopGains(), YawGains(), False, 0.01, (0, 1, 2, 3),
+            0.1, 0.1, np.random.default_rng(0), 100,
+        )  # fmt: skip
+        k.warm_up(hover_state(np.zeros((1, 3)), params))
+        rows = np.full((2, SLOTS, FIELDS), -1.0)
+        _peek(rows, k.nbr_ids, -2, k.nbr, k.present)

@@ -89,6 +89,9 @@ def _precompile() -> None:
     ctrl = control_fast(x, np.zeros((1, 5, 3)), z, z, params, OuterLoopGains(), YawGains())
     rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
     output_derivatives_fast(x, params)
+    from vehicle_sim.fast_step import precompile  # the vehicles' compiled lockstep step
+
+    precompile()
 
 
 def _lower_priority() -> None:
