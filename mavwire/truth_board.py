@@ -33,12 +33,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from mavwire.codec import to_wire_precision
 from mavwire.errors import WireError
 
 SLOTS = 64  # ring per vehicle: a reader may lag its writer by up to SLOTS − 1 steps
 _STEP, _TRUTH, _ROTOR_T, _W2 = 0, slice(1, 13), 13, slice(14, 18)
-_TRUTH_AT = 1
+_TRUTH_AT, _W2_AT = 1, 14
 FIELDS = 18
 _MAGIC = np.float64(0x4D51_5354)  # "MQST": header word 0
 _HEADER = 2  # magic, n_agents
@@ -61,6 +60,29 @@ def _peek(rows, agent_ids, step, out, present):  # pragma: no cover - compiled
                 present[r] = row[_STEP] == step
         n += present[r]
     return n
+
+
+@njit(cache=True)
+def fill_slot(block, step, truth, rotor_t_us, w2, has_w2):  # pragma: no cover - compiled
+    """Write slot ``step % SLOTS`` of one vehicle's ring ``block`` but its step: marked
+    invalid, then the truth (4, 3) and, if ``has_w2``, the ω² (4,) at wire precision (float32
+    rounding, as codec.to_wire_precision) with ``rotor_t_us``. The caller then stores the step
+    (:meth:`TruthBoard.publish`). Readers of step k wait for the step field to read k, so they
+    never see this slot half written; the invalid mark guards a reader of the slot's previous
+    step (k − SLOTS), which lockstep never has, and inside compiled code its order relative to
+    the values is the compiler's."""
+    slot = block[step % block.shape[0]]
+    slot[_STEP] = -1.0
+    for i in range(12):
+        slot[_TRUTH_AT + i] = np.float64(np.float32(truth[i // 3, i % 3]))
+    if has_w2:
+        slot[_ROTOR_T] = rotor_t_us
+        for r in range(4):
+            slot[_W2_AT + r] = np.float64(np.float32(w2[r]))
+    else:
+        slot[_ROTOR_T] = -1.0
+        for r in range(4):
+            slot[_W2_AT + r] = np.nan
 
 
 class TruthBoardError(WireError):
@@ -137,16 +159,20 @@ class TruthBoard:
     ) -> None:
         """Vehicle ``agent_id``'s truth (4, 3) of ``step`` and, if known, the ω² (4,) of the
         control step at ``rotor_t_us`` that led to it."""
-        slot = self._rows[agent_id - 1, step % SLOTS]
-        slot[_STEP] = -1.0  # invalid while being written
-        slot[_TRUTH] = to_wire_precision(np.asarray(truth, dtype=np.float64)).ravel()
-        if rotor_speed_sq is None:
-            slot[_ROTOR_T] = -1.0
-            slot[_W2] = np.nan
-        else:
-            slot[_ROTOR_T] = rotor_t_us
-            slot[_W2] = to_wire_precision(np.asarray(rotor_speed_sq, dtype=np.float64))
-        slot[_STEP] = step
+        truth = np.ascontiguousarray(truth, dtype=np.float64).reshape(4, 3)
+        has_w2 = rotor_speed_sq is not None
+        w2 = np.ascontiguousarray(rotor_speed_sq if has_w2 else np.zeros(4), dtype=np.float64)
+        fill_slot(self.block(agent_id), step, truth, rotor_t_us or 0, w2, has_w2)
+        self.publish(agent_id, step)
+
+    def block(self, agent_id: int) -> np.ndarray:
+        """Vehicle ``agent_id``'s ring of slots (SLOTS, FIELDS), for :func:`fill_slot`."""
+        return self._rows[agent_id - 1]
+
+    def publish(self, agent_id: int, step: int) -> None:
+        """Mark the slot :func:`fill_slot` filled as holding ``step``: the step is stored
+        last, after the fill returned, so a reader never takes a partly written slot."""
+        self._rows[agent_id - 1, step % SLOTS, _STEP] = step
 
     # --- reading --------------------------------------------------------------------------
 

@@ -174,6 +174,6 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
             for v in vs:
                 v.link.close()
                 v.truth_link.close()
-                v.board.close()
+                v.close_board()
             for r in readers:
                 r.close()

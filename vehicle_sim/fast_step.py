@@ -30,6 +30,7 @@ from mavwire import frame_kernels as fk
 from mavwire.domain import MAX_T_US, FlightMode, VehicleStatus
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
+from mavwire.truth_board import FIELDS, SLOTS, fill_slot
 from vehicle_sim.numba_backend import _control_batch, _outputs_batch, _rk4_batch
 
 SPT = mav.MAVLink_set_position_target_local_ned_message
@@ -292,7 +293,7 @@ def _leader_payloads(buf, L, z, orders, mask, t_us, f, fb, u, ub):  # pragma: no
 def advance(
     table, pl, L, ids, own_id, prev_step, swarm_mask, higher, lim, var_lim,
     x, x_out, ref, est, w2_out, truth, rngs, sig_d, pp, kg, k_psi1, k_psi2, snap_ff, margin, dt,
-    leader, orders, mask, sig, z, buf, hb, steps_per_hb,
+    leader, orders, mask, sig, z, buf, hb, steps_per_hb, block, on_board, rotor_t_us,
 ):  # fmt: skip  # pragma: no cover - compiled
     """One lockstep step from the fusion center's common datagram: (status, step, t_us,
     with_hb). Status 0: not the common form, nothing done. Otherwise ref / est hold the decoded
@@ -300,7 +301,9 @@ def advance(
     status 2: the truth is beyond the wire's reach (nothing sensed); a leader's measurement z
     (len(orders), 1, 3) is sensed and, status 1, its payloads, the HEARTBEAT (every
     steps_per_hb) and the MQS_TICK_ACK are in buf; status 3: z is beyond what the codec encodes
-    (the exact encoder refuses it). A follower returns 1 here and senses in sense_relative."""
+    (the exact encoder refuses it). A follower returns 1 here and senses in sense_relative.
+    With ``on_board``, statuses 1 and 3 have filled the vehicle's truth-board slot of the step
+    (its ring ``block``, ω² of the control step at ``rotor_t_us``): publish it next."""
     ref_new = np.empty((5, 3))
     est_new = np.empty((2, 3))
     step, t_us = _decode(
@@ -325,6 +328,8 @@ def advance(
         for a in range(3):
             if not abs(truth[o, a]) <= lim[o]:  # False for NaN too
                 return 2, step, t_us, False
+    if on_board:
+        fill_slot(block, step, truth, rotor_t_us, w2_out, True)
     with_hb = step % steps_per_hb == 0
     if not leader:
         return 1, step, t_us, with_hb
@@ -453,6 +458,8 @@ class VehicleKernels:
         self.sigma = float(measurement_sigma)
         self.steps_per_heartbeat = int(steps_per_heartbeat)
         self._heartbeats: dict[tuple, np.ndarray] = {}
+        self.block = np.zeros((SLOTS, FIELDS))  # no board: not written
+        self.on_board = False
 
     def heartbeat(self, armed: bool, mode: FlightMode) -> np.ndarray:
         """The HEARTBEAT payload ``codec.encode_heartbeat(VehicleStatus(agent_id, armed,
@@ -466,13 +473,19 @@ class VehicleKernels:
             hb = self._heartbeats[key] = np.frombuffer(raw, dtype=np.uint8).copy()
         return hb
 
-    def advance(self, table, payloads, prev_step, x, hb):
+    def advance(self, table, payloads, prev_step, x, hb, rotor_t_us):
         """:func:`advance` with the bound arguments: (status, step, t_us, with_hb)."""
         return advance(
             table, payloads, *self.decode_args, prev_step, *self.check_args, x, self.x,
             self.ref, self.est, self.w2, self.truth, *self.act_args, hb,
-            self.steps_per_heartbeat,
+            self.steps_per_heartbeat, self.block, self.on_board, rotor_t_us,
         )  # fmt: skip
+
+    def bind_board(self, block: np.ndarray | None) -> None:
+        """Fill the vehicle's truth-board slots (``TruthBoard.block``) in :meth:`advance`;
+        None: no more (the board is about to be unmapped)."""
+        self.on_board = block is not None
+        self.block = block if self.on_board else np.zeros((SLOTS, FIELDS))
 
     def sense_relative(self, hb, with_hb, step, t_us) -> bool:
         """:func:`sense_relative` against ``self.nbr`` (all in-neighbours)."""
@@ -486,7 +499,7 @@ class VehicleKernels:
         numba loads compiled code on a first call, which must not fall inside a step."""
         hb = self.heartbeat(True, FlightMode.GUIDED)
         no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
-        self.advance(no_rows, np.zeros(0, dtype=np.uint8), -1, x, hb)  # not taken: no draw
+        self.advance(no_rows, np.zeros(0, dtype=np.uint8), -1, x, hb, 0)  # not taken: no draw
         z = np.empty((self.orders.size, 0, 3))
         sense_relative(
             self.truth, np.empty((0, 4, 3)), self.nbr_ids[:0], self.orders, self.mask,
@@ -501,7 +514,7 @@ def precompile() -> None:
     """Compile the kernels into numba's on-disk cache with the types a vehicle process calls
     them with (the SITL launcher does, before N vehicles would each compile them at once)."""
     from estimator.gains import OuterLoopGains
-    from mavwire.truth_board import FIELDS, SLOTS, _peek
+    from mavwire.truth_board import _peek
     from vehicle_sim.controller import YawGains
     from vehicle_sim.params import QuadParams
     from vehicle_sim.state import hover_state

@@ -246,6 +246,8 @@ class VehicleProcess:
         self.dt_us = int(round(cfg.dt_s * 1e6))
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
         self.fast = self._fast_kernels()
+        if self.fast is not None and self.board is not None:
+            self.fast.bind_board(self.board.block(cfg.agent_id))
         self._is_running = lambda: self.running
 
     # --- the loop --------------------------------------------------------------------------
@@ -275,12 +277,18 @@ class VehicleProcess:
         finally:
             self.link.close()
             self.truth_link.close()
-            if self.board is not None:
-                self.board.close()
+            self.close_board()
             stats = getattr(self.link.endpoint, "stats", None)
             if stats is not None:
                 self._say(f"uplink faults injected: {vars(stats())}")
         return 0
+
+    def close_board(self) -> None:
+        """Unmap the truth board (the compiled step's view of it first)."""
+        if self.board is not None:
+            if self.fast is not None:
+                self.fast.bind_board(None)
+            self.board.close()
 
     def _check_truth(self, truth: np.ndarray, step: int) -> None:
         if not (np.abs(truth) <= _TRUTH_LIMIT).all():  # False for NaN too
@@ -650,18 +658,24 @@ class VehicleProcess:
         (vehicle_sim.fast_step); False, with nothing done, for any other batch."""
         cfg, st, fast = self.cfg, self.st, self.fast
         hb = fast.heartbeat(st.armed, st.mode)
-        status, step, t_us, with_hb = fast.advance(batch.table, batch.payloads, st.step, st.x, hb)
+        rotor_t_us = st.step * self.dt_us
+        status, step, t_us, with_hb = fast.advance(
+            batch.table, batch.payloads, st.step, st.x, hb, rotor_t_us
+        )
         if status == 0:
             return False
         st.last_fc_wall_s = time.monotonic()
         st.ref, st.x, st.rotor_speed_sq = fast.ref, fast.x, fast.w2
         st.fb_pos_m, st.fb_vel_m_s = fast.est[0], fast.est[1]
-        st.rotor_t_us = st.step * self.dt_us
+        st.rotor_t_us = rotor_t_us
         st.step = step
         truth = fast.truth
         if status == 2:
             raise Diverged(step, truth.copy())
-        self._publish_truth(step, t_us, truth)
+        if self.board is not None:
+            self.board.publish(cfg.agent_id, step)  # advance filled the slot
+        else:
+            self._send_truth(t_us, truth)
         if cfg.is_leader:
             if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
                 self._send_step(step, t_us, self._leader_frames(t_us, fast.z))
