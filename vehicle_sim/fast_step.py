@@ -93,8 +93,8 @@ def _layout() -> np.ndarray:
     return np.array([_offset(cls, name) for cls, name in _FIELDS], dtype=np.int64)
 
 
-LAYOUT = _layout()
 FC_STEP_IDS = np.array([SPT.id, SHO.id, ODOM.id, TICK.id], dtype=np.int64)
+LAYOUT = np.concatenate([_layout(), FC_STEP_IDS])
 #: the codec's limits per derivative order, and of a variance
 LIMITS = np.array(codec.ABSURD_LIMIT, dtype=np.float64)
 VARIANCE_LIMIT = float(codec.ABSURD_VARIANCE)
@@ -105,6 +105,15 @@ _COV_DIAG = np.array(codec._COV_DIAG_XYZ, dtype=np.int64)
 _MAX_T_US = np.uint64(MAX_T_US)
 _MAX_TIME_BOOT_MS = np.uint64(codec.MAX_TIME_BOOT_MS)
 _LPN_SIZE, _LHO_SIZE, _REL_SIZE = (c.unpacker.size for c in (LPN, LHO, REL))
+
+# The kernels' constant arguments travel packed (a numba call costs ~0.1 µs per argument):
+# integers ``ic``, floats ``fc``, and the state they write in one buffer ``work``.
+IC_OWN, IC_SWARM_MASK, IC_HIGHER, IC_MASK, IC_STEPS_HB, IC_LEADER, IC_SNAP_FF = range(7)
+IC_ON_BOARD, IC_ROWS, IC_N_ORDERS, IC_ORDERS = 7, 8, 9, 10  # orders from IC_ORDERS on
+FC_SIG_D, FC_K_PSI1, FC_K_PSI2, FC_MARGIN, FC_DT, FC_SIG, FC_VAR_LIM = range(7)
+FC_LIM, FC_KG, FC_PP = 7, 12, 16  # ABSURD_LIMIT (5), outer-loop gains (4), packed params
+W_X, W_REF, W_EST, W_W2, W_TRUTH, W_Z = 0, 14, 29, 35, 39, 51  # x (1, 14), ref (5, 3), ...
+L_IDS = len(_FIELDS)  # the layout array ends with the fusion center's four message ids
 
 
 # --- bytes ----------------------------------------------------------------------------------
@@ -176,14 +185,16 @@ def _enu(b, at, out, o):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _decode(table, pl, L, ids, own_id, prev_step, swarm_mask, higher, lim, var_lim, ref, est):
-    # pragma: no cover - compiled
+def _decode(table, pl, L, ic, fc, prev_step, ref, est):  # pragma: no cover - compiled
     """(step, t_us) of the tick, with ref (5, 3) and est (pos, vel) (2, 3) in ENU, or step −1
     if the batch is not exactly the fusion center's common datagram for the next step."""
+    own_id, swarm_mask, higher = ic[IC_OWN], ic[IC_SWARM_MASK], ic[IC_HIGHER]
+    lim = fc[FC_LIM : FC_LIM + 5]
+    var_lim = fc[FC_VAR_LIM]
     if table.shape[0] != 4 or prev_step < 0:
         return -1, 0
     for r in range(4):
-        if table[r, fk.MSGID] != ids[r] or table[r, fk.SYSID] != GCS_SYSID:
+        if table[r, fk.MSGID] != L[L_IDS + r] or table[r, fk.SYSID] != GCS_SYSID:
             return -1, 0
         if table[r, fk.ADDR] != table[0, fk.ADDR]:  # the companion pairs within one sender
             return -1, 0
@@ -290,50 +301,57 @@ def _leader_payloads(buf, L, z, orders, mask, t_us, f, fb, u, ub):  # pragma: no
 
 
 @njit(cache=True)
-def advance(
-    table, pl, L, ids, own_id, prev_step, swarm_mask, higher, lim, var_lim,
-    x, x_out, ref, est, w2_out, truth, rngs, sig_d, pp, kg, k_psi1, k_psi2, snap_ff, margin, dt,
-    leader, orders, mask, sig, z, buf, hb, steps_per_hb, block, on_board, rotor_t_us,
-):  # fmt: skip  # pragma: no cover - compiled
+def advance(table, pl, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, block):
+    # pragma: no cover - compiled
     """One lockstep step from the fusion center's common datagram: (status, step, t_us,
-    with_hb). Status 0: not the common form, nothing done. Otherwise ref / est hold the decoded
-    setpoint and estimate, x_out the next state, w2_out its ω², truth its outputs (4, 3);
-    status 2: the truth is beyond the wire's reach (nothing sensed); a leader's measurement z
-    (len(orders), 1, 3) is sensed and, status 1, its payloads, the HEARTBEAT (every
-    steps_per_hb) and the MQS_TICK_ACK are in buf; status 3: z is beyond what the codec encodes
-    (the exact encoder refuses it). A follower returns 1 here and senses in sense_relative.
-    With ``on_board``, statuses 1 and 3 have filled the vehicle's truth-board slot of the step
-    (its ring ``block``, ω² of the control step at ``rotor_t_us``): publish it next."""
+    with_hb). Status 0: not the common form, nothing done. Otherwise ``work`` holds the decoded
+    setpoint (W_REF) and estimate (W_EST), the next state (W_X), its ω² (W_W2) and outputs
+    (W_TRUTH); status 2: the outputs are beyond the wire's reach (nothing sensed); a leader's
+    measurement (W_Z, (len(orders), 1, 3)) is sensed and, status 1, its payloads, the HEARTBEAT
+    (every IC_STEPS_HB steps) and the MQS_TICK_ACK are in buf; status 3: it is beyond what the
+    codec encodes (the exact encoder refuses it). A follower returns 1 here and senses in
+    sense_relative. On a board (IC_ON_BOARD), statuses 1 and 3 have filled the vehicle's slot
+    of the step (its ring ``block``, with the ω² of the control step at ``rotor_t_us``):
+    publish it next."""
+    ref = work[W_REF : W_REF + 15].reshape((5, 3))
+    est = work[W_EST : W_EST + 6].reshape((2, 3))
     ref_new = np.empty((5, 3))
     est_new = np.empty((2, 3))
-    step, t_us = _decode(
-        table, pl, L, ids, own_id, prev_step, swarm_mask, higher, lim, var_lim, ref_new, est_new
-    )
+    step, t_us = _decode(table, pl, L, ic, fc, prev_step, ref_new, est_new)
     if step < 0:
         return 0, 0, 0, False
     ref[:] = ref_new
     est[:] = est_new
     rng = rngs[0]
+    pp = fc[FC_PP:]
+    lim = fc[FC_LIM : FC_LIM + 5]
     # step 4 of the previous step: controller, disturbance draw, RK4 (onboard.act)
     u_tilde, _, _, _, w2, _, _ = _control_batch(
-        x, ref.reshape((1, 5, 3)), est[0:1], est[1:2], pp, kg, k_psi1, k_psi2, snap_ff, margin
-    )
+        x, ref.reshape((1, 5, 3)), est[0:1], est[1:2], pp, fc[FC_KG : FC_KG + 4],
+        fc[FC_K_PSI1], fc[FC_K_PSI2], ic[IC_SNAP_FF] != 0, fc[FC_MARGIN],
+    )  # fmt: skip
     dist = np.empty((1, 3))
     for a in range(3):
-        dist[0, a] = sig_d * rng.standard_normal()
-    x_out[:] = _rk4_batch(x, u_tilde, pp, dist, True, dt, 1)
+        dist[0, a] = fc[FC_SIG_D] * rng.standard_normal()
+    x_out = work[W_X : W_X + 14].reshape((1, 14))
+    x_out[:] = _rk4_batch(x, u_tilde, pp, dist, True, fc[FC_DT], 1)
+    w2_out = work[W_W2 : W_W2 + 4]
     w2_out[:] = w2[0]
+    truth = work[W_TRUTH : W_TRUTH + 12].reshape((4, 3))
     truth[:] = _outputs_batch(x_out, pp)[0]
     for o in range(4):
         for a in range(3):
             if not abs(truth[o, a]) <= lim[o]:  # False for NaN too
                 return 2, step, t_us, False
-    if on_board:
+    if ic[IC_ON_BOARD]:
         fill_slot(block, step, truth, rotor_t_us, w2_out, True)
-    with_hb = step % steps_per_hb == 0
-    if not leader:
+    with_hb = step % ic[IC_STEPS_HB] == 0
+    if not ic[IC_LEADER]:
         return 1, step, t_us, with_hb
     # step 1: a leader's own orders (onboard.sense; noise (len(orders), 1, 3) in C order)
+    orders = ic[IC_ORDERS : IC_ORDERS + ic[IC_N_ORDERS]]
+    z = work[W_Z : W_Z + 3 * orders.size].reshape((orders.size, 1, 3))
+    sig = fc[FC_SIG]
     for k in range(orders.size):
         for a in range(3):
             noise = sig * rng.standard_normal()
@@ -342,28 +360,32 @@ def advance(
         return 3, step, t_us, with_hb
     f = np.empty(1, dtype=np.float32)
     u = np.empty(1, dtype=np.uint64)
+    mask = ic[IC_MASK]
     at = _leader_payloads(buf, L, z, orders, mask, t_us, f, f.view(np.uint8), u, u.view(np.uint8))
     _tail(buf, at, L, hb, with_hb, step, t_us, u, u.view(np.uint8))
     return 1, step, t_us, with_hb
 
 
 @njit(cache=True)
-def sense_relative(
-    truth, nbr, nbr_ids, orders, mask, sig, rngs, lim, z, buf, L, hb, with_hb, step, t_us
-):  # pragma: no cover - compiled
+def sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, t_us):
+    # pragma: no cover - compiled
     """A follower's step 1 (onboard.sense) against its in-neighbours' truth nbr (k, 4, 3), and
     its MQS_RELATIVE_STATE payloads (codec.encode_relative_payloads) + HEARTBEAT (if with_hb) +
-    MQS_TICK_ACK into buf: True, or False when z is beyond what the codec encodes (the exact
-    encoder refuses it)."""
+    MQS_TICK_ACK into buf: True, or False when the measurement (W_Z, (len(orders), k, 3)) is
+    beyond what the codec encodes (the exact encoder refuses it)."""
     rng = rngs[0]
     k_n = nbr.shape[0]
+    orders = ic[IC_ORDERS : IC_ORDERS + ic[IC_N_ORDERS]]
+    truth = work[W_TRUTH : W_TRUTH + 12].reshape((4, 3))
+    z = work[W_Z : W_Z + 3 * k_n * orders.size].reshape((orders.size, k_n, 3))
+    sig = fc[FC_SIG]
     for k in range(orders.size):
         o = orders[k]
         for r in range(k_n):
             for a in range(3):
                 rel = _wire(nbr[r, o, a]) - _wire(truth[o, a])
                 z[k, r, a] = _wire(rel + sig * rng.standard_normal())
-    if not _full_ok(z, orders, lim):
+    if not _full_ok(z, orders, fc[FC_LIM : FC_LIM + 5]):
         return False
     f = np.empty(1, dtype=np.float32)
     fb = f.view(np.uint8)
@@ -371,6 +393,7 @@ def sense_relative(
     ub = u.view(np.uint8)
     size = _REL_SIZE
     full = np.zeros((4, 3))
+    mask = ic[IC_MASK]
     for r in range(k_n):
         at = r * size
         for k in range(orders.size):
@@ -422,15 +445,17 @@ class VehicleKernels:
         from vehicle_sim.numba_backend import _pack_params
 
         self.rngs = typed.List([rng])
-        self.x = np.empty((1, 14))
-        self.ref = np.empty((5, 3))
-        self.est = np.empty((2, 3))
-        self.w2 = np.empty(4)
-        self.truth = np.empty((4, 3))
-        self.orders = np.array(orders, dtype=np.int64)
-        self.mask = sum(1 << o for o in orders)
         rows = 1 if is_leader else len(in_neighbour_ids)
-        self.z = np.empty((len(orders), rows, 3))
+        n_orders = len(orders)
+        self.work = np.zeros(W_Z + 3 * n_orders * rows)
+        w = self.work
+        # views of work: what advance wrote (the vehicle's state takes them as they are)
+        self.x = w[W_X : W_X + 14].reshape(1, 14)
+        self.ref = w[W_REF : W_REF + 15].reshape(5, 3)
+        self.est = w[W_EST : W_EST + 6].reshape(2, 3)
+        self.w2 = w[W_W2 : W_W2 + 4]
+        self.truth = w[W_TRUTH : W_TRUTH + 12].reshape(4, 3)
+        self.z = w[W_Z:].reshape(n_orders, rows, 3)
         self.nbr = np.empty((rows, 4, 3))
         self.nbr_ids = np.array(in_neighbour_ids, dtype=np.int64)
         self.present = np.zeros(rows, dtype=np.bool_)
@@ -443,23 +468,25 @@ class VehicleKernels:
             self.msgids[with_hb] = np.array([c.id for c in classes], dtype=np.int64)
             sizes = [c.unpacker.size for c in classes]
             self.offsets[with_hb] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=float)
         self.own_id = agent_id
-        self.leader = bool(is_leader)
-        # advance's arguments after (table, payloads, prev_step), split around the state
-        self.decode_args = (LAYOUT, FC_STEP_IDS, agent_id)
-        self.check_args = (SWARM_TYPE_MASK, SWARM_HIGHER_ORDERS, LIMITS, VARIANCE_LIMIT)
-        self.act_args = (
-            self.rngs, float(disturbance_sigma_m_s2), _pack_params(params), kg,
-            float(yaw_gains.k_psi1_rate), float(yaw_gains.k_psi2_angle), bool(snap_feedforward),
-            float(SingularityTolerance().min_margin), float(dt_s), self.leader, self.orders,
-            self.mask, float(measurement_sigma), self.z, self.buf,
+        mask = sum(1 << o for o in orders)
+        self.ic = np.array(
+            [agent_id, SWARM_TYPE_MASK, SWARM_HIGHER_ORDERS, mask, steps_per_heartbeat,
+             bool(is_leader), bool(snap_feedforward), False, rows, n_orders, *orders],
+            dtype=np.int64,
         )  # fmt: skip
-        self.sigma = float(measurement_sigma)
-        self.steps_per_heartbeat = int(steps_per_heartbeat)
+        self.fc = np.concatenate(
+            [
+                [float(disturbance_sigma_m_s2), float(yaw_gains.k_psi1_rate),
+                 float(yaw_gains.k_psi2_angle), float(SingularityTolerance().min_margin),
+                 float(dt_s), float(measurement_sigma), VARIANCE_LIMIT],
+                LIMITS,
+                [gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos],
+                _pack_params(params),
+            ]
+        ).astype(np.float64)  # fmt: skip
         self._heartbeats: dict[tuple, np.ndarray] = {}
-        self.block = np.zeros((SLOTS, FIELDS))  # no board: not written
-        self.on_board = False
+        self.bind_board(None)
 
     def heartbeat(self, armed: bool, mode: FlightMode) -> np.ndarray:
         """The HEARTBEAT payload ``codec.encode_heartbeat(VehicleStatus(agent_id, armed,
@@ -476,22 +503,21 @@ class VehicleKernels:
     def advance(self, table, payloads, prev_step, x, hb, rotor_t_us):
         """:func:`advance` with the bound arguments: (status, step, t_us, with_hb)."""
         return advance(
-            table, payloads, *self.decode_args, prev_step, *self.check_args, x, self.x,
-            self.ref, self.est, self.w2, self.truth, *self.act_args, hb,
-            self.steps_per_heartbeat, self.block, self.on_board, rotor_t_us,
+            table, payloads, prev_step, x, rotor_t_us, hb, LAYOUT, self.ic, self.fc, self.work,
+            self.rngs, self.buf, self.block,
         )  # fmt: skip
 
     def bind_board(self, block: np.ndarray | None) -> None:
         """Fill the vehicle's truth-board slots (``TruthBoard.block``) in :meth:`advance`;
         None: no more (the board is about to be unmapped)."""
-        self.on_board = block is not None
-        self.block = block if self.on_board else np.zeros((SLOTS, FIELDS))
+        self.ic[IC_ON_BOARD] = block is not None
+        self.block = np.zeros((SLOTS, FIELDS)) if block is None else block
 
     def sense_relative(self, hb, with_hb, step, t_us) -> bool:
         """:func:`sense_relative` against ``self.nbr`` (all in-neighbours)."""
         return sense_relative(
-            self.truth, self.nbr, self.nbr_ids, self.orders, self.mask, self.sigma, self.rngs,
-            LIMITS, self.z, self.buf, LAYOUT, hb, with_hb, step, t_us,
+            self.work, self.nbr, self.nbr_ids, self.rngs, LAYOUT, self.ic, self.fc, self.buf, hb,
+            with_hb, step, t_us,
         )  # fmt: skip
 
     def warm_up(self, x: np.ndarray, board=None) -> None:
@@ -500,11 +526,13 @@ class VehicleKernels:
         hb = self.heartbeat(True, FlightMode.GUIDED)
         no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
         self.advance(no_rows, np.zeros(0, dtype=np.uint8), -1, x, hb, 0)  # not taken: no draw
-        z = np.empty((self.orders.size, 0, 3))
         sense_relative(
-            self.truth, np.empty((0, 4, 3)), self.nbr_ids[:0], self.orders, self.mask,
-            self.sigma, self.rngs, LIMITS, z, self.buf, LAYOUT, hb, False, 0, 0,
+            self.work.copy(), np.empty((0, 4, 3)), self.nbr_ids[:0], self.rngs, LAYOUT, self.ic,
+            self.fc, self.buf, hb, False, 0, 0,
         )  # fmt: skip  # no neighbour: no draw
+        # the link's framing kernels (mavwire.frame_kernels): pure functions of their arguments
+        fk.scan(bytes(fk.N_COLUMNS), None)
+        fk.build(np.zeros(0, np.uint8), np.zeros(1, np.int64), np.zeros(0, np.int64), 0, 1, 1, None)
         if board is not None:
             present = np.zeros(self.nbr_ids.size, dtype=np.bool_)
             board.wait_truths_into(self.nbr_ids, -2, self.nbr.copy(), present, 0.0)
