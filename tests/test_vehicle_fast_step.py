@@ -19,7 +19,7 @@ import pytest
 
 from gcs.sitl.launcher import free_udp_ports
 from mavwire import codec
-from mavwire.domain import Setpoint, StateEstimate, Tick
+from mavwire.domain import Setpoint, StateEstimate, Tick, Truth
 from mavwire.endpoint import UdpEndpoint
 from mavwire.ids import GCS_SYSID
 from mavwire.link import Link
@@ -39,6 +39,7 @@ ODD_CASES = (
 
 
 def _vehicle(sc, agent_id, nbrs, fc_addr, board, key, truth_timeout_s) -> VehicleProcess:
+    """A vehicle process's objects (not running); ``board`` None: its truth goes as datagrams."""
     ports = free_udp_ports(N_AGENTS)
     cfg = VehicleConfig(
         agent_id=agent_id, n_agents=N_AGENTS, in_neighbour_ids=nbrs, out_neighbour_ids=(),
@@ -46,7 +47,7 @@ def _vehicle(sc, agent_id, nbrs, fc_addr, board, key, truth_timeout_s) -> Vehicl
         dt_s=DT_US * 1e-6, orders=(0, 1, 2, 3), measurement_sigma=0.1,
         disturbance_sigma_m_s2=0.2, seed=11, start_pos_m=START, gcs_addr=fc_addr,
         truth_addrs={i + 1: ("127.0.0.1", p) for i, p in enumerate(ports)}, key=key,
-        truth_board=str(board), truth_timeout_s=truth_timeout_s,
+        truth_board=None if board is None else str(board), truth_timeout_s=truth_timeout_s,
     )  # fmt: skip
     v = VehicleProcess(cfg)
     v.link._mav.signing.timestamp = 10**12  # both sign alike: their datagrams compare bytes
@@ -102,15 +103,20 @@ def _odd_step(rng, case, agent_id, k, x):
     return frames
 
 
-@pytest.mark.parametrize("agent_id, nbrs", [(1, ()), (5, (1, 4)), (7, (2, 5, 6))])
-def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
+@pytest.mark.parametrize(
+    "agent_id, nbrs, on_board",
+    [(1, (), True), (5, (1, 4), True), (7, (2, 5, 6), True), (1, (), False), (6, (3, 4), False)],
+)
+def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board):
     from engine_scenarios import short_scenario
 
     sc = short_scenario()
     key = SigningKey.generate()
     rng = np.random.default_rng(20261218 + agent_id)
-    boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)]
-    readers = [TruthBoard(b, N_AGENTS) for b in boards]
+    boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)] if on_board else [None] * 2
+    readers = [TruthBoard(b, N_AGENTS) for b in boards] if on_board else []
+    # without the board, in-neighbours send MQS_TRUTH datagrams (the same bytes to both)
+    peers = {j: Link(UdpEndpoint(), j, 1, key, link_id=1) for j in nbrs if not on_board}
     with Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc:
         vs = [_vehicle(sc, agent_id, nbrs, fc.endpoint.address, b, key, 0.05) for b in boards]
         fast_steps = []
@@ -135,6 +141,9 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
                     if not (odd == "missing_neighbour" and j == nbrs[0]):
                         for b in readers:
                             b.write(j, k, truths[j - 1])
+                        if j in peers:
+                            msg = codec.encode_truth(Truth(j, k * DT_US, truths[j - 1]))
+                            peers[j].send_many([msg], [v.truth_link.endpoint.address for v in vs])
                 if odd == "foreign":  # another station's frames in the same wake-up
                     with Link(UdpEndpoint(), 9, 190, key) as other:
                         foreign = other.pack([codec.encode_tick(Tick(k, k * DT_US, DT_US, 0))])
@@ -165,9 +174,10 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
                     assert (va is None and vb is None) or np.array_equal(va, vb), (k, odd, name)
                 assert (sa.rotor_t_us, sa.silent) == (sb.rotor_t_us, sb.silent)
                 assert vs[0].rng.bit_generator.state == vs[1].rng.bit_generator.state
-                ra, rb = (r.rows(sa.step) for r in readers)
-                for u, w in zip(ra, rb, strict=True):
-                    assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
+                if on_board:
+                    ra, rb = (r.rows(sa.step) for r in readers)
+                    for u, w in zip(ra, rb, strict=True):
+                        assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
                 x = sa.x.copy()
             assert sum(fast_steps) == expect_fast > 30
         finally:
@@ -177,3 +187,5 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs):
                 v.close_board()
             for r in readers:
                 r.close()
+            for peer in peers.values():
+                peer.close()
