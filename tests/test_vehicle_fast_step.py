@@ -189,3 +189,52 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
                 r.close()
             for peer in peers.values():
                 peer.close()
+
+
+def test_a_step_whose_truth_leaves_the_wires_reach_ends_both_ways_alike(tmp_path):
+    """Setpoints the codec still carries (900 km away, absurd feed-forward) drive the true
+    outputs beyond what MQS_TRUTH can carry: both paths raise Diverged at the same step with
+    the same values, after the same generator draws."""
+    from engine_scenarios import short_scenario
+
+    from vehicle_sim.process import Diverged
+
+    sc = short_scenario()
+    key = SigningKey.generate()
+    boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)]
+    with Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc:
+        vs = [_vehicle(sc, 2, (), fc.endpoint.address, b, key, 0.05) for b in boards]
+        try:
+            for v, exact in zip(vs, (True, False), strict=True):
+                fc.endpoint.send(fc.pack([codec.encode_tick_payload(Tick(0, 0, DT_US, 2))]),
+                                 v.link.endpoint.address)  # fmt: skip
+                _deliver(v, exact)
+            ref = np.zeros((1, 5, 3))
+            ref[0, :, 0] = [9e5, 9e3, 9e4, 9e5, 9e6]  # within the codec's limits, absurd
+            for k in range(1, 200):
+                x = vs[0].st.x
+                frames = codec.encode_swarm_step_payloads(
+                    (k - 1) * DT_US, [2], ref, x[:, :3], x[:, 3:6], np.ones((1, 3)),
+                    np.ones((1, 3)),
+                )[0]  # fmt: skip
+                tick = codec.encode_tick_payload(Tick(k, k * DT_US, DT_US, 2))
+                data = fc.pack([*frames, tick])
+                errors = []
+                for v, exact in zip(vs, (True, False), strict=True):
+                    fc.endpoint.send(data, v.link.endpoint.address)
+                    try:
+                        _deliver(v, exact)
+                    except Diverged as e:
+                        errors.append(str(e))
+                _answers(fc, vs)
+                assert np.array_equal(vs[0].st.x, vs[1].st.x)
+                assert vs[0].rng.bit_generator.state == vs[1].rng.bit_generator.state
+                if errors:
+                    break
+            assert len(errors) == 2 and errors[0] == errors[1], errors
+            assert f"diverged at step {k}" in errors[0] and k > 1, (k, errors)
+        finally:
+            for v in vs:
+                v.link.close()
+                v.truth_link.close()
+                v.close_board()
