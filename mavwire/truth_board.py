@@ -169,6 +169,12 @@ class TruthBoard:
         """Vehicle ``agent_id``'s ring of slots (SLOTS, FIELDS), for :func:`fill_slot`."""
         return self._rows[agent_id - 1]
 
+    def all_rows(self) -> np.ndarray:
+        """Every vehicle's ring (n, SLOTS, FIELDS), for compiled readers and writers (the
+        rules of :func:`fill_slot`, :meth:`publish` and :func:`_peek`); release it before
+        :meth:`close`."""
+        return self._rows
+
     def publish(self, agent_id: int, step: int) -> None:
         """Mark the slot :func:`fill_slot` filled as holding ``step``: the step is stored
         last, after the fill returned, so a reader never takes a partly written slot."""

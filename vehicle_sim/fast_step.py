@@ -30,7 +30,7 @@ from mavwire import frame_kernels as fk
 from mavwire.domain import MAX_T_US, FlightMode, VehicleStatus
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
-from mavwire.truth_board import FIELDS, SLOTS, fill_slot
+from mavwire.truth_board import FIELDS, SLOTS, _peek, fill_slot
 from vehicle_sim.numba_backend import _control_batch, _outputs_batch, _rk4_batch
 
 SPT = mav.MAVLink_set_position_target_local_ned_message
@@ -301,72 +301,6 @@ def _leader_payloads(buf, L, z, orders, mask, t_us, f, fb, u, ub):  # pragma: no
 
 
 @njit(cache=True)
-def advance(table, pl, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, block):
-    # pragma: no cover - compiled
-    """One lockstep step from the fusion center's common datagram: (status, step, t_us,
-    with_hb). Status 0: not the common form, nothing done. Otherwise ``work`` holds the decoded
-    setpoint (W_REF) and estimate (W_EST), the next state (W_X), its ω² (W_W2) and outputs
-    (W_TRUTH); status 2: the outputs are beyond the wire's reach (nothing sensed); a leader's
-    measurement (W_Z, (len(orders), 1, 3)) is sensed and, status 1, its payloads, the HEARTBEAT
-    (every IC_STEPS_HB steps) and the MQS_TICK_ACK are in buf; status 3: it is beyond what the
-    codec encodes (the exact encoder refuses it). A follower returns 1 here and senses in
-    sense_relative. On a board (IC_ON_BOARD), statuses 1 and 3 have filled the vehicle's slot
-    of the step (its ring ``block``, with the ω² of the control step at ``rotor_t_us``):
-    publish it next."""
-    ref = work[W_REF : W_REF + 15].reshape((5, 3))
-    est = work[W_EST : W_EST + 6].reshape((2, 3))
-    ref_new = np.empty((5, 3))
-    est_new = np.empty((2, 3))
-    step, t_us = _decode(table, pl, L, ic, fc, prev_step, ref_new, est_new)
-    if step < 0:
-        return 0, 0, 0, False
-    ref[:] = ref_new
-    est[:] = est_new
-    rng = rngs[0]
-    pp = fc[FC_PP:]
-    lim = fc[FC_LIM : FC_LIM + 5]
-    # step 4 of the previous step: controller, disturbance draw, RK4 (onboard.act)
-    u_tilde, _, _, _, w2, _, _ = _control_batch(
-        x, ref.reshape((1, 5, 3)), est[0:1], est[1:2], pp, fc[FC_KG : FC_KG + 4],
-        fc[FC_K_PSI1], fc[FC_K_PSI2], ic[IC_SNAP_FF] != 0, fc[FC_MARGIN],
-    )  # fmt: skip
-    dist = np.empty((1, 3))
-    for a in range(3):
-        dist[0, a] = fc[FC_SIG_D] * rng.standard_normal()
-    x_out = work[W_X : W_X + 14].reshape((1, 14))
-    x_out[:] = _rk4_batch(x, u_tilde, pp, dist, True, fc[FC_DT], 1)
-    w2_out = work[W_W2 : W_W2 + 4]
-    w2_out[:] = w2[0]
-    truth = work[W_TRUTH : W_TRUTH + 12].reshape((4, 3))
-    truth[:] = _outputs_batch(x_out, pp)[0]
-    for o in range(4):
-        for a in range(3):
-            if not abs(truth[o, a]) <= lim[o]:  # False for NaN too
-                return 2, step, t_us, False
-    if ic[IC_ON_BOARD]:
-        fill_slot(block, step, truth, rotor_t_us, w2_out, True)
-    with_hb = step % ic[IC_STEPS_HB] == 0
-    if not ic[IC_LEADER]:
-        return 1, step, t_us, with_hb
-    # step 1: a leader's own orders (onboard.sense; noise (len(orders), 1, 3) in C order)
-    orders = ic[IC_ORDERS : IC_ORDERS + ic[IC_N_ORDERS]]
-    z = work[W_Z : W_Z + 3 * orders.size].reshape((orders.size, 1, 3))
-    sig = fc[FC_SIG]
-    for k in range(orders.size):
-        for a in range(3):
-            noise = sig * rng.standard_normal()
-            z[k, 0, a] = _wire(_wire(truth[orders[k], a]) + noise)
-    if not _full_ok(z, orders, lim) or np.uint64(t_us // 1000) > _MAX_TIME_BOOT_MS:
-        return 3, step, t_us, with_hb
-    f = np.empty(1, dtype=np.float32)
-    u = np.empty(1, dtype=np.uint64)
-    mask = ic[IC_MASK]
-    at = _leader_payloads(buf, L, z, orders, mask, t_us, f, f.view(np.uint8), u, u.view(np.uint8))
-    _tail(buf, at, L, hb, with_hb, step, t_us, u, u.view(np.uint8))
-    return 1, step, t_us, with_hb
-
-
-@njit(cache=True)
 def sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, t_us):
     # pragma: no cover - compiled
     """A follower's step 1 (onboard.sense) against its in-neighbours' truth nbr (k, 4, 3), and
@@ -405,6 +339,79 @@ def sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, 
         buf[at + L[REL_VALID]] = mask
     _tail(buf, k_n * size, L, hb, with_hb, step, t_us, u, ub)
     return True
+
+
+@njit(cache=True)
+def advance(
+    table, pl, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr, nbr_ids,
+    present, try_sense,
+):  # fmt: skip  # pragma: no cover - compiled
+    """One lockstep step from the fusion center's common datagram: (status, step, t_us,
+    with_hb). Status 0: not the common form, nothing done. Otherwise ``work`` holds the decoded
+    setpoint (W_REF) and estimate (W_EST), the next state (W_X), its ω² (W_W2) and outputs
+    (W_TRUTH), and: status 2, the outputs are beyond the wire's reach (nothing sensed); status
+    1, the step is sensed (W_Z) and its payloads, the HEARTBEAT (every IC_STEPS_HB steps) and
+    the MQS_TICK_ACK are in buf; status 3, sensed, but beyond what the codec encodes (the exact
+    encoder refuses it); status 4, a follower whose in-neighbours' truth is not all on the
+    board yet (those in are in nbr / present): wait for the rest, then sense_relative. A
+    follower senses here when ``try_sense`` and every in-neighbour's slot holds the step. On a
+    board (IC_ON_BOARD, the board's ``rows``), the vehicle's slot of the step is filled (with
+    the ω² of the control step at ``rotor_t_us``) unless status 2: publish it next."""
+    ref = work[W_REF : W_REF + 15].reshape((5, 3))
+    est = work[W_EST : W_EST + 6].reshape((2, 3))
+    ref_new = np.empty((5, 3))
+    est_new = np.empty((2, 3))
+    step, t_us = _decode(table, pl, L, ic, fc, prev_step, ref_new, est_new)
+    if step < 0:
+        return 0, 0, 0, False
+    ref[:] = ref_new
+    est[:] = est_new
+    rng = rngs[0]
+    pp = fc[FC_PP:]
+    lim = fc[FC_LIM : FC_LIM + 5]
+    # step 4 of the previous step: controller, disturbance draw, RK4 (onboard.act)
+    u_tilde, _, _, _, w2, _, _ = _control_batch(
+        x, ref.reshape((1, 5, 3)), est[0:1], est[1:2], pp, fc[FC_KG : FC_KG + 4],
+        fc[FC_K_PSI1], fc[FC_K_PSI2], ic[IC_SNAP_FF] != 0, fc[FC_MARGIN],
+    )  # fmt: skip
+    dist = np.empty((1, 3))
+    for a in range(3):
+        dist[0, a] = fc[FC_SIG_D] * rng.standard_normal()
+    x_out = work[W_X : W_X + 14].reshape((1, 14))
+    x_out[:] = _rk4_batch(x, u_tilde, pp, dist, True, fc[FC_DT], 1)
+    w2_out = work[W_W2 : W_W2 + 4]
+    w2_out[:] = w2[0]
+    truth = work[W_TRUTH : W_TRUTH + 12].reshape((4, 3))
+    truth[:] = _outputs_batch(x_out, pp)[0]
+    for o in range(4):
+        for a in range(3):
+            if not abs(truth[o, a]) <= lim[o]:  # False for NaN too
+                return 2, step, t_us, False
+    if ic[IC_ON_BOARD]:
+        fill_slot(rows[ic[IC_OWN] - 1], step, truth, rotor_t_us, w2_out, True)
+    with_hb = step % ic[IC_STEPS_HB] == 0
+    if not ic[IC_LEADER]:
+        present[:] = False
+        if not try_sense or _peek(rows, nbr_ids, step, nbr, present) < nbr_ids.size:
+            return 4, step, t_us, with_hb
+        ok = sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, t_us)
+        return (1 if ok else 3), step, t_us, with_hb
+    # step 1: a leader's own orders (onboard.sense; noise (len(orders), 1, 3) in C order)
+    orders = ic[IC_ORDERS : IC_ORDERS + ic[IC_N_ORDERS]]
+    z = work[W_Z : W_Z + 3 * orders.size].reshape((orders.size, 1, 3))
+    sig = fc[FC_SIG]
+    for k in range(orders.size):
+        for a in range(3):
+            noise = sig * rng.standard_normal()
+            z[k, 0, a] = _wire(_wire(truth[orders[k], a]) + noise)
+    if not _full_ok(z, orders, lim) or np.uint64(t_us // 1000) > _MAX_TIME_BOOT_MS:
+        return 3, step, t_us, with_hb
+    f = np.empty(1, dtype=np.float32)
+    u = np.empty(1, dtype=np.uint64)
+    mask = ic[IC_MASK]
+    at = _leader_payloads(buf, L, z, orders, mask, t_us, f, f.view(np.uint8), u, u.view(np.uint8))
+    _tail(buf, at, L, hb, with_hb, step, t_us, u, u.view(np.uint8))
+    return 1, step, t_us, with_hb
 
 
 # --- one vehicle's bound arguments ------------------------------------------------------------
@@ -500,18 +507,18 @@ class VehicleKernels:
             hb = self._heartbeats[key] = np.frombuffer(raw, dtype=np.uint8).copy()
         return hb
 
-    def advance(self, table, payloads, prev_step, x, hb, rotor_t_us):
+    def advance(self, table, payloads, prev_step, x, hb, rotor_t_us, try_sense):
         """:func:`advance` with the bound arguments: (status, step, t_us, with_hb)."""
         return advance(
             table, payloads, prev_step, x, rotor_t_us, hb, LAYOUT, self.ic, self.fc, self.work,
-            self.rngs, self.buf, self.block,
+            self.rngs, self.buf, self.rows, self.nbr, self.nbr_ids, self.present, try_sense,
         )  # fmt: skip
 
-    def bind_board(self, block: np.ndarray | None) -> None:
-        """Fill the vehicle's truth-board slots (``TruthBoard.block``) in :meth:`advance`;
-        None: no more (the board is about to be unmapped)."""
-        self.ic[IC_ON_BOARD] = block is not None
-        self.block = np.zeros((SLOTS, FIELDS)) if block is None else block
+    def bind_board(self, rows: np.ndarray | None) -> None:
+        """Fill the vehicle's truth-board slot and read its in-neighbours' in :meth:`advance`
+        (``TruthBoard.all_rows``); None: no more (the board is about to be unmapped)."""
+        self.ic[IC_ON_BOARD] = rows is not None
+        self.rows = np.zeros((1, SLOTS, FIELDS)) if rows is None else rows
 
     def sense_relative(self, hb, with_hb, step, t_us) -> bool:
         """:func:`sense_relative` against ``self.nbr`` (all in-neighbours)."""
@@ -525,7 +532,7 @@ class VehicleKernels:
         numba loads compiled code on a first call, which must not fall inside a step."""
         hb = self.heartbeat(True, FlightMode.GUIDED)
         no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
-        self.advance(no_rows, np.zeros(0, dtype=np.uint8), -1, x, hb, 0)  # not taken: no draw
+        self.advance(no_rows, np.zeros(0, dtype=np.uint8), -1, x, hb, 0, False)  # no draw
         sense_relative(
             self.work.copy(), np.empty((0, 4, 3)), self.nbr_ids[:0], self.rngs, LAYOUT, self.ic,
             self.fc, self.buf, hb, False, 0, 0,
@@ -542,7 +549,6 @@ def precompile() -> None:
     """Compile the kernels into numba's on-disk cache with the types a vehicle process calls
     them with (the SITL launcher does, before N vehicles would each compile them at once)."""
     from estimator.gains import OuterLoopGains
-    from mavwire.truth_board import _peek
     from vehicle_sim.controller import YawGains
     from vehicle_sim.params import QuadParams
     from vehicle_sim.state import hover_state

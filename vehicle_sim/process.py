@@ -247,7 +247,7 @@ class VehicleProcess:
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
         self.fast = self._fast_kernels()
         if self.fast is not None and self.board is not None:
-            self.fast.bind_board(self.board.block(cfg.agent_id))
+            self.fast.bind_board(self.board.all_rows())
         self._is_running = lambda: self.running
 
     # --- the loop --------------------------------------------------------------------------
@@ -659,8 +659,9 @@ class VehicleProcess:
         cfg, st, fast = self.cfg, self.st, self.fast
         hb = fast.heartbeat(st.armed, st.mode)
         rotor_t_us = st.step * self.dt_us
+        try_sense = self.board is not None and not st.silent  # else `_neighbour_truth` decides
         status, step, t_us, with_hb = fast.advance(
-            batch.table, batch.payloads, st.step, st.x, hb, rotor_t_us
+            batch.table, batch.payloads, st.step, st.x, hb, rotor_t_us, try_sense
         )
         if status == 0:
             return False
@@ -676,16 +677,16 @@ class VehicleProcess:
             self.board.publish(cfg.agent_id, step)  # advance filled the slot
         else:
             self._send_truth(t_us, truth)
-        if cfg.is_leader:
-            if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
-                self._send_step(step, t_us, self._leader_frames(t_us, fast.z))
+        if status == 4:  # a follower whose in-neighbours are not all in yet
+            if not self._fast_neighbours(step, t_us, truth):
                 return True
-        elif not self._fast_neighbours(step, t_us, truth):
-            return True
-        elif not fast.sense_relative(hb, with_hb, step, t_us):
-            frames = codec.encode_relative_payloads(
-                cfg.agent_id, cfg.in_neighbour_ids, t_us, cfg.orders, fast.z
-            )
+            status = 1 if fast.sense_relative(hb, with_hb, step, t_us) else 3
+        if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
+            if cfg.is_leader:
+                frames = self._leader_frames(t_us, fast.z)
+            else:
+                ids = cfg.in_neighbour_ids
+                frames = codec.encode_relative_payloads(cfg.agent_id, ids, t_us, cfg.orders, fast.z)
             self._send_step(step, t_us, frames)
             return True
         self.link.send_payloads(fast.msgids[with_hb], fast.buf, fast.offsets[with_hb], cfg.gcs_addr)
@@ -696,8 +697,7 @@ class VehicleProcess:
         `_neighbour_truth` waits for it; when one is missing, the exact path measures the
         others and sends the step (False)."""
         cfg, st, fast = self.cfg, self.st, self.fast
-        if self.board is not None and not st.silent:
-            fast.present[:] = False
+        if self.board is not None and not st.silent:  # advance read those already in
             if self.board.wait_truths_into(
                 fast.nbr_ids, step, fast.nbr, fast.present, cfg.truth_timeout_s, self._is_running
             ):
