@@ -238,3 +238,39 @@ def test_a_step_whose_truth_leaves_the_wires_reach_ends_both_ways_alike(tmp_path
                 v.link.close()
                 v.truth_link.close()
                 v.close_board()
+
+
+@pytest.mark.parametrize("keyed", [True, False])
+def test_inbound_of_batch_gives_the_frames_receive_gives(keyed):
+    """The exact path after parse_batch gets what Link.receive() delivers: same messages
+    (bytes), senders and addresses, for a clean datagram and for a damaged one."""
+    from mavwire.inbox import inbound_of_batch
+
+    key = SigningKey.generate() if keyed else None
+    rng = np.random.default_rng(5)
+    with (
+        Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc,
+        Link(UdpEndpoint(), 3, 1, key) as a,
+        Link(UdpEndpoint(), 3, 1, key) as b,
+    ):
+        x = np.zeros((1, 14))
+        frames = [
+            *_step_payloads(rng, 3, 4, x),
+            codec.encode_tick_payload(Tick(5, 50_000, DT_US, 3)),
+        ]
+        clean = fc.pack(frames)
+        damaged = bytearray(fc.pack(frames))  # packed anew: not a replay of the clean one
+        damaged[-15 if keyed else -2] ^= 0xFF  # the last frame's CRC
+        damaged = bytes(damaged)
+        for data in (clean, damaged):
+            for v in (a, b):
+                fc.endpoint.send(data, v.endpoint.address)
+            time.sleep(0.01)
+            want = a.receive()
+            got = b.parse_batch(b.endpoint.recv_all())
+            got = inbound_of_batch(got, data, keyed)
+            assert [(f.msg.get_msgbuf(), f.sysid, f.compid, f.addr) for f in got] == [
+                (f.msg.get_msgbuf(), f.sysid, f.compid, f.addr) for f in want
+            ]
+            assert len(want) == (4 if data is clean else 3)
+            assert vars(a.stats()) == vars(b.stats())
