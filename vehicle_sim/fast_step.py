@@ -6,10 +6,11 @@ MQS_SETPOINT_HIGHER_ORDER, ODOMETRY, MQS_TICK] (docs/wire.md). When a received b
 GCS_SYSID, LOCAL_NED frames, its type_mask and valid_orders, every value within the codec's
 limits, the next step), :func:`advance` decodes it from the payload bytes (NED → ENU as
 ``codec.decode_setpoint`` / ``decode_state_estimate`` do), runs the controller, the disturbance
-draw and RK4 (step 4), the true outputs and their reach check, and for a leader its sensing
-(step 1) and measurement payloads, in one call; a follower senses in :func:`sense_relative`
-once its in-neighbours' truth is in. The measurement, HEARTBEAT and MQS_TICK_ACK payloads go
-into one buffer for ``Link.pack_payloads``.
+draw and RK4 (step 4), the true outputs and their reach check, fills the vehicle's truth-board
+slot, and senses (step 1) and writes the measurement payloads, in one call; a follower whose
+in-neighbours' truth is not all on the board yet senses in :func:`sense_relative` once it is.
+The measurement, HEARTBEAT and MQS_TICK_ACK payloads go into one buffer for
+``Link.pack_payloads``.
 
 It only recognises the common form: anything else (other frames, frames or masks, a re-sent
 tick, values the codec would refuse) returns "not taken" before any generator is advanced or
@@ -76,20 +77,18 @@ def _offset(cls: type, name: str) -> int:
 
 def _layout() -> np.ndarray:
     """The offsets array, after checking the runs of float32 the kernels walk through."""
-    runs = {
-        SPT: ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz"),
-        ODOM: ("x", "y", "z"),
-        LPN: ("x", "y", "z", "vx", "vy", "vz"),
-        REL: ("pos_ned", "vel_ned", "acc_ned", "jerk_ned"),
-        LHO: ("acc_ned", "jerk_ned"),
-    }
-    for cls, names in runs.items():
+    runs = (  # (class, fields, bytes from one to the next)
+        (SPT, ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz"), 4),
+        (ODOM, ("x", "y", "z"), 4),
+        (ODOM, ("vx", "vy", "vz"), 4),
+        (LPN, ("x", "y", "z", "vx", "vy", "vz"), 4),
+        (REL, ("pos_ned", "vel_ned", "acc_ned", "jerk_ned"), 12),
+        (LHO, ("acc_ned", "jerk_ned"), 12),
+    )
+    for cls, names, step in runs:
         at = [_offset(cls, n) for n in names]
-        step = 4 if cls in (SPT, ODOM, LPN) else 12
         if at != list(range(at[0], at[0] + step * len(at), step)):  # pragma: no cover
             raise RuntimeError(f"{cls.msgname}: fields {names} are not one run of float32")
-    if _offset(ODOM, "vy") != _offset(ODOM, "vx") + 4 != _offset(ODOM, "vz") - 4:
-        raise RuntimeError("ODOMETRY: vx, vy, vz are not one run of float32")  # pragma: no cover
     return np.array([_offset(cls, name) for cls, name in _FIELDS], dtype=np.int64)
 
 
