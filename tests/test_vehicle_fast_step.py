@@ -33,8 +33,22 @@ pytestmark = pytest.mark.timeout(300)
 N_AGENTS = 8
 DT_US = 10_000
 START = (2.0, -1.0, 10.0)
+# one field of the fusion center's step frames changed: (message class, field, new value)
+MUTATIONS = {
+    "offset_frame": ("set_position_target_local_ned", "coordinate_frame", 7),
+    "sp_target": ("set_position_target_local_ned", "target_system", 9),
+    "higher_target": ("mqs_setpoint_higher_order", "target_system", 9),
+    "higher_time": ("mqs_setpoint_higher_order", "time_usec", +1000),
+    "jerk_only": ("mqs_setpoint_higher_order", "valid_orders", 0b01000),
+    "snap_too_big": ("mqs_setpoint_higher_order", "snap_ned", 2e7),
+    "odom_frame": ("odometry", "frame_id", 8),
+    "odom_variance": ("odometry", "pose_covariance", -1.0),
+    "tick_dt": ("mqs_tick", "dt_usec", 0),
+    "tick_time": ("mqs_tick", "time_usec", +1),
+}
 ODD_CASES = (
-    "yaw", "nan_estimate", "no_estimate", "foreign", "resend", "missing_neighbour", "other_target"
+    "yaw", "nan_estimate", "no_estimate", "foreign", "resend", "missing_neighbour", "other_target",
+    *MUTATIONS,
 )  # fmt: skip
 
 
@@ -84,6 +98,28 @@ def _step_payloads(rng, agent_id, k, x):
     return codec.encode_swarm_step_payloads(k * DT_US, [agent_id], ref, pos, vel, *var)[0]
 
 
+def _mutated(frames: list, case: str) -> list:
+    """``frames`` (RawPayloads) with the field MUTATIONS[case] names changed."""
+    from mavwire.framing import RawPayload
+    from mavwire.generated import mqs as mav
+
+    name, field, value = MUTATIONS[case]
+    cls = getattr(mav, f"MAVLink_{name}_message")
+    out = []
+    for f in frames:
+        if f.msgid == cls.id:
+            rec = np.frombuffer(f.payload, dtype=codec.record_dtype(cls)).copy()
+            if field.endswith("time_usec"):
+                rec[field] += np.uint64(value)
+            elif rec[field].ndim > 1:
+                rec[field][0, 0] = value
+            else:
+                rec[field] = value
+            f = RawPayload(f.msgid, f.crc_extra, rec.tobytes())
+        out.append(f)
+    return out
+
+
 def _odd_step(rng, case, agent_id, k, x):
     """Step frames the compiled step must leave to the exact path."""
     t_us = k * DT_US
@@ -125,8 +161,9 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
         try:
             x = hover_state(np.array([START]), sc.quad)
             expect_fast = 0
-            for k in range(60):
-                odd = None if k % 7 else ODD_CASES[k // 7 % len(ODD_CASES)]
+            for k in range(7 * len(ODD_CASES) + 10):
+                case = k // 7 - 1  # each case once, from step 7 on, then common steps
+                odd = ODD_CASES[case] if k % 7 == 0 and 0 <= case < len(ODD_CASES) else None
                 if k == 0:
                     frames = []
                 elif odd in ("yaw", "nan_estimate", "no_estimate"):
@@ -135,6 +172,8 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
                     frames = _step_payloads(rng, agent_id, k - 1, x)
                 target = agent_id + 1 if odd == "other_target" else agent_id
                 tick = codec.encode_tick_payload(Tick(k, k * DT_US, DT_US, target))
+                if odd in MUTATIONS:
+                    *frames, tick = _mutated([*frames, tick], odd)
                 truths = rng.normal(0.0, 1.0, (N_AGENTS, 4, 3))
                 truths[:, 0] += x[0, :3]
                 for j in nbrs:
@@ -166,7 +205,7 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
                 expect_fast += k > 0 and common
                 a, b = _answers(fc, vs)
                 assert a == b, f"step {k} ({odd}): the answers differ"
-                assert a or odd == "other_target"
+                assert a or odd in ("other_target", "tick_dt", "tick_time")
                 sa, sb = vs[0].st, vs[1].st
                 assert sa.step == sb.step
                 for name in ("x", "ref", "fb_pos_m", "fb_vel_m_s", "rotor_speed_sq"):
