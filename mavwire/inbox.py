@@ -13,10 +13,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from mavwire import codec
+from mavwire import frame_kernels as fk
 from mavwire.domain import VehiclePose
 from mavwire.errors import WireError
 from mavwire.frames import GeodeticOrigin
-from mavwire.link import Inbound
+from mavwire.framing import build_message
+from mavwire.generated import mqs as mav
+from mavwire.link import Inbound, RawBatch
 
 
 @dataclass
@@ -123,17 +126,13 @@ def _find_companion(frames: Sequence[Inbound], k: int, used: set[int]) -> int | 
     return None
 
 
-def inbound_of_batch(batch, data: bytes, keyed: bool) -> list[Inbound]:
+def inbound_of_batch(batch: RawBatch, data: bytes, keyed: bool) -> list[Inbound]:
     """The frames ``Link.receive()`` delivers for one datagram ``data`` that
     ``Link.parse_batch`` took into ``batch`` (a receiver that looked at the arrays and wants the
     exact path after all): the rows' message objects, built from the datagram's frames as the
     link builds them, or the datagram's slow frames. ``keyed``: the link verifies signatures."""
     if batch.slow:
         return [f for _, f in batch.slow]
-    from mavwire import frame_kernels as fk
-    from mavwire.framing import build_message
-    from mavwire.generated import mqs as mav
-
     tail = (mav.MAVLINK_SIGNATURE_BLOCK_LEN if keyed else 0) + 2
     cols = [fk.START, fk.END, fk.MSGID, fk.CRC, fk.ADDR]
     out = []
