@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -101,6 +102,78 @@ def _lower_priority() -> None:
     os.nice(5)
 
 
+class ForkedChild:
+    """A child started by :func:`start_child` as a fork of this process: the part of
+    ``subprocess.Popen``'s interface the launcher uses (pid, poll, wait, send_signal, kill)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)  # −N: killed by signal N
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def start_child(
+    args: list[str], env: dict[str, str], *, nice: bool = False
+) -> subprocess.Popen | ForkedChild:
+    """Start ``mqs ARGS`` as a child process. Forked from this process when it runs no other
+    thread (fork copies only the calling thread): the child has the modules and numba kernels
+    the launcher already loaded (`_precompile`), so a vehicle starts in ~0.1 s of CPU
+    instead of ~1.2 s of imports and kernel loading, which at N = 8 on 2 cores was ~5 s before
+    the first step. Otherwise (a thread running) a fresh interpreter, as ``python -m gcs``."""
+    if threading.active_count() > 1:
+        pre = _lower_priority if nice else None
+        return subprocess.Popen([sys.executable, "-m", "gcs", *args], env=env, preexec_fn=pre)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid:
+        return ForkedChild(pid)
+    rc = 1
+    try:  # the child: `mqs ARGS` as a fresh process would run it, then out
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        os.environ.clear()
+        os.environ.update(env)
+        if nice:
+            _lower_priority()
+        from gcs.cli import main
+
+        rc = main(args)
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else 1
+    except BaseException:  # what an interpreter would print before exiting 1
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(rc)  # never the launcher's cleanup (temporary folders, atexit)
+
+
 def _child_env(key: SigningKey | None) -> dict[str, str]:
     env = dict(os.environ)
     env.pop(KEY_ENV, None)
@@ -153,7 +226,6 @@ def launch_sitl(
         ports = free_udp_ports(n + 2, host)
         gcs_port, truth_log_port, truth_ports = ports[0], ports[1], ports[2:]
         truth_arg = ",".join(str(p) for p in truth_ports)
-        py = [sys.executable, "-m", "gcs"]
         common = ["--scenario", str(scen_path), "--host", host]
         if key is None:
             common.append("--no-signing")
@@ -162,7 +234,7 @@ def launch_sitl(
         if link_faults is not None:
             common += ["--link-faults", link_faults.to_text()]
         env = _child_env(key)
-        fc_cmd = [*py, "gcs", *common, "--port", str(gcs_port)]
+        fc_cmd = ["gcs", *common, "--port", str(gcs_port)]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
         board: Path | None = None
@@ -176,12 +248,12 @@ def launch_sitl(
         if log_path is not None:
             fc_cmd += ["--log", str(log_path)]
         fc_cmd += list(fc_args)
-        procs: list[tuple[str, subprocess.Popen]] = []
+        procs: list[tuple[str, subprocess.Popen | ForkedChild]] = []
         old_int = signal.getsignal(signal.SIGINT)
         try:
-            procs.append(("fusion center", subprocess.Popen(fc_cmd, env=env)))
+            procs.append(("fusion center", start_child(fc_cmd, env)))
             for i in range(1, n + 1):
-                cmd = [*py, "vehicle", "--sysid", str(i), *common]
+                cmd = ["vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
                 if board is not None:
@@ -197,8 +269,8 @@ def launch_sitl(
                     hold_s = 30.0 if setpoint_timeout_s is None else setpoint_timeout_s
                     cmd += ["--setpoint-timeout", repr(hold_s)]
                 # real time: vehicles are the physics clock, they must not be starved
-                nice = _lower_priority if clock == "lockstep" else None
-                procs.append((f"vehicle {i}", subprocess.Popen(cmd, env=env, preexec_fn=nice)))
+                nice = clock == "lockstep"
+                procs.append((f"vehicle {i}", start_child(cmd, env, nice=nice)))
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
             t0 = time.monotonic()
             fc = procs[0][1]
@@ -237,7 +309,9 @@ def launch_sitl(
         )
 
 
-def _teardown(procs: list[tuple[str, subprocess.Popen]], grace_s: float = 3.0) -> None:
+def _teardown(
+    procs: list[tuple[str, subprocess.Popen | ForkedChild]], grace_s: float = 3.0
+) -> None:
     """SIGTERM every child still running, then SIGKILL what is left: no orphans."""
     for _, p in procs:
         if p.poll() is None:
