@@ -1013,15 +1013,24 @@ def decode_relative_batch(
     payloads: Sequence[bytes], sender_ids: Sequence[int], orders: Sequence[int]
 ) -> RelativeBatch:
     """Full MQS_RELATIVE_STATE payloads (frames from ``sender_ids``) measuring ``orders``,
-    decoded as arrays, with one check per array instead of per frame. Where ``ok``, row k is
-    what :func:`decode_relative_measurement` gives for its frame (same float32 values, same
-    NED -> ENU swap and sign): its valid_orders names exactly ``orders``, those rows are within
-    ABSURD_LIMIT, its sender and neighbour are agent ids and differ, its time is one
-    ``RelativeMeasurement`` takes. Rows not ``ok`` promise nothing: give their frames to
-    ``decode_relative_measurement``, which accepts or refuses them with its own message."""
+    decoded as arrays: :func:`decode_relative_records` of their records."""
+    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
+    return decode_relative_records(rec, sender_ids, orders)
+
+
+def decode_relative_records(
+    rec: np.ndarray, sender_ids: ArrayLike, orders: Sequence[int]
+) -> RelativeBatch:
+    """MQS_RELATIVE_STATE payloads as records of the generated layout (:func:`record_dtype`;
+    frames from ``sender_ids``) measuring ``orders``, decoded as arrays, with one check per
+    array instead of per frame. Where ``ok``, row k is what :func:`decode_relative_measurement`
+    gives for its frame (same float32 values, same NED -> ENU swap and sign): its valid_orders
+    names exactly ``orders``, those rows are within ABSURD_LIMIT, its sender and neighbour are
+    agent ids and differ, its time is one ``RelativeMeasurement`` takes. Rows not ``ok``
+    promise nothing: give their frames to ``decode_relative_measurement``, which accepts or
+    refuses them with its own message."""
     orders = tuple(orders)
     mask = _orders_to_mask(orders)
-    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
     ned = np.stack([rec[name] for name in _RELATIVE_ORDERS], axis=1)[:, list(orders)]
     ned = ned.astype(np.float64)  # (K, len(orders), 3), float32 exactly
     lim = _LIMITS[list(orders)][None]
@@ -1030,13 +1039,71 @@ def decode_relative_batch(
     ok = (np.abs(ned) <= lim).all(axis=(1, 2))  # False for NaN too
     ok &= (rec["valid_orders"] == mask) & (nbr >= 1) & (nbr != sender) & (sender >= 1)
     ok &= (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
-    try:
-        same = _mask_to_orders(mask, (0, 1, 2, 3), "MQS_RELATIVE_STATE") == orders
-    except DecodeError:
-        same = False
-    if not same:
+    if not _orders_round_trip(mask, orders):
         ok[:] = False  # orders the exact way would not give back as they are: it decides
     return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)
+
+
+def _orders_round_trip(mask: int, orders: tuple[int, ...]) -> bool:
+    """Whether the exact decoders read ``mask`` (of orders 0..3) back as ``orders``."""
+    try:
+        return _mask_to_orders(mask, (0, 1, 2, 3), "valid_orders") == orders
+    except DecodeError:
+        return False
+
+
+_LPN = mav.MAVLink_local_position_ned_message
+_LEADER_HI = mav.MAVLink_mqs_leader_higher_order_message
+_LPN_DTYPE = record_dtype(_LPN)
+_LEADER_HI_DTYPE = record_dtype(_LEADER_HI)
+
+
+@dataclass(frozen=True)
+class LeaderBatch:
+    """Leader measurements decoded at once (see :func:`decode_leader_records`)."""
+
+    ok: NDArray[np.bool_]  # (K,) rows decoded here; the others must take the exact way
+    t_us: NDArray[np.uint64]  # (K,)
+    values: NDArray[np.float64]  # (K, len(orders), 3) ENU, as LeaderMeasurement.values
+
+
+def decode_leader_records(
+    lpn: np.ndarray, higher: np.ndarray, sender_ids: ArrayLike, orders: Sequence[int]
+) -> LeaderBatch:
+    """LOCAL_POSITION_NED records and their companion MQS_LEADER_HIGHER_ORDER records (row k
+    of each: one pair, both from ``sender_ids[k]``) measuring ``orders``, decoded as arrays.
+    Where ``ok``, row k is what :func:`decode_leader_measurement` gives for the pair: the
+    companion's valid_orders names exactly ``orders``, the times agree, the measured rows are
+    within ABSURD_LIMIT, the sender is an agent id and the time one ``LeaderMeasurement``
+    takes. Rows not ``ok`` promise nothing: the exact decoder accepts or refuses them."""
+    orders = tuple(orders)
+    mask = _orders_to_mask(orders)
+    full = np.empty((len(lpn), 4, 3), dtype=np.float64)
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
+        for c, name in enumerate(names):
+            full[:, o, c] = lpn[name]
+    full[:, 2] = higher["acc_ned"]
+    full[:, 3] = higher["jerk_ned"]
+    ned = full[:, list(orders)]
+    sender = np.asarray(sender_ids, dtype=np.int64)
+    t_us = higher["time_usec"]
+    ok = (np.abs(ned) <= _LIMITS[list(orders)][None]).all(axis=(1, 2))  # False for NaN too
+    ok &= (higher["valid_orders"] == mask) & (sender >= 1) & (sender <= 255)
+    ok &= (t_us <= MAX_T_US) & (lpn["time_boot_ms"] == t_us // 1000)
+    if not _orders_round_trip(mask, orders):
+        ok[:] = False
+    return LeaderBatch(ok, t_us, ned[:, :, _NED] * _FLIP)
+
+
+def decode_tick_ack_records(
+    rec: np.ndarray, sender_ids: ArrayLike
+) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+    """MQS_TICK_ACK records of frames from ``sender_ids``: (ok, step); where ``ok`` the
+    frame is one :func:`decode_tick_ack` accepts (it refuses the others), and the step is
+    its TickAck's."""
+    sender = np.asarray(sender_ids, dtype=np.int64)
+    ok = (sender >= 1) & (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
+    return ok, rec["step"].astype(np.int64)
 
 
 # --- a fusion-center step's frames as payloads, without message objects -----------------
@@ -1046,6 +1113,7 @@ _SHO = mav.MAVLink_mqs_setpoint_higher_order_message
 _ODOM = mav.MAVLink_odometry_message
 _TICK = mav.MAVLink_mqs_tick_message
 _SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
+_TICK_DTYPE = record_dtype(_TICK)
 
 
 def _payloads(cls: type, rec: np.ndarray) -> list[RawPayload]:
@@ -1063,57 +1131,104 @@ def encode_swarm_step_payloads(
     vel_var_m2_s2: NDArray[np.float64],
 ) -> list[list[Message | RawPayload]]:
     """:func:`encode_swarm_step`'s frames as ``RawPayload`` s (``Link.pack`` frames them),
-    each byte for byte what its message's generated ``pack`` gives: the payloads are numpy
-    records of the generated layouts (:func:`record_dtype`), one fill per field for the whole
-    swarm. Same checks, same errors; a variance float32 cannot hold gets the message objects
-    (whose packing refuses it, as ever)."""
-    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
-    ms = _time_ms(t_us)
-    ids = [check_agent_id("agent id", i) for i in agent_ids]
-    with np.errstate(over="ignore"):
-        overflow = np.isinf(var.astype(np.float32)).any()
-    if overflow:
-        return encode_swarm_step(t_us, ids, ref, own[:, 0], own[:, 1], var[:, 0], var[:, 1])
-    n = len(ids)
-    ref_ned = ref[:, :, _NED] * _FLIP
-    own_ned = own[:, :, _NED] * _FLIP
-    var_ned = var[:, :, _NED]  # a variance has no sign
-    spt = np.zeros(n, _SWARM_DTYPES[_SPT])
-    spt["time_boot_ms"] = ms
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
-        for c, name in enumerate(names):
-            spt[name] = ref_ned[:, o, c]
-    spt["type_mask"] = _SWARM_TYPE_MASK
-    spt["target_system"] = ids
-    spt["target_component"] = 1
-    spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
-    sho = np.zeros(n, _SWARM_DTYPES[_SHO])
-    sho["time_usec"] = t_us
-    sho["jerk_ned"] = ref_ned[:, 3]
-    sho["snap_ned"] = ref_ned[:, 4]
-    sho["target_system"] = ids
-    sho["target_component"] = 1
-    sho["valid_orders"] = _SWARM_HIGHER_ORDERS
-    odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
-    odom["time_usec"] = t_us
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
-        for c, name in enumerate(names):
-            odom[name] = own_ned[:, o, c]
-    odom["q"] = [np.nan, 0.0, 0.0, 0.0]
-    for name in ("rollspeed", "pitchspeed", "yawspeed"):
-        odom[name] = np.nan
-    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
-        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
-        odom[name][:, list(_COV_DIAG_ROT)] = np.nan
-    odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
-    odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
-    odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+    each byte for byte what its message's generated ``pack`` gives (the records of
+    :func:`swarm_step_records`). Same checks, same errors; a variance float32 cannot hold gets
+    the message objects (whose packing refuses it, as ever)."""
+    recs = swarm_step_records(t_us, agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    if recs is None:
+        ids = [check_agent_id("agent id", i) for i in agent_ids]
+        return encode_swarm_step(t_us, ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    spt, sho, odom = recs
     return [
         list(f)
         for f in zip(
             _payloads(_SPT, spt), _payloads(_SHO, sho), _payloads(_ODOM, odom), strict=True
         )
     ]
+
+
+SWARM_STEP_CLASSES = (_SPT, _SHO, _ODOM)  # the order of a vehicle's frames in a step
+_SWARM_TEMPLATES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _swarm_templates(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fields of :func:`swarm_step_records` that never change, set once per size."""
+    got = _SWARM_TEMPLATES.get(n)
+    if got is None:
+        spt = np.zeros(n, _SWARM_DTYPES[_SPT])
+        spt["type_mask"] = _SWARM_TYPE_MASK
+        spt["target_component"] = 1
+        spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+        sho = np.zeros(n, _SWARM_DTYPES[_SHO])
+        sho["target_component"] = 1
+        sho["valid_orders"] = _SWARM_HIGHER_ORDERS
+        odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
+        odom["q"] = [np.nan, 0.0, 0.0, 0.0]
+        for name in ("rollspeed", "pitchspeed", "yawspeed"):
+            odom[name] = np.nan
+        for name in ("pose_covariance", "velocity_covariance"):
+            odom[name][:, list(_COV_DIAG_ROT)] = np.nan
+        odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+        got = _SWARM_TEMPLATES[n] = (spt, sho, odom)
+    return got
+
+
+def swarm_step_records(
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`encode_swarm_step`'s SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER
+    and ODOMETRY of every vehicle as three numpy record arrays of the generated layouts
+    (:func:`record_dtype`; row k's bytes are vehicle ``agent_ids[k]``'s full payload, what the
+    message's generated ``pack`` writes), one fill per field for the whole swarm. Same checks,
+    same errors; None if a variance is beyond what float32 holds (the message objects refuse
+    it when packed: take :func:`encode_swarm_step`)."""
+    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    ms = _time_ms(t_us)
+    ids = [check_agent_id("agent id", i) for i in agent_ids]
+    with np.errstate(over="ignore"):
+        if np.isinf(var.astype(np.float32)).any():
+            return None
+    ref_ned = ref[:, :, _NED] * _FLIP
+    own_ned = own[:, :, _NED] * _FLIP
+    var_ned = var[:, :, _NED]  # a variance has no sign
+    spt, sho, odom = (a.copy() for a in _swarm_templates(len(ids)))
+    spt["time_boot_ms"] = ms
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
+        for c, name in enumerate(names):
+            spt[name] = ref_ned[:, o, c]
+    spt["target_system"] = ids
+    sho["time_usec"] = t_us
+    sho["jerk_ned"] = ref_ned[:, 3]
+    sho["snap_ned"] = ref_ned[:, 4]
+    sho["target_system"] = ids
+    odom["time_usec"] = t_us
+    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
+        for c, name in enumerate(names):
+            odom[name] = own_ned[:, o, c]
+    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
+        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
+    return spt, sho, odom
+
+
+def tick_records(step: int, dt_us: int, target_ids: Sequence[int]) -> np.ndarray:
+    """``encode_tick_payload(Tick(step, step * dt_us, dt_us, i))`` for every i in
+    ``target_ids``, as one record array of MQS_TICK's generated layout (same checks)."""
+    Tick(step, step * dt_us, dt_us, 0)  # the step's own rules, once
+    ids = [check_agent_id("Tick.target_id", i) if i != 0 else 0 for i in target_ids]
+    rec = np.zeros(len(ids), _TICK_DTYPE)
+    rec["time_usec"] = step * dt_us
+    rec["step"] = step
+    rec["dt_usec"] = dt_us
+    rec["target_system"] = ids
+    return rec
 
 
 def encode_tick_payload(t: Tick) -> RawPayload:

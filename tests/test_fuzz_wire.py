@@ -335,6 +335,12 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
         ),
         "decode_relative_batch": (_relative_batch, ["MQS_RELATIVE_STATE"]),
         "decode_tick_ack_payload": (_tick_ack_payload, ["MQS_TICK_ACK"]),
+        "decode_relative_records": (_relative_batch, ["MQS_RELATIVE_STATE"]),
+        "decode_leader_records": (
+            _leader_records,
+            ["LOCAL_POSITION_NED", "MQS_LEADER_HIGHER_ORDER"],
+        ),
+        "decode_tick_ack_records": (_tick_ack_records, ["MQS_TICK_ACK"]),
     }
 
 
@@ -364,6 +370,41 @@ def _relative_batch(msg: mav.MAVLink_message) -> object:
     if b.ok[0]:
         assert (b.neighbour_id[0], b.t_us[0]) == (want.neighbour_id, want.t_us)
         assert np.array_equal(b.values[0], want.values)
+    return want
+
+
+def _records(msgs: list) -> np.ndarray:
+    """The full payloads of ``msgs`` (one class) as records of its generated layout."""
+    dtype = codec.record_dtype(type(msgs[0]))
+    return np.frombuffer(b"".join(payload_of(m) for m in msgs), dtype)
+
+
+def _leader_records(lpn: mav.MAVLink_message, hi: mav.MAVLink_message) -> object:
+    """The leader batch decoder on one pair (the pairing gives it one sender): what it
+    accepts, the exact decoder accepts with the same values."""
+    w, h = _on_the_wire(lpn), _on_the_wire(hi)
+    b = codec.decode_leader_records(_records([w]), _records([h]), [w.get_srcSystem()], (0, 1))
+    try:
+        want = codec.decode_leader_measurement(w, h)
+    except WireError:
+        assert not b.ok[0] or h.get_srcSystem() != w.get_srcSystem()
+        raise
+    if b.ok[0]:
+        assert b.t_us[0] == want.t_us and want.orders == (0, 1)
+        assert np.array_equal(b.values[0], want.values)
+    return want
+
+
+def _tick_ack_records(msg: mav.MAVLink_message) -> object:
+    """The ack records decoder accepts what the message decoder accepts, with its step."""
+    w = _on_the_wire(msg)
+    ok, step = codec.decode_tick_ack_records(_records([w]), [w.get_srcSystem()])
+    try:
+        want = codec.decode_tick_ack(w)
+    except WireError:
+        assert not ok[0]
+        raise
+    assert ok[0] and step[0] == want.step
     return want
 
 

@@ -184,3 +184,91 @@ def test_a_bundle_refuses_what_the_per_measurement_way_refuses(agent, ids, t_us,
     with pytest.raises(WireError) as got:
         codec.encode_relative_payloads(agent, ids, t_us, orders, z)
     assert (type(got.value), str(got.value)) == (type(want.value), str(want.value))
+
+
+def _leader_cases(rng: np.random.Generator, orders: tuple[int, ...]) -> list[tuple[int, list]]:
+    """(sender, [LOCAL_POSITION_NED, MQS_LEADER_HIGHER_ORDER]): good pairs and every way one
+    is refused or differs."""
+    out = []
+    for k in range(300):
+        sender = int(rng.integers(1, 256))
+        mask = sum(1 << o for o in orders)
+        t_us = int(rng.integers(0, 10**12))
+        ms = t_us // 1000
+        rows = rng.normal(scale=10.0 ** rng.integers(-3, 5), size=(4, 3))
+        bad = k % 10
+        if bad == 1:
+            rows[int(rng.integers(4)), int(rng.integers(3))] = rng.choice([np.nan, np.inf, -2e6])
+        elif bad == 2:
+            mask = int(rng.integers(0, 256))
+        elif bad == 3:
+            ms = (ms + int(rng.integers(1, 5))) % 2**32  # times disagree
+        elif bad == 4:
+            sender = 0
+        elif bad == 5:
+            t_us = 2**63 + int(rng.integers(0, 2**50))
+            ms = (t_us // 1000) % 2**32
+        elif bad == 6:
+            unmeasured = [o for o in range(4) if o not in orders] or [3]
+            rows[unmeasured[0]] = np.nan
+        p, v, a, j = rows.tolist()
+        lpn = mav.MAVLink_local_position_ned_message(ms, *p, *v)
+        hi = mav.MAVLink_mqs_leader_higher_order_message(t_us, mask, a, j)
+        out.append((sender, [_as_received(lpn, sender), _as_received(hi, sender)]))
+    return out
+
+
+@pytest.mark.parametrize("orders", [(0, 1, 2, 3), (0, 1), (0, 2), (1,)])
+def test_leader_batch_accepts_only_what_the_exact_decoder_accepts_with_its_values(orders):
+    cases = _leader_cases(np.random.default_rng(10 + len(orders)), orders)
+    lpn = np.frombuffer(
+        b"".join(payload_of(m[0]) for _, m in cases),
+        codec.record_dtype(mav.MAVLink_local_position_ned_message),
+    )
+    hi = np.frombuffer(
+        b"".join(payload_of(m[1]) for _, m in cases),
+        codec.record_dtype(mav.MAVLink_mqs_leader_higher_order_message),
+    )
+    batch = codec.decode_leader_records(lpn, hi, [s for s, _ in cases], orders)
+    assert batch.ok.sum() > 20 and (~batch.ok).sum() > 20
+    for k, (sender, (m_lpn, m_hi)) in enumerate(cases):
+        try:
+            want = codec.decode_leader_measurement(m_lpn, m_hi)
+        except WireError:
+            assert not batch.ok[k]
+            continue
+        if not batch.ok[k]:
+            assert want.orders != orders
+            continue
+        assert (want.agent_id, want.t_us, want.orders) == (sender, batch.t_us[k], orders)
+        assert np.array_equal(batch.values[k], want.values)
+        assert np.array_equal(np.signbit(batch.values[k]), np.signbit(want.values))
+
+
+def test_tick_ack_records_accept_what_the_message_decoder_accepts():
+    cases = [(1, 0, 0), (255, 2**32 - 1, 2**63 - 1), (0, 3, 30), (4, 5, 2**64 - 1), (9, 7, 70)]
+    msgs = [_as_received(mav.MAVLink_mqs_tick_ack_message(t, s), i) for i, s, t in cases]
+    rec = np.frombuffer(
+        b"".join(payload_of(m) for m in msgs),
+        codec.record_dtype(mav.MAVLink_mqs_tick_ack_message),
+    )
+    ok, step = codec.decode_tick_ack_records(rec, [i for i, _, _ in cases])
+    for k, msg in enumerate(msgs):
+        try:
+            want = codec.decode_tick_ack(msg)
+        except WireError:
+            assert not ok[k]
+            continue
+        assert ok[k] and step[k] == want.step
+
+
+def test_tick_records_equal_the_tick_payloads():
+    from mavwire.domain import Tick
+
+    for step, dt_us, ids in ((0, 10_000, [1, 2, 3]), (2**32 - 1, 7, [255, 0, 9])):
+        rec = codec.tick_records(step, dt_us, ids)
+        want = [codec.encode_tick_payload(Tick(step, step * dt_us, dt_us, i)) for i in ids]
+        assert [r.tobytes() for r in rec] == [w.payload for w in want]
+    for step, dt_us, ids in ((2**32, 1, [1]), (1, 0, [1]), (1, 1, [256]), (1, 1, [-1])):
+        with pytest.raises(WireError):
+            codec.tick_records(step, dt_us, ids)
