@@ -37,15 +37,27 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
+from gcs.sitl.step_traffic import (
+    ACK,
+    KIND,
+    LPN,
+    OTHER,
+    RELATIVE,
+    STATUSTEXT,
+    StepDatagrams,
+    StepInbox,
+    batch_inbounds,
+    is_plain,
+    row_message,
+)
 from mavwire import codec
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick, TickAck
+from mavwire import frame_kernels as fk
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
-from mavwire.errors import WireError
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID
-from mavwire.inbox import decode_inbound
-from mavwire.link import HotFrame, Link, PeerStats, message_of
+from mavwire.link import Link, PeerStats, RawBatch
 from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import diverged_step
@@ -64,9 +76,7 @@ RETRANSMIT_CLEAN_S = 1.0
 DIVERGED_GRACE_S = 0.5
 
 
-# frames the lockstep gather takes raw (Link.receive(hot)): relative measurements, acks
-_RELATIVE = mav.MAVLINK_MSG_ID_MQS_RELATIVE_STATE
-_HOT = frozenset({_RELATIVE, mav.MAVLINK_MSG_ID_MQS_TICK_ACK})
+_ACK_CLASS = mav.MAVLink_mqs_tick_ack_message
 
 
 def _layout(values: np.ndarray) -> np.ndarray:
@@ -179,12 +189,19 @@ class FusionCenterProcess:
         self.retransmit_s = RETRANSMIT_CLEAN_S
         if self.fault_plan.active:
             self.retransmit_s = RETRANSMIT_FAULTY_S + 2 * self.fault_plan.max_delay_s()
-        self._last_tick: dict[int, list] = {}  # agent id -> the last tick datagram's messages
+        # agent id -> the last tick datagram: its messages, or its `StepDatagrams` row
+        self._last_tick: dict[int, list | np.ndarray] = {}
         self.truth_link = Link(UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key)
         self.connect_timeout_s = connect_timeout_s
         self.step_timeout_s = step_timeout_s
         self.fusion = FusionCenter(scenario, trajectory, self.n_steps)
         self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
+        self._inbox = StepInbox(self.edge_row, scenario.measured_orders)
+        self._datagrams = StepDatagrams()
+        # the agent id each C0 row belongs to (a step's incomplete vehicles at once)
+        self._row_agent = np.zeros(self.fusion.n_rows, dtype=np.int64)
+        for a, rows in enumerate(self.fusion.rows):
+            self._row_agent[rows] = a + 1
         self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
         self.truth = np.full((self.n_steps, self.n, 4, 3), np.nan)
         self.steps_run = self.n_steps  # lockstep: fewer when a vehicle diverged
@@ -242,10 +259,9 @@ class FusionCenterProcess:
         present, truth, rotor_t_us, w2 = self.board.rows(k)
         if k < self.n_steps:
             self.truth[k, present] = truth[present]
-        has_w2 = present & (rotor_t_us >= 0)
         steps = rotor_t_us // self.dt_us
-        for i in np.flatnonzero(has_w2 & (steps < self.n_steps)):
-            self.w2[steps[i], i] = w2[i]
+        i = np.flatnonzero(present & (rotor_t_us >= 0) & (steps < self.n_steps))
+        self.w2[steps[i], i] = w2[i]
 
     # --- the lockstep loop -----------------------------------------------------------------
 
@@ -293,13 +309,14 @@ class FusionCenterProcess:
             if ls is not None:
                 ls.frames += 1
                 ls.heard(now)
-                if (
-                    type(inbound) is not HotFrame
-                    and inbound.msg.get_type() == "STATUSTEXT"
-                    and ls.diverged_at_step is None
-                ):
-                    ls.diverged_at_step = diverged_step(inbound.msg)
-                    self.any_diverged = self.any_diverged or ls.diverged_at_step is not None
+                if inbound.msg.get_type() == "STATUSTEXT":
+                    self._note_status(ls, inbound.msg)
+
+    def _note_status(self, ls: LinkState, msg) -> None:
+        """A STATUSTEXT from a vehicle: its first divergence report is noted."""
+        if ls.diverged_at_step is None:
+            ls.diverged_at_step = diverged_step(msg)
+            self.any_diverged = self.any_diverged or ls.diverged_at_step is not None
 
     @property
     def diverged(self) -> dict[int, int]:
@@ -315,19 +332,36 @@ class FusionCenterProcess:
         msgs = self._last_tick[agent_id] = [*extra, tick]
         self.link.send_to(agent_id, msgs)
 
+    def _send_rows(self, agent_id: int, payloads: np.ndarray) -> None:
+        """Vehicle ``agent_id``'s datagram of the step (its row of `StepDatagrams`), framed
+        in one call; kept for a retransmission (framed anew: new sequence numbers and
+        signing timestamps, as a repeated tick always had)."""
+        addr = self.link.address_of(agent_id)
+        if addr is None:
+            self.link.send_to(agent_id, [])  # no frame from it yet: the link says so
+        rows = self._datagrams
+        self._last_tick[agent_id] = payloads
+        self.link.send_payloads(rows.msgids, payloads, rows.offsets, addr)
+
     def _retransmit(self, agent_ids) -> None:
         """The last tick datagram again, to vehicles that have not acknowledged it."""
         for i in agent_ids:
             self.links[i].retransmits += 1
-            self.link.send_to(i, self._last_tick[i])
+            last = self._last_tick[i]
+            if type(last) is list:
+                self.link.send_to(i, last)
+            else:
+                self._send_rows(i, last)
 
     def _gather(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Measurements of step k until every live vehicle acked it (or the step times out)."""
-        y, mask = self.fusion.empty_measurements()
-        t_us = k * self.dt_us
+        """Measurements of step k until every live vehicle acked it (or the step times out).
+
+        Each batch of datagrams is counted and its acknowledgements read as it comes; the
+        step's measurements are decoded and placed at its end, in arrival order, as arrays
+        (`gcs.sitl.step_traffic`)."""
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
-        pending: list = []  # the step's measurements in arrival order, placed at its end
+        self._inbox.clear()
         now = time.monotonic()
         deadline = now + self.step_timeout_s
         resend_at = now + self.retransmit_s
@@ -345,15 +379,7 @@ class FusionCenterProcess:
                 resend_at = now + self.retransmit_s
             if not self.link.wait(min(left, resend_at - now)):
                 continue
-            frames = self.link.receive(_HOT)
-            self.note_heard(frames)
-            for ls, obj in self._decoded(frames):
-                if isinstance(obj, TickAck):
-                    if obj.step == k:
-                        ls.steps_acked += obj.agent_id in waiting  # a repeated ack counts once
-                        waiting.discard(obj.agent_id)
-                elif isinstance(obj, LeaderMeasurement | RelativeMeasurement | HotFrame):
-                    pending.append((ls, obj))
+            self._take(self.link.receive_batch(), k, waiting)
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -361,93 +387,75 @@ class FusionCenterProcess:
                 deadline = min(deadline, time.monotonic() + DIVERGED_GRACE_S)
                 if time.monotonic() >= deadline:
                     break
-        self._place_all(y, mask, pending, t_us)
-        for i in live:
-            if not mask[self.fusion.rows[i - 1]].all():
+        return self._close_step(k, live)
+
+    def _close_step(self, k: int, live: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Step k's gathered measurements placed into a fresh (y, mask), counted per vehicle;
+        a vehicle of ``live`` with a row missing ran the step incomplete."""
+        y, mask = self.fusion.empty_measurements()
+        inbox = self._inbox
+        inbox.decode()
+        self._count(inbox.place(y, mask, k * self.dt_us, 256), inbox.wrong_orders)
+        incomplete = np.zeros(257, dtype=bool)
+        incomplete[self._row_agent[~mask]] = True
+        live_set = set(live)
+        for i in np.flatnonzero(incomplete).tolist():
+            if i in live_set:
                 self.links[i].steps_incomplete += 1
         return y, mask
 
-    def _decoded(self, frames) -> list[tuple[LinkState, object]]:
-        """(link of a known vehicle, what its frame decodes to), in arrival order: relative
-        measurements that came as hot frames stay raw (`_place_all` decodes them at once), a
-        hot acknowledgement is decoded from its payload, the rest by `decode_inbound`."""
-        exact = [f for f in frames if type(f) is not HotFrame]
-        objs = {id(f): obj for f, obj in decode_inbound(exact).items} if exact else {}
-        out: list[tuple[LinkState, object]] = []
-        for f in frames:
-            ls = self.links.get(f.sysid)
-            if ls is None:
-                continue
-            if type(f) is not HotFrame:
-                obj = objs.get(id(f))
-                if obj is not None:
-                    out.append((ls, obj))
-            elif f.msgid == _RELATIVE:
-                out.append((ls, f))
-            else:
-                try:
-                    out.append((ls, codec.decode_tick_ack_payload(f.sysid, f.payload)))
-                except WireError:
-                    continue  # refused, as decode_inbound would
-        return out
-
-    def _place_all(self, y, mask, pending: list, t_us: int) -> None:
-        """The step's measurements into its rows, in arrival order. The relative ones that came
-        as hot frames are decoded and checked as arrays at once (`codec.decode_relative_batch`);
-        one the batch check does not pass takes the exact decoder, which accepts or refuses it."""
-        hot = [obj for _, obj in pending if type(obj) is HotFrame]
-        if hot:
-            batch = codec.decode_relative_batch(
-                [f.payload for f in hot], [f.sysid for f in hot], self.sc.measured_orders
-            )
-            ok, nbr, times, values = (
-                batch.ok.tolist(),
-                batch.neighbour_id.tolist(),
-                batch.t_us.tolist(),
-                batch.values,
-            )
-        r = -1
-        for ls, obj in pending:
-            if type(obj) is not HotFrame:
-                self._put(y, mask, ls, obj, t_us)
-                continue
-            r += 1
-            if ok[r]:
-                row = self.edge_row.get((obj.sysid - 1, nbr[r] - 1))
-                if row is not None:
-                    rows = slice(row, row + 1)
-                    self._place(y, mask, ls, rows, _layout(values[r]), times[r], t_us)
-                continue
-            try:
-                m = codec.decode_relative_measurement(message_of(obj))
-            except WireError:
-                continue  # refused, as decode_inbound would
-            self._put(y, mask, ls, m, t_us)
-
-    def _put(self, y, mask, ls: LinkState, obj, t_us: int) -> None:
-        """One measurement into step t_us's rows (see `_place`); measured orders other than the
-        scenario's are counted, not applied."""
-        if obj.orders != self.sc.measured_orders:
-            ls.wrong_orders += 1
+    def _take(self, batch: RawBatch, k: int, waiting: set[int]) -> None:
+        """One batch of step k's datagrams: frames counted per vehicle, acknowledgements of
+        step k taken off ``waiting``, measurement frames kept for the step's end. A batch the
+        fast path cannot take as `decode_inbound` would goes through it whole."""
+        table = batch.table
+        sysid = table[:, fk.SYSID]
+        kinds = KIND[table[:, fk.MSGID]]
+        kinds[(sysid < 1) | (sysid > self.n)] = OTHER  # no vehicle of this run: dropped
+        if not is_plain(batch, kinds):
+            frames = batch_inbounds(batch)
+            self.note_heard(frames)
+            for ack in self._inbox.exact(frames, self.links):
+                self._ack(ack.agent_id, ack.step, k, waiting)
             return
-        placed = self.measurement_rows(obj)
-        if placed is None:
+        if not len(table):
             return
-        rows, values = placed
-        self._place(y, mask, ls, rows, values, obj.t_us, t_us)
+        now = time.monotonic()
+        counts = np.bincount(sysid, minlength=256)[: self.n + 1]
+        counts[0] = 0
+        for i in np.flatnonzero(counts).tolist():
+            ls = self.links[i]
+            ls.frames += int(counts[i])
+            ls.heard(now)
+        found = np.bincount(kinds, minlength=STATUSTEXT + 1)
+        if found[STATUSTEXT]:
+            for r in np.flatnonzero(kinds == STATUSTEXT).tolist():
+                self._note_status(self.links[int(sysid[r])], row_message(batch, r))
+        if found[ACK]:
+            acks = np.flatnonzero(kinds == ACK)
+            rec = fk.records(table[acks], batch.payloads, _ACK_CLASS)[1]
+            ok, step = codec.decode_tick_ack_records(rec, sysid[acks])
+            for i, s in zip(sysid[acks][ok].tolist(), step[ok].tolist(), strict=True):
+                self._ack(i, s, k, waiting)
+        if found[RELATIVE] or found[LPN]:
+            self._inbox.stash(batch, kinds)
 
-    def _place(self, y, mask, ls: LinkState, rows, values, obj_t_us: int, t_us: int) -> None:
-        """Values laid out for their rows into step t_us's: a frame of another step is late
-        (counted, not applied: the filter has moved on), a row already in is a duplicate
-        (applied once)."""
-        if obj_t_us != t_us:
-            ls.late += 1
-        elif mask[rows].all():
-            ls.duplicate += 1
-        else:
-            ls.on_time += 1
-            y[:, :, rows] = values
-            mask[rows] = True
+    def _ack(self, agent_id: int, step: int, k: int, waiting: set[int]) -> None:
+        """Vehicle ``agent_id`` acknowledged ``step``: one of step k counts once."""
+        if step == k:
+            self.links[agent_id].steps_acked += agent_id in waiting
+            waiting.discard(agent_id)
+
+    def _count(self, placed: tuple, wrong_orders: dict[int, int]) -> None:
+        """A step's placement counts (per agent id arrays) into each vehicle's LinkState."""
+        on_time, late, duplicate = (a[: self.n + 1] for a in placed)
+        for i in np.flatnonzero(on_time | late | duplicate).tolist():
+            ls = self.links[i]
+            ls.on_time += int(on_time[i])
+            ls.late += int(late[i])
+            ls.duplicate += int(duplicate[i])
+        for i, c in wrong_orders.items():
+            self.links[i].wrong_orders += c
 
     def measurement_rows(self, obj) -> tuple[np.ndarray | slice, np.ndarray] | None:
         """The C0 rows a measurement fills and its values laid out for them, (3 axes, orders,
@@ -472,6 +480,13 @@ class FusionCenterProcess:
         (the step just filtered), so that a vehicle whose clock lags can catch up."""
         t_us = k * self.dt_us
         ids = self._receivers(tick)
+        if tick:  # every vehicle's datagram as one record array, framed per vehicle
+            rows = self._datagrams.records(k, self.dt_us, ids, out, k + 1)
+            if rows is not None:
+                flat = rows.view(np.uint8).reshape(len(ids), -1)
+                for i, payloads in zip(ids, flat, strict=True):
+                    self._send_rows(i, payloads)
+                return
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
         bundles = codec.encode_swarm_step_payloads(
