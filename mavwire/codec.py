@@ -20,11 +20,10 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavwire import frames
+from mavwire import batch_rules, frames
 from mavwire.domain import (
     MAX_ORDER_MEASURED,
     MAX_ORDER_SETPOINT,
-    MAX_T_US,
     ArmCommand,
     Attitude,
     CommandAck,
@@ -879,6 +878,7 @@ def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> Globa
 _NED = (1, 0, 2)  # ENU axis order of NED axes n, e, d (d is then negated)
 _FLIP = np.array([1.0, 1.0, -1.0])
 _LIMITS = np.array(ABSURD_LIMIT)[:, None]
+ORDER_LIMITS = np.array(ABSURD_LIMIT[:4], dtype=np.float64)  # per measured order 0..3
 
 
 # a swarm step's setpoints: yaw and yaw rate not commanded, jerk and snap in the companion
@@ -1031,17 +1031,14 @@ def decode_relative_records(
     refuses them with its own message."""
     orders = tuple(orders)
     mask = _orders_to_mask(orders)
-    ned = np.stack([rec[name] for name in _RELATIVE_ORDERS], axis=1)[:, list(orders)]
-    ned = ned.astype(np.float64)  # (K, len(orders), 3), float32 exactly
-    lim = _LIMITS[list(orders)][None]
-    sender = np.asarray(sender_ids, dtype=np.int64)
-    nbr = rec["neighbour_sysid"].astype(np.int64)
-    ok = (np.abs(ned) <= lim).all(axis=(1, 2))  # False for NaN too
-    ok &= (rec["valid_orders"] == mask) & (nbr >= 1) & (nbr != sender) & (sender >= 1)
-    ok &= (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
+    raw = np.ascontiguousarray(rec).view(np.uint8).reshape(-1)
+    sender = np.asarray(sender_ids, dtype=np.int64).reshape(-1)
+    ok, nbr, t_us, values = batch_rules.relative_rows(
+        raw, sender, mask, ORDER_LIMITS, np.array(orders, dtype=np.int64)
+    )
     if not _orders_round_trip(mask, orders):
         ok[:] = False  # orders the exact way would not give back as they are: it decides
-    return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)
+    return RelativeBatch(ok, nbr, t_us, values)
 
 
 def _orders_round_trip(mask: int, orders: tuple[int, ...]) -> bool:
@@ -1050,12 +1047,6 @@ def _orders_round_trip(mask: int, orders: tuple[int, ...]) -> bool:
         return _mask_to_orders(mask, (0, 1, 2, 3), "valid_orders") == orders
     except DecodeError:
         return False
-
-
-_LPN = mav.MAVLink_local_position_ned_message
-_LEADER_HI = mav.MAVLink_mqs_leader_higher_order_message
-_LPN_DTYPE = record_dtype(_LPN)
-_LEADER_HI_DTYPE = record_dtype(_LEADER_HI)
 
 
 @dataclass(frozen=True)
@@ -1078,32 +1069,17 @@ def decode_leader_records(
     takes. Rows not ``ok`` promise nothing: the exact decoder accepts or refuses them."""
     orders = tuple(orders)
     mask = _orders_to_mask(orders)
-    full = np.empty((len(lpn), 4, 3), dtype=np.float64)
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
-        for c, name in enumerate(names):
-            full[:, o, c] = lpn[name]
-    full[:, 2] = higher["acc_ned"]
-    full[:, 3] = higher["jerk_ned"]
-    ned = full[:, list(orders)]
-    sender = np.asarray(sender_ids, dtype=np.int64)
-    t_us = higher["time_usec"]
-    ok = (np.abs(ned) <= _LIMITS[list(orders)][None]).all(axis=(1, 2))  # False for NaN too
-    ok &= (higher["valid_orders"] == mask) & (sender >= 1) & (sender <= 255)
-    ok &= (t_us <= MAX_T_US) & (lpn["time_boot_ms"] == t_us // 1000)
+    ok, t_us, values = batch_rules.leader_rows(
+        np.ascontiguousarray(lpn).view(np.uint8).reshape(-1),
+        np.ascontiguousarray(higher).view(np.uint8).reshape(-1),
+        np.asarray(sender_ids, dtype=np.int64).reshape(-1),
+        mask,
+        ORDER_LIMITS,
+        np.array(orders, dtype=np.int64),
+    )
     if not _orders_round_trip(mask, orders):
         ok[:] = False
-    return LeaderBatch(ok, t_us, ned[:, :, _NED] * _FLIP)
-
-
-def decode_tick_ack_records(
-    rec: np.ndarray, sender_ids: ArrayLike
-) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
-    """MQS_TICK_ACK records of frames from ``sender_ids``: (ok, step); where ``ok`` the
-    frame is one :func:`decode_tick_ack` accepts (it refuses the others), and the step is
-    its TickAck's."""
-    sender = np.asarray(sender_ids, dtype=np.int64)
-    ok = (sender >= 1) & (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
-    return ok, rec["step"].astype(np.int64)
+    return LeaderBatch(ok, t_us, values)
 
 
 # --- a fusion-center step's frames as payloads, without message objects -----------------

@@ -340,7 +340,6 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
             _leader_records,
             ["LOCAL_POSITION_NED", "MQS_LEADER_HIGHER_ORDER"],
         ),
-        "decode_tick_ack_records": (_tick_ack_records, ["MQS_TICK_ACK"]),
     }
 
 
@@ -392,19 +391,6 @@ def _leader_records(lpn: mav.MAVLink_message, hi: mav.MAVLink_message) -> object
     if b.ok[0]:
         assert b.t_us[0] == want.t_us and want.orders == (0, 1)
         assert np.array_equal(b.values[0], want.values)
-    return want
-
-
-def _tick_ack_records(msg: mav.MAVLink_message) -> object:
-    """The ack records decoder accepts what the message decoder accepts, with its step."""
-    w = _on_the_wire(msg)
-    ok, step = codec.decode_tick_ack_records(_records([w]), [w.get_srcSystem()])
-    try:
-        want = codec.decode_tick_ack(w)
-    except WireError:
-        assert not ok[0]
-        raise
-    assert ok[0] and step[0] == want.step
     return want
 
 

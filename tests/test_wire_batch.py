@@ -6,7 +6,7 @@ import pytest
 
 from mavwire import codec
 from mavwire.errors import WireError
-from mavwire.framing import pack_frame, payload_of
+from mavwire.framing import pack_frame, pack_payload, payload_of
 from mavwire.generated import mqs as mav
 from mavwire.signing import SigningKey
 
@@ -245,21 +245,33 @@ def test_leader_batch_accepts_only_what_the_exact_decoder_accepts_with_its_value
         assert np.array_equal(np.signbit(batch.values[k]), np.signbit(want.values))
 
 
-def test_tick_ack_records_accept_what_the_message_decoder_accepts():
-    cases = [(1, 0, 0), (255, 2**32 - 1, 2**63 - 1), (0, 3, 30), (4, 5, 2**64 - 1), (9, 7, 70)]
-    msgs = [_as_received(mav.MAVLink_mqs_tick_ack_message(t, s), i) for i, s, t in cases]
-    rec = np.frombuffer(
-        b"".join(payload_of(m) for m in msgs),
-        codec.record_dtype(mav.MAVLink_mqs_tick_ack_message),
-    )
-    ok, step = codec.decode_tick_ack_records(rec, [i for i, _, _ in cases])
-    for k, msg in enumerate(msgs):
+def test_a_batch_acks_only_what_the_message_decoder_accepts_for_the_step():
+    """`step_kernels.take_batch` takes a vehicle's MQS_TICK_ACK of step k as acknowledged
+    exactly when `codec.decode_tick_ack` accepts the frame and names step k."""
+    from gcs.sitl.step_kernels import take_batch
+    from mavwire.link import Link
+
+    cases = [(1, 7, 0), (2, 7, 2**63 - 1), (3, 7, 2**63), (4, 7, 2**64 - 1), (5, 6, 70)]
+    cases += [(6, 7, 70), (7, 2**32 - 1, 5), (0, 7, 70), (9, 7, 70)]
+    rx = Link(None, 250, 190, KEY)
+    datagrams = []
+    for i, step, t_us in cases:
+        tx = Link(None, 1, 1, KEY)
+        msg = mav.MAVLink_mqs_tick_ack_message(t_us, step)
+        sign = tx._mav.signing  # sysid 0 (no agent id) is one a Link would not send as
+        data = pack_payload(msg.id, msg.crc_extra, payload_of(msg), 0, i, 1, sign)
+        datagrams.append((data, ("127.0.0.1", 41_000 + i)))
+    batch = rx.parse_batch(datagrams)
+    acked = take_batch(batch.table, batch.payloads, 8, 7)[3].tolist()
+    want = []
+    for f in [f for d, a in datagrams for f in Link(None, 250, 190, KEY).parse_datagram(d, a)]:
         try:
-            want = codec.decode_tick_ack(msg)
+            ack = codec.decode_tick_ack(f.msg)
         except WireError:
-            assert not ok[k]
             continue
-        assert ok[k] and step[k] == want.step
+        if ack.step == 7 and ack.agent_id <= 8:
+            want.append(ack.agent_id)
+    assert acked == sorted(want) == [1, 2, 6]
 
 
 def test_tick_records_equal_the_tick_payloads():

@@ -37,25 +37,13 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from gcs.sitl.step_traffic import (
-    ACK,
-    KIND,
-    LPN,
-    OTHER,
-    RELATIVE,
-    STATUSTEXT,
-    StepDatagrams,
-    StepInbox,
-    batch_inbounds,
-    is_plain,
-    row_message,
-)
+from gcs.sitl.step_kernels import LPN, RELATIVE, STATUSTEXT, take_batch
+from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
-from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_COMPID, GCS_SYSID
 from mavwire.link import Link, PeerStats, RawBatch
 from mavwire.profiling import profiled
@@ -74,9 +62,6 @@ RETRANSMIT_CLEAN_S = 1.0
 # Lockstep: after a vehicle reported its divergence, how long (wall s) the others may take to
 # report theirs of the same step (the lowest agent id is the run's `diverged` violation)
 DIVERGED_GRACE_S = 0.5
-
-
-_ACK_CLASS = mav.MAVLink_mqs_tick_ack_message
 
 
 def _layout(values: np.ndarray) -> np.ndarray:
@@ -409,34 +394,23 @@ class FusionCenterProcess:
         step k taken off ``waiting``, measurement frames kept for the step's end. A batch the
         fast path cannot take as `decode_inbound` would goes through it whole."""
         table = batch.table
-        sysid = table[:, fk.SYSID]
-        kinds = KIND[table[:, fk.MSGID]]
-        kinds[(sysid < 1) | (sysid > self.n)] = OTHER  # no vehicle of this run: dropped
-        if not is_plain(batch, kinds):
-            frames = batch_inbounds(batch)
-            self.note_heard(frames)
-            for ack in self._inbox.exact(frames, self.links):
+        kinds, heard, frames, acked, plain, found = take_batch(table, batch.payloads, self.n, k)
+        if batch.slow or not plain:
+            inbound = batch_inbounds(batch)
+            self.note_heard(inbound)
+            for ack in self._inbox.exact(inbound, self.links):
                 self._ack(ack.agent_id, ack.step, k, waiting)
             return
-        if not len(table):
-            return
         now = time.monotonic()
-        counts = np.bincount(sysid, minlength=256)[: self.n + 1]
-        counts[0] = 0
-        for i in np.flatnonzero(counts).tolist():
+        for i, c in zip(heard.tolist(), frames[heard].tolist(), strict=True):
             ls = self.links[i]
-            ls.frames += int(counts[i])
+            ls.frames += c
             ls.heard(now)
-        found = np.bincount(kinds, minlength=STATUSTEXT + 1)
         if found[STATUSTEXT]:
             for r in np.flatnonzero(kinds == STATUSTEXT).tolist():
-                self._note_status(self.links[int(sysid[r])], row_message(batch, r))
-        if found[ACK]:
-            acks = np.flatnonzero(kinds == ACK)
-            rec = fk.records(table[acks], batch.payloads, _ACK_CLASS)[1]
-            ok, step = codec.decode_tick_ack_records(rec, sysid[acks])
-            for i, s in zip(sysid[acks][ok].tolist(), step[ok].tolist(), strict=True):
-                self._ack(i, s, k, waiting)
+                self._note_status(self.links[int(table[r, fk.SYSID])], row_message(batch, r))
+        for i in acked.tolist():
+            self._ack(i, k, k, waiting)
         if found[RELATIVE] or found[LPN]:
             self._inbox.stash(batch, kinds)
 

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gcs.sitl.step_kernels import LPN, RELATIVE, place
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
@@ -33,17 +34,8 @@ from mavwire.inbox import decode_inbound
 from mavwire.link import Inbound, RawBatch
 
 _REL = mav.MAVLink_mqs_relative_state_message
-_ACK = mav.MAVLink_mqs_tick_ack_message
 _LPN = mav.MAVLink_local_position_ned_message
 _LEADER_HI = mav.MAVLink_mqs_leader_higher_order_message
-_STATUSTEXT = mav.MAVLink_statustext_message
-
-# what a frame is to the gather, by message id: the others are only counted as heard
-OTHER, RELATIVE, ACK, LPN, LEADER_HI, STATUSTEXT = range(6)
-KIND = np.zeros(int(fk.FULL_SIZE.size), dtype=np.int64)
-for _cls, _kind in ((_REL, RELATIVE), (_ACK, ACK), (_LPN, LPN), (_LEADER_HI, LEADER_HI)):
-    KIND[_cls.id] = _kind
-KIND[_STATUSTEXT.id] = STATUSTEXT
 
 
 def row_message(batch: RawBatch, r: int) -> mav.MAVLink_message:
@@ -181,7 +173,7 @@ class StepInbox:
             for r in rel[~got.ok].tolist():
                 self._exact_relative(keys[r], self._message(r))
         lpn = np.flatnonzero(kinds == LPN)
-        if lpn.size:  # plain batches: each followed by its companion (`is_plain`)
+        if lpn.size:  # plain batches: each followed by its companion (`take_batch`)
             hi = lpn + 1
             got = codec.decode_leader_records(
                 fk.records(table[lpn], payloads, _LPN)[1],
@@ -213,48 +205,16 @@ class StepInbox:
         self.add_object(key, obj)
 
     def place(self, y: np.ndarray, mask: np.ndarray, t_us: int, n_ids: int) -> tuple:
-        """Every measurement of the step into y / mask, in arrival order: one of another step
-        is late (counted, not applied), one whose row is already in is a duplicate (applied
-        once). (on_time, late, duplicate) counts per agent id (arrays of ``n_ids``)."""
-        zeros = np.zeros(n_ids, dtype=np.int64)
+        """Every measurement of the step into y / mask, in arrival order (`step_kernels.place`:
+        late, duplicate, on time); (on_time, late, duplicate) counts per agent id."""
         if not self.key:
+            zeros = np.zeros(n_ids, dtype=np.int64)
             return zeros, zeros, zeros
-        key = np.concatenate(self.key)
-        order = np.argsort(key, kind="stable")
-        agent = np.concatenate(self.agent)[order]
-        row = np.concatenate(self.row)[order]
-        t = np.concatenate(self.t_us)[order]
-        on = t == t_us
-        late = np.bincount(agent[~on], minlength=n_ids)
-        on_rows = row[on]
-        _, first = np.unique(on_rows, return_index=True)
-        first_of_on = np.flatnonzero(on)[first]
-        on_time = np.bincount(agent[first_of_on], minlength=n_ids)
-        duplicate = np.bincount(agent[on], minlength=n_ids) - on_time
-        values = np.concatenate(self.values)[order][first_of_on]
-        y[:, :, row[first_of_on]] = values.transpose(2, 1, 0)
-        mask[row[first_of_on]] = True
-        return on_time, late, duplicate
-
-
-def is_plain(batch: RawBatch, kinds: np.ndarray) -> bool:
-    """Whether the fast path decodes ``batch`` as `decode_inbound` would: every frame from a
-    clean datagram, and each LOCAL_POSITION_NED right before its MQS_LEADER_HIGHER_ORDER
-    (same sender, same address): then the exact pairing gives exactly these pairs."""
-    if batch.slow:
-        return False
-    lpn = np.flatnonzero(kinds == LPN)
-    hi = np.flatnonzero(kinds == LEADER_HI)
-    if lpn.size != hi.size:
-        return False
-    if not lpn.size:
-        return True
-    if not (hi == lpn + 1).all():
-        return False
-    t = batch.table
-    return bool(
-        (t[lpn, fk.SYSID] == t[hi, fk.SYSID]).all() and (t[lpn, fk.ADDR] == t[hi, fk.ADDR]).all()
-    )
+        cat = np.concatenate
+        return place(
+            cat(self.key), cat(self.agent), cat(self.row), cat(self.t_us), cat(self.values),
+            t_us, y, mask, n_ids,
+        )  # fmt: skip
 
 
 class StepDatagrams:

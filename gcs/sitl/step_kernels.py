@@ -1,0 +1,111 @@
+"""Compiled passes of the lockstep fusion center's step traffic (`gcs.sitl.step_traffic`).
+
+A batch of datagrams and a step's placement each cost one compiled call instead of dozens of
+small numpy calls (each ~1 µs of overhead, and a step has ~6 batches at N = 8, ~25 at N = 32).
+What they compute is stated in `take_batch` and `place`; the message layouts they read come
+from the generated classes (`frame_kernels.record_dtype`), passed in as byte offsets.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mavwire import frame_kernels as fk
+from mavwire.generated import mqs as mav
+
+# what a frame is to the gather, by message id: the others are only counted as heard
+OTHER, RELATIVE, ACK, LPN, LEADER_HI, STATUSTEXT = range(6)
+KIND = np.zeros(int(fk.FULL_SIZE.size), dtype=np.int64)
+KIND[mav.MAVLink_mqs_relative_state_message.id] = RELATIVE
+KIND[mav.MAVLink_mqs_tick_ack_message.id] = ACK
+KIND[mav.MAVLink_local_position_ned_message.id] = LPN
+KIND[mav.MAVLink_mqs_leader_higher_order_message.id] = LEADER_HI
+KIND[mav.MAVLink_statustext_message.id] = STATUSTEXT
+
+_ACK_FIELDS = fk.record_dtype(mav.MAVLink_mqs_tick_ack_message).fields
+ACK_TIME_AT = _ACK_FIELDS["time_usec"][1]  # uint64
+ACK_STEP_AT = _ACK_FIELDS["step"][1]  # uint32
+
+
+@njit(cache=True)
+def _take_batch(
+    table, payloads, kind_of, n_agents, k, time_at, step_at
+):  # pragma: no cover - compiled
+    rows = table.shape[0]
+    kinds = np.zeros(rows, dtype=np.int64)
+    heard = np.zeros(n_agents + 1, dtype=np.int64)
+    acked = np.zeros(n_agents + 1, dtype=np.bool_)
+    found = np.zeros(STATUSTEXT + 1, dtype=np.int64)
+    for r in range(rows):
+        sysid = table[r, fk.SYSID]
+        if 1 <= sysid <= n_agents:  # a vehicle of this run; any other frame is dropped
+            heard[sysid] += 1
+            kinds[r] = kind_of[table[r, fk.MSGID]]
+        found[kinds[r]] += 1
+    plain = True
+    paired = np.zeros(rows, dtype=np.bool_)
+    for r in range(rows):
+        kind = kinds[r]
+        if kind == LPN:
+            ok = r + 1 < rows and kinds[r + 1] == LEADER_HI
+            ok = ok and table[r + 1, fk.SYSID] == table[r, fk.SYSID]
+            if ok and table[r + 1, fk.ADDR] == table[r, fk.ADDR]:
+                paired[r + 1] = True
+            else:
+                plain = False
+        elif kind == LEADER_HI and not paired[r]:
+            plain = False
+        elif kind == ACK:
+            at = table[r, fk.PAYLOAD_AT]
+            step = np.int64(0)
+            for b in range(4):
+                step |= np.int64(payloads[at + step_at + b]) << (8 * b)
+            # decode_tick_ack's rules: a sender agent id (here 1..n) and a time_usec a
+            # TickAck takes (at most 2**63 - 1: the top bit of the uint64 clear)
+            if step == k and payloads[at + time_at + 7] < 0x80:
+                acked[table[r, fk.SYSID]] = True
+    return kinds, np.flatnonzero(heard), heard, np.flatnonzero(acked), plain, found
+
+
+def take_batch(
+    table: np.ndarray, payloads: np.ndarray, n_agents: int, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray]:
+    """One `Link.receive_batch` table (arrival order) of a run of ``n_agents`` at step k:
+    (kinds, heard ids, frames per id, acked ids, plain, found).
+
+    kinds: each row's `KIND` (OTHER for a sender that is no vehicle of the run: dropped);
+    frames per id (n_agents + 1,): accepted frames per vehicle; acked ids: the vehicles with an
+    MQS_TICK_ACK of step k that `codec.decode_tick_ack` accepts; plain: each
+    LOCAL_POSITION_NED is followed by its MQS_LEADER_HIGHER_ORDER (same sender and address)
+    and each of those follows one, so `decode_inbound` would pair exactly these; found: the
+    number of rows of each kind."""
+    return _take_batch(table, payloads, KIND, n_agents, k, ACK_TIME_AT, ACK_STEP_AT)
+
+
+@njit(cache=True)
+def _place(key, agent, row, t, values, t_us, y, mask, n_ids):  # pragma: no cover - compiled
+    on_time = np.zeros(n_ids, dtype=np.int64)
+    late = np.zeros(n_ids, dtype=np.int64)
+    duplicate = np.zeros(n_ids, dtype=np.int64)
+    for j in np.argsort(key, kind="mergesort"):
+        a, r = agent[j], row[j]
+        if t[j] != t_us:
+            late[a] += 1
+        elif mask[r]:
+            duplicate[a] += 1
+        else:
+            on_time[a] += 1
+            for o in range(values.shape[1]):
+                for c in range(3):
+                    y[c, o, r] = values[j, o, c]
+            mask[r] = True
+    return on_time, late, duplicate
+
+
+def place(key, agent, row, t, values, t_us: int, y, mask, n_ids: int) -> tuple:
+    """Measurements (arrays; values (k, orders, 3) ENU) into y (3, orders, rows) / mask in
+    arrival order (``key``): one of another step than ``t_us`` is late (counted, not
+    applied), one whose row is already in is a duplicate (applied once), the rest on time.
+    (on_time, late, duplicate) per agent id, arrays of ``n_ids``."""
+    return _place(key, agent, row, t, values, np.uint64(t_us), y, mask, n_ids)
