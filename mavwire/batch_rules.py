@@ -144,3 +144,65 @@ def leader_rows(lpn_raw, hi_raw, sender, mask, limits, orders):  # pragma: no co
         load(hi_raw, r * HI_SIZE, HI_SIZE, hi)
         ok[r], t[r] = leader_row(lpn, hi, sender[r], mask, limits, orders, values[r])
     return ok, t, values
+
+
+# --- a fusion-center step's outbound payloads --------------------------------------------
+
+
+@njit(cache=True)
+def _put_f32(row, at, value, f, fb):  # pragma: no cover - compiled
+    f[0] = np.float32(value)  # pymavlink's struct "f": round to nearest even
+    for i in range(4):
+        row[at + i] = fb[i]
+
+
+@njit(cache=True)
+def _put_uint(row, at, value, n_bytes):  # pragma: no cover - compiled
+    for i in range(n_bytes):
+        row[at + i] = (value >> (8 * i)) & 0xFF
+
+
+@njit(cache=True)
+def _ned(row, at, v, lim, f, fb):  # pragma: no cover - compiled
+    """ENU 3-vector ``v`` into NED float32 at row[at]; whether within ``lim``."""
+    x, y, z = v[0], v[1], v[2]
+    _put_f32(row, at, y, f, fb)
+    _put_f32(row, at + 4, x, f, fb)
+    _put_f32(row, at + 8, -z, f, fb)
+    return abs(x) <= lim and abs(y) <= lim and abs(z) <= lim  # False for NaN too
+
+
+@njit(cache=True)
+def fill_swarm_step(
+    out, template, at, cov_at, t_us, ms, ids, ref, pos, vel, pos_var, vel_var, limits
+):  # pragma: no cover - compiled
+    """Every vehicle's row (out[k], uint8) of a step's datagram: ``template`` (the fields that
+    never change), then time, target, setpoint orders 0..4 and own position and velocity in
+    NED and the variances (permuted) as float32, at the byte offsets ``at`` (see
+    `codec.SwarmStepLayout`). False as soon as a value is one the codec's checks refuse or
+    float32 cannot hold (the caller takes the codec's checked way)."""
+    f = np.zeros(1, dtype=np.float32)
+    fb = f.view(np.uint8)
+    spt_ms, spt_x, spt_id, sho_t, sho_jerk, sho_id, od_t, od_x, od_v, od_pcov, od_vcov = at
+    for k in range(ids.size):
+        row = out[k]
+        row[:] = template
+        _put_uint(row, spt_ms, ms, 4)
+        _put_uint(row, sho_t, t_us, 8)
+        _put_uint(row, od_t, t_us, 8)
+        row[spt_id] = ids[k]
+        row[sho_id] = ids[k]
+        ok = True
+        for o in range(5):
+            dst = spt_x + 12 * o if o < 3 else sho_jerk + 12 * (o - 3)
+            ok &= _ned(row, dst, ref[k, o], limits[o], f, fb)
+        ok &= _ned(row, od_x, pos[k], limits[0], f, fb)
+        ok &= _ned(row, od_v, vel[k], limits[1], f, fb)
+        for var, base in ((pos_var[k], od_pcov), (vel_var[k], od_vcov)):
+            for c in range(3):
+                v = var[(1, 0, 2)[c]]  # a variance has no sign: NED is a permutation
+                _put_f32(row, base + cov_at[c], v, f, fb)
+                ok &= 0.0 <= v < np.inf and np.isfinite(f[0])  # False for NaN, beyond float32
+        if not ok:
+            return False
+    return True

@@ -1041,6 +1041,13 @@ def decode_relative_records(
     return RelativeBatch(ok, nbr, t_us, values)
 
 
+def batch_decodable(orders: Sequence[int]) -> bool:
+    """Whether the batch decoders can take frames measuring ``orders`` (the exact decoders
+    read their valid_orders back as these orders); else every row is theirs to decide."""
+    orders = tuple(orders)
+    return _orders_round_trip(_orders_to_mask(orders), orders)
+
+
 def _orders_round_trip(mask: int, orders: tuple[int, ...]) -> bool:
     """Whether the exact decoders read ``mask`` (of orders 0..3) back as ``orders``."""
     try:
@@ -1088,7 +1095,6 @@ _SPT = mav.MAVLink_set_position_target_local_ned_message
 _SHO = mav.MAVLink_mqs_setpoint_higher_order_message
 _ODOM = mav.MAVLink_odometry_message
 _TICK = mav.MAVLink_mqs_tick_message
-_SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
 _TICK_DTYPE = record_dtype(_TICK)
 
 
@@ -1124,21 +1130,27 @@ def encode_swarm_step_payloads(
 
 
 SWARM_STEP_CLASSES = (_SPT, _SHO, _ODOM)  # the order of a vehicle's frames in a step
-_SWARM_TEMPLATES: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
-def _swarm_templates(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The fields of :func:`swarm_step_records` that never change, set once per size."""
-    got = _SWARM_TEMPLATES.get(n)
-    if got is None:
-        spt = np.zeros(n, _SWARM_DTYPES[_SPT])
+class SwarmStepLayout:
+    """A vehicle's datagram of a swarm step as one record: SET_POSITION_TARGET_LOCAL_NED,
+    MQS_SETPOINT_HIGHER_ORDER, ODOMETRY (then ``extra`` classes, e.g. MQS_TICK, left zero),
+    each in its generated layout (:func:`record_dtype`), back to back: field ``m{j}`` is
+    message j. ``msgids``, ``offsets``: the frames of one row, for ``Link.pack_payloads``."""
+
+    def __init__(self, extra: Sequence[type] = ()) -> None:
+        self.classes = (*SWARM_STEP_CLASSES, *extra)
+        parts = [record_dtype(cls) for cls in self.classes]
+        self.dtype = np.dtype([(f"m{j}", dt) for j, dt in enumerate(parts)])
+        self.msgids = np.array([cls.id for cls in self.classes], dtype=np.int64)
+        self.offsets = np.cumsum([0] + [dt.itemsize for dt in parts]).astype(np.int64)
+        row = np.zeros(1, self.dtype)
+        spt, sho, odom = row["m0"], row["m1"], row["m2"]
         spt["type_mask"] = _SWARM_TYPE_MASK
         spt["target_component"] = 1
         spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
-        sho = np.zeros(n, _SWARM_DTYPES[_SHO])
         sho["target_component"] = 1
         sho["valid_orders"] = _SWARM_HIGHER_ORDERS
-        odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
         odom["q"] = [np.nan, 0.0, 0.0, 0.0]
         for name in ("rollspeed", "pitchspeed", "yawspeed"):
             odom[name] = np.nan
@@ -1147,8 +1159,63 @@ def _swarm_templates(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
         odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
         odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
-        got = _SWARM_TEMPLATES[n] = (spt, sho, odom)
-    return got
+        self.template = row.view(np.uint8).copy()  # the fields that never change
+
+        def at(j: int, name: str) -> int:
+            return int(self.offsets[j]) + parts[j].fields[name][1]
+
+        for j, names in ((0, ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz")),
+                         (2, ("x", "y", "z")), (2, ("vx", "vy", "vz"))):  # fmt: skip
+            if [at(j, n) for n in names] != list(range(at(j, names[0]), at(j, names[-1]) + 1, 4)):
+                raise WireError(f"{self.classes[j].msgname}: {names} no longer lie in a row")
+        self.at = np.array(
+            [at(0, "time_boot_ms"), at(0, "x"), at(0, "target_system"),
+             at(1, "time_usec"), at(1, "jerk_ned"), at(1, "target_system"),
+             at(2, "time_usec"), at(2, "x"), at(2, "vx"),
+             at(2, "pose_covariance"), at(2, "velocity_covariance")], dtype=np.int64,
+        )  # fmt: skip
+        self.cov_at = 4 * np.array(_COV_DIAG_XYZ, dtype=np.int64)  # x, y, z diagonal entries
+
+
+def swarm_step_rows(
+    layout: SwarmStepLayout,
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> np.ndarray | None:
+    """:func:`encode_swarm_step`'s frames of every vehicle as one row each of ``layout``
+    (row k's ``m0``, ``m1``, ``m2`` bytes: vehicle ``agent_ids[k]``'s full payloads, what the
+    messages' generated ``pack`` writes; ``extra`` messages zero), filled in one compiled pass
+    (`batch_rules.fill_swarm_step`). Same checks, same errors; None if a variance is beyond
+    what float32 holds (the message objects refuse it when packed: take
+    :func:`encode_swarm_step`)."""
+    ms = _time_ms(t_us)
+    ids = np.array([check_agent_id("agent id", i) for i in agent_ids], dtype=np.int64)
+    ref = np.asarray(ref, dtype=np.float64)
+    vectors = [np.asarray(a, dtype=np.float64) for a in (pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)]
+    rows = np.empty(len(ids), layout.dtype)
+    raw = rows.view(np.uint8).reshape(len(ids), -1)
+    if (
+        len(ids)
+        and ref.shape == (len(ids), 5, 3)
+        and all(v.shape == (len(ids), 3) for v in vectors)
+    ):
+        if batch_rules.fill_swarm_step(
+            raw, layout.template, layout.at, layout.cov_at, t_us, ms, ids, ref, *vectors,
+            np.asarray(ABSURD_LIMIT),
+        ):  # fmt: skip
+            return rows
+    _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)  # raises
+    if not len(ids):
+        return rows
+    return None  # finite, checked, yet beyond float32: the message objects refuse it
+
+
+_SWARM_LAYOUT = SwarmStepLayout()
 
 
 def swarm_step_records(
@@ -1162,36 +1229,12 @@ def swarm_step_records(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`encode_swarm_step`'s SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER
     and ODOMETRY of every vehicle as three numpy record arrays of the generated layouts
-    (:func:`record_dtype`; row k's bytes are vehicle ``agent_ids[k]``'s full payload, what the
-    message's generated ``pack`` writes), one fill per field for the whole swarm. Same checks,
-    same errors; None if a variance is beyond what float32 holds (the message objects refuse
-    it when packed: take :func:`encode_swarm_step`)."""
-    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
-    ms = _time_ms(t_us)
-    ids = [check_agent_id("agent id", i) for i in agent_ids]
-    with np.errstate(over="ignore"):
-        if np.isinf(var.astype(np.float32)).any():
-            return None
-    ref_ned = ref[:, :, _NED] * _FLIP
-    own_ned = own[:, :, _NED] * _FLIP
-    var_ned = var[:, :, _NED]  # a variance has no sign
-    spt, sho, odom = (a.copy() for a in _swarm_templates(len(ids)))
-    spt["time_boot_ms"] = ms
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
-        for c, name in enumerate(names):
-            spt[name] = ref_ned[:, o, c]
-    spt["target_system"] = ids
-    sho["time_usec"] = t_us
-    sho["jerk_ned"] = ref_ned[:, 3]
-    sho["snap_ned"] = ref_ned[:, 4]
-    sho["target_system"] = ids
-    odom["time_usec"] = t_us
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
-        for c, name in enumerate(names):
-            odom[name] = own_ned[:, o, c]
-    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
-        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
-    return spt, sho, odom
+    (:func:`record_dtype`; row k's bytes are vehicle ``agent_ids[k]``'s full payload): the
+    fields of :func:`swarm_step_rows`. Same checks, same errors, None as there."""
+    rows = swarm_step_rows(
+        _SWARM_LAYOUT, t_us, agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2
+    )
+    return None if rows is None else (rows["m0"], rows["m1"], rows["m2"])
 
 
 def tick_records(step: int, dt_us: int, target_ids: Sequence[int]) -> np.ndarray:

@@ -379,7 +379,6 @@ class FusionCenterProcess:
         a vehicle of ``live`` with a row missing ran the step incomplete."""
         y, mask = self.fusion.empty_measurements()
         inbox = self._inbox
-        inbox.decode()
         self._count(inbox.place(y, mask, k * self.dt_us, 256), inbox.wrong_orders)
         incomplete = np.zeros(257, dtype=bool)
         incomplete[self._row_agent[~mask]] = True
@@ -412,7 +411,7 @@ class FusionCenterProcess:
         for i in acked.tolist():
             self._ack(i, k, k, waiting)
         if found[RELATIVE] or found[LPN]:
-            self._inbox.stash(batch, kinds)
+            self._inbox.take(batch, kinds)
 
     def _ack(self, agent_id: int, step: int, k: int, waiting: set[int]) -> None:
         """Vehicle ``agent_id`` acknowledged ``step``: one of step k counts once."""

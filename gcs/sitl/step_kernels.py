@@ -1,9 +1,10 @@
 """Compiled passes of the lockstep fusion center's step traffic (`gcs.sitl.step_traffic`).
 
-A batch of datagrams and a step's placement each cost one compiled call instead of dozens of
-small numpy calls (each ~1 µs of overhead, and a step has ~6 batches at N = 8, ~25 at N = 32).
-What they compute is stated in `take_batch` and `place`; the message layouts they read come
-from the generated classes (`frame_kernels.record_dtype`), passed in as byte offsets.
+A batch of datagrams (its counts and acknowledgements; its measurements) and a step's placement
+each cost one compiled call instead of dozens of small numpy calls (each ~1 µs of overhead, and
+a step has ~6 batches at N = 8, ~25 at N = 32). What they compute is stated in `take_batch`,
+`decode_batch` and `place`; the decoding rules are `mavwire.batch_rules`' and the layouts the
+generated classes' (`frame_kernels.record_dtype`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from mavwire import batch_rules as br
 from mavwire import frame_kernels as fk
+from mavwire.codec import ORDER_LIMITS
 from mavwire.generated import mqs as mav
 
 # what a frame is to the gather, by message id: the others are only counted as heard
@@ -109,3 +112,49 @@ def place(key, agent, row, t, values, t_us: int, y, mask, n_ids: int) -> tuple:
     applied), one whose row is already in is a duplicate (applied once), the rest on time.
     (on_time, late, duplicate) per agent id, arrays of ``n_ids``."""
     return _place(key, agent, row, t, values, np.uint64(t_us), y, mask, n_ids)
+
+
+@njit(cache=True)
+def _decode_batch(
+    table, payloads, kinds, key0, edge_lut, bits, limits, orders, decodable, out, n
+):  # pragma: no cover - compiled
+    keys, agents, rows, times, values = out
+    refused = np.zeros(table.shape[0], dtype=np.int64)
+    n_refused = 0
+    a = np.zeros(br.SCRATCH_WORDS, dtype=np.uint64)
+    b = np.zeros(br.SCRATCH_WORDS, dtype=np.uint64)
+    vals = np.zeros((orders.size, 3))
+    for r in range(table.shape[0]):
+        kind = kinds[r]
+        sender = table[r, fk.SYSID]
+        if kind == RELATIVE:
+            br.load(payloads, table[r, fk.PAYLOAD_AT], br.REL_SIZE, a)
+            ok, nbr, t = br.relative_row(a, sender, bits, limits, orders, vals)
+            row = edge_lut[sender, nbr] if ok else -1
+        elif kind == LPN:  # plain: its companion is the next row
+            br.load(payloads, table[r, fk.PAYLOAD_AT], br.LPN_SIZE, a)
+            br.load(payloads, table[r + 1, fk.PAYLOAD_AT], br.HI_SIZE, b)
+            ok, t = br.leader_row(a, b, sender, bits, limits, orders, vals)
+            row = sender - 1 if sender <= 3 else -1
+        else:
+            continue
+        if not (ok and decodable):
+            refused[n_refused] = r
+            n_refused += 1
+        elif row >= 0:
+            keys[n], agents[n], rows[n], times[n] = key0 + r, sender, row, t
+            values[n] = vals
+            n += 1
+    return n, refused[:n_refused]
+
+
+def decode_batch(table, payloads, kinds, key0: int, inbox, n: int) -> tuple[int, np.ndarray]:
+    """A plain batch's measurements (`take_batch` kinds) through the batch decoders' rules
+    (`mavwire.batch_rules`) into the inbox's buffers from index n, keyed key0 + row: a
+    relative measurement of an edge the graph has, a leader's (ids 1..3). (new n, the rows
+    the rules did not pass: the exact decoders decide them; a leader's row is its
+    LOCAL_POSITION_NED, its companion the next)."""
+    return _decode_batch(
+        table, payloads, kinds, key0, inbox.edge_lut, inbox.bits, ORDER_LIMITS, inbox.orders_arr,
+        inbox.decodable, inbox.buffers, n,
+    )  # fmt: skip

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gcs.sitl.step_kernels import LPN, RELATIVE, place
+from gcs.sitl.step_kernels import LPN, decode_batch, place
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
@@ -32,10 +32,6 @@ from mavwire.framing import build_message
 from mavwire.generated import mqs as mav
 from mavwire.inbox import decode_inbound
 from mavwire.link import Inbound, RawBatch
-
-_REL = mav.MAVLink_mqs_relative_state_message
-_LPN = mav.MAVLink_local_position_ned_message
-_LEADER_HI = mav.MAVLink_mqs_leader_higher_order_message
 
 
 def row_message(batch: RawBatch, r: int) -> mav.MAVLink_message:
@@ -74,35 +70,62 @@ def batch_inbounds(batch: RawBatch) -> list[Inbound]:
 
 
 class StepInbox:
-    """One step's measurements, in arrival order (`key`), until `place` puts them in."""
+    """One step's measurements in arrival order (`key`), in growable buffers, until `place`
+    puts them in: a plain batch's through the compiled rules (`take`), the others' as the
+    exact decoders give them (`exact`, `add_object`)."""
 
     def __init__(self, edge_row: dict[tuple[int, int], int], orders: Sequence[int]) -> None:
         self.orders = tuple(orders)
-        self.n_orders = len(self.orders)
+        self.orders_arr = np.array(self.orders, dtype=np.int64)
+        self.bits = sum(1 << o for o in self.orders)  # valid_orders of exactly these orders
+        self.decodable = codec.batch_decodable(self.orders)
         # (sender id, neighbour id) -> C0 row, −1 where the graph has no such edge
         self.edge_lut = np.full((256, 256), -1, dtype=np.int64)
         for (i, j), row in edge_row.items():
             self.edge_lut[i + 1, j + 1] = row
+        self._allocate(64)
         self.clear()
 
-    def clear(self) -> None:
-        self.batches: list[tuple[int, RawBatch, np.ndarray]] = []  # (first key, batch, kinds)
-        self.agent: list[np.ndarray] = []
-        self.row: list[np.ndarray] = []
-        self.t_us: list[np.ndarray] = []
-        self.values: list[np.ndarray] = []
-        self.key: list[np.ndarray] = []
-        self.wrong_orders: dict[int, int] = {}
-        self.n_keys = 0
+    def _allocate(self, capacity: int) -> None:
+        old = getattr(self, "buffers", None)
+        self.buffers = (
+            np.zeros(capacity, dtype=np.int64),  # key
+            np.zeros(capacity, dtype=np.int64),  # agent id
+            np.zeros(capacity, dtype=np.int64),  # C0 row
+            np.zeros(capacity, dtype=np.uint64),  # t_us
+            np.zeros((capacity, len(self.orders), 3)),  # values, ENU
+        )
+        if old is not None:
+            for new, was in zip(self.buffers, old, strict=True):
+                new[: len(was)] = was
 
-    def add(self, key, agent, row, t_us, values) -> None:
-        """Measurements (arrays of k) of C0 rows ``row`` from ``agent`` at ``t_us``; values
-        (k, orders, 3) ENU."""
-        self.key.append(np.asarray(key, dtype=np.int64))
-        self.agent.append(np.asarray(agent, dtype=np.int64))
-        self.row.append(np.asarray(row, dtype=np.int64))
-        self.t_us.append(np.asarray(t_us, dtype=np.uint64))
-        self.values.append(np.asarray(values, dtype=np.float64).reshape(-1, self.n_orders, 3))
+    def _room(self, extra: int) -> None:
+        capacity = len(self.buffers[0])
+        if self.n + extra > capacity:
+            self._allocate(max(2 * capacity, self.n + extra))
+
+    def clear(self) -> None:
+        self.n = 0  # measurements in the buffers
+        self.n_keys = 0  # frames seen this step (their arrival order)
+        self.wrong_orders: dict[int, int] = {}
+
+    def take(self, batch: RawBatch, kinds: np.ndarray) -> None:
+        """A plain batch (`step_kernels.take_batch`): its measurements through the compiled
+        rules; the rows those do not pass through the exact decoders."""
+        table = batch.table
+        self._room(len(table))
+        self.n, refused = decode_batch(table, batch.payloads, kinds, self.n_keys, self, self.n)
+        for r in refused.tolist():
+            msg = row_message(batch, r)
+            try:
+                if kinds[r] == LPN:
+                    obj = codec.decode_leader_measurement(msg, row_message(batch, r + 1))
+                else:
+                    obj = codec.decode_relative_measurement(msg)
+            except WireError:
+                continue  # refused, as decode_inbound would
+            self.add_object(self.n_keys + r, obj)
+        self.n_keys += len(table)
 
     def add_object(self, key: int, obj: LeaderMeasurement | RelativeMeasurement) -> None:
         """A measurement the exact decoders gave: its orders other than the scenario's are
@@ -114,13 +137,14 @@ class StepInbox:
             row = obj.agent_id - 1 if obj.agent_id <= 3 else -1
         else:
             row = int(self.edge_lut[obj.agent_id, obj.neighbour_id])
-        if row >= 0:
-            self.add([key], [obj.agent_id], [row], [obj.t_us], obj.values[None])
-
-    def stash(self, batch: RawBatch, kinds: np.ndarray) -> None:
-        """A plain batch's measurement frames, decoded with the step's others in `decode`."""
-        self.batches.append((self.n_keys, batch, kinds))
-        self.n_keys += len(batch.table)
+        if row < 0:
+            return
+        self._room(1)
+        keys, agents, rows, times, values = self.buffers
+        n = self.n
+        keys[n], agents[n], rows[n], times[n] = key, obj.agent_id, row, obj.t_us
+        values[n] = obj.values
+        self.n = n + 1
 
     def exact(self, frames: list[Inbound], known: dict) -> list[TickAck]:
         """A batch that is not plain, through `decode_inbound` as ever: its measurements wait
@@ -138,97 +162,22 @@ class StepInbox:
                 self.add_object(index[id(f)], obj)
         return acks
 
-    def decode(self) -> None:
-        """The stashed batches' measurements, all at once: relative measurements and leader
-        pairs through the batch decoders, what they do not pass through the exact ones."""
-        if not self.batches:
-            return
-        if len(self.batches) == 1:
-            base, batch, kinds = self.batches[0]
-            table, payloads = batch.table, batch.payloads
-        else:
-            tables, parts, kind_parts, at = [], [], [], 0
-            for _, batch, kinds in self.batches:
-                t = batch.table
-                if at:
-                    t = t.copy()
-                    t[:, fk.PAYLOAD_AT] += at
-                tables.append(t)
-                parts.append(batch.payloads)
-                kind_parts.append(kinds)
-                at += len(batch.payloads)
-            table, payloads = np.concatenate(tables), np.concatenate(parts)
-            kinds = np.concatenate(kind_parts)
-        keys = np.concatenate([base + np.arange(len(b.table)) for base, b, _ in self.batches])
-        self._step = RawBatch(table, payloads, [], [])
-        sender = table[:, fk.SYSID]
-        rel = np.flatnonzero(kinds == RELATIVE)
-        if rel.size:
-            rec = fk.records(table[rel], payloads, _REL)[1]
-            got = codec.decode_relative_records(rec, sender[rel], self.orders)
-            row = self.edge_lut[sender[rel], got.neighbour_id]
-            take = got.ok & (row >= 0)
-            self.add(keys[rel[take]], sender[rel[take]], row[take], got.t_us[take],
-                     got.values[take])  # fmt: skip
-            for r in rel[~got.ok].tolist():
-                self._exact_relative(keys[r], self._message(r))
-        lpn = np.flatnonzero(kinds == LPN)
-        if lpn.size:  # plain batches: each followed by its companion (`take_batch`)
-            hi = lpn + 1
-            got = codec.decode_leader_records(
-                fk.records(table[lpn], payloads, _LPN)[1],
-                fk.records(table[hi], payloads, _LEADER_HI)[1],
-                sender[lpn],
-                self.orders,
-            )
-            take = got.ok & (sender[lpn] <= 3)
-            self.add(keys[lpn[take]], sender[lpn[take]], sender[lpn[take]] - 1, got.t_us[take],
-                     got.values[take])  # fmt: skip
-            for r in lpn[~got.ok].tolist():
-                self._exact_leader(keys[r], self._message(r), self._message(r + 1))
-
-    def _message(self, r: int) -> mav.MAVLink_message:
-        return row_message(self._step, r)
-
-    def _exact_relative(self, key: int, msg: mav.MAVLink_message) -> None:
-        try:
-            obj = codec.decode_relative_measurement(msg)
-        except WireError:
-            return  # refused, as decode_inbound would
-        self.add_object(key, obj)
-
-    def _exact_leader(self, key: int, lpn: mav.MAVLink_message, hi: mav.MAVLink_message) -> None:
-        try:
-            obj = codec.decode_leader_measurement(lpn, hi)
-        except WireError:
-            return
-        self.add_object(key, obj)
-
     def place(self, y: np.ndarray, mask: np.ndarray, t_us: int, n_ids: int) -> tuple:
         """Every measurement of the step into y / mask, in arrival order (`step_kernels.place`:
         late, duplicate, on time); (on_time, late, duplicate) counts per agent id."""
-        if not self.key:
-            zeros = np.zeros(n_ids, dtype=np.int64)
-            return zeros, zeros, zeros
-        cat = np.concatenate
-        return place(
-            cat(self.key), cat(self.agent), cat(self.row), cat(self.t_us), cat(self.values),
-            t_us, y, mask, n_ids,
-        )  # fmt: skip
+        n = self.n
+        keys, agents, rows, times, values = (b[:n] for b in self.buffers)
+        return place(keys, agents, rows, times, values, t_us, y, mask, n_ids)
 
 
 class StepDatagrams:
     """A lockstep step's datagram to every vehicle, as one record array: row j holds vehicle
     j's SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER, ODOMETRY and MQS_TICK full
-    payloads back to back (`msgids`, `offsets`: the frames of one row)."""
-
-    CLASSES = (*codec.SWARM_STEP_CLASSES, mav.MAVLink_mqs_tick_message)
+    payloads back to back (`codec.SwarmStepLayout`; `msgids`, `offsets`: a row's frames)."""
 
     def __init__(self) -> None:
-        parts = [fk.record_dtype(cls) for cls in self.CLASSES]
-        self.dtype = np.dtype([(f"m{j}", dt) for j, dt in enumerate(parts)])
-        self.msgids = np.array([cls.id for cls in self.CLASSES], dtype=np.int64)
-        self.offsets = np.cumsum([0] + [dt.itemsize for dt in parts]).astype(np.int64)
+        self.layout = codec.SwarmStepLayout(extra=(mav.MAVLink_mqs_tick_message,))
+        self.msgids, self.offsets = self.layout.msgids, self.layout.offsets
 
     def records(
         self, k: int, dt_us: int, ids: Sequence[int], out, next_step: int
@@ -238,13 +187,10 @@ class StepDatagrams:
         cannot hold: their packing refuses it, as ever)."""
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
-        recs = codec.swarm_step_records(
-            k * dt_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0],
-            p_diag[:, 1],
+        rows = codec.swarm_step_rows(
+            self.layout, k * dt_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a],
+            p_diag[:, 0], p_diag[:, 1],
         )  # fmt: skip
-        if recs is None:
-            return None
-        rows = np.empty(len(ids), self.dtype)
-        for j, rec in enumerate((*recs, codec.tick_records(next_step, dt_us, ids))):
-            rows[f"m{j}"] = rec
+        if rows is not None:
+            rows["m3"] = codec.tick_records(next_step, dt_us, ids)
         return rows
