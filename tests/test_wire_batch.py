@@ -249,6 +249,7 @@ def test_a_batch_acks_only_what_the_message_decoder_accepts_for_the_step():
     """`step_kernels.take_batch` takes a vehicle's MQS_TICK_ACK of step k as acknowledged
     exactly when `codec.decode_tick_ack` accepts the frame and names step k."""
     from gcs.sitl.step_kernels import take_batch
+    from gcs.sitl.step_traffic import StepInbox
     from mavwire.link import Link
 
     cases = [(1, 7, 0), (2, 7, 2**63 - 1), (3, 7, 2**63), (4, 7, 2**64 - 1), (5, 6, 70)]
@@ -262,7 +263,9 @@ def test_a_batch_acks_only_what_the_message_decoder_accepts_for_the_step():
         data = pack_payload(msg.id, msg.crc_extra, payload_of(msg), 0, i, 1, sign)
         datagrams.append((data, ("127.0.0.1", 41_000 + i)))
     batch = rx.parse_batch(datagrams)
-    acked = take_batch(batch.table, batch.payloads, 8, 7)[3].tolist()
+    inbox = StepInbox({}, (0, 1))
+    inbox.reserve(batch)
+    acked = take_batch(batch.table, batch.payloads, 8, 7, inbox)[3].tolist()
     want = []
     for f in [f for d, a in datagrams for f in Link(None, 250, 190, KEY).parse_datagram(d, a)]:
         try:

@@ -37,7 +37,7 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from gcs.sitl.step_kernels import LPN, RELATIVE, STATUSTEXT, take_batch
+from gcs.sitl.step_kernels import STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
 from mavwire import codec
 from mavwire import frame_kernels as fk
@@ -379,29 +379,45 @@ class FusionCenterProcess:
         a vehicle of ``live`` with a row missing ran the step incomplete."""
         y, mask = self.fusion.empty_measurements()
         inbox = self._inbox
-        self._count(inbox.place(y, mask, k * self.dt_us, 256), inbox.wrong_orders)
-        incomplete = np.zeros(257, dtype=bool)
-        incomplete[self._row_agent[~mask]] = True
-        live_set = set(live)
-        for i in np.flatnonzero(incomplete).tolist():
-            if i in live_set:
-                self.links[i].steps_incomplete += 1
+        flags = np.zeros(self.n + 1, dtype=bool)
+        flags[live] = True
+        on_time, late, duplicate, incomplete = inbox.place(
+            y, mask, k * self.dt_us, self._row_agent, flags
+        )
+        links = self.links
+        counts = zip(on_time.tolist(), late.tolist(), duplicate.tolist(), strict=True)
+        for i, (a, b, c) in enumerate(counts):
+            if a or b or c:
+                ls = links[i]
+                ls.on_time += a
+                ls.late += b
+                ls.duplicate += c
+        for i, c in inbox.wrong_orders.items():
+            links[i].wrong_orders += c
+        for i in incomplete.tolist():
+            links[i].steps_incomplete += 1
         return y, mask
 
     def _take(self, batch: RawBatch, k: int, waiting: set[int]) -> None:
         """One batch of step k's datagrams: frames counted per vehicle, acknowledgements of
-        step k taken off ``waiting``, measurement frames kept for the step's end. A batch the
-        fast path cannot take as `decode_inbound` would goes through it whole."""
+        step k taken off ``waiting``, measurements decoded into the step's inbox (placed at
+        its end). A batch the fast path cannot take as `decode_inbound` would goes through it
+        whole."""
+        inbox = self._inbox
+        inbox.reserve(batch)
         table = batch.table
-        kinds, heard, frames, acked, plain, found = take_batch(table, batch.payloads, self.n, k)
+        kinds, heard, frames, acked, plain, found, n, refused = take_batch(
+            table, batch.payloads, self.n, k, inbox
+        )
         if batch.slow or not plain:
             inbound = batch_inbounds(batch)
             self.note_heard(inbound)
-            for ack in self._inbox.exact(inbound, self.links):
+            for ack in inbox.exact(inbound, self.links):
                 self._ack(ack.agent_id, ack.step, k, waiting)
             return
+        inbox.took(batch, kinds, n, refused)
         now = time.monotonic()
-        for i, c in zip(heard.tolist(), frames[heard].tolist(), strict=True):
+        for i, c in zip(heard.tolist(), frames.tolist(), strict=True):
             ls = self.links[i]
             ls.frames += c
             ls.heard(now)
@@ -410,25 +426,12 @@ class FusionCenterProcess:
                 self._note_status(self.links[int(table[r, fk.SYSID])], row_message(batch, r))
         for i in acked.tolist():
             self._ack(i, k, k, waiting)
-        if found[RELATIVE] or found[LPN]:
-            self._inbox.take(batch, kinds)
 
     def _ack(self, agent_id: int, step: int, k: int, waiting: set[int]) -> None:
         """Vehicle ``agent_id`` acknowledged ``step``: one of step k counts once."""
         if step == k:
             self.links[agent_id].steps_acked += agent_id in waiting
             waiting.discard(agent_id)
-
-    def _count(self, placed: tuple, wrong_orders: dict[int, int]) -> None:
-        """A step's placement counts (per agent id arrays) into each vehicle's LinkState."""
-        on_time, late, duplicate = (a[: self.n + 1] for a in placed)
-        for i in np.flatnonzero(on_time | late | duplicate).tolist():
-            ls = self.links[i]
-            ls.on_time += int(on_time[i])
-            ls.late += int(late[i])
-            ls.duplicate += int(duplicate[i])
-        for i, c in wrong_orders.items():
-            self.links[i].wrong_orders += c
 
     def measurement_rows(self, obj) -> tuple[np.ndarray | slice, np.ndarray] | None:
         """The C0 rows a measurement fills and its values laid out for them, (3 axes, orders,

@@ -2,8 +2,8 @@
 
 A batch of datagrams (its counts and acknowledgements; its measurements) and a step's placement
 each cost one compiled call instead of dozens of small numpy calls (each ~1 µs of overhead, and
-a step has ~6 batches at N = 8, ~25 at N = 32). What they compute is stated in `take_batch`,
-`decode_batch` and `place`; the decoding rules are `mavwire.batch_rules`' and the layouts the
+a step has ~6 batches at N = 8, ~25 at N = 32). What they compute is stated in `take_batch`
+and `place`; the decoding rules are `mavwire.batch_rules`' and the layouts the
 generated classes' (`frame_kernels.record_dtype`).
 """
 
@@ -33,7 +33,22 @@ ACK_STEP_AT = _ACK_FIELDS["step"][1]  # uint32
 
 @njit(cache=True)
 def _take_batch(
-    table, payloads, kind_of, n_agents, k, time_at, step_at
+    table,
+    payloads,
+    kind_of,
+    n_agents,
+    k,
+    time_at,
+    step_at,
+    may_decode,
+    key0,
+    edge_lut,
+    bits,
+    limits,
+    orders,
+    decodable,
+    out,
+    n,
 ):  # pragma: no cover - compiled
     rows = table.shape[0]
     kinds = np.zeros(rows, dtype=np.int64)
@@ -68,26 +83,40 @@ def _take_batch(
             # TickAck takes (at most 2**63 - 1: the top bit of the uint64 clear)
             if step == k and payloads[at + time_at + 7] < 0x80:
                 acked[table[r, fk.SYSID]] = True
-    return kinds, np.flatnonzero(heard), heard, np.flatnonzero(acked), plain, found
+    refused = np.zeros(0, dtype=np.int64)
+    if plain and may_decode and (found[RELATIVE] or found[LPN]):
+        n, refused = _decode(table, payloads, kinds, key0, edge_lut, bits, limits, orders,
+                             decodable, out, n)  # fmt: skip
+    ids = np.flatnonzero(heard)
+    return kinds, ids, heard[ids], np.flatnonzero(acked), plain, found, n, refused
 
 
-def take_batch(
-    table: np.ndarray, payloads: np.ndarray, n_agents: int, k: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray]:
+def take_batch(table: np.ndarray, payloads: np.ndarray, n_agents: int, k: int, inbox) -> tuple:
     """One `Link.receive_batch` table (arrival order) of a run of ``n_agents`` at step k:
-    (kinds, heard ids, frames per id, acked ids, plain, found).
+    (kinds, heard ids, their frames, acked ids, plain, found, n, refused).
 
     kinds: each row's `KIND` (OTHER for a sender that is no vehicle of the run: dropped);
-    frames per id (n_agents + 1,): accepted frames per vehicle; acked ids: the vehicles with an
+    heard ids and their frames: accepted frames per vehicle; acked ids: the vehicles with an
     MQS_TICK_ACK of step k that `codec.decode_tick_ack` accepts; plain: each
     LOCAL_POSITION_NED is followed by its MQS_LEADER_HIGHER_ORDER (same sender and address)
     and each of those follows one, so `decode_inbound` would pair exactly these; found: the
-    number of rows of each kind."""
-    return _take_batch(table, payloads, KIND, n_agents, k, ACK_TIME_AT, ACK_STEP_AT)
+    number of rows of each kind. A plain batch of clean datagrams only (``inbox.may_decode``)
+    has its measurements decoded into the inbox's buffers from index ``inbox.n``, keyed
+    ``inbox.n_keys`` + row, through the batch decoders' rules (`mavwire.batch_rules`): a
+    relative measurement of an edge the graph has, a leader's (ids 1..3). n: the buffers'
+    new length; refused: the rows the rules did not pass (the exact decoders decide them; a
+    leader's row is its LOCAL_POSITION_NED, its companion the next)."""
+    return _take_batch(
+        table, payloads, KIND, n_agents, k, ACK_TIME_AT, ACK_STEP_AT, inbox.may_decode,
+        inbox.n_keys, inbox.edge_lut, inbox.bits, ORDER_LIMITS, inbox.orders_arr, inbox.decodable,
+        inbox.buffers, inbox.n,
+    )  # fmt: skip
 
 
 @njit(cache=True)
-def _place(key, agent, row, t, values, t_us, y, mask, n_ids):  # pragma: no cover - compiled
+def _place(
+    key, agent, row, t, values, t_us, y, mask, n_ids, row_agent, live
+):  # pragma: no cover - compiled
     on_time = np.zeros(n_ids, dtype=np.int64)
     late = np.zeros(n_ids, dtype=np.int64)
     duplicate = np.zeros(n_ids, dtype=np.int64)
@@ -103,19 +132,24 @@ def _place(key, agent, row, t, values, t_us, y, mask, n_ids):  # pragma: no cove
                 for c in range(3):
                     y[c, o, r] = values[j, o, c]
             mask[r] = True
-    return on_time, late, duplicate
+    incomplete = np.zeros(n_ids, dtype=np.bool_)
+    for r in range(mask.size):
+        if not mask[r] and live[row_agent[r]]:
+            incomplete[row_agent[r]] = True
+    return on_time, late, duplicate, np.flatnonzero(incomplete)
 
 
-def place(key, agent, row, t, values, t_us: int, y, mask, n_ids: int) -> tuple:
+def place(key, agent, row, t, values, t_us: int, y, mask, row_agent, live) -> tuple:
     """Measurements (arrays; values (k, orders, 3) ENU) into y (3, orders, rows) / mask in
     arrival order (``key``): one of another step than ``t_us`` is late (counted, not
     applied), one whose row is already in is a duplicate (applied once), the rest on time.
-    (on_time, late, duplicate) per agent id, arrays of ``n_ids``."""
-    return _place(key, agent, row, t, values, np.uint64(t_us), y, mask, n_ids)
+    (on_time, late, duplicate) per agent id (arrays as long as ``live``, a flag per agent id),
+    and the ids of ``live`` agents with a row (``row_agent``: each row's agent id) missing."""
+    return _place(key, agent, row, t, values, np.uint64(t_us), y, mask, live.size, row_agent, live)
 
 
 @njit(cache=True)
-def _decode_batch(
+def _decode(
     table, payloads, kinds, key0, edge_lut, bits, limits, orders, decodable, out, n
 ):  # pragma: no cover - compiled
     keys, agents, rows, times, values = out
@@ -146,15 +180,3 @@ def _decode_batch(
             values[n] = vals
             n += 1
     return n, refused[:n_refused]
-
-
-def decode_batch(table, payloads, kinds, key0: int, inbox, n: int) -> tuple[int, np.ndarray]:
-    """A plain batch's measurements (`take_batch` kinds) through the batch decoders' rules
-    (`mavwire.batch_rules`) into the inbox's buffers from index n, keyed key0 + row: a
-    relative measurement of an edge the graph has, a leader's (ids 1..3). (new n, the rows
-    the rules did not pass: the exact decoders decide them; a leader's row is its
-    LOCAL_POSITION_NED, its companion the next)."""
-    return _decode_batch(
-        table, payloads, kinds, key0, inbox.edge_lut, inbox.bits, ORDER_LIMITS, inbox.orders_arr,
-        inbox.decodable, inbox.buffers, n,
-    )  # fmt: skip

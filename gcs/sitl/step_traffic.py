@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gcs.sitl.step_kernels import LPN, decode_batch, place
+from gcs.sitl.step_kernels import LPN, place
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
@@ -106,15 +106,20 @@ class StepInbox:
 
     def clear(self) -> None:
         self.n = 0  # measurements in the buffers
+        self.may_decode = True
         self.n_keys = 0  # frames seen this step (their arrival order)
         self.wrong_orders: dict[int, int] = {}
 
-    def take(self, batch: RawBatch, kinds: np.ndarray) -> None:
-        """A plain batch (`step_kernels.take_batch`): its measurements through the compiled
-        rules; the rows those do not pass through the exact decoders."""
-        table = batch.table
-        self._room(len(table))
-        self.n, refused = decode_batch(table, batch.payloads, kinds, self.n_keys, self, self.n)
+    def reserve(self, batch: RawBatch) -> None:
+        """Room for a batch's measurements; whether `take_batch` may decode it (only frames of
+        clean datagrams: any other batch goes whole through `exact`)."""
+        self._room(len(batch.table))
+        self.may_decode = not batch.slow
+
+    def took(self, batch: RawBatch, kinds: np.ndarray, n: int, refused: np.ndarray) -> None:
+        """A plain batch `take_batch` decoded (the buffers now hold n): the rows the compiled
+        rules did not pass through the exact decoders."""
+        self.n = n
         for r in refused.tolist():
             msg = row_message(batch, r)
             try:
@@ -125,7 +130,7 @@ class StepInbox:
             except WireError:
                 continue  # refused, as decode_inbound would
             self.add_object(self.n_keys + r, obj)
-        self.n_keys += len(table)
+        self.n_keys += len(batch.table)
 
     def add_object(self, key: int, obj: LeaderMeasurement | RelativeMeasurement) -> None:
         """A measurement the exact decoders gave: its orders other than the scenario's are
@@ -162,12 +167,12 @@ class StepInbox:
                 self.add_object(index[id(f)], obj)
         return acks
 
-    def place(self, y: np.ndarray, mask: np.ndarray, t_us: int, n_ids: int) -> tuple:
+    def place(self, y, mask, t_us: int, row_agent: np.ndarray, live: np.ndarray) -> tuple:
         """Every measurement of the step into y / mask, in arrival order (`step_kernels.place`:
-        late, duplicate, on time); (on_time, late, duplicate) counts per agent id."""
+        late, duplicate, on time): counts per agent id, and the live ids left incomplete."""
         n = self.n
         keys, agents, rows, times, values = (b[:n] for b in self.buffers)
-        return place(keys, agents, rows, times, values, t_us, y, mask, n_ids)
+        return place(keys, agents, rows, times, values, t_us, y, mask, row_agent, live)
 
 
 class StepDatagrams:
