@@ -248,7 +248,7 @@ def test_leader_batch_accepts_only_what_the_exact_decoder_accepts_with_its_value
 def test_a_batch_acks_only_what_the_message_decoder_accepts_for_the_step():
     """`step_kernels.take_batch` takes a vehicle's MQS_TICK_ACK of step k as acknowledged
     exactly when `codec.decode_tick_ack` accepts the frame and names step k."""
-    from gcs.sitl.step_kernels import take_batch
+    from gcs.sitl.step_kernels import ACKED, take_batch
     from gcs.sitl.step_traffic import StepInbox
     from mavwire.link import Link
 
@@ -265,7 +265,8 @@ def test_a_batch_acks_only_what_the_message_decoder_accepts_for_the_step():
     batch = rx.parse_batch(datagrams)
     inbox = StepInbox({}, (0, 1))
     inbox.reserve(batch)
-    acked = take_batch(batch.table, batch.payloads, 8, 7, inbox)[3].tolist()
+    n_acked = take_batch(batch.table, batch.payloads, 8, 7, inbox)[4]
+    acked = inbox.scratch[ACKED, :n_acked].tolist()
     want = []
     for f in [f for d, a in datagrams for f in Link(None, 250, 190, KEY).parse_datagram(d, a)]:
         try:

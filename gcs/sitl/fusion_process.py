@@ -37,7 +37,7 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from gcs.sitl.step_kernels import STATUSTEXT, take_batch
+from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
 from mavwire import codec
 from mavwire import frame_kernels as fk
@@ -187,6 +187,8 @@ class FusionCenterProcess:
         self._row_agent = np.zeros(self.fusion.n_rows, dtype=np.int64)
         for a, rows in enumerate(self.fusion.rows):
             self._row_agent[rows] = a + 1
+        self._live_flags = np.zeros(self.n + 1, dtype=bool)
+        self._counts = np.zeros((4, self.n + 1), dtype=np.int64)  # per step, see _close_step
         self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
         self.truth = np.full((self.n_steps, self.n, 4, 3), np.nan)
         self.steps_run = self.n_steps  # lockstep: fewer when a vehicle diverged
@@ -378,24 +380,21 @@ class FusionCenterProcess:
         """Step k's gathered measurements placed into a fresh (y, mask), counted per vehicle;
         a vehicle of ``live`` with a row missing ran the step incomplete."""
         y, mask = self.fusion.empty_measurements()
-        inbox = self._inbox
-        flags = np.zeros(self.n + 1, dtype=bool)
+        inbox, links, counts = self._inbox, self.links, self._counts
+        flags = self._live_flags
+        flags[:] = False
         flags[live] = True
-        on_time, late, duplicate, incomplete = inbox.place(
-            y, mask, k * self.dt_us, self._row_agent, flags
-        )
-        links = self.links
-        counts = zip(on_time.tolist(), late.tolist(), duplicate.tolist(), strict=True)
-        for i, (a, b, c) in enumerate(counts):
-            if a or b or c:
-                ls = links[i]
+        inbox.place(y, mask, k * self.dt_us, self._row_agent, flags, counts)
+        rows = zip(*counts.tolist(), strict=True)
+        next(rows)  # agent id 0: none
+        for ls, (a, b, c, d) in zip(links.values(), rows, strict=True):
+            if a or b or c or d:
                 ls.on_time += a
                 ls.late += b
                 ls.duplicate += c
+                ls.steps_incomplete += d
         for i, c in inbox.wrong_orders.items():
             links[i].wrong_orders += c
-        for i in incomplete.tolist():
-            links[i].steps_incomplete += 1
         return y, mask
 
     def _take(self, batch: RawBatch, k: int, waiting: set[int]) -> None:
@@ -406,7 +405,7 @@ class FusionCenterProcess:
         inbox = self._inbox
         inbox.reserve(batch)
         table = batch.table
-        kinds, heard, frames, acked, plain, found, n, refused = take_batch(
+        plain, n, n_refused, n_heard, n_acked, n_status = take_batch(
             table, batch.payloads, self.n, k, inbox
         )
         if batch.slow or not plain:
@@ -415,17 +414,21 @@ class FusionCenterProcess:
             for ack in inbox.exact(inbound, self.links):
                 self._ack(ack.agent_id, ack.step, k, waiting)
             return
-        inbox.took(batch, kinds, n, refused)
+        inbox.took(batch, n, n_refused)
+        scratch, links = inbox.scratch, self.links
         now = time.monotonic()
-        for i, c in zip(heard.tolist(), frames.tolist(), strict=True):
-            ls = self.links[i]
+        heard = scratch[HEARD, :n_heard].tolist()
+        for i, c in zip(heard, scratch[FRAMES, :n_heard].tolist(), strict=True):
+            ls = links[i]
             ls.frames += c
             ls.heard(now)
-        if found[STATUSTEXT]:
+        if n_status:
+            kinds = scratch[KINDS, : len(table)]
             for r in np.flatnonzero(kinds == STATUSTEXT).tolist():
-                self._note_status(self.links[int(table[r, fk.SYSID])], row_message(batch, r))
-        for i in acked.tolist():
-            self._ack(i, k, k, waiting)
+                self._note_status(links[int(table[r, fk.SYSID])], row_message(batch, r))
+        for i in scratch[ACKED, :n_acked].tolist():
+            links[i].steps_acked += i in waiting
+            waiting.discard(i)
 
     def _ack(self, agent_id: int, step: int, k: int, waiting: set[int]) -> None:
         """Vehicle ``agent_id`` acknowledged ``step``: one of step k counts once."""

@@ -31,97 +31,108 @@ ACK_TIME_AT = _ACK_FIELDS["time_usec"][1]  # uint64
 ACK_STEP_AT = _ACK_FIELDS["step"][1]  # uint32
 
 
+# rows of `StepInbox.scratch` (int64, per batch): each frame's kind, the rows the rules
+# refused, the vehicles heard and their frames, the vehicles that acknowledged the step
+KINDS, REFUSED, HEARD, FRAMES, ACKED = range(5)
+
+
 @njit(cache=True)
 def _take_batch(
     table,
     payloads,
-    kind_of,
     n_agents,
     k,
-    time_at,
-    step_at,
     may_decode,
     key0,
     edge_lut,
     bits,
-    limits,
     orders,
     decodable,
-    out,
+    ints,
+    times,
+    values,
     n,
+    scratch,
 ):  # pragma: no cover - compiled
     rows = table.shape[0]
-    kinds = np.zeros(rows, dtype=np.int64)
+    kinds = scratch[KINDS]
     heard = np.zeros(n_agents + 1, dtype=np.int64)
     acked = np.zeros(n_agents + 1, dtype=np.bool_)
-    found = np.zeros(STATUSTEXT + 1, dtype=np.int64)
+    n_status = n_meas = 0
     for r in range(rows):
         sysid = table[r, fk.SYSID]
+        kind = OTHER
         if 1 <= sysid <= n_agents:  # a vehicle of this run; any other frame is dropped
             heard[sysid] += 1
-            kinds[r] = kind_of[table[r, fk.MSGID]]
-        found[kinds[r]] += 1
+            kind = KIND[table[r, fk.MSGID]]
+        kinds[r] = kind
+        n_status += kind == STATUSTEXT
+        n_meas += kind == RELATIVE or kind == LPN
     plain = True
-    paired = np.zeros(rows, dtype=np.bool_)
+    paired = False  # the row before was a LOCAL_POSITION_NED and this its companion
     for r in range(rows):
         kind = kinds[r]
         if kind == LPN:
             ok = r + 1 < rows and kinds[r + 1] == LEADER_HI
             ok = ok and table[r + 1, fk.SYSID] == table[r, fk.SYSID]
-            if ok and table[r + 1, fk.ADDR] == table[r, fk.ADDR]:
-                paired[r + 1] = True
-            else:
-                plain = False
-        elif kind == LEADER_HI and not paired[r]:
+            ok = ok and table[r + 1, fk.ADDR] == table[r, fk.ADDR]
+            plain = plain and ok
+            paired = ok
+            continue
+        if kind == LEADER_HI and not paired:
             plain = False
         elif kind == ACK:
             at = table[r, fk.PAYLOAD_AT]
             step = np.int64(0)
             for b in range(4):
-                step |= np.int64(payloads[at + step_at + b]) << (8 * b)
+                step |= np.int64(payloads[at + ACK_STEP_AT + b]) << (8 * b)
             # decode_tick_ack's rules: a sender agent id (here 1..n) and a time_usec a
             # TickAck takes (at most 2**63 - 1: the top bit of the uint64 clear)
-            if step == k and payloads[at + time_at + 7] < 0x80:
+            if step == k and payloads[at + ACK_TIME_AT + 7] < 0x80:
                 acked[table[r, fk.SYSID]] = True
-    refused = np.zeros(0, dtype=np.int64)
-    if plain and may_decode and (found[RELATIVE] or found[LPN]):
-        n, refused = _decode(table, payloads, kinds, key0, edge_lut, bits, limits, orders,
-                             decodable, out, n)  # fmt: skip
-    ids = np.flatnonzero(heard)
-    return kinds, ids, heard[ids], np.flatnonzero(acked), plain, found, n, refused
+        paired = False
+    n_refused = 0
+    if plain and may_decode and n_meas:
+        n, n_refused = _decode(table, payloads, kinds, key0, edge_lut, bits, orders, decodable,
+                               ints, times, values, n, scratch[REFUSED])  # fmt: skip
+    n_heard = n_acked = 0
+    for i in range(1, n_agents + 1):
+        if heard[i]:
+            scratch[HEARD, n_heard] = i
+            scratch[FRAMES, n_heard] = heard[i]
+            n_heard += 1
+        if acked[i]:
+            scratch[ACKED, n_acked] = i
+            n_acked += 1
+    return plain, n, n_refused, n_heard, n_acked, n_status
 
 
 def take_batch(table: np.ndarray, payloads: np.ndarray, n_agents: int, k: int, inbox) -> tuple:
     """One `Link.receive_batch` table (arrival order) of a run of ``n_agents`` at step k:
-    (kinds, heard ids, their frames, acked ids, plain, found, n, refused).
-
-    kinds: each row's `KIND` (OTHER for a sender that is no vehicle of the run: dropped);
-    heard ids and their frames: accepted frames per vehicle; acked ids: the vehicles with an
-    MQS_TICK_ACK of step k that `codec.decode_tick_ack` accepts; plain: each
+    (plain, n, n_refused, n_heard, n_acked, n_status), with ``inbox.scratch``'s rows: KINDS,
+    each row's `KIND` (OTHER for a sender that is no vehicle of the run: dropped); HEARD and
+    FRAMES, the vehicles heard and their accepted frames (n_heard); ACKED, the vehicles with an
+    MQS_TICK_ACK of step k that `codec.decode_tick_ack` accepts (n_acked). plain: each
     LOCAL_POSITION_NED is followed by its MQS_LEADER_HIGHER_ORDER (same sender and address)
-    and each of those follows one, so `decode_inbound` would pair exactly these; found: the
-    number of rows of each kind. A plain batch of clean datagrams only (``inbox.may_decode``)
-    has its measurements decoded into the inbox's buffers from index ``inbox.n``, keyed
+    and each of those follows one, so `decode_inbound` would pair exactly these; n_status:
+    STATUSTEXT frames. A plain batch of clean datagrams only (``inbox.may_decode``) has its
+    measurements decoded into the inbox's buffers from index ``inbox.n``, keyed
     ``inbox.n_keys`` + row, through the batch decoders' rules (`mavwire.batch_rules`): a
     relative measurement of an edge the graph has, a leader's (ids 1..3). n: the buffers'
-    new length; refused: the rows the rules did not pass (the exact decoders decide them; a
-    leader's row is its LOCAL_POSITION_NED, its companion the next)."""
+    new length; REFUSED (n_refused): the rows the rules did not pass (the exact decoders
+    decide them; a leader's row is its LOCAL_POSITION_NED, its companion the next)."""
     return _take_batch(
-        table, payloads, KIND, n_agents, k, ACK_TIME_AT, ACK_STEP_AT, inbox.may_decode,
-        inbox.n_keys, inbox.edge_lut, inbox.bits, ORDER_LIMITS, inbox.orders_arr, inbox.decodable,
-        inbox.buffers, inbox.n,
+        table, payloads, n_agents, k, inbox.may_decode, inbox.n_keys, inbox.edge_lut, inbox.bits,
+        inbox.orders_arr, inbox.decodable, *inbox.buffers, inbox.n, inbox.scratch,
     )  # fmt: skip
 
 
 @njit(cache=True)
-def _place(
-    key, agent, row, t, values, t_us, y, mask, n_ids, row_agent, live
-):  # pragma: no cover - compiled
-    on_time = np.zeros(n_ids, dtype=np.int64)
-    late = np.zeros(n_ids, dtype=np.int64)
-    duplicate = np.zeros(n_ids, dtype=np.int64)
-    for j in np.argsort(key, kind="mergesort"):
-        a, r = agent[j], row[j]
+def _place(ints, t, values, t_us, y, mask, row_agent, live, counts):  # pragma: no cover
+    counts[:] = 0  # on time, late, duplicate; then the live agents left incomplete
+    on_time, late, duplicate, incomplete = counts[0], counts[1], counts[2], counts[3]
+    for j in np.argsort(ints[:, 0], kind="mergesort"):
+        a, r = ints[j, 1], ints[j, 2]
         if t[j] != t_us:
             late[a] += 1
         elif mask[r]:
@@ -132,43 +143,52 @@ def _place(
                 for c in range(3):
                     y[c, o, r] = values[j, o, c]
             mask[r] = True
-    incomplete = np.zeros(n_ids, dtype=np.bool_)
     for r in range(mask.size):
         if not mask[r] and live[row_agent[r]]:
-            incomplete[row_agent[r]] = True
-    return on_time, late, duplicate, np.flatnonzero(incomplete)
+            incomplete[row_agent[r]] = 1
 
 
-def place(key, agent, row, t, values, t_us: int, y, mask, row_agent, live) -> tuple:
-    """Measurements (arrays; values (k, orders, 3) ENU) into y (3, orders, rows) / mask in
-    arrival order (``key``): one of another step than ``t_us`` is late (counted, not
-    applied), one whose row is already in is a duplicate (applied once), the rest on time.
-    (on_time, late, duplicate) per agent id (arrays as long as ``live``, a flag per agent id),
-    and the ids of ``live`` agents with a row (``row_agent``: each row's agent id) missing."""
-    return _place(key, agent, row, t, values, np.uint64(t_us), y, mask, live.size, row_agent, live)
+def place(ints, t, values, t_us: int, y, mask, row_agent, live, counts) -> None:
+    """Measurements (ints (k, 3): key, agent id, C0 row; t (k,); values (k, orders, 3) ENU)
+    into y (3, orders, rows) / mask in arrival order (key): one of another step than ``t_us``
+    is late (counted, not applied), one whose row is already in is a duplicate (applied
+    once), the rest on time. ``counts`` (4, agent ids): on time, late, duplicate per agent
+    id, and 1 for the ``live`` agents (a flag per id) with a row (``row_agent``: each row's
+    agent id) missing."""
+    _place(ints, t, values, np.uint64(t_us), y, mask, row_agent, live, counts)
 
 
 @njit(cache=True)
 def _decode(
-    table, payloads, kinds, key0, edge_lut, bits, limits, orders, decodable, out, n
+    table,
+    payloads,
+    kinds,
+    key0,
+    edge_lut,
+    bits,
+    orders,
+    decodable,
+    ints,
+    times,
+    values,
+    n,
+    refused,
 ):  # pragma: no cover - compiled
-    keys, agents, rows, times, values = out
-    refused = np.zeros(table.shape[0], dtype=np.int64)
     n_refused = 0
     a = np.zeros(br.SCRATCH_WORDS, dtype=np.uint64)
     b = np.zeros(br.SCRATCH_WORDS, dtype=np.uint64)
-    vals = np.zeros((orders.size, 3))
     for r in range(table.shape[0]):
         kind = kinds[r]
         sender = table[r, fk.SYSID]
+        vals = values[n]  # written in place; kept only if the row is taken
         if kind == RELATIVE:
             br.load(payloads, table[r, fk.PAYLOAD_AT], br.REL_SIZE, a)
-            ok, nbr, t = br.relative_row(a, sender, bits, limits, orders, vals)
+            ok, nbr, t = br.relative_row(a, sender, bits, ORDER_LIMITS, orders, vals)
             row = edge_lut[sender, nbr] if ok else -1
         elif kind == LPN:  # plain: its companion is the next row
             br.load(payloads, table[r, fk.PAYLOAD_AT], br.LPN_SIZE, a)
             br.load(payloads, table[r + 1, fk.PAYLOAD_AT], br.HI_SIZE, b)
-            ok, t = br.leader_row(a, b, sender, bits, limits, orders, vals)
+            ok, t = br.leader_row(a, b, sender, bits, ORDER_LIMITS, orders, vals)
             row = sender - 1 if sender <= 3 else -1
         else:
             continue
@@ -176,7 +196,6 @@ def _decode(
             refused[n_refused] = r
             n_refused += 1
         elif row >= 0:
-            keys[n], agents[n], rows[n], times[n] = key0 + r, sender, row, t
-            values[n] = vals
+            ints[n, 0], ints[n, 1], ints[n, 2], times[n] = key0 + r, sender, row, t
             n += 1
-    return n, refused[:n_refused]
+    return n, n_refused

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gcs.sitl.step_kernels import LPN, place
+from gcs.sitl.step_kernels import KINDS, LPN, REFUSED, place
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
@@ -89,25 +89,24 @@ class StepInbox:
     def _allocate(self, capacity: int) -> None:
         old = getattr(self, "buffers", None)
         self.buffers = (
-            np.zeros(capacity, dtype=np.int64),  # key
-            np.zeros(capacity, dtype=np.int64),  # agent id
-            np.zeros(capacity, dtype=np.int64),  # C0 row
+            np.zeros((capacity, 3), dtype=np.int64),  # key, agent id, C0 row
             np.zeros(capacity, dtype=np.uint64),  # t_us
             np.zeros((capacity, len(self.orders), 3)),  # values, ENU
         )
+        self.scratch = np.zeros((5, capacity), dtype=np.int64)  # see step_kernels.KINDS...
         if old is not None:
             for new, was in zip(self.buffers, old, strict=True):
                 new[: len(was)] = was
 
     def _room(self, extra: int) -> None:
         capacity = len(self.buffers[0])
-        if self.n + extra > capacity:
+        if self.n + extra > capacity or extra > capacity:
             self._allocate(max(2 * capacity, self.n + extra))
 
     def clear(self) -> None:
         self.n = 0  # measurements in the buffers
-        self.may_decode = True
         self.n_keys = 0  # frames seen this step (their arrival order)
+        self.may_decode = True
         self.wrong_orders: dict[int, int] = {}
 
     def reserve(self, batch: RawBatch) -> None:
@@ -116,20 +115,22 @@ class StepInbox:
         self._room(len(batch.table))
         self.may_decode = not batch.slow
 
-    def took(self, batch: RawBatch, kinds: np.ndarray, n: int, refused: np.ndarray) -> None:
+    def took(self, batch: RawBatch, n: int, n_refused: int) -> None:
         """A plain batch `take_batch` decoded (the buffers now hold n): the rows the compiled
         rules did not pass through the exact decoders."""
         self.n = n
-        for r in refused.tolist():
-            msg = row_message(batch, r)
-            try:
-                if kinds[r] == LPN:
-                    obj = codec.decode_leader_measurement(msg, row_message(batch, r + 1))
-                else:
-                    obj = codec.decode_relative_measurement(msg)
-            except WireError:
-                continue  # refused, as decode_inbound would
-            self.add_object(self.n_keys + r, obj)
+        if n_refused:
+            kinds = self.scratch[KINDS]
+            for r in self.scratch[REFUSED, :n_refused].tolist():
+                msg = row_message(batch, r)
+                try:
+                    if kinds[r] == LPN:
+                        obj = codec.decode_leader_measurement(msg, row_message(batch, r + 1))
+                    else:
+                        obj = codec.decode_relative_measurement(msg)
+                except WireError:
+                    continue  # refused, as decode_inbound would
+                self.add_object(self.n_keys + r, obj)
         self.n_keys += len(batch.table)
 
     def add_object(self, key: int, obj: LeaderMeasurement | RelativeMeasurement) -> None:
@@ -145,9 +146,10 @@ class StepInbox:
         if row < 0:
             return
         self._room(1)
-        keys, agents, rows, times, values = self.buffers
+        ints, times, values = self.buffers
         n = self.n
-        keys[n], agents[n], rows[n], times[n] = key, obj.agent_id, row, obj.t_us
+        ints[n] = key, obj.agent_id, row
+        times[n] = obj.t_us
         values[n] = obj.values
         self.n = n + 1
 
@@ -167,12 +169,12 @@ class StepInbox:
                 self.add_object(index[id(f)], obj)
         return acks
 
-    def place(self, y, mask, t_us: int, row_agent: np.ndarray, live: np.ndarray) -> tuple:
+    def place(self, y, mask, t_us: int, row_agent, live, counts) -> None:
         """Every measurement of the step into y / mask, in arrival order (`step_kernels.place`:
-        late, duplicate, on time): counts per agent id, and the live ids left incomplete."""
+        late, duplicate, on time): ``counts`` per agent id, and the live ids left incomplete."""
         n = self.n
-        keys, agents, rows, times, values = (b[:n] for b in self.buffers)
-        return place(keys, agents, rows, times, values, t_us, y, mask, row_agent, live)
+        ints, times, values = self.buffers
+        place(ints[:n], times[:n], values[:n], t_us, y, mask, row_agent, live, counts)
 
 
 class StepDatagrams:
