@@ -343,8 +343,8 @@ class FusionCenterProcess:
     def _gather(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Measurements of step k until every live vehicle acked it (or the step times out).
 
-        Each batch of datagrams is counted and its acknowledgements read as it comes; the
-        step's measurements are decoded and placed at its end, in arrival order, as arrays
+        Each batch of datagrams is counted, its acknowledgements read and its measurements
+        decoded as it comes; they are placed at the step's end, in arrival order
         (`gcs.sitl.step_traffic`)."""
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)

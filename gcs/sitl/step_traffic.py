@@ -1,19 +1,19 @@
 """A lockstep step's traffic at the fusion center as arrays, not one object per frame.
 
-Inbound: the frames of a step arrive as `Link.receive_batch` tables. Each batch is counted
-(frames and last heard per vehicle, divergence reports) and its acknowledgements read at once;
-its measurement frames wait in `StepInbox` until the step's last acknowledgement is in, then the
-whole step is decoded with the codec's batch decoders (`decode_relative_records`,
-`decode_leader_records`) and placed into y / mask in one pass (`place`): a frame of another
-step is late, a row already in is a duplicate, as the exact path counts them.
+Inbound: the frames of a step arrive as `Link.receive_batch` tables. Each batch takes one
+compiled call (`step_kernels.take_batch`): frames heard per vehicle, the step's
+acknowledgements, and its measurements decoded by the batch decoders' row rules
+(`mavwire.batch_rules`) into `StepInbox`'s buffers, keyed by arrival. Once the step's last
+acknowledgement is in, `StepInbox.place` puts them into y / mask in another compiled call: a
+frame of another step is late, a row already in is a duplicate, as the exact path counts them.
 
-Whatever the batch decoders do not pass takes the exact decoders; a batch that is not plain
-(a frame from a datagram the scan refused, a LOCAL_POSITION_NED not followed by its companion)
-goes whole through `mavwire.inbox.decode_inbound`, which pairs and decodes as it always has.
+A row the rules do not pass takes the exact decoders; a batch that is not plain (a frame from
+a datagram the scan refused, a LOCAL_POSITION_NED not followed by its companion) goes whole
+through `mavwire.inbox.decode_inbound`, which pairs and decodes as it always has.
 
 Outbound: `StepDatagrams` lays every vehicle's SET_POSITION_TARGET_LOCAL_NED,
 MQS_SETPOINT_HIGHER_ORDER, ODOMETRY and MQS_TICK payloads of a step out as one record array
-(`codec.swarm_step_records`, `codec.tick_records`): vehicle j's datagram is row j's bytes,
+(`codec.swarm_step_rows`, `codec.tick_records`): vehicle j's datagram is row j's bytes,
 framed by `Link.send_payloads`.
 """
 
@@ -70,9 +70,10 @@ def batch_inbounds(batch: RawBatch) -> list[Inbound]:
 
 
 class StepInbox:
-    """One step's measurements in arrival order (`key`), in growable buffers, until `place`
-    puts them in: a plain batch's through the compiled rules (`take`), the others' as the
-    exact decoders give them (`exact`, `add_object`)."""
+    """One step's measurements in arrival order (their key), in growable buffers, until
+    `place` puts them in: a plain batch's through the compiled rules (`reserve`, then
+    `step_kernels.take_batch`, then `took`), the others' as the exact decoders give them
+    (`exact`, `add_object`)."""
 
     def __init__(self, edge_row: dict[tuple[int, int], int], orders: Sequence[int]) -> None:
         self.orders = tuple(orders)
