@@ -7,6 +7,10 @@ by the lockstep fusion center (`gcs.sitl.step_kernels`). A row is read from a fu
 classes (`frame_kernels.record_dtype`). Every float field is float32 on the wire; NED → ENU is
 (e, n, −d); a value beyond its order's limit, or NaN, refuses the row, as the exact decoders
 refuse it (tests/test_wire_batch.py holds both ways equal).
+
+Outbound, `fill_swarm_step` is `codec.swarm_step_rows`' fill: every vehicle's setpoint, its
+companion and ODOMETRY payloads of a step, the bytes the generated ``pack`` writes
+(tests/test_wire_swarm_step.py); a value the codec's checks refuse sends the caller there.
 """
 
 from __future__ import annotations
