@@ -7,8 +7,8 @@ framed by `Link.pack`), both over the same datagrams and the same filter output.
 Areas (CPU µs per step, `time.process_time`): receive (the link: checks, signatures, replay
 rules), gather (acknowledgements, counts, decoding, placement), answer (every vehicle's
 datagram built and framed, not sent: the socket calls are the same both ways), and the
-filter step for scale. The socket calls are left out, so this is the Python a step costs, not
-the process's CPU (`bench/bench_sitl.py` has that). Run:
+filter step for scale (one BLAS thread, as `mqs` runs it). The socket calls are left out, so
+this is the Python a step costs, not the process's CPU (`bench/bench_sitl.py` has that). Run:
 ``.venv/bin/python bench/bench_fc_step.py [--agents 8,32] [--steps 300] [--repeat 3]``.
 """
 
@@ -20,7 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # as `mqs` runs the fusion center: one BLAS thread
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
