@@ -249,18 +249,19 @@ def test_a_steps_datagrams_are_the_codec_payloads_framed_as_link_pack_frames_the
         ref=rng.normal(size=(n, 5, 3)), fb_pos_m=rng.normal(size=(n, 3)),
         fb_vel_m_s=rng.normal(size=(n, 3)), lead=np.zeros((3, 5, 3)),
     )  # fmt: skip
-    ids = [1, 2, 4, 7]
-    a = [i - 1 for i in ids]
     dg = StepDatagrams()
-    rows = dg.records(12, 10_000, ids, out, 13)
-    fast, slow = (Link(None, GCS_SYSID, GCS_COMPID, KEY, time_fn=lambda: 1.7e9) for _ in "ab")
-    p = out.p_diag[:, :, a].transpose(2, 1, 0)
-    bundles = codec.encode_swarm_step_payloads(
-        120_000, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p[:, 0], p[:, 1]
-    )
-    for i, row, frames in zip(ids, rows.view(np.uint8).reshape(len(ids), -1), bundles, strict=True):
-        tick = codec.encode_tick_payload(Tick(13, 130_000, 10_000, i))
-        assert fast.pack_payloads(dg.msgids, row, dg.offsets) == slow.pack([*frames, tick])
+    for ids in ([1, 2, 4, 7], list(range(1, n + 1))):  # some vehicles lost; none
+        a = [i - 1 for i in ids]
+        rows = dg.records(12, 10_000, ids, out, 13)
+        fast, slow = (Link(None, GCS_SYSID, GCS_COMPID, KEY, time_fn=lambda: 1.7e9) for _ in "ab")
+        p = out.p_diag[:, :, a].transpose(2, 1, 0)
+        bundles = codec.encode_swarm_step_payloads(
+            120_000, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p[:, 0], p[:, 1]
+        )
+        flat = rows.view(np.uint8).reshape(len(ids), -1)
+        for i, row, frames in zip(ids, flat, bundles, strict=True):
+            tick = codec.encode_tick_payload(Tick(13, 130_000, 10_000, i))
+            assert fast.pack_payloads(dg.msgids, row, dg.offsets) == slow.pack([*frames, tick])
     huge = out.p_diag.copy()
     huge[0, 0, 0] = 1e39  # beyond float32: the message objects, as the codec does
     bad = FusionOutput(**{**out.__dict__, "p_diag": huge})

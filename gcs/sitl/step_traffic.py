@@ -193,12 +193,20 @@ class StepDatagrams:
         """Step k's rows for vehicles ``ids`` (FusionOutput ``out``, indexed by id − 1) with
         MQS_TICK(next_step); None if the codec needs the message objects (a variance float32
         cannot hold: their packing refuses it, as ever)."""
-        a = [i - 1 for i in ids]
-        p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
+        if len(ids) == len(out.ref) and ids == list(range(1, len(ids) + 1)):
+            ref, pos, vel, p_diag = out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag
+        else:  # some vehicle is lost: the others' rows
+            a = [i - 1 for i in ids]
+            ref, pos, vel, p_diag = (
+                out.ref[a],
+                out.fb_pos_m[a],
+                out.fb_vel_m_s[a],
+                out.p_diag[:, :, a],
+            )
+        p_diag = p_diag.transpose(2, 1, 0)  # (K, order, axis)
         rows = codec.swarm_step_rows(
-            self.layout, k * dt_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a],
-            p_diag[:, 0], p_diag[:, 1],
-        )  # fmt: skip
+            self.layout, k * dt_us, ids, ref, pos, vel, p_diag[:, 0], p_diag[:, 1]
+        )
         if rows is not None:
             rows["m3"] = codec.tick_records(next_step, dt_us, ids)
         return rows
