@@ -20,11 +20,10 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mavwire import frames
+from mavwire import batch_rules, frames
 from mavwire.domain import (
     MAX_ORDER_MEASURED,
     MAX_ORDER_SETPOINT,
-    MAX_T_US,
     ArmCommand,
     Attitude,
     CommandAck,
@@ -879,6 +878,7 @@ def decode_global_position(msg: Message, origin: frames.GeodeticOrigin) -> Globa
 _NED = (1, 0, 2)  # ENU axis order of NED axes n, e, d (d is then negated)
 _FLIP = np.array([1.0, 1.0, -1.0])
 _LIMITS = np.array(ABSURD_LIMIT)[:, None]
+ORDER_LIMITS = np.array(ABSURD_LIMIT[:4], dtype=np.float64)  # per measured order 0..3
 
 
 # a swarm step's setpoints: yaw and yaw rate not commanded, jerk and snap in the companion
@@ -1013,30 +1013,80 @@ def decode_relative_batch(
     payloads: Sequence[bytes], sender_ids: Sequence[int], orders: Sequence[int]
 ) -> RelativeBatch:
     """Full MQS_RELATIVE_STATE payloads (frames from ``sender_ids``) measuring ``orders``,
-    decoded as arrays, with one check per array instead of per frame. Where ``ok``, row k is
-    what :func:`decode_relative_measurement` gives for its frame (same float32 values, same
-    NED -> ENU swap and sign): its valid_orders names exactly ``orders``, those rows are within
-    ABSURD_LIMIT, its sender and neighbour are agent ids and differ, its time is one
-    ``RelativeMeasurement`` takes. Rows not ``ok`` promise nothing: give their frames to
-    ``decode_relative_measurement``, which accepts or refuses them with its own message."""
+    decoded as arrays: :func:`decode_relative_records` of their records."""
+    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
+    return decode_relative_records(rec, sender_ids, orders)
+
+
+def decode_relative_records(
+    rec: np.ndarray, sender_ids: ArrayLike, orders: Sequence[int]
+) -> RelativeBatch:
+    """MQS_RELATIVE_STATE payloads as records of the generated layout (:func:`record_dtype`;
+    frames from ``sender_ids``) measuring ``orders``, decoded as arrays, with one check per
+    array instead of per frame. Where ``ok``, row k is what :func:`decode_relative_measurement`
+    gives for its frame (same float32 values, same NED -> ENU swap and sign): its valid_orders
+    names exactly ``orders``, those rows are within ABSURD_LIMIT, its sender and neighbour are
+    agent ids and differ, its time is one ``RelativeMeasurement`` takes. Rows not ``ok``
+    promise nothing: give their frames to ``decode_relative_measurement``, which accepts or
+    refuses them with its own message."""
     orders = tuple(orders)
     mask = _orders_to_mask(orders)
-    rec = np.frombuffer(b"".join(payloads), dtype=_RELATIVE_DTYPE)
-    ned = np.stack([rec[name] for name in _RELATIVE_ORDERS], axis=1)[:, list(orders)]
-    ned = ned.astype(np.float64)  # (K, len(orders), 3), float32 exactly
-    lim = _LIMITS[list(orders)][None]
-    sender = np.asarray(sender_ids, dtype=np.int64)
-    nbr = rec["neighbour_sysid"].astype(np.int64)
-    ok = (np.abs(ned) <= lim).all(axis=(1, 2))  # False for NaN too
-    ok &= (rec["valid_orders"] == mask) & (nbr >= 1) & (nbr != sender) & (sender >= 1)
-    ok &= (sender <= 255) & (rec["time_usec"] <= MAX_T_US)
-    try:
-        same = _mask_to_orders(mask, (0, 1, 2, 3), "MQS_RELATIVE_STATE") == orders
-    except DecodeError:
-        same = False
-    if not same:
+    raw = np.ascontiguousarray(rec).view(np.uint8).reshape(-1)
+    sender = np.asarray(sender_ids, dtype=np.int64).reshape(-1)
+    ok, nbr, t_us, values = batch_rules.relative_rows(
+        raw, sender, mask, ORDER_LIMITS, np.array(orders, dtype=np.int64)
+    )
+    if not _orders_round_trip(mask, orders):
         ok[:] = False  # orders the exact way would not give back as they are: it decides
-    return RelativeBatch(ok, nbr, rec["time_usec"], ned[:, :, _NED] * _FLIP)
+    return RelativeBatch(ok, nbr, t_us, values)
+
+
+def batch_decodable(orders: Sequence[int]) -> bool:
+    """Whether the batch decoders can take frames measuring ``orders`` (the exact decoders
+    read their valid_orders back as these orders); else every row is theirs to decide."""
+    orders = tuple(orders)
+    return _orders_round_trip(_orders_to_mask(orders), orders)
+
+
+def _orders_round_trip(mask: int, orders: tuple[int, ...]) -> bool:
+    """Whether the exact decoders read ``mask`` (of orders 0..3) back as ``orders``."""
+    try:
+        return _mask_to_orders(mask, (0, 1, 2, 3), "valid_orders") == orders
+    except DecodeError:
+        return False
+
+
+@dataclass(frozen=True)
+class LeaderBatch:
+    """Leader measurements decoded at once (see :func:`decode_leader_records`)."""
+
+    ok: NDArray[np.bool_]  # (K,) rows decoded here; the others must take the exact way
+    t_us: NDArray[np.uint64]  # (K,)
+    values: NDArray[np.float64]  # (K, len(orders), 3) ENU, as LeaderMeasurement.values
+
+
+def decode_leader_records(
+    lpn: np.ndarray, higher: np.ndarray, sender_ids: ArrayLike, orders: Sequence[int]
+) -> LeaderBatch:
+    """LOCAL_POSITION_NED records and their companion MQS_LEADER_HIGHER_ORDER records (row k
+    of each: one pair, both from ``sender_ids[k]``) measuring ``orders``, decoded as arrays.
+    Where ``ok``, row k is what :func:`decode_leader_measurement` gives for the pair: the
+    companion's valid_orders names exactly ``orders``, the times agree, the measured rows are
+    within ABSURD_LIMIT, the sender is an agent id and the time one ``LeaderMeasurement``
+    takes. Rows not ``ok`` promise nothing: the exact decoder accepts or refuses them."""
+    orders = tuple(orders)
+    mask = _orders_to_mask(orders)
+    ok, t_us, values = batch_rules.leader_rows(
+        np.ascontiguousarray(lpn).view(np.uint8).reshape(-1),
+        np.ascontiguousarray(higher).view(np.uint8).reshape(-1),
+        np.asarray(sender_ids, dtype=np.int64).reshape(-1),
+        mask,
+        ORDER_LIMITS,
+        np.array(orders, dtype=np.int64),
+    )
+    if not _orders_round_trip(mask, orders):
+        ok[:] = False
+    return LeaderBatch(ok, t_us, values)
 
 
 # --- a fusion-center step's frames as payloads, without message objects -----------------
@@ -1045,7 +1095,7 @@ _SPT = mav.MAVLink_set_position_target_local_ned_message
 _SHO = mav.MAVLink_mqs_setpoint_higher_order_message
 _ODOM = mav.MAVLink_odometry_message
 _TICK = mav.MAVLink_mqs_tick_message
-_SWARM_DTYPES = {cls: record_dtype(cls) for cls in (_SPT, _SHO, _ODOM)}
+_TICK_DTYPE = record_dtype(_TICK)
 
 
 def _payloads(cls: type, rec: np.ndarray) -> list[RawPayload]:
@@ -1063,57 +1113,141 @@ def encode_swarm_step_payloads(
     vel_var_m2_s2: NDArray[np.float64],
 ) -> list[list[Message | RawPayload]]:
     """:func:`encode_swarm_step`'s frames as ``RawPayload`` s (``Link.pack`` frames them),
-    each byte for byte what its message's generated ``pack`` gives: the payloads are numpy
-    records of the generated layouts (:func:`record_dtype`), one fill per field for the whole
-    swarm. Same checks, same errors; a variance float32 cannot hold gets the message objects
-    (whose packing refuses it, as ever)."""
-    ref, own, var = _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
-    ms = _time_ms(t_us)
-    ids = [check_agent_id("agent id", i) for i in agent_ids]
-    with np.errstate(over="ignore"):
-        overflow = np.isinf(var.astype(np.float32)).any()
-    if overflow:
-        return encode_swarm_step(t_us, ids, ref, own[:, 0], own[:, 1], var[:, 0], var[:, 1])
-    n = len(ids)
-    ref_ned = ref[:, :, _NED] * _FLIP
-    own_ned = own[:, :, _NED] * _FLIP
-    var_ned = var[:, :, _NED]  # a variance has no sign
-    spt = np.zeros(n, _SWARM_DTYPES[_SPT])
-    spt["time_boot_ms"] = ms
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"), ("afx", "afy", "afz"))):
-        for c, name in enumerate(names):
-            spt[name] = ref_ned[:, o, c]
-    spt["type_mask"] = _SWARM_TYPE_MASK
-    spt["target_system"] = ids
-    spt["target_component"] = 1
-    spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
-    sho = np.zeros(n, _SWARM_DTYPES[_SHO])
-    sho["time_usec"] = t_us
-    sho["jerk_ned"] = ref_ned[:, 3]
-    sho["snap_ned"] = ref_ned[:, 4]
-    sho["target_system"] = ids
-    sho["target_component"] = 1
-    sho["valid_orders"] = _SWARM_HIGHER_ORDERS
-    odom = np.zeros(n, _SWARM_DTYPES[_ODOM])
-    odom["time_usec"] = t_us
-    for o, names in enumerate((("x", "y", "z"), ("vx", "vy", "vz"))):
-        for c, name in enumerate(names):
-            odom[name] = own_ned[:, o, c]
-    odom["q"] = [np.nan, 0.0, 0.0, 0.0]
-    for name in ("rollspeed", "pitchspeed", "yawspeed"):
-        odom[name] = np.nan
-    for o, name in enumerate(("pose_covariance", "velocity_covariance")):
-        odom[name][:, list(_COV_DIAG_XYZ)] = var_ned[:, o]
-        odom[name][:, list(_COV_DIAG_ROT)] = np.nan
-    odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
-    odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
-    odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+    each byte for byte what its message's generated ``pack`` gives (the records of
+    :func:`swarm_step_records`). Same checks, same errors; a variance float32 cannot hold gets
+    the message objects (whose packing refuses it, as ever)."""
+    recs = swarm_step_records(t_us, agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    if recs is None:
+        ids = [check_agent_id("agent id", i) for i in agent_ids]
+        return encode_swarm_step(t_us, ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)
+    spt, sho, odom = recs
     return [
         list(f)
         for f in zip(
             _payloads(_SPT, spt), _payloads(_SHO, sho), _payloads(_ODOM, odom), strict=True
         )
     ]
+
+
+SWARM_STEP_CLASSES = (_SPT, _SHO, _ODOM)  # the order of a vehicle's frames in a step
+
+
+class SwarmStepLayout:
+    """A vehicle's datagram of a swarm step as one record: SET_POSITION_TARGET_LOCAL_NED,
+    MQS_SETPOINT_HIGHER_ORDER, ODOMETRY (then ``extra`` classes, e.g. MQS_TICK, left zero),
+    each in its generated layout (:func:`record_dtype`), back to back: field ``m{j}`` is
+    message j. ``msgids``, ``offsets``: the frames of one row, for ``Link.pack_payloads``."""
+
+    def __init__(self, extra: Sequence[type] = ()) -> None:
+        self.classes = (*SWARM_STEP_CLASSES, *extra)
+        parts = [record_dtype(cls) for cls in self.classes]
+        self.dtype = np.dtype([(f"m{j}", dt) for j, dt in enumerate(parts)])
+        self.msgids = np.array([cls.id for cls in self.classes], dtype=np.int64)
+        self.offsets = np.cumsum([0] + [dt.itemsize for dt in parts]).astype(np.int64)
+        row = np.zeros(1, self.dtype)
+        spt, sho, odom = row["m0"], row["m1"], row["m2"]
+        spt["type_mask"] = _SWARM_TYPE_MASK
+        spt["target_component"] = 1
+        spt["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+        sho["target_component"] = 1
+        sho["valid_orders"] = _SWARM_HIGHER_ORDERS
+        odom["q"] = [np.nan, 0.0, 0.0, 0.0]
+        for name in ("rollspeed", "pitchspeed", "yawspeed"):
+            odom[name] = np.nan
+        for name in ("pose_covariance", "velocity_covariance"):
+            odom[name][:, list(_COV_DIAG_ROT)] = np.nan
+        odom["frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        odom["child_frame_id"] = mav.MAV_FRAME_LOCAL_NED
+        odom["estimator_type"] = mav.MAV_ESTIMATOR_TYPE_MOCAP
+        self.template = row.view(np.uint8).copy()  # the fields that never change
+
+        def at(j: int, name: str) -> int:
+            return int(self.offsets[j]) + parts[j].fields[name][1]
+
+        for j, names in ((0, ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz")),
+                         (2, ("x", "y", "z")), (2, ("vx", "vy", "vz"))):  # fmt: skip
+            if [at(j, n) for n in names] != list(range(at(j, names[0]), at(j, names[-1]) + 1, 4)):
+                raise WireError(f"{self.classes[j].msgname}: {names} no longer lie in a row")
+        self.at = np.array(
+            [at(0, "time_boot_ms"), at(0, "x"), at(0, "target_system"),
+             at(1, "time_usec"), at(1, "jerk_ned"), at(1, "target_system"),
+             at(2, "time_usec"), at(2, "x"), at(2, "vx"),
+             at(2, "pose_covariance"), at(2, "velocity_covariance")], dtype=np.int64,
+        )  # fmt: skip
+        self.cov_at = 4 * np.array(_COV_DIAG_XYZ, dtype=np.int64)  # x, y, z diagonal entries
+
+
+def swarm_step_rows(
+    layout: SwarmStepLayout,
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> np.ndarray | None:
+    """:func:`encode_swarm_step`'s frames of every vehicle as one row each of ``layout``
+    (row k's ``m0``, ``m1``, ``m2`` bytes: vehicle ``agent_ids[k]``'s full payloads, what the
+    messages' generated ``pack`` writes; ``extra`` messages zero), filled in one compiled pass
+    (`batch_rules.fill_swarm_step`). Same checks, same errors; None if a variance is beyond
+    what float32 holds (the message objects refuse it when packed: take
+    :func:`encode_swarm_step`)."""
+    ms = _time_ms(t_us)
+    ids = np.array([check_agent_id("agent id", i) for i in agent_ids], dtype=np.int64)
+    ref = np.asarray(ref, dtype=np.float64)
+    vectors = [np.asarray(a, dtype=np.float64) for a in (pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)]
+    rows = np.empty(len(ids), layout.dtype)
+    raw = rows.view(np.uint8).reshape(len(ids), -1)
+    if (
+        len(ids)
+        and ref.shape == (len(ids), 5, 3)
+        and all(v.shape == (len(ids), 3) for v in vectors)
+    ):
+        if batch_rules.fill_swarm_step(
+            raw, layout.template, layout.at, layout.cov_at, t_us, ms, ids, ref, *vectors,
+            np.asarray(ABSURD_LIMIT),
+        ):  # fmt: skip
+            return rows
+    _swarm_step_checked(agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)  # raises
+    if not len(ids):
+        return rows
+    return None  # finite, checked, yet beyond float32: the message objects refuse it
+
+
+_SWARM_LAYOUT = SwarmStepLayout()
+
+
+def swarm_step_records(
+    t_us: int,
+    agent_ids: Sequence[int],
+    ref: NDArray[np.float64],
+    pos_m: NDArray[np.float64],
+    vel_m_s: NDArray[np.float64],
+    pos_var_m2: NDArray[np.float64],
+    vel_var_m2_s2: NDArray[np.float64],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`encode_swarm_step`'s SET_POSITION_TARGET_LOCAL_NED, MQS_SETPOINT_HIGHER_ORDER
+    and ODOMETRY of every vehicle as three numpy record arrays of the generated layouts
+    (:func:`record_dtype`; row k's bytes are vehicle ``agent_ids[k]``'s full payload): the
+    fields of :func:`swarm_step_rows`. Same checks, same errors, None as there."""
+    rows = swarm_step_rows(
+        _SWARM_LAYOUT, t_us, agent_ids, ref, pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2
+    )
+    return None if rows is None else (rows["m0"], rows["m1"], rows["m2"])
+
+
+def tick_records(step: int, dt_us: int, target_ids: Sequence[int]) -> np.ndarray:
+    """``encode_tick_payload(Tick(step, step * dt_us, dt_us, i))`` for every i in
+    ``target_ids``, as one record array of MQS_TICK's generated layout (same checks)."""
+    Tick(step, step * dt_us, dt_us, 0)  # the step's own rules, once
+    ids = [check_agent_id("Tick.target_id", i) if i != 0 else 0 for i in target_ids]
+    rec = np.zeros(len(ids), _TICK_DTYPE)
+    rec["time_usec"] = step * dt_us
+    rec["step"] = step
+    rec["dt_usec"] = dt_us
+    rec["target_system"] = ids
+    return rec
 
 
 def encode_tick_payload(t: Tick) -> RawPayload:
