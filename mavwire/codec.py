@@ -46,6 +46,7 @@ from mavwire.domain import (
     check_t_us,
 )
 from mavwire.errors import DecodeError, EncodeError, UnsupportedError, WireError
+from mavwire.frame_kernels import record_dtype
 from mavwire.framing import RawPayload, payload_slots
 from mavwire.generated import mqs as mav
 
@@ -975,24 +976,6 @@ def encode_swarm_step(
 
 
 # --- a fusion-center step's relative measurements at once --------------------------------
-
-
-def record_dtype(cls: type) -> np.dtype:
-    """The payload layout of a generated message class as a numpy record: field names, types
-    and array lengths from the generated class (its ``native_format``, ``ordered_fieldnames``
-    and ``array_lengths``), checked against its ``unpacker``'s size."""
-    fmt = cls.native_format.decode()
-    if fmt[0] != "<":
-        raise WireError(f"{cls.msgname}: unexpected generated format {fmt!r}")
-    parts = [
-        (name, "<" + code, (n,) if n else ())
-        for name, code, n in zip(cls.ordered_fieldnames, fmt[1:], cls.array_lengths, strict=True)
-    ]
-    dtype = np.dtype(parts)
-    if dtype.itemsize != cls.unpacker.size:
-        size = cls.unpacker.size
-        raise WireError(f"{cls.msgname}: record of {dtype.itemsize} bytes, payload of {size}")
-    return dtype
 
 
 _RELATIVE_DTYPE = record_dtype(mav.MAVLink_mqs_relative_state_message)

@@ -44,7 +44,7 @@ LHO = mav.MAVLink_mqs_leader_higher_order_message
 ACK = mav.MAVLink_mqs_tick_ack_message
 HEARTBEAT = mav.MAVLink_heartbeat_message
 
-# The byte offsets the kernels read and write, from the generated layouts (codec.record_dtype);
+# The byte offsets the kernels read and write, from the generated layouts (fk.record_dtype);
 # the kernels take them as an array (L), indexed by these names.
 _FIELDS = (
     (SPT, "time_boot_ms"), (SPT, "x"), (SPT, "type_mask"), (SPT, "target_system"),
@@ -72,7 +72,7 @@ _FIELDS = (
 
 
 def _offset(cls: type, name: str) -> int:
-    return codec.record_dtype(cls).fields[name][1]
+    return fk.record_dtype(cls).fields[name][1]
 
 
 def _layout() -> np.ndarray:
