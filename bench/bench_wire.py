@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from mavwire import codec
+from mavwire import frame_kernels as fk
 from mavwire.domain import (
     FlightMode,
     LeaderMeasurement,
@@ -25,7 +26,7 @@ from mavwire.domain import (
     VehicleStatus,
 )
 from mavwire.endpoint import UdpEndpoint
-from mavwire.framing import pack_frame, parse_frames
+from mavwire.framing import pack_frame, parse_frames, payload_of
 from mavwire.generated import mqs as mav
 from mavwire.link import Link
 from mavwire.signing import SigningKey
@@ -211,6 +212,41 @@ def framing_vs_pymavlink(key: SigningKey, rounds: int = 7, n: int = 300) -> None
         f" us vs pymavlink {per['pack_ref']:.1f} us ({per['pack_ref'] / per['pack_ours']:.1f}x);"
         f" parse {per['parse_ours']:.1f} us vs parse_buffer {per['parse_ref']:.1f} us"
         f" ({per['parse_ref'] / per['parse_ours']:.1f}x)"
+    )
+    # the compiled kernels on the same bundle: one build, one scan (SHA-256 through hashlib)
+    ids = np.array([f._header.msgId for f in frames], dtype=np.int64)
+    pays = [payload_of(f) for f in frames]
+    offsets = np.cumsum([0] + [len(p) for p in pays]).astype(np.int64)
+    flat = np.frombuffer(b"".join(pays), dtype=np.uint8)
+    sig = signer().signing
+    want = b"".join(pack_frame(f, j, 250, 190, sig) for j, f in enumerate(frames))
+    assert fk.build(flat, offsets, ids, 0, 250, 190, key.secret, 0, 10**12) == want
+    ref_tx = signer()
+    it = iter([b"".join(f.pack(ref_tx) for f in frames) for _ in range(2 * rounds * n)])
+    ref_rx = receiver()
+    t = {"pack_ref": 0.0, "build": 0.0, "parse_ref": 0.0, "scan": 0.0}
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            b"".join(f.pack(ref_tx) for f in frames)
+        t1 = time.perf_counter()
+        for _ in range(n):
+            fk.build(flat, offsets, ids, 0, 250, 190, key.secret, 0, 10**12)
+        t2 = time.perf_counter()
+        for _ in range(n):
+            ref_rx.parse_buffer(next(it))
+        t3 = time.perf_counter()
+        for _ in range(n):
+            fk.scan(next(it), key.secret)
+        t4 = time.perf_counter()
+        for k, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+            t[k] += dt
+    per = {k: 1e6 * v / (rounds * n) for k, v in t.items()}
+    print(
+        f"frame kernels, same bundle: build {per['build']:.1f} us vs pymavlink"
+        f" {per['pack_ref']:.1f} us ({per['pack_ref'] / per['build']:.1f}x); scan"
+        f" {per['scan']:.1f} us vs parse_buffer {per['parse_ref']:.1f} us"
+        f" ({per['parse_ref'] / per['scan']:.1f}x)"
     )
 
 
