@@ -90,9 +90,11 @@ def _precompile() -> None:
     ctrl = control_fast(x, np.zeros((1, 5, 3)), z, z, params, OuterLoopGains(), YawGains())
     rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
     output_derivatives_fast(x, params)
-    from vehicle_sim.fast_step import precompile  # the vehicles' compiled lockstep step
+    from gcs.sitl import step_traffic
+    from vehicle_sim import fast_step
 
-    precompile()
+    fast_step.precompile()  # the vehicles' compiled lockstep step
+    step_traffic.precompile()  # the fusion center's
 
 
 def _lower_priority() -> None:

@@ -20,10 +20,11 @@ framed by `Link.send_payloads`.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from types import SimpleNamespace
 
 import numpy as np
 
-from gcs.sitl.step_kernels import KINDS, LPN, REFUSED, place
+from gcs.sitl.step_kernels import KINDS, LPN, REFUSED, place, take_batch
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
@@ -210,3 +211,22 @@ class StepDatagrams:
         if rows is not None:
             rows["m3"] = codec.tick_records(next_step, dt_us, ids)
         return rows
+
+
+def precompile() -> None:
+    """Call the fusion center's step kernels once with the types a run calls them with, so
+    their compiled code is in numba's on-disk cache (the SITL launcher does, before starting
+    the processes: on a cold cache a fusion center would otherwise compile them at step 0
+    while every vehicle waits)."""
+    inbox = StepInbox({(3, 0): 0}, (0, 1, 2, 3))
+    table = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    take_batch(table, np.zeros(0, dtype=np.uint8), 4, 0, inbox)
+    y, mask = np.zeros((3, 4, 1)), np.zeros(1, dtype=bool)
+    live, counts = np.zeros(5, dtype=bool), np.zeros((4, 5), dtype=np.int64)
+    place(*(b[:0] for b in inbox.buffers), 0, y, mask, np.zeros(1, dtype=np.int64), live, counts)
+    for n in (1, 2):  # every vehicle answered; one of two lost (its rows picked out)
+        out = SimpleNamespace(
+            ref=np.zeros((n, 5, 3)), fb_pos_m=np.zeros((n, 3)), fb_vel_m_s=np.zeros((n, 3)),
+            p_diag=np.zeros((3, 4, n)),
+        )  # fmt: skip
+        StepDatagrams().records(0, 10_000, [1], out, 1)
