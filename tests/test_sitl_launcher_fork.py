@@ -87,3 +87,9 @@ def test_with_another_thread_running_the_child_is_a_fresh_interpreter():
     finally:
         stop.set()
         t.join()
+    # and whenever asked (a command whose exit handlers must run: the fusion center)
+    fresh = start_child(["scenario", "show"], _env(), fork=False)
+    try:
+        assert isinstance(fresh, subprocess.Popen)
+    finally:
+        assert fresh.wait(timeout=60) == 0

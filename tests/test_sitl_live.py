@@ -39,6 +39,8 @@ def _records(log, topic):
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
+# a recording without its footer was not finished (the fusion center skipped its exit)
+@pytest.mark.filterwarnings("error::rerun.error_utils.RerunWarning")
 def test_a_live_recording_of_a_sitl_run_holds_every_step(scenario, tmp_path):
     rrd, log_path = tmp_path / "live.rrd", tmp_path / "run.mcap"
     out = launch_sitl(

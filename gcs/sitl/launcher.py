@@ -136,14 +136,18 @@ class ForkedChild:
 
 
 def start_child(
-    args: list[str], env: dict[str, str], *, nice: bool = False
+    args: list[str], env: dict[str, str], *, nice: bool = False, fork: bool = True
 ) -> subprocess.Popen | ForkedChild:
-    """Start ``mqs ARGS`` as a child process. Forked from this process when it runs no other
-    thread (fork copies only the calling thread): the child has the modules and numba kernels
-    the launcher already loaded (`_precompile`), so a vehicle starts in ~0.1 s of CPU
-    instead of ~1.2 s of imports and kernel loading, which at N = 8 on 2 cores was ~5 s before
-    the first step. Otherwise (a thread running) a fresh interpreter, as ``python -m gcs``."""
-    if threading.active_count() > 1:
+    """Start ``mqs ARGS`` as a child process. With ``fork``, forked from this process when it
+    runs no other thread (fork copies only the calling thread): the child has the modules and
+    numba kernels the launcher already loaded (`_precompile`), so a vehicle starts in ~0.1 s
+    of CPU instead of ~1.2 s of imports and kernel loading, which at N = 8 on 2 cores was ~5 s
+    before the first step. A forked child ends without the exit handlers (they are the
+    launcher's: its temporary folder's cleanup among them), so only a command that closes what
+    it opened itself may be forked: a vehicle does; the fusion center's log and Rerun
+    recording are finished by exit handlers, so it takes a fresh interpreter, as does every
+    child while another thread runs."""
+    if not fork or threading.active_count() > 1:
         pre = _lower_priority if nice else None
         return subprocess.Popen([sys.executable, "-m", "gcs", *args], env=env, preexec_fn=pre)
     sys.stdout.flush()
@@ -253,7 +257,7 @@ def launch_sitl(
         procs: list[tuple[str, subprocess.Popen | ForkedChild]] = []
         old_int = signal.getsignal(signal.SIGINT)
         try:
-            procs.append(("fusion center", start_child(fc_cmd, env)))
+            procs.append(("fusion center", start_child(fc_cmd, env, fork=False)))
             for i in range(1, n + 1):
                 cmd = ["vehicle", "--sysid", str(i), *common]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
