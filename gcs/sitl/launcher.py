@@ -274,9 +274,12 @@ def launch_sitl(
                 if setpoint_timeout_s is not None or clock == "lockstep":
                     hold_s = 30.0 if setpoint_timeout_s is None else setpoint_timeout_s
                     cmd += ["--setpoint-timeout", repr(hold_s)]
-                # real time: vehicles are the physics clock, they must not be starved
-                nice = clock == "lockstep"
-                procs.append((f"vehicle {i}", start_child(cmd, env, nice=nice)))
+                # real time: vehicles are the physics clock, they must not be starved, nor
+                # start on a copy of the launcher's memory (its first writes fault page by
+                # page while the clock runs): fresh interpreters, as before the fork
+                lockstep = clock == "lockstep"
+                child = start_child(cmd, env, nice=lockstep, fork=lockstep)
+                procs.append((f"vehicle {i}", child))
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
             t0 = time.monotonic()
             fc = procs[0][1]
