@@ -84,6 +84,21 @@ class RealTimeClock:
         """Index of the step the simulation is in now."""
         return self.sim_time_us() // self.grid.dt_us
 
+    def follow(self, peer_step: int) -> int:
+        """A peer's clock was in ``peer_step`` when it said so: move this clock forward, if
+        it is behind, to half a step past that step's start; returns the µs moved (0 if none).
+
+        Half a step, not the start: the peer was somewhere in the step, and a clock kept only
+        at its start could lag it by up to a whole step for ever (a vehicle whose every
+        measurement then reaches the fusion center after the step closed). Never moved back:
+        a clock ahead by up to half a step only makes its frames early."""
+        target_us = self.grid.time_us(peer_step) + self.grid.dt_us // 2
+        ahead_us = target_us - self.sim_time_us()
+        if ahead_us <= 0:
+            return 0
+        self._start_s -= ahead_us * 1e-6 / self.speedup
+        return ahead_us
+
     def wall_until_step_s(self, step: int) -> float:
         """Wall seconds from now until ``step`` starts (<= 0 if it already has)."""
         wall_at = self._start_s + self.grid.time_us(step) * 1e-6 / self.speedup

@@ -11,6 +11,8 @@ fail) at any load.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from engine_scenarios import edited_default
@@ -19,13 +21,15 @@ from gcs.cli_mission import format_clock
 from gcs.planning.plan import plan_for_time, plan_path
 from gcs.scenario import parse_scenario
 from gcs.sitl.fusion_process import FusionCenterProcess, SitlConfigError
-from gcs.sitl.launcher import launch_sitl
+from gcs.sitl.launcher import free_udp_ports, launch_sitl
 from gcs.sitl.realtime import StepInbox, clock_report, fill_gaps
 from mavwire import codec
+from mavwire.clock import RealTimeClock
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement
 from mavwire.endpoint import UdpEndpoint
+from mavwire.ids import GCS_SYSID
 from mavwire.link import Link
-from vehicle_sim.process import ProcessConfigError, VehicleConfig, taylor
+from vehicle_sim.process import ProcessConfigError, VehicleConfig, VehicleProcess, taylor
 
 T_S = 8.0
 SPEEDUP = 5.0
@@ -64,7 +68,13 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
     run = rt.summary["run"]
     assert run["steps_run"] == lock.summary["run"]["steps_run"]
     # the loop kept its clock (a stall, e.g. a kernel compiled inside step 0, makes it lag)
-    why = f"speed-up {speedup:g} (lockstep flew at {capacity:.2f}x)"
+    late = {a: (lk["measurements"]["late"], lk["measurements"]["steps_incomplete"])
+            for a, lk in rt.summary["links"].items()}  # fmt: skip
+    why = (
+        f"speed-up {speedup:g} (lockstep flew at {capacity:.2f}x); estimation errors "
+        f"{run['max_estimation_error_m']}; (late rows, incomplete steps) by agent {late}; the "
+        "vehicles' catch-ups are on stderr"
+    )
     assert run["speed_vs_real_time"] >= 0.9 * speedup, (run["speed_vs_real_time"], why)
     assert clock["kept"] and clock["achieved_speedup"] == pytest.approx(run["speed_vs_real_time"])
     assert format_clock(rt.summary) is None  # no warning printed
@@ -239,3 +249,79 @@ def test_vehicles_signing_with_another_key_are_named_as_such(small) -> None:
     assert "sent no HEARTBEAT" in msg and "failed the signature check" in msg, msg
     assert "key" in msg
     assert exc.value.exit_status == 4  # mqs gcs: the run could not finish, not bad input
+
+
+def _realtime_vehicle(small, agent_id: int, nbrs: tuple[int, ...], fc: Link) -> VehicleProcess:
+    """A real-time vehicle process's objects (not running), answering to the test's ``fc``."""
+    ports = free_udp_ports(4)
+    kw = _vehicle_config_kwargs(small) | dict(
+        agent_id=agent_id,
+        in_neighbour_ids=nbrs,
+        out_neighbour_ids=(),
+        gcs_addr=fc.endpoint.address,
+        truth_addrs={i + 1: ("127.0.0.1", p) for i, p in enumerate(ports)},
+        clock="realtime",
+        speedup=5.0,
+    )
+    v = VehicleProcess(VehicleConfig(**kw))
+    v.rt_clock = RealTimeClock(v.dt_us, 5.0)
+    return v
+
+
+def test_a_vehicle_held_up_flies_each_missed_step_on_the_answer_computed_for_it(small) -> None:
+    """The answers of steps 0..9 all wait in the socket (the OS held the process up): the
+    catch-up flies step k on step k's setpoint and estimate, not all ten on the newest."""
+    with UdpEndpoint() as ep:
+        fc = Link(ep, GCS_SYSID, 190, None)
+        v = _realtime_vehicle(small, 1, (), fc)
+        try:
+            dt_us, start = v.dt_us, np.asarray(v.cfg.start_pos_m)
+
+            def answer(k: int) -> None:
+                ref = np.vstack([start + [0.01 * k, 0.0, 0.0], np.zeros((4, 3))])[None]
+                one = np.ones((1, 3))
+                frames = codec.encode_swarm_step(k * dt_us, [1], ref, ref[:, 0], 0 * one, one, one)
+                ep.send(fc.pack(frames[0]), v.link.endpoint.address)
+
+            for k in range(10):
+                answer(k)
+            time.sleep(0.05)
+            v._rt_receive()
+            assert len(v.st.refs_due) == len(v.st.ests_due) == 10
+            v.st.step, flown = 0, []
+            for _ in range(10):
+                v._rt_advance()
+                flown.append((v.st.ref_t_us, v.st.est_t_us, v.st.ref[0, 0] - start[0]))
+            assert [f[:2] for f in flown] == [(k * dt_us, k * dt_us) for k in range(10)]
+            np.testing.assert_allclose([f[2] for f in flown], 0.01 * np.arange(10), atol=1e-6)
+            # an answer older than the newest received is stale: counted, never flown
+            answer(3)
+            time.sleep(0.05)
+            v._rt_receive()
+            assert v.st.stale_frames == 2 and not v.st.refs_due and not v.st.ests_due
+        finally:
+            v.link.close()
+            v.truth_link.close()
+
+
+def test_a_follower_does_not_measure_a_neighbour_whose_truth_stopped_coming(small) -> None:
+    """In-neighbour 3's truth is 0.4 s old (its process held up): carried that far it would
+    be reported as where 3 is now, so the follower sends rows to 1 and 2 only, and counts it."""
+    with UdpEndpoint() as ep:
+        fc = Link(ep, GCS_SYSID, 190, None)
+        v = _realtime_vehicle(small, 4, (1, 2, 3), fc)
+        try:
+            dt_us = v.dt_us
+            v.st.step = 100
+            t_us = 100 * dt_us
+            truth = np.zeros((4, 3))
+            ages_us = {1: dt_us, 2: 0, 3: 400_000}
+            v.st.neighbours = {j: (t_us - age, truth + j) for j, age in ages_us.items()}
+            v._rt_emit()
+            time.sleep(0.05)
+            rel = [f for f in fc.receive() if f.msg.get_type() == "MQS_RELATIVE_STATE"]
+            got = sorted(codec.decode_relative_measurement(f.msg).neighbour_id for f in rel)
+            assert got == [1, 2] and v.st.stale_neighbour_rows == 1
+        finally:
+            v.link.close()
+            v.truth_link.close()

@@ -41,6 +41,19 @@ def test_real_time_clock_follows_the_injected_time_times_speedup() -> None:
         RealTimeClock(10_000, speedup=0.0, time_fn=lambda: 0.0)
 
 
+def test_a_clock_follows_a_peer_to_half_a_step_into_its_step_and_never_back() -> None:
+    now = [10.0]
+    clock = RealTimeClock(dt_us=10_000, speedup=2.0, time_fn=lambda: now[0])
+    now[0] = 10.0 + 0.046875  # 93.75 ms simulated: step 9
+    # the peer's clock was somewhere in step 10: this clock lags it by up to a whole step,
+    # and moves to 10.5 steps (floored µs: ±1)
+    assert clock.follow(10) == pytest.approx(11_250, abs=1)
+    assert clock.sim_time_us() == pytest.approx(105_000, abs=1) and clock.current_step() == 10
+    assert clock.follow(10) <= 1 and clock.follow(3) == 0  # ahead already: never back
+    now[0] += 0.01  # time runs on from the new start at the same rate
+    assert clock.sim_time_us() == pytest.approx(125_000, abs=1)
+
+
 def test_step_accounting_counts_late_lost_and_duplicates_per_source() -> None:
     acc = StepAccounting()
     assert [acc.observe(4, k) for k in (0, 1, 1, 4, 2, 5)] == [

@@ -14,9 +14,12 @@ still in lockstep), it holds its position on its own clock (HOLD mode, reported 
 HEARTBEAT and on stderr) until setpoints resume.
 
 Real time (`clock="realtime"`): from the fusion center's MQS_TICK(0) the vehicle free-runs on
-the wall clock × speedup, flying on the newest setpoint and estimate (carried to its own step
-by their derivatives) and sensing with the newest neighbour truth; the watchdog's timeout is
-sim time (wall × speedup), and an estimate older than it counts as none.
+the wall clock × speedup (never behind the fusion center's clock, which every answer's tick
+names), flying each step on the newest setpoint and estimate computed for a step not after
+it (carried to its own step by their derivatives; a vehicle the OS held up finds the ones it
+missed queued) and sensing with the newest neighbour truth (a neighbour whose truth is older
+than MAX_EXTRAPOLATION_S is not measured); the watchdog's timeout is sim time (wall ×
+speedup), and an estimate older than it counts as none.
 
 Standalone (`mqs vehicle --standalone`, no fusion center, flown by a third-party ground station)
 lives in `vehicle_sim.standalone`.
@@ -30,6 +33,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,6 +85,7 @@ TRUTH_LOG_BATCH = 100  # steps of evaluation truth per datagram (~250 bytes a st
 # follows what the fusion center can process, instead of queueing frames it would find late.
 MAX_UNANSWERED_STEPS = 5
 MAX_CATCH_UP_STEPS = 100  # further behind the wall clock than this: skip ahead (counted)
+MAX_DUE_ANSWERS = 4 * MAX_CATCH_UP_STEPS  # answers kept queued for steps not yet flown
 
 
 class ProcessConfigError(VehicleError):
@@ -188,15 +193,24 @@ class VehicleState:
     silent: set[int] = field(default_factory=set)  # in-neighbours whose truth stopped coming
     rotor_speed_sq: np.ndarray | None = None  # (4,) of the last control step, rad²/s²
     rotor_t_us: int = 0
-    # real time: when the latest setpoint and estimate were valid, the neighbours' latest truth
+    # real time: when the setpoint and estimate flown on were valid, the neighbours' latest truth
     ref_t_us: int = -1
     est_t_us: int = -1
+    # real time: the fusion center's answers received but not yet due, in stamp order. A
+    # vehicle the OS held up finds them queued and, catching up, flies each from its own step,
+    # as it would have on time (flying every missed step on the newest would be open loop).
+    refs_due: deque = field(default_factory=deque)  # (t_us, (5, 3) setpoint)
+    ests_due: deque = field(default_factory=deque)  # (t_us, pos_m, vel_m_s)
+    ref_rx: np.ndarray | None = None  # newest setpoint received (the next one merges into it)
+    ref_rx_t_us: int = -1  # stamps of the newest setpoint and estimate received
+    est_rx_t_us: int = -1
     neighbours: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
     hold_ref: np.ndarray | None = None
     stale_frames: int = 0  # setpoints/estimates older than what the vehicle already had
     last_sent_t_us: int = -(2**62)  # real time: stamp of the last measurement sent
     held_back_steps: int = 0  # real time: measurements not sent (fusion center behind)
     unsensed_steps: int = 0  # steps without a measurement (a neighbour's truth never came)
+    stale_neighbour_rows: int = 0  # real time: rows not measured (that neighbour's truth late)
 
 
 class Diverged(VehicleError):
@@ -249,6 +263,9 @@ class VehicleProcess:
         if self.fast is not None and self.board is not None:
             self.fast.bind_board(self.board.all_rows())
         self._is_running = lambda: self.running
+        self.emits = 0  # real time: wake-ups that sent truth and a measurement
+        self.longest_catch_up = 0  # real time: most steps flown in one wake-up (1: on time)
+        self.next_hb_wall_s = 0.0
 
     # --- the loop --------------------------------------------------------------------------
 
@@ -257,13 +274,15 @@ class VehicleProcess:
             signal.signal(sig, self._stop)
         try:
             if self.cfg.clock == "realtime":
-                self.emits = 0
                 profiled(f"vehicle-{self.cfg.agent_id}", self._run_realtime)
                 st = self.st
                 self._say(
-                    f"real time: {st.step} steps, {self.emits} wake-ups, "
+                    f"real time: {st.step} steps, {self.emits} wake-ups "
+                    f"(at most {self.longest_catch_up} steps in one), "
                     f"{st.held_back_steps} measurements held back (fusion center behind), "
-                    f"{st.unsensed_steps} without neighbour truth, {st.stale_frames} stale frames"
+                    f"{st.unsensed_steps} without neighbour truth, "
+                    f"{st.stale_neighbour_rows} rows with a neighbour's truth too old, "
+                    f"{st.stale_frames} stale frames"
                 )
             else:
                 profiled(f"vehicle-{self.cfg.agent_id}", self._run_lockstep)
@@ -411,8 +430,7 @@ class VehicleProcess:
         self._warm_up()
         if not self._await_start():
             return
-        self.clock_shift_s = 0.0
-        clock = RealTimeClock(self.dt_us, cfg.speedup, self._shifted_time)
+        clock = RealTimeClock(self.dt_us, cfg.speedup)
         self.rt_clock = clock
         st.step = 0
         st.last_fc_wall_s = time.monotonic()
@@ -426,6 +444,7 @@ class VehicleProcess:
                 # bounded catch-up: a starved vehicle lags the clock rather than stopping
                 # to answer signals and frames
                 k_now = min(k_now, st.step + MAX_CATCH_UP_STEPS)
+                self.longest_catch_up = max(self.longest_catch_up, k_now - st.step)
                 while st.step < k_now:
                     self._rt_advance()
                     log.append(self._truth_frames())
@@ -433,19 +452,16 @@ class VehicleProcess:
                 self._rt_emit()
                 # no setpoint for the timeout, or only a stale one (a fusion center that fell
                 # behind): flying on an estimate that old would be open loop
-                stale_s = (st.step * self.dt_us - min(st.ref_t_us, st.est_t_us)) * 1e-6
+                stale_s = (st.step * self.dt_us - min(st.ref_rx_t_us, st.est_rx_t_us)) * 1e-6
                 if st.mode == FlightMode.GUIDED and (
                     time.monotonic() - st.last_fc_wall_s > cfg.hold_after_wall_s
-                    or (st.ref_t_us >= 0 and stale_s > cfg.hold_after_s)
+                    or (st.ref_rx_t_us >= 0 and stale_s > cfg.hold_after_s)
                 ):
                     self._enter_hold()
             timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
             # a faulty uplink's delayed datagrams leave on time meanwhile
             wait_readable([self.link.endpoint, self.truth_link.endpoint], timeout)
             self._rt_receive()
-
-    def _shifted_time(self) -> float:
-        return time.monotonic() + self.clock_shift_s
 
     def _warm_up(self) -> None:
         """Call every per-step kernel once on copies, before announcing ourselves: numba loads
@@ -477,6 +493,7 @@ class VehicleProcess:
         """Step 4 from x_k to x_{k+1} (k = st.step) on the latest setpoint and estimate."""
         cfg, st = self.cfg, self.st
         t_us = st.step * self.dt_us
+        self._rt_apply_due(t_us)
         if st.mode == FlightMode.HOLD or st.ref_t_us < 0 or st.est_t_us < 0:
             if st.hold_ref is None:
                 st.hold_ref = st.ref.copy()
@@ -502,6 +519,14 @@ class VehicleProcess:
             st.rotor_speed_sq = out.control.rotor_speed_sq[0]
         st.rotor_t_us = t_us
         st.step += 1
+
+    def _rt_apply_due(self, t_us: int) -> None:
+        """Take up the newest queued setpoint and estimate stamped at or before ``t_us``."""
+        st = self.st
+        while st.refs_due and st.refs_due[0][0] <= t_us:
+            st.ref_t_us, st.ref = st.refs_due.popleft()
+        while st.ests_due and st.ests_due[0][0] <= t_us:
+            st.est_t_us, st.fb_pos_m, st.fb_vel_m_s = st.ests_due.popleft()
 
     def _truth_frames(self) -> list:
         """Evaluation frames of the current step: MQS_TRUTH, and the ω² that produced it."""
@@ -535,7 +560,7 @@ class VehicleProcess:
             msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
             self.truth_link.send_many([msg], self.out_addrs)
         frames = []
-        answered = st.ref_t_us >= st.last_sent_t_us
+        answered = st.ref_rx_t_us >= st.last_sent_t_us
         if not answered and t_us - st.last_sent_t_us < MAX_UNANSWERED_STEPS * self.dt_us:
             st.held_back_steps += 1
         elif cfg.is_leader:
@@ -552,8 +577,17 @@ class VehicleProcess:
                 ]
             )
             z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
+            # a neighbour whose truth stopped coming (its process held up) is not measured:
+            # its truth carried further than MAX_EXTRAPOLATION_S would be reported as where
+            # it is now, and the filter would pull its estimate back there
+            stale = [
+                t_us - st.neighbours[j][0] > MAX_EXTRAPOLATION_S * 1e6 for j in cfg.in_neighbour_ids
+            ]
+            st.stale_neighbour_rows += sum(stale)
             try:
                 for r, j in enumerate(cfg.in_neighbour_ids):
+                    if stale[r]:
+                        continue
                     frames.append(
                         codec.encode_relative_measurement(
                             RelativeMeasurement(cfg.agent_id, j, t_us, cfg.orders, z[:, r, :])
@@ -572,7 +606,8 @@ class VehicleProcess:
             self.link.send(frames, cfg.gcs_addr)
 
     def _rt_receive(self) -> None:
-        """Keep the newest setpoint, estimate and neighbour truth; count older ones as stale."""
+        """Queue the setpoints and estimates in stamp order (older than the newest received:
+        stale, counted), keep the newest neighbour truth, follow the fusion center's clock."""
         cfg, st = self.cfg, self.st
         # each neighbour sends one truth datagram a step, in order: only its newest matters
         newest = {addr: data for data, addr in self.truth_link.endpoint.recv_all()}
@@ -592,27 +627,25 @@ class VehicleProcess:
             if inbound.sysid != GCS_SYSID:
                 continue
             if isinstance(obj, Setpoint) and obj.agent_id == cfg.agent_id:
-                if obj.t_us < st.ref_t_us:
+                if obj.t_us < st.ref_rx_t_us:
                     st.stale_frames += 1
                     continue
-                st.ref = obj.merged_into(st.ref)
-                st.ref_t_us = obj.t_us
+                st.ref_rx = obj.merged_into(st.ref if st.ref_rx is None else st.ref_rx)
+                st.ref_rx_t_us = obj.t_us
+                _queue(st.refs_due, (obj.t_us, st.ref_rx))
                 fresh = True
             elif isinstance(obj, Tick):
-                # the fusion center's clock was at least here when it sent this: never lag it
-                behind = obj.step - self.rt_clock.current_step()
-                if behind > 0:
-                    self.clock_shift_s += behind * cfg.dt_s / cfg.speedup
+                # the fusion center's clock was in this step when it sent this: never lag it
+                self.rt_clock.follow(obj.step)
             elif isinstance(obj, StateEstimate):
-                if obj.t_us < st.est_t_us:
+                if obj.t_us < st.est_rx_t_us:
                     st.stale_frames += 1
                     continue
-                st.fb_pos_m = obj.pos_m.copy()
-                st.fb_vel_m_s = obj.vel_m_s.copy()
-                st.est_t_us = obj.t_us
+                st.est_rx_t_us = obj.t_us
+                _queue(st.ests_due, (obj.t_us, obj.pos_m.copy(), obj.vel_m_s.copy()))
         if fresh:
             st.last_fc_wall_s = time.monotonic()
-            stale_s = (st.step * self.dt_us - min(st.ref_t_us, st.est_t_us)) * 1e-6
+            stale_s = (st.step * self.dt_us - min(st.ref_rx_t_us, st.est_rx_t_us)) * 1e-6
             if st.mode == FlightMode.HOLD and stale_s <= cfg.hold_after_s:
                 self._leave_hold()
 
@@ -882,6 +915,17 @@ class VehicleProcess:
 
 
 _FC_STEP_FRAMES = ("SET_POSITION_TARGET_LOCAL_NED", "MQS_TICK")
+
+
+def _queue(due: deque, item: tuple) -> None:
+    """Queue a received answer after the ones not yet due; one with the same stamp as the
+    last queued (a duplicate, or an estimate resent) replaces it."""
+    if due and due[-1][0] == item[0]:
+        due[-1] = item
+    else:
+        due.append(item)
+    if len(due) > MAX_DUE_ANSWERS:  # a vehicle held up that long flies on the newer ones
+        due.popleft()
 
 
 def _age_s(now_us: int, then_us: int) -> float:

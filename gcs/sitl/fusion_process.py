@@ -456,7 +456,8 @@ class FusionCenterProcess:
     def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
         appends MQS_TICK(k+1) and skips lost vehicles. Real time appends MQS_TICK(clock_step)
-        (the step just filtered), so that a vehicle whose clock lags can catch up."""
+        (the step the fusion center's clock is in), so that a vehicle whose clock lags can
+        catch up."""
         t_us = k * self.dt_us
         ids = self._receivers(tick)
         if tick:  # every vehicle's datagram as one record array, framed per vehicle

@@ -4,10 +4,11 @@ Step k's window opens when the clock reaches t_k. The fusion center collects the
 frames stamped t_k until every live row is in or GATHER_FRACTION of the step's wall time has
 passed, filters with the rows that arrived (the others masked), and sends every vehicle its
 setpoint and estimate of step k, with MQS_TICK(k). Vehicles free-run on their own clocks,
-started by the fusion center's MQS_TICK(0) and moved forward whenever a tick shows them behind
-the step the fusion center has filtered (their measurements would arrive late), and apply the
-newest setpoint they hold. (The tick names the filtered step, not the fusion center's clock:
-a fusion center that falls behind must not drive the vehicles further ahead of it.)
+started by the fusion center's MQS_TICK(0). Every answer carries an MQS_TICK naming the step
+the fusion center's clock is in; a vehicle behind it moves its clock to half a step into that
+step (`RealTimeClock.follow`), so that its measurements reach the step's gather window, and it
+flies each setpoint and estimate from the step it was computed for (carried forward by its
+derivatives).
 
 Frames are classified against the step being filtered (`StepInbox.route`): a frame for step k
 is on time; for a later step, early (kept until that step: the fusion center itself is
@@ -161,7 +162,7 @@ def run_realtime(
                 ls.lost_at_step = None  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
-            fc.send_step(k, out, tick=False, clock_step=k)
+            fc.send_step(k, out, tick=False, clock_step=clock.current_step())
             last_sent = k
         else:
             fc.sends_skipped += 1
