@@ -1,9 +1,10 @@
 """MAVLink 2 framing of whole datagrams in compiled code: cut and check, or build, every frame
-of a datagram in one call, so a step's traffic costs no Python per frame beyond SHA-256.
+of a datagram in one call, so a step's traffic costs no Python per frame.
 
 What stays with the libraries: the message layouts (each class's generated ``unpacker``, read
 as a numpy record by :func:`record_dtype`), the CRC_EXTRA seeds and ids (pymavlink's generated
-``mavlink_map``) and SHA-256 (hashlib). What is compiled is the frame arithmetic of the MAVLink 2
+``mavlink_map``) and SHA-256 (OpenSSL's, the one hashlib uses, called from the compiled code:
+`mavwire.native_sha256`). What is compiled is the frame arithmetic of the MAVLink 2
 specification: the 10-byte header, trailing-zero truncation of the payload, the X.25 CRC
 (CRC-16/MCRF4XX, the accumulate of pymavlink's ``x25crc``, seeded 0xFFFF, the message's
 CRC_EXTRA last) and the 13-byte signature block (link id, 48-bit timestamp, signature).
@@ -19,13 +20,13 @@ payload buffer :func:`scan` returns with the table; ADDR, free for the receiver 
 
 from __future__ import annotations
 
-import hashlib
 import re
 
 import numpy as np
 from numba import njit
 
 from mavwire.generated import mqs as mav
+from mavwire.native_sha256 import CTX_BYTES, sha256_two
 
 START, END, DATA_AT, DATA_LEN, MSGID, SYSID, COMPID, SEQ, CRC, LINK_ID, TIMESTAMP = range(11)
 PAYLOAD_AT, ADDR = 11, 12
@@ -93,11 +94,19 @@ def _crc_extra(crc, extra):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
+def _signature(secret, frame, ctx, digest):  # pragma: no cover - compiled
+    """The MAVLink 2 signature of ``frame`` (header … timestamp): the first 6 bytes of
+    SHA-256(secret + frame), left in digest[:6]."""
+    sha256_two(secret, frame, ctx, digest)
+
+
+@njit(cache=True)
+def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - compiled
     """(clean, table, full payloads, one run): see the module docstring; clean False as soon
     as one frame is not a well-formed MAVLink 2 frame of a known id with the right CRC and
-    flags (exactly the signed flag with a key, none without); one run: every frame from one
-    sender (link id, sysid, compid) and, signed, each timestamp above the one before."""
+    flags (exactly the signed flag with a key, none without) or, with a ``secret`` (32 bytes;
+    empty: signatures not checked), the right signature; one run: every frame from one sender
+    (link id, sysid, compid) and, signed, each timestamp above the one before."""
     n = buf.size
     flags = _SIGNED if signed else 0
     tail = _SIG_LEN if signed else 0
@@ -147,6 +156,15 @@ def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
             )
         k += 1
         off = end
+    if signed and secret.size:
+        ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+        digest = np.empty(32, dtype=np.uint8)
+        for j in range(k):
+            e = rows[j, END]
+            _signature(secret, buf[rows[j, START] : e - 6], ctx, digest)
+            for i in range(6):
+                if digest[i] != buf[e - 6 + i]:
+                    return False, rows[:0], np.zeros(0, dtype=np.uint8), False
     full = np.zeros(full_total, dtype=np.uint8)
     for j in range(k):
         r = rows[j]
@@ -164,29 +182,28 @@ def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray, boo
     if mav.MAVLINK_IGNORE_CRC:
         return None
     clean, table, payloads, one_run = _scan(
-        np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE
-    )
+        np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE,
+        _NO_SECRET if secret is None else _secret_array(secret),
+    )  # fmt: skip
     if not clean:
         return None
-    if secret is not None:
-        sha = hashlib.sha256
-        for s, e in table[:, :2].tolist():
-            if sha(secret + data[s : e - 6]).digest()[:6] != data[e - 6 : e]:
-                return None
     return table, payloads, one_run
 
 
 @njit(cache=True)
 def _build(
-    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, signed, link_id, ts0
+    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
 ):  # pragma: no cover - compiled
-    """Every frame of one datagram, the signature bytes left zero; with each frame's end."""
+    """Every frame of one datagram, signed with ``secret`` (32 bytes; empty: unsigned)."""
     k = msgids.size
+    signed = secret.size > 0
     tail = _SIG_LEN if signed else 0
     out = np.zeros(int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail), dtype=np.uint8)
-    ends = np.zeros(k, dtype=np.int64)
+    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+    digest = np.empty(32, dtype=np.uint8)
     at = 0
     for j in range(k):
+        start = at
         a, b = offsets[j], offsets[j + 1]
         while b - a > 1 and payloads[b - 1] == 0:  # MAVLink 2 strips trailing zero bytes
             b -= 1
@@ -213,9 +230,10 @@ def _build(
             ts = ts0 + j
             for i in range(6):
                 out[at + 1 + i] = (ts >> (8 * i)) & 0xFF
+            _signature(secret, out[start : at + 7], ctx, digest)
+            out[at + 7 : at + _SIG_LEN] = digest[:6]
             at += _SIG_LEN
-        ends[j] = at
-    return out[:at], ends
+    return out[:at]
 
 
 def build(
@@ -240,22 +258,27 @@ def build(
     if len(offsets) != len(msgids) + 1:
         raise ValueError(f"frame_kernels.build: {len(msgids)} messages need {len(msgids) + 1} "
                          f"offsets, got {len(offsets)}")  # fmt: skip
-    out, ends = _build(
-        payloads, offsets, msgids, CRC_EXTRA, seq0, sysid, compid, secret is not None, link_id,
-        timestamp0,
+    out = _build(
+        payloads, offsets, msgids, CRC_EXTRA, seq0, sysid, compid,
+        _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
     )  # fmt: skip
-    raw = out.tobytes()
-    if secret is None:
-        return raw
-    sha = hashlib.sha256
-    parts = []
-    start = 0
-    for e in ends.tolist():
-        body = raw[start : e - 6]
-        parts.append(body)
-        parts.append(sha(secret + body).digest()[:6])
-        start = e
-    return b"".join(parts)
+    return out.tobytes()
+
+
+_NO_SECRET = np.zeros(0, dtype=np.uint8)
+_SECRETS: dict[bytes, np.ndarray] = {}
+
+
+def _secret_array(secret: bytes) -> np.ndarray:
+    """A signing key as the kernels take it (kept per key: a link signs with one key)."""
+    arr = _SECRETS.get(secret)
+    if arr is None:
+        if len(secret) != 32:
+            raise ValueError(f"a MAVLink 2 signing key is 32 bytes, got {len(secret)}")
+        if len(_SECRETS) > 64:
+            _SECRETS.clear()
+        arr = _SECRETS[secret] = np.frombuffer(secret, dtype=np.uint8).copy()
+    return arr
 
 
 def records(table: np.ndarray, payloads: np.ndarray, cls: type) -> tuple[np.ndarray, np.ndarray]:
