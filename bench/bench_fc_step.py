@@ -93,9 +93,9 @@ def run(n: int, n_steps: int, key: SigningKey) -> dict[str, float]:
             c3 = clock()
             rows = fc._datagrams.records(k, fc.dt_us, live, out, k + 1)
             flat = rows.view(np.uint8).reshape(len(live), -1)
-            sent = [
-                fc.link.pack_payloads(fc._datagrams.msgids, r, fc._datagrams.offsets) for r in flat
-            ]
+            data, ends = fc.link.pack_rows(fc._datagrams.msgids, flat, fc._datagrams.offsets)
+            raw = data.tobytes()  # as send_step slices it, one datagram per vehicle
+            sent = [raw[a:b] for a, b in zip([0, *ends[:-1].tolist()], ends.tolist())]
             c4 = clock()
             frames = [[f for f in oracle.parse_datagram(d, a)] for d, a in datagrams]
             c5 = clock()

@@ -101,38 +101,41 @@ def _signature(secret, frame, ctx, digest):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - compiled
-    """(clean, table, full payloads, one run): see the module docstring; clean False as soon
-    as one frame is not a well-formed MAVLink 2 frame of a known id with the right CRC and
-    flags (exactly the signed flag with a key, none without) or, with a ``secret`` (32 bytes;
-    empty: signatures not checked), the right signature; one run: every frame from one sender
-    (link id, sysid, compid) and, signed, each timestamp above the one before."""
+def _cut(buf, rows, k0, signed, crc_extra, full_size, secret, ctx, digest):  # pragma: no cover
+    """Cut one datagram ``buf`` into ``rows`` from row k0 (positions within ``buf``; PAYLOAD_AT
+    counted from 0 for this datagram): (clean, rows end, one run, full payload bytes). Clean
+    False as soon as one frame is not a well-formed MAVLink 2 frame of a known id with the
+    right CRC and flags (exactly the signed flag with a key, none without) or, with a
+    ``secret`` (32 bytes; empty: signatures not checked), the right signature; one run: every
+    frame from one sender (link id, sysid, compid) and, signed, each timestamp above the one
+    before."""
     n = buf.size
     flags = _SIGNED if signed else 0
     tail = _SIG_LEN if signed else 0
-    rows = np.zeros((n // _MIN_FRAME + 1, N_COLUMNS), dtype=np.int64)
-    k = 0
+    k = k0
     off = 0
     full_total = 0
     one_run = True
     while off < n:
         if n - off < _MIN_FRAME or buf[off] != _V2 or buf[off + 2] != flags:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
+            return False, k0, False, 0
         plen = np.int64(buf[off + 1])
         end = off + plen + _MIN_FRAME + tail
         if end > n:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
+            return False, k0, False, 0
         msgid = np.int64(buf[off + 7]) | np.int64(buf[off + 8]) << 8 | np.int64(buf[off + 9]) << 16
         if msgid >= full_size.size or full_size[msgid] == 0:
-            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
+            return False, k0, False, 0
         at = off + _HEADER_LEN + plen
         crc = np.int64(buf[at]) | np.int64(buf[at + 1]) << 8
         if crc != _crc_extra(_x25(buf, off + 1, at, 0xFFFF), crc_extra[msgid]):
-            return False, rows[:0], np.zeros(0, dtype=np.uint8), False
+            return False, k0, False, 0
         r = rows[k]
         r[START], r[END], r[MSGID] = off, end, msgid
         r[SYSID], r[COMPID], r[SEQ] = buf[off + 5], buf[off + 6], buf[off + 4]
         r[DATA_AT], r[DATA_LEN], r[CRC] = off + _HEADER_LEN, plen, crc
+        r[LINK_ID] = 0
+        r[TIMESTAMP] = 0
         if signed:
             r[LINK_ID] = buf[at + 2]
             ts = np.int64(0)
@@ -140,8 +143,9 @@ def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - comp
                 ts |= np.int64(buf[at + 3 + b]) << (8 * b)
             r[TIMESTAMP] = ts
         r[PAYLOAD_AT] = full_total
+        r[ADDR] = 0
         full_total += full_size[msgid]
-        if k:
+        if k > k0:
             p = rows[k - 1]
             one_run = (
                 one_run
@@ -157,20 +161,77 @@ def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - comp
         k += 1
         off = end
     if signed and secret.size:
-        ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-        digest = np.empty(32, dtype=np.uint8)
-        for j in range(k):
+        for j in range(k0, k):
             e = rows[j, END]
             _signature(secret, buf[rows[j, START] : e - 6], ctx, digest)
             for i in range(6):
                 if digest[i] != buf[e - 6 + i]:
-                    return False, rows[:0], np.zeros(0, dtype=np.uint8), False
-    full = np.zeros(full_total, dtype=np.uint8)
-    for j in range(k):
+                    return False, k0, False, 0
+    return True, k, one_run, full_total
+
+
+@njit(cache=True)
+def _fill(buf, rows, full, base, full_size):  # pragma: no cover - compiled
+    """The full payloads of ``rows`` (cut from ``buf``) into ``full``, from PAYLOAD_AT + base."""
+    for j in range(rows.shape[0]):
         r = rows[j]
         m = min(r[DATA_LEN], full_size[r[MSGID]])  # a longer payload: extensions cut off
-        full[r[PAYLOAD_AT] : r[PAYLOAD_AT] + m] = buf[r[DATA_AT] : r[DATA_AT] + m]
+        at = base + r[PAYLOAD_AT]
+        full[at : at + m] = buf[r[DATA_AT] : r[DATA_AT] + m]
+
+
+@njit(cache=True)
+def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - compiled
+    """(clean, table, full payloads, one run) of one datagram: see :func:`_cut`."""
+    rows = np.zeros((buf.size // _MIN_FRAME + 1, N_COLUMNS), dtype=np.int64)
+    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+    digest = np.empty(32, dtype=np.uint8)
+    clean, k, one_run, full_total = _cut(
+        buf, rows, 0, signed, crc_extra, full_size, secret, ctx, digest
+    )
+    if not clean:
+        return False, rows[:0], np.zeros(0, dtype=np.uint8), False
+    full = np.zeros(full_total, dtype=np.uint8)
+    _fill(buf, rows[:k], full, 0, full_size)
     return True, rows[:k], full, one_run
+
+
+@njit(cache=True)
+def _scan_many(buf, bounds, signed, crc_extra, full_size, secret):  # pragma: no cover
+    """:func:`_scan` of each datagram buf[bounds[i]:bounds[i + 1]] in one call: (table of the
+    clean ones' frames, datagram by datagram, PAYLOAD_AT into one payload buffer; that buffer;
+    first row of each datagram (n + 1 of them: a datagram not clean has none); clean and one
+    run per datagram)."""
+    n = bounds.size - 1
+    rows = np.zeros((buf.size // _MIN_FRAME + n, N_COLUMNS), dtype=np.int64)
+    first = np.zeros(n + 1, dtype=np.int64)
+    clean = np.zeros(n, dtype=np.bool_)
+    runs = np.zeros(n, dtype=np.bool_)
+    sizes = np.zeros(n, dtype=np.int64)
+    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+    digest = np.empty(32, dtype=np.uint8)
+    k = 0
+    for i in range(n):
+        first[i] = k
+        ok, k_end, one_run, full_total = _cut(
+            buf[bounds[i] : bounds[i + 1]], rows, k, signed, crc_extra, full_size, secret, ctx,
+            digest,
+        )  # fmt: skip
+        if ok and k_end > k:
+            clean[i], runs[i], sizes[i] = True, one_run, full_total
+            k = k_end
+        elif ok:
+            clean[i] = True  # an empty datagram: clean, nothing in it
+    first[n] = k
+    full = np.zeros(sizes.sum(), dtype=np.uint8)
+    base = 0
+    for i in range(n):
+        if clean[i] and first[i + 1] > first[i]:
+            _fill(buf[bounds[i] : bounds[i + 1]], rows[first[i] : first[i + 1]], full, base,
+                  full_size)  # fmt: skip
+            rows[first[i] : first[i + 1], PAYLOAD_AT] += base
+            base += sizes[i]
+    return rows[:k], full, first, clean, runs
 
 
 def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray, bool] | None:
@@ -190,19 +251,33 @@ def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray, boo
     return table, payloads, one_run
 
 
+def scan_many(
+    datagrams: list[bytes], secret: bytes | None
+) -> tuple[np.ndarray, np.ndarray, list[int], list[bool], list[bool]] | None:
+    """:func:`scan` of each datagram in one call: (table of the clean ones' frames in order,
+    positions within their own datagram, PAYLOAD_AT into the one payload buffer; that
+    buffer; first row of each datagram, n + 1 of them; clean, one run, per datagram). None if
+    the CRC is switched off (the parser then decides)."""
+    if mav.MAVLINK_IGNORE_CRC:
+        return None
+    bounds = np.zeros(len(datagrams) + 1, dtype=np.int64)
+    np.cumsum([len(d) for d in datagrams], out=bounds[1:])
+    table, payloads, first, clean, runs = _scan_many(
+        np.frombuffer(b"".join(datagrams), dtype=np.uint8), bounds, secret is not None,
+        CRC_EXTRA, FULL_SIZE, _NO_SECRET if secret is None else _secret_array(secret),
+    )  # fmt: skip
+    return table, payloads, first.tolist(), clean.tolist(), runs.tolist()
+
+
 @njit(cache=True)
-def _build(
-    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
-):  # pragma: no cover - compiled
-    """Every frame of one datagram, signed with ``secret`` (32 bytes; empty: unsigned)."""
-    k = msgids.size
+def _frames_into(
+    out, at, payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0,
+    ctx, digest,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Write the frames of one datagram into ``out`` from ``at``, signed with ``secret`` (32
+    bytes; empty: unsigned); returns where they end."""
     signed = secret.size > 0
-    tail = _SIG_LEN if signed else 0
-    out = np.zeros(int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail), dtype=np.uint8)
-    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-    digest = np.empty(32, dtype=np.uint8)
-    at = 0
-    for j in range(k):
+    for j in range(msgids.size):
         start = at
         a, b = offsets[j], offsets[j + 1]
         while b - a > 1 and payloads[b - 1] == 0:  # MAVLink 2 strips trailing zero bytes
@@ -233,7 +308,47 @@ def _build(
             _signature(secret, out[start : at + 7], ctx, digest)
             out[at + 7 : at + _SIG_LEN] = digest[:6]
             at += _SIG_LEN
+    return at
+
+
+@njit(cache=True)
+def _build(
+    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
+):  # pragma: no cover - compiled
+    """Every frame of one datagram, signed with ``secret`` (32 bytes; empty: unsigned)."""
+    k = msgids.size
+    tail = _SIG_LEN if secret.size else 0
+    out = np.zeros(int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail), dtype=np.uint8)
+    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+    digest = np.empty(32, dtype=np.uint8)
+    at = _frames_into(
+        out, 0, payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0,
+        ctx, digest,
+    )  # fmt: skip
     return out[:at]
+
+
+@njit(cache=True)
+def _build_rows(
+    rows, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
+):  # pragma: no cover - compiled
+    """One datagram per row of ``rows`` (each row the same messages' full payloads), in row
+    order, sequence numbers and timestamps running on: (bytes, ends of the datagrams)."""
+    n, k = rows.shape[0], msgids.size
+    tail = _SIG_LEN if secret.size else 0
+    per = int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail)
+    out = np.zeros(n * per, dtype=np.uint8)
+    ends = np.zeros(n, dtype=np.int64)
+    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
+    digest = np.empty(32, dtype=np.uint8)
+    at = 0
+    for r in range(n):
+        at = _frames_into(
+            out, at, rows[r], offsets, msgids, crc_extra, seq0 + r * k, sysid, compid, secret,
+            link_id, ts0 + r * k, ctx, digest,
+        )  # fmt: skip
+        ends[r] = at
+    return out[:at], ends
 
 
 def build(
@@ -263,6 +378,34 @@ def build(
         _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
     )  # fmt: skip
     return out.tobytes()
+
+
+def build_rows(
+    rows: np.ndarray,
+    offsets: np.ndarray,
+    msgids: np.ndarray,
+    seq0: int,
+    sysid: int,
+    compid: int,
+    secret: bytes | None,
+    link_id: int = 0,
+    timestamp0: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`build` of each row of ``rows`` (uint8 (n, offsets[-1])) in turn, in one call,
+    the sequence numbers and timestamps running on from row to row: (bytes, ends), datagram r
+    being ``bytes[ends[r - 1]:ends[r]]`` (from 0 for r = 0)."""
+    if rows.dtype != np.uint8 or rows.ndim != 2 or offsets.dtype != msgids.dtype != np.int64:
+        raise TypeError(
+            f"frame_kernels.build_rows: rows 2-D uint8, offsets and msgids int64; got "
+            f"{rows.ndim}-D {rows.dtype}, {offsets.dtype}, {msgids.dtype}"
+        )
+    if len(offsets) != len(msgids) + 1 or rows.shape[1] < offsets[-1]:
+        raise ValueError(f"frame_kernels.build_rows: {len(msgids)} messages need "
+                         f"{len(msgids) + 1} offsets within a row of {rows.shape[1]} bytes")  # fmt: skip
+    return _build_rows(
+        rows, offsets, msgids, CRC_EXTRA, seq0, sysid, compid,
+        _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
+    )  # fmt: skip
 
 
 _NO_SECRET = np.zeros(0, dtype=np.uint8)

@@ -270,6 +270,29 @@ class Link:
             sign.timestamp += len(msgids)
         return data
 
+    def pack_rows(
+        self, msgids: np.ndarray, rows: np.ndarray, offsets: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pack_payloads` of each row of ``rows`` in turn (the same bytes, sequence
+        numbers and signing timestamps), in one compiled call: (bytes, ends), datagram r being
+        ``bytes[ends[r - 1]:ends[r]]`` (from 0)."""
+        mv = self._mav
+        sign = mv.signing
+        signed = sign.secret_key is not None and sign.sign_outgoing
+        data, ends = fk.build_rows(
+            rows, offsets, msgids, mv.seq, self.sysid, self.compid,
+            sign.secret_key if signed else None, sign.link_id, sign.timestamp,
+        )  # fmt: skip
+        frames = len(msgids) * len(rows)
+        mv.seq = (mv.seq + frames) % 256
+        if signed:
+            sign.timestamp += frames
+        return data, ends
+
+    def send_buffer(self, data, addr: Address) -> bool:
+        """Send bytes framed by this link (e.g. a slice of :meth:`pack_rows`) to ``addr``."""
+        return self._send(data, addr)
+
     def send_payloads(
         self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray, addr: Address
     ) -> bool:
@@ -307,7 +330,48 @@ class Link:
         return self.parse_batch(self.endpoint.recv_all())
 
     def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
-        """:meth:`receive_batch` of these (datagram, sender) pairs, in order."""
+        """:meth:`receive_batch` of these (datagram, sender) pairs, in order. Several are cut
+        and checked in one compiled call (``frame_kernels.scan_many``), then each passes the
+        link's counters and timestamp rules in turn, as one alone would."""
+        if not isinstance(datagrams, list):
+            datagrams = list(datagrams)
+        sign = self._mav.signing
+        if len(datagrams) < 2 or sign.allow_unsigned_callback is not None:
+            return self._parse_each(datagrams)
+        got = fk.scan_many([d for d, _ in datagrams], sign.secret_key)
+        if got is None:
+            return self._parse_each(datagrams)
+        table_all, payloads, first, clean, runs = got
+        tables, addrs, slow = [], [], []
+        where: dict[Address, int] = {}
+        n_rows = 0
+        for i, (data, addr) in enumerate(datagrams):
+            st = self._note_datagram(data, addr)
+            if not clean[i]:
+                slow.extend((n_rows, item) for item in self._parse_exact(data, addr, st))
+                continue
+            a, b = first[i], first[i + 1]
+            if a == b:
+                continue
+            table = self._admit_clean(data, (table_all[a:b], None, runs[i]), st)
+            if not len(table):
+                continue
+            self._deliver(table, runs[i], addr, st)
+            ai = where.get(addr)
+            if ai is None:
+                ai = where[addr] = len(addrs)
+                addrs.append(addr)
+            table[:, fk.ADDR] = ai
+            tables.append(table)
+            n_rows += len(table)
+        if not tables:
+            return RawBatch(_NO_ROWS, _NO_BYTES, addrs, slow)
+        if n_rows == len(table_all):  # every frame admitted: the views fill the whole table
+            return RawBatch(table_all, payloads, addrs, slow)
+        return RawBatch(np.concatenate(tables), payloads, addrs, slow)
+
+    def _parse_each(self, datagrams: list[tuple[bytes, Address]]) -> RawBatch:
+        """:meth:`parse_batch` one datagram at a time (one, or a custom signing policy)."""
         tables, payloads, addrs, slow = [], [], [], []
         where: dict[Address, int] = {}
         n_rows = n_bytes = 0

@@ -121,6 +121,31 @@ def test_pack_payloads_equals_pack_and_advances_the_same_state(key) -> None:
         assert ours._mav.signing.timestamp == ref._mav.signing.timestamp
 
 
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_pack_rows_equals_pack_payloads_row_after_row(key) -> None:
+    """One call framing a row of payloads per vehicle (the fusion center's step) gives the
+    datagrams, sequence numbers and timestamps that pack_payloads gives one row at a time."""
+    ids, payloads, offsets = _payloads(sample_messages())
+    rng = np.random.default_rng(5)
+    rows = np.tile(payloads, (7, 1))
+    rows[:, ::3] = rng.integers(0, 256, rows[:, ::3].shape, dtype=np.uint8)  # rows differ
+    rows[2, -9:] = 0  # trailing zeros of the last payload, stripped
+    with UdpEndpoint() as a, UdpEndpoint() as b:
+        one = Link(a, 250, 190, key, link_id=3)
+        many = Link(b, 250, 190, key, link_id=3)
+        many._mav.signing.timestamp = one._mav.signing.timestamp
+        for _ in range(12):  # 84 frames a round: the sequence number wraps
+            want = [one.pack_payloads(ids, row, offsets) for row in rows]
+            data, ends = many.pack_rows(ids, rows, offsets)
+            raw = data.tobytes()
+            got = [raw[x:y] for x, y in zip([0, *ends[:-1].tolist()], ends.tolist())]
+            assert got == want
+        assert many._mav.seq == one._mav.seq
+        assert many._mav.signing.timestamp == one._mav.signing.timestamp
+    with pytest.raises(ValueError, match="offsets within a row"):
+        fk.build_rows(rows[:, :10], offsets, ids, 0, 1, 1, None)
+
+
 def _traffic(rng: random.Random, key: SigningKey | None) -> list[tuple[bytes, tuple]]:
     """Datagrams of three senders' streams over time, some damaged, replayed, duplicated,
     reordered, or from another key; each sender on its own address."""
@@ -188,6 +213,46 @@ def test_receive_batch_delivers_and_counts_as_frame_by_frame(key) -> None:
         stats = list(batch[1].values())
         for name in ("bad_signature", "replayed", "duplicate", "reordered", "bad_crc"):
             assert sum(getattr(st, name) for st in stats) > 0, name
+
+
+def _fed_in_chunks(traffic, key, batch: bool) -> tuple:
+    """Like _fed, the datagrams arriving 1 to 6 at a time (seeded): one parse_batch call per
+    chunk, cut in one compiled call, against parse_datagram of each in turn."""
+    rng = random.Random(8)
+    with UdpEndpoint() as ep:
+        rx = Link(ep, 250, 190, key, time_fn=lambda: T0 / 100_000 + 1420070400)
+        clock = [0.0]
+        rx._mav.guard._time = lambda: clock[0]
+        got = []
+        at = 0
+        while at < len(traffic):
+            chunk = traffic[at : at + rng.randint(1, 6)]
+            clock[0] = at * 0.01
+            at += len(chunk)
+            if not batch:
+                got.extend((f.sysid, f.compid, f.addr, f.msg.get_msgId(), payload_of(f.msg))
+                           for d, a in chunk for f in rx.parse_datagram(d, a))  # fmt: skip
+                continue
+            b = rx.parse_batch(chunk)
+            rows = b.table.tolist()
+            items = [(r[fk.SYSID], r[fk.COMPID], b.addrs[r[fk.ADDR]], r[fk.MSGID],
+                      b.payloads[r[fk.PAYLOAD_AT] :][: mav.mavlink_map[r[fk.MSGID]]
+                                                      .unpacker.size].tobytes())
+                     for r in rows]  # fmt: skip
+            for pos, f in reversed(b.slow):  # the exact path's frames, where they arrived
+                items.insert(pos, (f.sysid, f.compid, f.addr, f.msg.get_msgId(), payload_of(f.msg)))
+            got.extend(items)
+        s, g = rx._mav.signing, rx._mav.guard
+        counters = (s.sig_count, s.goodsig_count, s.badsig_count, rx._mav.total_receive_errors)
+        return got, rx.peer_addresses, counters, g._newest, g._seen, s.timestamp, rx._peers
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_several_datagrams_at_once_deliver_and_count_as_one_at_a_time(key) -> None:
+    traffic = _traffic(random.Random(22), key)
+    batch, exact = _fed_in_chunks(traffic, key, True), _fed_in_chunks(traffic, key, False)
+    assert len(batch[0]) > 1000
+    assert batch == exact
 
 
 def test_receive_batch_concatenates_datagrams_in_arrival_order() -> None:

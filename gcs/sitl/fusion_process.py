@@ -330,6 +330,23 @@ class FusionCenterProcess:
         self._last_tick[agent_id] = payloads
         self.link.send_payloads(rows.msgids, payloads, rows.offsets, addr)
 
+    def _send_all_rows(self, ids: list[int], flat: np.ndarray) -> None:
+        """`_send_rows` of each vehicle's row in turn (the same bytes), framed in one call."""
+        link, last = self.link, self._last_tick
+        addrs = [link.address_of(i) for i in ids]
+        if None in addrs:  # no frame from one yet: the link says so, frame by frame
+            for i, payloads in zip(ids, flat, strict=True):
+                self._send_rows(i, payloads)
+            return
+        rows = self._datagrams
+        data, ends = link.pack_rows(rows.msgids, flat, rows.offsets)
+        raw = data.tobytes()
+        a = 0
+        for i, payloads, addr, b in zip(ids, flat, addrs, ends.tolist(), strict=True):
+            last[i] = payloads
+            link.send_buffer(raw[a:b], addr)
+            a = b
+
     def _retransmit(self, agent_ids) -> None:
         """The last tick datagram again, to vehicles that have not acknowledged it."""
         for i in agent_ids:
@@ -460,12 +477,10 @@ class FusionCenterProcess:
         catch up."""
         t_us = k * self.dt_us
         ids = self._receivers(tick)
-        if tick:  # every vehicle's datagram as one record array, framed per vehicle
+        if tick:  # every vehicle's datagram as one record array, all framed in one call
             rows = self._datagrams.records(k, self.dt_us, ids, out, k + 1)
             if rows is not None:
-                flat = rows.view(np.uint8).reshape(len(ids), -1)
-                for i, payloads in zip(ids, flat, strict=True):
-                    self._send_rows(i, payloads)
+                self._send_all_rows(ids, rows.view(np.uint8).reshape(len(ids), -1))
                 return
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
