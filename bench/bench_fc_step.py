@@ -95,7 +95,7 @@ def run(n: int, n_steps: int, key: SigningKey) -> dict[str, float]:
             flat = rows.view(np.uint8).reshape(len(live), -1)
             data, ends = fc.link.pack_rows(fc._datagrams.msgids, flat, fc._datagrams.offsets)
             raw = data.tobytes()  # as send_step slices it, one datagram per vehicle
-            sent = [raw[a:b] for a, b in zip([0, *ends[:-1].tolist()], ends.tolist())]
+            sent = [raw[a:b] for a, b in zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True)]
             c4 = clock()
             frames = [[f for f in oracle.parse_datagram(d, a)] for d, a in datagrams]
             c5 = clock()

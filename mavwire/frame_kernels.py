@@ -394,7 +394,8 @@ def build_rows(
     """:func:`build` of each row of ``rows`` (uint8 (n, offsets[-1])) in turn, in one call,
     the sequence numbers and timestamps running on from row to row: (bytes, ends), datagram r
     being ``bytes[ends[r - 1]:ends[r]]`` (from 0 for r = 0)."""
-    if rows.dtype != np.uint8 or rows.ndim != 2 or offsets.dtype != msgids.dtype != np.int64:
+    ok = rows.dtype == np.uint8 and rows.ndim == 2
+    if not ok or offsets.dtype != np.int64 or msgids.dtype != np.int64:
         raise TypeError(
             f"frame_kernels.build_rows: rows 2-D uint8, offsets and msgids int64; got "
             f"{rows.ndim}-D {rows.dtype}, {offsets.dtype}, {msgids.dtype}"

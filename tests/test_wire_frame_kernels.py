@@ -138,7 +138,7 @@ def test_pack_rows_equals_pack_payloads_row_after_row(key) -> None:
             want = [one.pack_payloads(ids, row, offsets) for row in rows]
             data, ends = many.pack_rows(ids, rows, offsets)
             raw = data.tobytes()
-            got = [raw[x:y] for x, y in zip([0, *ends[:-1].tolist()], ends.tolist())]
+            got = [raw[x:y] for x, y in zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True)]
             assert got == want
         assert many._mav.seq == one._mav.seq
         assert many._mav.signing.timestamp == one._mav.signing.timestamp
