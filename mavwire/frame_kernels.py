@@ -401,8 +401,10 @@ def build_rows(
             f"{rows.ndim}-D {rows.dtype}, {offsets.dtype}, {msgids.dtype}"
         )
     if len(offsets) != len(msgids) + 1 or rows.shape[1] < offsets[-1]:
-        raise ValueError(f"frame_kernels.build_rows: {len(msgids)} messages need "
-                         f"{len(msgids) + 1} offsets within a row of {rows.shape[1]} bytes")  # fmt: skip
+        raise ValueError(
+            f"frame_kernels.build_rows: {len(msgids)} messages need {len(msgids) + 1} offsets "
+            f"within a row of {rows.shape[1]} bytes"
+        )
     return _build_rows(
         rows, offsets, msgids, CRC_EXTRA, seq0, sysid, compid,
         _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
