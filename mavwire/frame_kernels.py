@@ -434,3 +434,16 @@ def records(table: np.ndarray, payloads: np.ndarray, cls: type) -> tuple[np.ndar
     dt = record_dtype(cls)
     idx = table[rows, PAYLOAD_AT][:, None] + np.arange(dt.itemsize)
     return rows, payloads[idx].view(dt).reshape(-1)
+
+
+def precompile() -> None:
+    """Call every kernel once (unsigned and signed: the same types), so their compiled code is
+    in numba's on-disk cache, or loaded into this process, before a run's first step needs it."""
+    key = bytes(32)
+    one = np.zeros((1, 9), dtype=np.uint8)
+    offsets, ids = np.array([0, 9], dtype=np.int64), np.zeros(1, dtype=np.int64)
+    for secret in (None, key):
+        data = build(one[0], offsets, ids, 0, 1, 1, secret)
+        scan(data, secret)
+        scan_many([data, data], secret)
+        build_rows(one, offsets, ids, 0, 1, 1, secret)

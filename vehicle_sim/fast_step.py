@@ -537,8 +537,7 @@ class VehicleKernels:
             self.fc, self.buf, hb, False, 0, 0,
         )  # fmt: skip  # no neighbour: no draw
         # the link's framing kernels (mavwire.frame_kernels): pure functions of their arguments
-        fk.scan(bytes(fk.N_COLUMNS), None)
-        fk.build(np.zeros(0, np.uint8), np.zeros(1, np.int64), np.zeros(0, np.int64), 0, 1, 1, None)
+        fk.precompile()
         if board is not None:
             present = np.zeros(self.nbr_ids.size, dtype=np.bool_)
             board.wait_truths_into(self.nbr_ids, -2, self.nbr.copy(), present, 0.0)

@@ -203,6 +203,7 @@ class FusionCenterProcess:
             from mavwire.truth_board import TruthBoard
 
             self.board = TruthBoard(truth_board, self.n)
+        fk.precompile()  # load the framing kernels now, not inside step 0 while all wait
 
     @property
     def port(self) -> int:

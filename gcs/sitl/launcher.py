@@ -91,8 +91,10 @@ def _precompile() -> None:
     rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
     output_derivatives_fast(x, params)
     from gcs.sitl import step_traffic
+    from mavwire import frame_kernels
     from vehicle_sim import fast_step
 
+    frame_kernels.precompile()  # every process's framing
     fast_step.precompile()  # the vehicles' compiled lockstep step
     step_traffic.precompile()  # the fusion center's
 
