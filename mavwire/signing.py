@@ -191,6 +191,10 @@ class ReplayGuard:
             return REORDERED
         return REPLAYED
 
+    def room(self, stream: tuple) -> int:
+        """How many frames of a known ``stream`` :meth:`accept_run` still takes at once."""
+        return 2 * self.window - len(self._seen[stream])
+
     def accept_run(self, stream: tuple, timestamps: list[int], signatures: list[bytes]) -> bool:
         """Record a run of frames of one known ``stream`` (a datagram's frames, in order) when
         :meth:`check` would accept every one in turn without forgetting anything: each newer

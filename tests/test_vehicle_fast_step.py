@@ -155,9 +155,14 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
     peers = {j: Link(UdpEndpoint(), j, 1, key, link_id=1) for j in nbrs if not on_board}
     with Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc:
         vs = [_vehicle(sc, agent_id, nbrs, fc.endpoint.address, b, key, 0.05) for b in boards]
-        fast_steps = []
-        orig = vs[1]._fast_step
-        vs[1]._fast_step = lambda batch: fast_steps.append(orig(batch)) or fast_steps[-1]
+        # a compiled step (the wake-up on a board, the parsed batch's without) ends here
+        assert (vs[1].wake is not None) == on_board
+        fast_steps, woken = [], []
+        orig = vs[1]._after_advance
+        vs[1]._after_advance = lambda *a, **kw: fast_steps.append(True) or orig(*a, **kw)
+        if on_board:
+            book = vs[1].wake.book
+            vs[1].wake.book = lambda *a: woken.append(True) or book(*a)
         try:
             x = hover_state(np.array([START]), sc.quad)
             expect_fast = 0
@@ -219,6 +224,25 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
                         assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
                 x = sa.x.copy()
             assert sum(fast_steps) == expect_fast > 30
+            # on a board, each compiled step is one call from the socket to the answer; the
+            # first of them parsed in Python: the link learns the fusion center's stream there
+            assert len(woken) == (expect_fast - 1 if on_board else 0)
+            # the links booked the same: counters per sender, replay window, signing clocks
+            la, lb = (v.link for v in vs)
+            assert la.peer_addresses == lb.peer_addresses and la._peers == lb._peers
+            ga, gb = la._mav.guard, lb._mav.guard
+            assert ga._newest == gb._newest
+            assert {s: sorted(w) for s, w in ga._seen.items()} == {
+                s: sorted(w) for s, w in gb._seen.items()
+            }
+            sa_, sb_ = la._mav.signing, lb._mav.signing
+            assert (sa_.sig_count, sa_.goodsig_count, sa_.badsig_count, sa_.timestamp) == (
+                sb_.sig_count,
+                sb_.goodsig_count,
+                sb_.badsig_count,
+                sb_.timestamp,
+            )
+            assert (la._mav.seq, la.endpoint.send_errors) == (lb._mav.seq, lb.endpoint.send_errors)
         finally:
             for v in vs:
                 v.link.close()

@@ -260,8 +260,12 @@ class VehicleProcess:
         self.dt_us = int(round(cfg.dt_s * 1e6))
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
         self.fast = self._fast_kernels()
+        self.wake = None  # the compiled wake-up (vehicle_sim.fast_wake), where it applies
         if self.fast is not None and self.board is not None:
             self.fast.bind_board(self.board.all_rows())
+            from vehicle_sim.fast_wake import FastWake
+
+            self.wake = FastWake.for_vehicle(self)
         self._is_running = lambda: self.running
         self.emits = 0  # real time: wake-ups that sent truth and a measurement
         self.longest_catch_up = 0  # real time: most steps flown in one wake-up (1: on time)
@@ -488,6 +492,8 @@ class VehicleProcess:
         taylor(truth, 0.0)
         if self.fast is not None:
             self.fast.warm_up(st.x, self.board)
+        if self.wake is not None:
+            self.wake.warm_up()
 
     def _rt_advance(self) -> None:
         """Step 4 from x_k to x_{k+1} (k = st.step) on the latest setpoint and estimate."""
@@ -676,9 +682,16 @@ class VehicleProcess:
 
     def _receive_lockstep(self) -> None:
         """A lockstep wake-up: the fusion center's common datagram takes the compiled step
-        (`_fast_step`), anything else the exact path (`_handle`), with the same frames."""
+        (`_fast_wake`, or `_fast_step` of the parsed batch), anything else the exact path
+        (`_handle`), with the same frames."""
         link = self.link
-        datagrams = link.endpoint.recv_all()
+        if self.wake is not None:
+            n = self._fast_wake()
+            if n < 0:
+                return
+            datagrams = [self.wake.datagram(n), *link.endpoint.recv_all()]
+        else:
+            datagrams = link.endpoint.recv_all()
         if self.fast is None or len(datagrams) != 1:
             self._handle([f for data, addr in datagrams for f in link.parse_datagram(data, addr)])
             return
@@ -686,10 +699,30 @@ class VehicleProcess:
         if batch.slow or not self._fast_step(batch):
             self._handle(inbound_of_batch(batch, datagrams[0][0], self.cfg.key is not None))
 
+    def _fast_wake(self) -> int:
+        """One compiled call from the socket to the answer (`vehicle_sim.fast_wake`), then the
+        link's bookkeeping and `_fast_step`'s rest; −1 when done (or nothing was queued),
+        else the length of the datagram handed back for the Python path."""
+        from vehicle_sim.fast_wake import DONE, NOTHING
+
+        st = self.st
+        hb = self.fast.heartbeat(st.armed, st.mode)
+        rotor_t_us = st.step * self.dt_us
+        code, n, status, step, t_us, with_hb, table, sent, frames = self.wake.run(
+            st.step, st.x, hb, rotor_t_us, not st.silent
+        )
+        if code == NOTHING:
+            return -1
+        if code != DONE:
+            return n
+        self.wake.book(n, table, frames, sent)
+        self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us, answered=status == 1)
+        return -1
+
     def _fast_step(self, batch) -> bool:
         """`_handle` + `_on_tick` of the fusion center's common datagram in compiled code
         (vehicle_sim.fast_step); False, with nothing done, for any other batch."""
-        cfg, st, fast = self.cfg, self.st, self.fast
+        st, fast = self.st, self.fast
         hb = fast.heartbeat(st.armed, st.mode)
         rotor_t_us = st.step * self.dt_us
         try_sense = self.board is not None and not st.silent  # else `_neighbour_truth` decides
@@ -698,6 +731,14 @@ class VehicleProcess:
         )
         if status == 0:
             return False
+        self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us, answered=False)
+        return True
+
+    def _after_advance(self, status, step, t_us, with_hb, hb, rotor_t_us, answered) -> None:
+        """The compiled step's outcome into the vehicle's state, then what is left of the
+        step: the truth (published, or sent), a follower's sensing once its in-neighbours'
+        truth is in, the answer (unless ``answered``: the compiled wake-up sent it)."""
+        cfg, st, fast = self.cfg, self.st, self.fast
         st.last_fc_wall_s = time.monotonic()
         st.ref, st.x, st.rotor_speed_sq = fast.ref, fast.x, fast.w2
         st.fb_pos_m, st.fb_vel_m_s = fast.est[0], fast.est[1]
@@ -712,8 +753,10 @@ class VehicleProcess:
             self._send_truth(t_us, truth)
         if status == 4:  # a follower whose in-neighbours are not all in yet
             if not self._fast_neighbours(step, t_us, truth):
-                return True
+                return
             status = 1 if fast.sense_relative(hb, with_hb, step, t_us) else 3
+        elif answered:
+            return
         if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
             if cfg.is_leader:
                 frames = self._leader_frames(t_us, fast.z)
@@ -721,9 +764,8 @@ class VehicleProcess:
                 ids = cfg.in_neighbour_ids
                 frames = codec.encode_relative_payloads(cfg.agent_id, ids, t_us, cfg.orders, fast.z)
             self._send_step(step, t_us, frames)
-            return True
+            return
         self.link.send_payloads(fast.msgids[with_hb], fast.buf, fast.offsets[with_hb], cfg.gcs_addr)
-        return True
 
     def _fast_neighbours(self, step: int, t_us: int, truth: np.ndarray) -> bool:
         """Every in-neighbour's truth of ``step`` into ``fast.nbr`` (True), as

@@ -92,10 +92,11 @@ def _precompile() -> None:
     output_derivatives_fast(x, params)
     from gcs.sitl import step_traffic
     from mavwire import frame_kernels
-    from vehicle_sim import fast_step
+    from vehicle_sim import fast_step, fast_wake
 
     frame_kernels.precompile()  # every process's framing
     fast_step.precompile()  # the vehicles' compiled lockstep step
+    fast_wake.precompile()  # and their wake-up around it
     step_traffic.precompile()  # the fusion center's
 
 

@@ -1,0 +1,66 @@
+"""UDP receive and send callable from compiled code: the C library's ``recvfrom`` and
+``sendto`` on a socket's file descriptor, so that a vehicle's lockstep wake-up (receive, check,
+step, answer) is one compiled call with no Python in it (`vehicle_sim.fast_wake`).
+
+The compiled code calls the C library by symbol name (``intrinsic`` calls: nothing
+process-specific is baked into numba's on-disk cache; the process has the C library loaded).
+IPv4 only: addresses are ``struct sockaddr_in`` as 16 bytes (:func:`sockaddr_in`, read back
+with :func:`address_of`), as the swarm's UDP endpoints bind them.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+SOCKADDR_IN_BYTES = 16
+MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
+MSG_PEEK = socket.MSG_PEEK
+
+
+def sockaddr_in(host: str, port: int) -> np.ndarray:
+    """``struct sockaddr_in`` of an IPv4 ``host`` (a name is resolved once) and ``port``."""
+    ip = socket.inet_aton(socket.gethostbyname(host))
+    raw = struct.pack("=H", socket.AF_INET) + struct.pack("!H", port) + ip + bytes(8)
+    return np.frombuffer(raw, dtype=np.uint8).copy()
+
+
+def address_of(raw: bytes) -> tuple[str, int]:
+    """The (host, port) of a ``struct sockaddr_in`` (16 bytes), as ``recvfrom`` gives it."""
+    return socket.inet_ntoa(raw[4:8]), struct.unpack("!H", raw[2:4])[0]
+
+
+def _i64_call(symbol: str, arg_bits: tuple[int, ...]):
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.IntType(64), [ir.IntType(b) for b in arg_bits])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, symbol)
+        cast = [
+            builder.trunc(a, ir.IntType(b)) if b < 64 else a
+            for a, b in zip(args, arg_bits, strict=True)
+        ]
+        return builder.call(fn, cast)
+
+    return codegen
+
+
+@intrinsic
+def recvfrom(typingctx, fd, buf, n, flags, addr, addrlen):  # pragma: no cover - compiled
+    """Compiled code only: ``recvfrom(fd, buf, n, flags, addr, addrlen)``, pointers as
+    ``array.ctypes.data``; the byte count, or −1 (nothing queued with MSG_DONTWAIT, or an
+    error)."""
+    sig = types.int64(types.int64, types.uintp, types.int64, types.int64, types.uintp, types.uintp)
+    return sig, _i64_call("recvfrom", (32, 64, 64, 32, 64, 64))
+
+
+@intrinsic
+def sendto(typingctx, fd, buf, n, flags, addr, addrlen):  # pragma: no cover - compiled
+    """Compiled code only: ``sendto(fd, buf, n, flags, addr, addrlen)``, pointers as
+    ``array.ctypes.data``; the byte count sent, or −1."""
+    sig = types.int64(types.int64, types.uintp, types.int64, types.int64, types.uintp, types.int64)
+    return sig, _i64_call("sendto", (32, 64, 64, 32, 64, 32))

@@ -1,0 +1,221 @@
+"""A vehicle's lockstep wake-up in one compiled call: receive the fusion center's datagram,
+cut and check it (CRC, signature), step (`vehicle_sim.fast_step.advance`), publish the truth
+on the board and, when the step is sensed, frame, sign and send the answer; no Python between.
+
+It takes only what the Python path would take the same way: a datagram alone in the socket,
+clean, one run of the fusion center's known signing stream newer than its newest frame and
+within the replay window, in the common form `advance` takes. Anything else is handed back
+(the datagram in ``rx``, its sender in ``src``) to `VehicleProcess`'s Python path, which
+parses it with whatever else is queued, as it always has. After a wake-up the Python side
+books what the link would have booked (counters, replay window, routes, sequence numbers and
+signing timestamps: `FastWake.book`), so both paths leave the link in the same state
+(tests/test_vehicle_fast_step.py compares them byte for byte).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mavwire import frame_kernels as fk
+from mavwire import native_socket as sock
+from mavwire.endpoint import MAX_DATAGRAM
+from mavwire.ids import GCS_SYSID
+from mavwire.truth_board import SLOTS
+from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, advance
+
+NOTHING, HANDED_BACK, DONE = 0, 1, 2
+
+
+@njit(cache=True)
+def wake(
+    fd, rx, src, src_len, peek, secret, crc_extra, full_size, stream, newest_ts, room,
+    prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr, nbr_ids, present,
+    try_sense, msgids, offsets, msgids_hb, offsets_hb, seq0, sysid, compid, link_id, ts0, dst,
+):  # fmt: skip  # pragma: no cover - compiled
+    """(code, bytes received, advance's status, step, t_us, with_hb, table, bytes sent or −1,
+    frames sent). Code NOTHING: nothing was queued; HANDED_BACK: a datagram (rx[:n], sender
+    src) for the Python path, nothing done; DONE: stepped (status as `advance`'s; with 1 the
+    answer went to ``dst``)."""
+    signed = secret.size > 0
+    src_len[0] = src.size
+    n = sock.recvfrom(fd, rx.ctypes.data, rx.size, sock.MSG_DONTWAIT, src.ctypes.data,
+                      src_len.ctypes.data)  # fmt: skip
+    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    if n < 0:
+        return NOTHING, 0, 0, 0, 0, False, no_rows, 0, 0
+    # another datagram queued: the Python path takes them together, as it always has
+    src_len[1] = peek.size
+    more = sock.recvfrom(fd, peek.ctypes.data, 1, sock.MSG_DONTWAIT | sock.MSG_PEEK,
+                         peek.ctypes.data, src_len[1:].ctypes.data)  # fmt: skip
+    if more >= 0:
+        return HANDED_BACK, n, 0, 0, 0, False, no_rows, 0, 0
+    clean, table, payloads, one_run = fk._scan(rx[:n], signed, crc_extra, full_size, secret)
+    k = table.shape[0]
+    if not clean or not one_run or k == 0:
+        return HANDED_BACK, n, 0, 0, 0, False, no_rows, 0, 0
+    if signed:
+        first = table[0]
+        same = (
+            first[fk.LINK_ID] == stream[0]
+            and first[fk.SYSID] == stream[1]
+            and first[fk.COMPID] == stream[2]
+        )
+        if not same or first[fk.TIMESTAMP] <= newest_ts or k > room:
+            return HANDED_BACK, n, 0, 0, 0, False, no_rows, 0, 0
+    status, step, t_us, with_hb = advance(
+        table, payloads, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr,
+        nbr_ids, present, try_sense,
+    )  # fmt: skip
+    if status == 0:
+        return HANDED_BACK, n, 0, 0, 0, False, no_rows, 0, 0
+    if status != 2 and ic[IC_ON_BOARD]:
+        rows[ic[IC_OWN] - 1, step % SLOTS, 0] = step  # publish: the fill is complete
+    sent, frames = 0, 0
+    if status == 1:
+        ids, offs = (msgids_hb, offsets_hb) if with_hb else (msgids, offsets)
+        # the link's signing clock has taken the newest received timestamp by now
+        ts = max(ts0, table[k - 1, fk.TIMESTAMP]) if signed else ts0
+        out = fk._build(buf, offs, ids, crc_extra, seq0, sysid, compid, secret, link_id, ts)
+        sent = sock.sendto(fd, out.ctypes.data, out.size, 0, dst.ctypes.data, dst.size)
+        frames = ids.size
+    return DONE, n, status, step, t_us, with_hb, table, sent, frames
+
+
+class FastWake:
+    """One vehicle's buffers and bound arguments for :func:`wake`, and the link bookkeeping
+    that follows it. ``for_vehicle`` gives None where the Python path must run every time
+    (no truth board, a faulty or observed link, a custom signing policy, or an address that
+    is not IPv4)."""
+
+    def __init__(self, vehicle, dst: np.ndarray) -> None:
+        self.v = vehicle
+        self.link = vehicle.link
+        self.fast = vehicle.fast
+        self.fd = self.link.endpoint._sock.fileno()
+        self.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
+        self.src = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
+        self.src_len = np.zeros(2, dtype=np.uint32)
+        self.peek = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
+        self.dst = dst
+        key = self.link._mav.signing.secret_key
+        self.secret = fk._NO_SECRET if key is None else fk._secret_array(key)
+        self.stream = np.zeros(3, dtype=np.int64)
+        self.known_stream: tuple | None = None
+        self._addrs: dict[bytes, tuple[str, int]] = {}
+
+    @classmethod
+    def for_vehicle(cls, vehicle) -> FastWake | None:
+        link = vehicle.link
+        if vehicle.fast is None or vehicle.board is None or link._observer is not None:
+            return None
+        if type(link.endpoint).__name__ != "UdpEndpoint":
+            return None
+        if link._mav.signing.allow_unsigned_callback is not None:
+            return None
+        try:
+            dst = sock.sockaddr_in(*vehicle.cfg.gcs_addr)
+        except OSError:
+            return None
+        return cls(vehicle, dst)
+
+    def sender(self) -> tuple[str, int]:
+        raw = self.src.tobytes()
+        addr = self._addrs.get(raw)
+        if addr is None:
+            addr = self._addrs[raw] = sock.address_of(raw)
+        return addr
+
+    def _stream_window(self) -> tuple[int, int]:
+        """(newest timestamp, frames the replay window still takes) of the fusion center's
+        signing stream; (2**62, 0) while the link has not seen it (the Python path takes it)."""
+        guard = self.link._mav.guard
+        if self.known_stream is None:
+            streams = [s for s in guard._newest if s[1] == GCS_SYSID]
+            if len(streams) != 1:
+                return 2**62, 0
+            self.known_stream = streams[0]
+            self.stream[:] = streams[0]
+        newest = guard.newest(self.known_stream)
+        return newest, guard.room(self.known_stream)
+
+    def run(self, prev_step: int, x, hb, rotor_t_us: int, try_sense: bool, fd=None) -> tuple:
+        """:func:`wake` with the bound arguments (``fd`` −1: a call that receives nothing,
+        to load the compiled code)."""
+        f, m = self.fast, self.link._mav
+        sign = m.signing
+        newest, room = self._stream_window() if self.secret.size else (0, 0)
+        with_hb_ids, with_hb_offs = f.msgids[True], f.offsets[True]
+        fd = self.fd if fd is None else fd
+        return wake(
+            fd, self.rx, self.src, self.src_len, self.peek, self.secret, fk.CRC_EXTRA,
+            fk.FULL_SIZE, self.stream, newest, room, prev_step, x, rotor_t_us, hb, LAYOUT,
+            f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present, try_sense,
+            f.msgids[False], f.offsets[False], with_hb_ids, with_hb_offs, m.seq,
+            self.link.sysid, self.link.compid, sign.link_id, sign.timestamp, self.dst,
+        )  # fmt: skip
+
+    def warm_up(self) -> None:
+        """Load :func:`wake`'s compiled code (a call on no socket: nothing received)."""
+        st, f = self.v.st, self.fast
+        hb = f.heartbeat(st.armed, st.mode)
+        self.run(-1, st.x.copy(), hb, 0, False, fd=-1)
+
+    def book(self, n: int, table: np.ndarray, frames_sent: int, sent: int) -> None:
+        """What the link books for this datagram (`Link.parse_batch`: counters, replay
+        window, route) and for the answer the kernel sent (`Link.pack_payloads`)."""
+        link, m = self.link, self.link._mav
+        sign = m.signing
+        addr = self.sender()
+        st = link._note_datagram(b"", addr)  # no observer: the bytes are not looked at
+        k = len(table)
+        if self.secret.size:
+            data = self.rx[:n].tobytes()
+            sign.sig_count += k
+            stamps = table[:, fk.TIMESTAMP].tolist()
+            sigs = [data[e - 6 : e] for e in table[:, fk.END].tolist()]
+            if not m.guard.accept_run(self.known_stream, stamps, sigs):  # pragma: no cover
+                raise AssertionError("fast wake: a run the replay window refuses")
+            sign.goodsig_count += k
+            if stamps[-1] > sign.timestamp:
+                sign.timestamp = stamps[-1]
+        st.received += k
+        link._peers[int(table[0, fk.SYSID])] = addr
+        if frames_sent:
+            m.seq = (m.seq + frames_sent) % 256
+            if self.secret.size:
+                sign.timestamp += frames_sent
+            if sent < 0:
+                link.endpoint.send_errors += 1
+
+    def datagram(self, n: int) -> tuple[bytes, tuple[str, int]]:
+        """The datagram handed back, and its sender."""
+        return self.rx[:n].tobytes(), self.sender()
+
+
+def precompile() -> None:
+    """Compile :func:`wake` into numba's on-disk cache with the types a vehicle calls it with
+    (signed and not), on no socket (the SITL launcher does, before the vehicles start)."""
+    from estimator.gains import OuterLoopGains
+    from mavwire.domain import FlightMode
+    from vehicle_sim.controller import YawGains
+    from vehicle_sim.fast_step import VehicleKernels
+    from vehicle_sim.params import QuadParams
+    from vehicle_sim.state import hover_state
+
+    params = QuadParams()
+    f = VehicleKernels(
+        4, (1, 2), False, params, OuterLoopGains(), YawGains(), False, 0.01, (0, 1, 2, 3), 0.1,
+        0.1, np.random.default_rng(0), 100,
+    )  # fmt: skip
+    x = hover_state(np.zeros((1, 3)), params)
+    hb = f.heartbeat(True, FlightMode.GUIDED)
+    u8 = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
+    for secret in (fk._NO_SECRET, fk._secret_array(bytes(32))):
+        wake(
+            -1, np.zeros(64, dtype=np.uint8), u8, np.zeros(2, dtype=np.uint32), u8.copy(),
+            secret, fk.CRC_EXTRA, fk.FULL_SIZE, np.zeros(3, dtype=np.int64), 0, 0, -1, x, 0, hb,
+            LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
+            False, f.msgids[False], f.offsets[False], f.msgids[True], f.offsets[True], 0, 1, 1,
+            0, 0, u8,
+        )  # fmt: skip
