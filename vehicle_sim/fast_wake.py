@@ -88,6 +88,8 @@ class FastWake:
     (no truth board, a faulty or observed link, a custom signing policy, or an address that
     is not IPv4)."""
 
+    NOTHING, HANDED_BACK, DONE = NOTHING, HANDED_BACK, DONE
+
     def __init__(self, vehicle, dst: np.ndarray) -> None:
         self.v = vehicle
         self.link = vehicle.link

@@ -703,17 +703,15 @@ class VehicleProcess:
         """One compiled call from the socket to the answer (`vehicle_sim.fast_wake`), then the
         link's bookkeeping and `_fast_step`'s rest; −1 when done (or nothing was queued),
         else the length of the datagram handed back for the Python path."""
-        from vehicle_sim.fast_wake import DONE, NOTHING
-
         st = self.st
         hb = self.fast.heartbeat(st.armed, st.mode)
         rotor_t_us = st.step * self.dt_us
         code, n, status, step, t_us, with_hb, table, sent, frames = self.wake.run(
             st.step, st.x, hb, rotor_t_us, not st.silent
         )
-        if code == NOTHING:
+        if code == self.wake.NOTHING:
             return -1
-        if code != DONE:
+        if code == self.wake.HANDED_BACK:
             return n
         self.wake.book(n, table, frames, sent)
         self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us, answered=status == 1)
