@@ -19,7 +19,7 @@ from numba import njit
 
 from mavwire import frame_kernels as fk
 from mavwire import native_socket as sock
-from mavwire.endpoint import MAX_DATAGRAM
+from mavwire.endpoint import MAX_DATAGRAM, UdpEndpoint
 from mavwire.ids import GCS_SYSID
 from mavwire.truth_board import SLOTS
 from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, advance
@@ -111,7 +111,7 @@ class FastWake:
         link = vehicle.link
         if vehicle.fast is None or vehicle.board is None or link._observer is not None:
             return None
-        if type(link.endpoint).__name__ != "UdpEndpoint":
+        if type(link.endpoint) is not UdpEndpoint:  # a faulty link delays and drops in Python
             return None
         if link._mav.signing.allow_unsigned_callback is not None:
             return None
