@@ -89,6 +89,46 @@ class TruthBoardError(WireError):
     """The truth board cannot be created, opened or used as asked."""
 
 
+@njit(cache=True)
+def _read_step(rows, step, dt_us, truth_out, w2_out):  # pragma: no cover - compiled
+    """:meth:`TruthBoard.rows` of ``step`` straight into a run's arrays: each vehicle's
+    truth of the step into truth_out[step] (if within it), its ω² into w2_out at the step of
+    its rotor time; slots not holding the step (or overwritten while copied) are left out."""
+    slot = step % rows.shape[1]
+    n_steps = truth_out.shape[0]
+    truth = np.empty(12)
+    w2 = np.empty(4)
+    for i in range(rows.shape[0]):
+        row = rows[i, slot]
+        if row[_STEP] != step:
+            continue
+        truth[:] = row[_TRUTH_AT : _TRUTH_AT + 12]
+        rotor_t_us = row[_ROTOR_T]
+        w2[:] = row[_W2_AT : _W2_AT + 4]
+        if row[_STEP] != step:
+            continue
+        if step < n_steps:
+            for j in range(12):
+                truth_out[step, i, j // 3, j % 3] = truth[j]
+        if rotor_t_us >= 0:
+            at = np.int64(rotor_t_us) // dt_us
+            if at < n_steps:
+                w2_out[at, i] = w2
+
+
+_LOADED = False
+
+
+def precompile() -> None:
+    """Compile (or load) the fusion center's board read on scratch arrays (the SITL launcher
+    does, and the first read): a compile keeps its arguments referenced for a while, and a
+    reference into the mapped board stops it from closing."""
+    global _LOADED
+    rows = np.full((1, SLOTS, FIELDS), -1.0)
+    _read_step(rows, 0, 1, np.zeros((1, 1, 4, 3)), np.zeros((1, 1, 4)))
+    _LOADED = True
+
+
 def _size_bytes(n_agents: int) -> int:
     return 8 * (_HEADER + n_agents * SLOTS * FIELDS)
 
@@ -236,6 +276,14 @@ class TruthBoard:
             if _peek(rows, agent_ids, step, out, present) == k:
                 return True
         return False
+
+    def read_step_into(self, step: int, dt_us: int, truth: np.ndarray, w2: np.ndarray) -> None:
+        """Every complete slot of ``step`` into a run's ``truth`` (K, N, 4, 3) at row
+        ``step`` and ``w2`` (K, N, 4) at the step of its rotor time (``dt_us`` a step), in one
+        compiled call: what :meth:`rows` gives, where the fusion center keeps it."""
+        if not _LOADED:
+            precompile()
+        _read_step(self._rows, step, dt_us, truth, w2)
 
     def rows(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every vehicle's slot of ``step``: present (N,) bool, truth (N, 4, 3), rotor_t_us

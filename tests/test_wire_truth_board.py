@@ -83,6 +83,34 @@ def test_rows_give_truth_and_the_rotor_speeds_of_the_step_before(board):
     assert np.isnan(got_w2[2]).all()
 
 
+def test_read_step_into_places_what_rows_give(board):
+    """The fusion center's one-call read puts each complete slot where the rows would put
+    it: truth at its step, ω² at the step of its rotor time; empty, half-written, overwritten
+    and out-of-range slots left out."""
+    rng = np.random.default_rng(11)
+    n_steps, dt_us = 8, 10_000
+    want_t, want_w = np.full((n_steps, 4, 4, 3), np.nan), np.full((n_steps, 4, 4), np.nan)
+    got_t, got_w = want_t.copy(), want_w.copy()
+    for k in range(n_steps + 2):  # the last two beyond the run: their ω² still lands
+        for agent in (1, 2, 3, 4):
+            if rng.random() < 0.2:
+                continue  # this vehicle's slot of k stays as it was
+            rotor = (k - 1) * dt_us if k and agent != 2 else -1
+            board.write(agent, k, rng.normal(0.0, 3.0, (4, 3)), rotor, rng.uniform(1e5, 5e5, 4))
+        if k == 3:
+            board._rows[3, k % SLOTS, 0] = -1.0  # agent 4 half-way through writing
+        present, truth, rotor_t_us, w2 = board.rows(k)
+        if k < n_steps:
+            want_t[k, present] = truth[present]
+        steps = rotor_t_us // dt_us
+        i = np.flatnonzero(present & (rotor_t_us >= 0) & (steps < n_steps))
+        want_w[steps[i], i] = w2[i]
+        board.read_step_into(k, dt_us, got_t, got_w)
+    assert np.array_equal(got_t, want_t, equal_nan=True)
+    assert np.array_equal(got_w, want_w, equal_nan=True)
+    assert not np.isnan(got_t).all() and not np.isnan(got_w).all()
+
+
 def test_wait_returns_what_came_within_the_timeout(board):
     board.write(1, 2, _truth(7))
     t0 = time.monotonic()

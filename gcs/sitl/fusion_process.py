@@ -201,8 +201,10 @@ class FusionCenterProcess:
                     f"truth_board={truth_board!r} needs clock='lockstep', got {clock!r}"
                 )
             from mavwire.truth_board import TruthBoard
+            from mavwire.truth_board import precompile as board_precompile
 
             self.board = TruthBoard(truth_board, self.n)
+            board_precompile()  # its read loaded before step 0
         fk.precompile()  # load the framing kernels now, not inside step 0 while all wait
 
     @property
@@ -244,12 +246,7 @@ class FusionCenterProcess:
     def _read_board(self, k: int) -> None:
         """Lockstep with a truth board: every vehicle's slot of step k (its truth of step k and
         the ω² of step k − 1), complete once the vehicle acknowledged step k."""
-        present, truth, rotor_t_us, w2 = self.board.rows(k)
-        if k < self.n_steps:
-            self.truth[k, present] = truth[present]
-        steps = rotor_t_us // self.dt_us
-        i = np.flatnonzero(present & (rotor_t_us >= 0) & (steps < self.n_steps))
-        self.w2[steps[i], i] = w2[i]
+        self.board.read_step_into(k, self.dt_us, self.truth, self.w2)
 
     # --- the lockstep loop -----------------------------------------------------------------
 
