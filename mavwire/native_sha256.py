@@ -13,7 +13,6 @@ holds both to hashlib's digests.
 
 from __future__ import annotations
 
-import _hashlib  # noqa: F401  (maps the libcrypto hashlib uses)
 import ctypes
 import hashlib
 from pathlib import Path
@@ -24,6 +23,11 @@ from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
+
+try:
+    import _hashlib  # noqa: F401  (maps the libcrypto hashlib uses)
+except ImportError:  # a Python without OpenSSL: hashlib's own SHA-256, through the callbacks
+    pass
 
 CTX_BYTES = 256  # room for OpenSSL's SHA256_CTX (112 bytes)
 _P = ctypes.c_void_p
