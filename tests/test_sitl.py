@@ -64,13 +64,15 @@ def scenario():
     return short_scenario()
 
 
-def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path):
+@pytest.mark.parametrize("signed", [True, False], ids=["signed", "unsigned"])
+def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path, signed):
     before = set(_children_of(os.getpid()))
     traj = plan_for_time(plan_path(scenario), scenario, T_S).trajectory
     seen = Collect()
     run_mission(scenario, traj, observers=[seen])
     log_path = tmp_path / "sitl.mcap"
-    out = launch_sitl(scenario, T_S, key=SigningKey.generate(), timeout_s=120, log_path=log_path)
+    key = SigningKey.generate() if signed else None
+    out = launch_sitl(scenario, T_S, key=key, timeout_s=120, log_path=log_path)
     est, ref, truth = np.array(seen.est), np.array(seen.ref), np.array(seen.truth)
     assert out.estimates.shape == est.shape
     scale = np.abs(est).max()

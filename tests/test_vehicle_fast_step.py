@@ -140,14 +140,16 @@ def _odd_step(rng, case, agent_id, k, x):
 
 
 @pytest.mark.parametrize(
-    "agent_id, nbrs, on_board",
-    [(1, (), True), (5, (1, 4), True), (7, (2, 5, 6), True), (1, (), False), (6, (3, 4), False)],
-)
-def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board):
+    "agent_id, nbrs, on_board, keyed",
+    [(1, (), True, True), (5, (1, 4), True, True), (7, (2, 5, 6), True, True),
+     (1, (), False, True), (6, (3, 4), False, True), (1, (), True, False),
+     (5, (1, 4), True, False)],
+)  # fmt: skip
+def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board, keyed):
     from engine_scenarios import short_scenario
 
     sc = short_scenario()
-    key = SigningKey.generate()
+    key = SigningKey.generate() if keyed else None
     rng = np.random.default_rng(20261218 + agent_id)
     boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)] if on_board else [None] * 2
     readers = [TruthBoard(b, N_AGENTS) for b in boards] if on_board else []
@@ -224,9 +226,9 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board)
                         assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
                 x = sa.x.copy()
             assert sum(fast_steps) == expect_fast > 30
-            # on a board, each compiled step is one call from the socket to the answer; the
-            # first of them parsed in Python: the link learns the fusion center's stream there
-            assert len(woken) == (expect_fast - 1 if on_board else 0)
+            # on a board, each compiled step is one call from the socket to the answer; signed,
+            # the first of them parsed in Python: the link learns the fusion center's stream
+            assert len(woken) == (expect_fast - keyed if on_board else 0)
             # the links booked the same: counters per sender, replay window, signing clocks
             la, lb = (v.link for v in vs)
             assert la.peer_addresses == lb.peer_addresses and la._peers == lb._peers
