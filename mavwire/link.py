@@ -265,9 +265,7 @@ class Link:
             sign.link_id,
             sign.timestamp,
         )
-        mv.seq = (mv.seq + len(msgids)) % 256
-        if signed:
-            sign.timestamp += len(msgids)
+        self.framed(len(msgids))
         return data
 
     def pack_rows(
@@ -283,11 +281,36 @@ class Link:
             rows, offsets, msgids, mv.seq, self.sysid, self.compid,
             sign.secret_key if signed else None, sign.link_id, sign.timestamp,
         )  # fmt: skip
-        frames = len(msgids) * len(rows)
-        mv.seq = (mv.seq + frames) % 256
-        if signed:
-            sign.timestamp += frames
+        self.framed(len(msgids) * len(rows))
         return data, ends
+
+    def framed(self, n_frames: int) -> None:
+        """``n_frames`` frames were framed under this link's sequence numbers and signing
+        clock (here, or by compiled code given them): move both on past those frames."""
+        mv = self._mav
+        sign = mv.signing
+        mv.seq = (mv.seq + n_frames) % 256
+        if sign.secret_key is not None and sign.sign_outgoing:
+            sign.timestamp += n_frames
+
+    def book_run(self, data: bytes, addr: Address, table: np.ndarray) -> None:
+        """What :meth:`parse_batch` books for a datagram from ``addr`` that compiled code cut
+        (``table``, its frames one run) and checked against :meth:`run_window`: counters,
+        the timestamp rules' record, the route."""
+        st = self._note_datagram(data, addr)
+        table = self._admit_clean(data, (table, None, True), st)
+        if len(table):
+            self._deliver(table, True, addr, st)
+
+    def run_window(self, sysid: int) -> tuple[tuple, int, int] | None:
+        """The signing stream (link id, sysid, compid) this link has seen from ``sysid``, its
+        newest timestamp and how many frames the replay window still takes at once; None
+        until exactly one such stream was seen."""
+        guard = self._mav.guard
+        streams = [s for s in guard._newest if s[1] == sysid]
+        if len(streams) != 1:
+            return None
+        return streams[0], guard.newest(streams[0]), guard.room(streams[0])
 
     def send_buffer(self, data, addr: Address) -> bool:
         """Send bytes framed by this link (e.g. a slice of :meth:`pack_rows`) to ``addr``."""
@@ -335,13 +358,7 @@ class Link:
         link's counters and timestamp rules in turn, as one alone would."""
         if not isinstance(datagrams, list):
             datagrams = list(datagrams)
-        sign = self._mav.signing
-        if len(datagrams) < 2 or sign.allow_unsigned_callback is not None:
-            return self._parse_each(datagrams)
-        got = fk.scan_many([d for d, _ in datagrams], sign.secret_key)
-        if got is None:
-            return self._parse_each(datagrams)
-        table_all, payloads, first, clean, runs = got
+        table_all, payloads, first, clean, runs = self._scan_all(datagrams)
         tables, addrs, slow = [], [], []
         where: dict[Address, int] = {}
         n_rows = 0
@@ -370,37 +387,26 @@ class Link:
             return RawBatch(table_all, payloads, addrs, slow)
         return RawBatch(np.concatenate(tables), payloads, addrs, slow)
 
-    def _parse_each(self, datagrams: list[tuple[bytes, Address]]) -> RawBatch:
-        """:meth:`parse_batch` one datagram at a time (one, or a custom signing policy)."""
-        tables, payloads, addrs, slow = [], [], [], []
-        where: dict[Address, int] = {}
-        n_rows = n_bytes = 0
-        for data, addr in datagrams:
-            st = self._note_datagram(data, addr)
-            got = self._scan(data)
+    def _scan_all(self, datagrams: list[tuple[bytes, Address]]) -> tuple:
+        """``frame_kernels.scan_many``'s (table, payloads, first rows, clean, one run) of the
+        datagrams under this link's key: one alone through :meth:`_scan`, and none clean under
+        a custom signing policy (the parser then decides each)."""
+        n = len(datagrams)
+        if n == 0:
+            return _NO_ROWS, _NO_BYTES, [0], [], []
+        if n == 1:
+            got = self._scan(datagrams[0][0])
             if got is None:
-                slow.extend((n_rows, item) for item in self._parse_exact(data, addr, st))
-                continue
-            table = self._admit_clean(data, got, st)
-            if not len(table):
-                continue
-            self._deliver(table, got[2], addr, st)
-            ai = where.get(addr)
-            if ai is None:
-                ai = where[addr] = len(addrs)
-                addrs.append(addr)
-            table[:, fk.ADDR] = ai
-            if n_bytes:
-                table[:, fk.PAYLOAD_AT] += n_bytes
-            tables.append(table)
-            payloads.append(got[1])
-            n_rows += len(table)
-            n_bytes += len(got[1])
-        if not tables:
-            return RawBatch(_NO_ROWS, _NO_BYTES, addrs, slow)
-        if len(tables) == 1:
-            return RawBatch(tables[0], payloads[0], addrs, slow)
-        return RawBatch(np.concatenate(tables), np.concatenate(payloads), addrs, slow)
+                return _NO_ROWS, _NO_BYTES, [0, 0], [False], [False]
+            table, payloads, one_run = got
+            return table, payloads, [0, len(table)], [True], [one_run]
+        sign = self._mav.signing
+        got = None
+        if sign.allow_unsigned_callback is None:
+            got = fk.scan_many([d for d, _ in datagrams], sign.secret_key)
+        if got is None:
+            return _NO_ROWS, _NO_BYTES, [0] * (n + 1), [False] * n, [False] * n
+        return got
 
     def wait(self, timeout_s: float) -> bool:
         """Block at most ``timeout_s`` until a datagram is readable."""

@@ -131,15 +131,14 @@ class FastWake:
     def _stream_window(self) -> tuple[int, int]:
         """(newest timestamp, frames the replay window still takes) of the fusion center's
         signing stream; (2**62, 0) while the link has not seen it (the Python path takes it)."""
-        guard = self.link._mav.guard
-        if self.known_stream is None:
-            streams = [s for s in guard._newest if s[1] == GCS_SYSID]
-            if len(streams) != 1:
-                return 2**62, 0
-            self.known_stream = streams[0]
-            self.stream[:] = streams[0]
-        newest = guard.newest(self.known_stream)
-        return newest, guard.room(self.known_stream)
+        window = self.link.run_window(GCS_SYSID)
+        if window is None:
+            return 2**62, 0
+        stream, newest, room = window
+        if stream != self.known_stream:
+            self.known_stream = stream
+            self.stream[:] = stream
+        return newest, room
 
     def run(self, prev_step: int, x, hb, rotor_t_us: int, try_sense: bool, fd=None) -> tuple:
         """:func:`wake` with the bound arguments (``fd`` −1: a call that receives nothing,
@@ -164,29 +163,12 @@ class FastWake:
         self.run(-1, st.x.copy(), hb, 0, False, fd=-1)
 
     def book(self, n: int, table: np.ndarray, frames_sent: int, sent: int) -> None:
-        """What the link books for this datagram (`Link.parse_batch`: counters, replay
-        window, route) and for the answer the kernel sent (`Link.pack_payloads`)."""
-        link, m = self.link, self.link._mav
-        sign = m.signing
-        addr = self.sender()
-        st = link._note_datagram(b"", addr)  # no observer: the bytes are not looked at
-        k = len(table)
-        if self.secret.size:
-            data = self.rx[:n].tobytes()
-            sign.sig_count += k
-            stamps = table[:, fk.TIMESTAMP].tolist()
-            sigs = [data[e - 6 : e] for e in table[:, fk.END].tolist()]
-            if not m.guard.accept_run(self.known_stream, stamps, sigs):  # pragma: no cover
-                raise AssertionError("fast wake: a run the replay window refuses")
-            sign.goodsig_count += k
-            if stamps[-1] > sign.timestamp:
-                sign.timestamp = stamps[-1]
-        st.received += k
-        link._peers[int(table[0, fk.SYSID])] = addr
+        """What the link books for this datagram (`Link.book_run`) and for the answer the
+        kernel framed and sent (`Link.framed`, a refused send counted)."""
+        link = self.link
+        link.book_run(self.rx[:n].tobytes(), self.sender(), table)
         if frames_sent:
-            m.seq = (m.seq + frames_sent) % 256
-            if self.secret.size:
-                sign.timestamp += frames_sent
+            link.framed(frames_sent)
             if sent < 0:
                 link.endpoint.send_errors += 1
 
