@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mavwire import frame_kernels as fk
+from mavwire import native_receive as nr
 from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.framing import (
@@ -219,6 +220,7 @@ class Link:
         self._stats: dict[Address, PeerStats] = {}
         self._peers: dict[int, Address] = {}
         self._observer = observer
+        self._native: nr.NativeReceiver | None | bool = None  # False: none for this link
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -349,8 +351,88 @@ class Link:
 
     def receive_batch(self) -> RawBatch:
         """Every datagram queued now, as :meth:`receive` takes them (same checks, same counts),
-        with the accepted frames of clean datagrams as one table and one payload buffer."""
-        return self.parse_batch(self.endpoint.recv_all())
+        with the accepted frames of clean datagrams as one table and one payload buffer.
+
+        On a plain UDP socket the common case takes one compiled call
+        (`mavwire.native_receive`): received, cut, checked and admitted there, then booked
+        here; a batch with anything else in it goes through :meth:`parse_batch`."""
+        native = self._native_receiver()
+        if native is None:
+            return self.parse_batch(self.endpoint.recv_all())
+        code, n, used, table, payloads, first, slot, slot_src, n_slots = native.receive()
+        if code == nr.NOTHING:
+            return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
+        data = native.rx[:used].tobytes()
+        bounds = native.bounds[: n + 1].tolist()
+        if code != nr.TAKEN:
+            got = [(data[bounds[i] : bounds[i + 1]], native.address(i)) for i in range(n)]
+            if code == nr.FAILED:
+                got += self.endpoint.recv_all()  # the socket's own error, raised as ever
+            return self.parse_batch(got)
+        addrs = [native.address(d) for d in slot_src[:n_slots].tolist()]
+        self._book_received(data, bounds, first.tolist(), slot.tolist(), addrs, table, native)
+        return RawBatch(table, payloads, addrs, [])
+
+    def _native_receiver(self) -> nr.NativeReceiver | None:
+        """The compiled receive path of this link's socket; None where the Python path must
+        decide every datagram (a wrapped endpoint, a custom signing policy, CRCs off)."""
+        native = self._native
+        if native is None:
+            sign = self._mav.signing
+            if (
+                type(self.endpoint) is not UdpEndpoint
+                or sign.allow_unsigned_callback is not None
+                or mav.MAVLINK_IGNORE_CRC
+            ):
+                self._native = False
+                return None
+            native = self._native = nr.NativeReceiver(
+                self.endpoint.fileno(), self._mav.guard, sign.secret_key
+            )
+        return native or None
+
+    def _book_received(
+        self, data: bytes, bounds: list[int], first: list[int], slot: list[int], addrs: list,
+        table: np.ndarray, native: nr.NativeReceiver,
+    ) -> None:  # fmt: skip
+        """What :meth:`parse_batch` books for datagrams the compiled path admitted (datagram
+        i is data[bounds[i]:bounds[i + 1]], its frames table[first[i]:first[i + 1]], its
+        sender addrs[slot[i]]): what `_note_datagram`, `_admit_clean` and `_deliver` would."""
+        m = self._mav
+        sign, guard, stats, peers = m.signing, m.guard, self._stats, self._peers
+        signed = sign.secret_key is not None
+        observer = self._observer
+        m.rejects.clear()
+        rows = table.tolist()  # whole rows: cheaper than picking columns out first
+        end_, sysid_, compid_, link_, stamp_ = fk.END, fk.SYSID, fk.COMPID, fk.LINK_ID, fk.TIMESTAMP
+        now = guard._time() if signed else 0.0
+        for i, ai in enumerate(slot):
+            a, b = bounds[i], bounds[i + 1]
+            addr = addrs[ai] if ai >= 0 else native.address(i)
+            if observer is not None:
+                observer("in", data[a:b], addr)
+            st = stats.get(addr)
+            if st is None:
+                st = stats[addr] = PeerStats()
+            st.datagrams += 1
+            r0, r1 = first[i], first[i + 1]
+            if r0 == r1:
+                continue
+            run = rows[r0:r1]
+            st.received += r1 - r0
+            if signed:
+                sign.sig_count += r1 - r0
+                sign.goodsig_count += r1 - r0
+                head = run[0]
+                stamps = [row[stamp_] for row in run]
+                sigs = [data[a + row[end_] - 6 : a + row[end_]] for row in run]
+                guard.record_run((head[link_], head[sysid_], head[compid_]), stamps, sigs, now)
+                if stamps[-1] > sign.timestamp:
+                    sign.timestamp = stamps[-1]
+                peers[head[sysid_]] = addr  # signed: one run, one sender
+            else:
+                for row in run:
+                    peers[row[sysid_]] = addr
 
     def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
         """:meth:`receive_batch` of these (datagram, sender) pairs, in order. Several are cut

@@ -64,3 +64,16 @@ def sendto(typingctx, fd, buf, n, flags, addr, addrlen):  # pragma: no cover - c
     ``array.ctypes.data``; the byte count sent, or −1."""
     sig = types.int64(types.int64, types.uintp, types.int64, types.int64, types.uintp, types.int64)
     return sig, _i64_call("sendto", (32, 64, 64, 32, 64, 32))
+
+
+@intrinsic
+def errno(typingctx):  # pragma: no cover - compiled
+    """Compiled code only: the calling thread's ``errno`` (glibc's ``__errno_location``), to
+    tell "nothing queued" from an error after a −1."""
+
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.IntType(32).as_pointer(), [])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "__errno_location")
+        return builder.sext(builder.load(builder.call(fn, [])), ir.IntType(64))
+
+    return types.int64(), codegen

@@ -159,6 +159,9 @@ class ReplayGuard:
         self._time = time_fn
         self._newest: dict[tuple, int] = {}
         self._seen: dict[tuple, dict[int, tuple[bytes, float]]] = {}
+        #: moves on whenever ``check`` or ``accept_run`` changed what is recorded (a copy of
+        #: the streams' newest timestamps and room, as compiled code keeps, is then stale)
+        self.version = 0
 
     def newest(self, stream: tuple) -> int | None:
         """The newest timestamp accepted on ``stream`` (None: a stream not seen yet)."""
@@ -168,6 +171,7 @@ class ReplayGuard:
         """Classify one authentic frame (see the class); records what it delivers."""
         newest = self._newest.get(stream)
         now = self._time()
+        self.version += 1
         if newest is None:
             if timestamp + self.new_stream_window < receiver_ts:
                 return REPLAYED
@@ -210,8 +214,16 @@ class ReplayGuard:
             if t <= newest:
                 return False
             newest = t
-        now = self._time()
+        self.version += 1
+        self.record_run(stream, timestamps, signatures, self._time())
+        return True
+
+    def record_run(
+        self, stream: tuple, timestamps: list[int], signatures: list[bytes], now: float
+    ) -> None:
+        """Record a run :meth:`accept_run` found acceptable (or compiled code did, by the same
+        rules, on a copy it keeps in step: ``version`` does not move)."""
+        seen = self._seen[stream]
         for t, sig in zip(timestamps, signatures, strict=True):
             seen[t] = (sig, now)
-        self._newest[stream] = newest
-        return True
+        self._newest[stream] = timestamps[-1]

@@ -94,7 +94,7 @@ class FastWake:
         self.v = vehicle
         self.link = vehicle.link
         self.fast = vehicle.fast
-        self.fd = self.link.endpoint._sock.fileno()
+        self.fd = self.link.endpoint.fileno()
         self.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
         self.src = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
         self.src_len = np.zeros(2, dtype=np.uint32)

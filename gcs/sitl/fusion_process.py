@@ -39,7 +39,7 @@ from gcs.safety import (
 from gcs.scenario import Scenario
 from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
-from mavwire import codec
+from mavwire import codec, native_receive
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
@@ -206,6 +206,7 @@ class FusionCenterProcess:
             self.board = TruthBoard(truth_board, self.n)
             board_precompile()  # its read loaded before step 0
         fk.precompile()  # load the framing kernels now, not inside step 0 while all wait
+        native_receive.precompile()
 
     @property
     def port(self) -> int:

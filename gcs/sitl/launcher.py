@@ -91,10 +91,11 @@ def _precompile() -> None:
     rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
     output_derivatives_fast(x, params)
     from gcs.sitl import step_traffic
-    from mavwire import frame_kernels, truth_board
+    from mavwire import frame_kernels, native_receive, truth_board
     from vehicle_sim import fast_step, fast_wake
 
     frame_kernels.precompile()  # every process's framing
+    native_receive.precompile()  # the fusion center's receive
     truth_board.precompile()  # the fusion center's read of the board
     fast_step.precompile()  # the vehicles' compiled lockstep step
     fast_wake.precompile()  # and their wake-up around it

@@ -1,0 +1,173 @@
+"""Every datagram queued on a link's socket received, cut, checked and admitted in one compiled
+call (`Link.receive_batch`): the C library's ``recvfrom`` in a loop, `frame_kernels._scan_many`
+(CRC, signature), then the replay rules of the common case, on an array mirror of the link's
+`ReplayGuard`: each datagram one run of a known stream, newer than the stream's newest frame,
+within its window's room. What the Python path would take the same way is taken here; any
+datagram that is not (damaged, foreign, replayed, reordered, a new stream, a full window)
+hands the whole batch back, received, to `Link.parse_batch`, which decides it as it always has.
+The link then books what was admitted (`Link._book_received`): counters, the guard's record,
+routes, signing clock, so both paths leave it in the same state
+(tests/test_wire_native_receive.py compares them over hostile traffic).
+"""
+
+from __future__ import annotations
+
+import errno as _errno
+
+import numpy as np
+from numba import njit
+
+from mavwire import frame_kernels as fk
+from mavwire import native_socket as sock
+from mavwire.endpoint import MAX_DATAGRAM
+
+NOTHING, TAKEN, HANDED_BACK, FAILED = 0, 1, 2, 3
+#: a call stops receiving at this many datagrams, or when its buffer has no room for one more
+#: of the largest size; the rest stay queued for the next call
+MAX_BATCH = 1024
+BUFFER_BYTES = 1 << 19
+_EAGAIN, _ECONNREFUSED, _EINTR = _errno.EAGAIN, _errno.ECONNREFUSED, _errno.EINTR
+
+
+@njit(cache=True)
+def _receive(
+    fd, rx, bounds, srcs, src_len, signed, crc_extra, full_size, secret, streams, newest, room,
+):  # fmt: skip  # pragma: no cover - compiled
+    """(code, datagrams, bytes, table, payloads, first row per datagram, address slot per
+    datagram (−1: no frames), the datagram each slot first came in, slots). Datagram i is
+    rx[bounds[i]:bounds[i + 1]] from the ``struct sockaddr_in`` srcs[i]; the table's ADDR
+    column is its slot (distinct senders in order of their first frames, as
+    `Link.parse_batch` numbers them). TAKEN: every datagram admitted, ``newest`` and ``room``
+    moved on; HANDED_BACK: some datagram is not, nothing booked (``newest`` and ``room`` may
+    have moved: the caller rebuilds them); FAILED: recvfrom failed (the caller asks the
+    socket itself, which raises)."""
+    n = 0
+    used = 0
+    code = TAKEN
+    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    no_bytes = np.zeros(0, dtype=np.uint8)
+    no_ints = np.zeros(0, dtype=np.int64)
+    while n < bounds.size - 1 and rx.size - used >= MAX_DATAGRAM:
+        src_len[0] = sock.SOCKADDR_IN_BYTES
+        got = sock.recvfrom(fd, rx.ctypes.data + used, MAX_DATAGRAM, sock.MSG_DONTWAIT,
+                            srcs.ctypes.data + n * sock.SOCKADDR_IN_BYTES,
+                            src_len.ctypes.data)  # fmt: skip
+        if got < 0:
+            e = sock.errno()
+            if e == _ECONNREFUSED or e == _EINTR:  # an earlier send's ICMP error: go on
+                continue
+            if e != _EAGAIN:
+                code = FAILED
+            break
+        used += got
+        n += 1
+        bounds[n] = used
+    if n == 0:
+        return code if code == FAILED else NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, \
+            no_ints, 0  # fmt: skip
+    table, full, first, clean, runs = fk._scan_many(
+        rx[:used], bounds[: n + 1], signed, crc_extra, full_size, secret
+    )
+    slot = np.full(n, -1, dtype=np.int64)
+    slot_src = np.zeros(n, dtype=np.int64)
+    n_slots = 0
+    for i in range(n):
+        a, b = first[i], first[i + 1]
+        if not clean[i]:
+            return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
+        if a == b:
+            continue
+        if signed:
+            if not runs[i]:
+                return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
+            s = -1
+            for j in range(streams.shape[0]):
+                if (
+                    streams[j, 0] == table[a, fk.LINK_ID]
+                    and streams[j, 1] == table[a, fk.SYSID]
+                    and streams[j, 2] == table[a, fk.COMPID]
+                ):
+                    s = j
+                    break
+            if s < 0 or table[a, fk.TIMESTAMP] <= newest[s] or b - a > room[s]:
+                return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
+            newest[s] = table[b - 1, fk.TIMESTAMP]
+            room[s] -= b - a
+        for j in range(n_slots):  # the sender's slot: its address seen before?
+            d = slot_src[j]
+            same = True
+            for c in range(sock.SOCKADDR_IN_BYTES):
+                if srcs[d, c] != srcs[i, c]:
+                    same = False
+                    break
+            if same:
+                slot[i] = j
+                break
+        if slot[i] < 0:
+            slot[i] = n_slots
+            slot_src[n_slots] = i
+            n_slots += 1
+        table[a:b, fk.ADDR] = slot[i]
+    return code, n, used, table, full, first, slot, slot_src, n_slots
+
+
+class NativeReceiver:
+    """One socket's receive buffers and the array mirror of its link's replay guard
+    (rebuilt whenever the guard changed outside this path: its ``version``)."""
+
+    def __init__(self, fd: int, guard, secret: bytes | None) -> None:
+        self.fd = fd
+        self.guard = guard
+        self.signed = secret is not None
+        self.secret = fk._NO_SECRET if secret is None else fk._secret_array(secret)
+        self.rx = np.zeros(BUFFER_BYTES, dtype=np.uint8)
+        self.bounds = np.zeros(MAX_BATCH + 1, dtype=np.int64)
+        self.srcs = np.zeros((MAX_BATCH, sock.SOCKADDR_IN_BYTES), dtype=np.uint8)
+        self.src_len = np.zeros(1, dtype=np.uint32)
+        self.version = -1
+        self.stream_keys: list[tuple] = []
+        self.streams = np.zeros((0, 3), dtype=np.int64)
+        self.newest = np.zeros(0, dtype=np.int64)
+        self.room = np.zeros(0, dtype=np.int64)
+        self._addrs: dict[bytes, tuple[str, int]] = {}
+
+    def _mirror(self) -> None:
+        g = self.guard
+        if g.version == self.version:
+            return
+        self.stream_keys = list(g._newest)
+        self.streams = np.array(self.stream_keys, dtype=np.int64).reshape(-1, 3)
+        self.newest = np.array([g._newest[s] for s in self.stream_keys], dtype=np.int64)
+        self.room = np.array([g.room(s) for s in self.stream_keys], dtype=np.int64)
+        self.version = g.version
+
+    def receive(self) -> tuple:
+        """:func:`_receive` on this socket, the mirror brought up to date first."""
+        if self.signed:
+            self._mirror()
+        out = _receive(
+            self.fd, self.rx, self.bounds, self.srcs, self.src_len, self.signed, fk.CRC_EXTRA,
+            fk.FULL_SIZE, self.secret, self.streams, self.newest, self.room,
+        )  # fmt: skip
+        if out[0] == HANDED_BACK:
+            self.version = -1  # the kernel may have moved the mirror on: rebuild it
+        return out
+
+    def address(self, i: int) -> tuple[str, int]:
+        """The sender of datagram i of the last call."""
+        raw = self.srcs[i].tobytes()
+        addr = self._addrs.get(raw)
+        if addr is None:
+            addr = self._addrs[raw] = sock.address_of(raw)
+        return addr
+
+
+def precompile() -> None:
+    """Load :func:`_receive` (signed and not) on no socket: nothing received."""
+    for secret in (None, bytes(32)):
+        r = NativeReceiver(-1, None, secret)
+        r.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
+        _receive(
+            -1, r.rx, r.bounds, r.srcs, r.src_len, r.signed, fk.CRC_EXTRA, fk.FULL_SIZE,
+            r.secret, r.streams, r.newest, r.room,
+        )  # fmt: skip
