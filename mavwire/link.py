@@ -221,6 +221,8 @@ class Link:
         self._peers: dict[int, Address] = {}
         self._observer = observer
         self._native: nr.NativeReceiver | None | bool = None  # False: none for this link
+        self._streams_of: dict[int, list[tuple]] = {}  # sysid -> its signing streams
+        self._streams_version = -1  # of the guard, when _streams_of was made
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -295,21 +297,55 @@ class Link:
         if sign.secret_key is not None and sign.sign_outgoing:
             sign.timestamp += n_frames
 
-    def book_run(self, data: bytes, addr: Address, table: np.ndarray) -> None:
-        """What :meth:`parse_batch` books for a datagram from ``addr`` that compiled code cut
-        (``table``, its frames one run) and checked against :meth:`run_window`: counters,
-        the timestamp rules' record, the route."""
-        st = self._note_datagram(data, addr)
-        table = self._admit_clean(data, (table, None, True), st)
-        if len(table):
-            self._deliver(table, True, addr, st)
+    def book_admitted(self, data: bytes, addr: Address, rows: list[list[int]]) -> None:
+        """What :meth:`parse_batch` books for datagram ``data`` from ``addr`` whose frames
+        (``rows``: its table's rows as lists, one run) compiled code cut and admitted by the
+        rules of :meth:`run_window`: counters, the replay guard's record, the route."""
+        self._book_datagram(data, 0, len(data), addr, rows, self._mav.guard._time())
+
+    def _book_datagram(
+        self, data: bytes, a: int, b: int, addr: Address, run: list[list[int]], now: float
+    ) -> None:
+        """The booking of `_note_datagram`, `_admit_clean` and `_deliver` for datagram
+        data[a:b], its admitted frames ``run`` (table rows, positions within the datagram)."""
+        m = self._mav
+        if self._observer is not None:
+            self._observer("in", data[a:b], addr)
+        m.rejects.clear()
+        st = self._stats.get(addr)
+        if st is None:
+            st = self._stats[addr] = PeerStats()
+        st.datagrams += 1
+        if not run:
+            return
+        n = len(run)
+        st.received += n
+        sign = m.signing
+        if sign.secret_key is None:
+            for row in run:
+                self._peers[row[fk.SYSID]] = addr
+            return
+        sign.sig_count += n
+        sign.goodsig_count += n
+        head = run[0]
+        stamps = [row[fk.TIMESTAMP] for row in run]
+        sigs = [data[a + row[fk.END] - 6 : a + row[fk.END]] for row in run]
+        m.guard.record_run((head[fk.LINK_ID], head[fk.SYSID], head[fk.COMPID]), stamps, sigs, now)
+        if stamps[-1] > sign.timestamp:
+            sign.timestamp = stamps[-1]
+        self._peers[head[fk.SYSID]] = addr  # signed: one run, one sender
 
     def run_window(self, sysid: int) -> tuple[tuple, int, int] | None:
         """The signing stream (link id, sysid, compid) this link has seen from ``sysid``, its
         newest timestamp and how many frames the replay window still takes at once; None
         until exactly one such stream was seen."""
         guard = self._mav.guard
-        streams = [s for s in guard._newest if s[1] == sysid]
+        if self._streams_version != guard.version:  # a stream may have come: look again
+            self._streams_of = {}
+            for s in guard._newest:
+                self._streams_of.setdefault(s[1], []).append(s)
+            self._streams_version = guard.version
+        streams = self._streams_of.get(sysid, ())
         if len(streams) != 1:
             return None
         return streams[0], guard.newest(streams[0]), guard.room(streams[0])
@@ -349,17 +385,21 @@ class Link:
             out.extend(self.parse_datagram(data, addr, hot))
         return out
 
-    def receive_batch(self) -> RawBatch:
+    def receive_batch(self, wait_s: float = 0.0) -> RawBatch:
         """Every datagram queued now, as :meth:`receive` takes them (same checks, same counts),
-        with the accepted frames of clean datagrams as one table and one payload buffer.
+        with the accepted frames of clean datagrams as one table and one payload buffer;
+        with ``wait_s`` > 0, after waiting that long at most for one to arrive (nothing, if
+        none did).
 
         On a plain UDP socket the common case takes one compiled call
         (`mavwire.native_receive`): received, cut, checked and admitted there, then booked
         here; a batch with anything else in it goes through :meth:`parse_batch`."""
         native = self._native_receiver()
         if native is None:
+            if wait_s > 0 and not self.endpoint.wait(wait_s):
+                return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
             return self.parse_batch(self.endpoint.recv_all())
-        code, n, used, table, payloads, first, slot, slot_src, n_slots = native.receive()
+        code, n, used, table, payloads, first, slot, slot_src, n_slots = native.receive(wait_s)
         if code == nr.NOTHING:
             return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
         data = native.rx[:used].tobytes()
@@ -398,41 +438,12 @@ class Link:
         """What :meth:`parse_batch` books for datagrams the compiled path admitted (datagram
         i is data[bounds[i]:bounds[i + 1]], its frames table[first[i]:first[i + 1]], its
         sender addrs[slot[i]]): what `_note_datagram`, `_admit_clean` and `_deliver` would."""
-        m = self._mav
-        sign, guard, stats, peers = m.signing, m.guard, self._stats, self._peers
-        signed = sign.secret_key is not None
-        observer = self._observer
-        m.rejects.clear()
         rows = table.tolist()  # whole rows: cheaper than picking columns out first
-        end_, sysid_, compid_, link_, stamp_ = fk.END, fk.SYSID, fk.COMPID, fk.LINK_ID, fk.TIMESTAMP
-        now = guard._time() if signed else 0.0
+        now = self._mav.guard._time()
         for i, ai in enumerate(slot):
-            a, b = bounds[i], bounds[i + 1]
             addr = addrs[ai] if ai >= 0 else native.address(i)
-            if observer is not None:
-                observer("in", data[a:b], addr)
-            st = stats.get(addr)
-            if st is None:
-                st = stats[addr] = PeerStats()
-            st.datagrams += 1
-            r0, r1 = first[i], first[i + 1]
-            if r0 == r1:
-                continue
-            run = rows[r0:r1]
-            st.received += r1 - r0
-            if signed:
-                sign.sig_count += r1 - r0
-                sign.goodsig_count += r1 - r0
-                head = run[0]
-                stamps = [row[stamp_] for row in run]
-                sigs = [data[a + row[end_] - 6 : a + row[end_]] for row in run]
-                guard.record_run((head[link_], head[sysid_], head[compid_]), stamps, sigs, now)
-                if stamps[-1] > sign.timestamp:
-                    sign.timestamp = stamps[-1]
-                peers[head[sysid_]] = addr  # signed: one run, one sender
-            else:
-                for row in run:
-                    peers[row[sysid_]] = addr
+            run = rows[first[i] : first[i + 1]]
+            self._book_datagram(data, bounds[i], bounds[i + 1], addr, run, now)
 
     def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
         """:meth:`receive_batch` of these (datagram, sender) pairs, in order. Several are cut

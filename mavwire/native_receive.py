@@ -13,6 +13,7 @@ routes, signing clock, so both paths leave it in the same state
 from __future__ import annotations
 
 import errno as _errno
+import math
 
 import numpy as np
 from numba import njit
@@ -31,10 +32,13 @@ _EAGAIN, _ECONNREFUSED, _EINTR = _errno.EAGAIN, _errno.ECONNREFUSED, _errno.EINT
 
 @njit(cache=True)
 def _receive(
-    fd, rx, bounds, srcs, src_len, signed, crc_extra, full_size, secret, streams, newest, room,
+    fd, pfd, timeout_ms, rx, bounds, srcs, src_len, signed, crc_extra, full_size, secret,
+    streams, newest, room,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """(code, datagrams, bytes, table, payloads, first row per datagram, address slot per
-    datagram (−1: no frames), the datagram each slot first came in, slots). Datagram i is
+    """With ``timeout_ms`` > 0, first wait that long at most for a datagram (``pfd``: the
+    socket's `native_socket.pollfd`; NOTHING on the timeout or a signal). Then (code,
+    datagrams, bytes, table, payloads, first row per datagram, address slot per datagram (−1:
+    no frames), the datagram each slot first came in, slots). Datagram i is
     rx[bounds[i]:bounds[i + 1]] from the ``struct sockaddr_in`` srcs[i]; the table's ADDR
     column is its slot (distinct senders in order of their first frames, as
     `Link.parse_batch` numbers them). TAKEN: every datagram admitted, ``newest`` and ``room``
@@ -47,6 +51,8 @@ def _receive(
     no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
     no_bytes = np.zeros(0, dtype=np.uint8)
     no_ints = np.zeros(0, dtype=np.int64)
+    if timeout_ms > 0 and sock.poll(pfd.ctypes.data, 1, timeout_ms) <= 0:
+        return NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, no_ints, 0
     while n < bounds.size - 1 and rx.size - used >= MAX_DATAGRAM:
         src_len[0] = sock.SOCKADDR_IN_BYTES
         got = sock.recvfrom(fd, rx.ctypes.data + used, MAX_DATAGRAM, sock.MSG_DONTWAIT,
@@ -117,6 +123,7 @@ class NativeReceiver:
 
     def __init__(self, fd: int, guard, secret: bytes | None) -> None:
         self.fd = fd
+        self.pfd = sock.pollfd(fd)
         self.guard = guard
         self.signed = secret is not None
         self.secret = fk._NO_SECRET if secret is None else fk._secret_array(secret)
@@ -141,13 +148,16 @@ class NativeReceiver:
         self.room = np.array([g.room(s) for s in self.stream_keys], dtype=np.int64)
         self.version = g.version
 
-    def receive(self) -> tuple:
-        """:func:`_receive` on this socket, the mirror brought up to date first."""
+    def receive(self, wait_s: float = 0.0) -> tuple:
+        """:func:`_receive` on this socket (after waiting at most ``wait_s`` for a datagram),
+        the mirror brought up to date first."""
         if self.signed:
             self._mirror()
+        timeout_ms = min(int(math.ceil(wait_s * 1000.0)), 2**31 - 1) if wait_s > 0 else 0
         out = _receive(
-            self.fd, self.rx, self.bounds, self.srcs, self.src_len, self.signed, fk.CRC_EXTRA,
-            fk.FULL_SIZE, self.secret, self.streams, self.newest, self.room,
+            self.fd, self.pfd, timeout_ms, self.rx, self.bounds, self.srcs, self.src_len,
+            self.signed, fk.CRC_EXTRA, fk.FULL_SIZE, self.secret, self.streams, self.newest,
+            self.room,
         )  # fmt: skip
         if out[0] == HANDED_BACK:
             self.version = -1  # the kernel may have moved the mirror on: rebuild it
@@ -168,6 +178,6 @@ def precompile() -> None:
         r = NativeReceiver(-1, None, secret)
         r.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
         _receive(
-            -1, r.rx, r.bounds, r.srcs, r.src_len, r.signed, fk.CRC_EXTRA, fk.FULL_SIZE,
+            -1, r.pfd, 0, r.rx, r.bounds, r.srcs, r.src_len, r.signed, fk.CRC_EXTRA, fk.FULL_SIZE,
             r.secret, r.streams, r.newest, r.room,
         )  # fmt: skip

@@ -77,3 +77,27 @@ def errno(typingctx):  # pragma: no cover - compiled
         return builder.sext(builder.load(builder.call(fn, [])), ir.IntType(64))
 
     return types.int64(), codegen
+
+
+POLLIN = 1
+POLLFD_WORDS = 2  # struct pollfd as int32: fd, then events (low half) and revents (high half)
+
+
+def pollfd(fd: int) -> np.ndarray:
+    """``struct pollfd`` of ``fd`` waiting for input, as :func:`poll` takes it."""
+    return np.array([fd, POLLIN], dtype=np.int32)
+
+
+@intrinsic
+def poll(typingctx, fds, nfds, timeout_ms):  # pragma: no cover - compiled
+    """Compiled code only: ``poll(fds, nfds, timeout_ms)``, ``fds`` as ``array.ctypes.data``
+    of :func:`pollfd`; how many are ready, 0 on the timeout, −1 on an error (a signal: EINTR)."""
+
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.IntType(32), [ir.IntType(64), ir.IntType(64), ir.IntType(32)])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "poll")
+        ptr, n, ms = args
+        got = builder.call(fn, [ptr, n, builder.trunc(ms, ir.IntType(32))])
+        return builder.sext(got, ir.IntType(64))
+
+    return types.int64(types.uintp, types.int64, types.int64), codegen

@@ -42,8 +42,8 @@ def _codes(monkeypatch) -> list[int]:
     codes: list[int] = []
     real = nr.NativeReceiver.receive
 
-    def counted(self):
-        out = real(self)
+    def counted(self, wait_s=0.0):
+        out = real(self, wait_s)
         codes.append(out[0])
         return out
 

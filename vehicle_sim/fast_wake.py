@@ -163,10 +163,10 @@ class FastWake:
         self.run(-1, st.x.copy(), hb, 0, False, fd=-1)
 
     def book(self, n: int, table: np.ndarray, frames_sent: int, sent: int) -> None:
-        """What the link books for this datagram (`Link.book_run`) and for the answer the
+        """What the link books for this datagram (`Link.book_admitted`) and for the answer the
         kernel framed and sent (`Link.framed`, a refused send counted)."""
         link = self.link
-        link.book_run(self.rx[:n].tobytes(), self.sender(), table)
+        link.book_admitted(self.rx[:n].tobytes(), self.sender(), table.tolist())
         if frames_sent:
             link.framed(frames_sent)
             if sent < 0:

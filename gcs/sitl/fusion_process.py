@@ -380,9 +380,9 @@ class FusionCenterProcess:
             if now >= resend_at:
                 self._retransmit(waiting)
                 resend_at = now + self.retransmit_s
-            if not self.link.wait(min(left, resend_at - now)):
-                continue
-            self._take(self.link.receive_batch(), k, waiting)
+            batch = self.link.receive_batch(min(left, resend_at - now))
+            if len(batch.table) or batch.slow:
+                self._take(batch, k, waiting)
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
