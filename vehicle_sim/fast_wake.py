@@ -14,6 +14,8 @@ signing timestamps: `FastWake.book`), so both paths leave the link in the same s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -29,19 +31,22 @@ NOTHING, HANDED_BACK, DONE = 0, 1, 2
 
 @njit(cache=True)
 def wake(
-    fd, rx, src, src_len, peek, secret, crc_extra, full_size, stream, newest_ts, room,
-    prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr, nbr_ids, present,
+    fd, pfd, timeout_ms, rx, src, src_len, peek, secret, crc_extra, full_size, stream, newest_ts,
+    room, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr, nbr_ids, present,
     try_sense, msgids, offsets, msgids_hb, offsets_hb, seq0, sysid, compid, link_id, ts0, dst,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """(code, bytes received, advance's status, step, t_us, with_hb, table, bytes sent or −1,
-    frames sent). Code NOTHING: nothing was queued; HANDED_BACK: a datagram (rx[:n], sender
-    src) for the Python path, nothing done; DONE: stepped (status as `advance`'s; with 1 the
-    answer went to ``dst``)."""
+    """With ``timeout_ms`` > 0, first wait that long at most for a datagram (``pfd``: the
+    socket's `native_socket.pollfd`). Then (code, bytes received, advance's status, step,
+    t_us, with_hb, table, bytes sent or −1, frames sent). Code NOTHING: nothing came;
+    HANDED_BACK: a datagram (rx[:n], sender src) for the Python path, nothing done; DONE:
+    stepped (status as `advance`'s; with 1 the answer went to ``dst``)."""
     signed = secret.size > 0
+    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    if timeout_ms > 0 and sock.poll(pfd.ctypes.data, 1, timeout_ms) <= 0:
+        return NOTHING, 0, 0, 0, 0, False, no_rows, 0, 0
     src_len[0] = src.size
     n = sock.recvfrom(fd, rx.ctypes.data, rx.size, sock.MSG_DONTWAIT, src.ctypes.data,
                       src_len.ctypes.data)  # fmt: skip
-    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
     if n < 0:
         return NOTHING, 0, 0, 0, 0, False, no_rows, 0, 0
     # another datagram queued: the Python path takes them together, as it always has
@@ -95,6 +100,7 @@ class FastWake:
         self.link = vehicle.link
         self.fast = vehicle.fast
         self.fd = self.link.endpoint.fileno()
+        self.pfd = sock.pollfd(self.fd)
         self.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
         self.src = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
         self.src_len = np.zeros(2, dtype=np.uint32)
@@ -140,19 +146,23 @@ class FastWake:
             self.stream[:] = stream
         return newest, room
 
-    def run(self, prev_step: int, x, hb, rotor_t_us: int, try_sense: bool, fd=None) -> tuple:
-        """:func:`wake` with the bound arguments (``fd`` −1: a call that receives nothing,
-        to load the compiled code)."""
+    def run(
+        self, prev_step: int, x, hb, rotor_t_us: int, try_sense: bool, wait_s: float = 0.0,
+        fd=None,
+    ) -> tuple:  # fmt: skip
+        """:func:`wake` with the bound arguments, after waiting at most ``wait_s`` for the
+        datagram (``fd`` −1: a call that receives nothing, to load the compiled code)."""
         f, m = self.fast, self.link._mav
         sign = m.signing
         newest, room = self._stream_window() if self.secret.size else (0, 0)
         with_hb_ids, with_hb_offs = f.msgids[True], f.offsets[True]
         fd = self.fd if fd is None else fd
+        timeout_ms = max(1, int(math.ceil(wait_s * 1000.0))) if wait_s > 0 else 0
         return wake(
-            fd, self.rx, self.src, self.src_len, self.peek, self.secret, fk.CRC_EXTRA,
-            fk.FULL_SIZE, self.stream, newest, room, prev_step, x, rotor_t_us, hb, LAYOUT,
-            f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present, try_sense,
-            f.msgids[False], f.offsets[False], with_hb_ids, with_hb_offs, m.seq,
+            fd, self.pfd, timeout_ms, self.rx, self.src, self.src_len, self.peek, self.secret,
+            fk.CRC_EXTRA, fk.FULL_SIZE, self.stream, newest, room, prev_step, x, rotor_t_us, hb,
+            LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
+            try_sense, f.msgids[False], f.offsets[False], with_hb_ids, with_hb_offs, m.seq,
             self.link.sysid, self.link.compid, sign.link_id, sign.timestamp, self.dst,
         )  # fmt: skip
 
@@ -197,9 +207,9 @@ def precompile() -> None:
     u8 = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
     for secret in (fk._NO_SECRET, fk._secret_array(bytes(32))):
         wake(
-            -1, np.zeros(64, dtype=np.uint8), u8, np.zeros(2, dtype=np.uint32), u8.copy(),
-            secret, fk.CRC_EXTRA, fk.FULL_SIZE, np.zeros(3, dtype=np.int64), 0, 0, -1, x, 0, hb,
-            LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
-            False, f.msgids[False], f.offsets[False], f.msgids[True], f.offsets[True], 0, 1, 1,
-            0, 0, u8,
+            -1, sock.pollfd(-1), 0, np.zeros(64, dtype=np.uint8), u8, np.zeros(2, dtype=np.uint32),
+            u8.copy(), secret, fk.CRC_EXTRA, fk.FULL_SIZE, np.zeros(3, dtype=np.int64), 0, 0, -1, x,
+            0, hb, LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
+            False, f.msgids[False], f.offsets[False], f.msgids[True], f.offsets[True], 0, 1, 1, 0,
+            0, u8,
         )  # fmt: skip

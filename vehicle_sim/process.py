@@ -86,6 +86,7 @@ TRUTH_LOG_BATCH = 100  # steps of evaluation truth per datagram (~250 bytes a st
 MAX_UNANSWERED_STEPS = 5
 MAX_CATCH_UP_STEPS = 100  # further behind the wall clock than this: skip ahead (counted)
 MAX_DUE_ANSWERS = 4 * MAX_CATCH_UP_STEPS  # answers kept queued for steps not yet flown
+NOTHING_CAME = -2  # `_fast_wake`: no datagram within the wait
 
 
 class ProcessConfigError(VehicleError):
@@ -326,10 +327,8 @@ class VehicleProcess:
                 # before the first tick: announce ourselves so the fusion center routes to us
                 self.link.send([self._heartbeat()], self.cfg.gcs_addr)
                 next_hb = now + 0.2
-            if not self.link.wait(0.05):
+            if not self._receive_lockstep(0.05):
                 self._watchdog()
-                continue
-            self._receive_lockstep()
 
     def _stop(self, *_: object) -> None:
         self.running = False
@@ -680,37 +679,42 @@ class VehicleProcess:
             cfg.disturbance_sigma_m_s2, self.rng, self.steps_per_heartbeat,
         )  # fmt: skip
 
-    def _receive_lockstep(self) -> None:
-        """A lockstep wake-up: the fusion center's common datagram takes the compiled step
-        (`_fast_wake`, or `_fast_step` of the parsed batch), anything else the exact path
+    def _receive_lockstep(self, wait_s: float = 0.0) -> bool:
+        """A lockstep wake-up, after waiting at most ``wait_s`` for a datagram (False: none
+        came): the fusion center's common datagram takes the compiled step (`_fast_wake`,
+        which also waits, or `_fast_step` of the parsed batch), anything else the exact path
         (`_handle`), with the same frames."""
         link = self.link
         if self.wake is not None:
-            n = self._fast_wake()
+            n = self._fast_wake(wait_s)
             if n < 0:
-                return
+                return n != NOTHING_CAME
             datagrams = [self.wake.datagram(n), *link.endpoint.recv_all()]
         else:
+            if wait_s > 0 and not link.wait(wait_s):
+                return False
             datagrams = link.endpoint.recv_all()
         if self.fast is None or len(datagrams) != 1:
             self._handle([f for data, addr in datagrams for f in link.parse_datagram(data, addr)])
-            return
+            return True
         batch = link.parse_batch(datagrams)
         if batch.slow or not self._fast_step(batch):
             self._handle(inbound_of_batch(batch, datagrams[0][0], self.cfg.key is not None))
+        return True
 
-    def _fast_wake(self) -> int:
-        """One compiled call from the socket to the answer (`vehicle_sim.fast_wake`), then the
-        link's bookkeeping and `_fast_step`'s rest; −1 when done (or nothing was queued),
-        else the length of the datagram handed back for the Python path."""
+    def _fast_wake(self, wait_s: float = 0.0) -> int:
+        """One compiled call from the socket (waiting at most ``wait_s`` for a datagram) to
+        the answer (`vehicle_sim.fast_wake`), then the link's bookkeeping and `_fast_step`'s
+        rest; −1 when done, `NOTHING_CAME` when nothing was queued, else the length of the
+        datagram handed back for the Python path."""
         st = self.st
         hb = self.fast.heartbeat(st.armed, st.mode)
         rotor_t_us = st.step * self.dt_us
         code, n, status, step, t_us, with_hb, table, sent, frames = self.wake.run(
-            st.step, st.x, hb, rotor_t_us, not st.silent
+            st.step, st.x, hb, rotor_t_us, not st.silent, wait_s
         )
         if code == self.wake.NOTHING:
-            return -1
+            return NOTHING_CAME
         if code == self.wake.HANDED_BACK:
             return n
         self.wake.book(n, table, frames, sent)
