@@ -9,6 +9,7 @@ a fresh timestamp: unsigned, wrongly signed and replayed frames are dropped and 
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
@@ -19,7 +20,8 @@ import numpy as np
 
 from mavwire import frame_kernels as fk
 from mavwire import native_receive as nr
-from mavwire.endpoint import Address, UdpEndpoint
+from mavwire import native_socket
+from mavwire.endpoint import MAX_DATAGRAM, Address, UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.framing import (
     RawPayload,
@@ -223,6 +225,7 @@ class Link:
         self._native: nr.NativeReceiver | None | bool = None  # False: none for this link
         self._streams_of: dict[int, list[tuple]] = {}  # sysid -> its signing streams
         self._streams_version = -1  # of the guard, when _streams_of was made
+        self._sockaddrs: dict[tuple, np.ndarray] = {}  # addresses -> their sockaddr_in rows
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -350,9 +353,36 @@ class Link:
             return None
         return streams[0], guard.newest(streams[0]), guard.room(streams[0])
 
-    def send_buffer(self, data, addr: Address) -> bool:
-        """Send bytes framed by this link (e.g. a slice of :meth:`pack_rows`) to ``addr``."""
-        return self._send(data, addr)
+    def send_rows(self, data: np.ndarray, ends: np.ndarray, addrs: list[Address]) -> int:
+        """Send each datagram of a :meth:`pack_rows` result (datagram r to ``addrs[r]``; the
+        observer sees each), on a plain UDP socket in one compiled call
+        (`native_socket.send_each`); how many the OS accepted."""
+        if type(self.endpoint) is not UdpEndpoint:
+            raw, a, ok = data.tobytes(), 0, 0
+            for addr, b in zip(addrs, ends.tolist(), strict=True):
+                ok += self._send(raw[a:b], addr)
+                a = b
+            return ok
+        if self._observer is not None:
+            raw, a = data.tobytes(), 0
+            for addr, b in zip(addrs, ends.tolist(), strict=True):
+                self._observer("out", raw[a:b], addr)
+                a = b
+        key = tuple(addrs)
+        dsts = self._sockaddrs.get(key)
+        if dsts is None:
+            if len(self._sockaddrs) > 64:
+                self._sockaddrs.clear()
+            dsts = self._sockaddrs[key] = np.stack([native_socket.sockaddr_in(*a) for a in addrs])
+        refused, other = native_socket.send_each(
+            self.endpoint.fileno(), data, ends, dsts, MAX_DATAGRAM
+        )
+        if refused < 0:
+            raise WireError(f"a datagram of the batch exceeds {MAX_DATAGRAM} bytes")
+        if other:
+            raise OSError(other, os.strerror(other))
+        self.endpoint.send_errors += refused
+        return len(addrs) - refused
 
     def send_payloads(
         self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray, addr: Address

@@ -173,7 +173,10 @@ class NativeReceiver:
 
 
 def precompile() -> None:
-    """Load :func:`_receive` (signed and not) on no socket: nothing received."""
+    """Load :func:`_receive` (signed and not) on no socket: nothing received; and the batch
+    send beside it (`native_socket.send_each`), of nothing."""
+    none = np.zeros(0, dtype=np.int64)
+    sock.send_each(-1, np.zeros(1, dtype=np.uint8), none, np.zeros((0, 16), np.uint8), 1)
     for secret in (None, bytes(32)):
         r = NativeReceiver(-1, None, secret)
         r.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)

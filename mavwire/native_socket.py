@@ -10,16 +10,18 @@ with :func:`address_of`), as the swarm's UDP endpoints bind them.
 
 from __future__ import annotations
 
+import errno as _errno
 import socket
 import struct
 
 import numpy as np
 from llvmlite import ir
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
 SOCKADDR_IN_BYTES = 16
+_EAGAIN, _ECONNREFUSED = _errno.EAGAIN, _errno.ECONNREFUSED
 MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
 MSG_PEEK = socket.MSG_PEEK
 
@@ -101,3 +103,30 @@ def poll(typingctx, fds, nfds, timeout_ms):  # pragma: no cover - compiled
         return builder.sext(got, ir.IntType(64))
 
     return types.int64(types.uintp, types.int64, types.int64), codegen
+
+
+@njit(cache=True)
+def send_each(fd, data, ends, dsts, max_bytes):  # pragma: no cover - compiled
+    """Datagram r = data[ends[r − 1]:ends[r]] (from 0) to the ``struct sockaddr_in`` dsts[r],
+    each with ``sendto``: (−1 if one exceeds ``max_bytes``, nothing sent; else how many the
+    OS refused as UDP may: a full buffer or a closed port), then the first other errno (0:
+    none)."""
+    start = 0
+    for r in range(ends.size):
+        if ends[r] - start > max_bytes:
+            return -1, 0
+        start = ends[r]
+    refused = 0
+    other = 0
+    start = 0
+    for r in range(ends.size):
+        sent = sendto(fd, data.ctypes.data + start, ends[r] - start, 0,
+                      dsts.ctypes.data + r * SOCKADDR_IN_BYTES, SOCKADDR_IN_BYTES)  # fmt: skip
+        if sent < 0:
+            e = errno()
+            if e == _EAGAIN or e == _ECONNREFUSED:
+                refused += 1
+            elif other == 0:
+                other = e
+        start = ends[r]
+    return refused, other

@@ -1,18 +1,21 @@
 """mavwire.native_receive: `Link.receive_batch` on a real loopback socket (the compiled receive,
 check and admission, then the link's booking) delivers, counts and records exactly what
 `Link.parse_batch` of the same datagrams does, over hostile traffic; and it is the path the
-common case takes."""
+common case takes. `Link.send_rows` (one compiled call of sendto) delivers each row's bytes
+to its own address."""
 
 import random
 import time
 
+import numpy as np
 import pytest
 from test_wire_frame_kernels import _traffic
 from test_wire_framing import KEY, T0, reference_mav, sample_messages
 
 from mavwire import frame_kernels as fk
 from mavwire import native_receive as nr
-from mavwire.endpoint import UdpEndpoint
+from mavwire.endpoint import MAX_DATAGRAM, UdpEndpoint
+from mavwire.errors import WireError
 from mavwire.framing import payload_of
 from mavwire.generated import mqs as mav
 from mavwire.link import Link
@@ -121,3 +124,27 @@ def test_a_swarm_step_of_clean_datagrams_takes_the_compiled_path(key, monkeypatc
         assert len(seen) == 12 and all(d == "in" for d, _, _ in seen)
         for tx, _ in senders.values():
             tx.close()
+
+
+@pytest.mark.parametrize("observed", [False, True], ids=["plain", "observed"])
+def test_send_rows_sends_each_datagram_to_its_address(observed) -> None:
+    seen = []
+    observer = (lambda d, data, a: seen.append((d, data, a))) if observed else None
+    with UdpEndpoint() as ep:
+        tx = Link(ep, 250, 190, KEY, observer=observer)
+        rxs = [UdpEndpoint() for _ in range(3)]
+        msgs = sample_messages()
+        flat = [b"".join(m.pack(reference_mav(r, 9, 1, KEY)) for m in msgs[: r + 2]) for r in
+                range(3)]  # fmt: skip
+        data = np.frombuffer(b"".join(flat), dtype=np.uint8)
+        ends = np.cumsum([len(f) for f in flat]).astype(np.int64)
+        assert tx.send_rows(data, ends, [r.address for r in rxs]) == 3
+        for r, want in zip(rxs, flat, strict=True):
+            assert r.wait(2.0)
+            assert [d for d, _ in r.recv_all()] == [want]
+            r.close()
+        if observed:
+            assert seen == [("out", f, r.address) for f, r in zip(flat, rxs, strict=True)]
+        too_big = np.zeros(MAX_DATAGRAM + 1, dtype=np.uint8)
+        with pytest.raises(WireError, match="exceeds"):
+            tx.send_rows(too_big, np.array([too_big.size]), [rxs[0].address])

@@ -339,12 +339,9 @@ class FusionCenterProcess:
             return
         rows = self._datagrams
         data, ends = link.pack_rows(rows.msgids, flat, rows.offsets)
-        raw = data.tobytes()
-        a = 0
-        for i, payloads, addr, b in zip(ids, flat, addrs, ends.tolist(), strict=True):
+        for i, payloads in zip(ids, flat, strict=True):
             last[i] = payloads
-            link.send_buffer(raw[a:b], addr)
-            a = b
+        link.send_rows(data, ends, addrs)
 
     def _retransmit(self, agent_ids) -> None:
         """The last tick datagram again, to vehicles that have not acknowledged it."""
