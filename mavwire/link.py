@@ -424,7 +424,7 @@ class Link:
         On a plain UDP socket the common case takes one compiled call
         (`mavwire.native_receive`): received, cut, checked and admitted there, then booked
         here; a batch with anything else in it goes through :meth:`parse_batch`."""
-        native = self._native_receiver()
+        native = self.native_receiver()
         if native is None:
             if wait_s > 0 and not self.endpoint.wait(wait_s):
                 return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
@@ -443,7 +443,7 @@ class Link:
         self._book_received(data, bounds, first.tolist(), slot.tolist(), addrs, table, native)
         return RawBatch(table, payloads, addrs, [])
 
-    def _native_receiver(self) -> nr.NativeReceiver | None:
+    def native_receiver(self) -> nr.NativeReceiver | None:
         """The compiled receive path of this link's socket; None where the Python path must
         decide every datagram (a wrapped endpoint, a custom signing policy, CRCs off)."""
         native = self._native

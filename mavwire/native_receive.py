@@ -31,28 +31,10 @@ _EAGAIN, _ECONNREFUSED, _EINTR = _errno.EAGAIN, _errno.ECONNREFUSED, _errno.EINT
 
 
 @njit(cache=True)
-def _receive(
-    fd, pfd, timeout_ms, rx, bounds, srcs, src_len, signed, crc_extra, full_size, secret,
-    streams, newest, room,
-):  # fmt: skip  # pragma: no cover - compiled
-    """With ``timeout_ms`` > 0, first wait that long at most for a datagram (``pfd``: the
-    socket's `native_socket.pollfd`; NOTHING on the timeout or a signal). Then (code,
-    datagrams, bytes, table, payloads, first row per datagram, address slot per datagram (−1:
-    no frames), the datagram each slot first came in, slots). Datagram i is
-    rx[bounds[i]:bounds[i + 1]] from the ``struct sockaddr_in`` srcs[i]; the table's ADDR
-    column is its slot (distinct senders in order of their first frames, as
-    `Link.parse_batch` numbers them). TAKEN: every datagram admitted, ``newest`` and ``room``
-    moved on; HANDED_BACK: some datagram is not, nothing booked (``newest`` and ``room`` may
-    have moved: the caller rebuilds them); FAILED: recvfrom failed (the caller asks the
-    socket itself, which raises)."""
-    n = 0
-    used = 0
-    code = TAKEN
-    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
-    no_bytes = np.zeros(0, dtype=np.uint8)
-    no_ints = np.zeros(0, dtype=np.int64)
-    if timeout_ms > 0 and sock.poll(pfd.ctypes.data, 1, timeout_ms) <= 0:
-        return NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, no_ints, 0
+def _recv_queued(fd, rx, bounds, srcs, src_len, n, used):  # pragma: no cover - compiled
+    """Receive every datagram queued now after the ``n`` already in ``rx`` (``used`` bytes):
+    datagram i into rx[bounds[i]:bounds[i + 1]], its sender's ``struct sockaddr_in`` into
+    srcs[i]; (recvfrom did not fail, datagrams, bytes). Stops early at the buffers' room."""
     while n < bounds.size - 1 and rx.size - used >= MAX_DATAGRAM:
         src_len[0] = sock.SOCKADDR_IN_BYTES
         got = sock.recvfrom(fd, rx.ctypes.data + used, MAX_DATAGRAM, sock.MSG_DONTWAIT,
@@ -62,43 +44,54 @@ def _receive(
             e = sock.errno()
             if e == _ECONNREFUSED or e == _EINTR:  # an earlier send's ICMP error: go on
                 continue
-            if e != _EAGAIN:
-                code = FAILED
-            break
+            return e == _EAGAIN, n, used
         used += got
         n += 1
         bounds[n] = used
-    if n == 0:
-        return code if code == FAILED else NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, \
-            no_ints, 0  # fmt: skip
-    table, full, first, clean, runs = fk._scan_many(
-        rx[:used], bounds[: n + 1], signed, crc_extra, full_size, secret
-    )
-    slot = np.full(n, -1, dtype=np.int64)
-    slot_src = np.zeros(n, dtype=np.int64)
-    n_slots = 0
-    for i in range(n):
+    return True, n, used
+
+
+@njit(cache=True)
+def _admit(table, first, clean, runs, signed, streams, newest, room):  # pragma: no cover
+    """True if every datagram (frames table[first[i]:first[i + 1]]) is one the link admits
+    at once: clean and, signed, one run of a known stream (``streams`` rows: link id, sysid,
+    compid) newer than its ``newest`` within its window's ``room``; each admitted moves its
+    stream's ``newest`` and ``room`` on (also when a later one is not)."""
+    for i in range(clean.size):
         a, b = first[i], first[i + 1]
         if not clean[i]:
-            return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
+            return False
+        if a == b or not signed:
+            continue
+        if not runs[i]:
+            return False
+        s = -1
+        for j in range(streams.shape[0]):
+            if (
+                streams[j, 0] == table[a, fk.LINK_ID]
+                and streams[j, 1] == table[a, fk.SYSID]
+                and streams[j, 2] == table[a, fk.COMPID]
+            ):
+                s = j
+                break
+        if s < 0 or table[a, fk.TIMESTAMP] <= newest[s] or b - a > room[s]:
+            return False
+        newest[s] = table[b - 1, fk.TIMESTAMP]
+        room[s] -= b - a
+    return True
+
+
+@njit(cache=True)
+def _number_senders(table, first, srcs, slot, slot_src):  # pragma: no cover - compiled
+    """Each datagram's sender slot (−1: no frames), distinct ``srcs`` rows numbered in order
+    of their first frames as `Link.parse_batch` numbers addresses, into the table's ADDR
+    column; ``slot_src[j]``: the datagram slot j first came in. Returns the slots."""
+    n_slots = 0
+    for i in range(slot.size):
+        slot[i] = -1
+        a, b = first[i], first[i + 1]
         if a == b:
             continue
-        if signed:
-            if not runs[i]:
-                return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
-            s = -1
-            for j in range(streams.shape[0]):
-                if (
-                    streams[j, 0] == table[a, fk.LINK_ID]
-                    and streams[j, 1] == table[a, fk.SYSID]
-                    and streams[j, 2] == table[a, fk.COMPID]
-                ):
-                    s = j
-                    break
-            if s < 0 or table[a, fk.TIMESTAMP] <= newest[s] or b - a > room[s]:
-                return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
-            newest[s] = table[b - 1, fk.TIMESTAMP]
-            room[s] -= b - a
         for j in range(n_slots):  # the sender's slot: its address seen before?
             d = slot_src[j]
             same = True
@@ -114,6 +107,40 @@ def _receive(
             slot_src[n_slots] = i
             n_slots += 1
         table[a:b, fk.ADDR] = slot[i]
+    return n_slots
+
+
+@njit(cache=True)
+def _receive(
+    fd, pfd, timeout_ms, rx, bounds, srcs, src_len, signed, crc_extra, full_size, secret,
+    streams, newest, room,
+):  # fmt: skip  # pragma: no cover - compiled
+    """With ``timeout_ms`` > 0, first wait that long at most for a datagram (``pfd``: the
+    socket's `native_socket.pollfd`; NOTHING on the timeout or a signal). Then (code,
+    datagrams, bytes, table, payloads, first row per datagram, address slot per datagram (−1:
+    no frames), the datagram each slot first came in, slots): `_recv_queued`, cut and checked
+    (`frame_kernels._scan_many`), `_admit`, `_number_senders`. TAKEN: every datagram
+    admitted, ``newest`` and ``room`` moved on; HANDED_BACK: some datagram is not, nothing
+    booked (``newest`` and ``room`` may have moved: the caller rebuilds them); FAILED:
+    recvfrom failed (the caller asks the socket itself, which raises)."""
+    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    no_bytes = np.zeros(0, dtype=np.uint8)
+    no_ints = np.zeros(0, dtype=np.int64)
+    if timeout_ms > 0 and sock.poll(pfd.ctypes.data, 1, timeout_ms) <= 0:
+        return NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, no_ints, 0
+    ok, n, used = _recv_queued(fd, rx, bounds, srcs, src_len, 0, 0)
+    code = TAKEN if ok else FAILED
+    if n == 0:
+        return code if code == FAILED else NOTHING, 0, 0, no_rows, no_bytes, no_ints, no_ints, \
+            no_ints, 0  # fmt: skip
+    table, full, first, clean, runs = fk._scan_many(
+        rx[:used], bounds[: n + 1], signed, crc_extra, full_size, secret
+    )
+    slot = np.full(n, -1, dtype=np.int64)
+    slot_src = np.zeros(n, dtype=np.int64)
+    if not _admit(table, first, clean, runs, signed, streams, newest, room):
+        return HANDED_BACK, n, used, table, full, first, slot, slot_src, 0
+    n_slots = _number_senders(table, first, srcs, slot, slot_src)
     return code, n, used, table, full, first, slot, slot_src, n_slots
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno as _errno
 import socket
 import struct
+import time
 
 import numpy as np
 from llvmlite import ir
@@ -130,3 +131,27 @@ def send_each(fd, data, ends, dsts, max_bytes):  # pragma: no cover - compiled
                 other = e
         start = ends[r]
     return refused, other
+
+
+CLOCK_MONOTONIC = time.CLOCK_MONOTONIC
+
+
+@intrinsic
+def clock_gettime(typingctx, clock_id, timespec):  # pragma: no cover - compiled
+    """Compiled code only: ``clock_gettime(clock_id, timespec)``, ``timespec`` as
+    ``array.ctypes.data`` of two int64 (seconds, nanoseconds); 0, or −1 on an error."""
+
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.IntType(32), [ir.IntType(32), ir.IntType(64)])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "clock_gettime")
+        got = builder.call(fn, [builder.trunc(args[0], ir.IntType(32)), args[1]])
+        return builder.sext(got, ir.IntType(64))
+
+    return types.int64(types.int64, types.uintp), codegen
+
+
+@njit(cache=True)
+def monotonic_ns(timespec):  # pragma: no cover - compiled
+    """``time.monotonic_ns()`` in compiled code (``timespec``: scratch of two int64)."""
+    clock_gettime(CLOCK_MONOTONIC, timespec.ctypes.data)
+    return timespec[0] * 1_000_000_000 + timespec[1]
