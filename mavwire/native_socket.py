@@ -155,3 +155,16 @@ def monotonic_ns(timespec):  # pragma: no cover - compiled
     """``time.monotonic_ns()`` in compiled code (``timespec``: scratch of two int64)."""
     clock_gettime(CLOCK_MONOTONIC, timespec.ctypes.data)
     return timespec[0] * 1_000_000_000 + timespec[1]
+
+
+@intrinsic
+def sched_yield(typingctx):  # pragma: no cover - compiled
+    """Compiled code only: ``sched_yield()``, give the CPU to another runnable process."""
+
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.IntType(32), []), "sched_yield"
+        )
+        return builder.sext(builder.call(fn, []), ir.IntType(64))
+
+    return types.int64(), codegen

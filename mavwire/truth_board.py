@@ -36,6 +36,7 @@ from numba import njit
 from mavwire.errors import WireError
 
 SLOTS = 64  # ring per vehicle: a reader may lag its writer by up to SLOTS − 1 steps
+SPIN_S = 2e-4  # a reader waiting for a slot yields the CPU this long before it sleeps
 _STEP, _TRUTH, _ROTOR_T, _W2 = 0, slice(1, 13), 13, slice(14, 18)
 _TRUTH_AT, _W2_AT = 1, 14
 FIELDS = 18
@@ -263,7 +264,7 @@ class TruthBoard:
             return True
         start = time.monotonic()
         deadline = start + timeout_s
-        spin_until = start + 2e-4
+        spin_until = start + SPIN_S
         patient_after = start + 5e-3
         while running():
             now = time.monotonic()

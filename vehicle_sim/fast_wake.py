@@ -23,8 +23,8 @@ from mavwire import frame_kernels as fk
 from mavwire import native_socket as sock
 from mavwire.endpoint import MAX_DATAGRAM, UdpEndpoint
 from mavwire.ids import GCS_SYSID
-from mavwire.truth_board import SLOTS
-from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, advance
+from mavwire.truth_board import SLOTS, SPIN_S, _peek
+from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, advance, sense_relative
 
 NOTHING, HANDED_BACK, DONE = 0, 1, 2
 
@@ -34,6 +34,7 @@ def wake(
     fd, pfd, timeout_ms, rx, src, src_len, peek, secret, crc_extra, full_size, stream, newest_ts,
     room, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr, nbr_ids, present,
     try_sense, msgids, offsets, msgids_hb, offsets_hb, seq0, sysid, compid, link_id, ts0, dst,
+    spin_ns, timespec,
 ):  # fmt: skip  # pragma: no cover - compiled
     """With ``timeout_ms`` > 0, first wait that long at most for a datagram (``pfd``: the
     socket's `native_socket.pollfd`). Then (code, bytes received, advance's status, step,
@@ -76,6 +77,17 @@ def wake(
         return HANDED_BACK, n, 0, 0, 0, False, no_rows, 0, 0
     if status != 2 and ic[IC_ON_BOARD]:
         rows[ic[IC_OWN] - 1, step % SLOTS, 0] = step  # publish: the fill is complete
+    if status == 4 and try_sense and spin_ns > 0:
+        # a follower's in-neighbours not all on the board yet: yield to them a moment, as
+        # `TruthBoard.wait_truths_into` first does (the rest of that wait is Python's)
+        t0 = sock.monotonic_ns(timespec)
+        while _peek(rows, nbr_ids, step, nbr, present) < nbr_ids.size:
+            if sock.monotonic_ns(timespec) - t0 > spin_ns:
+                break
+            sock.sched_yield()
+        if present.all():
+            ok = sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, t_us)
+            status = 1 if ok else 3
     sent, frames = 0, 0
     if status == 1:
         ids, offs = (msgids_hb, offsets_hb) if with_hb else (msgids, offsets)
@@ -101,6 +113,8 @@ class FastWake:
         self.fast = vehicle.fast
         self.fd = self.link.endpoint.fileno()
         self.pfd = sock.pollfd(self.fd)
+        self.spin_ns = int(SPIN_S * 1e9)  # a follower's first wait for its in-neighbours
+        self.timespec = np.zeros(2, dtype=np.int64)
         self.rx = np.zeros(MAX_DATAGRAM, dtype=np.uint8)
         self.src = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
         self.src_len = np.zeros(2, dtype=np.uint32)
@@ -164,6 +178,7 @@ class FastWake:
             LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
             try_sense, f.msgids[False], f.offsets[False], with_hb_ids, with_hb_offs, m.seq,
             self.link.sysid, self.link.compid, sign.link_id, sign.timestamp, self.dst,
+            self.spin_ns, self.timespec,
         )  # fmt: skip
 
     def warm_up(self) -> None:
@@ -211,5 +226,5 @@ def precompile() -> None:
             u8.copy(), secret, fk.CRC_EXTRA, fk.FULL_SIZE, np.zeros(3, dtype=np.int64), 0, 0, -1, x,
             0, hb, LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
             False, f.msgids[False], f.offsets[False], f.msgids[True], f.offsets[True], 0, 1, 1, 0,
-            0, u8,
+            0, u8, 0, np.zeros(2, dtype=np.int64),
         )  # fmt: skip
