@@ -162,9 +162,19 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board,
         fast_steps, woken = [], []
         orig = vs[1]._after_advance
         vs[1]._after_advance = lambda *a, **kw: fast_steps.append(True) or orig(*a, **kw)
+        journaled = []  # steps flown and answered inside the compiled call, booked after it
         if on_board:
-            book = vs[1].wake.book
-            vs[1].wake.book = lambda *a: woken.append(True) or book(*a)
+            wake = vs[1].wake
+            book, book_steps = wake.book, wake.book_steps
+            wake.book = lambda *a: woken.append(True) or book(*a)
+
+            def booked(m, prev_step):
+                woken.extend([True] * m)
+                fast_steps.extend([True] * m)
+                journaled.append(m)
+                return book_steps(m, prev_step)
+
+            wake.book_steps = booked
         try:
             x = hover_state(np.array([START]), sc.quad)
             expect_fast = 0
@@ -229,6 +239,7 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board,
             # on a board, each compiled step is one call from the socket to the answer; signed,
             # the first of them parsed in Python: the link learns the fusion center's stream
             assert len(woken) == (expect_fast - keyed if on_board else 0)
+            assert sum(journaled) > 30 if on_board else not journaled
             # the links booked the same: counters per sender, replay window, signing clocks
             la, lb = (v.link for v in vs)
             assert la.peer_addresses == lb.peer_addresses and la._peers == lb._peers

@@ -24,9 +24,11 @@ from mavwire import native_socket as sock
 from mavwire.endpoint import MAX_DATAGRAM, UdpEndpoint
 from mavwire.ids import GCS_SYSID
 from mavwire.truth_board import SLOTS, SPIN_S, _peek
-from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, advance, sense_relative
+from vehicle_sim.fast_step import IC_ON_BOARD, IC_OWN, LAYOUT, W_X, advance, sense_relative
 
 NOTHING, HANDED_BACK, DONE = 0, 1, 2
+MAX_STEPS = 64  # steps one call flies at most before the vehicle's Python looks round
+_LOADED = False  # wake_steps loaded in this process (by `precompile`, on scratch arrays)
 
 
 @njit(cache=True)
@@ -99,6 +101,68 @@ def wake(
     return DONE, n, status, step, t_us, with_hb, table, sent, frames
 
 
+@njit(cache=True)
+def wake_steps(
+    max_steps, dt_us, jdata, jbounds, jtable, jfirst, jsrc, jstep, jframes, jsent,
+    fd, pfd, timeout_ms, rx, src, src_len, peek, secret, crc_extra, full_size, stream,
+    newest_ts, room, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows, nbr,
+    nbr_ids, present, try_sense, msgids, offsets, msgids_hb, offsets_hb, seq0, sysid, compid,
+    link_id, ts0, dst, spin_ns, timespec,
+):  # fmt: skip  # pragma: no cover - compiled
+    """:func:`wake` again and again, each step on the state the one before left (the step,
+    the rotor time, the sequence number, the signing clock, the stream's newest timestamp
+    and window room moved on as the link would move them), while each is a step answered
+    (status 1) and at most ``max_steps``: those are journaled for the link's booking (their
+    datagrams in ``jdata`` at ``jbounds``, frames in ``jtable`` from ``jfirst``, senders in
+    ``jsrc``, steps, frames sent and bytes sent or −1). Returns (journaled steps, then the
+    last wake's result, code −1 if none was made)."""
+    signed = secret.size > 0
+    m = 0
+    while m < max_steps:
+        code, n, status, step, t_us, with_hb, table, sent, frames = wake(
+            fd, pfd, timeout_ms, rx, src, src_len, peek, secret, crc_extra, full_size, stream,
+            newest_ts, room, prev_step, x, rotor_t_us, hb, L, ic, fc, work, rngs, buf, rows,
+            nbr, nbr_ids, present, try_sense, msgids, offsets, msgids_hb, offsets_hb, seq0,
+            sysid, compid, link_id, ts0, dst, spin_ns, timespec,
+        )  # fmt: skip
+        k = table.shape[0]
+        a, r = jbounds[m], jfirst[m]
+        if code != DONE or status != 1 or a + n > jdata.size or r + k > jtable.shape[0]:
+            return m, code, n, status, step, t_us, with_hb, table, sent, frames
+        jdata[a : a + n] = rx[:n]
+        jbounds[m + 1] = a + n
+        jtable[r : r + k] = table
+        jfirst[m + 1] = r + k
+        jsrc[m] = src
+        jstep[m], jframes[m], jsent[m] = step, frames, sent
+        m += 1
+        if signed:  # the link's clock takes the newest received timestamp, then one a frame
+            newest_ts = table[k - 1, fk.TIMESTAMP]
+            room -= k
+            ts0 = max(ts0, newest_ts) + frames
+        seq0 = (seq0 + frames) % 256
+        rotor_t_us = step * dt_us
+        prev_step = step
+        x = work[W_X : W_X + 14].reshape((1, 14))  # the state this step left (`advance`)
+    no_rows = np.zeros((0, fk.N_COLUMNS), dtype=np.int64)
+    return m, -1, 0, 0, 0, 0, False, no_rows, 0, 0
+
+
+def _journal() -> tuple[np.ndarray, ...]:
+    """:func:`wake_steps`' journal of the steps answered in one call: datagrams and their
+    bounds, frames (table rows) and each step's first, senders, steps, frames and bytes sent."""
+    return (
+        np.zeros(MAX_STEPS * 1024, dtype=np.uint8),
+        np.zeros(MAX_STEPS + 1, dtype=np.int64),
+        np.zeros((MAX_STEPS * 8, fk.N_COLUMNS), dtype=np.int64),
+        np.zeros(MAX_STEPS + 1, dtype=np.int64),
+        np.zeros((MAX_STEPS, sock.SOCKADDR_IN_BYTES), dtype=np.uint8),
+        np.zeros(MAX_STEPS, dtype=np.int64),
+        np.zeros(MAX_STEPS, dtype=np.int64),
+        np.zeros(MAX_STEPS, dtype=np.int64),
+    )
+
+
 class FastWake:
     """One vehicle's buffers and bound arguments for :func:`wake`, and the link bookkeeping
     that follows it. ``for_vehicle`` gives None where the Python path must run every time
@@ -125,6 +189,10 @@ class FastWake:
         self.stream = np.zeros(3, dtype=np.int64)
         self.known_stream: tuple | None = None
         self._addrs: dict[bytes, tuple[str, int]] = {}
+        # the journal of :func:`wake_steps`: the steps answered in one call
+        self.journal = _journal()
+        self.jdata, self.jbounds, self.jtable, self.jfirst = self.journal[:4]
+        self.jsrc, self.jstep, self.jframes, self.jsent = self.journal[4:]
 
     @classmethod
     def for_vehicle(cls, vehicle) -> FastWake | None:
@@ -162,27 +230,55 @@ class FastWake:
 
     def run(
         self, prev_step: int, x, hb, rotor_t_us: int, try_sense: bool, wait_s: float = 0.0,
-        fd=None,
+        fd=None, max_steps: int = MAX_STEPS,
     ) -> tuple:  # fmt: skip
-        """:func:`wake` with the bound arguments, after waiting at most ``wait_s`` for the
-        datagram (``fd`` −1: a call that receives nothing, to load the compiled code)."""
+        """:func:`wake_steps` with the bound arguments, each step after waiting at most
+        ``wait_s`` for its datagram (``fd`` −1: a call that receives nothing, to load the
+        compiled code): (steps journaled, then the last wake's result)."""
+        if not _LOADED:
+            precompile()  # on scratch first: see warm_up
         f, m = self.fast, self.link._mav
         sign = m.signing
         newest, room = self._stream_window() if self.secret.size else (0, 0)
         with_hb_ids, with_hb_offs = f.msgids[True], f.offsets[True]
         fd = self.fd if fd is None else fd
         timeout_ms = max(1, int(math.ceil(wait_s * 1000.0))) if wait_s > 0 else 0
-        return wake(
-            fd, self.pfd, timeout_ms, self.rx, self.src, self.src_len, self.peek, self.secret,
-            fk.CRC_EXTRA, fk.FULL_SIZE, self.stream, newest, room, prev_step, x, rotor_t_us, hb,
-            LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
-            try_sense, f.msgids[False], f.offsets[False], with_hb_ids, with_hb_offs, m.seq,
-            self.link.sysid, self.link.compid, sign.link_id, sign.timestamp, self.dst,
-            self.spin_ns, self.timespec,
+        return wake_steps(
+            max_steps, self.v.dt_us, *self.journal, fd, self.pfd, timeout_ms, self.rx, self.src,
+            self.src_len, self.peek, self.secret, fk.CRC_EXTRA, fk.FULL_SIZE, self.stream, newest,
+            room, prev_step, x, rotor_t_us, hb, LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows,
+            f.nbr, f.nbr_ids, f.present, try_sense, f.msgids[False], f.offsets[False],
+            with_hb_ids, with_hb_offs, m.seq, self.link.sysid, self.link.compid, sign.link_id,
+            sign.timestamp, self.dst, self.spin_ns, self.timespec,
         )  # fmt: skip
 
+    def book_steps(self, m: int, prev_step: int) -> tuple[int, int]:
+        """Book the ``m`` journaled steps on the link in turn, as :meth:`book` would have after
+        each: (the last one's step, the step before it; the first's was ``prev_step``)."""
+        link = self.link
+        b = self.jbounds[: m + 1].tolist()
+        data = self.jdata[: b[m]].tobytes()
+        rows = self.jtable[: self.jfirst[m]].tolist()
+        first = self.jfirst[: m + 1].tolist()
+        steps = self.jstep[:m].tolist()
+        now = link._mav.guard._time()
+        addrs = self._addrs
+        for i, (frames, sent) in enumerate(zip(self.jframes[:m].tolist(),
+                                               self.jsent[:m].tolist(), strict=True)):  # fmt: skip
+            raw = self.jsrc[i].tobytes()
+            addr = addrs.get(raw)
+            if addr is None:
+                addr = addrs[raw] = sock.address_of(raw)
+            link._book_datagram(data, b[i], b[i + 1], addr, rows[first[i] : first[i + 1]], now)
+            link.framed(frames)
+            if sent < 0:
+                link.endpoint.send_errors += 1
+        return steps[-1], steps[-2] if m > 1 else prev_step
+
     def warm_up(self) -> None:
-        """Load :func:`wake`'s compiled code (a call on no socket: nothing received)."""
+        """Load :func:`wake_steps`' compiled code (a call on no socket: nothing received),
+        first on scratch arrays: a compile keeps its arguments referenced a while, and a
+        reference into the mapped truth board would stop it from closing."""
         st, f = self.v.st, self.fast
         hb = f.heartbeat(st.armed, st.mode)
         self.run(-1, st.x.copy(), hb, 0, False, fd=-1)
@@ -203,8 +299,9 @@ class FastWake:
 
 
 def precompile() -> None:
-    """Compile :func:`wake` into numba's on-disk cache with the types a vehicle calls it with
-    (signed and not), on no socket (the SITL launcher does, before the vehicles start)."""
+    """Compile :func:`wake_steps` (and :func:`wake` in it) into numba's on-disk cache with the
+    types a vehicle calls it with (signed and not), on no socket (the SITL launcher does,
+    before the vehicles start, and each vehicle's warm-up)."""
     from estimator.gains import OuterLoopGains
     from mavwire.domain import FlightMode
     from vehicle_sim.controller import YawGains
@@ -212,6 +309,7 @@ def precompile() -> None:
     from vehicle_sim.params import QuadParams
     from vehicle_sim.state import hover_state
 
+    global _LOADED
     params = QuadParams()
     f = VehicleKernels(
         4, (1, 2), False, params, OuterLoopGains(), YawGains(), False, 0.01, (0, 1, 2, 3), 0.1,
@@ -221,10 +319,11 @@ def precompile() -> None:
     hb = f.heartbeat(True, FlightMode.GUIDED)
     u8 = np.zeros(sock.SOCKADDR_IN_BYTES, dtype=np.uint8)
     for secret in (fk._NO_SECRET, fk._secret_array(bytes(32))):
-        wake(
-            -1, sock.pollfd(-1), 0, np.zeros(64, dtype=np.uint8), u8, np.zeros(2, dtype=np.uint32),
-            u8.copy(), secret, fk.CRC_EXTRA, fk.FULL_SIZE, np.zeros(3, dtype=np.int64), 0, 0, -1, x,
-            0, hb, LAYOUT, f.ic, f.fc, f.work, f.rngs, f.buf, f.rows, f.nbr, f.nbr_ids, f.present,
-            False, f.msgids[False], f.offsets[False], f.msgids[True], f.offsets[True], 0, 1, 1, 0,
-            0, u8, 0, np.zeros(2, dtype=np.int64),
+        wake_steps(
+            MAX_STEPS, 10_000, *_journal(), -1, sock.pollfd(-1), 0, np.zeros(64, dtype=np.uint8),
+            u8, np.zeros(2, dtype=np.uint32), u8.copy(), secret, fk.CRC_EXTRA, fk.FULL_SIZE,
+            np.zeros(3, dtype=np.int64), 0, 0, -1, x, 0, hb, LAYOUT, f.ic, f.fc, f.work, f.rngs,
+            f.buf, f.rows, f.nbr, f.nbr_ids, f.present, False, f.msgids[False], f.offsets[False],
+            f.msgids[True], f.offsets[True], 0, 1, 1, 0, 0, u8, 0, np.zeros(2, dtype=np.int64),
         )  # fmt: skip
+    _LOADED = True

@@ -707,14 +707,18 @@ class VehicleProcess:
         the answer (`vehicle_sim.fast_wake`), then the link's bookkeeping and `_fast_step`'s
         rest; −1 when done, `NOTHING_CAME` when nothing was queued, else the length of the
         datagram handed back for the Python path."""
-        st = self.st
+        st, wake = self.st, self.wake
         hb = self.fast.heartbeat(st.armed, st.mode)
         rotor_t_us = st.step * self.dt_us
-        code, n, status, step, t_us, with_hb, table, sent, frames = self.wake.run(
+        m, code, n, status, step, t_us, with_hb, table, sent, frames = wake.run(
             st.step, st.x, hb, rotor_t_us, not st.silent, wait_s
         )
-        if code == self.wake.NOTHING:
-            return NOTHING_CAME
+        if m:  # steps flown and answered in the call: booked as each would have been
+            last, before = wake.book_steps(m, st.step)
+            self._took_step(last, before * self.dt_us)
+            rotor_t_us = st.step * self.dt_us
+        if code < 0 or code == wake.NOTHING:
+            return -1 if m else NOTHING_CAME
         if code == self.wake.HANDED_BACK:
             return n
         self.wake.book(n, table, frames, sent)
@@ -740,12 +744,8 @@ class VehicleProcess:
         """The compiled step's outcome into the vehicle's state, then what is left of the
         step: the truth (published, or sent), a follower's sensing once its in-neighbours'
         truth is in, the answer (unless ``answered``: the compiled wake-up sent it)."""
-        cfg, st, fast = self.cfg, self.st, self.fast
-        st.last_fc_wall_s = time.monotonic()
-        st.ref, st.x, st.rotor_speed_sq = fast.ref, fast.x, fast.w2
-        st.fb_pos_m, st.fb_vel_m_s = fast.est[0], fast.est[1]
-        st.rotor_t_us = rotor_t_us
-        st.step = step
+        cfg, fast = self.cfg, self.fast
+        self._took_step(step, rotor_t_us)
         truth = fast.truth
         if status == 2:
             raise Diverged(step, truth.copy())
@@ -768,6 +768,16 @@ class VehicleProcess:
             self._send_step(step, t_us, frames)
             return
         self.link.send_payloads(fast.msgids[with_hb], fast.buf, fast.offsets[with_hb], cfg.gcs_addr)
+
+    def _took_step(self, step: int, rotor_t_us: int) -> None:
+        """The vehicle's state after the compiled step ``step`` (flown on the rotor speeds of
+        ``rotor_t_us``): its arrays are the kernels' (`VehicleKernels` views)."""
+        st, fast = self.st, self.fast
+        st.last_fc_wall_s = time.monotonic()
+        st.ref, st.x, st.rotor_speed_sq = fast.ref, fast.x, fast.w2
+        st.fb_pos_m, st.fb_vel_m_s = fast.est[0], fast.est[1]
+        st.rotor_t_us = rotor_t_us
+        st.step = step
 
     def _fast_neighbours(self, step: int, t_us: int, truth: np.ndarray) -> bool:
         """Every in-neighbour's truth of ``step`` into ``fast.nbr`` (True), as
