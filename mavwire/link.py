@@ -300,17 +300,13 @@ class Link:
         if sign.secret_key is not None and sign.sign_outgoing:
             sign.timestamp += n_frames
 
-    def book_admitted(self, data: bytes, addr: Address, rows: list[list[int]]) -> None:
-        """What :meth:`parse_batch` books for datagram ``data`` from ``addr`` whose frames
-        (``rows``: its table's rows as lists, one run) compiled code cut and admitted by the
-        rules of :meth:`run_window`: counters, the replay guard's record, the route."""
-        self._book_datagram(data, 0, len(data), addr, rows, self._mav.guard._time())
-
-    def _book_datagram(
-        self, data: bytes, a: int, b: int, addr: Address, run: list[list[int]], now: float
+    def book_datagram(
+        self, data: bytes, a: int, b: int, addr: Address, run: list[list[int]]
     ) -> None:
-        """The booking of `_note_datagram`, `_admit_clean` and `_deliver` for datagram
-        data[a:b], its admitted frames ``run`` (table rows, positions within the datagram)."""
+        """What :meth:`parse_batch` books (`_note_datagram`, `_admit_clean`, `_deliver`) for
+        datagram data[a:b] from ``addr`` whose frames ``run`` (its table's rows as lists,
+        positions within the datagram, one run) compiled code cut and admitted by the rules
+        of :meth:`run_window`: counters, the replay guard's record, the route."""
         m = self._mav
         if self._observer is not None:
             self._observer("in", data[a:b], addr)
@@ -333,7 +329,8 @@ class Link:
         head = run[0]
         stamps = [row[fk.TIMESTAMP] for row in run]
         sigs = [data[a + row[fk.END] - 6 : a + row[fk.END]] for row in run]
-        m.guard.record_run((head[fk.LINK_ID], head[fk.SYSID], head[fk.COMPID]), stamps, sigs, now)
+        stream = (head[fk.LINK_ID], head[fk.SYSID], head[fk.COMPID])
+        m.guard.record_run(stream, stamps, sigs, m.guard._time())
         if stamps[-1] > sign.timestamp:
             sign.timestamp = stamps[-1]
         self._peers[head[fk.SYSID]] = addr  # signed: one run, one sender
@@ -467,13 +464,11 @@ class Link:
     ) -> None:  # fmt: skip
         """What :meth:`parse_batch` books for datagrams the compiled path admitted (datagram
         i is data[bounds[i]:bounds[i + 1]], its frames table[first[i]:first[i + 1]], its
-        sender addrs[slot[i]]): what `_note_datagram`, `_admit_clean` and `_deliver` would."""
+        sender addrs[slot[i]]): :meth:`book_datagram` of each."""
         rows = table.tolist()  # whole rows: cheaper than picking columns out first
-        now = self._mav.guard._time()
         for i, ai in enumerate(slot):
             addr = addrs[ai] if ai >= 0 else native.address(i)
-            run = rows[first[i] : first[i + 1]]
-            self._book_datagram(data, bounds[i], bounds[i + 1], addr, run, now)
+            self.book_datagram(data, bounds[i], bounds[i + 1], addr, rows[first[i] : first[i + 1]])
 
     def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
         """:meth:`receive_batch` of these (datagram, sender) pairs, in order. Several are cut

@@ -165,7 +165,8 @@ class NativeReceiver:
         self.room = np.zeros(0, dtype=np.int64)
         self._addrs: dict[bytes, tuple[str, int]] = {}
 
-    def _mirror(self) -> None:
+    def mirror(self) -> None:
+        """Bring the streams' newest timestamps and room up to the guard's (if it changed)."""
         g = self.guard
         if g.version == self.version:
             return
@@ -179,7 +180,7 @@ class NativeReceiver:
         """:func:`_receive` on this socket (after waiting at most ``wait_s`` for a datagram),
         the mirror brought up to date first."""
         if self.signed:
-            self._mirror()
+            self.mirror()
         timeout_ms = min(int(math.ceil(wait_s * 1000.0)), 2**31 - 1) if wait_s > 0 else 0
         out = _receive(
             self.fd, self.pfd, timeout_ms, self.rx, self.bounds, self.srcs, self.src_len,

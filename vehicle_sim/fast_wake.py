@@ -1,15 +1,18 @@
-"""A vehicle's lockstep wake-up in one compiled call: receive the fusion center's datagram,
-cut and check it (CRC, signature), step (`vehicle_sim.fast_step.advance`), publish the truth
-on the board and, when the step is sensed, frame, sign and send the answer; no Python between.
+"""A vehicle's lockstep steps in one compiled call: wait for the fusion center's datagram
+(``poll``), receive it, cut and check it (CRC, signature), step
+(`vehicle_sim.fast_step.advance`), publish the truth on the board, a follower yield to its
+in-neighbours until their truth is there and sense, then frame, sign and send the answer, and
+wait for the next step's datagram (`wake_steps`); no Python between.
 
 It takes only what the Python path would take the same way: a datagram alone in the socket,
 clean, one run of the fusion center's known signing stream newer than its newest frame and
 within the replay window, in the common form `advance` takes. Anything else is handed back
 (the datagram in ``rx``, its sender in ``src``) to `VehicleProcess`'s Python path, which
-parses it with whatever else is queued, as it always has. After a wake-up the Python side
-books what the link would have booked (counters, replay window, routes, sequence numbers and
-signing timestamps: `FastWake.book`), so both paths leave the link in the same state
-(tests/test_vehicle_fast_step.py compares them byte for byte).
+parses it with whatever else is queued, as it always has. The steps answered in the call are
+journaled; after it, the Python side books each as the link would have (counters, replay
+window, routes, sequence numbers and signing timestamps: `FastWake.book_steps`, `book`), so
+both paths leave the link in the same state (tests/test_vehicle_fast_step.py compares them
+byte for byte, one step a call and many).
 """
 
 from __future__ import annotations
@@ -261,7 +264,6 @@ class FastWake:
         rows = self.jtable[: self.jfirst[m]].tolist()
         first = self.jfirst[: m + 1].tolist()
         steps = self.jstep[:m].tolist()
-        now = link._mav.guard._time()
         addrs = self._addrs
         for i, (frames, sent) in enumerate(zip(self.jframes[:m].tolist(),
                                                self.jsent[:m].tolist(), strict=True)):  # fmt: skip
@@ -269,7 +271,7 @@ class FastWake:
             addr = addrs.get(raw)
             if addr is None:
                 addr = addrs[raw] = sock.address_of(raw)
-            link._book_datagram(data, b[i], b[i + 1], addr, rows[first[i] : first[i + 1]], now)
+            link.book_datagram(data, b[i], b[i + 1], addr, rows[first[i] : first[i + 1]])
             link.framed(frames)
             if sent < 0:
                 link.endpoint.send_errors += 1
@@ -284,10 +286,10 @@ class FastWake:
         self.run(-1, st.x.copy(), hb, 0, False, fd=-1)
 
     def book(self, n: int, table: np.ndarray, frames_sent: int, sent: int) -> None:
-        """What the link books for this datagram (`Link.book_admitted`) and for the answer the
+        """What the link books for this datagram (`Link.book_datagram`) and for the answer the
         kernel framed and sent (`Link.framed`, a refused send counted)."""
         link = self.link
-        link.book_admitted(self.rx[:n].tobytes(), self.sender(), table.tolist())
+        link.book_datagram(self.rx[:n].tobytes(), 0, n, self.sender(), table.tolist())
         if frames_sent:
             link.framed(frames_sent)
             if sent < 0:

@@ -8,7 +8,7 @@ Each wake-up's datagrams are taken only if the Python path would take them the s
 passing the batch rules, room in the inbox). Otherwise that wake-up's datagrams are handed
 back, received, and go through `Link.parse_batch` and the fusion center's `_take`, as they
 always have. What was taken is booked afterwards in one pass: the link's counters, replay
-record, routes and signing clock (`Link._book_datagram`, the booking `receive_batch` does),
+record, routes and signing clock (`Link.book_datagram`, the booking `receive_batch` does),
 each vehicle's frames heard and acknowledgement. tests/test_sitl.py holds the lockstep run
 equal to the in-process engine through this path.
 """
@@ -137,7 +137,7 @@ class StepGather:
         self.waiting[:] = False
         self.waiting[list(waiting)] = True
         if native.signed:
-            native._mirror()
+            native.mirror()
         deadline_ns = time.monotonic_ns() + int(wait_s * 1e9)
         code = _gather(
             native.fd, native.pfd, deadline_ns, self.timespec, native.rx, native.bounds,
@@ -163,10 +163,9 @@ class StepGather:
         if n:
             rows = self.journal[: st[ROWS]].tolist()
             first = self.jfirst[: n + 1].tolist()
-            now = link._mav.guard._time()
             for i in range(n):
                 run = rows[first[i] : first[i + 1]]
-                link._book_datagram(data, bounds[i], bounds[i + 1], native.address(i), run, now)
+                link.book_datagram(data, bounds[i], bounds[i + 1], native.address(i), run)
         back = [(data[bounds[i] : bounds[i + 1]], native.address(i)) for i in range(n, n_all)]
         acked = np.flatnonzero(self.acked).tolist()
         heard = [(i, int(self.heard[i])) for i in np.flatnonzero(self.heard).tolist()]
