@@ -245,28 +245,37 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board,
             # the links booked the same: counters per sender, replay window, signing clocks
             la, lb = (v.link for v in vs)
             assert la.peer_addresses == lb.peer_addresses and la._peers == lb._peers
-            ga, gb = la._mav.guard, lb._mav.guard
-            assert ga._newest == gb._newest
-            assert {s: sorted(w) for s, w in ga._seen.items()} == {
-                s: sorted(w) for s, w in gb._seen.items()
-            }
-            sa_, sb_ = la._mav.signing, lb._mav.signing
-            assert (sa_.sig_count, sa_.goodsig_count, sa_.badsig_count, sa_.timestamp) == (
-                sb_.sig_count,
-                sb_.goodsig_count,
-                sb_.badsig_count,
-                sb_.timestamp,
-            )
-            assert (la._mav.seq, la.endpoint.send_errors) == (lb._mav.seq, lb.endpoint.send_errors)
+            _assert_booked_alike(la, lb)
         finally:
-            for v in vs:
-                v.link.close()
-                v.truth_link.close()
-                v.close_board()
-            for r in readers:
-                r.close()
-            for peer in peers.values():
-                peer.close()
+            _close(vs, readers, peers.values())
+
+
+def _assert_booked_alike(la: Link, lb: Link) -> None:
+    """Two vehicles' links booked the same: counters per sender (in order), replay record,
+    signing counters and clock, sequence number, refused sends."""
+    assert list(la.peer_addresses.values()) == list(lb.peer_addresses.values())
+    ga, gb = la._mav.guard, lb._mav.guard
+    assert ga._newest == gb._newest
+    assert {s: sorted(w) for s, w in ga._seen.items()} == {
+        s: sorted(w) for s, w in gb._seen.items()
+    }
+    sa, sb = la._mav.signing, lb._mav.signing
+    assert (sa.sig_count, sa.goodsig_count, sa.badsig_count, sa.timestamp) == (
+        sb.sig_count, sb.goodsig_count, sb.badsig_count, sb.timestamp,
+    )  # fmt: skip
+    assert (la._mav.seq, la.endpoint.send_errors) == (lb._mav.seq, lb.endpoint.send_errors)
+
+
+def _close(vs, readers, links) -> None:
+    """The vehicles' sockets and boards, the board readers, the other links."""
+    for v in vs:
+        v.link.close()
+        v.truth_link.close()
+        v.close_board()
+    for r in readers:
+        r.close()
+    for link in links:
+        link.close()
 
 
 def test_a_step_whose_truth_leaves_the_wires_reach_ends_both_ways_alike(tmp_path):
@@ -436,26 +445,9 @@ def test_steps_flown_back_to_back_in_one_call_are_the_exact_path(tmp_path, agent
             assert np.array_equal(getattr(sa, name), getattr(sb, name)), name
         assert sa.rotor_t_us == sb.rotor_t_us
         assert exact.rng.bit_generator.state == fast.rng.bit_generator.state
-        la, lb = exact.link, fast.link
-        assert list(la.peer_addresses.values()) == list(lb.peer_addresses.values())
-        ga, gb = la._mav.guard, lb._mav.guard
-        assert {s: sorted(w) for s, w in ga._seen.items()} == {
-            s: sorted(w) for s, w in gb._seen.items()
-        }
-        assert ga._newest == gb._newest
-        sa_, sb_ = la._mav.signing, lb._mav.signing
-        assert (sa_.sig_count, sa_.goodsig_count, sa_.timestamp, la._mav.seq) == (
-            sb_.sig_count, sb_.goodsig_count, sb_.timestamp, lb._mav.seq,
-        )  # fmt: skip
+        _assert_booked_alike(exact.link, fast.link)  # from two fusion-center addresses
     finally:
-        for v in vs:
-            v.link.close()
-            v.truth_link.close()
-            v.close_board()
-        for r in readers:
-            r.close()
-        for fc in fcs:
-            fc.close()
+        _close(vs, readers, fcs)
 
 
 def _answers_of(fc: Link) -> list:
