@@ -93,9 +93,7 @@ def run(agent_id: int, nbrs: tuple[int, ...], steps: int) -> tuple[float, float]
                 assert np.array_equal(vs[0].st.x, vs[1].st.x)
             finally:
                 for v in vs:
-                    v.link.close()
-                    v.truth_link.close()
-                    v.close_board()
+                    v.close()
                 for r in readers:
                     r.close()
     skip = steps // 10  # the first steps load code and warm caches

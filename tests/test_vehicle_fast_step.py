@@ -269,9 +269,7 @@ def _assert_booked_alike(la: Link, lb: Link) -> None:
 def _close(vs, readers, links) -> None:
     """The vehicles' sockets and boards, the board readers, the other links."""
     for v in vs:
-        v.link.close()
-        v.truth_link.close()
-        v.close_board()
+        v.close()
     for r in readers:
         r.close()
     for link in links:
@@ -322,9 +320,7 @@ def test_a_step_whose_truth_leaves_the_wires_reach_ends_both_ways_alike(tmp_path
             assert f"diverged at step {k}" in errors[0] and k > 1, (k, errors)
         finally:
             for v in vs:
-                v.link.close()
-                v.truth_link.close()
-                v.close_board()
+                v.close()
 
 
 @pytest.mark.parametrize("keyed", [True, False])

@@ -299,13 +299,17 @@ class VehicleProcess:
                 flush()  # a faulty uplink's queue: the report must not be discarded
             return EXIT_DIVERGED
         finally:
-            self.link.close()
-            self.truth_link.close()
-            self.close_board()
+            self.close()
             stats = getattr(self.link.endpoint, "stats", None)
             if stats is not None:
                 self._say(f"uplink faults injected: {vars(stats())}")
         return 0
+
+    def close(self) -> None:
+        """Close the vehicle's links and unmap its truth board (a run does when it ends)."""
+        self.link.close()
+        self.truth_link.close()
+        self.close_board()
 
     def close_board(self) -> None:
         """Unmap the truth board (the compiled step's view of it first)."""
