@@ -320,3 +320,33 @@ def test_options_the_chosen_clock_or_engine_ignores_are_refused(monkeypatch, cap
     err = capsys.readouterr().err
     _check_one_line(code, err, full)
     assert ("--speedup" in err) if "--speedup" in argv else True, err
+
+
+def test_fusion_center_whose_port_is_taken_ends_and_closes_its_log(tmp_path):
+    """`mqs gcs --log` on a port another socket holds: one line, status 2, at once, and the
+    log it had opened closed (its writer used to keep the process alive for good)."""
+    import socket
+
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    try:
+        port = str(holder.getsockname()[1])
+        argv = ["gcs", "--no-signing", "--T", "8", "--port", port, "--log",
+                str(tmp_path / "fc.mcap"), "--quiet"]  # fmt: skip
+        out = subprocess.run([str(SCRIPT), *argv], capture_output=True, text=True, timeout=60)
+    finally:
+        holder.close()
+    _check_one_line(out.returncode, out.stderr, argv)
+    assert "cannot bind" in out.stderr and port in out.stderr
+
+
+def test_free_udp_ports_are_below_the_ephemeral_range() -> None:
+    """Ports the launcher hands its children are never ones the OS gives a bind to port 0
+    (a vehicle's own socket) meanwhile."""
+    from gcs.sitl.launcher import _ephemeral_low, free_udp_ports
+
+    low = _ephemeral_low()
+    if low is None:
+        pytest.skip("no ephemeral range to read on this system")
+    ports = free_udp_ports(40)
+    assert len(set(ports)) == 40 and all(20000 <= p < low for p in ports)

@@ -324,26 +324,27 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             log.estimate(k, k * dt_ns, out.estimate, out.p_diag)
         feed.on_step(k, out)
 
-    fc = FusionCenterProcess(
-        sc,
-        traj,
-        host=args.host,
-        port=args.port,
-        truth_log_port=args.truth_log_port,
-        key=key,
-        settle_s=args.settle,
-        step_timeout_s=args.step_timeout,
-        clock=args.clock,
-        speedup=args.speedup,
-        link_faults=faults,
-        truth_board=args.truth_board,
-        observer=None
-        if log is None
-        else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
-        step_observer=step_observer if sinks else None,
-    )
-    holder["fc"] = feed.process = fc
-    try:
+    fc = None
+    try:  # a fusion center that cannot start (its port taken) still closes the log it opened
+        fc = FusionCenterProcess(
+            sc,
+            traj,
+            host=args.host,
+            port=args.port,
+            truth_log_port=args.truth_log_port,
+            key=key,
+            settle_s=args.settle,
+            step_timeout_s=args.step_timeout,
+            clock=args.clock,
+            speedup=args.speedup,
+            link_faults=faults,
+            truth_board=args.truth_board,
+            observer=None
+            if log is None
+            else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
+            step_observer=step_observer if sinks else None,
+        )
+        holder["fc"] = feed.process = fc
         if not args.quiet:
             print(
                 f"fusion center listening on {args.host}:{fc.port}; evaluation truth on "
@@ -357,7 +358,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             log.close(status="aborted", error=f"{type(exc).__name__}: {exc}")
         raise
     finally:
-        fc.close()
+        if fc is not None:
+            fc.close()
         if view is not None:
             view.close()
     if log is not None:

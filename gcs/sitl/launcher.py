@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -40,15 +41,44 @@ class LaunchError(MqsError):
 
 
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """n distinct UDP ports free on `host` right now (bound to port 0, then released)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    """n distinct UDP ports free on `host` right now (bound, then released), below the
+    operating system's ephemeral range where it can be read: a port the OS hands out for a
+    bind to port 0 (every vehicle's own socket does that) could otherwise be taken before the
+    process it was chosen for binds it."""
+    low = _ephemeral_low()
+    socks: list[socket.socket] = []
     try:
-        for s in socks:
+        if low is not None:
+            for port in random.sample(range(_FIRST_PORT, low), low - _FIRST_PORT):
+                if len(socks) == n:
+                    break
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    s.bind((host, port))
+                except OSError:
+                    s.close()
+                    continue
+                socks.append(s)
+        while len(socks) < n:  # no range known (or too few free below it): the OS's choice
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.bind((host, 0))
+            socks.append(s)
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:
             s.close()
+
+
+_FIRST_PORT = 20000  # lowest port free_udp_ports picks below the ephemeral range
+
+
+def _ephemeral_low() -> int | None:
+    """The lowest port of Linux's ephemeral range, if it leaves room below it to pick from."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return low if low > _FIRST_PORT + 1000 else None
 
 
 @dataclass
