@@ -65,6 +65,7 @@ class PeerStats:
     reordered: int = 0  # signed: accepted from behind the stream's newest (delivered)
     garbage: int = 0
     truncated: int = 0
+    foreign: int = 0  # a frame from a system id outside the link's ``accept_sysids``
     malformed: int = 0
     unknown: int = 0
 
@@ -109,6 +110,8 @@ class _SigningMAVLink(mav.MAVLink):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.guard = ReplayGuard(new_stream_window=NEW_STREAM_WINDOW)
+        #: the system ids whose frames may be delivered (None: any); see `Link`
+        self.accept_sysids: frozenset[int] | None = None
         #: why each frame of the datagram being parsed was refused, by its bytes: pymavlink's parser
         #: hands back only "Invalid signature", and a datagram may mix replays and forgeries
         self.rejects: dict[bytes, str] = {}
@@ -127,7 +130,10 @@ class _SigningMAVLink(mav.MAVLink):
 
     def admit(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:
         """The timestamp rules for an authentic frame (its signature checked): False (and
-        ``last_reject`` says why) for a duplicate or a replay."""
+        ``last_reject`` says why) for a frame of a system id not accepted, a duplicate or a
+        replay. A refused sender's frames are never recorded: they cannot move a stream on."""
+        if self.accept_sysids is not None and srcSystem not in self.accept_sysids:
+            return self._refuse(msgbuf, "foreign")
         tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
         timestamp = tlow + (thigh << 32)
         stream_key = (msgbuf[-13], srcSystem, srcComponent)
@@ -189,7 +195,9 @@ class Link:
     frame is accepted. ``time_fn`` (UNIX seconds) seeds the signing timestamp. Give each Link
     that talks to the same receiver its own ``link_id`` (signing streams are per link id).
     ``observer`` (optional) sees every datagram sent and received, raw, before parsing: the
-    link does not know what it does with them (log them, count them).
+    link does not know what it does with them (log them, count them). ``accept_sysids``
+    (optional) are the system ids whose frames the link delivers: a frame from any other, even
+    validly signed, is refused and counted as ``foreign`` under its sender's address.
     """
 
     def __init__(
@@ -202,6 +210,7 @@ class Link:
         link_id: int = 0,
         time_fn: Callable[[], float] = time.time,
         observer: DatagramObserver | None = None,
+        accept_sysids: Iterable[int] | None = None,
     ) -> None:
         for name, v in (("sysid", sysid), ("compid", compid)):
             if not 1 <= v <= 255:
@@ -214,6 +223,8 @@ class Link:
         self.key = key
         self._mav = _SigningMAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._mav.robust_parsing = True
+        self.accept_sysids = None if accept_sysids is None else frozenset(accept_sysids)
+        self._mav.accept_sysids = self.accept_sysids
         if key is not None:
             self._mav.signing.secret_key = key.secret
             self._mav.signing.sign_outgoing = True
@@ -624,10 +635,17 @@ class Link:
         m = self._mav
         sign = m.signing
         n = len(table)
-        if sign.secret_key is None or not n:
+        if not n:
             return table
+        ok = self.accept_sysids
+        if sign.secret_key is None:
+            if ok is None:
+                return table
+            keep = [r for r, s in enumerate(table[:, fk.SYSID].tolist()) if s in ok]
+            st.foreign += n - len(keep)
+            return table[keep] if len(keep) < n else table
         sign.sig_count += n
-        if one_run:
+        if one_run and (ok is None or int(table[0, fk.SYSID]) in ok):
             first = table[0].tolist()
             stream = (first[fk.LINK_ID], first[fk.SYSID], first[fk.COMPID])  # as `admit` keys it
             stamps = table[:, fk.TIMESTAMP].tolist()
@@ -675,6 +693,8 @@ class Link:
             return "malformed"
         if isinstance(msg, mav.MAVLink_unknown):
             return "unknown"
+        if self.accept_sysids is not None and msg.get_srcSystem() not in self.accept_sysids:
+            return "foreign"  # unsigned links (a signed one refused it in `admit`)
         return ""
 
     def _reset_parser(self) -> None:

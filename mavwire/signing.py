@@ -186,14 +186,14 @@ class ReplayGuard:
                 floor = timestamp - self.window
                 self._seen[stream] = {t: v for t, v in seen.items() if t > floor}
             return ACCEPTED
+        if timestamp <= newest - self.window:  # behind the window: whether seen or not
+            return REPLAYED
         first = seen.get(timestamp)
         if first is not None:
             same = first[0] == signature
             return DUPLICATE if same and now - first[1] <= self.duplicate_window_s else REPLAYED
-        if timestamp > newest - self.window:
-            seen[timestamp] = (signature, now)
-            return REORDERED
-        return REPLAYED
+        seen[timestamp] = (signature, now)
+        return REORDERED
 
     def room(self, stream: tuple) -> int:
         """How many frames of a known ``stream`` :meth:`accept_run` still takes at once."""

@@ -147,8 +147,9 @@ def test_pack_rows_equals_pack_payloads_row_after_row(key) -> None:
 
 
 def _traffic(rng: random.Random, key: SigningKey | None) -> list[tuple[bytes, tuple]]:
-    """Datagrams of three senders' streams over time, some damaged, replayed, duplicated,
-    reordered, or from another key; each sender on its own address."""
+    """Datagrams of three senders' streams over time, some damaged, replayed (a sender's newest
+    datagram among them), duplicated, reordered, or from another key; each sender on its own
+    address."""
     senders = {s: reference_mav(rng.randrange(256), s, 1, key) for s in (2, 5, 9)}
     other = SigningKey.from_passphrase("intruder")
     out: list[tuple[bytes, tuple]] = []
@@ -166,6 +167,10 @@ def _traffic(rng: random.Random, key: SigningKey | None) -> list[tuple[bytes, tu
             data = bytearray(out[rng.randrange(len(out) - 30)][0])
         elif damage == 4:
             data = bytearray(_packed(msgs[:1], reference_mav(0, s, 1, other))) + data
+        elif damage == 6:  # this sender's newest datagram again (its newest timestamp re-sent)
+            mine = [d for d, a in out if a == addr]
+            if mine:
+                data = bytearray(mine[-1])
         elif damage == 5 and out:  # swap with the previous one (the network reordered them)
             out.append((bytes(data), addr))
             out[-1], out[-2] = out[-2], out[-1]
