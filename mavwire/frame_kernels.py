@@ -25,8 +25,8 @@ import re
 import numpy as np
 from numba import njit
 
+from mavwire.framing import sign_frames, signature_ok
 from mavwire.generated import mqs as mav
-from mavwire.native_sha256 import CTX_BYTES, sha256_two
 
 START, END, DATA_AT, DATA_LEN, MSGID, SYSID, COMPID, SEQ, CRC, LINK_ID, TIMESTAMP = range(11)
 PAYLOAD_AT, ADDR = 11, 12
@@ -94,21 +94,13 @@ def _crc_extra(crc, extra):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _signature(secret, frame, ctx, digest):  # pragma: no cover - compiled
-    """The MAVLink 2 signature of ``frame`` (header … timestamp): the first 6 bytes of
-    SHA-256(secret + frame), left in digest[:6]."""
-    sha256_two(secret, frame, ctx, digest)
-
-
-@njit(cache=True)
-def _cut(buf, rows, k0, signed, crc_extra, full_size, secret, ctx, digest):  # pragma: no cover
+def _cut(buf, rows, k0, signed, crc_extra, full_size):  # pragma: no cover - compiled
     """Cut one datagram ``buf`` into ``rows`` from row k0 (positions within ``buf``; PAYLOAD_AT
     counted from 0 for this datagram): (clean, rows end, one run, full payload bytes). Clean
     False as soon as one frame is not a well-formed MAVLink 2 frame of a known id with the
-    right CRC and flags (exactly the signed flag with a key, none without) or, with a
-    ``secret`` (32 bytes; empty: signatures not checked), the right signature; one run: every
+    right CRC and flags (exactly the signed flag with a key, none without); one run: every
     frame from one sender (link id, sysid, compid) and, signed, each timestamp above the one
-    before."""
+    before. Signatures are checked by the caller (`framing.signature_ok`: one rule)."""
     n = buf.size
     flags = _SIGNED if signed else 0
     tail = _SIG_LEN if signed else 0
@@ -160,13 +152,6 @@ def _cut(buf, rows, k0, signed, crc_extra, full_size, secret, ctx, digest):  # p
             )
         k += 1
         off = end
-    if signed and secret.size:
-        for j in range(k0, k):
-            e = rows[j, END]
-            _signature(secret, buf[rows[j, START] : e - 6], ctx, digest)
-            for i in range(6):
-                if digest[i] != buf[e - 6 + i]:
-                    return False, k0, False, 0
     return True, k, one_run, full_total
 
 
@@ -181,14 +166,10 @@ def _fill(buf, rows, full, base, full_size):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - compiled
+def _scan(buf, signed, crc_extra, full_size):  # pragma: no cover - compiled
     """(clean, table, full payloads, one run) of one datagram: see :func:`_cut`."""
     rows = np.zeros((buf.size // _MIN_FRAME + 1, N_COLUMNS), dtype=np.int64)
-    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-    digest = np.empty(32, dtype=np.uint8)
-    clean, k, one_run, full_total = _cut(
-        buf, rows, 0, signed, crc_extra, full_size, secret, ctx, digest
-    )
+    clean, k, one_run, full_total = _cut(buf, rows, 0, signed, crc_extra, full_size)
     if not clean:
         return False, rows[:0], np.zeros(0, dtype=np.uint8), False
     full = np.zeros(full_total, dtype=np.uint8)
@@ -197,7 +178,7 @@ def _scan(buf, signed, crc_extra, full_size, secret):  # pragma: no cover - comp
 
 
 @njit(cache=True)
-def _scan_many(buf, bounds, signed, crc_extra, full_size, secret):  # pragma: no cover
+def _scan_many(buf, bounds, signed, crc_extra, full_size):  # pragma: no cover - compiled
     """:func:`_scan` of each datagram buf[bounds[i]:bounds[i + 1]] in one call: (table of the
     clean ones' frames, datagram by datagram, PAYLOAD_AT into one payload buffer; that buffer;
     first row of each datagram (n + 1 of them: a datagram not clean has none); clean and one
@@ -208,15 +189,12 @@ def _scan_many(buf, bounds, signed, crc_extra, full_size, secret):  # pragma: no
     clean = np.zeros(n, dtype=np.bool_)
     runs = np.zeros(n, dtype=np.bool_)
     sizes = np.zeros(n, dtype=np.int64)
-    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-    digest = np.empty(32, dtype=np.uint8)
     k = 0
     for i in range(n):
         first[i] = k
         ok, k_end, one_run, full_total = _cut(
-            buf[bounds[i] : bounds[i + 1]], rows, k, signed, crc_extra, full_size, secret, ctx,
-            digest,
-        )  # fmt: skip
+            buf[bounds[i] : bounds[i + 1]], rows, k, signed, crc_extra, full_size
+        )
         if ok and k_end > k:
             clean[i], runs[i], sizes[i] = True, one_run, full_total
             k = k_end
@@ -243,12 +221,17 @@ def scan(data: bytes, secret: bytes | None) -> tuple[np.ndarray, np.ndarray, boo
     if mav.MAVLINK_IGNORE_CRC:
         return None
     clean, table, payloads, one_run = _scan(
-        np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE,
-        _NO_SECRET if secret is None else _secret_array(secret),
-    )  # fmt: skip
-    if not clean:
+        np.frombuffer(data, dtype=np.uint8), secret is not None, CRC_EXTRA, FULL_SIZE
+    )
+    if not clean or (secret is not None and not _signed_ok(data, 0, table, secret)):
         return None
     return table, payloads, one_run
+
+
+def _signed_ok(data: bytes, base: int, table: np.ndarray, secret: bytes) -> bool:
+    """Whether every frame of ``table`` (positions from ``base`` in ``data``) is signed right."""
+    view = memoryview(data)
+    return all(signature_ok(secret, view[base + a : base + b]) for a, b in table[:, :2].tolist())
 
 
 def scan_many(
@@ -257,28 +240,46 @@ def scan_many(
     """:func:`scan` of each datagram in one call: (table of the clean ones' frames in order,
     positions within their own datagram, PAYLOAD_AT into the one payload buffer; that
     buffer; first row of each datagram, n + 1 of them; clean, one run, per datagram). None if
-    the CRC is switched off (the parser then decides)."""
+    the CRC is switched off (the parser then decides). A datagram with a frame signed wrong is
+    not clean, and its rows are left out."""
     if mav.MAVLINK_IGNORE_CRC:
         return None
     bounds = np.zeros(len(datagrams) + 1, dtype=np.int64)
     np.cumsum([len(d) for d in datagrams], out=bounds[1:])
     table, payloads, first, clean, runs = _scan_many(
         np.frombuffer(b"".join(datagrams), dtype=np.uint8), bounds, secret is not None,
-        CRC_EXTRA, FULL_SIZE, _NO_SECRET if secret is None else _secret_array(secret),
+        CRC_EXTRA, FULL_SIZE,
     )  # fmt: skip
-    return table, payloads, first.tolist(), clean.tolist(), runs.tolist()
+    first, clean, runs = first.tolist(), clean.tolist(), runs.tolist()
+    if secret is None:
+        return table, payloads, first, clean, runs
+    bad = [
+        i
+        for i, d in enumerate(datagrams)
+        if clean[i] and not _signed_ok(d, 0, table[first[i] : first[i + 1]], secret)
+    ]
+    if bad:  # drop the rows of each datagram signed wrong, and renumber the rest
+        keep = np.ones(len(table), dtype=bool)
+        for i in bad:
+            keep[first[i] : first[i + 1]] = False
+            clean[i] = runs[i] = False
+        gone = np.zeros(len(first), dtype=np.int64)
+        for i in bad:
+            gone[i + 1 :] += first[i + 1] - first[i]
+        first = (np.array(first) - gone).tolist()
+        table = table[keep]
+    return table, payloads, first, clean, runs
 
 
 @njit(cache=True)
 def _frames_into(
-    out, at, payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0,
-    ctx, digest,
+    out, at, payloads, offsets, msgids, crc_extra, seq0, sysid, compid, signed, link_id, ts0,
+    ends,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """Write the frames of one datagram into ``out`` from ``at``, signed with ``secret`` (32
-    bytes; empty: unsigned); returns where they end."""
-    signed = secret.size > 0
+    """Write the frames of one datagram into ``out`` from ``at``, with their signature blocks'
+    link id and timestamp if ``signed`` (the 6 signature bytes are the caller's: hashlib);
+    each frame's end into ``ends``; returns where they end."""
     for j in range(msgids.size):
-        start = at
         a, b = offsets[j], offsets[j + 1]
         while b - a > 1 and payloads[b - 1] == 0:  # MAVLink 2 strips trailing zero bytes
             b -= 1
@@ -305,50 +306,32 @@ def _frames_into(
             ts = ts0 + j
             for i in range(6):
                 out[at + 1 + i] = (ts >> (8 * i)) & 0xFF
-            _signature(secret, out[start : at + 7], ctx, digest)
-            out[at + 7 : at + _SIG_LEN] = digest[:6]
             at += _SIG_LEN
+        ends[j] = at
     return at
 
 
 @njit(cache=True)
-def _build(
-    payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
-):  # pragma: no cover - compiled
-    """Every frame of one datagram, signed with ``secret`` (32 bytes; empty: unsigned)."""
-    k = msgids.size
-    tail = _SIG_LEN if secret.size else 0
-    out = np.zeros(int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail), dtype=np.uint8)
-    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-    digest = np.empty(32, dtype=np.uint8)
-    at = _frames_into(
-        out, 0, payloads, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0,
-        ctx, digest,
-    )  # fmt: skip
-    return out[:at]
-
-
-@njit(cache=True)
 def _build_rows(
-    rows, offsets, msgids, crc_extra, seq0, sysid, compid, secret, link_id, ts0
+    rows, offsets, msgids, crc_extra, seq0, sysid, compid, signed, link_id, ts0
 ):  # pragma: no cover - compiled
     """One datagram per row of ``rows`` (each row the same messages' full payloads), in row
-    order, sequence numbers and timestamps running on: (bytes, ends of the datagrams)."""
+    order, sequence numbers and timestamps running on: (bytes, ends of the datagrams, ends of
+    the frames)."""
     n, k = rows.shape[0], msgids.size
-    tail = _SIG_LEN if secret.size else 0
+    tail = _SIG_LEN if signed else 0
     per = int(offsets[k] - offsets[0]) + k * (_MIN_FRAME + tail)
     out = np.zeros(n * per, dtype=np.uint8)
     ends = np.zeros(n, dtype=np.int64)
-    ctx = np.empty(CTX_BYTES, dtype=np.uint8)
-    digest = np.empty(32, dtype=np.uint8)
+    frame_ends = np.zeros(n * k, dtype=np.int64)
     at = 0
     for r in range(n):
         at = _frames_into(
-            out, at, rows[r], offsets, msgids, crc_extra, seq0 + r * k, sysid, compid, secret,
-            link_id, ts0 + r * k, ctx, digest,
+            out, at, rows[r], offsets, msgids, crc_extra, seq0 + r * k, sysid, compid, signed,
+            link_id, ts0 + r * k, frame_ends[r * k : (r + 1) * k],
         )  # fmt: skip
         ends[r] = at
-    return out[:at], ends
+    return out[:at], ends, frame_ends
 
 
 def build(
@@ -373,11 +356,11 @@ def build(
     if len(offsets) != len(msgids) + 1:
         raise ValueError(f"frame_kernels.build: {len(msgids)} messages need {len(msgids) + 1} "
                          f"offsets, got {len(offsets)}")  # fmt: skip
-    out = _build(
-        payloads, offsets, msgids, CRC_EXTRA, seq0, sysid, compid,
-        _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
+    data, _ = build_rows(
+        payloads[None, offsets[0] :], offsets - offsets[0], msgids, seq0, sysid, compid, secret,
+        link_id, timestamp0,
     )  # fmt: skip
-    return out.tobytes()
+    return data.tobytes()
 
 
 def build_rows(
@@ -405,26 +388,15 @@ def build_rows(
             f"frame_kernels.build_rows: {len(msgids)} messages need {len(msgids) + 1} offsets "
             f"within a row of {rows.shape[1]} bytes"
         )
-    return _build_rows(
-        rows, offsets, msgids, CRC_EXTRA, seq0, sysid, compid,
-        _NO_SECRET if secret is None else _secret_array(secret), link_id, timestamp0,
+    if secret is not None and len(secret) != 32:
+        raise ValueError(f"a MAVLink 2 signing key is 32 bytes, got {len(secret)}")
+    out, ends, frame_ends = _build_rows(
+        rows, offsets, msgids, CRC_EXTRA, seq0, sysid, compid, secret is not None, link_id,
+        timestamp0,
     )  # fmt: skip
-
-
-_NO_SECRET = np.zeros(0, dtype=np.uint8)
-_SECRETS: dict[bytes, np.ndarray] = {}
-
-
-def _secret_array(secret: bytes) -> np.ndarray:
-    """A signing key as the kernels take it (kept per key: a link signs with one key)."""
-    arr = _SECRETS.get(secret)
-    if arr is None:
-        if len(secret) != 32:
-            raise ValueError(f"a MAVLink 2 signing key is 32 bytes, got {len(secret)}")
-        if len(_SECRETS) > 64:
-            _SECRETS.clear()
-        arr = _SECRETS[secret] = np.frombuffer(secret, dtype=np.uint8).copy()
-    return arr
+    if secret is not None:
+        sign_frames(out, frame_ends.tolist(), secret)
+    return out, ends
 
 
 def records(table: np.ndarray, payloads: np.ndarray, cls: type) -> tuple[np.ndarray, np.ndarray]:

@@ -113,7 +113,7 @@ def pack_payload(
         return frame
     tail = _SIGN_TAIL.pack(signing.link_id, signing.timestamp)[:7]
     signing.timestamp += 1
-    return frame + tail + hashlib.sha256(signing.secret_key + frame + tail).digest()[:6]
+    return frame + tail + signature(signing.secret_key, frame + tail)
 
 
 def payload_slots(cls: type) -> dict[str, tuple[int, int]]:
@@ -128,10 +128,29 @@ def payload_slots(cls: type) -> dict[str, tuple[int, int]]:
     return out
 
 
-def signature_ok(secret: bytes, frame: bytes | bytearray) -> bool:
-    """Whether a signed frame's 6-byte signature is SHA-256(secret + frame up to it)'s start
-    (MAVLink 2 signing's rule; the timestamp rules are the receiver's, apart)."""
-    return hashlib.sha256(secret + frame[:-6]).digest()[:6] == frame[-6:]
+def signature(secret: bytes, signed_part: bytes | bytearray | memoryview) -> bytes:
+    """The 6-byte MAVLink 2 signature of a frame's bytes up to it (header … timestamp): the
+    start of SHA-256(secret + those bytes). The one signing rule; every path calls it."""
+    h = hashlib.sha256(secret)
+    h.update(signed_part)
+    return h.digest()[:6]
+
+
+def signature_ok(secret: bytes, frame: bytes | bytearray | memoryview) -> bool:
+    """Whether a signed frame's 6-byte signature is :func:`signature`'s (the timestamp rules
+    are the receiver's, apart)."""
+    return signature(secret, frame[:-6]) == frame[-6:]
+
+
+def sign_frames(buf, frame_ends: list[int], secret: bytes) -> None:
+    """Write the signature of each frame of ``buf`` (writable bytes, frames back to back from
+    0, frame j ending at ``frame_ends[j]``, its signature block's link id and timestamp
+    already in place) into its last 6 bytes."""
+    view = memoryview(buf).cast("B")
+    start = 0
+    for end in frame_ends:
+        view[end - 6 : end] = signature(secret, view[start : end - 6])
+        start = end
 
 
 def parse_frames(parser: mav.MAVLink, data: bytes) -> tuple[list[mav.MAVLink_message], bool]:

@@ -9,7 +9,6 @@ a fresh timestamp: unsigned, wrongly signed and replayed frames are dropped and 
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
@@ -19,9 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mavwire import frame_kernels as fk
-from mavwire import native_receive as nr
-from mavwire import native_socket
-from mavwire.endpoint import MAX_DATAGRAM, Address, UdpEndpoint
+from mavwire.endpoint import Address, UdpEndpoint
 from mavwire.errors import WireError
 from mavwire.framing import (
     RawPayload,
@@ -233,10 +230,6 @@ class Link:
         self._stats: dict[Address, PeerStats] = {}
         self._peers: dict[int, Address] = {}
         self._observer = observer
-        self._native: nr.NativeReceiver | None | bool = None  # False: none for this link
-        self._streams_of: dict[int, list[tuple]] = {}  # sysid -> its signing streams
-        self._streams_version = -1  # of the guard, when _streams_of was made
-        self._sockaddrs: dict[tuple, np.ndarray] = {}  # addresses -> their sockaddr_in rows
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -311,86 +304,14 @@ class Link:
         if sign.secret_key is not None and sign.sign_outgoing:
             sign.timestamp += n_frames
 
-    def book_datagram(
-        self, data: bytes, a: int, b: int, addr: Address, run: list[list[int]]
-    ) -> None:
-        """What :meth:`parse_batch` books (`_note_datagram`, `_admit_clean`, `_deliver`) for
-        datagram data[a:b] from ``addr`` whose frames ``run`` (its table's rows as lists,
-        positions within the datagram, one run) compiled code cut and admitted by the rules
-        of :meth:`run_window`: counters, the replay guard's record, the route."""
-        m = self._mav
-        if self._observer is not None:
-            self._observer("in", data[a:b], addr)
-        m.rejects.clear()
-        st = self._stats.get(addr)
-        if st is None:
-            st = self._stats[addr] = PeerStats()
-        st.datagrams += 1
-        if not run:
-            return
-        n = len(run)
-        st.received += n
-        sign = m.signing
-        if sign.secret_key is None:
-            for row in run:
-                self._peers[row[fk.SYSID]] = addr
-            return
-        sign.sig_count += n
-        sign.goodsig_count += n
-        head = run[0]
-        stamps = [row[fk.TIMESTAMP] for row in run]
-        sigs = [data[a + row[fk.END] - 6 : a + row[fk.END]] for row in run]
-        stream = (head[fk.LINK_ID], head[fk.SYSID], head[fk.COMPID])
-        m.guard.record_run(stream, stamps, sigs, m.guard._time())
-        if stamps[-1] > sign.timestamp:
-            sign.timestamp = stamps[-1]
-        self._peers[head[fk.SYSID]] = addr  # signed: one run, one sender
-
-    def run_window(self, sysid: int) -> tuple[tuple, int, int] | None:
-        """The signing stream (link id, sysid, compid) this link has seen from ``sysid``, its
-        newest timestamp and how many frames the replay window still takes at once; None
-        until exactly one such stream was seen."""
-        guard = self._mav.guard
-        if self._streams_version != guard.version:  # a stream may have come: look again
-            self._streams_of = {}
-            for s in guard._newest:
-                self._streams_of.setdefault(s[1], []).append(s)
-            self._streams_version = guard.version
-        streams = self._streams_of.get(sysid, ())
-        if len(streams) != 1:
-            return None
-        return streams[0], guard.newest(streams[0]), guard.room(streams[0])
-
     def send_rows(self, data: np.ndarray, ends: np.ndarray, addrs: list[Address]) -> int:
         """Send each datagram of a :meth:`pack_rows` result (datagram r to ``addrs[r]``; the
-        observer sees each), on a plain UDP socket in one compiled call
-        (`native_socket.send_each`); how many the OS accepted."""
-        if type(self.endpoint) is not UdpEndpoint:
-            raw, a, ok = data.tobytes(), 0, 0
-            for addr, b in zip(addrs, ends.tolist(), strict=True):
-                ok += self._send(raw[a:b], addr)
-                a = b
-            return ok
-        if self._observer is not None:
-            raw, a = data.tobytes(), 0
-            for addr, b in zip(addrs, ends.tolist(), strict=True):
-                self._observer("out", raw[a:b], addr)
-                a = b
-        key = tuple(addrs)
-        dsts = self._sockaddrs.get(key)
-        if dsts is None:
-            if len(self._sockaddrs) > 64:
-                self._sockaddrs.clear()
-            dsts = self._sockaddrs[key] = np.stack([native_socket.sockaddr_in(*a) for a in addrs])
-        refused, other = native_socket.send_each(
-            self.endpoint.fileno(), data, ends, dsts, MAX_DATAGRAM
-        )
-        if refused < 0:
-            raise WireError(f"a datagram of the batch exceeds {MAX_DATAGRAM} bytes")
-        if other:
-            raise OSError(other, os.strerror(other))
-        self.endpoint.send_errors += refused
-        return len(addrs) - refused
+        observer sees each); how many the OS accepted."""
+        raw, a, ok = data.tobytes(), 0, 0
+        for addr, b in zip(addrs, ends.tolist(), strict=True):
+            ok += self._send(raw[a:b], addr)
+            a = b
+        return ok
 
     def send_payloads(
         self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray, addr: Address
@@ -427,59 +348,10 @@ class Link:
         """Every datagram queued now, as :meth:`receive` takes them (same checks, same counts),
         with the accepted frames of clean datagrams as one table and one payload buffer;
         with ``wait_s`` > 0, after waiting that long at most for one to arrive (nothing, if
-        none did).
-
-        On a plain UDP socket the common case takes one compiled call
-        (`mavwire.native_receive`): received, cut, checked and admitted there, then booked
-        here; a batch with anything else in it goes through :meth:`parse_batch`."""
-        native = self.native_receiver()
-        if native is None:
-            if wait_s > 0 and not self.endpoint.wait(wait_s):
-                return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
-            return self.parse_batch(self.endpoint.recv_all())
-        code, n, used, table, payloads, first, slot, slot_src, n_slots = native.receive(wait_s)
-        if code == nr.NOTHING:
+        none did)."""
+        if wait_s > 0 and not self.endpoint.wait(wait_s):
             return RawBatch(_NO_ROWS, _NO_BYTES, [], [])
-        data = native.rx[:used].tobytes()
-        bounds = native.bounds[: n + 1].tolist()
-        if code != nr.TAKEN:
-            got = [(data[bounds[i] : bounds[i + 1]], native.address(i)) for i in range(n)]
-            if code == nr.FAILED:
-                got += self.endpoint.recv_all()  # the socket's own error, raised as ever
-            return self.parse_batch(got)
-        addrs = [native.address(d) for d in slot_src[:n_slots].tolist()]
-        self._book_received(data, bounds, first.tolist(), slot.tolist(), addrs, table, native)
-        return RawBatch(table, payloads, addrs, [])
-
-    def native_receiver(self) -> nr.NativeReceiver | None:
-        """The compiled receive path of this link's socket; None where the Python path must
-        decide every datagram (a wrapped endpoint, a custom signing policy, CRCs off)."""
-        native = self._native
-        if native is None:
-            sign = self._mav.signing
-            if (
-                type(self.endpoint) is not UdpEndpoint
-                or sign.allow_unsigned_callback is not None
-                or mav.MAVLINK_IGNORE_CRC
-            ):
-                self._native = False
-                return None
-            native = self._native = nr.NativeReceiver(
-                self.endpoint.fileno(), self._mav.guard, sign.secret_key
-            )
-        return native or None
-
-    def _book_received(
-        self, data: bytes, bounds: list[int], first: list[int], slot: list[int], addrs: list,
-        table: np.ndarray, native: nr.NativeReceiver,
-    ) -> None:  # fmt: skip
-        """What :meth:`parse_batch` books for datagrams the compiled path admitted (datagram
-        i is data[bounds[i]:bounds[i + 1]], its frames table[first[i]:first[i + 1]], its
-        sender addrs[slot[i]]): :meth:`book_datagram` of each."""
-        rows = table.tolist()  # whole rows: cheaper than picking columns out first
-        for i, ai in enumerate(slot):
-            addr = addrs[ai] if ai >= 0 else native.address(i)
-            self.book_datagram(data, bounds[i], bounds[i + 1], addr, rows[first[i] : first[i + 1]])
+        return self.parse_batch(self.endpoint.recv_all())
 
     def parse_batch(self, datagrams: Iterable[tuple[bytes, Address]]) -> RawBatch:
         """:meth:`receive_batch` of these (datagram, sender) pairs, in order. Several are cut

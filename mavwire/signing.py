@@ -159,9 +159,6 @@ class ReplayGuard:
         self._time = time_fn
         self._newest: dict[tuple, int] = {}
         self._seen: dict[tuple, dict[int, tuple[bytes, float]]] = {}
-        #: moves on whenever ``check`` or ``accept_run`` changed what is recorded (a copy of
-        #: the streams' newest timestamps and room, as compiled code keeps, is then stale)
-        self.version = 0
 
     def newest(self, stream: tuple) -> int | None:
         """The newest timestamp accepted on ``stream`` (None: a stream not seen yet)."""
@@ -171,7 +168,6 @@ class ReplayGuard:
         """Classify one authentic frame (see the class); records what it delivers."""
         newest = self._newest.get(stream)
         now = self._time()
-        self.version += 1
         if newest is None:
             if timestamp + self.new_stream_window < receiver_ts:
                 return REPLAYED
@@ -195,10 +191,6 @@ class ReplayGuard:
         seen[timestamp] = (signature, now)
         return REORDERED
 
-    def room(self, stream: tuple) -> int:
-        """How many frames of a known ``stream`` :meth:`accept_run` still takes at once."""
-        return 2 * self.window - len(self._seen[stream])
-
     def accept_run(self, stream: tuple, timestamps: list[int], signatures: list[bytes]) -> bool:
         """Record a run of frames of one known ``stream`` (a datagram's frames, in order) when
         :meth:`check` would accept every one in turn without forgetting anything: each newer
@@ -214,16 +206,8 @@ class ReplayGuard:
             if t <= newest:
                 return False
             newest = t
-        self.version += 1
-        self.record_run(stream, timestamps, signatures, self._time())
-        return True
-
-    def record_run(
-        self, stream: tuple, timestamps: list[int], signatures: list[bytes], now: float
-    ) -> None:
-        """Record a run :meth:`accept_run` found acceptable (or compiled code did, by the same
-        rules, on a copy it keeps in step: ``version`` does not move)."""
-        seen = self._seen[stream]
+        now = self._time()
         for t, sig in zip(timestamps, signatures, strict=True):
             seen[t] = (sig, now)
         self._newest[stream] = timestamps[-1]
+        return True

@@ -7,13 +7,11 @@ datagrams from a fusion-center link: one takes every batch through the exact pat
 step. After every step their states, generators and truth-board slots must be bit-equal and
 the datagrams they answer with byte-equal; batches not in the common form (a re-sent tick,
 another type_mask, a refused estimate, a foreign sender, a missing neighbour) must go the
-exact way in both. Steps whose datagrams come while the compiled call waits are flown back to
-back in that call (`fast_wake.wake_steps`) and must equal the exact path just the same.
+exact way in both.
 """
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
@@ -159,24 +157,9 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board,
     peers = {j: Link(UdpEndpoint(), j, 1, key, link_id=1) for j in nbrs if not on_board}
     with Link(UdpEndpoint(), GCS_SYSID, 190, key) as fc:
         vs = [_vehicle(sc, agent_id, nbrs, fc.endpoint.address, b, key, 0.05) for b in boards]
-        # a compiled step (the wake-up on a board, the parsed batch's without) ends here
-        assert (vs[1].wake is not None) == on_board
-        fast_steps, woken = [], []
+        fast_steps = []  # each compiled step of the parsed batch ends here
         orig = vs[1]._after_advance
         vs[1]._after_advance = lambda *a, **kw: fast_steps.append(True) or orig(*a, **kw)
-        journaled = []  # steps flown and answered inside the compiled call, booked after it
-        if on_board:
-            wake = vs[1].wake
-            book, book_steps = wake.book, wake.book_steps
-            wake.book = lambda *a: woken.append(True) or book(*a)
-
-            def booked(m, prev_step):
-                woken.extend([True] * m)
-                fast_steps.extend([True] * m)
-                journaled.append(m)
-                return book_steps(m, prev_step)
-
-            wake.book_steps = booked
         try:
             x = hover_state(np.array([START]), sc.quad)
             expect_fast = 0
@@ -238,10 +221,6 @@ def test_the_compiled_step_is_the_exact_path(tmp_path, agent_id, nbrs, on_board,
                         assert np.array_equal(u[agent_id - 1], w[agent_id - 1], equal_nan=True)
                 x = sa.x.copy()
             assert sum(fast_steps) == expect_fast > 30
-            # on a board, each compiled step is one call from the socket to the answer; signed,
-            # the first of them parsed in Python: the link learns the fusion center's stream
-            assert len(woken) == (expect_fast - keyed if on_board else 0)
-            assert sum(journaled) > 30 if on_board else not journaled
             # the links booked the same: counters per sender, replay window, signing clocks
             la, lb = (v.link for v in vs)
             assert la.peer_addresses == lb.peer_addresses and la._peers == lb._peers
@@ -357,93 +336,6 @@ def test_inbound_of_batch_gives_the_frames_receive_gives(keyed):
             ]
             assert len(want) == (4 if data is clean else 3)
             assert vars(a.stats()) == vars(b.stats())
-
-
-def _feed_on_answers(fc_ep: UdpEndpoint, datagrams: list[bytes], dst, pipe_w: int) -> None:
-    """The forked child's fusion center: each datagram once the answer to the one before
-    came (the compiled call waits for it meanwhile), then every answer down ``pipe_w``."""
-    answers = []
-    fc_ep.send(datagrams[0], dst)
-    for data in [*datagrams[1:], None]:
-        if not fc_ep.wait(10.0):
-            break
-        answers.append(b"".join(d for d, _ in fc_ep.recv_all()))
-        if data is not None:
-            fc_ep.send(data, dst)
-    blob = b"".join(len(a).to_bytes(4, "little") + a for a in answers)
-    with os.fdopen(pipe_w, "wb") as w:
-        w.write(blob)
-
-
-@pytest.mark.parametrize("agent_id, nbrs, keyed", [(1, (), True), (7, (2, 5, 6), True),
-                                                   (5, (1, 4), False)])  # fmt: skip
-def test_steps_flown_back_to_back_in_one_call_are_the_exact_path(tmp_path, agent_id, nbrs, keyed):
-    """Each step's datagram arriving while the compiled call waits (a fusion center that
-    answers at once): the steps are flown back to back in one call (`wake_steps`) and booked
-    after it, and still equal the exact path step by step: answers, state, link."""
-    from engine_scenarios import short_scenario
-
-    sc = short_scenario()
-    key = SigningKey.generate() if keyed else None
-    rng = np.random.default_rng(20261219 + agent_id)
-    n_steps = 40  # within the board's ring: every neighbour truth written up front
-    boards = [create_board_file(N_AGENTS, tmp_path) for _ in range(2)]
-    readers = [TruthBoard(b, N_AGENTS) for b in boards]
-    fcs = [Link(UdpEndpoint(), GCS_SYSID, 190, key) for _ in range(2)]
-    vs = [_vehicle(sc, agent_id, nbrs, fc.endpoint.address, b, key, 0.05)
-          for fc, b in zip(fcs, boards, strict=True)]  # fmt: skip
-    try:
-        x = hover_state(np.array([START]), sc.quad)
-        datagrams = []
-        for k in range(n_steps):
-            frames = [] if k == 0 else _step_payloads(rng, agent_id, k - 1, x)
-            tick = codec.encode_tick_payload(Tick(k, k * DT_US, DT_US, agent_id))
-            datagrams.append(fcs[0].pack([*frames, tick]))
-            truths = rng.normal(0.0, 1.0, (N_AGENTS, 4, 3))
-            truths[:, 0] += x[0, :3]
-            for j in nbrs:
-                for r in readers:
-                    r.write(j, k, truths[j - 1])
-        exact, fast = vs
-        want = []
-        for data in datagrams:
-            fcs[0].endpoint.send(data, exact.link.endpoint.address)
-            _deliver(exact, exact=True)
-            want.append(b"".join(d for d, _ in _answers_of(fcs[0])))
-        journaled = []
-        book_steps = fast.wake.book_steps
-        fast.wake.book_steps = lambda m, prev: journaled.append(m) or book_steps(m, prev)
-        pipe_r, pipe_w = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # pragma: no cover - the child
-            try:
-                os.close(pipe_r)
-                _feed_on_answers(fcs[1].endpoint, datagrams, fast.link.endpoint.address, pipe_w)
-            finally:
-                os._exit(0)
-        os.close(pipe_w)
-        deadline = time.monotonic() + 60.0
-        while fast.st.step < n_steps - 1 and time.monotonic() < deadline:
-            fast._receive_lockstep(0.5)
-        with os.fdopen(pipe_r, "rb") as r:
-            blob = r.read()
-        os.waitpid(pid, 0)
-        got = []
-        while blob:
-            size = int.from_bytes(blob[:4], "little")
-            got.append(blob[4 : 4 + size])
-            blob = blob[4 + size :]
-        assert got == want
-        assert max(journaled) > 10  # many steps inside one call
-        sa, sb = exact.st, fast.st
-        assert sa.step == sb.step == n_steps - 1
-        for name in ("x", "ref", "fb_pos_m", "fb_vel_m_s", "rotor_speed_sq"):
-            assert np.array_equal(getattr(sa, name), getattr(sb, name)), name
-        assert sa.rotor_t_us == sb.rotor_t_us
-        assert exact.rng.bit_generator.state == fast.rng.bit_generator.state
-        _assert_booked_alike(exact.link, fast.link)  # from two fusion-center addresses
-    finally:
-        _close(vs, readers, fcs)
 
 
 def _answers_of(fc: Link) -> list:

@@ -86,7 +86,6 @@ TRUTH_LOG_BATCH = 100  # steps of evaluation truth per datagram (~250 bytes a st
 MAX_UNANSWERED_STEPS = 5
 MAX_CATCH_UP_STEPS = 100  # further behind the wall clock than this: skip ahead (counted)
 MAX_DUE_ANSWERS = 4 * MAX_CATCH_UP_STEPS  # answers kept queued for steps not yet flown
-NOTHING_CAME = -2  # `_fast_wake`: no datagram within the wait
 
 
 class ProcessConfigError(VehicleError):
@@ -261,12 +260,8 @@ class VehicleProcess:
         self.dt_us = int(round(cfg.dt_s * 1e6))
         self.steps_per_heartbeat = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.dt_s)))
         self.fast = self._fast_kernels()
-        self.wake = None  # the compiled wake-up (vehicle_sim.fast_wake), where it applies
         if self.fast is not None and self.board is not None:
             self.fast.bind_board(self.board.all_rows())
-            from vehicle_sim.fast_wake import FastWake
-
-            self.wake = FastWake.for_vehicle(self)
         self._is_running = lambda: self.running
         self.emits = 0  # real time: wake-ups that sent truth and a measurement
         self.longest_catch_up = 0  # real time: most steps flown in one wake-up (1: on time)
@@ -495,8 +490,6 @@ class VehicleProcess:
         taylor(truth, 0.0)
         if self.fast is not None:
             self.fast.warm_up(st.x, self.board)
-        if self.wake is not None:
-            self.wake.warm_up()
 
     def _rt_advance(self) -> None:
         """Step 4 from x_k to x_{k+1} (k = st.step) on the latest setpoint and estimate."""
@@ -685,19 +678,12 @@ class VehicleProcess:
 
     def _receive_lockstep(self, wait_s: float = 0.0) -> bool:
         """A lockstep wake-up, after waiting at most ``wait_s`` for a datagram (False: none
-        came): the fusion center's common datagram takes the compiled step (`_fast_wake`,
-        which also waits, or `_fast_step` of the parsed batch), anything else the exact path
-        (`_handle`), with the same frames."""
+        came): the fusion center's common datagram takes the compiled step (`_fast_step` of
+        the parsed batch), anything else the exact path (`_handle`), with the same frames."""
         link = self.link
-        if self.wake is not None:
-            n = self._fast_wake(wait_s)
-            if n < 0:
-                return n != NOTHING_CAME
-            datagrams = [self.wake.datagram(n), *link.endpoint.recv_all()]
-        else:
-            if wait_s > 0 and not link.wait(wait_s):
-                return False
-            datagrams = link.endpoint.recv_all()
+        if wait_s > 0 and not link.wait(wait_s):
+            return False
+        datagrams = link.endpoint.recv_all()
         if self.fast is None or len(datagrams) != 1:
             self._handle([f for data, addr in datagrams for f in link.parse_datagram(data, addr)])
             return True
@@ -705,29 +691,6 @@ class VehicleProcess:
         if batch.slow or not self._fast_step(batch):
             self._handle(inbound_of_batch(batch, datagrams[0][0], self.cfg.key is not None))
         return True
-
-    def _fast_wake(self, wait_s: float = 0.0) -> int:
-        """One compiled call from the socket (waiting at most ``wait_s`` for a datagram) to
-        the answer (`vehicle_sim.fast_wake`), then the link's bookkeeping and `_fast_step`'s
-        rest; −1 when done, `NOTHING_CAME` when nothing was queued, else the length of the
-        datagram handed back for the Python path."""
-        st, wake = self.st, self.wake
-        hb = self.fast.heartbeat(st.armed, st.mode)
-        rotor_t_us = st.step * self.dt_us
-        m, code, n, status, step, t_us, with_hb, table, sent, frames = wake.run(
-            st.step, st.x, hb, rotor_t_us, not st.silent, wait_s
-        )
-        if m:  # steps flown and answered in the call: booked as each would have been
-            last, before = wake.book_steps(m, st.step)
-            self._took_step(last, before * self.dt_us)
-            rotor_t_us = st.step * self.dt_us
-        if code < 0 or code == wake.NOTHING:
-            return -1 if m else NOTHING_CAME
-        if code == self.wake.HANDED_BACK:
-            return n
-        self.wake.book(n, table, frames, sent)
-        self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us, answered=status == 1)
-        return -1
 
     def _fast_step(self, batch) -> bool:
         """`_handle` + `_on_tick` of the fusion center's common datagram in compiled code
@@ -741,13 +704,13 @@ class VehicleProcess:
         )
         if status == 0:
             return False
-        self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us, answered=False)
+        self._after_advance(status, step, t_us, with_hb, hb, rotor_t_us)
         return True
 
-    def _after_advance(self, status, step, t_us, with_hb, hb, rotor_t_us, answered) -> None:
+    def _after_advance(self, status, step, t_us, with_hb, hb, rotor_t_us) -> None:
         """The compiled step's outcome into the vehicle's state, then what is left of the
         step: the truth (published, or sent), a follower's sensing once its in-neighbours'
-        truth is in, the answer (unless ``answered``: the compiled wake-up sent it)."""
+        truth is in, the answer."""
         cfg, fast = self.cfg, self.fast
         self._took_step(step, rotor_t_us)
         truth = fast.truth
@@ -761,8 +724,6 @@ class VehicleProcess:
             if not self._fast_neighbours(step, t_us, truth):
                 return
             status = 1 if fast.sense_relative(hb, with_hb, step, t_us) else 3
-        elif answered:
-            return
         if status == 3:  # beyond what the codec encodes: its encoder decides (refuses)
             if cfg.is_leader:
                 frames = self._leader_frames(t_us, fast.z)

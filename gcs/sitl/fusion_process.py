@@ -37,11 +37,9 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from gcs.sitl import step_gather
-from gcs.sitl.step_gather import StepGather
 from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
-from mavwire import codec, native_receive
+from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
@@ -208,11 +206,6 @@ class FusionCenterProcess:
             self.board = TruthBoard(truth_board, self.n)
             board_precompile()  # its read loaded before step 0
         fk.precompile()  # load the framing kernels now, not inside step 0 while all wait
-        native_receive.precompile()
-        self._step_gather = None
-        if clock == "lockstep":
-            self._step_gather = StepGather.for_link(self.link, self.n)
-            step_gather.precompile()
 
     @property
     def port(self) -> int:
@@ -383,12 +376,9 @@ class FusionCenterProcess:
             if now >= resend_at:
                 self._retransmit(waiting)
                 resend_at = now + self.retransmit_s
-            if self._step_gather is not None:
-                self._gathered(k, waiting, min(left, resend_at - now))
-            else:
-                batch = self.link.receive_batch(min(left, resend_at - now))
-                if len(batch.table) or batch.slow:
-                    self._take(batch, k, waiting)
+            batch = self.link.receive_batch(min(left, resend_at - now))
+            if len(batch.table) or batch.slow:
+                self._take(batch, k, waiting)
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -397,27 +387,6 @@ class FusionCenterProcess:
                 if time.monotonic() >= deadline:
                     break
         return self._close_step(k, live)
-
-    def _gathered(self, k: int, waiting: set[int], wait_s: float) -> None:
-        """Step k's datagrams for at most ``wait_s`` through the compiled gather
-        (`gcs.sitl.step_gather`): what it took booked (the link's counters, each vehicle's
-        frames and acknowledgement), what it handed back taken by `_take` as ever."""
-        gather = self._step_gather
-        code = gather.run(k, waiting, self._inbox, wait_s)
-        back, acked, heard = gather.book()
-        if heard:
-            now, links = time.monotonic(), self.links
-            for i, c in heard:
-                ls = links[i]
-                ls.frames += c
-                ls.heard(now)
-        for i in acked:
-            self.links[i].steps_acked += i in waiting
-            waiting.discard(i)
-        if back:
-            self._take(self.link.parse_batch(back), k, waiting)
-        elif code == gather.FAILED:
-            self._take(self.link.receive_batch(), k, waiting)  # the socket's error, raised
 
     def _close_step(self, k: int, live: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Step k's gathered measurements placed into a fresh (y, mask), counted per vehicle;

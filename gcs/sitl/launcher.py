@@ -120,17 +120,14 @@ def _precompile() -> None:
     ctrl = control_fast(x, np.zeros((1, 5, 3)), z, z, params, OuterLoopGains(), YawGains())
     rk4_step_fast(x, ctrl.u_tilde, params, 0.01, disturbance_accel_m_s2=z)
     output_derivatives_fast(x, params)
-    from gcs.sitl import step_gather, step_traffic
-    from mavwire import frame_kernels, native_receive, truth_board
-    from vehicle_sim import fast_step, fast_wake
+    from gcs.sitl import step_traffic
+    from mavwire import frame_kernels, truth_board
+    from vehicle_sim import fast_step
 
     frame_kernels.precompile()  # every process's framing
-    native_receive.precompile()  # the fusion center's receive
     truth_board.precompile()  # the fusion center's read of the board
     fast_step.precompile()  # the vehicles' compiled lockstep step
-    fast_wake.precompile()  # and their wake-up around it
     step_traffic.precompile()  # the fusion center's
-    step_gather.precompile()  # and its compiled gather of a step
 
 
 def _lower_priority() -> None:
