@@ -31,10 +31,11 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from estimator.filters import make_filter  # noqa: E402
 from estimator.formation import build_formation  # noqa: E402
 from estimator.gains import OuterLoopGains  # noqa: E402
 from estimator.graph import build_graph  # noqa: E402
-from estimator.kalman import FilterSettings, make_filter  # noqa: E402
+from estimator.kalman import FilterSettings  # noqa: E402
 from estimator.layout import lead_to_full, measurements_to_full  # noqa: E402
 from estimator.network import build_network, discretise  # noqa: E402
 from estimator.riccati import steady_state_prior  # noqa: E402

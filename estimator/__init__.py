@@ -23,10 +23,11 @@ from estimator.errors import (
     ModelError,
     ObservabilityError,
 )
+from estimator.filters import make_filter
 from estimator.formation import Formation, build_formation, desired_positions
 from estimator.gains import OuterLoopGains
 from estimator.graph import MeasurementGraph, build_graph, proximity_in_neighbours
-from estimator.kalman import FilterSettings, make_filter, predict, update
+from estimator.kalman import FilterSettings, predict, update
 from estimator.network import DiscreteModel, NetworkModel, build_network, discretise
 from estimator.observability import ObservabilityReport, check_observability, require_observable
 

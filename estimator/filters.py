@@ -12,6 +12,7 @@
 """
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse
@@ -680,3 +681,35 @@ class SteadyStateFilter(BaseFilter):
         """The steady gain per axis over the last step's rows, (4N, rows used)."""
         rows = self._prev[3]
         return (self.p_post @ self._c_dense[rows].T) / self._r_var
+
+
+def make_filter(
+    model: NetworkModel,
+    dt_s: float,
+    settings: FilterSettings | None = None,
+    x0: np.ndarray | None = None,
+    **kwargs: Any,
+) -> BaseFilter:
+    """Build the fusion-center filter for ``model`` at step ``dt_s`` (s).
+
+    Args:
+        model: a :class:`estimator.network.NetworkModel`.
+        dt_s: filter step (s).
+        settings: :class:`FilterSettings` (defaults: per-axis, Euler, σ = 0.1).
+        x0: initial estimate ``x0[axis, order, agent]``, shape (3, 4, N).
+        **kwargs: passed to the filter class (``steady_cache``, ``riccati_method``,
+            ``sparse``).
+
+    Returns:
+        An :class:`~estimator.filters.AxisFilter`, :class:`~estimator.filters.FullFilter` or
+        :class:`~estimator.filters.SteadyStateFilter`, all with the same ``step`` interface.
+    """
+    settings = FilterSettings() if settings is None else settings
+    if not isinstance(settings, FilterSettings):
+        raise FilterError(f"settings must be FilterSettings, got {type(settings).__name__}")
+    if not isinstance(model, NetworkModel):
+        raise FilterError(f"model must be a NetworkModel, got {type(model).__name__}")
+    if x0 is None:
+        raise FilterError("x0 is required: the initial estimate, shape (3, 4, N)")
+    cls = {"axis": AxisFilter, "full": FullFilter, "steady": SteadyStateFilter}[settings.form]
+    return cls(model, dt_s, settings, x0, **kwargs)

@@ -1,4 +1,5 @@
-"""The fusion center's Kalman filter: settings, pure predict/update, and ``make_filter``.
+"""The fusion center's Kalman filter: settings and pure predict/update (``make_filter``,
+which builds one of the filter forms, is in `estimator.filters`).
 
 The paper's recursion (section IV, with its typos fixed: F = I + A_SYS Δt in P⁻ too, and
 C_SYS in the update):
@@ -10,16 +11,11 @@ Q = σ_q² I and R = σ_r² I (the paper: σ = 0.1 for both), P₀ = σ₀² I.
 """
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.linalg
 
 from estimator.errors import FilterError
-from estimator.network import NetworkModel
-
-if TYPE_CHECKING:
-    from estimator.filters import BaseFilter
 
 FORMS = ("axis", "full", "steady")
 
@@ -140,37 +136,3 @@ def update(
     else:
         P_post = ikh @ P
     return UpdateResult(x_post, 0.5 * (P_post + P_post.T), innovation, S, K)
-
-
-def make_filter(
-    model: NetworkModel,
-    dt_s: float,
-    settings: FilterSettings | None = None,
-    x0: np.ndarray | None = None,
-    **kwargs: Any,
-) -> "BaseFilter":
-    """Build the fusion-center filter for ``model`` at step ``dt_s`` (s).
-
-    Args:
-        model: a :class:`estimator.network.NetworkModel`.
-        dt_s: filter step (s).
-        settings: :class:`FilterSettings` (defaults: per-axis, Euler, σ = 0.1).
-        x0: initial estimate ``x0[axis, order, agent]``, shape (3, 4, N).
-        **kwargs: passed to the filter class (``steady_cache``, ``riccati_method``,
-            ``sparse``).
-
-    Returns:
-        An :class:`~estimator.filters.AxisFilter`, :class:`~estimator.filters.FullFilter` or
-        :class:`~estimator.filters.SteadyStateFilter`, all with the same ``step`` interface.
-    """
-    from estimator.filters import AxisFilter, FullFilter, SteadyStateFilter  # avoids a cycle
-
-    settings = FilterSettings() if settings is None else settings
-    if not isinstance(settings, FilterSettings):
-        raise FilterError(f"settings must be FilterSettings, got {type(settings).__name__}")
-    if not isinstance(model, NetworkModel):
-        raise FilterError(f"model must be a NetworkModel, got {type(model).__name__}")
-    if x0 is None:
-        raise FilterError("x0 is required: the initial estimate, shape (3, 4, N)")
-    cls = {"axis": AxisFilter, "full": FullFilter, "steady": SteadyStateFilter}[settings.form]
-    return cls(model, dt_s, settings, x0, **kwargs)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from estimator.kalman import make_filter
+from estimator.filters import make_filter
 from estimator.network import NetworkModel, build_network
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario

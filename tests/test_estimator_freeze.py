@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from estimator.errors import FilterError
-from estimator.kalman import FilterSettings, make_filter
+from estimator.filters import make_filter
+from estimator.kalman import FilterSettings
 from tests.test_estimator_kalman import DT_S, _lead, _model, _simulate
 
 

@@ -6,10 +6,11 @@ import scipy.linalg
 from scipy.stats import chi2
 
 from estimator.errors import EstimatorError, FilterError
+from estimator.filters import make_filter
 from estimator.formation import build_formation
 from estimator.gains import OuterLoopGains
 from estimator.graph import build_graph
-from estimator.kalman import FilterSettings, make_filter, predict, update
+from estimator.kalman import FilterSettings, predict, update
 from estimator.network import build_network, discretise
 from estimator.riccati import SteadyStateCache, doubling_dare, steady_state_prior
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from engine_scenarios import edited_default
 
-from gcs.cli_mission import format_clock
 from gcs.planning.plan import plan_for_time, plan_path
 from gcs.scenario import parse_scenario
 from gcs.sitl.fusion_process import FusionCenterProcess, SitlConfigError
 from gcs.sitl.launcher import free_udp_ports, launch_sitl
 from gcs.sitl.realtime import StepInbox, clock_report, fill_gaps
+from gcs.summary import format_clock
 from mavwire import codec
 from mavwire.clock import RealTimeClock
 from mavwire.domain import LeaderMeasurement, RelativeMeasurement

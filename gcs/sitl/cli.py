@@ -14,6 +14,7 @@ import numpy as np
 
 from gcs.errors import MqsError
 from gcs.scenario import Scenario, load_scenario
+from gcs.summary import format_clock, format_run
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
 
@@ -295,7 +296,6 @@ def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
-    from gcs.cli_mission import format_clock, format_run
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.safety import EXIT_STOPPED, exit_status

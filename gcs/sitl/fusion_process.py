@@ -37,6 +37,7 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
+from gcs.sitl.realtime import fill_gaps, run_realtime
 from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
 from mavwire import codec
@@ -556,8 +557,6 @@ class FusionCenterProcess:
     def run(self, progress: Callable[[int, int], None] | None = None) -> SitlRun:
         truth_gaps = 0
         if self.clock == "realtime":
-            from gcs.sitl.realtime import fill_gaps, run_realtime
-
             est, sps, wall = profiled("fusion-center", lambda: run_realtime(self, progress))
             self._drain_truth_until_complete(1.0)
             self.truth, truth_gaps = fill_gaps(self.truth)

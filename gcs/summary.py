@@ -1,0 +1,142 @@
+"""The text a person reads after planning or flying: the plan, the run's table, its verdict,
+the clock, lost vehicles and link faults. Both engines' results print through here.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gcs.engine import RunResult
+    from gcs.mission import MissionPlan
+    from gcs.scenario import Scenario
+
+PAPER_TSTAR_S = 640.0  # the paper's T* for its own (unpublished) scenario
+
+
+def _is_default(sc: Scenario) -> bool:
+    """Whether ``sc`` is the embedded default scenario (the one the README sets beside the
+    paper's)."""
+    return sc.source == "<embedded default.toml>"  # `gcs.scenario.load_scenario(None)`
+
+
+def format_plan(sc: Scenario, plan: MissionPlan) -> str:
+    lines = [f"scenario: {sc.source}", "waypoints Γ (m):"]
+    for i, w in enumerate(plan.path.waypoints_m, start=1):
+        lines.append(f"  Γ{i:<3d} x = {w[0]:8.2f}  y = {w[1]:8.2f}  z = {w[2]:7.2f}")
+    lines.append(f"path length: {plan.path.length_m:.2f} m")
+    lines.append(
+        f"footprint radius {plan.path.footprint_radius_m:.3f} m, "
+        f"obstacles inflated by {plan.path.inflation_radius_m:.3f} m"
+    )
+    if plan.tstar is not None:
+        ts = plan.tstar
+        lines.append(
+            f"T* search: [{ts.t_min_s:g}, {ts.t_max_s:g}] s, tolerance {ts.tolerance_s:g} s, "
+            f"{len(ts.candidates)} candidates, {'noise-free' if ts.noise_free else 'seeded noise'}"
+        )
+        lines.append(f"  {ts.reason}")
+    if plan.total_time_s is None:
+        lines.append("T*: none feasible in the search range")
+    else:
+        which = "T*" if plan.tstar is not None else "T (given)"
+        # the paper's T* belongs to its own scenario: a reference beside the default one only
+        paper = f"   (paper, its own scenario: {PAPER_TSTAR_S:g} s)" if _is_default(sc) else ""
+        lines.append(f"{which} = {plan.total_time_s:.3f} s{paper}")
+    return "\n".join(lines)
+
+
+def format_clock(summary: dict) -> str | None:
+    """A line for a real-time SITL run that did not keep its clock (`summary["clock"]`), else
+    None: its safety figures then reflect an overloaded machine as much as the method."""
+    clock = summary.get("clock") or {}
+    if clock.get("kept") is not False:
+        return None
+    return (
+        f"real time: asked ×{clock['speedup']:g}, made ×{clock['achieved_speedup']:.2f}: the "
+        "fusion center could not keep the clock, so the vehicles flew on late setpoints "
+        f"({summary.get('sends_skipped', 0)} steps' setpoints not sent); lower --speedup, or "
+        "fly --clock lockstep"
+    )
+
+
+def format_run(sc: Scenario, run: RunResult) -> str:
+    return format_run_dict(sc, run.to_dict())
+
+
+def format_run_dict(sc: Scenario, run: dict) -> str:
+    """The run summary table, from `RunResult.to_dict()` (both engines produce it)."""
+    s = run["safety"]
+    delta = sc.safety.delta_m
+    wmax = sc.safety.omega_max_rad_s
+    eps = sc.safety.vehicle_radius_m
+    sim_s = run["steps_run"] * run["dt_s"]
+    lines = [
+        f"flew T = {run['total_time_s']:.3f} s: {run['steps_run']}/{run['n_steps']} steps of "
+        f"{run['dt_s']:g} s in {run['wall_time_s']:.2f} s wall "
+        f"({sim_s / max(run['wall_time_s'], 1e-9):.1f}× real time)",
+        "",
+        " agent  role      max ‖r−r_d‖ (m)  max ω_r (rad/s)  max ‖r̂−r‖ (m)  rms ‖r̂−r‖ (m)",
+    ]
+    for i in range(len(s["max_tracking_error_m"])):
+        role = "leader" if i < 3 else "follower"
+        lines.append(
+            f" {i + 1:5d}  {role:8s}  {s['max_tracking_error_m'][i]:15.6f}  "
+            f"{s['max_rotor_speed_rad_s'][i]:15.1f}  {run['max_estimation_error_m'][i]:13.4f}  "
+            f"{run['rms_estimation_error_m'][i]:13.4f}"
+        )
+    v = run["first_violation"]
+    if run["feasible"]:
+        verdict = "safe: yes"
+    elif v is not None:
+        who = f"agent {v['agent_id']}" if v["agent_id"] else "swarm"
+        # a divergence has no value against a limit, only its detail
+        value = "" if v["condition"] == "diverged" else (
+            f"(value {v['value']:.6g}, limit {v['limit']:.6g}) "
+        )  # fmt: skip
+        verdict = (
+            f"safe: NO — first violation: {v['condition']} by {who} at t = {v['t_s']:.2f} s "
+            f"{value}{v['detail']}"
+        )
+    else:
+        verdict = "safe: run incomplete"
+    lines += [
+        f" limits            δ = {delta:<12g}  ω_max = {wmax:<9g}",
+        "",
+        f"min inter-agent distance {s['min_separation_m']:.3f} m (limit 2ε = {2 * eps:.3f} m)",
+        f"min obstacle clearance   {s['min_obstacle_clearance_m']:.3f} m (limit ε = {eps:.3f} m)",
+        f"min σ_min(Q)·d_min       {s['min_certificate_m']:.3f} m "
+        f"(limit 2(δ+ε) = {2 * (delta + eps):.3f} m)",
+        verdict,
+    ]
+    return "\n".join(lines)
+
+
+def format_lost(lost: list[dict]) -> str:
+    """`vehicles lost: none`, or one line per lost vehicle (`LostVehicle.describe`)."""
+    if not lost:
+        return "vehicles lost: none"
+    return "\n".join(["vehicles lost:"] + ["  " + v["detail"] for v in lost])
+
+
+def format_faults(summary: dict) -> str:
+    """Link faults that were on, and what each vehicle's uplink delivered to the filter."""
+    f = summary["link_faults"]
+
+    def unseeded(spec: str | None) -> str:
+        return "clean" if spec is None else spec.rsplit(",seed=", 1)[0]
+
+    lines = [f"link faults (each link its own seed): downlink {unseeded(f['downlink'])}"]
+    ups = {unseeded(s) for s in f["uplinks"].values()}
+    if len(ups) == 1:
+        lines.append(f"  uplinks {ups.pop()}")
+    else:
+        lines += [f"  uplink {i}: {unseeded(s)}" for i, s in f["uplinks"].items()]
+    lines.append(" agent  steps without its measurement  late  duplicate  retransmits")
+    for i, ls in summary["links"].items():
+        m = ls["measurements"]
+        lines.append(
+            f" {i:>5}  {m['steps_incomplete']:>29}  {m['late']:>4}  {m['duplicate']:>9}  "
+            f"{ls['retransmits']:>11}"
+        )
+    return "\n".join(lines)
