@@ -109,19 +109,19 @@ def time_per_step(step, n: int, reps: int) -> float:
 def compile_seconds() -> float:
     """Compile fresh, uncached copies of the kernels on the bench's argument types."""
     sw = Swarm(8)
-    pp = nb._pack_params(PARAMS)
+    pp = nb.pack_params(PARAMS)
     kg = np.array([GAINS.k1_jerk, GAINS.k2_acc, GAINS.k3_vel, GAINS.k4_pos])
     t0 = time.perf_counter()
     deriv = njit(nb._deriv_one.py_func)
-    rk4 = njit(nb._rk4_batch.py_func)
-    ctrl = njit(nb._control_batch.py_func)
-    outs = njit(nb._outputs_batch.py_func)
+    rk4 = njit(nb.rk4_kernel.py_func)
+    ctrl = njit(nb.control_kernel.py_func)
+    outs = njit(nb.outputs_kernel.py_func)
     deriv(sw.x[0], np.zeros(4), pp, 0.0, 0.0, 0.0, np.empty(14))
     ctrl(sw.x, sw.ref, sw.x[:, :3], sw.x[:, 3:6], pp, kg, 10.0, 35.0, False, 1e-3)
     rk4(sw.x, np.zeros((8, 4)), pp, np.zeros((8, 3)), True, DT_S, 1)
     outs(sw.x, pp)
     plan = sw.plan
-    sense = njit(numba_sensing._sense.py_func)
+    sense = njit(numba_sensing.sense_kernel.py_func)
     sense(
         sw.fast_sensor._rngs,
         plan.offsets,

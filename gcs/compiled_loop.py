@@ -3,7 +3,7 @@
 Once the filter's covariance is held (estimator.filters, `freeze_rtol`) and every measurement
 row arrives, a step of the in-process engine is four compiled pieces and nothing else:
 the vehicles' `observe` (vehicle_sim.numba_swarm), the fixed-gain filter update
-(`estimator.filters.stacked_posterior`), the setpoints (`gcs.fusion._setpoints`) and the
+(`estimator.filters.stacked_posterior`), the setpoints (`gcs.fusion.setpoints_kernel`) and the
 vehicles' `act`. `CompiledLoop.fly` runs many such steps in one call: the per-step Python
 around them (argument checks, dispatch, result objects), about two thirds of a step at N = 8,
 is paid once per block instead. The pieces are the very functions the per-step path calls, in
@@ -20,8 +20,8 @@ from numba import njit
 from estimator.errors import FilterError
 from estimator.filters import stacked_posterior
 from estimator.network import N_ORDERS
-from gcs.fusion import WIRE_LIMITS, FusionCenter, _setpoints, first_beyond_wire
-from vehicle_sim.numba_swarm import SwarmKernels, _act, _observe
+from gcs.fusion import WIRE_LIMITS, FusionCenter, first_beyond_wire, setpoints_kernel
+from vehicle_sim.numba_swarm import SwarmKernels, act_kernel, observe_kernel
 from vehicle_sim.state import EULER
 
 #: `_fly` outcomes
@@ -46,7 +46,7 @@ def _fly(
     ut = np.zeros((3, N_ORDERS * 3))
     yt = np.zeros((3, n_orders * m0))
     for k in range(k0, k1):
-        truth, meas, dist, gone, any_gone = _observe(x, *observe_args, sig, sig_d)
+        truth, meas, dist, gone, any_gone = observe_kernel(x, *observe_args, sig, sig_d)
         if any_gone:
             return _GONE, k, x, xt, xt_prev, ut, yt, -1
         # the filter's layouts: u (3, order·3 + leader), y (3, order·m0 + row)
@@ -65,11 +65,11 @@ def _fly(
         if not np.isfinite(post).all():
             return _NON_FINITE, k, x, xt, xt_prev, ut, yt, -1
         est = post.reshape((3, N_ORDERS, n))
-        ref, own = _setpoints(est, lead_all[k], alpha)
+        ref, own = setpoints_kernel(est, lead_all[k], alpha)
         escaped = first_beyond_wire(ref, own[0], own[1], limits)
         if escaped >= 0:
             return _ESCAPED, k, x, xt, xt_prev, ut, yt, escaped
-        x_next, w2_k, sing_k = _act(x, ref, own[0], own[1], *act_args, dist, dt)
+        x_next, w2_k, sing_k = act_kernel(x, ref, own[0], own[1], *act_args, dist, dt)
         for i in range(n):
             for a in range(3):
                 pos_true[k, i, a] = x[i, a]

@@ -56,7 +56,7 @@ def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _setpoints(x, lead, alpha):  # pragma: no cover - compiled
+def setpoints_kernel(x, lead, alpha):  # pragma: no cover - compiled
     """Every vehicle's setpoint (N, 5, 3) and own estimated position and velocity (2, N, 3),
     rounded to the wire's float32. Leaders: the plan, orders 0..4. Followers: Σ_j α_ij x̂_j
     over the *estimated* leaders for orders 0..3, the planned leaders' snap for order 4.
@@ -139,7 +139,7 @@ class FusionCenter:
         self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
         # load the compiled pass now: inside step 0 its first call (0.66 s here) would stall a
         # real-time run while the vehicles fly on
-        ref0, own0 = _setpoints(x0, self.lead_all[0], self.alpha)
+        ref0, own0 = setpoints_kernel(x0, self.lead_all[0], self.alpha)
         first_beyond_wire(ref0, own0[0], own0[1], WIRE_LIMITS)
         self._lead_prev: np.ndarray | None = None
 
@@ -176,7 +176,7 @@ class FusionCenter:
         t_s = k * self.scenario.dt_s
         x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
         lead = self.lead_all[k]
-        ref, own = _setpoints(x, lead, self.alpha)
+        ref, own = setpoints_kernel(x, lead, self.alpha)
         self._lead_prev = lead
         return FusionOutput(
             step=k,

@@ -45,7 +45,7 @@ _HEADER = 2  # magic, n_agents
 
 
 @njit(cache=True)
-def _peek(rows, agent_ids, step, out, present):  # pragma: no cover - compiled
+def peek_kernel(rows, agent_ids, step, out, present):  # pragma: no cover - compiled
     """The seqlock read of :meth:`TruthBoard.truth` for several vehicles: each slot of
     ``step`` not yet ``present`` is copied into ``out`` and taken if its step still reads
     ``step`` after the copy (stores to ``out`` may alias the board for the compiler, so the
@@ -212,7 +212,7 @@ class TruthBoard:
 
     def all_rows(self) -> np.ndarray:
         """Every vehicle's ring (n, SLOTS, FIELDS), for compiled readers and writers (the
-        rules of :func:`fill_slot`, :meth:`publish` and :func:`_peek`); release it before
+        rules of :func:`fill_slot`, :meth:`publish` and :func:`peek_kernel`); release it before
         :meth:`close`."""
         return self._rows
 
@@ -260,7 +260,7 @@ class TruthBoard:
         `os.sched_yield` for the first ~0.2 ms (a neighbour a few µs behind), then every
         ~0.2 ms, and after 5 ms every 1 ms (a dead or stalled neighbour must not cost a core)."""
         rows, k = self._rows, len(agent_ids)
-        if _peek(rows, agent_ids, step, out, present) == k:  # the common case: all there
+        if peek_kernel(rows, agent_ids, step, out, present) == k:  # the common case: all there
             return True
         start = time.monotonic()
         deadline = start + timeout_s
@@ -274,7 +274,7 @@ class TruthBoard:
                 os.sched_yield()
             else:
                 time.sleep(2e-4 if now < patient_after else 1e-3)
-            if _peek(rows, agent_ids, step, out, present) == k:
+            if peek_kernel(rows, agent_ids, step, out, present) == k:
                 return True
         return False
 

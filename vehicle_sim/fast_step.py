@@ -31,8 +31,8 @@ from mavwire import frame_kernels as fk
 from mavwire.domain import MAX_T_US, FlightMode, VehicleStatus
 from mavwire.generated import mqs as mav
 from mavwire.ids import GCS_SYSID
-from mavwire.truth_board import FIELDS, SLOTS, _peek, fill_slot
-from vehicle_sim.numba_backend import _control_batch, _outputs_batch, _rk4_batch
+from mavwire.truth_board import FIELDS, SLOTS, fill_slot, peek_kernel
+from vehicle_sim.numba_backend import control_kernel, outputs_kernel, rk4_kernel
 
 SPT = mav.MAVLink_set_position_target_local_ned_message
 SHO = mav.MAVLink_mqs_setpoint_higher_order_message
@@ -369,7 +369,7 @@ def advance(
     pp = fc[FC_PP:]
     lim = fc[FC_LIM : FC_LIM + 5]
     # step 4 of the previous step: controller, disturbance draw, RK4 (onboard.act)
-    u_tilde, _, _, _, w2, _, _ = _control_batch(
+    u_tilde, _, _, _, w2, _, _ = control_kernel(
         x, ref.reshape((1, 5, 3)), est[0:1], est[1:2], pp, fc[FC_KG : FC_KG + 4],
         fc[FC_K_PSI1], fc[FC_K_PSI2], ic[IC_SNAP_FF] != 0, fc[FC_MARGIN],
     )  # fmt: skip
@@ -377,11 +377,11 @@ def advance(
     for a in range(3):
         dist[0, a] = fc[FC_SIG_D] * rng.standard_normal()
     x_out = work[W_X : W_X + 14].reshape((1, 14))
-    x_out[:] = _rk4_batch(x, u_tilde, pp, dist, True, fc[FC_DT], 1)
+    x_out[:] = rk4_kernel(x, u_tilde, pp, dist, True, fc[FC_DT], 1)
     w2_out = work[W_W2 : W_W2 + 4]
     w2_out[:] = w2[0]
     truth = work[W_TRUTH : W_TRUTH + 12].reshape((4, 3))
-    truth[:] = _outputs_batch(x_out, pp)[0]
+    truth[:] = outputs_kernel(x_out, pp)[0]
     for o in range(4):
         for a in range(3):
             if not abs(truth[o, a]) <= lim[o]:  # False for NaN too
@@ -391,7 +391,7 @@ def advance(
     with_hb = step % ic[IC_STEPS_HB] == 0
     if not ic[IC_LEADER]:
         present[:] = False
-        if not try_sense or _peek(rows, nbr_ids, step, nbr, present) < nbr_ids.size:
+        if not try_sense or peek_kernel(rows, nbr_ids, step, nbr, present) < nbr_ids.size:
             return 4, step, t_us, with_hb
         ok = sense_relative(work, nbr, nbr_ids, rngs, L, ic, fc, buf, hb, with_hb, step, t_us)
         return (1 if ok else 3), step, t_us, with_hb
@@ -448,7 +448,7 @@ class VehicleKernels:
         from numba import typed
 
         from vehicle_sim.controller import SingularityTolerance
-        from vehicle_sim.numba_backend import _pack_params
+        from vehicle_sim.numba_backend import pack_params
 
         self.rngs = typed.List([rng])
         rows = 1 if is_leader else len(in_neighbour_ids)
@@ -488,7 +488,7 @@ class VehicleKernels:
                  float(dt_s), float(measurement_sigma), VARIANCE_LIMIT],
                 LIMITS,
                 [gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos],
-                _pack_params(params),
+                pack_params(params),
             ]
         ).astype(np.float64)  # fmt: skip
         self._heartbeats: dict[tuple, np.ndarray] = {}
@@ -559,4 +559,4 @@ def precompile() -> None:
         )  # fmt: skip
         k.warm_up(hover_state(np.zeros((1, 3)), params))
         rows = np.full((2, SLOTS, FIELDS), -1.0)
-        _peek(rows, k.nbr_ids, -2, k.nbr, k.present)
+        peek_kernel(rows, k.nbr_ids, -2, k.nbr, k.present)

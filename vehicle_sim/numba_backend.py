@@ -29,7 +29,7 @@ _M, _G, _INV_M, _IXX, _IYY, _IZZ, _INV_IXX, _INV_IYY, _INV_IZZ, _HOVER, _QB, _HB
 
 
 @lru_cache(maxsize=64)
-def _pack_params(params: QuadParams) -> np.ndarray:
+def pack_params(params: QuadParams) -> np.ndarray:
     mi = params.mixer_inv
     arr = np.array(
         [
@@ -89,7 +89,7 @@ def _deriv_one(x, u, pp, d0, d1, d2, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _rk4_batch(x, u, pp, dist, has_dist, dt, substeps):  # pragma: no cover - compiled
+def rk4_kernel(x, u, pp, dist, has_dist, dt, substeps):  # pragma: no cover - compiled
     batch = x.shape[0]
     n = x.shape[1]
     out = np.empty_like(x)
@@ -132,7 +132,7 @@ def _rk4_batch(x, u, pp, dist, has_dist, dt, substeps):  # pragma: no cover - co
 
 
 @njit(cache=True)
-def _control_batch(
+def control_kernel(
     x, ref, fb_pos, fb_vel, pp, kg, k_psi1, k_psi2, snap_ff, min_margin
 ):  # pragma: no cover - compiled
     batch = x.shape[0]
@@ -256,7 +256,7 @@ def _control_batch(
 
 
 @njit(cache=True)
-def _outputs_batch(x, pp):  # pragma: no cover - compiled
+def outputs_kernel(x, pp):  # pragma: no cover - compiled
     batch = x.shape[0]
     out = np.empty((batch, 4, 3))
     ib = np.empty(3)
@@ -293,7 +293,7 @@ def _outputs_batch(x, pp):  # pragma: no cover - compiled
 
 def output_derivatives_fast(x: np.ndarray, params: QuadParams) -> np.ndarray:
     """Compiled twin of :func:`vehicle_sim.dynamics.output_derivatives`, ``(B, 4, 3)``."""
-    return _outputs_batch(st.check_state(x), _pack_params(params))
+    return outputs_kernel(st.check_state(x), pack_params(params))
 
 
 def rk4_step_fast(
@@ -317,7 +317,7 @@ def rk4_step_fast(
     else:
         da = st.check_batch(disturbance_accel_m_s2, batch, (3,), "disturbance_accel_m_s2")
         has = True
-    return _rk4_batch(xa, ua, _pack_params(params), da, has, float(dt_s), substeps)
+    return rk4_kernel(xa, ua, pack_params(params), da, has, float(dt_s), substeps)
 
 
 def control_fast(
@@ -338,12 +338,12 @@ def control_fast(
     pa = st.check_batch(fb_pos_m, batch, (3,), "fb_pos_m")
     va = st.check_batch(fb_vel_m_s, batch, (3,), "fb_vel_m_s")
     kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=np.float64)
-    res = _control_batch(
+    res = control_kernel(
         xa,
         ra,
         pa,
         va,
-        _pack_params(params),
+        pack_params(params),
         kg,
         float(yaw_gains.k_psi1_rate),
         float(yaw_gains.k_psi2_angle),

@@ -20,7 +20,7 @@ from vehicle_sim.swarm_sensing import N_LEADERS, SensingPlan
 
 
 @njit(cache=True)
-def _sense(
+def sense_kernel(
     rngs, offsets, rows_owner, rows_target, orders, meas_index, dist_index, truth, sig, sig_d, n_abs
 ):  # pragma: no cover - compiled
     buf = np.empty(offsets[-1])
@@ -78,7 +78,7 @@ class SwarmSensorFast:
         for name, value in (("sigma", sigma), ("sigma_dist_m_s2", sigma_dist_m_s2)):
             if not (np.isfinite(value) and value >= 0.0):
                 raise SensorConfigError(f"{name} must be finite and >= 0, got {value!r}")
-        return _sense(
+        return sense_kernel(
             self._rngs,
             plan.offsets,
             plan.row_owner,

@@ -18,8 +18,8 @@ import numpy as np
 from numba import njit, typed
 
 from vehicle_sim.controller import SingularityTolerance, YawGains
-from vehicle_sim.numba_backend import _control_batch, _outputs_batch, _pack_params, _rk4_batch
-from vehicle_sim.numba_sensing import _sense
+from vehicle_sim.numba_backend import control_kernel, outputs_kernel, pack_params, rk4_kernel
+from vehicle_sim.numba_sensing import sense_kernel
 from vehicle_sim.params import QuadParams
 from vehicle_sim.swarm_sensing import N_LEADERS, SensingPlan
 
@@ -31,10 +31,10 @@ def _to_wire(a):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _observe(
+def observe_kernel(
     x, pp, limit, rngs, offsets, owner, target, orders, meas_index, dist_index, sig, sig_d
 ):  # pragma: no cover - compiled
-    truth = _outputs_batch(x, pp)
+    truth = outputs_kernel(x, pp)
     n = truth.shape[0]
     gone = np.zeros(n, dtype=np.bool_)
     any_gone = False
@@ -46,7 +46,7 @@ def _observe(
                     any_gone = True
     if any_gone:  # the run ends here; nothing is sensed
         return truth, np.zeros((orders.size, owner.size, 3)), np.zeros((n, 3)), gone, True
-    meas, dist = _sense(
+    meas, dist = sense_kernel(
         rngs, offsets, owner, target, orders, meas_index, dist_index, _to_wire(truth), sig,
         sig_d, N_LEADERS,
     )  # fmt: skip
@@ -54,13 +54,13 @@ def _observe(
 
 
 @njit(cache=True)
-def _act(
+def act_kernel(
     x, ref, fb_pos, fb_vel, pp, kg, k_psi1, k_psi2, snap_ff, margin, dist, dt
 ):  # pragma: no cover
-    u_tilde, _, _, _, w2, singular, _ = _control_batch(
+    u_tilde, _, _, _, w2, singular, _ = control_kernel(
         x, ref, fb_pos, fb_vel, pp, kg, k_psi1, k_psi2, snap_ff, margin
     )
-    return _rk4_batch(x, u_tilde, pp, dist, True, dt, 1), w2, singular
+    return rk4_kernel(x, u_tilde, pp, dist, True, dt, 1), w2, singular
 
 
 class SwarmKernels:
@@ -85,16 +85,16 @@ class SwarmKernels:
         truth_limit: Sequence[float],
     ) -> None:
         self._plan = plan
-        pp = _pack_params(params)
+        pp = pack_params(params)
         kg = np.array([gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos], dtype=float)
         limit = np.asarray(truth_limit, dtype=float)[:4].copy()
         orders = np.array(plan.orders, dtype=np.int64)
-        #: `_observe`'s arguments after the state, before the noise σs
+        #: `observe_kernel`'s arguments after the state, before the noise σs
         self.observe_args = (
             pp, limit, typed.List(rngs), plan.offsets, plan.row_owner, plan.row_target, orders,
             plan.meas_index, plan.dist_index,
         )  # fmt: skip
-        #: `_act`'s arguments after the state and setpoint, before the disturbance
+        #: `act_kernel`'s arguments after the state and setpoint, before the disturbance
         self.act_args = (
             pp, kg, float(yaw_gains.k_psi1_rate), float(yaw_gains.k_psi2_angle),
             bool(snap_feedforward), float(SingularityTolerance().min_margin),
@@ -107,7 +107,7 @@ class SwarmKernels:
         """truth (N, 4, 3); measurements (len(orders), m0, 3) in C0 row order, wire-rounded;
         the step's disturbance (N, 3); which vehicles left the wire's range (N,) bool, and
         whether any did (then nothing is sensed and no generator is advanced)."""
-        return _observe(x, *self.observe_args, float(sigma), float(sigma_d))
+        return observe_kernel(x, *self.observe_args, float(sigma), float(sigma_d))
 
     def act(
         self,
@@ -118,4 +118,4 @@ class SwarmKernels:
         dist: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """next state (N, 14), required rotor speeds squared (N, 4), singular (N,)."""
-        return _act(x, ref, fb_pos_m, fb_vel_m_s, *self.act_args, dist, self.dt_s)
+        return act_kernel(x, ref, fb_pos_m, fb_vel_m_s, *self.act_args, dist, self.dt_s)
