@@ -131,9 +131,17 @@ def payload_slots(cls: type) -> dict[str, tuple[int, int]]:
 def signature(secret: bytes, signed_part: bytes | bytearray | memoryview) -> bytes:
     """The 6-byte MAVLink 2 signature of a frame's bytes up to it (header … timestamp): the
     start of SHA-256(secret + those bytes). The one signing rule; every path calls it."""
-    h = hashlib.sha256(secret)
+    keyed = _KEYED.get(secret)
+    if keyed is None:  # SHA-256 with the secret already absorbed, copied per frame
+        if len(_KEYED) > 64:
+            _KEYED.clear()
+        keyed = _KEYED[secret] = hashlib.sha256(secret)
+    h = keyed.copy()
     h.update(signed_part)
     return h.digest()[:6]
+
+
+_KEYED: dict = {}  # secret -> a sha256 object that has absorbed it
 
 
 def signature_ok(secret: bytes, frame: bytes | bytearray | memoryview) -> bool:

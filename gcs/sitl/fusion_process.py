@@ -356,18 +356,27 @@ class FusionCenterProcess:
     def _gather(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Measurements of step k until every live vehicle acked it (or the step times out).
 
-        Each batch of datagrams is counted, its acknowledgements read and its measurements
-        decoded as it comes; they are placed at the step's end, in arrival order
+        Datagrams are queued as they come until every vehicle still waited for has sent one
+        from its address (each sends one a step), then parsed, counted, acknowledged and
+        decoded as one batch (`_take`); before a retransmission or the step's timeout, what
+        is queued is taken too. They are placed at the step's end, in arrival order
         (`gcs.sitl.step_traffic`)."""
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
         self._inbox.clear()
+        link = self.link
         now = time.monotonic()
         deadline = now + self.step_timeout_s
         resend_at = now + self.retransmit_s
+        queued: list[tuple[bytes, tuple]] = []
         while waiting:
             now = time.monotonic()
             left = deadline - now
+            due = left <= 0 or now >= resend_at
+            if queued and (due or self._all_sent(queued, waiting)):
+                self._take(link.parse_batch(queued), k, waiting)
+                queued = []
+                continue
             if left <= 0:
                 for i in waiting if not self.any_diverged else ():
                     ls = self.links[i]
@@ -377,9 +386,8 @@ class FusionCenterProcess:
             if now >= resend_at:
                 self._retransmit(waiting)
                 resend_at = now + self.retransmit_s
-            batch = self.link.receive_batch(min(left, resend_at - now))
-            if len(batch.table) or batch.slow:
-                self._take(batch, k, waiting)
+            if link.wait(min(left, resend_at - now)):
+                queued += link.endpoint.recv_all()
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -388,6 +396,18 @@ class FusionCenterProcess:
                 if time.monotonic() >= deadline:
                     break
         return self._close_step(k, live)
+
+    def _all_sent(self, queued: list[tuple[bytes, tuple]], waiting: set[int]) -> bool:
+        """Whether a datagram from the address of every vehicle in ``waiting`` is queued
+        (True too when one's address is not known yet: then only parsing tells)."""
+        senders = {addr for _, addr in queued}
+        for i in waiting:
+            addr = self.link.address_of(i)
+            if addr is None:
+                return True
+            if addr not in senders:
+                return False
+        return True
 
     def _close_step(self, k: int, live: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Step k's gathered measurements placed into a fresh (y, mask), counted per vehicle;
