@@ -236,8 +236,9 @@ class VehicleProcess:
         self.link = Link(endpoint, cfg.agent_id, 1, cfg.key)
         truth_port = cfg.truth_addrs[cfg.agent_id][1]
         self.truth_link = Link(
-            UdpEndpoint(cfg.bind_host, truth_port), cfg.agent_id, 1, cfg.key, link_id=1
-        )
+            UdpEndpoint(cfg.bind_host, truth_port), cfg.agent_id, 1, cfg.key, link_id=1,
+            accept_sysids=cfg.in_neighbour_ids,
+        )  # fmt: skip
         x = hover_state(np.array([cfg.start_pos_m]), cfg.params)
         self.st = VehicleState(
             x=x,

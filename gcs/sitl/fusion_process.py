@@ -53,7 +53,7 @@ from mavwire.status import diverged_step
 
 CLOCKS = ("lockstep", "realtime")
 _REJECTIONS = ("unsigned", "bad_signature", "replayed", "bad_crc", "garbage", "truncated")
-_REJECTIONS += ("malformed", "unknown", "duplicate")
+_REJECTIONS += ("malformed", "unknown", "duplicate", "foreign")
 # Lockstep: a tick not acknowledged within this (wall s) is sent again, so a lost tick,
 # setpoint or acknowledgement costs wall time, never the run (the vehicle answers a repeated
 # tick with a bare acknowledgement; a lost measurement stays lost). With faults on it is short
@@ -171,13 +171,20 @@ class FusionCenterProcess:
         self.dt_us = int(round(scenario.dt_s * 1e6))
         self.fault_plan = link_faults or LinkFaultPlan()
         endpoint = faulty(UdpEndpoint(host, port), self.fault_plan.downlink())
-        self.link = Link(endpoint, GCS_SYSID, GCS_COMPID, key, observer=observer)
+        # only the run's vehicles are heard: anyone else's frames are refused ("foreign")
+        vehicles = range(1, self.n + 1)
+        self.link = Link(
+            endpoint, GCS_SYSID, GCS_COMPID, key, observer=observer, accept_sysids=vehicles
+        )
         self.retransmit_s = RETRANSMIT_CLEAN_S
         if self.fault_plan.active:
             self.retransmit_s = RETRANSMIT_FAULTY_S + 2 * self.fault_plan.max_delay_s()
         # agent id -> the last tick datagram: its messages, or its `StepDatagrams` row
         self._last_tick: dict[int, list | np.ndarray] = {}
-        self.truth_link = Link(UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key)
+        self.truth_link = Link(
+            UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key,
+            accept_sysids=vehicles,
+        )  # fmt: skip
         self.connect_timeout_s = connect_timeout_s
         self.step_timeout_s = step_timeout_s
         self.fusion = FusionCenter(scenario, trajectory, self.n_steps)
