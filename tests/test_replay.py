@@ -193,8 +193,10 @@ def test_decoding_in_a_worker_process_gives_the_same_replay(log_path, tmp_path):
     assert np.array_equal(est[False], est[True])
 
 
-def test_the_message_indexes_give_the_records_a_full_scan_gives(tmp_path, monkeypatch):
-    from gcs.logbook.reader import LogReader
+def test_the_chunk_index_gives_the_records_a_full_scan_gives(tmp_path):
+    """`raw_messages` picks chunks through the summary's chunk index; a linear scan of the
+    whole file (no index) finds the very same records in the same order."""
+    from mcap.reader import NonSeekingReader
 
     sc = short_scenario()
     traj = plan_for_time(plan_path(sc), sc, 2.0).trajectory
@@ -203,7 +205,9 @@ def test_the_message_indexes_give_the_records_a_full_scan_gives(tmp_path, monkey
     with open_log(path) as log:
         wanted = [t for t in log.topics() if t.startswith("/mavlink/in/")]
         indexed = list(log.raw_messages(wanted))
-        with monkeypatch.context() as m:
-            m.setattr(LogReader, "_indexed_offsets", lambda self, ci, chans: None)
-            scanned = list(log.raw_messages(wanted))
+    with open(path, "rb") as f:
+        scanned = [
+            (c.topic, m.log_time, m.publish_time, m.data)
+            for _s, c, m in NonSeekingReader(f).iter_messages(wanted, log_time_order=False)
+        ]
     assert indexed == scanned and len(indexed) == 8 * 201

@@ -7,16 +7,14 @@ that turn a bad file into a `LogError` naming the file and what is wrong with it
 from __future__ import annotations
 
 import json
-import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import numpy as np
 from mcap.exceptions import McapError
-from mcap.reader import McapReader, make_reader
+from mcap.opcode import Opcode
+from mcap.reader import FOOTER_SIZE, McapReader, make_reader
 from mcap.stream_reader import MAGIC_SIZE
 
 from gcs.errors import LogError
@@ -25,9 +23,6 @@ from gcs.logbook.topics import Direction
 from gcs.logbook.writer import LIBRARY_PREFIX
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
-_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, offset_start, crc
 # What the official reader raises on a damaged file besides McapError (fuzzing found each:
 # struct cuts, bad seeks, absurd lengths, unknown channel ids, zstd errors of their own class).
 _DAMAGE = (Exception,)
@@ -88,11 +83,11 @@ def check_mcap_file(path: str | Path) -> Path:
 
 def is_complete(f: BinaryIO, size: int) -> bool:
     """True when the file ends in a footer record and the closing magic."""
-    if size < 2 * MAGIC_SIZE + _FOOTER_RECORD_SIZE:
+    if size < 2 * MAGIC_SIZE + FOOTER_SIZE:
         return False
-    f.seek(size - MAGIC_SIZE - _FOOTER_RECORD_SIZE)
-    tail = f.read(MAGIC_SIZE + _FOOTER_RECORD_SIZE)
-    return tail[0] == 0x02 and tail[-MAGIC_SIZE:] == MCAP_MAGIC
+    f.seek(size - MAGIC_SIZE - FOOTER_SIZE)
+    tail = f.read(MAGIC_SIZE + FOOTER_SIZE)
+    return tail[0] == Opcode.FOOTER and tail[-MAGIC_SIZE:] == MCAP_MAGIC
 
 
 class LogReader:
@@ -124,6 +119,7 @@ class LogReader:
             if summary is None or summary.statistics is None:
                 raise LogError(f"log {self.path} has no summary section; recover it first")
             self._summary = summary
+            self._metadata = self._read_metadata()
         except BaseException:
             self._file.close()
             raise
@@ -217,141 +213,16 @@ class LogReader:
             yield LoggedJson(channel.topic, obj, msg.log_time, msg.publish_time)
 
     def raw_messages(self, topic_names: Iterable[str]) -> Iterator[tuple[str, int, int, bytes]]:
-        """(topic, log time ns, publish time ns, data) of the given topics in file order.
-
-        A lean reader for replay and inspect: it walks the summary's chunk index, reads and
-        decompresses each chunk that holds a wanted channel (CRC-checked), and cuts its
-        message records with `struct` (the official reader parses every field of every record
-        through a stream object, ~5x slower). A log without chunks falls back to that reader.
-        """
-        wanted = set(topic_names)
-        chans = {cid: c.topic for cid, c in self._summary.channels.items() if c.topic in wanted}
-        if not chans:
-            return
-        chunks = sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        if not chunks:
-            for _schema, channel, msg in self._iter(sorted(wanted), False):
-                yield channel.topic, msg.log_time, msg.publish_time, msg.data
-            return
-        unpack_msg = _MESSAGE_HEAD.unpack_from
-        for ci in chunks:
-            if ci.message_index_offsets and not any(c in ci.message_index_offsets for c in chans):
-                continue
-            records = self._chunk_records(ci)
-            for body, length in self._message_records(ci, records, chans):
-                cid, _seq, log_time, pub_time = unpack_msg(records, body)
-                topic = chans.get(cid)
-                if topic is not None:
-                    yield (
-                        topic,
-                        log_time,
-                        pub_time,
-                        records[body + _MESSAGE_HEAD.size : body + length],
-                    )
-
-    def _message_records(
-        self, ci: Any, records: bytes, chans: dict[int, str]
-    ) -> Iterator[tuple[int, int]]:
-        """(body offset, body length) of the chunk's Message records: through its message
-        indexes when it has them (only the wanted channels' records), else by scanning every
-        record. A record that does not fit the chunk is a LogError."""
-        unpack_head = _RECORD_HEAD.unpack_from
-        end = len(records)
-        at = self._indexed_offsets(ci, chans)
-        if at is not None:
-            for pos in at:
-                body = pos + _RECORD_HEAD.size
-                op, length = unpack_head(records, pos) if body <= end else (0, end)
-                if op != 0x05 or length < _MESSAGE_HEAD.size or body + length > end:
-                    raise LogError(
-                        f"log {self.path} is corrupt: a message index of the chunk at "
-                        f"byte {ci.chunk_start_offset} points at no message (byte {pos})"
-                    )
-                yield body, length
-            return
-        pos = 0
-        while pos < end:
-            body = pos + _RECORD_HEAD.size
-            op, length = unpack_head(records, pos) if body <= end else (0, end)
-            if body + length > end or (op == 0x05 and length < _MESSAGE_HEAD.size):
-                raise LogError(
-                    f"log {self.path} is corrupt: a record at byte {pos} of the chunk at "
-                    f"byte {ci.chunk_start_offset} runs past the chunk's end"
-                )
-            if op == 0x05:  # Message
-                yield body, length
-            pos = body + length
-
-    def _indexed_offsets(self, ci: Any, chans: dict[int, str]) -> list[int] | None:
-        """Offsets in the chunk's records of the wanted channels' messages, in file order,
-        from the message index records after the chunk; None if the chunk has none (then
-        the caller scans every record). A log with decoded JSON has ~5 messages for every
-        raw datagram replay reads: the indexes spare it scanning them."""
-        offsets = ci.message_index_offsets
-        if not offsets or not ci.message_index_length:
-            return None
-        base = ci.chunk_start_offset + ci.chunk_length
-        if base + ci.message_index_length > self._size:
-            raise LogError(f"log {self.path} is corrupt: a chunk's message index runs past its end")
-        try:
-            self._file.seek(base)
-            block = self._file.read(ci.message_index_length)
-            parts = []
-            for cid in chans:
-                off = offsets.get(cid)
-                if off is None:
-                    continue
-                pos = off - base
-                if pos < 0:
-                    raise ValueError(f"message index of channel {cid} before its chunk's end")
-                op, _length = _RECORD_HEAD.unpack_from(block, pos)
-                chan, n_bytes = struct.unpack_from("<HI", block, pos + _RECORD_HEAD.size)
-                if op != 0x07 or chan != cid or n_bytes % 16:
-                    raise ValueError(f"no message index of channel {cid} at byte {off}")
-                pairs = np.frombuffer(block, "<u8", n_bytes // 8, pos + _RECORD_HEAD.size + 6)
-                parts.append(pairs[1::2])
-        except (ValueError, struct.error, OverflowError) as exc:
-            raise LogError(f"log {self.path} is corrupt: {exc}") from exc
-        if not parts:
-            return []
-        return np.sort(np.concatenate(parts)).tolist()
-
-    def _chunk_records(self, ci: Any) -> bytes:
-        try:
-            self._file.seek(ci.chunk_start_offset)
-            rec = self._file.read(ci.chunk_length)
-            op, _length = _RECORD_HEAD.unpack_from(rec, 0)
-            if op != 0x06:
-                raise ValueError(f"no chunk record at byte {ci.chunk_start_offset}")
-            pos = _RECORD_HEAD.size + 24  # message start and end times, uncompressed size
-            crc, clen = struct.unpack_from("<II", rec, pos)
-            pos += 8
-            compression = rec[pos : pos + clen].decode()
-            pos += clen
-            (rlen,) = struct.unpack_from("<Q", rec, pos)
-            data = rec[pos + 8 : pos + 8 + rlen]
-            if compression == "zstd":
-                import zstandard
-
-                data = zstandard.decompress(data, ci.uncompressed_size)
-            elif compression == "lz4":
-                import lz4.frame
-
-                data = lz4.frame.decompress(data)
-            elif compression:
-                raise ValueError(f"unknown chunk compression {compression!r}")
-            if crc and zlib.crc32(data) != crc:
-                raise ValueError(f"chunk at byte {ci.chunk_start_offset} fails its CRC check")
-            return data
-        except (ValueError, struct.error, EOFError, UnicodeDecodeError) as exc:
-            raise LogError(f"log {self.path} is corrupt: {exc}") from exc
-        except Exception as exc:  # zstandard / lz4 errors have their own classes
-            raise LogError(
-                f"log {self.path} is corrupt: a chunk does not decompress ({exc})"
-            ) from exc
+        """(topic, log time ns, publish time ns, data) of the given topics in file order (the
+        chunks that hold them, through the summary's chunk index, CRC-checked)."""
+        for _schema, channel, msg in self._iter(list(set(topic_names)), ordered=False):
+            yield channel.topic, msg.log_time, msg.publish_time, msg.data
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Every Metadata record by name (a later record of the same name wins)."""
+        return {name: dict(m) for name, m in self._metadata.items()}
+
+    def _read_metadata(self) -> dict[str, dict[str, str]]:
         try:
             return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
         except _DAMAGE as exc:

@@ -10,15 +10,14 @@ swarm per step on `/truth/swarm` and its safety metrics on `/safety/step`; link 
 `/link/stats`; the plan on `/plan` and in the `mqs.plan` metadata; the result and safety summary
 on `/run/result` and `/safety` at close.
 
-Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a
-call); batches go to the writer, in this process (`offload=False`) or, through a sender thread,
-to a child process (`offload=True`, `LogbookProcess`). The writer does the costly work: the
-SITL's frames are decoded to JSON there, the safety metrics computed there, and mcap's writer
-(`mcap_fast.FastWriter`, ~1.5 µs a message, ~80 messages a step at N = 8 with decoded JSON)
-runs there. The in-process engine's frames are built from the step's arrays
-(`engine_frames`) and decoded from the same arrays either there or, with `frame_here` (what
-`run_logged` does offloaded), in the caller's process, so that the engine's core shares the
-work. Log time is sim time (step · Δt in ns), publish time the wall time at the call.
+Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a call);
+batches go to the writer, in this process (`offload=False`) or, through a sender thread, to a child
+process (`offload=True`, `LogbookProcess`). The writer does the costly work: the SITL's frames are
+decoded to JSON there, the safety metrics computed there, and mcap's writer (`mcap.writer.Writer`,
+~80 messages a step at N = 8 with decoded JSON) runs there. The in-process engine's frames are built
+from the step's arrays (`engine_frames`) and decoded from the same arrays either there or, with
+`frame_here` (what `run_logged` does offloaded), in the caller's process, so that the engine's core
+shares the work. Log time is sim time (step · Δt in ns), publish time the wall time at the call.
 
 The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 `mavwire.link.Link` observer; the in-process engine through `EngineLogObserver`.

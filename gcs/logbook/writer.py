@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, Writer
 
 from gcs import __version__
 from gcs.errors import LogError
@@ -38,7 +38,6 @@ from gcs.logbook.encoding import (
     flat_arrays_json,
     schema_bytes,
 )
-from gcs.logbook.mcap_fast import FastWriter
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 
@@ -198,7 +197,7 @@ class Logbook(TypedRecords):
             ) from None
         except (FileNotFoundError, NotADirectoryError):
             raise LogError(f"log folder {self.path.parent} does not exist") from None
-        self._writer = FastWriter(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
         self._writer.start(profile="", library=library_string())
         self._clock = wall_clock
         self._interval_s = float(flush_interval_s)
@@ -386,18 +385,17 @@ class Logbook(TypedRecords):
             chan = self._datagram_channels.get((direction, sysid))
             if chan is None:
                 chan = self._datagram_channel(direction, sysid)
-            seq, of_link = self._seq, self._decoded_channels[chan]
+            seq, of_link, add = self._seq, self._decoded_channels[chan], self._writer.add_message
             n = seq[chan]
             seq[chan] = n + 1
-            msgs = [(chan, n, data)]
+            add(chan, t_sim_ns, data, t_wall_ns, n)
             for name, text in decoded:
                 dec = of_link.get(name)
                 if dec is None:
                     dec = self._decoded_channel(direction, sysid, name, text, schema)
                 n = seq[dec]
                 seq[dec] = n + 1
-                msgs.append((dec, n, text))
-            self._writer.add_messages(t_sim_ns, t_wall_ns, msgs)
+                add(dec, t_sim_ns, text, t_wall_ns, n)
             self._maybe_flush()
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
