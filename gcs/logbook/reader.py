@@ -19,10 +19,12 @@ from mcap.stream_reader import MAGIC_SIZE
 
 from gcs.errors import LogError
 from gcs.logbook import topics
-from gcs.logbook.topics import Direction
-from gcs.logbook.writer import LIBRARY_PREFIX
+from gcs.logbook.topics import FORMAT_VERSION, Direction
+from gcs.logbook.writer import IDENTITY_METADATA, LIBRARY_PREFIX
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+READABLE_FORMAT_VERSIONS = (FORMAT_VERSION,)
+"""The log format versions this mqs reads: its own (`topics.FORMAT_VERSION`)."""
 # What the official reader raises on a damaged file besides McapError (fuzzing found each:
 # struct cuts, bad seeks, absurd lengths, unknown channel ids, zstd errors of their own class).
 _DAMAGE = (Exception,)
@@ -120,6 +122,7 @@ class LogReader:
                 raise LogError(f"log {self.path} has no summary section; recover it first")
             self._summary = summary
             self._metadata = self._read_metadata()
+            self.format_version = self._check_format()
         except BaseException:
             self._file.close()
             raise
@@ -227,6 +230,20 @@ class LogReader:
             return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
         except _DAMAGE as exc:
             raise LogError(f"log {self.path} is corrupt: {_why(exc)}") from exc
+
+    def _check_format(self) -> int:
+        """The log's format version, if this mqs reads it; else a one-line `LogError`."""
+        text = self._metadata.get(IDENTITY_METADATA, {}).get("format")
+        version = int(text) if text is not None and text.isdecimal() else None
+        if version is None or version not in READABLE_FORMAT_VERSIONS:
+            shown = (
+                f"no format version (no 'format' in its {IDENTITY_METADATA!r} metadata)"
+                if text is None
+                else f"format version {text!r}"
+            )
+            readable = ", ".join(map(str, READABLE_FORMAT_VERSIONS))
+            raise LogError(f"log {self.path} has {shown}; this mqs reads format version {readable}")
+        return version
 
     def attachments(self) -> dict[str, bytes]:
         """Every attachment's data by name."""

@@ -15,6 +15,12 @@ from enum import Enum
 
 from gcs.errors import LogError
 
+FORMAT_VERSION = 1
+"""The log format's version, written in every log's `mqs.log` metadata (key `format`) and checked
+by every reader (`open_log`). Bump it whenever a channel changes meaning (a topic, its encoding,
+or a field's name, unit or frame), so that an older mqs refuses a newer log instead of
+misreading it."""
+
 RAW_ENCODING = "mavlink2"
 JSON_ENCODING = "json"
 JSONSCHEMA_ENCODING = "jsonschema"

@@ -45,7 +45,6 @@ LIBRARY_PREFIX = "mqs/"
 """Every log this package writes names itself in the MCAP header's `library` with this prefix."""
 IDENTITY_METADATA = "mqs.log"
 END_METADATA = "mqs.end"
-FORMAT_VERSION = "1"
 DEFAULT_CHUNK_SIZE = 16 * 1024
 
 try:
@@ -220,7 +219,7 @@ class Logbook(TypedRecords):
         self._writer.add_metadata(
             IDENTITY_METADATA,
             {
-                "format": FORMAT_VERSION,
+                "format": str(topics.FORMAT_VERSION),
                 "log_time": "sim time, ns since the run's start",
                 "publish_time": "wall time, ns since the Unix epoch",
                 "frames": "raw MAVLink 2 frames on /mavlink/<in|out>/<sysid>/<MSG>",
