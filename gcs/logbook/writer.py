@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, Writer
 
 from gcs import __version__
 from gcs.errors import LogError
@@ -38,7 +38,6 @@ from gcs.logbook.encoding import (
     flat_arrays_json,
     schema_bytes,
 )
-from gcs.logbook.mcap_fast import FastWriter
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 
@@ -46,7 +45,6 @@ LIBRARY_PREFIX = "mqs/"
 """Every log this package writes names itself in the MCAP header's `library` with this prefix."""
 IDENTITY_METADATA = "mqs.log"
 END_METADATA = "mqs.end"
-FORMAT_VERSION = "1"
 DEFAULT_CHUNK_SIZE = 16 * 1024
 
 try:
@@ -198,7 +196,7 @@ class Logbook(TypedRecords):
             ) from None
         except (FileNotFoundError, NotADirectoryError):
             raise LogError(f"log folder {self.path.parent} does not exist") from None
-        self._writer = FastWriter(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
         self._writer.start(profile="", library=library_string())
         self._clock = wall_clock
         self._interval_s = float(flush_interval_s)
@@ -221,7 +219,7 @@ class Logbook(TypedRecords):
         self._writer.add_metadata(
             IDENTITY_METADATA,
             {
-                "format": FORMAT_VERSION,
+                "format": str(topics.FORMAT_VERSION),
                 "log_time": "sim time, ns since the run's start",
                 "publish_time": "wall time, ns since the Unix epoch",
                 "frames": "raw MAVLink 2 frames on /mavlink/<in|out>/<sysid>/<MSG>",
@@ -386,18 +384,17 @@ class Logbook(TypedRecords):
             chan = self._datagram_channels.get((direction, sysid))
             if chan is None:
                 chan = self._datagram_channel(direction, sysid)
-            seq, of_link = self._seq, self._decoded_channels[chan]
+            seq, of_link, add = self._seq, self._decoded_channels[chan], self._writer.add_message
             n = seq[chan]
             seq[chan] = n + 1
-            msgs = [(chan, n, data)]
+            add(chan, t_sim_ns, data, t_wall_ns, n)
             for name, text in decoded:
                 dec = of_link.get(name)
                 if dec is None:
                     dec = self._decoded_channel(direction, sysid, name, text, schema)
                 n = seq[dec]
                 seq[dec] = n + 1
-                msgs.append((dec, n, text))
-            self._writer.add_messages(t_sim_ns, t_wall_ns, msgs)
+                add(dec, t_sim_ns, text, t_wall_ns, n)
             self._maybe_flush()
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
