@@ -33,7 +33,13 @@ _DIRECTIONS = {d.value: d for d in Direction}  # sent as "in"/"out": cheaper to 
 _CLOSE_TIMEOUT_S = 120.0
 
 
-def _serve(rx, tx, path: str, kwargs: dict[str, Any], dialect: str | None) -> None:
+#: writes a batch of the caller's own records to a `Logbook` (`LogbookProcess.records`)
+RecordWriter = Callable[[Logbook, list, Any], None]
+
+
+def _serve(
+    rx, tx, path: str, kwargs: dict[str, Any], dialect: str | None, write: RecordWriter | None
+) -> None:
     """The child: apply batches of calls to a `Logbook` until told to close or the pipe ends."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
@@ -56,7 +62,7 @@ def _serve(rx, tx, path: str, kwargs: dict[str, Any], dialect: str | None) -> No
                 status, error = batch[1], batch[2]
                 break
             for call in batch[1]:
-                _apply(lb, call, decoder)
+                _apply(lb, call, decoder, write)
     except Exception as exc:  # a bad payload (LogError) or a bug: report it, keep the log valid
         status, error = "aborted", f"log writer failed: {exc}"
         tx.send(("error", error))
@@ -69,7 +75,9 @@ def _serve(rx, tx, path: str, kwargs: dict[str, Any], dialect: str | None) -> No
             pass
 
 
-def _apply(lb: Logbook, call: tuple, decoder: FrameDecoder | None) -> None:
+def _apply(
+    lb: Logbook, call: tuple, decoder: FrameDecoder | None, write: RecordWriter | None
+) -> None:
     op = call[0]
     if op == "f":
         _, d, s, name, raw, fields, t_sim, t_wall = call
@@ -85,9 +93,9 @@ def _apply(lb: Logbook, call: tuple, decoder: FrameDecoder | None) -> None:
     elif op == "a":
         lb.attachment(call[1], call[2], call[3], call[4])
     elif op == "r":
-        from gcs.logbook.runlog import write_records  # RunLog's batched records
-
-        write_records(lb, call[1], call[2])
+        if write is None:
+            raise LogError("records were sent to a log writer given no record_writer")
+        write(lb, call[1], call[2])
     elif op == "flush":
         lb.flush()
 
@@ -98,8 +106,11 @@ class LogbookProcess(TypedRecords):
     `send_interval_s` bounds what a killed caller loses; `wall_clock_ns` stamps publish times
     at the call (not when the child writes). With `decode_dialect` (a pymavlink dialect module
     name), a frame logged with `fields=None` is decoded by the child, so the caller pays for
-    neither the decoding nor the pickling of its fields. Other keyword arguments go to the
-    child's `Logbook` (chunk_size, flush_interval_s, compression, fsync, array_list_max).
+    neither the decoding nor the pickling of its fields. ``record_writer`` (a module-level
+    function: it is pickled by name) writes the batches `records` sends, in the child; the
+    caller's record format stays the caller's (`runlog.write_records`). Other keyword arguments
+    go to the child's `Logbook` (chunk_size, flush_interval_s, compression, fsync,
+    array_list_max).
     """
 
     def __init__(
@@ -110,6 +121,7 @@ class LogbookProcess(TypedRecords):
         batch_max: int = 1024,
         wall_clock_ns: Callable[[], int] = time.time_ns,
         decode_dialect: str | None = None,
+        record_writer: RecordWriter | None = None,
         **logbook_kwargs: Any,
     ) -> None:
         self.path = Path(path)
@@ -122,7 +134,7 @@ class LogbookProcess(TypedRecords):
         self._rx_status, tx_status = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_serve,
-            args=(rx, tx_status, str(self.path), logbook_kwargs, decode_dialect),
+            args=(rx, tx_status, str(self.path), logbook_kwargs, decode_dialect, record_writer),
             name=f"logbook:{self.path.name}",
             daemon=False,  # it must outlive a dying parent long enough to close the file
         )

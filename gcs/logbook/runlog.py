@@ -307,7 +307,7 @@ class RunLog:
         self._sender: threading.Thread | None = None
         self._sender_error: BaseException | None = None
         if offload:
-            self._sink = LogbookProcess(self.path, **logbook_kwargs)
+            self._sink = LogbookProcess(self.path, record_writer=write_records, **logbook_kwargs)
             # a thread hands the batches to the child: a pipe write that waits for the child
             # to drain it (it releases the GIL) never holds up the fusion center's loop
             self._queue = queue.Queue(max_pending or 0)
