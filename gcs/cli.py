@@ -15,11 +15,13 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import signal  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 
 from gcs import __version__  # noqa: E402
-from gcs.errors import MqsError  # noqa: E402
+from gcs.errors import MqsError, Terminated, raise_terminated  # noqa: E402
 
 Handler = Callable[[argparse.Namespace], int]
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader left
@@ -116,6 +118,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from gcs.sitl.lifeline import watch_from_env
+
+    watch_from_env()  # a child of `mqs run`: end with it, however it ends
+    on_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, raise_terminated) if on_main else None
+    try:
+        return _main(argv)
+    except Terminated:  # before the command started (its own handler prints why)
+        return Terminated.exit_status
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Handler | None = getattr(args, "handler", None)
@@ -139,6 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"mqs {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"mqs {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return Terminated.exit_status
 
 
 if __name__ == "__main__":

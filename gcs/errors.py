@@ -24,3 +24,17 @@ class RunStopped(MqsError):
     """The input was fine but the run could not finish (vehicles that never connected)."""
 
     exit_status = 4  # gcs.safety.EXIT_STOPPED
+
+
+class Terminated(BaseException):
+    """SIGTERM asked this process to stop (raised by the handler `gcs.cli.main` installs), so
+    that `finally` blocks and context managers run: logs close, temporary files go, children
+    are torn down. A BaseException like KeyboardInterrupt: `except Exception` must not swallow
+    it. The CLI exits with `exit_status`, what a shell reports for a process killed by SIGTERM."""
+
+    exit_status = 143  # 128 + SIGTERM
+
+
+def raise_terminated(signum: int, _frame: object) -> None:
+    """A signal handler: raise :class:`Terminated` in the main thread."""
+    raise Terminated(f"stopped by signal {signum}")

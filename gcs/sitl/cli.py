@@ -16,6 +16,13 @@ from gcs.errors import MqsError
 from gcs.scenario import Scenario, load_scenario
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
+# A vehicle started by hand gives up on a fusion center silent this long (wall s). Longer than
+# anything a live run can be silent for: the fusion center's default loss timeout
+# (`mqs gcs --step-timeout`, 30 s) plus the longest delay a link fault can put on a frame
+# (latency + jitter, each at most `mavwire.faults.MAX_DELAY_S` = 60 s), with 30 s to spare for
+# starting the other processes by hand.
+EXIT_AFTER_S = 180.0
+
 
 def _number(text: str, ok, what: str) -> float:
     try:
@@ -184,7 +191,7 @@ def cmd_standalone(args: argparse.Namespace, sc: Scenario) -> int:
 
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
-    from vehicle_sim.process import VehicleConfig, run_vehicle
+    from vehicle_sim.process import VehicleConfig, VehicleProcess
 
     sc = load_scenario(args.scenario)
     if not args.standalone:
@@ -229,7 +236,15 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         link_faults=fault_plan(args, sc).uplink(args.sysid),
         truth_board=args.truth_board,
     )
-    return run_vehicle(cfg)
+    vehicle = VehicleProcess(cfg)
+    if args.exit_after > 0:  # a vehicle of `mqs run` passes 0: its lifeline ends it
+        from gcs.sitl.lifeline import watch_silence
+
+        def say(text: str) -> None:
+            print(f"vehicle {cfg.agent_id}: {text}", file=sys.stderr, flush=True)
+
+        watch_silence(lambda: vehicle.st.last_fc_wall_s, args.exit_after, say)
+    return vehicle.run()
 
 
 def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
@@ -444,6 +459,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--setpoint-timeout", type=float, metavar="S",
                    help="hold position after S s without setpoints (lockstep: wall, default 10;"
                         " realtime: sim time, default 2)")  # fmt: skip
+    v.add_argument("--exit-after", type=non_negative, default=EXIT_AFTER_S, metavar="S",
+                   help="exit (status 0, one line on stderr) after S wall seconds without a "
+                        "frame from the fusion center, counted from the start or its last one "
+                        f"(default {EXIT_AFTER_S:g}: more than its 30 s loss timeout plus the "
+                        "120 s of delay a link fault can add; 0: never; a vehicle of mqs run "
+                        "ends with its launcher instead)")  # fmt: skip
     add_signing_args(v)
     v.set_defaults(handler=cmd_vehicle)
 

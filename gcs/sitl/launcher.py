@@ -1,8 +1,12 @@
 """`mqs run` for the multi-process SITL: plan, start the fusion center and N vehicle processes,
 supervise them, tear everything down, summarise.
 
-Every child is started by this process and ended by it: on completion, on Ctrl-C, or (with
-`keep_going=False`) as soon as any vehicle dies early. A vehicle that reports its divergence
+Every child is started by this process and ended by it: on completion, on Ctrl-C or SIGTERM
+(children ignore Ctrl-C until they set their own handler: the launcher tears them down), or
+(with `keep_going=False`) as soon as any vehicle dies early. Should the launcher itself die
+without teardown (SIGKILL), each child ends on its own through its lifeline
+(`gcs.sitl.lifeline`), and the first to see that removes the run's temporary folder and truth
+board. A vehicle that reports its divergence
 exits with `mavwire.status.EXIT_DIVERGED`: that is the run's result (the fusion center ends it
 with a `diverged` violation), not a death. The signing key reaches children through the environment
 (MQS_SIGNING_KEY), never a command line; logs keep only its fingerprint.
@@ -20,7 +24,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +34,7 @@ import numpy as np
 from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
 from gcs.scenario import Scenario
+from gcs.sitl.lifeline import Lifeline
 from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 from mavwire.signing import SigningKey
@@ -140,6 +146,23 @@ def _lower_priority() -> None:
     os.nice(5)
 
 
+def _leave_ctrl_c_to_the_launcher() -> None:
+    """A child ignores SIGINT (an ignored signal stays ignored across exec, and Python then
+    installs no KeyboardInterrupt handler): Ctrl-C reaches the whole process group, and a
+    child still importing would print a traceback. The launcher tears it down instead; a
+    command that wants SIGINT (a vehicle's clean stop) sets its own handler."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _fresh_child_setup(nice: bool) -> Callable[[], None]:
+    def setup() -> None:  # in the child, between fork and exec
+        _leave_ctrl_c_to_the_launcher()
+        if nice:
+            _lower_priority()
+
+    return setup
+
+
 class ForkedChild:
     """A child started by :func:`start_child` as a fork of this process: the part of
     ``subprocess.Popen``'s interface the launcher uses (pid, poll, wait, send_signal, kill)."""
@@ -172,7 +195,12 @@ class ForkedChild:
 
 
 def start_child(
-    args: list[str], env: dict[str, str], *, nice: bool = False, fork: bool = True
+    args: list[str],
+    env: dict[str, str],
+    *,
+    nice: bool = False,
+    fork: bool = True,
+    lifeline: Lifeline | None = None,
 ) -> subprocess.Popen | ForkedChild:
     """Start ``mqs ARGS`` as a child process. With ``fork``, forked from this process when it
     runs no other thread (fork copies only the calling thread): the child has the modules and
@@ -182,19 +210,36 @@ def start_child(
     launcher's: its temporary folder's cleanup among them), so only a command that closes what
     it opened itself may be forked: a vehicle does; the fusion center's log and Rerun
     recording are finished by exit handlers, so it takes a fresh interpreter, as does every
-    child while another thread runs."""
+    child while another thread runs.
+
+    With ``lifeline``, the child gets its read end and ends when this process does, however
+    it ends (see `gcs.sitl.lifeline`). Either way the child ignores SIGINT until it sets its
+    own handler (`_leave_ctrl_c_to_the_launcher`)."""
+    if lifeline is not None:
+        env = lifeline.child_env(env)
     if not fork or threading.active_count() > 1:
-        pre = _lower_priority if nice else None
-        return subprocess.Popen([sys.executable, "-m", "gcs", *args], env=env, preexec_fn=pre)
+        return subprocess.Popen(
+            [sys.executable, "-m", "gcs", *args],
+            env=env,
+            preexec_fn=_fresh_child_setup(nice),
+            pass_fds=() if lifeline is None else (lifeline.read_fd,),
+        )
     sys.stdout.flush()
     sys.stderr.flush()
+    # SIGINT blocked across the fork: the child, born with the launcher's handler, must not
+    # raise its KeyboardInterrupt before it ignores SIGINT; the launcher takes one after
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     pid = os.fork()
     if pid:
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
         return ForkedChild(pid)
     rc = 1
     try:  # the child: `mqs ARGS` as a fresh process would run it, then out
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_DFL)
+        if lifeline is not None:
+            lifeline.close_in_fork()  # the launcher's end: only the launcher may hold it
+        _leave_ctrl_c_to_the_launcher()
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
         os.environ.clear()
         os.environ.update(env)
         if nice:
@@ -279,11 +324,6 @@ def launch_sitl(
         fc_cmd = ["gcs", *common, "--port", str(gcs_port)]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
-        board: Path | None = None
-        if clock == "lockstep":
-            # every process on this host: the truth channel through shared memory
-            board = create_board_file(n)
-            fc_cmd += ["--truth-board", str(board)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
         if loss_timeout_s is not None:
             fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
@@ -291,11 +331,22 @@ def launch_sitl(
             fc_cmd += ["--log", str(log_path)]
         fc_cmd += list(fc_args)
         procs: list[tuple[str, subprocess.Popen | ForkedChild]] = []
-        old_int = signal.getsignal(signal.SIGINT)
+        board: Path | None = None
+        lifeline: Lifeline | None = None
+        finished = False
         try:
-            procs.append(("fusion center", start_child(fc_cmd, env, fork=False)))
+            if clock == "lockstep":
+                # every process on this host: the truth channel through shared memory
+                board = create_board_file(n)
+                fc_cmd += ["--truth-board", str(board)]
+            # the launcher's SIGKILL leaves these to the first child that sees its lifeline end
+            lifeline = Lifeline(remove=[tmpdir] + ([] if board is None else [board]))
+            fc = start_child(fc_cmd, env, fork=False, lifeline=lifeline)
+            procs.append(("fusion center", fc))
             for i in range(1, n + 1):
                 cmd = ["vehicle", "--sysid", str(i), *common]
+                # the lifeline ends a vehicle with its launcher: no timer of its own
+                cmd += ["--exit-after", "0"]
                 cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
                 cmd += ["--truth-log", f"{host}:{truth_log_port}"]
                 if board is not None:
@@ -314,11 +365,10 @@ def launch_sitl(
                 # start on a copy of the launcher's memory (its first writes fault page by
                 # page while the clock runs): fresh interpreters, as before the fork
                 lockstep = clock == "lockstep"
-                child = start_child(cmd, env, nice=lockstep, fork=lockstep)
+                child = start_child(cmd, env, nice=lockstep, fork=lockstep, lifeline=lifeline)
                 procs.append((f"vehicle {i}", child))
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
             t0 = time.monotonic()
-            fc = procs[0][1]
             while True:
                 rc = fc.poll()
                 if rc is not None:
@@ -338,11 +388,14 @@ def launch_sitl(
                     raise LaunchError(f"the SITL run did not finish within {timeout_s:g} s")
                 time.sleep(0.1)
             wall = time.monotonic() - t0
+            finished = True
         finally:
-            signal.signal(signal.SIGINT, old_int)
-            _teardown(procs)
-            if board is not None:
-                board.unlink(missing_ok=True)
+            with _signals_deferred(replay=finished):  # a 2nd Ctrl-C must not cut it short
+                _teardown(procs)
+                if lifeline is not None:
+                    lifeline.close()  # after the teardown: no child may see it end before
+                if board is not None:
+                    board.unlink(missing_ok=True)
         summary = json.loads(summary_path.read_text())
         arrays = np.load(result_path)
         return SitlOutcome(
@@ -352,6 +405,26 @@ def launch_sitl(
             truth=arrays["truth"],
             wall_time_s=wall,
         )
+
+
+@contextmanager
+def _signals_deferred(*, replay: bool) -> Iterator[None]:
+    """SIGINT and SIGTERM noted, not acted on, inside the block (the teardown, which ends
+    every child and removes the run's files, must not stop half-way); with ``replay`` (no
+    exception on its way out already) the first one noted is raised again after it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers belong to the main thread
+        return
+    noted: list[int] = []
+    stops = (signal.SIGINT, signal.SIGTERM)
+    old = {sig: signal.signal(sig, lambda signum, _frame: noted.append(signum)) for sig in stops}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        if noted and replay:
+            signal.raise_signal(noted[0])
 
 
 def _teardown(
