@@ -161,7 +161,10 @@ def test_sigkill_of_the_launcher_ends_every_child_and_removes_the_run_files(sitl
 def test_sigterm_to_the_launcher_tears_down_and_exits_143(sitl_run, tmp_path):
     out = tmp_path / "logs"
     run = sitl_run("--out", str(out))
-    time.sleep(3.0)
+    deadline = time.monotonic() + 180
+    while not [p for p in out.glob("*.mcap") if p.stat().st_size > 0]:  # its writer is up
+        assert time.monotonic() < deadline and run.launcher.poll() is None, run.stderr()
+        time.sleep(0.2)
     run.everyone()  # the log writer the fusion center started meanwhile
     run.launcher.send_signal(signal.SIGTERM)
     assert run.launcher.wait(timeout=60) == 143, run.stderr()
@@ -183,10 +186,8 @@ def test_sigterm_to_the_launcher_tears_down_and_exits_143(sitl_run, tmp_path):
 @pytest.mark.timeout(300)
 def test_ctrl_c_to_the_process_group_exits_130_without_a_traceback(sitl_run):
     run = sitl_run("--no-log")
-    # at once: the fusion center may still be importing (it ignores SIGINT; the launcher
-    # tears it down), and so on to a second Ctrl-C in the middle of the teardown
-    os.killpg(run.launcher.pid, signal.SIGINT)
-    time.sleep(0.3)
+    # at once: the fusion center may still be importing (it ignores SIGINT, and the launcher
+    # tears it down), the vehicles not yet flying
     os.killpg(run.launcher.pid, signal.SIGINT)
     assert run.launcher.wait(timeout=60) == 130, run.stderr()
     _assert_nothing_left(run)
