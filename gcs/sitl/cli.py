@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from gcs.errors import MqsError
+from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
@@ -191,6 +191,13 @@ def cmd_standalone(args: argparse.Namespace, sc: Scenario) -> int:
 
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
+    try:
+        return _cmd_vehicle(args)
+    except Terminated:  # told to stop before its loop took SIGTERM over: as told in it, 0
+        return 0
+
+
+def _cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_sim.process import VehicleConfig, VehicleProcess
 
     sc = load_scenario(args.scenario)
