@@ -114,9 +114,10 @@ def sitl_run(tmp_path):
         fc_cmd = run.children[0].cmdline()
         assert fc_cmd[2:4] == ["gcs", "gcs"], fc_cmd  # python -m gcs gcs: the fusion center
         run.tmp_dir = Path(fc_cmd[fc_cmd.index("--scenario") + 1]).parent
-        run.board = Path(fc_cmd[fc_cmd.index("--truth-board") + 1])
         assert run.tmp_dir.name.startswith("mqs-sitl-") and run.tmp_dir.is_dir()
-        assert run.board.name.startswith("mqs-truth-") and run.board.exists()
+        if "--truth-board" in fc_cmd:  # lockstep only
+            run.board = Path(fc_cmd[fc_cmd.index("--truth-board") + 1])
+            assert run.board.name.startswith("mqs-truth-") and run.board.exists()
         seen.extend(run.everyone())
         return run
 
@@ -139,17 +140,25 @@ def _assert_nothing_left(run: Run, timeout_s: float = 10.0) -> None:
     everyone = run.everyone()
     alive = _wait_gone(everyone, timeout_s)
     assert not alive, f"left running: {[(p.pid, p.cmdline()[2:5]) for p in alive]}"
+    files = [run.tmp_dir] + ([] if run.board is None else [run.board])
     deadline = time.monotonic() + timeout_s
-    while (run.tmp_dir.exists() or run.board.exists()) and time.monotonic() < deadline:
+    while any(f.exists() for f in files) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not run.tmp_dir.exists(), f"{run.tmp_dir} left behind"
-    assert not run.board.exists(), f"{run.board} left behind"
+    assert not [f for f in files if f.exists()], "left behind"
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_sigkill_of_the_launcher_ends_every_child_and_removes_the_run_files(sitl_run):
-    run = sitl_run("--no-log")
+@pytest.mark.parametrize(
+    "clock",
+    [
+        ("--clock", "lockstep"),  # vehicles forked from the launcher, a truth board
+        ("--clock", "realtime", "--speedup", "1"),  # vehicles in fresh interpreters
+    ],
+    ids=["lockstep", "realtime"],
+)
+def test_sigkill_of_the_launcher_ends_every_child_and_removes_the_run_files(sitl_run, clock):
+    run = sitl_run("--no-log", *clock)
     time.sleep(1.0)  # children importing, or flying: either way they must go
     run.launcher.kill()
     assert run.launcher.wait(timeout=30) == -signal.SIGKILL
