@@ -1,8 +1,7 @@
 """The `mqs` command line: a thin layer that parses arguments and calls library functions.
 
-Each subcommand lives in its own module and registers itself through `COMMANDS`; a command
-handler returns the process exit status. Errors meant for the user (bad files, bad values)
-derive from one of `USER_ERRORS` and are printed as a single line with exit status 2.
+Each subcommand lives in its own module and registers itself on the parser; a command handler
+returns the process exit status (`gcs.command` runs it: one-line errors, signals).
 """
 
 from __future__ import annotations
@@ -15,39 +14,11 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
-import signal  # noqa: E402
 import sys  # noqa: E402
-import threading  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 
 from gcs import __version__  # noqa: E402
-from gcs.errors import MqsError, Terminated, raise_terminated  # noqa: E402
-
-Handler = Callable[[argparse.Namespace], int]
-EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader left
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with usage errors as one line (`mqs run: error: …; see mqs run --help`) and
-    exit status 2; subcommand parsers inherit the class."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def _user_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [MqsError]
-    for module, name in (
-        ("estimator.errors", "EstimatorError"),
-        ("vehicle_sim.errors", "VehicleError"),
-        ("mavwire.errors", "WireError"),
-    ):
-        try:
-            mod = __import__(module, fromlist=[name])
-            errors.append(getattr(mod, name))
-        except (ImportError, AttributeError):
-            continue
-    return tuple(errors)
+from gcs.command import OneLineParser, run_command  # noqa: E402
 
 
 def _cmd_scenario_show(args: argparse.Namespace) -> int:
@@ -118,47 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from gcs.sitl.lifeline import watch_from_env
-
-    watch_from_env()  # a child of `mqs run`: end with it, however it ends
-    on_main = threading.current_thread() is threading.main_thread()
-    old_term = signal.signal(signal.SIGTERM, raise_terminated) if on_main else None
-    try:
-        return _main(argv)
-    except Terminated:  # before the command started (its own handler prints why)
-        return Terminated.exit_status
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-
-
-def _main(argv: Sequence[str] | None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    handler: Handler | None = getattr(args, "handler", None)
-    if handler is None:
-        parser.print_help()
-        return 0
-    try:
-        status = handler(args)
-        sys.stdout.flush()  # inside the try: a closed pipe shows here, not at exit
-        return status
-    except BrokenPipeError:
-        # The reader went away (`mqs inspect LOG | head`): stop writing, no traceback.
-        try:
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):
-            pass
-        return EXIT_BROKEN_PIPE
-    except _user_errors() as exc:
-        print(f"mqs {args.command}: error: {exc}", file=sys.stderr)
-        return getattr(exc, "exit_status", 2)
-    except KeyboardInterrupt:
-        print(f"mqs {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print(f"mqs {args.command}: terminated (SIGTERM)", file=sys.stderr)
-        return Terminated.exit_status
+    """`mqs ARGV`: the exit status."""
+    return run_command(argv, build_parser)
 
 
 if __name__ == "__main__":

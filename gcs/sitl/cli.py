@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from gcs.command import OneLineParser
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from gcs.summary import format_clock, format_run
@@ -502,3 +503,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_clock_args(g)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """`mqs` with only the process commands (`vehicle`, `gcs`): what a launcher's forked
+    vehicle runs (`gcs.sitl.launcher.start_child`), without the rest of the CLI."""
+    parser = OneLineParser(prog="mqs")
+    register(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    return parser

@@ -31,9 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.command import run_command
 from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
 from gcs.scenario import Scenario
+from gcs.sitl.cli import build_parser as process_commands
 from gcs.sitl.lifeline import Lifeline
 from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
@@ -241,9 +243,7 @@ def start_child(
         os.environ.update(env)
         if nice:
             _lower_priority()
-        from gcs.cli import main
-
-        rc = main(args)
+        rc = run_command(args, process_commands)
     except SystemExit as e:
         rc = e.code if isinstance(e.code, int) else 1
     except BaseException:  # what an interpreter would print before exiting 1

@@ -1,0 +1,88 @@
+"""Running one `mqs` command: parse, call its handler, and turn what went wrong into one line
+and an exit status. The full CLI (`gcs.cli`) and a launcher's forked vehicle (which needs only
+`gcs.sitl.cli`'s parser) run commands through here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+
+from gcs.errors import MqsError, Terminated, raise_terminated
+from gcs.sitl.lifeline import watch_from_env
+
+Handler = Callable[[argparse.Namespace], int]
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader left
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with usage errors as one line (`mqs run: error: …; see mqs run --help`) and
+    exit status 2; subcommand parsers inherit the class."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [MqsError]
+    for module, name in (
+        ("estimator.errors", "EstimatorError"),
+        ("vehicle_sim.errors", "VehicleError"),
+        ("mavwire.errors", "WireError"),
+    ):
+        try:
+            mod = __import__(module, fromlist=[name])
+            errors.append(getattr(mod, name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(errors)
+
+
+def run_command(
+    argv: Sequence[str] | None, build_parser: Callable[[], argparse.ArgumentParser]
+) -> int:
+    """Parse ``argv`` with ``build_parser()`` and run its command's handler: the exit status.
+    Errors meant for the user are one line on stderr (status 2, or the error's own);
+    Ctrl-C is 130, SIGTERM 143, a closed output pipe 141."""
+    watch_from_env()  # a child of `mqs run`: end with it, however it ends
+    on_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, raise_terminated) if on_main else None
+    try:
+        return _dispatch(build_parser(), argv)
+    except Terminated:  # before the command started (its own handler prints why)
+        return Terminated.exit_status
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    args = parser.parse_args(argv)
+    handler: Handler | None = getattr(args, "handler", None)
+    if handler is None:
+        parser.print_help()
+        return 0
+    try:
+        status = handler(args)
+        sys.stdout.flush()  # inside the try: a closed pipe shows here, not at exit
+        return status
+    except BrokenPipeError:
+        # The reader went away (`mqs inspect LOG | head`): stop writing, no traceback.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_BROKEN_PIPE
+    except user_errors() as exc:
+        print(f"mqs {args.command}: error: {exc}", file=sys.stderr)
+        return getattr(exc, "exit_status", 2)
+    except KeyboardInterrupt:
+        print(f"mqs {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"mqs {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return Terminated.exit_status
