@@ -118,6 +118,24 @@ class RunResult:
     def sim_time_s(self) -> float:
         return self.steps_run * self.dt_s
 
+    @classmethod
+    def from_dict(cls, d: dict) -> RunResult:
+        """The result :meth:`to_dict` gave (without its time series): how a SITL run's
+        result, which crosses processes as JSON, comes back as the engine's type."""
+        v = d["first_violation"]
+        return cls(
+            total_time_s=d["total_time_s"],
+            dt_s=d["dt_s"],
+            n_steps=d["n_steps"],
+            steps_run=d["steps_run"],
+            noise_free=d["noise_free"],
+            first_violation=None if v is None else Violation(**v),
+            safety=d["safety"],
+            wall_time_s=d["wall_time_s"],
+            max_estimation_error_m=list(d["max_estimation_error_m"]),
+            rms_estimation_error_m=list(d["rms_estimation_error_m"]),
+        )
+
     def to_dict(self) -> dict:
         return {
             "total_time_s": self.total_time_s,

@@ -286,6 +286,7 @@ def launch_sitl(
     loss_timeout_s: float | None = None,
     link_faults: FaultSpec | None = None,
     fc_args: Sequence[str] = (),
+    on_started: Callable[[dict[str, tuple[str, int]]], None] | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
@@ -297,6 +298,9 @@ def launch_sitl(
     link_faults: faults on every radio link, replacing the scenario's [sitl.link_faults]
       (each process derives its own link's stream from it, see `mavwire.faults`).
     fc_args: more `mqs gcs` options, e.g. `--serve` for a live Rerun view of the run.
+    on_started: called once every process has started, with the run's addresses
+      (``fusion_center``: the swarm port, ``truth_log``: the evaluation port), e.g. to inject
+      traffic during the flight (`gcs.swarm.Swarm.fly`'s ``during``).
     """
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
@@ -365,6 +369,8 @@ def launch_sitl(
                 child = start_child(cmd, env, nice=lockstep, fork=lockstep, lifeline=lifeline)
                 procs.append((f"vehicle {i}", child))
             say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
+            if on_started is not None:
+                on_started({"fusion_center": (host, gcs_port), "truth_log": (host, truth_log_port)})
             t0 = time.monotonic()
             while True:
                 rc = fc.poll()
