@@ -125,6 +125,8 @@ def _damaged_copy(src, dst):
                 data = bytearray(_absurd_relative(sysid, msg.log_time // 1000)) + data
             elif i % 37 == 29:
                 data = data + data  # every frame twice: the later one wins
+            elif i % 37 == 31:  # an empty UDP datagram from that sender first (#23 item 9)
+                out.datagram(topics.Direction.IN, sysid, b"", msg.log_time, msg.publish_time)
             out.datagram(topics.Direction.IN, sysid, bytes(data), msg.log_time, msg.publish_time)
 
 

@@ -26,15 +26,21 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def test_a_forked_child_exits_with_the_commands_status(tmp_path, capfd):
+    """A forked child runs the process commands (`mqs vehicle`, `mqs gcs`) as `mqs` would:
+    one line and status 2 for bad input, 0 for --help; the rest of the CLI is not theirs."""
     bad = tmp_path / "bad.toml"
     bad.write_text("not [ a scenario\n")
-    child = start_child(["scenario", "check", str(bad)], _env())
+    child = start_child(["vehicle", "--sysid", "1", "--scenario", str(bad)], _env())
     assert isinstance(child, ForkedChild)
-    assert child.wait(timeout=60) == 2  # bad input, as `mqs scenario check` says
-    assert "bad.toml" in capfd.readouterr().err
-    good = start_child(["scenario", "show"], _env())
+    assert child.wait(timeout=60) == 2  # bad input, as `mqs vehicle` says
+    err = capfd.readouterr().err
+    assert "bad.toml" in err and "Traceback" not in err
+    good = start_child(["vehicle", "--help"], _env())
     assert good.wait(timeout=60) == 0
-    assert "[[agents]]" in capfd.readouterr().out
+    assert "--sysid" in capfd.readouterr().out
+    other = start_child(["scenario", "show"], _env())
+    assert other.wait(timeout=60) == 2
+    assert "invalid choice: 'scenario'" in capfd.readouterr().err
 
 
 def test_a_forked_child_has_the_given_environment(tmp_path):

@@ -205,7 +205,7 @@ def test_the_array_path_equals_the_exact_path_on_hostile_steps(scenario, fc, mon
     exact_batches = []
     real = fp.batch_inbounds
     monkeypatch.setattr(fp, "batch_inbounds", lambda b: exact_batches.append(1) or real(b))
-    oracle = Link(None, GCS_SYSID, GCS_COMPID, KEY)
+    oracle = Link(None, GCS_SYSID, GCS_COMPID, KEY, accept_sysids=fc.link.accept_sysids)
     links = {i: LinkState(i) for i in fc.links}
     traffic = Traffic(scenario, np.random.default_rng(6), fc.dt_us)
     n_batches = 0

@@ -347,7 +347,7 @@ class _BlockDecoder:
         measurement frame's CRC, leader pairs. Returns the rows whose layout differs (for
         `_datagram`); a CRC failure flags its step for the exact path, as `_datagram` does."""
         cuts = _cut_frames(datas[0])
-        if cuts is None:
+        if not cuts:  # not a clean run of frames, or an empty datagram: each row the exact way
             return list(range(len(datas)))
         rows = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(datas), -1)
         head = rows[0]
