@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from typing import TYPE_CHECKING, TextIO
 
 from gcs import json_out
+from gcs.command import mission_time, positive
 from gcs.errors import MqsError
 from gcs.summary import (
     format_clock,
@@ -26,17 +26,6 @@ if TYPE_CHECKING:  # the engine, planner and numba load only when a mission comm
 # mqs run (SITL): a vehicle silent this long (wall s) while the fusion center waits for its
 # step is lost; the others fly on (lockstep sim time stands still meanwhile)
 LOSS_TIMEOUT_S = 5.0
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -305,7 +294,7 @@ def add_time_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--T",
         dest="total_time",
-        type=positive_float,
+        type=mission_time,
         metavar="SECONDS",
         help="fly this total time instead of searching T* by bisection",
     )
@@ -347,11 +336,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="lockstep",
         help="SITL clock: lockstep (deterministic, default) or realtime (wall × --speedup)",
     )
-    run.add_argument(
-        "--speedup", type=positive_float, metavar="X", help="SITL realtime: ×X (default 1)"
-    )
+    run.add_argument("--speedup", type=positive, metavar="X", help="SITL realtime: ×X (default 1)")
     signing.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
-    from gcs.sitl.cli import add_fault_args, positive
+    from gcs.sitl.cli import add_fault_args
 
     add_fault_args(run)
     run.add_argument(

@@ -6,6 +6,7 @@ and an exit status. The full CLI (`gcs.cli`) and a launcher's forked vehicle (wh
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -13,6 +14,7 @@ import threading
 from collections.abc import Callable, Sequence
 
 from gcs.errors import MqsError, Terminated, raise_terminated
+from gcs.limits import MAX_TOTAL_TIME_S
 from gcs.sitl.lifeline import watch_from_env
 
 Handler = Callable[[argparse.Namespace], int]
@@ -86,3 +88,36 @@ def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> in
     except Terminated:
         print(f"mqs {args.command}: terminated (SIGTERM)", file=sys.stderr)
         return Terminated.exit_status
+
+
+# --- argparse types: the command line's numbers, checked once ----------------------------------
+
+
+def number_arg(text: str, ok: Callable[[float], bool], what: str) -> float:
+    """argparse type helper: a finite number for which ``ok`` holds (``what`` says which)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or not ok(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number {what}, got {text!r}")
+    return value
+
+
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    return number_arg(text, lambda v: v > 0, "> 0")
+
+
+def non_negative(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    return number_arg(text, lambda v: v >= 0, ">= 0")
+
+
+def mission_time(text: str) -> float:
+    """argparse type: a duration of sim time, s: > 0 and at most `MAX_TOTAL_TIME_S`."""
+    return number_arg(
+        text,
+        lambda v: 0 < v <= MAX_TOTAL_TIME_S,
+        f"> 0 and <= {MAX_TOTAL_TIME_S:g} s (one day of sim time: a run keeps every step)",
+    )

@@ -10,6 +10,7 @@ Observers (logbook, Rerun) watch a run through `RunObserver`; the loop does not 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -19,7 +20,9 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.compiled_loop import CompiledLoop
+from gcs.errors import MqsError
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
+from gcs.limits import MAX_TOTAL_TIME_S
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
     SafetyMonitor,
@@ -156,8 +159,15 @@ class RunResult:
 
 
 def n_steps_for(total_time_s: float, dt_s: float, settle_s: float) -> int:
-    """Steps covering t ∈ [0, T + settle] inclusive of t = 0."""
-    return int(round((total_time_s + settle_s) / dt_s)) + 1
+    """Steps covering t ∈ [0, T + settle] inclusive of t = 0; MqsError beyond
+    `gcs.limits.MAX_TOTAL_TIME_S` (a run keeps every step's arrays)."""
+    span_s = total_time_s + settle_s
+    if not (math.isfinite(span_s) and 0.0 <= span_s <= MAX_TOTAL_TIME_S):
+        raise MqsError(
+            f"total time {total_time_s:g} s + settling {settle_s:g} s: must be finite and at "
+            f"most {MAX_TOTAL_TIME_S:g} s (one day of sim time: a run keeps every step)"
+        )
+    return int(round(span_s / dt_s)) + 1
 
 
 class _NumpyVehicles:

@@ -27,6 +27,7 @@ from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
 from estimator.network import check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
+from gcs.limits import MAX_TOTAL_TIME_S
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
 from mavwire.faults import FaultSpec, FaultSpecError, LinkFaultPlan
 from vehicle_sim.controller import YawGains
@@ -38,6 +39,8 @@ VALID_ORDERS = (0, 1, 2, 3)
 # Grids larger than this take A* seconds to minutes; refuse them up front.
 MAX_GRID_NODES = 2_000_000
 _REQUIRED = object()
+
+_LONGEST = " s (one day of sim time: a run keeps every step; gcs.limits)"
 
 
 @dataclass(frozen=True)
@@ -159,8 +162,11 @@ class _Table:
         *,
         low: float | None = None,
         low_open: bool = True,
+        high: float | None = None,
+        why_high: str = "",
     ) -> float:
-        """A finite real number; with `low`, it must exceed it (or reach it if not low_open)."""
+        """A finite real number; with `low`, it must exceed it (or reach it if not low_open);
+        with `high`, it must not exceed it (``why_high`` says why, in the message)."""
         value = self.get(name, default)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.error(name, value, "must be a number")
@@ -168,6 +174,8 @@ class _Table:
             raise self.error(name, value, "must be finite")
         if low is not None and (value <= low if low_open else value < low):
             raise self.error(name, value, f"must be {'>' if low_open else '>='} {low:g}")
+        if high is not None and value > high:
+            raise self.error(name, value, f"must be <= {high:g}{why_high}")
         return float(value)
 
     def integer(self, name: str, default: object = _REQUIRED, *, low: int | None = None) -> int:
@@ -479,7 +487,7 @@ def _parse_planning(root: _Table, obstacles: tuple[Obstacle, ...]) -> PlanningSp
 def _parse_tstar(root: _Table) -> TStarSpec:
     t = root.table("tstar")
     t_min = t.number("t_min_s", 10.0, low=0.0)
-    t_max = t.number("t_max_s", 2000.0, low=0.0)
+    t_max = t.number("t_max_s", 2000.0, low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
     if t_max <= t_min:
         raise t.error("t_max_s", t_max, f"must exceed t_min_s = {t_min}")
     spec = TStarSpec(
@@ -521,7 +529,11 @@ def _parse_sitl(root: _Table, agents: _Agents) -> SitlSpec:
 def _parse(root: _Table, text: str) -> Scenario:
     seed = root.integer("seed", low=0)
     dt_s = root.number("dt_s", low=0.0)
-    total = root.number("total_time_s", low=0.0) if root.has("total_time_s") else None
+    total = (
+        root.number("total_time_s", low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
+        if root.has("total_time_s")
+        else None
+    )
     agents = _parse_agents(root)
     formation = _build(root.source, "agents.ref_xy_m", lambda: build_formation(agents.ref_xy_m))
     graph = _parse_graph(root, agents)

@@ -44,8 +44,8 @@ def test_hostile_frames_while_it_flies_change_nothing(mqs_swarm, scenario):
     def attack(swarm) -> None:
         intruder = swarm.link(9)  # the run's key, a system id outside the run
         with Link(UdpEndpoint(), 2, 1, None) as stranger:  # unsigned, posing as vehicle 2
-            where["foreign"] = "%s:%d" % intruder.endpoint.address
-            where["unsigned"] = "%s:%d" % stranger.endpoint.address
+            where["foreign"] = "{}:{}".format(*intruder.endpoint.address)
+            where["unsigned"] = "{}:{}".format(*stranger.endpoint.address)
             fake = mav.MAVLink_local_position_ned_message(10, 500.0, 0.0, -10.0, 0, 0, 0)
             while swarm.flying.is_set():
                 intruder.send([fake], swarm.fusion_center)

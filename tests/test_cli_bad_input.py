@@ -86,14 +86,22 @@ ARGPARSE_CASES = {
         ["view", "x.mcap", "--grpc-port", "70000"],
         ["view", "x.mcap", "--spawn", "--serve"],
     ],
-    "plan": [["plan", "--T", "-5"], ["plan", "--T", "nan"], ["plan", "--T", "0"]],
+    "plan": [
+        ["plan", "--T", "-5"],
+        ["plan", "--T", "nan"],
+        ["plan", "--T", "0"],
+        ["plan", "--T", "1e308"],
+    ],  # fmt: skip
     "run": [
         ["run", "--T", "inf"],
+        ["run", "--engine", "fast", "--T", "1e308"],  # an OverflowError once (#23 item 12)
+        ["run", "--engine", "fast", "--T", "1e300"],  # a ValueError
+        ["run", "--engine", "fast", "--T", "1e12"],  # a 728 TiB allocation
         ["run", "--engine", "warp"],
         ["run", "--engine", "fast", "--grpc-port", "70000"],
         ["run", "--T", "50", "--no-signing", "--key-file", "k.key"],
     ],
-    "report": [["report", "--T", "-1e9"], ["report", "--T", "abc"]],
+    "report": [["report", "--T", "-1e9"], ["report", "--T", "abc"], ["report", "--T", "1e9"]],
     "scenario": [["scenario", "show", "extra"], ["scenario", "check"]],
     "vehicle": [
         ["vehicle", "--sysid", "x", "--truth-ports", TRUTH],
@@ -105,6 +113,7 @@ ARGPARSE_CASES = {
     "gcs": [
         ["gcs", "--port", "many"],
         ["gcs", "--T", "soon"],
+        ["gcs", "--T", "1e12"],
         ["gcs", "--no-signing", "--T", "-1"],
         ["gcs", "--no-signing", "--key-file", "k.key"],  # the key file was silently ignored
     ],

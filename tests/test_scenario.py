@@ -59,6 +59,19 @@ def test_a_file_round_trips_and_total_time_is_optional(tmp_path):
     assert s.text == path.read_text(encoding="utf-8")
 
 
+@pytest.mark.parametrize(
+    "old, new",
+    [("# total_time_s = 400.0", "total_time_s = 1e308"), ("t_max_s = ", "t_max_s = 1e12 #")],
+)
+def test_a_duration_beyond_a_day_is_refused_by_name(old, new):
+    """#23 item 12: 1e308 passed `scenario check` and then crashed the run."""
+    from gcs.limits import MAX_TOTAL_TIME_S
+
+    key = new.split(" = ")[0]
+    with pytest.raises(ScenarioError, match=rf"{key} = .*must be <= {MAX_TOTAL_TIME_S:g} s"):
+        parse_scenario(_edit(old, new), SRC)
+
+
 def test_explicit_in_neighbours_equal_to_proximity_build_the_same_graph():
     proximity = load_scenario(None).graph
     lines = [

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import resource
 import sys
@@ -12,7 +11,7 @@ import time
 
 import numpy as np
 
-from gcs.command import OneLineParser
+from gcs.command import OneLineParser, mission_time, non_negative, positive
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from gcs.summary import format_clock, format_run
@@ -24,26 +23,6 @@ from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 # (latency + jitter, each at most `mavwire.faults.MAX_DELAY_S` = 60 s), with 30 s to spare for
 # starting the other processes by hand.
 EXIT_AFTER_S = 180.0
-
-
-def _number(text: str, ok, what: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or not ok(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number {what}, got {text!r}")
-    return value
-
-
-def positive(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    return _number(text, lambda v: v > 0, "> 0")
-
-
-def non_negative(text: str) -> float:
-    """argparse type: a finite number ≥ 0."""
-    return _number(text, lambda v: v >= 0, ">= 0")
 
 
 def parse_addr(text: str) -> tuple[str, int]:
@@ -478,7 +457,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     g = sub.add_parser("gcs", help="run the fusion center (a SITL ground-station process)")
     g.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
-    g.add_argument("--T", dest="total_time", type=positive, metavar="SECONDS",
+    g.add_argument("--T", dest="total_time", type=mission_time, metavar="SECONDS",
                    help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
     g.add_argument("--settle", type=non_negative, default=0.0, metavar="S",
                    help="extra hover time after the trajectory")  # fmt: skip

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gcs.command import mission_time
 from gcs.viz.errors import VizError, check_rrd_path
 
 if TYPE_CHECKING:
@@ -31,16 +32,6 @@ if TYPE_CHECKING:
 # process builds this parser, vehicle processes included, and those imports cost ~1 s.
 
 DEFAULT_REPORT_DIR = Path("logs") / "report"
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not np.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
 
 
 def _port(text: str) -> int:
@@ -266,7 +257,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--T",
         dest="total_time",
-        type=_positive_float,
+        type=mission_time,
         metavar="SECONDS",
         help="fly this total time instead of searching T* by bisection",
     )
