@@ -117,6 +117,39 @@ def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
     assert set(_children_of(os.getpid())) <= before
 
 
+def test_every_vehicle_dead_ends_the_run_in_one_line_with_a_readable_log(scenario, tmp_path):
+    """#23 item 3: SIGKILL of every vehicle mid-flight crashed the fusion center (a
+    traceback from the codec); it must stop with status 4, one line, and a log that reads."""
+    before = set(_children_of(os.getpid()))
+    log = tmp_path / "run.mcap"
+
+    def kill_every_vehicle() -> None:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline:
+            kids = sorted(set(_children_of(os.getpid())) - before)
+            flying = log.exists() and log.stat().st_size > 300_000
+            if len(kids) == scenario.n_agents + 1 and flying:
+                for pid in kids[1:]:  # the fusion center started first
+                    os.kill(pid, signal.SIGKILL)
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_every_vehicle, daemon=True)
+    killer.start()
+    with pytest.raises(LaunchError, match="status 4"):
+        launch_sitl(
+            scenario, 60.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=2.0,
+            log_path=log,
+        )  # fmt: skip
+    killer.join(timeout=5)
+    from gcs.logbook.reader import open_log
+
+    with open_log(log) as reader:  # closed as the run ended, every record readable
+        assert any(t.startswith("/mavlink/in/") for t in reader.topics())
+    time.sleep(0.2)
+    assert set(_children_of(os.getpid())) <= before
+
+
 def test_interrupting_the_launcher_leaves_no_process(tmp_path):
     script = (
         "import sys; sys.path.insert(0, 'tests')\n"

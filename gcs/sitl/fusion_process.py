@@ -559,6 +559,12 @@ class FusionCenterProcess:
         for k in range(n_steps):
             self.current_step = k
             y, mask = self._gather(k)
+            if all(ls.lost_at_step is not None for ls in self.links.values()):
+                # nobody left to fly for (#23 item 3): the run cannot finish, say so once
+                raise RunStopped(
+                    f"every vehicle was lost by step {k} (t = {k * self.dt_us / 1e6:g} s): "
+                    "nothing left to fly"
+                )
             if self.any_diverged:
                 # as the in-process engine: the run ends at the step a vehicle could not carry
                 self.steps_run = k
