@@ -216,13 +216,14 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         "--clock realtime": True if args.clock == "realtime" else None,
         "--speedup": args.speedup,
         "--key-file": args.key_file,
+        "--no-signing": args.no_signing or None,
     }
     given = [flag for flag, value in sitl_only.items() if value is not None]
     if given:
+        loss = "; for lossy links in-process, bench/loss_table.py" if args.link_faults else ""
         raise MqsError(
             f"{', '.join(given)}: for the SITL engine (radio links, vehicle processes, its "
-            "clock); the in-process engine flies as fast as it can, and its loss table is "
-            "bench/loss_table.py"
+            f"clock); the in-process engine has no wire and flies as fast as it can{loss}"
         )
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged

@@ -63,7 +63,12 @@ def run_command(
 
 
 def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # named by the subcommand that did not take them, not by `mqs`
+        prog = " ".join(["mqs", *(w for w in (getattr(args, "command", None),) if w)])
+        parser.exit(
+            2, f"{prog}: error: unrecognized arguments: {' '.join(extra)} (see {prog} --help)\n"
+        )
     handler: Handler | None = getattr(args, "handler", None)
     if handler is None:
         parser.print_help()

@@ -359,3 +359,39 @@ def test_free_udp_ports_are_below_the_ephemeral_range() -> None:
         pytest.skip("no ephemeral range to read on this system")
     ports = free_udp_ports(40)
     assert len(set(ports)) == 40 and all(20000 <= p < low for p in ports)
+
+
+@pytest.mark.parametrize(
+    "argv, prog",
+    [(["run", "--TT", "60"], "mqs run"), (["inspect", "x.mcap", "-z"], "mqs inspect"),
+     (["--bogus"], "mqs")],
+)  # fmt: skip
+def test_unrecognized_arguments_are_named_by_their_command(capsys, argv, prog):
+    """#23 item 14: `mqs run --TT 60` was refused as `mqs: error: …`."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"{prog}: error: unrecognized arguments: ")
+    assert f"(see {prog} --help)" in err
+
+
+def test_a_command_group_without_its_action_is_a_usage_error(capsys):
+    """`mqs scenario` exited 0 where `mqs log` exits 2: both are usage errors now."""
+    for group in ("scenario", "log"):
+        with pytest.raises(SystemExit) as exc:
+            main([group])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"mqs {group}: error: ") and err.count("\n") == 1
+
+
+def test_fast_engine_refusals_say_only_what_applies(capsys):
+    """The loss-table hint belongs to --link-faults alone; --no-signing has no meaning
+    without a wire."""
+    assert main(["run", "--engine", "fast", "--clock", "realtime", "--no-log"]) == 2
+    assert "loss_table" not in capsys.readouterr().err
+    assert main(["run", "--engine", "fast", "--no-signing", "--no-log"]) == 2
+    assert "--no-signing: for the SITL engine" in capsys.readouterr().err
+    assert main(["run", "--engine", "fast", "--link-faults", "loss=0.1", "--no-log"]) == 2
+    assert "bench/loss_table.py" in capsys.readouterr().err
