@@ -80,7 +80,8 @@ def test_numbers_of_a_hand_built_log(tmp_path):
     build_log(path)
     r = inspect_log(path)
     assert r.status == "complete" and not r.recovered
-    assert (r.engine, r.scenario_name, r.seed, r.dt_s) == ("sitl", "hand-built", "1", 0.01)
+    assert (r.engine, r.scenario_name, r.seed, r.dt_s) == ("sitl", "hand-built", 1, 0.01)
+    assert r.to_dict()["seed"] == 1  # a number in --json, as in the scenario (#23 item 11)
     assert r.steps == 7
     assert (r.sim_start_s, r.sim_end_s) == (0.0, 0.06)
     v1, v2 = r.vehicles

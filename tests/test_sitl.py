@@ -146,6 +146,8 @@ def test_every_vehicle_dead_ends_the_run_in_one_line_with_a_readable_log(scenari
 
     with open_log(log) as reader:  # closed as the run ended, every record readable
         assert any(t.startswith("/mavlink/in/") for t in reader.topics())
+        # the scenario is recorded by its own name, not its temporary copy's (#23 item 11)
+        assert reader.metadata()["mqs.run"]["scenario_name"] == scenario.source
     time.sleep(0.2)
     assert set(_children_of(os.getpid())) <= before
 

@@ -101,7 +101,7 @@ class InspectReport:
     recovered: bool
     engine: str
     scenario_name: str
-    seed: str
+    seed: int | None  # None: the log names none (or not as a whole number)
     dt_s: float | None
     steps: int
     sim_start_s: float
@@ -118,6 +118,14 @@ class InspectReport:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _whole(text: str) -> int | None:
+    """A metadata string (MCAP metadata holds strings only) as the integer it writes."""
+    try:
+        return int(text)
+    except (TypeError, ValueError):
+        return None
 
 
 def inspect_log(path: str | Path) -> InspectReport:
@@ -223,7 +231,7 @@ def inspect_log(path: str | Path) -> InspectReport:
         recovered=RECOVERED_METADATA in meta,
         engine=run.get("engine", ""),
         scenario_name=run.get("scenario_name", ""),
-        seed=run.get("seed", ""),
+        seed=_whole(run.get("seed", "")),
         dt_s=dt_s,
         steps=steps,
         sim_start_s=t_min / 1e9,
@@ -246,7 +254,7 @@ def format_report(r: InspectReport) -> str:
     speed = f", {r.speed_vs_real_time:.1f}× real time" if r.speed_vs_real_time else ""
     lines = [
         f"log: {r.path}{rec} — status {r.status}, engine {r.engine or '?'}, "
-        f"scenario {r.scenario_name or '?'}, seed {r.seed or '?'}",
+        f"scenario {r.scenario_name or '?'}, seed {'?' if r.seed is None else r.seed}",
         f"sim time {r.sim_start_s:.3f} … {r.sim_end_s:.3f} s ({r.steps} steps of "
         f"{r.dt_s if r.dt_s is not None else '?'} s), wall span {r.wall_span_s:.3f} s{speed}; "
         f"{r.message_count} MCAP messages",

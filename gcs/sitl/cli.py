@@ -245,7 +245,7 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
     # the offload child decodes and writes, off the fusion center's step
     log = RunLog(args.log, offload=True, decode=None if args.decoded_log else ())
     info = RunInfo(
-        sc.source,
+        args.scenario_name or sc.source,
         sc.text,
         sc.seed,
         tuple(sys.argv),
@@ -457,6 +457,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     g = sub.add_parser("gcs", help="run the fusion center (a SITL ground-station process)")
     g.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
+    g.add_argument("--scenario-name", metavar="NAME",
+                   help="the scenario's name for the log (default: the --scenario path; mqs run "
+                        "gives the user's file, not its temporary copy)")  # fmt: skip
     g.add_argument("--T", dest="total_time", type=mission_time, metavar="SECONDS",
                    help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
     g.add_argument("--settle", type=non_negative, default=0.0, metavar="S",

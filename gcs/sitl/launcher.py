@@ -322,7 +322,7 @@ def launch_sitl(
         if link_faults is not None:
             common += ["--link-faults", link_faults.to_text()]
         env = _child_env(key)
-        fc_cmd = ["gcs", *common, "--port", str(gcs_port)]
+        fc_cmd = ["gcs", *common, "--port", str(gcs_port), "--scenario-name", scenario.source]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
