@@ -159,3 +159,26 @@ def test_no_viewer_anywhere_is_one_line_and_status_2(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
     assert err.startswith("mqs run: error: --view") and "--serve" in err and "--rrd" in err
+
+
+def test_view_without_a_display_says_so_once_and_goes_on(monkeypatch, capsys, tmp_path):
+    """#23 item 4: on a headless machine `--view` spawned a viewer that could not open a
+    window, and the run failed later on a gRPC timeout (status 1, no summary)."""
+    import sys
+
+    from gcs.viz import live
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    spawned = []
+    monkeypatch.setattr(live.rr, "spawn", lambda *a, **k: spawned.append(a))
+    assert not live.has_display()
+    assert live.has_display({"WAYLAND_DISPLAY": "wayland-0"})
+    rrd = tmp_path / "run.rrd"
+    rec, uri = live.open_live_stream(live.LiveMode.SPAWN, rrd_path=rrd)
+    err = capsys.readouterr().err
+    assert uri is None and not spawned
+    assert err.count("\n") == 1 and "--serve" in err and "--rrd" in err
+    rec.flush()
+    assert rrd.exists()  # the file sink still records

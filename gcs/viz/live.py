@@ -17,7 +17,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
@@ -68,7 +68,15 @@ def open_live_stream(
     rec = new_stream(recording_id)
     sinks: list = []
     uri: str | None = None
-    if mode is LiveMode.SPAWN:
+    if mode is LiveMode.SPAWN and not has_display():
+        # a headless machine: the viewer would start, fail to open a window and leave the
+        # stream to time out; say so once and fly on (#23 item 4)
+        print(
+            "--view: no display for the Rerun viewer (DISPLAY and WAYLAND_DISPLAY are unset); "
+            "going on without it: --serve streams to a web viewer, --rrd FILE saves a recording",
+            file=sys.stderr,
+        )
+    elif mode is LiveMode.SPAWN:
         exe = viewer_executable()
         if exe is None:
             raise VizError(
@@ -93,6 +101,15 @@ def open_live_stream(
     if mode is LiveMode.SERVE:
         rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=uri)
     return rec, uri
+
+
+def has_display(environ: Mapping[str, str] | None = None) -> bool:
+    """Whether a native viewer could open a window: on Linux, an X11 or Wayland display is
+    named in the environment; elsewhere, assumed so."""
+    env = os.environ if environ is None else environ
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
 def viewer_executable() -> str | None:
