@@ -170,7 +170,9 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         if faults.get("downlink") or any((faults.get("uplinks") or {}).values()):
             print(format_faults(out.summary))
         if log is not None:
-            print(f"log: {log}")
+            from gcs.logbook.prune import log_line
+
+            print(log_line(log))
     if args.rrd and not live:
         from gcs.viz.from_log import inputs_from_log
         from gcs.viz.rerun_view import save_recording
@@ -285,7 +287,9 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     else:
         print(format_run(sc, run))
         if log_path is not None:
-            print(f"log: {log_path}")
+            from gcs.logbook.prune import log_line
+
+            print(log_line(log_path))
         if args.rrd:
             print(f"Rerun recording: {args.rrd}")
     return 0 if run.feasible else 1

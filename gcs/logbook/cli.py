@@ -114,7 +114,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     returns the `log` parser."""
     register_replay(subparsers)
     register_inspect(subparsers)
-    log = subparsers.add_parser("log", help="work with MCAP run logs (recover)")
+    log = subparsers.add_parser("log", help="work with MCAP run logs (recover, prune)")
     log_sub = log.add_subparsers(dest="log_command", metavar="LOG_COMMAND", required=True)
     rec = log_sub.add_parser(
         "recover",
@@ -124,4 +124,23 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     rec.add_argument("input", metavar="IN", help="the truncated .mcap log")
     rec.add_argument("output", metavar="OUT", help="the new .mcap file (must not exist)")
     rec.set_defaults(handler=_cmd_recover)
+    pr = log_sub.add_parser(
+        "prune",
+        help="remove all but the newest N run logs of a folder (and their .rrd recordings)",
+    )
+    pr.add_argument("--keep", type=int, required=True, metavar="N", help="run logs to keep")
+    pr.add_argument("--dir", default="logs", metavar="FOLDER", help="the folder (default logs)")
+    pr.add_argument("--dry-run", action="store_true", help="say what would go, remove nothing")
+    pr.set_defaults(handler=_cmd_prune)
     return log
+
+
+def _cmd_prune(args: argparse.Namespace) -> int:
+    from gcs.logbook.prune import prune, size_text
+
+    gone, freed = prune(args.dir, args.keep, dry_run=args.dry_run)
+    verb = "would remove" if args.dry_run else "removed"
+    for p in gone:
+        print(f"{verb} {p}")
+    print(f"{verb} {len(gone)} files, {size_text(freed)}; kept the newest {args.keep} run logs")
+    return 0
