@@ -8,6 +8,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from gcs.errors import LogError
 from gcs.logbook import Logbook, open_log, recover
 from gcs.logbook.topics import Direction
 
@@ -96,3 +97,33 @@ def test_a_corrupt_chunk_is_skipped_and_the_rest_kept(full_log, tmp_path):
     before = sum(len(m) for _s, _e, m in chunks[:4])
     expected = original[:before] + original[before + len(msgs4) :]
     assert _file_order(tmp_path / "rec.mcap") == expected
+
+
+def test_a_flipped_byte_anywhere_in_a_chunk_never_stops_recover(full_log, tmp_path):
+    """#23 item 10: a flipped byte inside a compressed chunk raised zstandard's ZstdError
+    (status 1). Every flip is now a skipped chunk, counted with the messages it held."""
+    data = full_log.read_bytes()
+    chunks = _chunks(full_log)
+    rng = np.random.default_rng(10)
+    for _ in range(40):
+        c = int(rng.integers(len(chunks)))
+        start, end, msgs = chunks[c]
+        at = int(rng.integers(start + 40, end))  # inside the chunk's compressed records
+        bad = bytearray(data)
+        bad[at] ^= 1 << int(rng.integers(8))
+        src, out = tmp_path / "bad.mcap", tmp_path / "out.mcap"
+        src.write_bytes(bytes(bad))
+        out.unlink(missing_ok=True)
+        report = recover(src, out)
+        assert report.chunks_skipped == 1 and report.messages_lost == len(msgs), at
+        assert report.messages_kept == len(_file_order(full_log)) - len(msgs)
+        assert f"losing {len(msgs)} message(s)" in report.reason
+
+
+def test_recover_and_inspect_agree_on_a_file_missing_its_last_byte(full_log, tmp_path):
+    short = tmp_path / "short.mcap"
+    short.write_bytes(full_log.read_bytes()[:-1])
+    report = recover(short, tmp_path / "out.mcap")
+    assert "was complete" not in report.reason and "closing magic" in report.reason
+    with pytest.raises(LogError, match="is truncated"):  # inspect, replay, view say the same
+        open_log(short)

@@ -8,9 +8,9 @@ one line with exit status 2.
 from __future__ import annotations
 
 import argparse
-import math
 
 from gcs import json_out
+from gcs.command import positive
 from gcs.logbook.recover import recover
 
 
@@ -21,16 +21,6 @@ def _cmd_recover(args: argparse.Namespace) -> int:
         f"({report.bytes_read} bytes of {args.input}) -> {args.output}; {report.reason}"
     )
     return 0
-
-
-def _speed(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -91,7 +81,7 @@ def register_replay(subparsers: argparse._SubParsersAction) -> argparse.Argument
     )
     p.add_argument("--out", metavar="FILE", help="write the replayed run to this new log")
     p.add_argument("--realtime", action="store_true", help="play back at real time (--speed 1)")
-    p.add_argument("--speed", type=_speed, metavar="X", help="play back at X × real time")
+    p.add_argument("--speed", type=positive, metavar="X", help="play back at X × real time")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=_cmd_replay)
     return p

@@ -16,9 +16,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import zstandard
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Header, Message, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    Schema,
+)
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -29,6 +40,9 @@ from gcs.logbook.writer import LIBRARY_PREFIX
 
 RECOVERED_METADATA = "mqs.recovered"
 _RECORD_HEAD = struct.Struct("<BQ")
+# what decompressing or checking a damaged chunk raises: the chunk is skipped, never the log
+# (lz4's frame decoder raises RuntimeError)
+_CHUNK_DAMAGE = (McapError, ValueError, zlib.error, EOFError, zstandard.ZstdError, RuntimeError)
 
 
 @dataclass(frozen=True)
@@ -42,6 +56,7 @@ class RecoverReport:
     metadata_kept: int = 0
     attachments_kept: int = 0
     chunks_skipped: int = 0
+    messages_lost: int = 0  # in the chunks skipped, as their message indexes count them
 
 
 class _Limited:
@@ -82,6 +97,8 @@ def _complete_prefix(f: BinaryIO, size: int) -> tuple[int, str]:
                 f"{_RECORD_HEAD.size + length} bytes at byte {pos}"
             )
         if op == Opcode.FOOTER:
+            if end + MAGIC_SIZE > size:  # as the reader sees it: no closing magic, truncated
+                return end, f"the file ends inside its closing magic bytes at byte {end}"
             return end, "the file was complete (it has its footer)"
         pos = end
 
@@ -134,7 +151,8 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
     writer.start(profile=header.profile, library=f"{header.library} recovered-by mqs/{__version__}")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
-    messages = chunks = metadata = attachments = skipped = 0
+    messages = chunks = metadata = attachments = skipped = lost = 0
+    after_skipped = False  # the message indexes that follow a skipped chunk count its loss
 
     def take(rec) -> None:
         nonlocal messages
@@ -157,12 +175,17 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
         for rec in records:
             if isinstance(rec, DataEnd):
                 break  # what follows is the summary, which the writer rebuilds
+            if isinstance(rec, MessageIndex):
+                lost += len(rec.records) if after_skipped else 0
+                continue
+            after_skipped = False
             if isinstance(rec, Chunk):
                 try:
                     inner = breakup_chunk(rec, validate_crc=True)
-                except (McapError, ValueError, zlib.error, EOFError):
+                except _CHUNK_DAMAGE:
                     # A damaged chunk is skipped; the chunks after it are still good.
                     skipped += 1
+                    after_skipped = True
                     continue
                 chunks += 1
                 for r in inner:
@@ -184,7 +207,10 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
     if messages == 0 and metadata <= 1 and attachments == 0:
         raise LogError(f"log {src}: nothing to salvage, no complete chunk survived ({reason})")
     if skipped:
-        reason = f"{reason}; skipped {skipped} chunk(s) that failed their CRC check"
+        reason = (
+            f"{reason}; skipped {skipped} damaged chunk(s) (their CRC or compression failed), "
+            f"losing {lost} message(s)"
+        )
     writer.add_metadata(
         RECOVERED_METADATA,
         {
@@ -193,8 +219,9 @@ def _copy(records, header: Header, out: BinaryIO, src: Path, limit: int, reason:
             "chunks_kept": str(chunks),
             "bytes_read": str(limit),
             "chunks_skipped": str(skipped),
+            "messages_lost": str(lost),
             "reason": reason,
         },
     )
     writer.finish()
-    return RecoverReport(messages, chunks, limit, reason, metadata, attachments, skipped)
+    return RecoverReport(messages, chunks, limit, reason, metadata, attachments, skipped, lost)
