@@ -27,10 +27,11 @@ class RunStopped(MqsError):
 
 
 class Terminated(BaseException):
-    """SIGTERM asked this process to stop (raised by the handler `gcs.cli.main` installs), so
-    that `finally` blocks and context managers run: logs close, temporary files go, children
-    are torn down. A BaseException like KeyboardInterrupt: `except Exception` must not swallow
-    it. The CLI exits with `exit_status`, what a shell reports for a process killed by SIGTERM."""
+    """SIGTERM asked this process to stop (raised by the handler `gcs.command.run_command`
+    installs), so that `finally` blocks and context managers run: logs close, temporary files
+    go, children are torn down. A BaseException like KeyboardInterrupt: `except Exception` must
+    not swallow it. The CLI exits with `exit_status`, what a shell reports for a process killed
+    by SIGTERM."""
 
     exit_status = 143  # 128 + SIGTERM
 

@@ -11,7 +11,7 @@ same numbers in lockstep. A SITL flight can be driven from a test while it flies
 ``swarm.fly(T, during=fn)`` calls ``fn(swarm)`` in a thread once every process is started,
 where ``swarm.fusion_center`` is the swarm port's address, ``swarm.flying`` is set until the
 flight ends, and ``swarm.link(sysid)`` is a signed link on loopback to send frames from
-(injection, hostile traffic, a third-party station).
+(injection, hostile traffic; the fusion center hears only the run's own system ids).
 Everything the swarm started, processes, links and temporary files, is gone when the
 ``with`` block ends, whatever happens in it. docs/api.md has a worked test.
 """
@@ -148,9 +148,12 @@ class Swarm:
         if errors:
             raise errors[0]
         run = out.summary["run"]
-        pos_est_m = out.estimates[:, :, 0, :].transpose(0, 2, 1)  # (K, axis, order, N) -> (K, N, 3)
+        k = run["steps_run"]  # the arrays hold every planned step: keep those flown, as in-process
+        pos_est_m = out.estimates[:k, :, 0, :].transpose(
+            0, 2, 1
+        )  # (K, axis, order, N) -> (K, N, 3)
         return Flight(
-            "sitl", RunResult.from_dict(run), out.truth[:, :, 0, :], pos_est_m, out.summary,
+            "sitl", RunResult.from_dict(run), out.truth[:k, :, 0, :], pos_est_m, out.summary,
             list(run.get("lost", [])),
         )  # fmt: skip
 

@@ -1,13 +1,14 @@
 """MAVLink 2 framing of whole datagrams in compiled code: cut and check, or build, every frame
-of a datagram in one call, so a step's traffic costs no Python per frame.
+of a datagram in one call, so a step's traffic costs no Python per frame but its signatures.
 
 What stays with the libraries: the message layouts (each class's generated ``unpacker``, read
 as a numpy record by :func:`record_dtype`), the CRC_EXTRA seeds and ids (pymavlink's generated
-``mavlink_map``) and SHA-256 (OpenSSL's, the one hashlib uses, called from the compiled code:
-`mavwire.native_sha256`). What is compiled is the frame arithmetic of the MAVLink 2
-specification: the 10-byte header, trailing-zero truncation of the payload, the X.25 CRC
-(CRC-16/MCRF4XX, the accumulate of pymavlink's ``x25crc``, seeded 0xFFFF, the message's
-CRC_EXTRA last) and the 13-byte signature block (link id, 48-bit timestamp, signature).
+``mavlink_map``) and SHA-256 (hashlib, through `framing.signature`, the one signing rule: the
+scan checks each frame's signature with it, the build writes them with `framing.sign_frames`).
+What is compiled is the frame arithmetic of the MAVLink 2 specification: the 10-byte header,
+trailing-zero truncation of the payload, the X.25 CRC (CRC-16/MCRF4XX, the accumulate of
+pymavlink's ``x25crc``, seeded 0xFFFF, the message's CRC_EXTRA last) and the 13-byte signature
+block's link id and 48-bit timestamp.
 ``tests/test_wire_frame_kernels.py`` holds the bytes equal to pymavlink's ``pack`` and the cuts
 equal to ``framing.parse_frames`` on clean, damaged and foreign datagrams.
 

@@ -91,6 +91,12 @@ class Inbound:
     addr: Address
 
 
+def foreign(accept_sysids: frozenset[int] | None, sysid: int) -> bool:
+    """The rule of ``Link(accept_sysids=...)``, for every path: a frame of ``sysid`` is refused
+    (counted as ``foreign``) when the link names the system ids it accepts and not this one."""
+    return accept_sysids is not None and sysid not in accept_sysids
+
+
 class _SigningMAVLink(mav.MAVLink):
     """pymavlink's MAVLink with a stricter signature check that records why it failed.
 
@@ -129,7 +135,7 @@ class _SigningMAVLink(mav.MAVLink):
         """The timestamp rules for an authentic frame (its signature checked): False (and
         ``last_reject`` says why) for a frame of a system id not accepted, a duplicate or a
         replay. A refused sender's frames are never recorded: they cannot move a stream on."""
-        if self.accept_sysids is not None and srcSystem not in self.accept_sysids:
+        if foreign(self.accept_sysids, srcSystem):
             return self._refuse(msgbuf, "foreign")
         tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
         timestamp = tlow + (thigh << 32)
@@ -261,7 +267,7 @@ class Link:
     def pack_payloads(self, msgids: np.ndarray, payloads: np.ndarray, offsets: np.ndarray) -> bytes:
         """The frames ``pack`` gives for messages ``msgids[j]`` (int64) with full payloads
         ``payloads[offsets[j]:offsets[j + 1]]`` (uint8; offsets int64, k + 1 of them), built in
-        one compiled call (``frame_kernels.build``), no message object."""
+        one compiled call (``frame_kernels.build``; the signatures hashlib's), no message object."""
         mv = self._mav
         sign = mv.signing
         signed = sign.secret_key is not None and sign.sign_outgoing
@@ -283,8 +289,8 @@ class Link:
         self, msgids: np.ndarray, rows: np.ndarray, offsets: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`pack_payloads` of each row of ``rows`` in turn (the same bytes, sequence
-        numbers and signing timestamps), in one compiled call: (bytes, ends), datagram r being
-        ``bytes[ends[r - 1]:ends[r]]`` (from 0)."""
+        numbers and signing timestamps), framed in one compiled call: (bytes, ends), datagram r
+        being ``bytes[ends[r - 1]:ends[r]]`` (from 0)."""
         mv = self._mav
         sign = mv.signing
         signed = sign.secret_key is not None and sign.sign_outgoing
@@ -297,7 +303,7 @@ class Link:
 
     def framed(self, n_frames: int) -> None:
         """``n_frames`` frames were framed under this link's sequence numbers and signing
-        clock (here, or by compiled code given them): move both on past those frames."""
+        clock (by the framing kernels given them): move both on past those frames."""
         mv = self._mav
         sign = mv.signing
         mv.seq = (mv.seq + n_frames) % 256
@@ -513,11 +519,11 @@ class Link:
         if sign.secret_key is None:
             if ok is None:
                 return table
-            keep = [r for r, s in enumerate(table[:, fk.SYSID].tolist()) if s in ok]
+            keep = [r for r, s in enumerate(table[:, fk.SYSID].tolist()) if not foreign(ok, s)]
             st.foreign += n - len(keep)
             return table[keep] if len(keep) < n else table
         sign.sig_count += n
-        if one_run and (ok is None or int(table[0, fk.SYSID]) in ok):
+        if one_run and not foreign(ok, int(table[0, fk.SYSID])):
             first = table[0].tolist()
             stream = (first[fk.LINK_ID], first[fk.SYSID], first[fk.COMPID])  # as `admit` keys it
             stamps = table[:, fk.TIMESTAMP].tolist()
@@ -565,7 +571,7 @@ class Link:
             return "malformed"
         if isinstance(msg, mav.MAVLink_unknown):
             return "unknown"
-        if self.accept_sysids is not None and msg.get_srcSystem() not in self.accept_sysids:
+        if foreign(self.accept_sysids, msg.get_srcSystem()):
             return "foreign"  # unsigned links (a signed one refused it in `admit`)
         return ""
 

@@ -951,8 +951,3 @@ def _queue(due: deque, item: tuple) -> None:
 def _age_s(now_us: int, then_us: int) -> float:
     """How far (s) to carry a value of time then_us to now_us, bounded by MAX_EXTRAPOLATION_S."""
     return min(max(now_us - then_us, 0), int(MAX_EXTRAPOLATION_S * 1e6)) * 1e-6
-
-
-def run_vehicle(cfg: VehicleConfig) -> int:
-    """Run a vehicle process until it is told to stop."""
-    return VehicleProcess(cfg).run()

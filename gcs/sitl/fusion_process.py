@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -52,8 +52,14 @@ from mavwire.signing import SigningKey
 from mavwire.status import diverged_step
 
 CLOCKS = ("lockstep", "realtime")
-_REJECTIONS = ("unsigned", "bad_signature", "replayed", "bad_crc", "garbage", "truncated")
-_REJECTIONS += ("malformed", "unknown", "duplicate", "foreign")
+# every PeerStats counter of a frame refused (not the datagram count, deliveries, reorderings)
+_REJECTIONS = tuple(
+    f.name for f in fields(PeerStats) if f.name not in ("datagrams", "received", "reordered")
+)
+# lockstep: queued datagrams are parsed once nothing more came for this long (s), so a step
+# with a silent vehicle (dead, diverged, its neighbour's truth late) is not held to its
+# retransmission for what already arrived
+QUEUE_QUIET_S = 0.002
 # Lockstep: a tick not acknowledged within this (wall s) is sent again, so a lost tick,
 # setpoint or acknowledgement costs wall time, never the run (the vehicle answers a repeated
 # tick with a bare acknowledgement; a lost measurement stays lost). With faults on it is short
@@ -365,8 +371,10 @@ class FusionCenterProcess:
 
         Datagrams are queued as they come until every vehicle still waited for has sent one
         from its address (each sends one a step), then parsed, counted, acknowledged and
-        decoded as one batch (`_take`); before a retransmission or the step's timeout, what
-        is queued is taken too. They are placed at the step's end, in arrival order
+        decoded as one batch (`_take`). What is queued is taken too when nothing more came
+        for `QUEUE_QUIET_S` (a vehicle that will not answer soon, a divergence report), before
+        a retransmission or the step's timeout, and before the step ends, so that no datagram
+        received is left unparsed. They are placed at the step's end, in arrival order
         (`gcs.sitl.step_traffic`)."""
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
@@ -376,13 +384,14 @@ class FusionCenterProcess:
         deadline = now + self.step_timeout_s
         resend_at = now + self.retransmit_s
         queued: list[tuple[bytes, tuple]] = []
+        quiet = False  # nothing came within QUEUE_QUIET_S while datagrams were queued
         while waiting:
             now = time.monotonic()
             left = deadline - now
             due = left <= 0 or now >= resend_at
-            if queued and (due or self._all_sent(queued, waiting)):
+            if queued and (due or quiet or self._all_sent(queued, waiting)):
                 self._take(link.parse_batch(queued), k, waiting)
-                queued = []
+                queued, quiet = [], False
                 continue
             if left <= 0:
                 for i in waiting if not self.any_diverged else ():
@@ -393,8 +402,11 @@ class FusionCenterProcess:
             if now >= resend_at:
                 self._retransmit(waiting)
                 resend_at = now + self.retransmit_s
-            if link.wait(min(left, resend_at - now)):
+            wait_s = min(left, resend_at - now)
+            if link.wait(min(wait_s, QUEUE_QUIET_S) if queued else wait_s):
                 queued += link.endpoint.recv_all()
+            else:
+                quiet = bool(queued)
             if self.any_diverged:
                 # the run ends at this step: wait only a moment for the others' reports
                 # (a follower of the diverged vehicle would wait for its truth in vain)
@@ -402,6 +414,8 @@ class FusionCenterProcess:
                 deadline = min(deadline, time.monotonic() + DIVERGED_GRACE_S)
                 if time.monotonic() >= deadline:
                     break
+        if queued:  # the loop ended on a divergence: what came meanwhile is still taken
+            self._take(link.parse_batch(queued), k, waiting)
         return self._close_step(k, live)
 
     def _all_sent(self, queued: list[tuple[bytes, tuple]], waiting: set[int]) -> bool:
