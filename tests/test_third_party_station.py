@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common
 
@@ -227,4 +228,35 @@ def test_signed_vehicle_obeys_only_signed_commands() -> None:
         signed.close()
         if plain is not None:
             plain.close()
+        stop(proc)
+
+
+@pytest.mark.slow
+def test_a_cold_compile_cache_never_silences_the_heartbeat(tmp_path) -> None:
+    """#23 item 16: on a fresh install the first DO_SET_MODE compiled the controller and the
+    vehicle sent no HEARTBEAT for ~10 s (MAVProxy: "link 1 down"). With an empty numba cache,
+    the vehicle compiles before it talks: from its first heartbeat on, none is more than 1.5 s
+    after the one before, through arming, GUIDED and a climb."""
+    port = free_udp_ports(1)[0]
+    st = Station(port)
+    env_cache = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}  # nothing compiled yet
+    vehicle_port = free_udp_ports(1)[0]
+    cmd = [sys.executable, "-m", "gcs", "vehicle", "--sysid", str(SYSID), "--standalone"]
+    cmd += ["--port", str(vehicle_port), "--gcs", f"127.0.0.1:{port}", "--no-signing"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **env_cache)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        st.until(lambda m: m.get_type() == "HEARTBEAT", 120.0, "the first HEARTBEAT")
+        beats = [time.monotonic()]
+        st.command(common.MAV_CMD_DO_SET_MODE, common.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                   CUSTOM_GUIDED)  # fmt: skip
+        st.command(common.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        st.command(common.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+        end = time.monotonic() + 6.0
+        while time.monotonic() < end:
+            beats += [time.monotonic() for m in st.poll(0.05) if m.get_type() == "HEARTBEAT"]
+        gaps = np.diff(beats)
+        assert len(beats) >= 6 and gaps.max() < 1.5, gaps
+    finally:
+        st.close()
         stop(proc)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator.gains import OuterLoopGains
-from mavwire import codec
+from mavwire import codec, frame_kernels
 from mavwire.clock import RealTimeClock
 from mavwire.domain import (
     ArmCommand,
@@ -214,6 +214,18 @@ class Autopilot:
 
     # --- one step ----------------------------------------------------------------------------
 
+    def warm_up(self) -> None:
+        """Fly one step on scratch copies, so the compiled controller and integrator are
+        loaded (compiled, on a cold cache: seconds) before the vehicle first talks: a ground
+        station's first command must not silence its HEARTBEAT. Touches no state and draws
+        from a scratch generator."""
+        cfg = self.cfg
+        x, ref = self.x.copy(), self.ref.copy()  # the same array kinds `advance` passes
+        act(
+            x, ref[None], x[:, POS], x[:, VEL], cfg.params, cfg.gains, cfg.yaw_gains, cfg.dt_s,
+            0.0, [np.random.default_rng(0)], backend=cfg.backend,
+        )  # fmt: skip
+
     def advance(self) -> None:
         """Integrate one Δt (on the ground: stay)."""
         cfg = self.cfg
@@ -279,6 +291,10 @@ class StandaloneVehicle:
     def __init__(self, cfg: StandaloneConfig, time_fn=time.monotonic) -> None:
         self.cfg = cfg
         self.pilot = Autopilot(cfg)
+        # compiled code loaded before the socket exists (the flight's, and the scan of the
+        # first datagram a station sends): nobody hears a vehicle silent while it compiles
+        self.pilot.warm_up()
+        frame_kernels.precompile()
         self.link = Link(UdpEndpoint(cfg.bind_host, cfg.bind_port), cfg.agent_id, 1, cfg.key)
         self.stations: set[Address] = {cfg.station_addr}
         self.time_fn = time_fn
