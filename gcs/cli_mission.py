@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from typing import TYPE_CHECKING, TextIO
 
 from gcs import json_out
@@ -40,11 +41,15 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 class Progress:
     """Progress lines on stderr: one per T* candidate, a running percentage for long runs."""
 
-    def __init__(self, stream: TextIO = sys.stderr, enabled: bool = True) -> None:
+    def __init__(
+        self, stream: TextIO = sys.stderr, enabled: bool = True, dt_s: float | None = None
+    ) -> None:
         self.stream = stream
         self.enabled = enabled
+        self.dt_s = dt_s  # the step, s: the line then gives sim time, × real time and ETA
         self._tty = hasattr(stream, "isatty") and stream.isatty()
         self._last_pct = -1
+        self._t0: float | None = None
 
     def candidate(self, c: Candidate) -> None:
         if not self.enabled:
@@ -57,18 +62,32 @@ class Progress:
         print(f"  T* search: T = {c.total_time_s:9.3f} s  {what}", file=self.stream, flush=True)
 
     def steps(self, done: int, total: int) -> None:
-        if not self.enabled:
+        """A running line on a terminal (quiet elsewhere: a log or a pipe wants the result)."""
+        if not (self.enabled and self._tty):
             return
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0, self._done0 = now, done
         pct = int(100 * done / total)
         if pct == self._last_pct:
             return
         self._last_pct = pct
-        if self._tty:
-            end = "\n" if done == total else ""
-            print(f"\r  flying: {pct:3d} % ({done}/{total} steps)", end=end, file=self.stream)
-            self.stream.flush()
-        elif pct % 10 == 0:
-            print(f"  flying: {pct:3d} % ({done}/{total} steps)", file=self.stream, flush=True)
+        print(f"\r  {self.line(done, total, now - self._t0, done - self._done0)}",
+              end="\n" if done == total else "", file=self.stream)  # fmt: skip
+        self.stream.flush()
+
+    def line(self, done: int, total: int, wall_s: float, flown: int) -> str:
+        """`flying: 37 % (t = 18.5 / 50.0 s, 3.9× real time, ETA 8 s)`: ``flown`` steps took
+        ``wall_s`` so far."""
+        text = f"flying: {int(100 * done / total):3d} %"
+        if self.dt_s is None or wall_s <= 0 or flown <= 0:
+            return f"{text} ({done}/{total} steps)"
+        rate = flown / wall_s  # steps a wall second
+        eta = (total - done) / rate
+        return (
+            f"{text} (t = {done * self.dt_s:.1f} / {total * self.dt_s:.1f} s, "
+            f"{rate * self.dt_s:.1f}× real time, ETA {eta:.0f} s)   "
+        )
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -115,7 +134,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    prog = Progress(enabled=not args.json)
+    prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
     from gcs.mission import plan_mission
 
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
@@ -131,7 +150,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         print(format_plan(sc, plan))
         print()
         sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
-        print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, lockstep, {sig}")
+        clock = "lockstep" if args.clock == "lockstep" else f"real time ×{args.speedup or 1.0:g}"
+        print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, {clock}, {sig}")
     from gcs.logbook.writer import default_log_path, release_unused_log_path
 
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
@@ -144,6 +164,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             speedup=args.speedup or 1.0,
             log_path=log_path,
             progress=None if args.json else (lambda m: print("  " + m, file=sys.stderr)),
+            on_steps=prog.steps,
             keep_going=not args.stop_on_loss,
             loss_timeout_s=args.loss_timeout or LOSS_TIMEOUT_S,
             link_faults=args.link_faults,
@@ -240,7 +261,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
 
         check_rrd_path(args.rrd)
     sc = load_scenario(args.scenario)
-    prog = Progress(enabled=not args.json)
+    prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:
         return _no_feasible_time(sc, plan, args.json)

@@ -297,6 +297,19 @@ def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
     return live_view_from_args(args, sc, plan, traj, file_only=True, flush_interval_s=0.5)
 
 
+def _progress_file(path: str):
+    """A fusion center's progress callback: "STEPS_DONE STEPS" written to ``path`` (replaced
+    whole, so a reader never sees half a line), for the launcher's progress line."""
+    tmp = f"{path}.tmp"
+
+    def write(done: int, total: int) -> None:
+        with open(tmp, "w") as f:
+            f.write(f"{done} {total}\n")
+        os.replace(tmp, path)
+
+    return write
+
+
 def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
@@ -353,7 +366,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
                 f"{args.host}:{fc.truth_log_port} (mqs vehicle --truth-log)",
                 flush=True,
             )
-        run = fc.run()
+        run = fc.run(progress=None if args.progress is None else _progress_file(args.progress))
         feed.finish()
     except BaseException as exc:
         if log is not None:
@@ -479,6 +492,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--decoded-log", action=argparse.BooleanOptionalAction, default=True,
                    help="log each frame decoded as JSON too (default; Foxglove plots)")  # fmt: skip
     g.add_argument("--quiet", action="store_true", help="print nothing")
+    g.add_argument("--progress", metavar="FILE",
+                   help="write 'DONE STEPS' to FILE as it flies (mqs run reads it)")  # fmt: skip
     from gcs.viz.cli import add_view_args
 
     add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process

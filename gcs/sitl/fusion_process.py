@@ -597,7 +597,7 @@ class FusionCenterProcess:
             t_now = time.perf_counter()
             self.step_wall_s[k] = t_now - t_prev  # the whole round trip of step k
             t_prev = t_now
-            if progress is not None and (k % 500 == 0 or k == n_steps - 1):
+            if progress is not None and (k % 100 == 0 or k == n_steps - 1):
                 progress(k + 1, n_steps)
         return est, sps, time.perf_counter() - wall0
 

@@ -287,6 +287,7 @@ def launch_sitl(
     link_faults: FaultSpec | None = None,
     fc_args: Sequence[str] = (),
     on_started: Callable[[dict[str, tuple[str, int]]], None] | None = None,
+    on_steps: Callable[[int, int], None] | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
@@ -301,6 +302,8 @@ def launch_sitl(
     on_started: called once every process has started, with the run's addresses
       (``fusion_center``: the swarm port, ``truth_log``: the evaluation port), e.g. to inject
       traffic during the flight (`gcs.swarm.Swarm.fly`'s ``during``).
+    on_steps: called with (steps flown, steps) as the fusion center reports them (every 100
+      steps), e.g. for a progress line.
     """
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
@@ -311,6 +314,7 @@ def launch_sitl(
         scen_path.write_text(scenario.text)
         result_path = tmpdir / "result.npz"
         summary_path = tmpdir / "summary.json"
+        progress_path = tmpdir / "progress"
         ports = free_udp_ports(n + 2, host)
         gcs_port, truth_log_port, truth_ports = ports[0], ports[1], ports[2:]
         truth_arg = ",".join(str(p) for p in truth_ports)
@@ -326,6 +330,8 @@ def launch_sitl(
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
+        if on_steps is not None:
+            fc_cmd += ["--progress", str(progress_path)]
         if loss_timeout_s is not None:
             fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
         if log_path is not None:
@@ -372,7 +378,10 @@ def launch_sitl(
             if on_started is not None:
                 on_started({"fusion_center": (host, gcs_port), "truth_log": (host, truth_log_port)})
             t0 = time.monotonic()
+            seen = ""
             while True:
+                if on_steps is not None:
+                    seen = _report_steps(progress_path, seen, on_steps)
                 rc = fc.poll()
                 if rc is not None:
                     # safe, unsafe, or safe with a vehicle lost; anything else is a failure
@@ -408,6 +417,19 @@ def launch_sitl(
             truth=arrays["truth"],
             wall_time_s=wall,
         )
+
+
+def _report_steps(path: Path, seen: str, on_steps: Callable[[int, int], None]) -> str:
+    """``on_steps(done, total)`` if the fusion center's progress file changed since ``seen``
+    (its last text); the text read."""
+    try:
+        text = path.read_text()
+    except OSError:  # not written yet
+        return seen
+    if text != seen:
+        done, total = (int(v) for v in text.split())
+        on_steps(done, total)
+    return text
 
 
 @contextmanager
