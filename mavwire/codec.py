@@ -31,6 +31,7 @@ from mavwire.domain import (
     GlobalPosition,
     LeaderMeasurement,
     RelativeMeasurement,
+    RequestMessage,
     SetModeCommand,
     Setpoint,
     StateEstimate,
@@ -746,11 +747,13 @@ def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
 
 @_decoder
 def decode_command(msg: Message) -> VehicleCommand:
-    """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand.
+    """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand | RequestMessage.
 
     TAKEOFF: param7 = height above the local origin (m), param4 = yaw (deg, NED) or NaN.
     DO_SET_MODE: with CUSTOM_MODE_ENABLED in param1, param2 is the FlightMode; without it the
-    GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. Other commands raise
+    GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. REQUEST_MESSAGE: param1 = the
+    message id; GET_HOME_POSITION and REQUEST_AUTOPILOT_CAPABILITIES ask for HOME_POSITION
+    and AUTOPILOT_VERSION (what stock stations ask at connect). Other commands raise
     UnsupportedError (the vehicle answers MAV_RESULT_UNSUPPORTED).
     """
     _type(msg, "COMMAND_LONG")
@@ -772,6 +775,14 @@ def decode_command(msg: Message) -> VehicleCommand:
             return TakeoffCommand(target, height, yaw)
         except WireError as e:
             raise DecodeError(f"COMMAND_LONG TAKEOFF: {e}") from e
+    asked = _REQUESTS.get(msg.command)
+    if asked is not None or msg.command == mav.MAV_CMD_REQUEST_MESSAGE:
+        if asked is None:
+            asked = int(_checked("REQUEST_MESSAGE param1 (message id)", msg.param1, 0))
+        try:
+            return RequestMessage(target, asked)
+        except WireError as e:
+            raise DecodeError(f"COMMAND_LONG REQUEST_MESSAGE: {e}") from e
     if msg.command == mav.MAV_CMD_DO_SET_MODE:
         base = int(_checked("DO_SET_MODE param1", msg.param1, 0))
         mode = _flight_mode(base, msg.param2, "DO_SET_MODE param2")
@@ -782,8 +793,53 @@ def decode_command(msg: Message) -> VehicleCommand:
     raise UnsupportedError(
         f"COMMAND_LONG command={msg.command} (params {params}) is not supported; supported: "
         f"{mav.MAV_CMD_COMPONENT_ARM_DISARM} ARM_DISARM, {mav.MAV_CMD_NAV_TAKEOFF} TAKEOFF, "
-        f"{mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE"
+        f"{mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE, {mav.MAV_CMD_REQUEST_MESSAGE} REQUEST_MESSAGE, "
+        f"{mav.MAV_CMD_GET_HOME_POSITION} GET_HOME_POSITION, "
+        f"{mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES} REQUEST_AUTOPILOT_CAPABILITIES"
     )
+
+
+# the older commands that each ask for one message
+_REQUESTS = {
+    mav.MAV_CMD_GET_HOME_POSITION: mav.MAVLINK_MSG_ID_HOME_POSITION,
+    mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+}
+
+
+def encode_home_position(origin: frames.GeodeticOrigin, t_us: int) -> Message:
+    """HOME_POSITION: the local ENU origin (lat/lon 1e-7 deg, alt mm AMSL), local (0, 0, 0),
+    level attitude."""
+    return mav.MAVLink_home_position_message(
+        latitude=int(round(origin.lat_deg * 1e7)),
+        longitude=int(round(origin.lon_deg * 1e7)),
+        altitude=int(round(origin.alt_m * 1000.0)),
+        x=0.0, y=0.0, z=0.0, q=[1.0, 0.0, 0.0, 0.0],
+        approach_x=0.0, approach_y=0.0, approach_z=0.0,
+        time_usec=check_t_us("HOME_POSITION t_us", t_us),
+    )  # fmt: skip
+
+
+def encode_autopilot_version(agent_id: int) -> Message:
+    """AUTOPILOT_VERSION: what a standalone vehicle can do (MAVLink 2, local position
+    targets); no firmware versions (0), its agent id as the uid."""
+    caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    caps |= mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    return mav.MAVLink_autopilot_version_message(
+        capabilities=caps, flight_sw_version=0, middleware_sw_version=0, os_sw_version=0,
+        board_version=0, flight_custom_version=[0] * 8, middleware_custom_version=[0] * 8,
+        os_custom_version=[0] * 8, vendor_id=0, product_id=0,
+        uid=check_agent_id("AUTOPILOT_VERSION agent_id", agent_id), uid2=[0] * 18,
+    )  # fmt: skip
+
+
+def encode_sys_status() -> Message:
+    """SYS_STATUS: no sensors reported, load 0, battery unknown (as MAVLink marks it)."""
+    return mav.MAVLink_sys_status_message(
+        onboard_control_sensors_present=0, onboard_control_sensors_enabled=0,
+        onboard_control_sensors_health=0, load=0, voltage_battery=65535, current_battery=-1,
+        battery_remaining=-1, drop_rate_comm=0, errors_comm=0, errors_count1=0,
+        errors_count2=0, errors_count3=0, errors_count4=0,
+    )  # fmt: skip
 
 
 def _flight_mode(base_mode: int, custom_mode: float, what: str) -> FlightMode:

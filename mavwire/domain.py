@@ -341,7 +341,19 @@ class SetModeCommand:
         _set(self, "mode", FlightMode(self.mode))
 
 
-VehicleCommand = ArmCommand | TakeoffCommand | SetModeCommand
+@dataclass(frozen=True)
+class RequestMessage:
+    """COMMAND_LONG MAV_CMD_REQUEST_MESSAGE (and its older forms GET_HOME_POSITION,
+    REQUEST_AUTOPILOT_CAPABILITIES): send ``message_id`` once."""
+
+    target_id: int
+    message_id: int
+
+    def __post_init__(self) -> None:
+        check_agent_id("RequestMessage.target_id", self.target_id)
+
+
+VehicleCommand = ArmCommand | TakeoffCommand | SetModeCommand | RequestMessage
 
 
 @dataclass(frozen=True)

@@ -260,3 +260,37 @@ def test_a_cold_compile_cache_never_silences_the_heartbeat(tmp_path) -> None:
     finally:
         st.close()
         stop(proc)
+
+
+def test_what_stock_stations_ask_at_connect_is_answered_and_heartbeats_are_quiet(unsigned):
+    """#23 item 17: MAVProxy, QGroundControl and MAVSDK ask for HOME_POSITION,
+    AUTOPILOT_VERSION and SYS_STATUS at connect and send their own HEARTBEAT every second;
+    the vehicle answered 'not supported' and printed a refusal a second."""
+    st, proc = unsigned
+    st.until(lambda m: m.get_type() == "HEARTBEAT", 30.0, "HEARTBEAT")
+    asks = [
+        ((common.MAV_CMD_REQUEST_MESSAGE, common.MAVLINK_MSG_ID_HOME_POSITION), "HOME_POSITION"),
+        ((common.MAV_CMD_REQUEST_MESSAGE, common.MAVLINK_MSG_ID_SYS_STATUS), "SYS_STATUS"),
+        ((common.MAV_CMD_GET_HOME_POSITION,), "HOME_POSITION"),
+        ((common.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1), "AUTOPILOT_VERSION"),
+    ]
+    for (command, *params), name in asks:
+        st.last.pop(name, None)
+        st.command(command, *params, expect=common.MAV_RESULT_ACCEPTED)
+        got = st.last.get(name) or st.until(lambda m, n=name: m.get_type() == n, 5.0, name)
+        assert got.get_type() == name
+    home = st.last["HOME_POSITION"]
+    assert (home.latitude, home.longitude) == (473977420, 85455940)  # the default --origin
+    caps = st.last["AUTOPILOT_VERSION"].capabilities
+    assert (
+        caps & common.MAV_PROTOCOL_CAPABILITY_MAVLINK2 and st.last["AUTOPILOT_VERSION"].uid == SYSID
+    )
+    st.command(common.MAV_CMD_REQUEST_MESSAGE, 9999, expect=common.MAV_RESULT_UNSUPPORTED)
+    for _ in range(3):  # a station's heartbeat, and a request repeated
+        st.send(common.MAVLink_heartbeat_message(common.MAV_TYPE_GCS, common.MAV_AUTOPILOT_INVALID,
+                                                 0, 0, 0, 3))  # fmt: skip
+        st.command(common.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 100_000,
+                   expect=common.MAV_RESULT_UNSUPPORTED)  # fmt: skip
+    err = stop(proc)
+    assert "refused HEARTBEAT" not in err, err
+    assert err.count("refused COMMAND_LONG") == 1, err  # SET_MESSAGE_INTERVAL, said once

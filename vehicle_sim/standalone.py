@@ -26,6 +26,7 @@ from mavwire.domain import (
     CommandAck,
     FlightMode,
     LeaderMeasurement,
+    RequestMessage,
     SetModeCommand,
     Setpoint,
     TakeoffCommand,
@@ -300,6 +301,7 @@ class StandaloneVehicle:
         self.time_fn = time_fn
         self.running = True
         self.skipped_steps = 0
+        self._said: set[tuple] = set()  # refusals already printed (kind, command)
 
     @property
     def address(self) -> Address:
@@ -348,6 +350,9 @@ class StandaloneVehicle:
             if isinstance(obj, ArmCommand | TakeoffCommand | SetModeCommand):
                 if obj.target_id == cfg.agent_id:
                     self._ack(inbound, pilot.command(obj), obj)
+            elif isinstance(obj, RequestMessage):
+                if obj.target_id == cfg.agent_id:
+                    self._answer(inbound, obj)
             elif isinstance(obj, Setpoint) and obj.agent_id == cfg.agent_id:
                 pilot.setpoint(obj)
         for inbound, err in dec.rejected:
@@ -355,10 +360,35 @@ class StandaloneVehicle:
             msg = inbound.msg
             if getattr(msg, "target_system", cfg.agent_id) != cfg.agent_id:
                 continue
-            print(f"vehicle {cfg.agent_id}: refused {msg.get_type()}: {err}", file=sys.stderr)
+            if msg.get_type() == "HEARTBEAT":
+                continue  # a station's own heartbeat: its presence, not a command to us
+            said = (msg.get_type(), getattr(msg, "command", None))
+            if said not in self._said:  # once per kind: stations repeat what they ask
+                self._said.add(said)
+                print(f"vehicle {cfg.agent_id}: refused {msg.get_type()}: {err}", file=sys.stderr)
             if msg.get_type() in ("COMMAND_LONG", "SET_MODE"):
                 result = UNSUPPORTED if isinstance(err, UnsupportedError) else DENIED
                 self._ack(inbound, result, None)
+
+    def _answer(self, inbound, req: RequestMessage) -> None:
+        """A REQUEST_MESSAGE (or GET_HOME_POSITION, REQUEST_AUTOPILOT_CAPABILITIES): its
+        COMMAND_ACK, then the message, to the station that asked; UNSUPPORTED for a message
+        this vehicle does not send."""
+        cfg, pilot = self.cfg, self.pilot
+        makers = {
+            mav.MAVLINK_MSG_ID_HOME_POSITION: lambda: codec.encode_home_position(
+                cfg.origin, pilot.t_us
+            ),
+            mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda: codec.encode_autopilot_version(
+                cfg.agent_id
+            ),
+            mav.MAVLINK_MSG_ID_SYS_STATUS: codec.encode_sys_status,
+            mav.MAVLINK_MSG_ID_HEARTBEAT: pilot.heartbeat,
+        }
+        make = makers.get(req.message_id)
+        self._ack(inbound, UNSUPPORTED if make is None else ACCEPTED, None)
+        if make is not None:
+            self.link.send([make()], inbound.addr)
 
     def _ack(self, inbound, result: int, cmd: object) -> None:
         msg = inbound.msg
