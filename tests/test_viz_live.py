@@ -155,6 +155,7 @@ def test_no_viewer_anywhere_is_one_line_and_status_2(monkeypatch, capsys):
     from gcs.viz import live
 
     monkeypatch.setattr(live, "viewer_executable", lambda: None)
+    monkeypatch.setattr(live, "has_display", lambda: True)  # a desktop, but no viewer on it
     code = main(["run", "--engine", "fast", "--T", "20", "--no-log", "--view"])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
