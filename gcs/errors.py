@@ -1,6 +1,11 @@
 """Errors the ground station raises for bad input; the CLI turns each into one line and exit 2
 (`exit_status`: a `RunStopped` is 4, the run could not finish)."""
 
+import os
+import sys
+import threading
+from types import FrameType
+
 
 class MqsError(Exception):
     """Base of every user-facing error of the ground station (bad scenario, bad file, bad value)."""
@@ -36,6 +41,27 @@ class Terminated(BaseException):
     exit_status = 143  # 128 + SIGTERM
 
 
-def raise_terminated(signum: int, _frame: object) -> None:
-    """A signal handler: raise :class:`Terminated` in the main thread."""
+def raise_terminated(signum: int, frame: FrameType | None) -> None:
+    """A signal handler: raise :class:`Terminated` in the main thread, unless the signal came
+    inside llvmlite: numba's compiled-code cache is read and written through llvmlite's ctypes
+    callbacks, where an exception is printed, dropped, and the process would not stop. Then
+    the signal is sent again 20 ms later, until it lands outside (llvmlite's Python code is
+    thin: a compile spends most of its time in numba's, where raising is fine)."""
+    if _inside_llvmlite(frame):
+        timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
+        timer.daemon = True
+        timer.start()
+        return
     raise Terminated(f"stopped by signal {signum}")
+
+
+def _inside_llvmlite(frame: FrameType | None) -> bool:
+    llvmlite = sys.modules.get("llvmlite")
+    if llvmlite is None or not llvmlite.__file__:
+        return False
+    root = os.path.dirname(llvmlite.__file__) + os.sep
+    while frame is not None:
+        if frame.f_code.co_filename.startswith(root):
+            return True
+        frame = frame.f_back
+    return False

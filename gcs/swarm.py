@@ -149,9 +149,8 @@ class Swarm:
             raise errors[0]
         run = out.summary["run"]
         k = run["steps_run"]  # the arrays hold every planned step: keep those flown, as in-process
-        pos_est_m = out.estimates[:k, :, 0, :].transpose(
-            0, 2, 1
-        )  # (K, axis, order, N) -> (K, N, 3)
+        # estimates are (K, axis, order, N): positions (order 0) as (K, N, 3)
+        pos_est_m = out.estimates[:k, :, 0, :].transpose(0, 2, 1)
         return Flight(
             "sitl", RunResult.from_dict(run), out.truth[:k, :, 0, :], pos_est_m, out.summary,
             list(run.get("lost", [])),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -33,6 +34,18 @@ class Collect:
         self.est.append(data.fusion.estimate)
         self.ref.append(data.fusion.ref)
         self.truth.append(data.truth)
+
+
+class _LaunchedPids:
+    """The launcher's pids as it names them (the fusion center's, then vehicle 1..N's), taken
+    from its "started ..." progress line: pid order says nothing, pids wrap at pid_max."""
+
+    def __init__(self) -> None:
+        self.pids: list[int] = []
+
+    def __call__(self, line: str) -> None:
+        if m := re.search(r"\(pids \[([\d, ]+)\]\)", line):
+            self.pids = [int(p) for p in m.group(1).split(",")]
 
 
 def _children_of(pid: int) -> list[int]:
@@ -97,13 +110,14 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path, signed):
 
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
+    launched = _LaunchedPids()
+
     def kill_a_vehicle() -> None:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            kids = sorted(set(_children_of(os.getpid())) - before)
-            if len(kids) == scenario.n_agents + 1:
+            if len(launched.pids) == scenario.n_agents + 1:
                 time.sleep(3.0)  # let the run get going
-                os.kill(kids[-1], signal.SIGKILL)
+                os.kill(launched.pids[-1], signal.SIGKILL)
                 return
             time.sleep(0.1)
 
@@ -111,7 +125,7 @@ def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):
     killer = threading.Thread(target=kill_a_vehicle, daemon=True)
     killer.start()
     with pytest.raises(LaunchError, match="died early"):
-        launch_sitl(scenario, 60.0, key=None, timeout_s=120)
+        launch_sitl(scenario, 60.0, key=None, timeout_s=120, progress=launched)
     killer.join(timeout=5)
     time.sleep(0.2)
     assert set(_children_of(os.getpid())) <= before
@@ -122,14 +136,14 @@ def test_every_vehicle_dead_ends_the_run_in_one_line_with_a_readable_log(scenari
     traceback from the codec); it must stop with status 4, one line, and a log that reads."""
     before = set(_children_of(os.getpid()))
     log = tmp_path / "run.mcap"
+    launched = _LaunchedPids()
 
     def kill_every_vehicle() -> None:
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
-            kids = sorted(set(_children_of(os.getpid())) - before)
             flying = log.exists() and log.stat().st_size > 300_000
-            if len(kids) == scenario.n_agents + 1 and flying:
-                for pid in kids[1:]:  # the fusion center started first
+            if len(launched.pids) == scenario.n_agents + 1 and flying:
+                for pid in launched.pids[1:]:  # every vehicle, not the fusion center
                     os.kill(pid, signal.SIGKILL)
                 return
             time.sleep(0.1)
@@ -139,7 +153,7 @@ def test_every_vehicle_dead_ends_the_run_in_one_line_with_a_readable_log(scenari
     with pytest.raises(LaunchError, match="status 4"):
         launch_sitl(
             scenario, 60.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=2.0,
-            log_path=log,
+            log_path=log, progress=launched,
         )  # fmt: skip
     killer.join(timeout=5)
     from gcs.logbook.reader import open_log
@@ -183,22 +197,29 @@ def test_a_dead_vehicle_is_marked_lost_and_the_others_fly_on(scenario, tmp_path)
     marks only 8 lost, agent 7 measures its other in-neighbours, the run completes."""
     before = set(_children_of(os.getpid()))
     log = tmp_path / "run.mcap"
+    launched = _LaunchedPids()
 
     def kill_agent_8() -> None:
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline:
-            kids = sorted(set(_children_of(os.getpid())) - before)
             # kill mid-flight: once the log holds some steps (start-up takes seconds)
             flying = log.exists() and log.stat().st_size > 300_000
-            if len(kids) == scenario.n_agents + 1 and flying:
-                os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle 8
+            if len(launched.pids) == scenario.n_agents + 1 and flying:
+                os.kill(launched.pids[8], signal.SIGKILL)
                 return
             time.sleep(0.1)
 
     killer = threading.Thread(target=kill_agent_8, daemon=True)
     killer.start()
     out = launch_sitl(
-        scenario, 30.0, key=None, timeout_s=200, keep_going=True, loss_timeout_s=3.0, log_path=log
+        scenario,
+        30.0,
+        key=None,
+        timeout_s=200,
+        keep_going=True,
+        loss_timeout_s=3.0,
+        log_path=log,
+        progress=launched,
     )
     killer.join(timeout=5)
     links = out.summary["links"]

@@ -113,12 +113,18 @@ def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_pa
 
 
 def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
-    """SIGKILL the last of the n + 1 children of `pid_of_parent` (vehicle n) once `flying()`."""
+    """SIGKILL the last started of the n + 1 children of `pid_of_parent` (vehicle n) once
+    `flying()`. By start time (ticks of 10 ms), then pid: pid order alone breaks where pids
+    wrap at pid_max."""
     deadline = time.monotonic() + 150
     while time.monotonic() < deadline:
-        kids = sorted(_children_of(pid_of_parent))
+        kids = _children_of(pid_of_parent)
         if len(kids) == n + 1 and flying():
-            os.kill(kids[-1], signal.SIGKILL)  # started last: vehicle n
+            started = {}
+            for k in kids:
+                with open(f"/proc/{k}/stat") as fh:
+                    started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])  # starttime
+            os.kill(max(kids, key=lambda k: (started[k], k)), signal.SIGKILL)
             return
         time.sleep(0.1)
 

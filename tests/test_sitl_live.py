@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 from engine_scenarios import short_scenario
-from test_sitl import _children_of
+from test_sitl import _children_of, _LaunchedPids
 from test_viz_recording import read_rrd
 
 from gcs.logbook import topics
@@ -81,22 +81,23 @@ def test_a_live_recording_of_a_sitl_run_holds_every_step(scenario, tmp_path):
 def test_a_killed_fusion_center_leaves_truth_and_safety_up_to_the_crash(scenario, tmp_path):
     log_path = tmp_path / "crash.mcap"
     before = set(_children_of(os.getpid()))
+    launched = _LaunchedPids()
 
     def kill_the_fusion_center() -> None:
-        # the fusion center is the first child; kill it once its log holds some steps
+        # the fusion center is the first pid the launcher names; kill it once its log holds
+        # some steps
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline:
-            kids = sorted(set(_children_of(os.getpid())) - before)
-            if len(kids) == scenario.n_agents + 1 and log_path.exists():
+            if len(launched.pids) == scenario.n_agents + 1 and log_path.exists():
                 if log_path.stat().st_size > 1_000_000:
-                    os.kill(kids[0], signal.SIGKILL)
+                    os.kill(launched.pids[0], signal.SIGKILL)
                     return
             time.sleep(0.05)
 
     killer = threading.Thread(target=kill_the_fusion_center, daemon=True)
     killer.start()
     with pytest.raises(LaunchError, match="fusion center exited"):
-        launch_sitl(scenario, 60.0, key=None, timeout_s=300, log_path=log_path)
+        launch_sitl(scenario, 60.0, key=None, timeout_s=300, log_path=log_path, progress=launched)
     killer.join(timeout=5)
     # the log's writer outlives the fusion center and closes the log validly, marked aborted
     deadline = time.monotonic() + 30
@@ -117,6 +118,8 @@ def test_a_killed_fusion_center_leaves_truth_and_safety_up_to_the_crash(scenario
     assert len(truth) >= len(est) - 3
     assert [r["step"] for r in truth] == list(range(len(truth)))
     assert len(safety) == len(truth)
+    time.sleep(0.2)
+    assert set(_children_of(os.getpid())) <= before  # the vehicles went with it
 
 
 @pytest.mark.parametrize(
