@@ -15,8 +15,10 @@ from gcs.summary import (
     format_faults,
     format_lost,
     format_plan,
+    format_rejections,
     format_run,
     format_run_dict,
+    rejections,
 )
 
 if TYPE_CHECKING:  # the engine, planner and numba load only when a mission command runs
@@ -178,15 +180,18 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         release_unused_log_path(log_path)
     run = out.summary["run"]
     log = None if log_path is None else str(log_path)
+    rejected = rejections(out.summary.get("peers", {}))
     if args.json:
         print(json_out.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
-                              "link_faults": out.summary.get("link_faults"),
+                              "rejected": rejected, "link_faults": out.summary.get("link_faults"),
                               "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
         if (warning := format_clock(out.summary)) is not None:
             print(warning)
         print(format_lost(run.get("lost", [])))
+        if (refused := format_rejections(rejected)) is not None:
+            print(refused)
         faults = out.summary.get("link_faults") or {}
         if faults.get("downlink") or any((faults.get("uplinks") or {}).values()):
             print(format_faults(out.summary))

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from mavwire.link import REJECTIONS
+
 if TYPE_CHECKING:
     from gcs.engine import RunResult
     from gcs.mission import MissionPlan
@@ -140,3 +142,31 @@ def format_faults(summary: dict) -> str:
             f"{ls['retransmits']:>11}"
         )
     return "\n".join(lines)
+
+
+def rejections(peers: dict[str, dict]) -> dict:
+    """What the fusion center's link refused, from the summary's per-address counters
+    (``peers``: address -> `PeerStats` fields): ``by_reason`` (reason -> frames) and
+    ``by_address`` (address -> reason -> frames), only addresses that sent something refused."""
+    by_reason: dict[str, int] = {}
+    by_address: dict[str, dict[str, int]] = {}
+    for addr, st in peers.items():
+        moved = {r: int(st.get(r, 0)) for r in REJECTIONS if st.get(r, 0)}
+        if moved:
+            by_address[addr] = moved
+            for r, n in moved.items():
+                by_reason[r] = by_reason.get(r, 0) + n
+    return {"by_reason": dict(sorted(by_reason.items())), "by_address": by_address}
+
+
+def format_rejections(rejected: dict) -> str | None:
+    """One line on what the link refused (None: nothing): totals by reason, and from how many
+    addresses."""
+    if not rejected["by_reason"]:
+        return None
+    reasons = ", ".join(f"{r} {n}" for r, n in rejected["by_reason"].items())
+    n_addr = len(rejected["by_address"])
+    return (
+        f"the fusion center's link refused frames: {reasons} (from {n_addr} "
+        f"address{'es' if n_addr != 1 else ''}; by address in --json and mqs inspect)"
+    )

@@ -53,6 +53,9 @@ class Flight:
     lost: list[dict] = field(default_factory=list)
 
 
+DURING_GRACE_S = 30.0  # how long fly waits for a during= function once the flight has ended
+
+
 class Swarm:
     """A scenario ready to fly (see the module's docstring).
 
@@ -132,7 +135,7 @@ class Swarm:
                     except BaseException as exc:  # raised in fly, after the flight
                         errors.append(exc)
 
-                threads.append(threading.Thread(target=body, name="mqs-swarm-during"))
+                threads.append(threading.Thread(target=body, name="mqs-swarm-during", daemon=True))
                 threads[-1].start()
 
         try:
@@ -143,7 +146,14 @@ class Swarm:
         finally:
             self.flying.clear()
             for t in threads:
-                t.join()
+                t.join(timeout=DURING_GRACE_S)
+                if t.is_alive():  # it ignored `flying`: say so rather than hang the caller
+                    errors.append(
+                        MqsError(
+                            f"the during= function was still running {DURING_GRACE_S:g} s "
+                            "after the flight ended; end it when swarm.flying clears"
+                        )
+                    )
             self.fusion_center = None
         if errors:
             raise errors[0]

@@ -33,8 +33,12 @@ from mavwire.signing import DUPLICATE, REORDERED, REPLAYED, ReplayGuard, Signing
 
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400
-# An observer of raw traffic (e.g. the MCAP logbook): (direction "in" | "out", datagram, peer).
+# An observer of traffic (e.g. the MCAP logbook): (direction "in" | "out", datagram, peer);
+# "in" holds the frames the link admitted, what it refused goes to a RejectObserver.
 DatagramObserver = Callable[[str, bytes, "Address"], None]
+# Of each datagram the link refused frames of: (datagram as received, sender, the counters it
+# moved, e.g. {"replayed": 2}; an empty datagram moves none and is given as {"empty": 1}).
+RejectObserver = Callable[[bytes, "Address", dict[str, int]], None]
 
 # What Link.pack frames: a message object, or a message's id, crc_extra and payload.
 Outgoing = mav.MAVLink_message | RawPayload
@@ -50,7 +54,8 @@ def signing_timestamp(unix_s: float) -> int:
 
 @dataclass
 class PeerStats:
-    """Frame counters of one peer (source address). ``received`` counts accepted frames."""
+    """Frame counters of one peer (source address). ``received`` counts accepted frames;
+    those of :data:`REJECTIONS` the frames (or runs of bytes) refused, by reason."""
 
     datagrams: int = 0
     received: int = 0
@@ -75,10 +80,25 @@ class PeerStats:
     def copy(self) -> PeerStats:
         return PeerStats(**{f.name: getattr(self, f.name) for f in fields(self)})
 
+    def rejections_since(self, before: PeerStats) -> dict[str, int]:
+        """The rejection counters that moved since ``before`` (a copy of these): by how much."""
+        out = {}
+        for name in REJECTIONS:
+            n = getattr(self, name) - getattr(before, name)
+            if n:
+                out[name] = n
+        return out
+
     def __iadd__(self, other: PeerStats) -> PeerStats:
         for f in fields(self):
             setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
         return self
+
+
+# PeerStats counters of refused frames (the others count datagrams, deliveries, reordering)
+REJECTIONS = tuple(
+    f.name for f in fields(PeerStats) if f.name not in ("datagrams", "received", "reordered")
+)
 
 
 @dataclass(frozen=True)
@@ -197,8 +217,10 @@ class Link:
     ``key=None`` disables signing (for tools that cannot sign): frames go out unsigned and any
     frame is accepted. ``time_fn`` (UNIX seconds) seeds the signing timestamp. Give each Link
     that talks to the same receiver its own ``link_id`` (signing streams are per link id).
-    ``observer`` (optional) sees every datagram sent and received, raw, before parsing: the
-    link does not know what it does with them (log them, count them). ``accept_sysids``
+    ``observer`` (optional) sees every datagram sent, and of every datagram received the frames
+    the link admitted (the datagram itself when it admitted all); ``on_reject`` (optional)
+    sees each received datagram it refused any frame of, with the counters that moved: the
+    link does not know what they do with them (log them, count them). ``accept_sysids``
     (optional) are the system ids whose frames the link delivers: a frame from any other, even
     validly signed, is refused and counted as ``foreign`` under its sender's address.
     """
@@ -213,6 +235,7 @@ class Link:
         link_id: int = 0,
         time_fn: Callable[[], float] = time.time,
         observer: DatagramObserver | None = None,
+        on_reject: RejectObserver | None = None,
         accept_sysids: Iterable[int] | None = None,
     ) -> None:
         for name, v in (("sysid", sysid), ("compid", compid)):
@@ -236,6 +259,7 @@ class Link:
         self._stats: dict[Address, PeerStats] = {}
         self._peers: dict[int, Address] = {}
         self._observer = observer
+        self._on_reject = on_reject
 
     # --- sending ---------------------------------------------------------------------------
 
@@ -370,14 +394,16 @@ class Link:
         where: dict[Address, int] = {}
         n_rows = 0
         for i, (data, addr) in enumerate(datagrams):
-            st = self._note_datagram(data, addr)
+            st = self._note_datagram(addr)
             if not clean[i]:
                 slow.extend((n_rows, item) for item in self._parse_exact(data, addr, st))
                 continue
             a, b = first[i], first[i + 1]
             if a == b:
+                self._seen(data, addr, b"", {"empty": 1})
                 continue
-            table = self._admit_clean(data, (table_all[a:b], None, runs[i]), st)
+            table, refused = self._admit_clean(data, (table_all[a:b], None, runs[i]), st)
+            self._seen_clean(data, addr, table, refused)
             if not len(table):
                 continue
             self._deliver(table, runs[i], addr, st)
@@ -429,11 +455,15 @@ class Link:
         object, or for a message id in ``hot`` a :class:`HotFrame` (no object: the caller
         decodes the payloads as arrays). Anything else goes through ``framing.parse_frames``
         frame by frame (hot ids too)."""
-        st = self._note_datagram(data, addr)
+        st = self._note_datagram(addr)
         got = self._scan(data)
         if got is None:
             return self._parse_exact(data, addr, st)
-        table = self._admit_clean(data, got, st)
+        table, refused = self._admit_clean(data, got, st)
+        if len(got[0]) or refused:
+            self._seen_clean(data, addr, table, refused)
+        else:
+            self._seen(data, addr, b"", {"empty": 1})
         payloads = got[1]
         keyed = self._mav.signing.secret_key is not None
         out: list[Inbound | HotFrame] = []
@@ -459,16 +489,33 @@ class Link:
             out.append(item)
         return out
 
-    def _note_datagram(self, data: bytes, addr: Address) -> PeerStats:
-        """A datagram came from ``addr``: the observer sees it, its peer's counter goes up."""
-        if self._observer is not None:
-            self._observer("in", data, addr)
+    def _note_datagram(self, addr: Address) -> PeerStats:
+        """A datagram came from ``addr``: its peer's counter goes up."""
         self._mav.rejects.clear()
         st = self._stats.get(addr)
         if st is None:
             st = self._stats[addr] = PeerStats()
         st.datagrams += 1
         return st
+
+    def _seen(self, data: bytes, addr: Address, kept: bytes, refused: dict[str, int]) -> None:
+        """The observers of a received datagram: the frames admitted (``kept``), and what was
+        refused (``refused``, the counters it moved) with the datagram as it came."""
+        if kept and self._observer is not None:
+            self._observer("in", kept, addr)
+        if refused and self._on_reject is not None:
+            self._on_reject(data, addr, refused)
+
+    def _seen_clean(
+        self, data: bytes, addr: Address, table: np.ndarray, refused: dict[str, int] | None
+    ) -> None:
+        """:meth:`_seen` of a scanned datagram whose admitted rows are ``table``."""
+        if not refused:
+            if self._observer is not None:
+                self._observer("in", data, addr)
+            return
+        kept = b"".join(data[a:b] for a, b in table[:, :2].tolist())
+        self._seen(data, addr, kept, refused)
 
     def _scan(self, data: bytes) -> tuple[np.ndarray, np.ndarray, bool] | None:
         """``frame_kernels.scan`` under this link's key; None for a custom signing policy."""
@@ -481,6 +528,7 @@ class Link:
         """A datagram the scan did not pass, through pymavlink's decoder frame by frame, every
         rejection counted by its reason."""
         m = self._mav
+        before = st.copy() if self._on_reject is not None else None
         self._reset_parser()
         reordered_before = m.reordered
         try:
@@ -488,6 +536,7 @@ class Link:
         except Exception:  # generated code: hostile bytes must never take a process down
             st.malformed += 1
             self._reset_parser()
+            self._seen(data, addr, b"", {"malformed": 1})
             return []
         if cut_short:  # a frame cut short by the datagram's end
             st.truncated += 1
@@ -503,25 +552,37 @@ class Link:
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
             self._peers[sysid] = addr
             out.append(Inbound(msg, sysid, compid, addr))
+        refused = {} if before is None else st.rejections_since(before)
+        if not data:
+            refused = {"empty": 1}
+        if refused:
+            self._seen(data, addr, b"".join(bytes(i.msg.get_msgbuf()) for i in out), refused)
+        elif self._observer is not None:
+            self._observer("in", data, addr)
         return out
 
-    def _admit_clean(self, data: bytes, scanned: tuple, st: PeerStats) -> np.ndarray:
+    def _admit_clean(
+        self, data: bytes, scanned: tuple, st: PeerStats
+    ) -> tuple[np.ndarray, dict[str, int] | None]:
         """The rows of a scanned datagram whose frames pass the timestamp rules, with the
-        frame-by-frame path's signing counters; a datagram of one run newer than its stream's
-        newest frame (the common case) is admitted at once (``ReplayGuard.accept_run``)."""
+        frame-by-frame path's signing counters, and the rejection counters that moved (None:
+        none); a datagram of one run newer than its stream's newest frame (the common case) is
+        admitted at once (``ReplayGuard.accept_run``)."""
         table, _, one_run = scanned
         m = self._mav
         sign = m.signing
         n = len(table)
         if not n:
-            return table
+            return table, None
         ok = self.accept_sysids
         if sign.secret_key is None:
             if ok is None:
-                return table
+                return table, None
             keep = [r for r, s in enumerate(table[:, fk.SYSID].tolist()) if not foreign(ok, s)]
+            if len(keep) == n:
+                return table, None
             st.foreign += n - len(keep)
-            return table[keep] if len(keep) < n else table
+            return table[keep], {"foreign": n - len(keep)}
         sign.sig_count += n
         if one_run and not foreign(ok, int(table[0, fk.SYSID])):
             first = table[0].tolist()
@@ -532,9 +593,10 @@ class Link:
                 sign.goodsig_count += n
                 if stamps[-1] > sign.timestamp:
                     sign.timestamp = stamps[-1]
-                return table
+                return table, None
         reordered_before = m.reordered
         keep = []
+        refused: dict[str, int] = {}
         for r, (start, end) in enumerate(table[:, :2].tolist()):
             frame = data[start:end]
             if m.admit(frame, frame[5], frame[6]):
@@ -543,9 +605,13 @@ class Link:
             else:  # a duplicate or a replay, counted as such
                 sign.badsig_count += 1
                 m.total_receive_errors += 1
-                setattr(st, m.last_reject, getattr(st, m.last_reject) + 1)
+                why = m.last_reject
+                setattr(st, why, getattr(st, why) + 1)
+                refused[why] = refused.get(why, 0) + 1
         st.reordered += m.reordered - reordered_before
-        return table[keep] if len(keep) < n else table
+        if len(keep) == n:
+            return table, None
+        return table[keep], refused
 
     def _deliver(self, table: np.ndarray, one_run: bool, addr: Address, st: PeerStats) -> None:
         """Admitted frames of one datagram: counted, and their senders routed to ``addr``."""

@@ -104,7 +104,8 @@ def test_a_log_of_another_version_is_one_line_and_exit_2(logs, command, tmp_path
         out, err = capsys.readouterr()
         assert out == "" and err.count("\n") == 1, err
         assert err.startswith(f"mqs {command}: error: log {log} {shown[name]}"), err
-        assert err.endswith(f"; this mqs reads format version {FORMAT_VERSION}\n"), err
+        readable = " or ".join(map(str, READABLE_FORMAT_VERSIONS))
+        assert err.endswith(f"; this mqs reads format version {readable}\n"), err
 
 
 def test_the_refusal_as_a_user_sees_it(logs, tmp_path):

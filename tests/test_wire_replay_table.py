@@ -146,7 +146,9 @@ def _moved(before: PeerStats, after: PeerStats) -> dict[str, int]:
     }
 
 
-def _receiver(ep: UdpEndpoint, clock: list[float]) -> Link:
+def _receiver(ep: UdpEndpoint, clock: list[float], seen: list | None = None) -> Link:
+    """The signed receiver of the table; with ``seen``, its observers append ("in", bytes,
+    address) for what it admitted and ("rejected", bytes, address, reasons) for what not."""
     rx = Link(
         ep,
         250,
@@ -154,6 +156,8 @@ def _receiver(ep: UdpEndpoint, clock: list[float]) -> Link:
         KEY,
         time_fn=lambda: SIGNING_EPOCH_UNIX_S + RX_TS / 100_000,
         accept_sysids=RUN_SYSIDS,
+        observer=None if seen is None else (lambda d, data, a: seen.append((d, data, a))),
+        on_reject=None if seen is None else (lambda *r: seen.append(("rejected", *r))),
     )
     rx._mav.guard._time = lambda: clock[0]  # duplicate or replay: by the case's clock
     return rx
@@ -193,21 +197,57 @@ def test_each_datagram_meets_the_table(case: str, path: str) -> None:
             addr = {n: (tx[n].address if path == "receive_batch" else ("10.0.0.1", 2000 + i))
                     for i, n in enumerate(names)}  # fmt: skip
             by_addr = {addr[n]: tx[n] for n in names}
-            rx = _receiver(ep, clock)
+            seen: list = []
+            rx = _receiver(ep, clock, seen)
             for i, s in enumerate(steps):
                 clock[0] += s.after_s
                 before = rx.stats(addr[s.sender])
+                seen.clear()
                 got = _delivered(path, rx, [(s.data, addr[s.sender])], by_addr)
                 after = rx.stats(addr[s.sender])
                 where = f"{case!r}, datagram {i}, {path}"
                 assert got == s.delivered, where
                 assert after.received - before.received == s.delivered, where
                 assert _moved(before, after) == s.moved, where
+                _assert_observed(seen, s, addr[s.sender], where)
             # refused frames are never routed: only the run's senders that got in are known
             assert set(rx._peers) <= RUN_SYSIDS
         finally:
             for e in tx.values():
                 e.close()
+
+
+def _split(data: bytes) -> list[bytes]:
+    """The MAVLink 2 frames of a datagram, by their headers' lengths (signed: 13 bytes more)."""
+    out, at = [], 0
+    while at + 10 <= len(data) and data[at] == 0xFD:
+        end = at + 12 + data[at + 1] + (13 if data[at + 2] & 1 else 0)
+        out.append(data[at:end])
+        at = end
+    return out
+
+
+def _assert_observed(seen: list, s: Sent, addr: tuple, where: str) -> None:
+    """The observers saw the datagram as the table decides it: the frames delivered as "in"
+    (the datagram itself when all were), and, when any was refused, the datagram with the
+    counters it moved (reordering is a delivery, not a refusal)."""
+    refused = {c: n for c, n in s.moved.items() if c != "reordered"}
+    ins = [e for e in seen if e[0] == "in"]
+    rejected = [e for e in seen if e[0] == "rejected"]
+    if s.delivered:
+        ((_, kept, a),) = ins
+        assert a == addr, where
+        assert len(_split(kept)) == s.delivered, where
+        if refused:  # the admitted frames alone, each as it came
+            assert len(kept) < len(s.data) and all(f in _split(s.data) for f in _split(kept))
+        else:
+            assert kept == s.data, where
+    else:
+        assert not ins, where
+    if refused:
+        assert rejected == [("rejected", s.data, addr, refused)], where
+    else:
+        assert not rejected, where
 
 
 def _run_whole(path: str, steps: list[Sent]) -> tuple:

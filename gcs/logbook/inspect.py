@@ -11,7 +11,11 @@ Definitions (sim time = log time, wall time = publish time):
 - latency: per inbound datagram, its wall time minus the wall time of the last datagram the
   fusion center sent to that vehicle (in lockstep: tick sent → measurement received).
 - signing rejections: the last `/link/stats` record (unsigned, bad signature, replayed,
-  duplicate, ...).
+  duplicate, ...), counted at each vehicle's own address.
+- rejected: every datagram the fusion center's link refused frames of (`/link/rejected`, from
+  any address: a forger's, a replayer's, a vehicle's own), frames by reason and by sender
+  address. Refused frames are never in a vehicle's topics, so they count in no vehicle's
+  frames, senders or drops.
 """
 
 from __future__ import annotations
@@ -112,6 +116,7 @@ class InspectReport:
     vehicles: list[VehicleStats]
     messages: list[MessageStats]
     signing_rejections: dict[str, int]
+    rejected: dict[str, Any]  # datagrams, by_reason, by_address (see the module docstring)
     safety: dict[str, Any] | None
     first_violation: dict[str, Any] | None
     feasible: bool | None
@@ -186,6 +191,7 @@ def inspect_log(path: str | Path) -> InspectReport:
         last: dict[str, Any] = {}
         for item in log.json(json_topics) if json_topics else ():
             last[item.topic] = item.obj
+        rejected = _rejected(log, all_topics)
     if t_min is None:
         t_min, t_max = stats.message_start_ns, stats.message_end_ns
     span_s = (t_max - t_min) * 1e-9 + (dt_s or 0.0)
@@ -242,10 +248,29 @@ def inspect_log(path: str | Path) -> InspectReport:
         vehicles=[vehicles[s] for s in sorted(vehicles)],
         messages=messages,
         signing_rejections=dict(rejections),
+        rejected=rejected,
         safety=safety_rec.get("safety"),
         first_violation=safety_rec.get("first_violation"),
         feasible=safety_rec.get("feasible"),
     )
+
+
+def _rejected(log: Any, all_topics: Any) -> dict[str, Any]:
+    """Frames the link refused, from `/link/rejected`: datagrams, by reason, by address."""
+    by_reason: Counter[str] = Counter()
+    by_address: defaultdict[str, Counter[str]] = defaultdict(Counter)
+    datagrams = 0
+    if topics.REJECTED in all_topics:
+        for item in log.json([topics.REJECTED]):
+            datagrams += 1
+            for reason, n in item.obj.get("reasons", {}).items():
+                by_reason[reason] += int(n)
+                by_address[item.obj.get("address", "?")][reason] += int(n)
+    return {
+        "datagrams": datagrams,
+        "by_reason": dict(sorted(by_reason.items())),
+        "by_address": {a: dict(sorted(c.items())) for a, c in sorted(by_address.items())},
+    }
 
 
 def format_report(r: InspectReport) -> str:
@@ -279,7 +304,18 @@ def format_report(r: InspectReport) -> str:
             f" {m.direction:<4} {m.name:<30} {m.count:8d}  {m.rate_hz:10.2f}  {m.vehicles:8d}"
         )
     rej = ", ".join(f"{k} {n}" for k, n in sorted(r.signing_rejections.items())) or "none logged"
-    lines += ["", f"signing/link rejections: {rej}"]
+    lines += ["", f"signing/link rejections at the vehicles' addresses: {rej}"]
+    rj = r.rejected
+    if rj["datagrams"]:
+        why = ", ".join(f"{k} {n}" for k, n in rj["by_reason"].items())
+        lines.append(
+            f"refused by the link: {rj['datagrams']} datagrams ({why}) from "
+            f"{len(rj['by_address'])} addresses:"
+        )
+        for addr, c in rj["by_address"].items():
+            lines.append(f"  {addr}: " + ", ".join(f"{k} {n}" for k, n in c.items()))
+    else:
+        lines.append("refused by the link: nothing")
     if r.safety is None:
         lines.append("safety: no summary in the log (the run did not close it)")
     else:

@@ -23,8 +23,9 @@ from gcs.logbook.topics import FORMAT_VERSION, Direction
 from gcs.logbook.writer import IDENTITY_METADATA, LIBRARY_PREFIX
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-READABLE_FORMAT_VERSIONS = (FORMAT_VERSION,)
-"""The log format versions this mqs reads: its own (`topics.FORMAT_VERSION`)."""
+READABLE_FORMAT_VERSIONS = (1, FORMAT_VERSION)
+"""The log format versions this mqs reads: its own (`topics.FORMAT_VERSION`) and 1, whose
+inbound topics also held the frames the link refused (2 puts those on `/link/rejected`)."""
 # What the official reader raises on a damaged file besides McapError (fuzzing found each:
 # struct cuts, bad seeks, absurd lengths, unknown channel ids, zstd errors of their own class).
 _DAMAGE = (Exception,)
@@ -241,7 +242,7 @@ class LogReader:
                 if text is None
                 else f"format version {text!r}"
             )
-            readable = ", ".join(map(str, READABLE_FORMAT_VERSIONS))
+            readable = " or ".join(map(str, READABLE_FORMAT_VERSIONS))
             raise LogError(f"log {self.path} has {shown}; this mqs reads format version {readable}")
         return version
 

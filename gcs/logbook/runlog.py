@@ -7,8 +7,9 @@ JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by
 `mavjson`); the estimate `x` (3, 4, N) and covariance diagonal one record per step on
 `/fc/estimate` (float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole
 swarm per step on `/truth/swarm` and its safety metrics on `/safety/step`; link counters on
-`/link/stats`; the plan on `/plan` and in the `mqs.plan` metadata; the result and safety summary
-on `/run/result` and `/safety` at close.
+`/link/stats` and the datagrams the link refused on `/link/rejected`; the plan on `/plan`
+and in the `mqs.plan` metadata; the result and safety summary on `/run/result` and `/safety`
+at close.
 
 Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a call);
 batches go to the writer, in this process (`offload=False`) or, through a sender thread, to a child
@@ -25,6 +26,7 @@ The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 
 from __future__ import annotations
 
+import base64
 import math
 import queue
 import struct
@@ -593,6 +595,26 @@ class RunLog:
                 self.datagram(Direction.IN, sysid, data, sim_time_ns())
             else:
                 self.datagram(Direction.OUT, self._peer_sysid.get(peer, 0), data, sim_time_ns())
+
+        return observe
+
+    def rejection_observer(
+        self, sim_time_ns: Callable[[], int]
+    ) -> Callable[[bytes, Any, dict[str, int]], None]:
+        """An ``on_reject`` for `mavwire.link.Link`: each datagram the link refused frames of
+        goes to `topics.REJECTED` at the sim time `sim_time_ns()` returns, with its sender's
+        address, the reasons (the link's counters it moved) and its bytes (base64), never under
+        a vehicle's topics: a forged frame's claimed sender is not a vehicle's."""
+
+        def observe(data: bytes, peer: Any, reasons: dict[str, int]) -> None:
+            record = {
+                "address": f"{peer[0]}:{peer[1]}",
+                "reasons": dict(reasons),
+                "bytes": len(data),
+                "data_base64": base64.b64encode(data).decode("ascii"),
+            }
+            t = int(sim_time_ns())
+            self._push(("j", topics.REJECTED, "mqs.Rejected", record, t, self._clock()))
 
         return observe
 

@@ -6,6 +6,8 @@ no schema, the frame's bytes as data, bit-exact), their decoded fields on
 frames the fusion center received and `out` for frames it sent; `<sysid>` is the MAVLink system
 id of the vehicle at the other end (= agent id, conventions.md). Everything else is JSON on a
 fixed topic; ground truth has its own prefix `/truth/` so an evaluator can drop it in one go.
+Inbound topics hold only the frames the fusion center's link admitted: what it refused
+(unsigned, replayed, forged, garbage, ...) is on `/link/rejected` with its sender's address.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from enum import Enum
 
 from gcs.errors import LogError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """The log format's version, written in every log's `mqs.log` metadata (key `format`) and checked
 by every reader (`open_log`). Bump it whenever a channel changes meaning (a topic, its encoding,
 or a field's name, unit or frame), so that an older mqs refuses a newer log instead of
@@ -35,6 +37,7 @@ OBSTACLES = "/scene/obstacles"
 TRUTH_PREFIX = "/truth/"
 TRUTH_SWARM = "/truth/swarm"
 LINK_STATS = "/link/stats"
+REJECTED = "/link/rejected"  # datagrams the fusion center's link refused frames of, and why
 RUN_RESULT = "/run/result"
 RAW_PREFIX = "/mavlink/"
 DECODED_PREFIX = "/decoded/"

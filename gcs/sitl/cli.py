@@ -357,6 +357,9 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             observer=None
             if log is None
             else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
+            on_reject=None
+            if log is None
+            else log.rejection_observer(lambda: holder["fc"].current_step * dt_ns),
             step_observer=step_observer if sinks else None,
         )
         holder["fc"] = feed.process = fc

@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -46,16 +46,12 @@ from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
 from mavwire.endpoint import UdpEndpoint
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
 from mavwire.ids import GCS_COMPID, GCS_SYSID
-from mavwire.link import Link, PeerStats, RawBatch
+from mavwire.link import REJECTIONS, Link, PeerStats, RawBatch
 from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import diverged_step
 
 CLOCKS = ("lockstep", "realtime")
-# every PeerStats counter of a frame refused (not the datagram count, deliveries, reorderings)
-_REJECTIONS = tuple(
-    f.name for f in fields(PeerStats) if f.name not in ("datagrams", "received", "reordered")
-)
 # lockstep: queued datagrams are parsed once nothing more came for this long (s), so a step
 # with a silent vehicle (dead, diverged, its neighbour's truth late) is not held to its
 # retransmission for what already arrived
@@ -152,6 +148,7 @@ class FusionCenterProcess:
         connect_timeout_s: float = 60.0,
         step_timeout_s: float = 30.0,
         observer: Callable[[str, bytes, tuple], None] | None = None,
+        on_reject: Callable[[bytes, tuple, dict[str, int]], None] | None = None,
         step_observer: Callable[[int, Any], None] | None = None,
         clock: str = "lockstep",
         speedup: float = 1.0,
@@ -180,8 +177,9 @@ class FusionCenterProcess:
         # only the run's vehicles are heard: anyone else's frames are refused ("foreign")
         vehicles = range(1, self.n + 1)
         self.link = Link(
-            endpoint, GCS_SYSID, GCS_COMPID, key, observer=observer, accept_sysids=vehicles
-        )
+            endpoint, GCS_SYSID, GCS_COMPID, key, observer=observer, on_reject=on_reject,
+            accept_sysids=vehicles,
+        )  # fmt: skip
         self.retransmit_s = RETRANSMIT_CLEAN_S
         if self.fault_plan.active:
             self.retransmit_s = RETRANSMIT_FAULTY_S + 2 * self.fault_plan.max_delay_s()
@@ -697,7 +695,7 @@ class FusionCenterProcess:
                     "wrong_orders": ls.wrong_orders,
                     "steps_incomplete": ls.steps_incomplete,
                 },
-                "rejected": {name: getattr(ps, name) for name in _REJECTIONS},
+                "rejected": {name: getattr(ps, name) for name in REJECTIONS},
             }
         return out
 
