@@ -13,7 +13,7 @@ from gcs.logbook import open_log, topics
 from gcs.logbook.encoding import decode_array
 from gcs.logbook.engine_observer import EngineLogObserver, run_logged
 from gcs.logbook.inspect import frame_headers, message_name
-from gcs.logbook.runlog import RunLog
+from gcs.logbook.runlog import RunLog, decode_due, decode_stride
 from gcs.logbook.topics import Direction
 from gcs.planning.plan import plan_for_time, plan_path
 
@@ -81,10 +81,20 @@ def test_every_datagram_is_in_the_log_exactly_once_bit_exact(logged_run):
             assert stats.channel_message_counts[topics.datagram_topic(d, sysid)] == want
 
 
-def test_decoded_topics_hold_every_frame_of_the_datagrams(logged_run):
+def _decoded_steps(sc):
+    """Whether a datagram of sim time t is decoded: every `decode_stride(Δt)`-th step."""
+    cadence = (int(round(sc.dt_s * 1e9)), decode_stride(sc.dt_s))
+    return lambda t_sim_ns: decode_due(cadence, t_sim_ns)
+
+
+def test_decoded_topics_hold_every_frame_of_the_decoded_steps(logged_run):
     sc, result, path, sent = logged_run
+    assert decode_stride(sc.dt_s) == 4  # Δt = 10 ms: 25 Hz, within DECODED_RATE_HZ
+    due = _decoded_steps(sc)
     frames = collections.Counter()
-    for d, sysid, data, _t in sent:
+    for d, sysid, data, t in sent:
+        if not due(t):
+            continue
         for msgid, _src, _comp, _seq in frame_headers(data):
             frames[topics.decoded_topic(d, sysid, message_name(msgid))] += 1
     with open_log(path) as log:
@@ -182,7 +192,8 @@ def test_the_official_reader_reads_the_log_and_its_decoded_frames_fit_their_sche
     st = summary.statistics
     assert dict(st.channel_message_counts) == dict(counted)
     assert st.message_count == sum(counted.values())
-    n_frames = sum(len(frame_headers(d)) for _d, _s, d, _t in sent)
+    due = _decoded_steps(sc)
+    n_frames = sum(len(frame_headers(d)) for _d, _s, d, t in sent if due(t))
     decoded = sum(c for cid, c in counted.items() if cid in summary.channels
                   and summary.channels[cid].topic.startswith(topics.DECODED_PREFIX))  # fmt: skip
     assert decoded == n_frames and len(checked) >= 2 * sc.n_agents

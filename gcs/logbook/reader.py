@@ -25,7 +25,8 @@ from gcs.logbook.writer import IDENTITY_METADATA, LIBRARY_PREFIX
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 READABLE_FORMAT_VERSIONS = (1, FORMAT_VERSION)
 """The log format versions this mqs reads: its own (`topics.FORMAT_VERSION`) and 1, whose
-inbound topics also held the frames the link refused (2 puts those on `/link/rejected`)."""
+inbound topics also held the frames the link refused (2 puts those on `/link/rejected`) and
+whose decoded topics held every frame (2: at most 30 Hz of sim time)."""
 # What the official reader raises on a damaged file besides McapError (fuzzing found each:
 # struct cuts, bad seeks, absurd lengths, unknown channel ids, zstd errors of their own class).
 _DAMAGE = (Exception,)

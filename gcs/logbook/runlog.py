@@ -1,24 +1,25 @@
 """`RunLog`: the one object both engines write a run's MCAP log through.
 
-Layout (topics in `topics`): every datagram into and out of the fusion center is one raw
-message on `/mavlink/<in|out>/<sysid>` (its frames concatenated, bit-exact, message encoding
-`mavlink2`; the frames' message names are in their headers, see `frames`); decoded frames are
-JSON on `/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default,
-`mavjson`); the estimate `x` (3, 4, N) and covariance diagonal one record per step on
-`/fc/estimate` (float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole
+Layout (topics in `topics`): every datagram into and out of the fusion center is one raw message on
+`/mavlink/<in|out>/<sysid>` (its frames concatenated, bit-exact, message encoding `mavlink2`; the
+frames' message names are in their headers, see `frames`); decoded frames are JSON on
+`/decoded/<dir>/<sysid>/<MSG>` for the message names in `decode` (all by default, `mavjson`), those
+of one step in `decode_stride(Δt)`: a plotting aid at most `DECODED_RATE_HZ` of sim time (every
+frame is in the raw topics); the estimate `x` (3, 4, N) and covariance diagonal one record per step
+on `/fc/estimate` (float64, exact); the desired trajectory on `/fc/desired`; the truth of the whole
 swarm per step on `/truth/swarm` and its safety metrics on `/safety/step`; link counters on
-`/link/stats` and the datagrams the link refused on `/link/rejected`; the plan on `/plan`
-and in the `mqs.plan` metadata; the result and safety summary on `/run/result` and `/safety`
-at close.
+`/link/stats` and the datagrams the link refused on `/link/rejected`; the plan on `/plan` and in
+the `mqs.plan` metadata; the result and safety summary on `/run/result` and `/safety` at close.
 
 Cost: a datagram or a step's arrays are appended, as bytes, to one buffer (~1 µs and ~5 µs a call);
 batches go to the writer, in this process (`offload=False`) or, through a sender thread, to a child
 process (`offload=True`, `LogbookProcess`). The writer does the costly work: the SITL's frames are
 decoded to JSON there, the safety metrics computed there, and mcap's writer (`mcap.writer.Writer`,
-~80 messages a step at N = 8 with decoded JSON) runs there. The in-process engine's frames are built
-from the step's arrays (`engine_frames`) and decoded from the same arrays either there or, with
-`frame_here` (what `run_logged` does offloaded), in the caller's process, so that the engine's core
-shares the work. Log time is sim time (step · Δt in ns), publish time the wall time at the call.
+~35 messages a step at N = 8, ~80 in a step whose frames are decoded) runs there. The in-process
+engine's frames are built from the step's arrays (`engine_frames`) and decoded from the same arrays
+either there or, with `frame_here` (what `run_logged` does offloaded), in the caller's process, so
+that the engine's core shares the work. Log time is sim time (step · Δt in ns), publish time the
+wall time at the call.
 
 The SITL fusion center hands its datagrams over with `link_observer(...)` as the
 `mavwire.link.Link` observer; the in-process engine through `EngineLogObserver`.
@@ -52,6 +53,10 @@ PLAN_METADATA = "mqs.plan"
 DEFAULT_BATCH_RECORDS = 128
 DEFAULT_BATCH_INTERVAL_S = 0.05
 DEFAULT_CHUNK_SIZE = 256 * 1024
+# The decoded JSON topics are for plots (Foxglove): a frame each is ~60 MCAP messages a step at
+# N = 8, most of the log writer's CPU and of the file. They take every step at most this often
+# in sim time (Hz); replay, inspect and the viewers read the raw frames, which are all there.
+DECODED_RATE_HZ = 30.0
 _DIR = {Direction.IN: 0, Direction.OUT: 1}
 _DIRECTIONS = (Direction.IN, Direction.OUT)
 # The hot records (datagrams, per-step arrays) are packed into one bytearray, so handing a
@@ -160,7 +165,7 @@ def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: 
     framer = lb.engine_framer
     if framer is None:  # pragma: no cover - RunLog sends the spec first
         raise LogError("engine frames before the engine's framing spec")
-    fj = _decoder(decode)
+    fj = _decoder(decode) if decode_due(lb.decode_cadence, t_sim) else None
     t_us, step = t_sim // 1000, obj["step"]
     if kind == _FRAMES_IN:
         ids = obj["ids"].astype(int).tolist()
@@ -179,7 +184,7 @@ def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: 
 
 def _write_datagram(lb: Logbook, direction: Direction, sysid: int, data: bytes, t_sim: int,
                     t_wall: int, decode: frozenset[str] | None) -> None:  # fmt: skip
-    fj = _decoder(decode)
+    fj = _decoder(decode) if decode_due(lb.decode_cadence, t_sim) else None
     decoded = [] if fj is None else _kept(fj.datagram(data), decode)
     lb.datagram(direction, sysid, data, t_sim, t_wall, decoded,
                 None if _FRAME_JSON is None else _FRAME_JSON.schema)  # fmt: skip
@@ -194,6 +199,21 @@ def _frame_json() -> FrameJson:
     if _FRAME_JSON is None:
         _FRAME_JSON = FrameJson()
     return _FRAME_JSON
+
+
+def decode_stride(dt_s: float) -> int:
+    """Every how many steps the decoded topics take one: the fewest that keep them at most
+    `DECODED_RATE_HZ` of sim time (Δt = 10 ms: every 4th step, 25 Hz)."""
+    return max(1, math.ceil(1.0 / (dt_s * DECODED_RATE_HZ) - 1e-9))
+
+
+def decode_due(cadence: tuple[int, int] | None, t_sim_ns: int) -> bool:
+    """Whether the frames of sim time `t_sim_ns` are decoded: `cadence` (Δt ns, stride) from
+    `RunLog.start`, None (no start: a hand-built log) every frame."""
+    if cadence is None:
+        return True
+    dt_ns, every = cadence
+    return (t_sim_ns // dt_ns) % every == 0
 
 
 def _decoder(decode: frozenset[str] | None) -> FrameJson | None:
@@ -231,6 +251,8 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
                 _write_datagram(lb, _DIRECTIONS[d], sysid, data, t_sim, t_wall, decode)
         elif op == "e":
             lb.engine_framer = StepFramer(**rec[1])
+        elif op == "r":  # the decoded topics' cadence (`RunLog.start`)
+            lb.decode_cadence = (rec[1], rec[2])
         elif op == "m":
             lb.metadata(rec[1], rec[2])
         elif op == "t":
@@ -300,6 +322,7 @@ class RunLog:
             raise LogError(f"batch_interval_s {batch_interval_s!r} must be > 0 seconds")
         self.path = Path(path)
         self._decode = None if decode is None else frozenset(decode)
+        self._cadence: tuple[int, int] | None = None  # the decoded topics' (Δt ns, stride)
         # Bigger chunks than the Logbook's 16 KiB: the writer still closes the open chunk every
         # flush interval (1 s), so a crash loses no more, and a 640 s log has ~1k chunks, not
         # ~25k, whose index the reader must parse before the first message.
@@ -374,6 +397,8 @@ class RunLog:
         if not dt_s > 0:
             raise LogError(f"dt_s {dt_s!r} must be > 0 seconds")
         self._dt_ns = int(round(dt_s * 1e9))
+        self._cadence = (self._dt_ns, decode_stride(dt_s))
+        self._push(("r", *self._cadence))
         plan = {
             "dt_s": repr(float(dt_s)),
             "total_time_s": repr(float(total_time_s)),
@@ -481,7 +506,9 @@ class RunLog:
         writer frames them (or this process, with `frame_here`). One record a step instead of
         one a vehicle."""
         if self._framer is not None and Direction.IN in self._frame_here:
-            fj = _decoder(self._decode) if Direction.IN in self._decode_here else None
+            fj = None
+            if Direction.IN in self._decode_here and decode_due(self._cadence, t_sim_ns):
+                fj = _decoder(self._decode)
             ids, seqs = [int(i) for i in ids], [int(q) for q in seqs]
             dgrams = self._framer.inbound(t_sim_ns // 1000, step, allz, ids, seqs, fj)
             self._built(Direction.IN, t_sim_ns, dgrams)
@@ -501,7 +528,9 @@ class RunLog:
     ) -> None:
         """The step's datagrams to every vehicle, as arrays (`StepFramer.outbound`)."""
         if self._framer is not None and Direction.OUT in self._frame_here:
-            fj = _decoder(self._decode) if Direction.OUT in self._decode_here else None
+            fj = None
+            if Direction.OUT in self._decode_here and decode_due(self._cadence, t_sim_ns):
+                fj = _decoder(self._decode)
             dgrams = self._framer.outbound(t_sim_ns // 1000, step, ref, pos_m, vel_m_s, p_diag,
                                            int(seq), fj)  # fmt: skip
             self._built(Direction.OUT, t_sim_ns, dgrams)

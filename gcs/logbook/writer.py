@@ -212,6 +212,8 @@ class Logbook(TypedRecords):
         # enum in a key costs a Python-level hash, ~70 a step)
         self._decoded_channels: dict[int, dict[str, int]] = {}
         self.engine_framer: Any = None  # the in-process engine's `StepFramer` (RunLog's records)
+        # RunLog's decoded topics: (Δt ns, every how many steps), None for every frame
+        self.decode_cadence: tuple[int, int] | None = None
         self._seq: dict[int, int] = {}
         self._topic_of: dict[int, str] = {}
         self._closed = False
