@@ -29,14 +29,26 @@ def _cmd_scenario_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenario_check(args: argparse.Namespace) -> int:
+    from gcs.errors import PlanningError, ScenarioError
+    from gcs.planning.plan import plan_path
     from gcs.scenario import load_scenario
 
     sc = load_scenario(args.file)
+    try:  # reachable: a start or goal the planner refuses is not a valid scenario
+        path = plan_path(sc)
+    except PlanningError as exc:
+        raise ScenarioError(f"{sc.source}: [planning]: {exc}") from None
     print(
         f"{sc.source}: valid — {sc.n_agents} agents (3 leaders), "
         f"{len(sc.graph.edges)} relative measurements, {len(sc.obstacles)} obstacles, "
-        f"Δt = {sc.dt_s:g} s, seed {sc.seed}"
+        f"Δt = {sc.dt_s:g} s, seed {sc.seed}; A* path of {len(path.waypoints_m)} waypoints, "
+        f"{path.length_m:.1f} m"
     )
+    if args.explain:
+        from gcs.scenario_explain import explain
+
+        print()
+        print(explain(sc))
     return 0
 
 
@@ -73,8 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
     show = scenario_sub.add_parser("show", help="print the embedded default scenario (TOML)")
     show.set_defaults(handler=_cmd_scenario_show)
-    check = scenario_sub.add_parser("check", help="validate a scenario file and summarise it")
+    check = scenario_sub.add_parser(
+        "check", help="validate a scenario file, plan its path, and summarise it"
+    )
     check.add_argument("file", metavar="FILE", help="scenario TOML file")
+    check.add_argument("--explain", action="store_true",
+                       help="print every value it resolves to, defaults marked")  # fmt: skip
     check.set_defaults(handler=_cmd_scenario_check)
     gen = scenario_sub.add_parser(
         "generate", help="print a scenario with N agents on a lattice (scaling studies)"

@@ -136,6 +136,13 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
+    from gcs.sitl.cli import check_swarm_size
+
+    check_swarm_size(sc)  # before planning: a swarm the SITL cannot fly fails at once
+    if not args.no_log:
+        from gcs.logbook.writer import ensure_log_folder
+
+        ensure_log_folder(args.out)  # and so does a bad --out
     prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
     from gcs.mission import plan_mission
 
@@ -255,7 +262,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         )
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
-    from gcs.logbook.writer import default_log_path, release_unused_log_path
+    from gcs.logbook.writer import default_log_path, ensure_log_folder, release_unused_log_path
     from gcs.mission import MissionResult, plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.scenario import load_scenario
@@ -266,6 +273,8 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
 
         check_rrd_path(args.rrd)
     sc = load_scenario(args.scenario)
+    if not args.no_log:
+        ensure_log_folder(args.out)  # before planning: a bad --out fails at once
     prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:

@@ -10,6 +10,7 @@ Observers (logbook, Rerun) watch a run through `RunObserver`; the loop does not 
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -374,7 +375,14 @@ def run_mission(
                     k += 1
                     steps_run = k
         if stop or k == block_end:
+            judged = copy.deepcopy(monitor) if stop_on_violation else None
             hit = monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
+            if hit is not None and judged is not None and block0 + hit + 1 < steps_run:
+                # the run stops at its first violation: it counts (and is judged on) the
+                # steps up to it, not the rest of the compiled block it was found in
+                steps_run = block0 + hit + 1
+                monitor = judged
+                monitor_block(scenario, monitor, series, w2, singular, block0, steps_run)
             block0 = steps_run
             if progress is not None:
                 progress(steps_run, n_steps)

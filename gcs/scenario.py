@@ -27,7 +27,7 @@ from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
 from estimator.network import check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
-from gcs.limits import MAX_TOTAL_TIME_S
+from gcs.limits import MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_TOTAL_TIME_S
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
 from mavwire.faults import FaultSpec, FaultSpecError, LinkFaultPlan
 from vehicle_sim.controller import YawGains
@@ -322,7 +322,23 @@ def _parse_quad(root: _Table) -> QuadParams:
     names = [f.name for f in fields(QuadParams) if f.init]
     values = {k: t.number(k, low=0.0) for k in names if t.has(k)}
     t.finish()
-    return _build(t.source, "quad", lambda: QuadParams(**values))
+    quad = _build(t.source, "quad", lambda: QuadParams(**values))
+    hover = quad.hover_rotor_speed_rad_s
+    if not (math.isfinite(hover) and math.isfinite(quad.hover_thrust_n) and hover > 0):
+        raise ScenarioError(
+            f"{t.source}: quad: {_hover_inputs(quad)} give a hover rotor speed "
+            f"√(m·g / 4b) = {hover:g} rad/s, not a finite speed; a quadcopter's values are "
+            "of the order of the paper's Table I (the defaults, docs/scenario.md)"
+        )
+    return quad
+
+
+def _hover_inputs(quad: QuadParams) -> str:
+    """The [quad] values the hover rotor speed follows from, as the file names them."""
+    return (
+        f"mass_kg = {quad.mass_kg:g}, gravity_m_s2 = {quad.gravity_m_s2:g}, "
+        f"thrust_coeff_n_s2 = {quad.thrust_coeff_n_s2:g}"
+    )
 
 
 def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
@@ -389,8 +405,8 @@ def _parse_safety(root: _Table, quad: QuadParams) -> SafetySpec:
         raise t.error(
             "omega_max_rad_s",
             spec.omega_max_rad_s,
-            f"must exceed the hover rotor speed {hover:.1f} rad/s of [quad], "
-            "or no quadcopter can even hover",
+            f"must exceed the hover rotor speed {hover:.1f} rad/s that [quad] "
+            f"({_hover_inputs(quad)}) needs, or no quadcopter can even hover",
         )
     t.finish()
     return spec
@@ -415,7 +431,12 @@ def _check_min_distance(root: _Table, agents: _Agents, safety: SafetySpec) -> No
 
 def _parse_obstacles(root: _Table) -> tuple[Obstacle, ...]:
     out: list[Obstacle] = []
-    for t in root.tables("obstacles"):
+    rows = root.tables("obstacles")
+    if len(rows) > MAX_OBSTACLES:
+        raise root.error(
+            "obstacles", f"{len(rows)} obstacles", f"at most {MAX_OBSTACLES} (gcs/limits.py)"
+        )
+    for t in rows:
         kind = t.choice("kind", ("box", "cylinder"))
         name = t.string("name", "")
         if kind == "box":
@@ -578,6 +599,12 @@ def _parse(root: _Table, text: str) -> Scenario:
 
 def parse_scenario(text: str, source: str) -> Scenario:
     """Parse and validate scenario TOML `text`; `source` names it in every error message."""
+    size = len(text.encode("utf-8"))
+    if size > MAX_SCENARIO_BYTES:
+        raise ScenarioError(
+            f"{source}: {size} bytes; a scenario file is at most {MAX_SCENARIO_BYTES} bytes "
+            "(gcs/limits.py; a generated 4096-agent scenario is ~0.4 MB)"
+        )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -599,6 +626,11 @@ def load_scenario(path: str | Path | None) -> Scenario:
         return parse_scenario(default_scenario_text(), f"<embedded {DEFAULT_RESOURCE}>")
     p = Path(path)
     try:
+        if p.is_file() and p.stat().st_size > MAX_SCENARIO_BYTES:  # before reading it all
+            raise ScenarioError(
+                f"{p}: {p.stat().st_size} bytes; a scenario file is at most "
+                f"{MAX_SCENARIO_BYTES} bytes (gcs/limits.py)"
+            )
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read the scenario file: {exc.strerror}") from None

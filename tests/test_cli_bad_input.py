@@ -395,3 +395,40 @@ def test_fast_engine_refusals_say_only_what_applies(capsys):
     assert "--no-signing: for the SITL engine" in capsys.readouterr().err
     assert main(["run", "--engine", "fast", "--link-faults", "loss=0.1", "--no-log"]) == 2
     assert "bench/loss_table.py" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("engine", ["sitl", "fast"])
+def test_out_that_is_a_file_is_refused_before_planning(tmp_path, monkeypatch, capsys, engine):
+    """#23 item 14: `--out README.md` failed only after the T* search."""
+    from gcs import mission
+
+    def planned(*_a, **_k):
+        raise AssertionError("planned before checking --out")
+
+    monkeypatch.setattr(mission, "plan_mission", planned)
+    a_file = tmp_path / "README.md"
+    a_file.write_text("keep me")
+    argv = ["run", "--engine", engine, "--out", str(a_file)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, argv)
+    assert "is a file, not a folder" in err and a_file.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("argv", [["run"], ["gcs", "--no-signing"]])
+def test_a_swarm_beyond_the_sitl_system_ids_is_refused_before_planning(
+    tmp_path, monkeypatch, capsys, argv
+):
+    """Agents are sysids 1..N and the fusion center is 250: 250 agents collide with it (the
+    SITL said so only after planning, and for 250..255 not at all)."""
+    from gcs import mission
+    from gcs.scenario_generate import generate_scenario_text
+
+    monkeypatch.setattr(mission, "plan_mission", lambda *a, **k: pytest.fail("planned"))
+    path = tmp_path / "s250.toml"
+    path.write_text(generate_scenario_text(250, 3.0))
+    full = [*argv, "--scenario", str(path)]
+    code = main(full)
+    err = capsys.readouterr().err
+    _check_one_line(code, err, full)
+    assert "has 250 agents" in err and "at most 249" in err and "--engine fast" in err

@@ -17,6 +17,7 @@ from gcs.safety import (
     SafetyMonitor,
     certificate_margin_m,
 )
+from gcs.scenario import load_scenario
 from gcs.tstar import find_tstar
 
 N = 4
@@ -115,3 +116,27 @@ def test_no_feasible_t_in_range_is_a_result_with_its_reason():
     res = find_tstar(sc, plan_path(sc), t_min_s=0.5, t_max_s=1.0, tolerance_s=0.1)
     assert res.t_star_s is None
     assert "no feasible T" in res.reason and res.binding_condition is not None
+
+
+def test_a_run_stopped_at_its_first_violation_counts_the_steps_up_to_it():
+    """#23 item 14: a T* candidate's steps_run was the end of the compiled block the
+    violation was found in (250 steps for a violation at t = 0.39 s)."""
+    from gcs.engine import run_mission
+    from gcs.planning.plan import plan_for_time
+
+    sc = load_scenario(None)
+    traj = plan_for_time(plan_path(sc), sc, 25.0).trajectory  # too fast: rotor speed early
+    stopped = run_mission(sc, traj, stop_on_violation=True)
+    fv = stopped.first_violation
+    k = round(fv.t_s / sc.dt_s)
+    assert 0 < k < 249 and stopped.steps_run == k + 1  # inside the first block, not its end
+    assert len(stopped.series.t_s) == k + 1
+    # judged on exactly those steps: the run flown on, seen up to the same step, agrees
+    whole = run_mission(sc, traj)
+    assert whole.first_violation.t_s == fv.t_s
+    np.testing.assert_array_equal(
+        stopped.series.tracking_error_m, whole.series.tracking_error_m[: k + 1]
+    )
+    np.testing.assert_array_equal(
+        stopped.safety["max_tracking_error_m"], whole.series.tracking_error_m[: k + 1].max(axis=0)
+    )

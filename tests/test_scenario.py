@@ -172,6 +172,9 @@ BAD = [
     ("t_max_s = 2000.0", "t_max_s = 10.0", ["tstar.t_max_s = 10.0", "t_min_s"]),
     ("[tstar]", "[t_star]", ["unknown key 't_star'"]),
     ("seed = 2024", "seed = [2024", ["not valid TOML"]),
+    # #23 item 13: a mass that leaves no finite hover speed blamed safety.omega_max_rad_s
+    ("mass_kg = 0.468", "mass_kg = 1e308", ["quad: mass_kg = 1e+308", "not a finite speed"]),
+    ("mass_kg = 0.468", "mass_kg = 1e20", ["omega_max_rad_s", "[quad] (mass_kg = 1e+20"]),
 ]
 
 
@@ -210,3 +213,55 @@ def test_missing_file_and_missing_key_are_clear(tmp_path):
     text = _edit("dt_s = 0.01 ", "")
     with pytest.raises(ScenarioError, match=r"^my.toml: missing key dt_s in the top level$"):
         parse_scenario(text, SRC)
+
+
+def test_sizes_beyond_the_limits_are_refused_before_parsing(tmp_path):
+    """#23 item 13: a 50 MB file with 655,365 obstacles took 77 s and 1.3 GB to accept."""
+    from gcs.limits import MAX_OBSTACLES, MAX_SCENARIO_BYTES
+
+    box = '\n[[obstacles]]\nkind = "box"\nmin_m = [{i}.0, 500, 0]\nmax_m = [{i}.5, 501, 1]\n'
+    many = DEFAULT + "".join(box.format(i=i) for i in range(MAX_OBSTACLES + 1 - 5))
+    with pytest.raises(ScenarioError, match=f"at most {MAX_OBSTACLES}"):
+        parse_scenario(many, SRC)
+    big = DEFAULT + "#" * MAX_SCENARIO_BYTES
+    with pytest.raises(ScenarioError, match=f"at most {MAX_SCENARIO_BYTES} bytes"):
+        parse_scenario(big, SRC)
+    path = tmp_path / "big.toml"
+    path.write_text(big)
+    with pytest.raises(ScenarioError, match=f"{path}: {len(big.encode())} bytes"):
+        load_scenario(path)
+
+
+def test_explain_prints_the_values_used_and_marks_the_defaults(tmp_path):
+    """#23 item 13: a key left out inside a table was filled in silently."""
+    path = tmp_path / "no_mass.toml"
+    path.write_text(_edit("mass_kg = 0.468\n", "").replace("k4_pos = 35.0\n", ""))
+    out = subprocess.run([str(MQS), "scenario", "check", str(path), "--explain"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    lines = [
+        ln.split("#")[0].split() + (["default"] if "# default" in ln else [])
+        for ln in out.stdout.splitlines()
+    ]
+    by_key = {ln[0]: ln[2:] for ln in lines if len(ln) >= 3 and ln[1] == "="}
+    assert by_key["mass_kg"] == ["0.468", "default"]  # QuadParams' own default
+    assert by_key["k4_pos"] == ["35.0", "default"]
+    assert by_key["gravity_m_s2"] == ["9.81"]  # given in the file: not marked
+    sc = load_scenario(path)
+    for i, nb in enumerate(sc.graph.in_neighbours):  # the in-neighbours proximity chose
+        if nb:
+            assert f"{i + 1} = [{', '.join(str(j + 1) for j in nb)}]" in out.stdout
+
+
+def test_check_plans_the_path_and_refuses_a_goal_the_planner_would(tmp_path):
+    """#23 item 14: `scenario check` said "valid" for a goal 3 m from a wall; `plan` refused."""
+    path = tmp_path / "wall.toml"
+    path.write_text(_edit("goal_m = [165.0, 40.0, 10.0]", "goal_m = [113.0, 40.0, 10.0]"))
+    out = subprocess.run([str(MQS), "scenario", "check", str(path)],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.count("\n") == 1
+    assert f"{path}: [planning]: goal [113.0, 40.0, 10.0] is 3.00 m from obstacles[3]" in out.stderr
+    ok = subprocess.run([str(MQS), "scenario", "check", "/dev/stdin"], input=DEFAULT,
+                        capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert ok.returncode == 0 and "A* path of 7 waypoints, 206.7 m" in ok.stdout, ok.stderr

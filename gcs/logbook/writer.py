@@ -60,17 +60,26 @@ def library_string() -> str:
     return f"{LIBRARY_PREFIX}{__version__} mcap-python/{_MCAP_VERSION}"
 
 
+def ensure_log_folder(out_dir: str | Path) -> Path:
+    """The log folder `out_dir`, created if need be; a one-line `LogError` if it cannot be
+    (called before a run's planning too, so that a bad `--out` fails at once)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise LogError(f"log folder {out}: is a file, not a folder (give --out a folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(f"log folder {out}: cannot create it: {exc.strerror}") from None
+    return out
+
+
 def default_log_path(out_dir: str | Path, scenario_name: str, now: datetime | None = None) -> Path:
     """A new path `out_dir/<scenario>-<UTC timestamp>[-n].mcap` (creating `out_dir`), reserved
     by creating it empty: runs started in the same second each get their own name even before
     their writers open them (`Logbook` takes an empty file)."""
     stamp = (now or datetime.now(UTC)).astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", scenario_name).strip("._") or "run"
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise LogError(f"log folder {out}: cannot create it: {exc.strerror}") from None
+    out = ensure_log_folder(out_dir)
     for n in itertools.count():
         path = out / (f"{safe}-{stamp}.mcap" if n == 0 else f"{safe}-{stamp}-{n}.mcap")
         try:

@@ -15,6 +15,7 @@ from gcs.command import OneLineParser, mission_time, non_negative, positive
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from gcs.summary import format_clock, format_run
+from mavwire.ids import GCS_SYSID, MAX_SWARM_AGENTS
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
 # A vehicle started by hand gives up on a fusion center silent this long (wall s). Longer than
@@ -103,6 +104,17 @@ def check_clock_args(args: argparse.Namespace) -> None:
         raise MqsError(
             f"--speedup {args.speedup:g} needs --clock realtime (lockstep has no speed-up: it "
             "steps as fast as the processes answer)"
+        )
+
+
+def check_swarm_size(scenario: Scenario) -> None:
+    """A SITL swarm's vehicles are MAVLink system ids 1..N below the fusion center's
+    (`mavwire.ids.MAX_SWARM_AGENTS`): one line naming the bound, before anything starts."""
+    if scenario.n_agents > MAX_SWARM_AGENTS:
+        raise MqsError(
+            f"{scenario.source} has {scenario.n_agents} agents; the SITL gives each the MAVLink "
+            f"system id of its agent id and the fusion center is {GCS_SYSID}, so it flies at "
+            f"most {MAX_SWARM_AGENTS} (the in-process engine, --engine fast, has no such bound)"
         )
 
 
@@ -320,6 +332,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
 
     check_clock_args(args)
     sc = load_scenario(args.scenario)
+    check_swarm_size(sc)
     key = signing_key(args)  # before planning: a bad key file fails at once
     plan = plan_mission(sc, args.total_time)
     if plan.total_time_s is None:

@@ -36,6 +36,7 @@ from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
 from gcs.scenario import Scenario
 from gcs.sitl.cli import build_parser as process_commands
+from gcs.sitl.cli import check_swarm_size
 from gcs.sitl.lifeline import Lifeline
 from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
@@ -305,6 +306,7 @@ def launch_sitl(
     on_steps: called with (steps flown, steps) as the fusion center reports them (every 100
       steps), e.g. for a progress line.
     """
+    check_swarm_size(scenario)
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
     _precompile()
