@@ -8,7 +8,7 @@ import time
 from typing import TYPE_CHECKING, TextIO
 
 from gcs import json_out
-from gcs.command import mission_time, positive
+from gcs.command import mission_time, positive, probability, runs_count
 from gcs.errors import MqsError
 from gcs.summary import (
     format_clock,
@@ -23,6 +23,7 @@ from gcs.summary import (
 
 if TYPE_CHECKING:  # the engine, planner and numba load only when a mission command runs
     from gcs.mission import MissionPlan
+    from gcs.robust_tstar import RobustCandidate
     from gcs.scenario import Scenario
     from gcs.tstar import Candidate
 
@@ -53,14 +54,19 @@ class Progress:
         self._last_pct = -1
         self._t0: float | None = None
 
-    def candidate(self, c: Candidate) -> None:
+    def candidate(self, c: Candidate | RobustCandidate) -> None:
         if not self.enabled:
             return
-        what = (
-            "feasible"
-            if c.feasible
-            else ("infeasible" if c.first_violation is None else c.first_violation.describe())
-        )
+        from gcs.robust_tstar import RobustCandidate
+
+        if isinstance(c, RobustCandidate):
+            what = c.describe()
+        else:
+            what = (
+                "feasible"
+                if c.feasible
+                else ("infeasible" if c.first_violation is None else c.first_violation.describe())
+            )
         print(f"  T* search: T = {c.total_time_s:9.3f} s  {what}", file=self.stream, flush=True)
 
     def steps(self, done: int, total: int) -> None:
@@ -95,11 +101,18 @@ class Progress:
 def cmd_plan(args: argparse.Namespace) -> int:
     from gcs.scenario import load_scenario
 
+    if args.seeds is None and (args.confidence is not None or args.success is not None):
+        raise MqsError("--confidence and --success judge a search over seeds: add --seeds M")
+    if args.seeds is not None and args.total_time is not None:
+        raise MqsError("--seeds searches T*: drop --T (or --seeds)")
     sc = load_scenario(args.scenario)
     prog = Progress(enabled=not args.json)
-    from gcs.mission import plan_mission
+    if args.seeds is not None:
+        plan = _robust_plan(sc, args, prog)
+    else:
+        from gcs.mission import plan_mission
 
-    plan = plan_mission(sc, args.total_time, progress=prog.candidate)
+        plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if args.json:
         print(json_out.dumps(plan.to_dict()))
     else:
@@ -330,6 +343,21 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     return 0 if run.feasible else 1
 
 
+def _robust_plan(sc: Scenario, args: argparse.Namespace, prog: Progress) -> MissionPlan:
+    """`mqs plan --seeds M`: the path, and T* over M seeded runs a candidate."""
+    from gcs.mission import MissionPlan
+    from gcs.planning.plan import plan_path
+    from gcs.robust_tstar import find_robust_tstar
+
+    path = plan_path(sc)
+    confidence = 0.95 if args.confidence is None else args.confidence
+    success = 0.95 if args.success is None else args.success
+    ts = find_robust_tstar(
+        sc, path, args.seeds, confidence=confidence, success=success, progress=prog.candidate
+    )
+    return MissionPlan(path, ts.t_star_s, ts)
+
+
 def add_time_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--T",
@@ -344,6 +372,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan = sub.add_parser("plan", help="plan the path (A*) and find T* by bisection")
     add_scenario_args(plan)
     add_time_arg(plan)
+    plan.add_argument("--seeds", type=runs_count, metavar="M",
+                      help="robust T*: fly every candidate over M seeds (derived from the "
+                           "scenario's) and call it safe when its success rate is shown >= "
+                           "--success at --confidence (Clopper-Pearson; c = p = 0.95 needs "
+                           "M >= 59)")  # fmt: skip
+    plan.add_argument(
+        "--confidence",
+        type=probability,
+        metavar="C",
+        help="with --seeds: confidence of the lower bound (default 0.95)",
+    )
+    plan.add_argument(
+        "--success",
+        type=probability,
+        metavar="P",
+        help="with --seeds: the success rate to show (default 0.95)",
+    )
     plan.set_defaults(handler=cmd_plan)
 
     run = sub.add_parser("run", help="plan and fly the mission (T* unless --T), print a summary")

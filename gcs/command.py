@@ -114,6 +114,22 @@ def positive(text: str) -> float:
     return number_arg(text, lambda v: v > 0, "> 0")
 
 
+def probability(text: str) -> float:
+    """argparse type: a probability strictly between 0 and 1."""
+    return number_arg(text, lambda v: 0 < v < 1, "strictly between 0 and 1")
+
+
+def runs_count(text: str) -> int:
+    """argparse type: a whole number of runs, 1 to 100 000."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= value <= 100_000:
+        raise argparse.ArgumentTypeError(f"expected a whole number in 1..100000, got {text!r}")
+    return value
+
+
 def non_negative(text: str) -> float:
     """argparse type: a finite number >= 0."""
     return number_arg(text, lambda v: v >= 0, ">= 0")

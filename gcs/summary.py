@@ -33,15 +33,33 @@ def format_plan(sc: Scenario, plan: MissionPlan) -> str:
     )
     if plan.tstar is not None:
         ts = plan.tstar
+        robust = getattr(ts, "runs", 0)  # `gcs.robust_tstar.RobustTStarResult`
+        noise = (
+            f"{robust} seeds a candidate, safe when the success rate is shown >= {ts.success:g} "
+            f"at confidence {ts.confidence:g}"
+            if robust
+            else ("noise-free" if ts.noise_free else "seeded noise")
+        )
         lines.append(
             f"T* search: [{ts.t_min_s:g}, {ts.t_max_s:g}] s, tolerance {ts.tolerance_s:g} s, "
-            f"{len(ts.candidates)} candidates, {'noise-free' if ts.noise_free else 'seeded noise'}"
+            f"{len(ts.candidates)} candidates, {noise}"
         )
+        if robust:
+            lines.append("  T (s)       safe/runs   success rate (one-sided bounds)  failed")
+            for c in sorted(ts.candidates, key=lambda c: c.total_time_s):
+                failed = ", ".join(f"{k} {n}" for k, n in sorted(c.failed_by.items())) or "-"
+                verdict = "feasible  " if c.feasible else "infeasible"
+                lines.append(
+                    f"  {c.total_time_s:9.3f}  {c.successes:4d}/{c.runs:<4d}  "
+                    f"[{c.lower:.3f}, {c.upper:.3f}]  {verdict}  {failed}"
+                )
         lines.append(f"  {ts.reason}")
     if plan.total_time_s is None:
         lines.append("T*: none feasible in the search range")
     else:
         which = "T*" if plan.tstar is not None else "T (given)"
+        if getattr(plan.tstar, "runs", 0):
+            which = "robust T*"
         # the paper's T* belongs to its own scenario: a reference beside the default one only
         paper = f"   (paper, its own scenario: {PAPER_TSTAR_S:g} s)" if _is_default(sc) else ""
         lines.append(f"{which} = {plan.total_time_s:.3f} s{paper}")

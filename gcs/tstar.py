@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 from gcs.engine import RunResult, run_mission
 from gcs.planning.plan import PlannedPath, plan_for_time
@@ -50,7 +51,7 @@ class TStarResult:
     t_max_s: float
     tolerance_s: float
     noise_free: bool
-    candidates: list[Candidate] = field(default_factory=list)
+    candidates: list[Any] = field(default_factory=list)  # `Candidate`s, or robust ones
     #: whether T* − tolerance was flown and failed (False flags a non-monotone search)
     below_tolerance_infeasible: bool | None = None
 
@@ -68,9 +69,10 @@ class TStarResult:
         }
 
 
-def _probe(
+def fly_candidate(
     scenario: Scenario, path: PlannedPath, total_time_s: float, noise_free: bool
 ) -> tuple[Candidate, RunResult]:
+    """Fly T = ``total_time_s`` once (the scenario's seed), stopping at the first violation."""
     plan = plan_for_time(path, scenario, total_time_s)
     result = run_mission(
         scenario,
@@ -112,9 +114,26 @@ def find_tstar(
     tol = spec.tolerance_s if tolerance_s is None else tolerance_s
     nf = spec.noise_free if noise_free is None else noise_free
     res = TStarResult(None, None, "", lo, hi, tol, nf)
+    return bisect(res, lambda t: fly_candidate(scenario, path, t, nf)[0], progress)
 
-    def probe(t: float) -> Candidate:
-        cand, _ = _probe(scenario, path, t, nf)
+
+class Probe(Protocol):
+    """What the bisection reads of a candidate (`Candidate`, `gcs.robust_tstar`'s)."""
+
+    total_time_s: float
+    feasible: bool
+    first_violation: Violation | None
+
+
+def bisect(
+    res: TStarResult, fly: Callable[[float], Probe], progress: Callable[[Any], None] | None
+) -> TStarResult:
+    """The T* search of `res`'s bracket and tolerance, each candidate T judged by `fly(T)`
+    (one seeded run, or many): `res` filled in (T*, reason, binding condition, candidates)."""
+    lo, hi, tol = res.t_min_s, res.t_max_s, res.tolerance_s
+
+    def probe(t: float) -> Probe:
+        cand = fly(t)
         res.candidates.append(cand)
         if progress is not None:
             progress(cand)
