@@ -45,12 +45,13 @@ class Progress:
     """Progress lines on stderr: one per T* candidate, a running percentage for long runs."""
 
     def __init__(
-        self, stream: TextIO = sys.stderr, enabled: bool = True, dt_s: float | None = None
+        self, stream: TextIO | None = None, enabled: bool = True, dt_s: float | None = None
     ) -> None:
+        stream = sys.stderr if stream is None else stream  # at the call: it may be replaced
         self.stream = stream
         self.enabled = enabled
         self.dt_s = dt_s  # the step, s: the line then gives sim time, × real time and ETA
-        self._tty = hasattr(stream, "isatty") and stream.isatty()
+        self._tty = hasattr(stream, "isatty") and not stream.closed and stream.isatty()
         self._last_pct = -1
         self._t0: float | None = None
 

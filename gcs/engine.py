@@ -262,7 +262,7 @@ def run_mission(
     noise_free: bool = False,
     stop_on_violation: bool = False,
     record: bool = True,
-    settle_s: float = 0.0,
+    settle_s: float | None = None,
     backend: str = "numba",
     observers: Sequence[RunObserver] = (),
     progress: Callable[[int, int], None] | None = None,
@@ -275,7 +275,8 @@ def run_mission(
     stop_on_violation: end the run soon after the first violated condition (T* search): the
       monitors run on blocks of `block_steps` steps, so up to one block more is flown.
     record: keep the time series in the result (memory ∝ steps × agents).
-    settle_s: extra hover time after the trajectory ends, still monitored.
+    settle_s: how long to fly on after the trajectory ends (holding its goal configuration),
+      still monitored; None: the scenario's `[safety] settle_s`.
     backend: "numba" (compiled batch kernels) or "numpy" (the per-vehicle reference path a
       vehicle process runs); both give the same numbers.
     delivery: (step, arrived-rows mask (m0,)) → the rows the fusion center receives, to emulate
@@ -286,6 +287,8 @@ def run_mission(
     dt_s = scenario.dt_s
     n = scenario.n_agents
     h = np.asarray(scenario.formation.H)
+    if settle_s is None:
+        settle_s = scenario.safety.settle_s
     n_steps = n_steps_for(trajectory.total_time_s, dt_s, settle_s)
     sigma = 0.0 if noise_free else scenario.noise.measurement_sigma
     sigma_d = 0.0 if noise_free else scenario.noise.disturbance_accel_sigma_m_s2
@@ -297,13 +300,7 @@ def run_mission(
     desired_all = np.einsum("nl,kal->kna", h, fusion.lead_all[:, :, 0, :])  # (K, N, 3)
     d_min = reference_min_distance_m(scenario.ref_xy_m)
     cert_all = certificate_margin_m(trajectory.q_derivatives_many(t_all)[:, 0], d_min)
-    monitor = SafetyMonitor(
-        n_agents=n,
-        delta_m=scenario.safety.delta_m,
-        omega_max_rad_s=scenario.safety.omega_max_rad_s,
-        vehicle_radius_m=scenario.safety.vehicle_radius_m,
-        d_min_m=d_min,
-    )
+    monitor = SafetyMonitor.for_scenario(scenario, d_min, trajectory.total_time_s)
     series = RunSeries.allocate(n_steps, n)
     series.t_s[:] = t_all
     series.pos_desired_m[:] = desired_all

@@ -21,10 +21,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from estimator.graph import MeasurementGraph, unanchored_agents
+
+if TYPE_CHECKING:
+    from gcs.scenario import Scenario
 
 #: condition names, as they appear in results, logs and the CLI
 ROTOR = "rotor_speed"
@@ -171,11 +175,30 @@ class SafetyMonitor:
     block_separation_m: np.ndarray | None = field(init=False, default=None)
     counts: dict[str, int] = field(init=False)
     lost_from_s: np.ndarray = field(init=False)  # (N,) when each agent was lost (inf: never)
+    #: the run's T: the steps after it (the settling tail) also have maxima of their own
+    tail_from_s: float = np.inf
+    tail_max_tracking_error_m: np.ndarray = field(init=False)
+    tail_max_rotor_speed_rad_s: np.ndarray = field(init=False)
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, d_min_m: float, total_time_s: float) -> SafetyMonitor:
+        """The monitor of a run of ``scenario`` whose trajectory ends at ``total_time_s``."""
+        sp = scenario.safety
+        return cls(
+            n_agents=scenario.n_agents,
+            delta_m=sp.delta_m,
+            omega_max_rad_s=sp.omega_max_rad_s,
+            vehicle_radius_m=sp.vehicle_radius_m,
+            d_min_m=d_min_m,
+            tail_from_s=total_time_s,
+        )
 
     def __post_init__(self) -> None:
         self.lost_from_s = np.full(self.n_agents, np.inf)
         self.max_tracking_error_m = np.zeros(self.n_agents)
         self.max_rotor_speed_rad_s = np.zeros(self.n_agents)
+        self.tail_max_tracking_error_m = np.zeros(self.n_agents)
+        self.tail_max_rotor_speed_rad_s = np.zeros(self.n_agents)
         self.min_rotor_speed_sq = np.full(self.n_agents, np.inf)
         self.counts = dict.fromkeys(CONDITIONS, 0)
 
@@ -232,6 +255,12 @@ class SafetyMonitor:
         np.minimum(
             self.min_rotor_speed_sq, rotor_speed_sq.min(axis=(0, 2)), out=self.min_rotor_speed_sq
         )
+        tail = t_s > self.tail_from_s + 1e-9  # steps after T: the settling tail
+        if tail.any():
+            np.maximum(self.tail_max_tracking_error_m, tracking_error_m[tail].max(axis=0),
+                       out=self.tail_max_tracking_error_m)  # fmt: skip
+            np.maximum(self.tail_max_rotor_speed_rad_s, omega[tail].max(axis=(0, 2)),
+                       out=self.tail_max_rotor_speed_rad_s)  # fmt: skip
         n = pos_m.shape[1]
         diff = pos_m[:, :, None, :] - pos_m[:, None, :, :]
         dist = np.sqrt(np.einsum("cijk,cijk->cij", diff, diff))
@@ -347,4 +376,10 @@ class SafetyMonitor:
             "min_certificate_m": self.min_certificate_m,
             "violation_counts": dict(self.counts),
             "first_violation": None if self.first is None else self.first.to_dict(),
+            # after T, holding the goal configuration (zeros: no step after T was flown)
+            "tail": {
+                "from_s": None if not np.isfinite(self.tail_from_s) else self.tail_from_s,
+                "max_tracking_error_m": self.tail_max_tracking_error_m.tolist(),
+                "max_rotor_speed_rad_s": self.tail_max_rotor_speed_rad_s.tolist(),
+            },
         }

@@ -25,7 +25,7 @@ from estimator.formation import N_LEADERS, Formation, build_formation
 from estimator.gains import OuterLoopGains
 from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
-from estimator.network import check_euler_step, check_orders
+from estimator.network import build_network, check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
 from gcs.limits import MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_TOTAL_TIME_S
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
@@ -59,6 +59,9 @@ class SafetySpec:
     delta_m: float = 0.5
     omega_max_rad_s: float = 750.0
     vehicle_radius_m: float = 0.2
+    #: how long every run flies on after T, holding the goal configuration, still checked: the
+    #: conditions hold for all t >= t0 and a segment's peak error can come after it ends
+    settle_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -393,12 +396,36 @@ def _parse_filter(root: _Table) -> FilterSettings:
     return _build(t.source, "filter", lambda: FilterSettings(**kw))
 
 
-def _parse_safety(root: _Table, quad: QuadParams) -> SafetySpec:
+SETTLE_TIME_CONSTANTS = 5.0  # the default tail: this many of the slowest mode's time constants
+
+
+def default_settle_s(gains, formation, graph, orders, dt_s: float) -> float:
+    """The default `[safety] settle_s`: `SETTLE_TIME_CONSTANTS` time constants of the slowest
+    mode of the tracking-error model (eq. 10, `estimator.network`), in whole steps (the
+    default gains: slowest pole −0.975 s⁻¹, 5.13 s). Noise keeps the error from settling to
+    zero, so the tail is this fixed length (docs/paper-choices.md)."""
+    a = build_network(formation, graph, gains, orders).a_axis
+    slowest = float(np.min(-np.linalg.eigvals(a).real))
+    steps = math.ceil(SETTLE_TIME_CONSTANTS / slowest / dt_s - 1e-9)
+    return steps * dt_s
+
+
+def _parse_safety(root: _Table, quad: QuadParams, gains, formation, graph, orders,
+                  dt_s: float) -> SafetySpec:  # fmt: skip
     t = root.table("safety")
+    settle = (
+        t.number("settle_s", low=0.0, low_open=False, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
+        if t.has("settle_s")
+        else _build(
+            t.source, "safety.settle_s (its default)",
+            lambda: default_settle_s(gains, formation, graph, orders, dt_s),
+        )
+    )  # fmt: skip
     spec = SafetySpec(
         delta_m=t.number("delta_m", 0.5, low=0.0),
         omega_max_rad_s=t.number("omega_max_rad_s", 750.0, low=0.0),
         vehicle_radius_m=t.number("vehicle_radius_m", 0.2, low=0.0, low_open=False),
+        settle_s=settle,
     )
     hover = quad.hover_rotor_speed_rad_s
     if spec.omega_max_rad_s <= hover:
@@ -565,7 +592,7 @@ def _parse(root: _Table, text: str) -> Scenario:
     if filt.discretisation == "euler":
         key = f"dt_s = {dt_s} with filter.discretisation = 'euler'"
         _build(root.source, key, lambda: check_euler_step(gains, dt_s))
-    safety = _parse_safety(root, quad)
+    safety = _parse_safety(root, quad, gains, formation, graph, orders, dt_s)
     _check_min_distance(root, agents, safety)
     obstacles = _parse_obstacles(root)
     planning = _parse_planning(root, obstacles)

@@ -127,8 +127,16 @@ def format_run_dict(sc: Scenario, run: dict) -> str:
         f"min obstacle clearance   {s['min_obstacle_clearance_m']:.3f} m (limit ε = {eps:.3f} m)",
         f"min σ_min(Q)·d_min       {s['min_certificate_m']:.3f} m "
         f"(limit 2(δ+ε) = {2 * (delta + eps):.3f} m)",
-        verdict,
     ]
+    tail = s.get("tail") or {}
+    tail_s = (run["steps_run"] - 1) * run["dt_s"] - run["total_time_s"]
+    if tail.get("from_s") is not None and tail_s > 0:  # the settling tail after T, apart
+        lines.append(
+            f"after T ({tail_s:.2f} s holding the goal): max ‖r−r_d‖ "
+            f"{max(tail['max_tracking_error_m']):.6f} m, max ω_r "
+            f"{max(tail['max_rotor_speed_rad_s']):.1f} rad/s"
+        )
+    lines.append(verdict)
     return "\n".join(lines)
 
 

@@ -140,3 +140,35 @@ def test_a_run_stopped_at_its_first_violation_counts_the_steps_up_to_it():
     np.testing.assert_array_equal(
         stopped.safety["max_tracking_error_m"], whole.series.tracking_error_m[: k + 1].max(axis=0)
     )
+
+
+def test_the_tail_after_t_changes_tstar_when_the_last_segment_is_short():
+    """#21 item 1: the conditions hold for all t >= t0; a segment's peak tracking error can
+    come after it ends. With the goal 13 m past the last turn, T* checked only on [0, T] is
+    50 s, and at 50 s a follower leaves δ after arriving."""
+    import dataclasses
+
+    from gcs.engine import run_mission
+    from gcs.planning.plan import plan_for_time
+    from gcs.scenario import default_scenario_text, parse_scenario
+
+    text = default_scenario_text().replace(
+        "goal_m = [165.0, 40.0, 10.0]", "goal_m = [150.0, 32.0, 10.0]"
+    )
+    sc = parse_scenario(text, "short-last-segment")
+    path = plan_path(sc)
+    last = np.linalg.norm(path.waypoints_m[-1] - path.waypoints_m[-2])
+    assert last < 15.0
+    assert sc.safety.settle_s == pytest.approx(5.13)  # 5 time constants of the slowest mode
+    no_tail = dataclasses.replace(sc, safety=dataclasses.replace(sc.safety, settle_s=0.0))
+    t_no_tail = find_tstar(no_tail, path).t_star_s
+    t_star = find_tstar(sc, path).t_star_s
+    assert t_star > t_no_tail
+    traj = plan_for_time(path, sc, t_no_tail).trajectory
+    assert run_mission(no_tail, traj, record=False).feasible
+    flown = run_mission(sc, traj, record=False)  # the same T, flown on for the tail
+    v = flown.first_violation
+    assert not flown.feasible and v.condition == "tracking_error" and v.t_s > t_no_tail
+    tail = flown.safety["tail"]
+    assert tail["from_s"] == t_no_tail and max(tail["max_tracking_error_m"]) >= sc.safety.delta_m
+    assert flown.steps_run <= flown.n_steps == round((t_no_tail + sc.safety.settle_s) / sc.dt_s) + 1

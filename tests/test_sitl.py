@@ -79,6 +79,8 @@ def scenario():
 
 @pytest.mark.parametrize("signed", [True, False], ids=["signed", "unsigned"])
 def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path, signed):
+    if not signed:  # and with the scenario's own tail after T, flown and checked by both
+        scenario = short_scenario(settle_s=None)
     before = set(_children_of(os.getpid()))
     traj = plan_for_time(plan_path(scenario), scenario, T_S).trajectory
     seen = Collect()
@@ -94,6 +96,9 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path, signed):
     # truth reaches the evaluation port as float32: equal to the engine's truth so rounded
     assert np.array_equal(out.truth, to_wire_precision(truth))
     assert out.summary["run"]["feasible"]
+    tail_steps = round(scenario.safety.settle_s / scenario.dt_s)
+    assert est.shape[0] == round(T_S / scenario.dt_s) + 1 + tail_steps
+    assert out.summary["run"]["safety"]["tail"]["from_s"] == T_S
     assert all(ls["lost_at_step"] is None for ls in out.summary["links"].values())
     assert set(_children_of(os.getpid())) <= before
     # the fusion center's log replays through the same parser and filter bit for bit

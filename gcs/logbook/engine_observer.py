@@ -204,7 +204,7 @@ def run_logged(
     *,
     argv: Sequence[str] = (),
     waypoints_m: np.ndarray | None = None,
-    settle_s: float = 0.0,
+    settle_s: float | None = None,
     offload: bool = False,
     decode: Collection[str] | None = None,
     logbook: Mapping[str, Any] | None = None,
@@ -223,6 +223,8 @@ def run_logged(
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
+    if settle_s is None:
+        settle_s = scenario.safety.settle_s
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)
     info = RunInfo(scenario.source, scenario.text, scenario.seed, tuple(argv), "fast")
     if frame_here is None:

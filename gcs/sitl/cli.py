@@ -333,6 +333,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     check_clock_args(args)
     sc = load_scenario(args.scenario)
     check_swarm_size(sc)
+    if args.settle is None:
+        args.settle = sc.safety.settle_s
     key = signing_key(args)  # before planning: a bad key file fails at once
     plan = plan_mission(sc, args.total_time)
     if plan.total_time_s is None:
@@ -491,8 +493,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "gives the user's file, not its temporary copy)")  # fmt: skip
     g.add_argument("--T", dest="total_time", type=mission_time, metavar="SECONDS",
                    help="total time (default: scenario's, else T* by bisection)")  # fmt: skip
-    g.add_argument("--settle", type=non_negative, default=0.0, metavar="S",
-                   help="extra hover time after the trajectory")  # fmt: skip
+    g.add_argument("--settle", type=non_negative, metavar="S",
+                   help="how long to fly on after T, holding the goal, still checked "
+                        "(default: the scenario's [safety] settle_s)")  # fmt: skip
     g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
     g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")

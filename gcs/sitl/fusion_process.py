@@ -726,13 +726,7 @@ class FusionCenterProcess:
         series.pos_true_m[:] = pos_true
         series.pos_est_m[:] = est[:, :, 0, :].transpose(0, 2, 1)
         w2 = np.nan_to_num(self.w2, nan=0.0)
-        monitor = SafetyMonitor(
-            n_agents=n,
-            delta_m=sc.safety.delta_m,
-            omega_max_rad_s=sc.safety.omega_max_rad_s,
-            vehicle_radius_m=sc.safety.vehicle_radius_m,
-            d_min_m=d_min,
-        )
+        monitor = SafetyMonitor.for_scenario(sc, d_min, self.traj.total_time_s)
         monitor.mark_lost(np.arange(n), lost_from * sc.dt_s)
         singular = np.zeros((n_steps, n), dtype=bool)
         run = self.steps_run

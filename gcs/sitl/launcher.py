@@ -275,7 +275,7 @@ def launch_sitl(
     *,
     key: SigningKey | None,
     host: str = "127.0.0.1",
-    settle_s: float = 0.0,
+    settle_s: float | None = None,
     timeout_s: float | None = None,
     setpoint_timeout_s: float | None = None,
     workdir: Path | None = None,
@@ -307,6 +307,8 @@ def launch_sitl(
       steps), e.g. for a progress line.
     """
     check_swarm_size(scenario)
+    if settle_s is None:  # the scenario's tail after T, still checked
+        settle_s = scenario.safety.settle_s
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
     _precompile()

@@ -186,13 +186,7 @@ def _series_from_steps(
     series.certificate_m[:] = certificate_margin_m(
         trajectory.q_derivatives_many(series.t_s)[:, 0], d_min
     )
-    monitor = SafetyMonitor(
-        n_agents=n,
-        delta_m=scenario.safety.delta_m,
-        omega_max_rad_s=scenario.safety.omega_max_rad_s,
-        vehicle_radius_m=scenario.safety.vehicle_radius_m,
-        d_min_m=d_min,
-    )
+    monitor = SafetyMonitor.for_scenario(scenario, d_min, trajectory.total_time_s)
     # The log keeps rotor speeds, not their squares, nor the controller's singularity flags:
     # the monitor's verdict is the logged result's, only its per-step columns are used here.
     w2 = arrays.rotor_speed_rad_s**2
