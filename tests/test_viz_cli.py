@@ -41,7 +41,9 @@ def test_mqs_report_writes_figures_summary_and_recording(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert status == (0 if summary["feasible"] else 1)
     assert summary["total_time_s"] == 2.0
-    assert summary["steps"] == 201
+    # T and the scenario's tail after it, flown and checked too (#21 item 1)
+    sc = load_scenario(scen)
+    assert summary["steps"] == 201 + round(sc.safety.settle_s / sc.dt_s) == 714
     for stem in FIGURES:
         assert (out / f"{stem}.png").stat().st_size > 10_000
     printed = capsys.readouterr().out
