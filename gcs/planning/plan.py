@@ -85,16 +85,22 @@ _CACHE: dict[int, tuple[Scenario, PlannedPath]] = {}
 _CACHE_SIZE = 8
 
 
+def inflation_radius_m(scenario: Scenario) -> float:
+    """How far the planner inflates every obstacle: the formation's footprint radius + δ + ε
+    (rotations, identity or heading, keep norms, so the footprint is known before the path)."""
+    footprint = footprint_radius_m(scenario.ref_xy_m, identity_q(1))
+    return footprint + scenario.safety.delta_m + scenario.safety.vehicle_radius_m
+
+
 def plan_path(scenario: Scenario) -> PlannedPath:
     """Run A* for the scenario (cached per scenario object) and prune to waypoints."""
     hit = _CACHE.get(id(scenario))
     if hit is not None and hit[0] is scenario:
         return hit[1]
     spec = scenario.planning
-    # Rotations (identity, heading) keep norms, so the footprint is known before the path.
     footprint = footprint_radius_m(scenario.ref_xy_m, identity_q(1))
     safety = scenario.safety
-    inflation = footprint + safety.delta_m + safety.vehicle_radius_m
+    inflation = inflation_radius_m(scenario)
     note = (
         f"footprint {footprint:.2f} m + δ {safety.delta_m:g} m + "
         f"vehicle radius {safety.vehicle_radius_m:g} m"

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
@@ -40,21 +41,70 @@ def _agent_color(i: int) -> str:
     return LEADER if i < N_LEADERS else FOLLOWER
 
 
+#: up to this many agents each gets its own colour and legend entry; beyond, colours come from
+#: a colormap by agent id and the legend names the roles (a legend of N entries covers the plot)
+MAX_LEGEND_AGENTS = 10
+
+
+def _agent_colors(n: int) -> list:
+    """One colour per agent: the tab10 cycle up to `MAX_LEGEND_AGENTS`, else leaders in reds
+    and followers along viridis by agent id."""
+    if n <= MAX_LEGEND_AGENTS:
+        return [f"C{i}" for i in range(n)]
+    reds = colormaps["Reds"](np.linspace(0.55, 0.9, N_LEADERS))
+    rest = colormaps["viridis"](np.linspace(0.0, 0.95, n - N_LEADERS))
+    return [*reds, *rest]
+
+
+def _agent_label(i: int, n: int) -> str | None:
+    """Agent i's legend label: its own up to `MAX_LEGEND_AGENTS` agents, else one per role."""
+    if n <= MAX_LEGEND_AGENTS:
+        return f"agent {i + 1}"
+    if i == 0:
+        return f"leaders 1–{N_LEADERS}"
+    if i == N_LEADERS:
+        return f"followers {N_LEADERS + 1}–{n} (viridis by id)"
+    return None
+
+
 def _shown_agent(scene: SceneInfo, index: int) -> int:
     return min(index, scene.n_agents - 1)
 
 
-def _draw_obstacles_xy(ax: Any, obstacles: tuple[Box | Cylinder, ...]) -> None:
-    first = True
-    for ob in obstacles:
-        label = "obstacle" if first else None
+def _draw_obstacles_xy(
+    ax: Any, obstacles: tuple[Box | Cylinder, ...], inflation_m: float = 0.0
+) -> None:
+    """Obstacles in the x–y plane; with ``inflation_m``, also the outline the planner kept the
+    formation point out of (each obstacle grown by that much: rounded corners for a box)."""
+    for k, ob in enumerate(obstacles):
+        label = "obstacle" if k == 0 else None
         if isinstance(ob, Box):
             (x0, y0, _), (x1, y1, _) = ob.min_m, ob.max_m
             patch = Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.55", alpha=0.6, label=label)
         else:
             patch = Circle(ob.center_xy_m, ob.radius_m, color="0.55", alpha=0.6, label=label)
         ax.add_patch(patch)
-        first = False
+        if inflation_m > 0:
+            ax.plot(*_grown_outline(ob, inflation_m), ":", color="0.3", lw=1.0,
+                    label=f"inflated by {inflation_m:.2f} m" if k == 0 else None)  # fmt: skip
+
+
+def _grown_outline(ob: Box | Cylinder, r_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """x, y of the boundary of the points within ``r_m`` of an obstacle's top view."""
+    if isinstance(ob, Cylinder):
+        a = np.linspace(0.0, 2 * np.pi, 121)
+        cx, cy = ob.center_xy_m
+        rr = ob.radius_m + r_m
+        return cx + rr * np.cos(a), cy + rr * np.sin(a)
+    (x0, y0, _), (x1, y1, _) = ob.min_m, ob.max_m
+    xs, ys = [], []
+    # a quarter circle around each corner, counter-clockwise from the bottom right
+    for (cx, cy), start in (((x1, y0), -np.pi / 2), ((x1, y1), 0.0), ((x0, y1), np.pi / 2),
+                            ((x0, y0), np.pi)):  # fmt: skip
+        a = np.linspace(start, start + np.pi / 2, 16)
+        xs.extend(cx + r_m * np.cos(a))
+        ys.extend(cy + r_m * np.sin(a))
+    return np.array([*xs, xs[0]]), np.array([*ys, ys[0]])
 
 
 def sensing_graph_figure(scene: SceneInfo) -> Figure:
@@ -96,19 +146,25 @@ def sensing_graph_figure(scene: SceneInfo) -> Figure:
             fontweight="bold",
             zorder=4,
         )
-    span = float(np.ptp(ref, axis=0).max())
-    for f, (x, y) in enumerate(ref[N_LEADERS:]):
-        a = scene.alpha[f]
-        ax.text(
-            x + 0.03 * span,
-            y - 0.045 * span,
-            f"α = ({a[0]:.2f}, {a[1]:.2f}, {a[2]:.2f})",
-            fontsize=7,
-        )
+    if scene.n_agents <= MAX_LEGEND_AGENTS:  # beyond, they overprint: summary.md lists them
+        for f, (x, y) in enumerate(ref[N_LEADERS:]):
+            a = scene.alpha[f]
+            ax.annotate(
+                f"α = ({a[0]:.2f}, {a[1]:.2f}, {a[2]:.2f})",
+                (x, y),
+                textcoords="offset points",
+                xytext=(0, -14),  # below the node's marker (s = 160: ~7 pt radius), clear of it
+                ha="center",
+                va="top",
+                fontsize=7,
+                bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+                zorder=5,
+            )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(r"$x_{i,0}$ (m)")
     ax.set_ylabel(r"$y_{i,0}$ (m)")
-    ax.set_title("Sensing graph and reference configuration (cf. Fig. 1a)")
+    many = "; α weights: summary.md" if scene.n_agents > MAX_LEGEND_AGENTS else ""
+    ax.set_title(f"Sensing graph and reference configuration (cf. Fig. 1a{many})")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     return fig
@@ -118,7 +174,7 @@ def obstacle_map_figure(scene: SceneInfo, series: RunSeries) -> Figure:
     """Fig. 4: obstacles (top view), the waypoints Γ_j and the leaders' planned paths."""
     fig = _new_figure(7.0, 6.0)
     ax = fig.add_subplot()
-    _draw_obstacles_xy(ax, scene.obstacles)
+    _draw_obstacles_xy(ax, scene.obstacles, scene.inflation_radius_m)
     desired = series.pos_desired_m
     for i in range(N_LEADERS):
         ax.plot(
@@ -130,9 +186,11 @@ def obstacle_map_figure(scene: SceneInfo, series: RunSeries) -> Figure:
         )
         ax.plot(*desired[0, i, :2], "o", color=LEADER, ms=5)
     wp = scene.waypoints_m
-    ax.plot(wp[:, 0], wp[:, 1], "o", mfc="none", mec=LEADER, ms=9, mew=1.5, label="waypoints Γ_j")
+    ax.plot(wp[:, 0], wp[:, 1], "o", mfc="none", mec=LEADER, ms=9, mew=1.5,
+            label=r"waypoints $\Gamma_j$")  # fmt: skip
     for k, (x, y, _) in enumerate(wp):
-        ax.annotate(f"Γ{k + 1}", (x, y), textcoords="offset points", xytext=(6, 6), fontsize=9)
+        ax.annotate(rf"$\Gamma_{{{k + 1}}}$", (x, y), textcoords="offset points", xytext=(6, 6),
+                    fontsize=9)  # fmt: skip
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
@@ -156,8 +214,10 @@ def segment_trajectories_figure(scene: SceneInfo, series: RunSeries, segment: in
     (default Γ2 → Γ3; the first one if the plan has a single segment), top view."""
     seg = min(segment, len(scene.segment_start_s) - 2)
     rows = segment_window(scene, series, seg)
-    fig = _new_figure(7.0, 6.0)
-    ax = fig.add_subplot()
+    fig = _new_figure(11.0, 5.5)
+    # at the path's scale the two tracks coincide: the error beside them shows how far apart
+    ax, ax_err = fig.subplots(1, 2, width_ratios=[1.4, 1.0])
+    _segment_errors(ax_err, scene, series, rows)
     if rows.size == 0:
         ax.text(0.5, 0.5, "the run ended before this segment", transform=ax.transAxes, ha="center")
     else:
@@ -200,10 +260,31 @@ def segment_trajectories_figure(scene: SceneInfo, series: RunSeries, segment: in
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
-    ax.set_title(f"Actual vs desired trajectories, Γ{seg + 1} → Γ{seg + 2} (cf. Fig. 5)")
+    ax.set_title(
+        rf"Actual vs desired trajectories, $\Gamma_{{{seg + 1}}} \to \Gamma_{{{seg + 2}}}$"
+        " (cf. Fig. 5)"
+    )
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     return fig
+
+
+def _segment_errors(ax: Any, scene: SceneInfo, series: RunSeries, rows: np.ndarray) -> None:
+    """Fig. 5's second panel: each agent's ‖r − r_d‖ over the segment against δ."""
+    n = scene.n_agents
+    colors = _agent_colors(n)
+    if rows.size:
+        t = series.t_s[rows]
+        for i in range(n):
+            ax.plot(t, series.tracking_error_m[rows, i], lw=0.9, color=colors[i],
+                    label=_agent_label(i, n))  # fmt: skip
+    ax.axhline(scene.delta_m, color=LIMIT, lw=2.0, ls="--", label=f"δ = {scene.delta_m:g} m")
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("‖r − r_d‖ (m)")
+    ax.set_title("Their distance on this segment", fontsize=10)
+    ax.legend(loc="best", fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
 
 
 def moving_rms(x: np.ndarray, window: int) -> np.ndarray:
@@ -226,11 +307,13 @@ def errors_figure(scene: SceneInfo, series: RunSeries, rms_window_s: float = 1.0
     t = series.t_s
     window = max(1, int(round(rms_window_s / scene.dt_s)))
     rms = moving_rms(series.estimation_error_m, window)
-    for i in range(scene.n_agents):
-        color = f"C{i % 10}"
-        ax_t.plot(t, series.tracking_error_m[:, i], lw=0.9, color=color, label=f"agent {i + 1}")
+    n = scene.n_agents
+    colors = _agent_colors(n)
+    for i in range(n):
+        color, label = colors[i], _agent_label(i, n)
+        ax_t.plot(t, series.tracking_error_m[:, i], lw=0.9, color=color, label=label)
         ax_e.plot(t, series.estimation_error_m[:, i], lw=0.4, color=color, alpha=0.25)
-        ax_e.plot(t, rms[:, i], lw=1.2, color=color, label=f"agent {i + 1}")
+        ax_e.plot(t, rms[:, i], lw=1.2, color=color, label=label)
     ax_t.axhline(scene.delta_m, color=LIMIT, lw=2.0, ls="--", label=f"δ = {scene.delta_m:g} m")
     top = max(scene.delta_m, float(np.nanmax(series.tracking_error_m)))
     ax_t.set_ylim(0.0, 1.35 * top)
@@ -251,22 +334,31 @@ def errors_figure(scene: SceneInfo, series: RunSeries, rms_window_s: float = 1.0
     return fig
 
 
+def fastest_rotor(series: RunSeries) -> tuple[int, int, int]:
+    """(agent index, rotor index, step) of the highest rotor speed of the run."""
+    w = np.nan_to_num(series.rotor_speed_rad_s, nan=-np.inf)
+    k, a, r = np.unravel_index(int(np.argmax(w)), w.shape)
+    return int(a), int(r), int(k)
+
+
 def rotor_speed_figure(
-    scene: SceneInfo, series: RunSeries, agent: int = PAPER_AGENT_INDEX, rotor: int = 0
+    scene: SceneInfo, series: RunSeries, agent: int | None = None, rotor: int | None = None
 ) -> Figure:
-    """Fig. 7: rotor speed ω_r of one rotor of one agent (default rotor 1 of agent 4) vs ω_max."""
-    if not 0 <= rotor < 4:
+    """Fig. 7: rotor speed ω_r of one rotor of one agent vs ω_max; by default the agent and
+    rotor that reached the run's highest speed, marked with a line at that speed."""
+    if rotor is not None and not 0 <= rotor < 4:
         raise VizError(f"rotor index {rotor} is outside 0..3")
-    a = _shown_agent(scene, agent)
+    top_a, top_r, top_k = fastest_rotor(series)
+    a = top_a if agent is None else _shown_agent(scene, agent)
+    rotor = top_r if (agent is None and rotor is None) else (rotor or 0)
     fig = _new_figure(8.0, 4.0)
     ax = fig.add_subplot()
-    ax.plot(
-        series.t_s,
-        series.rotor_speed_rad_s[:, a, rotor],
-        color=FOLLOWER,
-        lw=0.9,
-        label=f"ω_r{rotor + 1}, agent {a + 1}",
-    )
+    w = series.rotor_speed_rad_s[:, a, rotor]
+    ax.plot(series.t_s, w, color=FOLLOWER, lw=0.9, label=f"ω_r{rotor + 1}, agent {a + 1}")
+    k = int(np.nanargmax(w)) if (a, rotor) != (top_a, top_r) else top_k
+    ax.axhline(w[k], color=FOLLOWER, lw=0.8, ls=":",
+               label=f"its highest: {w[k]:.1f} rad/s at t = {series.t_s[k]:.2f} s")  # fmt: skip
+    ax.plot(series.t_s[k], w[k], "o", color=FOLLOWER, ms=5)
     ax.axhline(
         scene.omega_max_rad_s, color=LIMIT, lw=2.0, label=f"ω_max = {scene.omega_max_rad_s:g} rad/s"
     )
@@ -319,7 +411,7 @@ def xyz_figure(scene: SceneInfo, series: RunSeries) -> Figure:
             mec="red",
             ms=8,
             mew=1.5,
-            label="waypoints Γ_j",
+            label=r"waypoints $\Gamma_j$",
         )
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
@@ -330,10 +422,11 @@ def xyz_figure(scene: SceneInfo, series: RunSeries) -> Figure:
 
 
 def safety_figure(scene: SceneInfo, series: RunSeries) -> Figure:
-    """The collision certificate σ_min(Q)·d_min against 2(δ + ε), and the actual minimum
-    pairwise distance against 2ε."""
-    fig = _new_figure(8.0, 4.0)
-    ax = fig.add_subplot()
+    """The collision certificate σ_min(Q)·d_min against 2(δ + ε) and the actual minimum
+    pairwise distance against 2ε; below, the smallest obstacle clearance against ε (a scene
+    without obstacles: that panel says so)."""
+    fig = _new_figure(8.0, 6.0)
+    ax, ax_clear = fig.subplots(2, 1, sharex=True)
     t = series.t_s
     ax.plot(t, series.certificate_m, color=LEADER, lw=1.2, label="σ_min(Q)·d_min")
     ax.plot(t, series.min_separation_m, color=FOLLOWER, lw=0.9, label="min pairwise distance")
@@ -351,11 +444,22 @@ def safety_figure(scene: SceneInfo, series: RunSeries) -> Figure:
         ls=":",
         label=f"2ε = {2 * scene.vehicle_radius_m:g} m",
     )
-    ax.set_xlabel("t (s)")
     ax.set_ylabel("distance (m)")
-    ax.set_title("Collision certificate and actual separation")
+    ax.set_title("Collision certificate, separation and obstacle clearance")
     ax.legend(loc="best", fontsize=8)
-    ax.grid(alpha=0.3)
+    clear = series.obstacle_clearance_m
+    if np.isfinite(clear).any():
+        ax_clear.plot(t, clear, color="tab:purple", lw=0.9, label="min obstacle clearance")
+    else:
+        ax_clear.text(0.5, 0.5, "no obstacles", transform=ax_clear.transAxes, ha="center")
+    ax_clear.axhline(scene.vehicle_radius_m, color=LIMIT, lw=2.0, ls="--",
+                     label=f"ε = {scene.vehicle_radius_m:g} m")  # fmt: skip
+    ax_clear.set_ylim(bottom=0.0)
+    ax_clear.set_xlabel("t (s)")
+    ax_clear.set_ylabel("clearance (m)")
+    ax_clear.legend(loc="best", fontsize=8)
+    for a in (ax, ax_clear):
+        a.grid(alpha=0.3)
     return fig
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, RunSeries, StepData
 from gcs.planning.obstacles import Box, Cylinder
+from gcs.planning.plan import inflation_radius_m
 from gcs.safety import reference_min_distance_m
 from gcs.viz.errors import VizError
 
@@ -70,6 +71,8 @@ class SceneInfo:
     d_min_m: float
     dt_s: float
     total_time_s: float
+    #: how far the planner inflated each obstacle (footprint + δ + ε), m; 0: not known
+    inflation_radius_m: float = 0.0
 
     def __post_init__(self) -> None:
         ref = np.asarray(self.ref_xy_m, dtype=float)
@@ -185,6 +188,7 @@ def scene_from_scenario(scenario: Any, waypoints_m: np.ndarray, total_time_s: fl
         d_min_m=reference_min_distance_m(ref),
         dt_s=float(scenario.dt_s),
         total_time_s=float(total_time_s),
+        inflation_radius_m=inflation_radius_m(scenario),
     )
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from gcs.viz.errors import VizError
 from gcs.viz.figures import write_figure_set
-from gcs.viz.inputs import VizInputs
+from gcs.viz.inputs import N_LEADERS, VizInputs
 
 #: what the paper states for its own scenario (section VI); None where it gives no number
 PAPER = {
@@ -49,6 +49,7 @@ class ReportNumbers:
     min_certificate_m: float
     feasible: bool
     first_violation: str | None
+    alpha: list[list[float]]  # per follower, its α weights over the three leaders
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -97,6 +98,7 @@ def report_numbers(inputs: VizInputs, t_star_s: float | None = None) -> ReportNu
         min_certificate_m=float(np.nanmin(s.certificate_m)),
         feasible=feasible,
         first_violation=first,
+        alpha=np.asarray(scene.alpha, dtype=float).tolist(),
     )
 
 
@@ -152,6 +154,15 @@ def render_summary(numbers: ReportNumbers, figures: dict[str, Path] | None = Non
             f"{_g(n.max_rotor_speed_rad_s[i])} | {_g(n.max_estimation_error_m[i])} | "
             f"{_g(n.rms_estimation_error_m[i])} |"
         )
+    lines += [
+        "",
+        "## α weights (each follower's desired position is Σ α_k times leader k's)",
+        "",
+        "| follower | α1 | α2 | α3 |",
+        "|---|---|---|---|",
+    ]
+    for f, a in enumerate(n.alpha):
+        lines.append(f"| {N_LEADERS + f + 1} | {a[0]:.4f} | {a[1]:.4f} | {a[2]:.4f} |")
     lines += [
         "",
         "The paper's T* = 640 s comes from its own scenario (obstacles and waypoints it does not "
