@@ -1,5 +1,7 @@
 """Live viewing sends, block by block, exactly what a whole-run recording holds."""
 
+import argparse
+
 import numpy as np
 import pytest
 from test_viz_recording import read_rrd
@@ -7,6 +9,9 @@ from test_viz_synthetic import synthetic_inputs
 
 from gcs.engine import StepData
 from gcs.fusion import FusionOutput
+from gcs.mission import plan_mission
+from gcs.planning.plan import plan_for_time
+from gcs.scenario import load_scenario
 from gcs.viz import entities as ent
 from gcs.viz.columns import ViewOptions
 from gcs.viz.errors import VizError
@@ -183,3 +188,38 @@ def test_view_without_a_display_says_so_once_and_goes_on(monkeypatch, capsys, tm
     assert err.count("\n") == 1 and "--serve" in err and "--rrd" in err
     rec.flush()
     assert rrd.exists()  # the file sink still records
+
+
+def test_serve_prints_a_browser_address_that_serves_the_web_viewer(capsys):
+    """#23 item 5: `--serve` printed only the gRPC URI; the web viewer's address (found with
+    `ss`) was never printed. The printed address must answer with the viewer's page."""
+    import socket
+    import urllib.request
+    from urllib.parse import parse_qs, urlparse
+
+    from gcs.viz.cli import add_view_args, live_view_from_args
+    from gcs.viz.live import web_viewer_url
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    p = argparse.ArgumentParser()
+    add_view_args(p)
+    args = p.parse_args(["--serve", "--grpc-port", str(ports[0]), "--web-port", str(ports[1])])
+    sc = load_scenario(None)
+    plan = plan_mission(sc, 30.0)
+    traj = plan_for_time(plan.path, sc, 30.0).trajectory
+    view = live_view_from_args(args, sc, plan, traj)
+    try:
+        err = capsys.readouterr().err
+        (line,) = [ln for ln in err.splitlines() if ln.startswith("Rerun web viewer: ")]
+        url, grpc = line.split()[3], line.split("gRPC ")[1].rstrip(")")
+        assert urlparse(grpc).port == ports[0] and urlparse(url).port == ports[1]
+        assert url == web_viewer_url(grpc, ports[1])
+        assert parse_qs(urlparse(url).query)["url"] == [grpc]  # the viewer reads that stream
+        with urllib.request.urlopen(url, timeout=30) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+    finally:
+        view.close()

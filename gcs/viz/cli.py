@@ -91,7 +91,7 @@ def live_view_from_args(
     with `file_only`, `--rrd` alone streams the run to that file as it flies. The view sends
     a block every `flush_interval_s` of wall clock (~5–15 ms of CPU a block here)."""
     from gcs.viz.inputs import scene_from_scenario
-    from gcs.viz.live import LiveMode, LiveView, open_live_stream
+    from gcs.viz.live import LiveMode, LiveView, open_live_stream, web_viewer_url
 
     mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
     if mode is None and file_only and args.rrd:
@@ -106,7 +106,10 @@ def live_view_from_args(
         grpc_port=args.grpc_port,
         web_port=args.web_port,
     )
-    if uri is not None:
+    if mode is LiveMode.SERVE:
+        print(f"Rerun web viewer: {web_viewer_url(uri, args.web_port)} (open it in a browser; "
+              f"gRPC {uri})", file=sys.stderr)  # fmt: skip
+    elif uri is not None:
         print(f"Rerun: streaming to {uri}", file=sys.stderr)
     scene = scene_from_scenario(scenario, plan.path.waypoints_m, trajectory.total_time_s)
     return LiveView(
@@ -191,7 +194,7 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
 
     `wait` blocks while a `--serve` viewer reads the recording (default: until Ctrl-C)."""
     from gcs.viz.from_log import inputs_from_log, missing_series
-    from gcs.viz.live import LiveMode, open_live_stream
+    from gcs.viz.live import LiveMode, open_live_stream, web_viewer_url
     from gcs.viz.rerun_view import build_recording, save_recording
 
     mode = LiveMode.SPAWN if args.spawn else LiveMode.SERVE if args.serve else None
@@ -215,7 +218,8 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
         if rrd is not None:
             print(f"rerun:   {rrd}")
         if mode is LiveMode.SERVE:
-            print(f"Rerun: serving {uri}; press Ctrl-C to stop", file=sys.stderr)
+            print(f"Rerun web viewer: {web_viewer_url(uri, args.web_port)} (open it in a "
+                  f"browser; gRPC {uri}); press Ctrl-C to stop", file=sys.stderr)  # fmt: skip
             try:
                 (wait or _wait_for_interrupt)()
             except KeyboardInterrupt:

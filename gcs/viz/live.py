@@ -21,6 +21,7 @@ from collections.abc import Callable, Mapping
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
+from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
@@ -92,7 +93,9 @@ def open_live_stream(
         uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         sinks.append(rr.GrpcSink(uri))
     elif mode is LiveMode.SERVE:
-        server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port)
+        # rerun-sdk 0.47 renamed it (the old name warns); 0.41..0.46 know only the old one
+        sink_type = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+        server = sink_type(bind_ip="127.0.0.1", port=grpc_port)
         uri = server.uri
         sinks.append(server)
     if rrd_path is not None:
@@ -101,6 +104,16 @@ def open_live_stream(
     if mode is LiveMode.SERVE:
         rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=uri)
     return rec, uri
+
+
+DEFAULT_WEB_PORT = 9090  # where `rr.serve_web_viewer` serves when given no port
+
+
+def web_viewer_url(grpc_uri: str, web_port: int | None = None) -> str:
+    """The address to open in a browser: the served web viewer, told which gRPC stream to
+    read (its `url` query parameter)."""
+    port = DEFAULT_WEB_PORT if web_port is None else web_port
+    return f"http://127.0.0.1:{port}/?url={quote(grpc_uri, safe='')}"
 
 
 def has_display(environ: Mapping[str, str] | None = None) -> bool:
