@@ -350,6 +350,16 @@ def _robust_plan(sc: Scenario, args: argparse.Namespace, prog: Progress) -> Miss
     from gcs.planning.plan import plan_path
     from gcs.robust_tstar import find_robust_tstar
 
+    if sc.total_time_s is not None:
+        raise MqsError(
+            f"--seeds searches T*, but {sc.source} sets total_time_s = {sc.total_time_s:g} s: "
+            "remove it from the scenario to search"
+        )
+    if sc.tstar.noise_free:
+        raise MqsError(
+            f"--seeds: {sc.source} sets [tstar] noise_free = true, so every seed flies the same "
+            "run; set it false (or drop --seeds)"
+        )
     path = plan_path(sc)
     confidence = 0.95 if args.confidence is None else args.confidence
     success = 0.95 if args.success is None else args.success

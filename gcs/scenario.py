@@ -25,7 +25,7 @@ from estimator.formation import N_LEADERS, Formation, build_formation
 from estimator.gains import OuterLoopGains
 from estimator.graph import MeasurementGraph, build_graph
 from estimator.kalman import FilterSettings
-from estimator.network import build_network, check_euler_step, check_orders
+from estimator.network import check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
 from gcs.limits import MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_TOTAL_TIME_S
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
@@ -399,28 +399,27 @@ def _parse_filter(root: _Table) -> FilterSettings:
 SETTLE_TIME_CONSTANTS = 5.0  # the default tail: this many of the slowest mode's time constants
 
 
-def default_settle_s(gains, formation, graph, orders, dt_s: float) -> float:
+def default_settle_s(gains: OuterLoopGains, dt_s: float) -> float:
     """The default `[safety] settle_s`: `SETTLE_TIME_CONSTANTS` time constants of the slowest
-    mode of the tracking-error model (eq. 10, `estimator.network`), in whole steps (the
-    default gains: slowest pole −0.975 s⁻¹, 5.13 s). Noise keeps the error from settling to
-    zero, so the tail is this fixed length (docs/paper-choices.md)."""
-    a = build_network(formation, graph, gains, orders).a_axis
-    slowest = float(np.min(-np.linalg.eigvals(a).real))
+    mode of the tracking-error model (eq. 10), in whole steps. That model is block-triangular
+    (followers depend on the leaders through H, never the reverse), so its modes are the outer
+    loop's: the roots of s⁴ + K1 s³ + K2 s² + K3 s + K4 (the default gains: slowest pole
+    −0.975 s⁻¹, 5.13 s), whatever N. Noise keeps the error from settling to zero, so the tail
+    is this fixed length (docs/paper-choices.md)."""
+    roots = np.roots([1.0, gains.k1_jerk, gains.k2_acc, gains.k3_vel, gains.k4_pos])
+    slowest = float(np.min(-roots.real))
     steps = math.ceil(SETTLE_TIME_CONSTANTS / slowest / dt_s - 1e-9)
     return steps * dt_s
 
 
-def _parse_safety(root: _Table, quad: QuadParams, gains, formation, graph, orders,
+def _parse_safety(root: _Table, quad: QuadParams, gains: OuterLoopGains,
                   dt_s: float) -> SafetySpec:  # fmt: skip
     t = root.table("safety")
     settle = (
         t.number("settle_s", low=0.0, low_open=False, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
         if t.has("settle_s")
-        else _build(
-            t.source, "safety.settle_s (its default)",
-            lambda: default_settle_s(gains, formation, graph, orders, dt_s),
-        )
-    )  # fmt: skip
+        else default_settle_s(gains, dt_s)
+    )
     spec = SafetySpec(
         delta_m=t.number("delta_m", 0.5, low=0.0),
         omega_max_rad_s=t.number("omega_max_rad_s", 750.0, low=0.0),
@@ -592,11 +591,17 @@ def _parse(root: _Table, text: str) -> Scenario:
     if filt.discretisation == "euler":
         key = f"dt_s = {dt_s} with filter.discretisation = 'euler'"
         _build(root.source, key, lambda: check_euler_step(gains, dt_s))
-    safety = _parse_safety(root, quad, gains, formation, graph, orders, dt_s)
+    safety = _parse_safety(root, quad, gains, dt_s)
     _check_min_distance(root, agents, safety)
     obstacles = _parse_obstacles(root)
     planning = _parse_planning(root, obstacles)
     tstar = _parse_tstar(root)
+    for key, t_s in (("tstar.t_max_s", tstar.t_max_s), ("total_time_s", total)):
+        if t_s is not None and t_s + safety.settle_s > MAX_TOTAL_TIME_S:
+            raise ScenarioError(
+                f"{root.source}: {key} = {t_s:g} s with safety.settle_s = {safety.settle_s:g} s "
+                f"after it: must be at most {MAX_TOTAL_TIME_S:g} s together{_LONGEST}"
+            )
     sitl = _parse_sitl(root, agents)
     root.finish()  # every table above was read through root, so any other key is unknown
     return Scenario(

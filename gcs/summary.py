@@ -4,6 +4,7 @@ the clock, lost vehicles and link faults. Both engines' results print through he
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING
 
 from mavwire.link import REJECTIONS
@@ -172,17 +173,28 @@ def format_faults(summary: dict) -> str:
 
 def rejections(peers: dict[str, dict]) -> dict:
     """What the fusion center's link refused, from the summary's per-address counters
-    (``peers``: address -> `PeerStats` fields): ``by_reason`` (reason -> frames) and
-    ``by_address`` (address -> reason -> frames), only addresses that sent something refused."""
+    (``peers``: address -> `PeerStats` fields): `tally_rejections` of their rejection
+    counters."""
+    return tally_rejections(
+        (addr, {r: st.get(r, 0) for r in REJECTIONS}) for addr, st in peers.items()
+    )
+
+
+def tally_rejections(items: Iterable[tuple[str, Mapping[str, int]]]) -> dict:
+    """(address, {reason: frames}) pairs summed: ``by_reason`` (reason -> frames) and
+    ``by_address`` (address -> reason -> frames), only what is not zero, sorted."""
     by_reason: dict[str, int] = {}
     by_address: dict[str, dict[str, int]] = {}
-    for addr, st in peers.items():
-        moved = {r: int(st.get(r, 0)) for r in REJECTIONS if st.get(r, 0)}
-        if moved:
-            by_address[addr] = moved
-            for r, n in moved.items():
-                by_reason[r] = by_reason.get(r, 0) + n
-    return {"by_reason": dict(sorted(by_reason.items())), "by_address": by_address}
+    for addr, reasons in items:
+        for r, n in reasons.items():
+            if n:
+                mine = by_address.setdefault(addr, {})
+                mine[r] = mine.get(r, 0) + int(n)
+                by_reason[r] = by_reason.get(r, 0) + int(n)
+    return {
+        "by_reason": dict(sorted(by_reason.items())),
+        "by_address": {a: dict(sorted(c.items())) for a, c in sorted(by_address.items())},
+    }
 
 
 def format_rejections(rejected: dict) -> str | None:

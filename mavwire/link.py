@@ -74,8 +74,7 @@ class PeerStats:
     @property
     def dropped(self) -> int:
         """Every frame (or run of garbage bytes) received but not delivered."""
-        total = sum(getattr(self, f.name) for f in fields(self))
-        return total - self.datagrams - self.received - self.reordered
+        return sum(getattr(self, name) for name in REJECTIONS)
 
     def copy(self) -> PeerStats:
         return PeerStats(**{f.name: getattr(self, f.name) for f in fields(self)})
@@ -460,16 +459,16 @@ class Link:
         if got is None:
             return self._parse_exact(data, addr, st)
         table, refused = self._admit_clean(data, got, st)
-        if len(got[0]) or refused:
-            self._seen_clean(data, addr, table, refused)
-        else:
+        if not len(got[0]):
             self._seen(data, addr, b"", {"empty": 1})
+            return []
         payloads = got[1]
         keyed = self._mav.signing.secret_key is not None
         out: list[Inbound | HotFrame] = []
-        for start, end, msgid, crc, at in table[
-            :, [fk.START, fk.END, fk.MSGID, fk.CRC, fk.PAYLOAD_AT]
-        ].tolist():
+        malformed: list[int] = []  # rows whose message could not be built: refused too
+        for r, (start, end, msgid, crc, at) in enumerate(
+            table[:, [fk.START, fk.END, fk.MSGID, fk.CRC, fk.PAYLOAD_AT]].tolist()
+        ):
             frame = data[start:end]
             cls = mav.mavlink_map[msgid]
             if msgid in hot:
@@ -482,11 +481,17 @@ class Link:
                 except mav.MAVError:
                     self._mav.total_receive_errors += 1
                     st.malformed += 1
+                    malformed.append(r)
                     continue
                 item = Inbound(msg, frame[5], frame[6], addr)
             st.received += 1
             self._peers[frame[5]] = addr
             out.append(item)
+        if malformed:
+            refused = dict(refused or {})
+            refused["malformed"] = refused.get("malformed", 0) + len(malformed)
+            table = np.delete(table, malformed, axis=0)
+        self._seen_clean(data, addr, table, refused)
         return out
 
     def _note_datagram(self, addr: Address) -> PeerStats:
@@ -528,7 +533,8 @@ class Link:
         """A datagram the scan did not pass, through pymavlink's decoder frame by frame, every
         rejection counted by its reason."""
         m = self._mav
-        before = st.copy() if self._on_reject is not None else None
+        watched = self._on_reject is not None or self._observer is not None
+        before = st.copy() if watched else None  # what moved decides what the observers see
         self._reset_parser()
         reordered_before = m.reordered
         try:

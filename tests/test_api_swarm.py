@@ -88,9 +88,11 @@ def test_hostile_frames_while_it_flies_change_nothing(mqs_swarm, scenario, tmp_p
         if reason != "empty":
             assert by_address[addr][reason] == peers[addr][reason], (reason, by_address)
     assert by_address[where["empty"]]["empty"] >= 1
-    assert report.rejected["by_reason"] == rejections(peers)["by_reason"] | {
-        "empty": by_address[where["empty"]]["empty"]
-    }
+    # the log's records and the link's counters tell the same story (an empty datagram has
+    # no frame, so no counter: it is only in the records)
+    logged = dict(report.rejected["by_reason"])
+    assert logged.pop("empty") == by_address[where["empty"]]["empty"]
+    assert logged == rejections(peers)["by_reason"]
     with open_log(log_path) as log:
         forged = [
             j.obj
@@ -99,6 +101,18 @@ def test_hostile_frames_while_it_flies_change_nothing(mqs_swarm, scenario, tmp_p
             for j in log.json([t])
         ]
         assert not [f for f in forged if f.get("x") == 500.0]  # the forger's frame is not there
+        # nor in the raw inbound topics, every frame (the decoded ones are every 4th step):
+        # the run is signed, and the forgery is not
+        inbound = [t for t in log.topics() if topics.parse_datagram_topic(t) is not None
+                   and t.startswith("/mavlink/in/")]  # fmt: skip
+        n_frames = 0
+        for _topic, _t, _w, data in log.raw_messages(inbound):
+            at = 0
+            while at < len(data):
+                assert data[at] == 0xFD and data[at + 2] & 1, "an unsigned frame was logged"
+                at += 12 + data[at + 1] + 13
+                n_frames += 1
+        assert n_frames > 1000
         refused = [j.obj for j in log.json([topics.REJECTED])]
     assert {r["address"] for r in refused} == set(where.values())
     some = next(r for r in refused if r["address"] == where["unsigned"])

@@ -59,10 +59,12 @@ def test_seeds_come_from_the_scenario_seed_and_differ():
 def test_a_candidate_stops_flying_seeds_once_its_failures_decide_it():
     sc = short_scenario()
     path = plan_path(sc)
-    run_seeds = seeds(sc.seed, 10)
-    # far too fast: every seed fails; 0.9 at 0.9 with 10 runs allows no failure at all
+    m = min_runs(0.9, 0.8)  # 11: showing 0.8 at confidence 0.9 then allows no failure
+    run_seeds = seeds(sc.seed, m)
+    assert lower_bound(m - 1, m, 0.9) < 0.8 <= lower_bound(m, m, 0.9)
+    # far too fast: every seed fails, and the first failure already decides it
     c = fly_over_seeds(sc, path, 1.0, run_seeds, 0.9, 0.8)
-    assert not c.feasible and c.runs == 1 and c.successes == 0 and c.of == 10
+    assert not c.feasible and c.runs == 1 and c.successes == 0 and c.of == m
     assert sum(c.failed_by.values()) == 1 and c.first_violation is not None
 
 
@@ -129,3 +131,23 @@ def test_plan_json_gives_each_candidate_with_its_counts(tmp_path):
         assert cand["of"] == 4 and 0 <= cand["successes"] <= cand["runs"] <= 4
         assert cand["successes"] + sum(cand["failed_by"].values()) == cand["runs"]
         assert cand["success_lower_bound"] <= cand["success_upper_bound"]
+
+
+@pytest.mark.parametrize(
+    ("line", "says"),
+    [
+        ("# total_time_s = ", "sets total_time_s = 50 s"),
+        ("noise_free = false", "noise_free = true"),
+    ],
+)
+def test_seeds_refuse_a_scenario_that_leaves_nothing_to_search(tmp_path, line, says):
+    from gcs.scenario import default_scenario_text
+
+    text = default_scenario_text()
+    edit = "total_time_s = 50.0 #" if line.startswith("#") else "noise_free = true"
+    assert line in text
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace(line, edit, 1))
+    r = subprocess.run([str(MQS), "plan", "--scenario", str(path), "--seeds", "60"],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and says in r.stderr, r.stderr

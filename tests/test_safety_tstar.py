@@ -171,4 +171,4 @@ def test_the_tail_after_t_changes_tstar_when_the_last_segment_is_short():
     assert not flown.feasible and v.condition == "tracking_error" and v.t_s > t_no_tail
     tail = flown.safety["tail"]
     assert tail["from_s"] == t_no_tail and max(tail["max_tracking_error_m"]) >= sc.safety.delta_m
-    assert flown.steps_run <= flown.n_steps == round((t_no_tail + sc.safety.settle_s) / sc.dt_s) + 1
+    assert flown.n_steps == round((t_no_tail + sc.safety.settle_s) / sc.dt_s) + 1

@@ -289,3 +289,15 @@ def test_the_newest_frame_of_each_stream_is_what_the_guard_records() -> None:
         assert rx._mav.guard.newest((1, 2, 1)) == T + 7
         assert rx._mav.guard.newest((2, 3, 1)) == T + 1
         assert rx._mav.guard.newest((1, 9, 1)) is None
+
+
+def test_an_observer_alone_sees_only_admitted_frames_on_the_frame_by_frame_path() -> None:
+    """Without ``on_reject`` too, refused frames never reach the "in" observer: a datagram of
+    garbage then a valid frame goes frame by frame (not clean), the garbage is dropped."""
+    seen: list = []
+    with UdpEndpoint() as ep:
+        rx = Link(ep, 250, 190, None, observer=lambda d, data, a: seen.append((d, data)))
+        good = _frame(2, T, key=None)
+        rx.parse_datagram(b"\x00\x01garbage" + good, ("10.0.0.1", 2000))
+        rx.parse_batch([(b"\x00\x01garbage" + good, ("10.0.0.1", 2000))])
+    assert seen == [("in", good), ("in", good)]

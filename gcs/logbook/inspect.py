@@ -14,8 +14,9 @@ Definitions (sim time = log time, wall time = publish time):
   duplicate, ...), counted at each vehicle's own address.
 - rejected: every datagram the fusion center's link refused frames of (`/link/rejected`, from
   any address: a forger's, a replayer's, a vehicle's own), frames by reason and by sender
-  address. Refused frames are never in a vehicle's topics, so they count in no vehicle's
-  frames, senders or drops.
+  address. In a log of format 2 refused frames are never in a vehicle's topics, so they count
+  in no vehicle's frames, senders or drops (format 1 logged them there, and has no
+  `/link/rejected`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from gcs.logbook.recover import RECOVERED_METADATA
 from gcs.logbook.runlog import PLAN_METADATA
 from gcs.logbook.topics import Direction
 from gcs.logbook.writer import END_METADATA
+from gcs.summary import tally_rejections
 from mavwire.generated import mqs as mav
 
 _SIGNATURE_LEN = 13
@@ -257,20 +259,9 @@ def inspect_log(path: str | Path) -> InspectReport:
 
 def _rejected(log: Any, all_topics: Any) -> dict[str, Any]:
     """Frames the link refused, from `/link/rejected`: datagrams, by reason, by address."""
-    by_reason: Counter[str] = Counter()
-    by_address: defaultdict[str, Counter[str]] = defaultdict(Counter)
-    datagrams = 0
-    if topics.REJECTED in all_topics:
-        for item in log.json([topics.REJECTED]):
-            datagrams += 1
-            for reason, n in item.obj.get("reasons", {}).items():
-                by_reason[reason] += int(n)
-                by_address[item.obj.get("address", "?")][reason] += int(n)
-    return {
-        "datagrams": datagrams,
-        "by_reason": dict(sorted(by_reason.items())),
-        "by_address": {a: dict(sorted(c.items())) for a, c in sorted(by_address.items())},
-    }
+    records = [j.obj for j in log.json([topics.REJECTED])] if topics.REJECTED in all_topics else []
+    pairs = ((r.get("address", "?"), r.get("reasons", {})) for r in records)
+    return {"datagrams": len(records)} | tally_rejections(pairs)
 
 
 def format_report(r: InspectReport) -> str:

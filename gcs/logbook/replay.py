@@ -15,8 +15,9 @@ vectorised; anything it cannot take goes through the parser and `decode_inbound`
 test holds both paths to identical estimates (`exact_parser=True` forces the parser).
 
 Signing: the key is never logged, so replay cannot check signatures; it takes every frame that
-parses. A signed run whose link rejected frames (see `mqs inspect`) may therefore not replay
-exactly.
+parses. A log of format 2 holds on its inbound topics only the frames the fusion center's link
+admitted (what it refused is on `/link/rejected`), so that is what the filter saw; a format-1
+log of a run whose link refused frames (see `mqs inspect`) may not replay exactly.
 """
 
 from __future__ import annotations

@@ -91,7 +91,7 @@ def live_view_from_args(
     with `file_only`, `--rrd` alone streams the run to that file as it flies. The view sends
     a block every `flush_interval_s` of wall clock (~5–15 ms of CPU a block here)."""
     from gcs.viz.inputs import scene_from_scenario
-    from gcs.viz.live import LiveMode, LiveView, open_live_stream, web_viewer_url
+    from gcs.viz.live import LiveMode, LiveView, choose_web_port, open_live_stream, web_viewer_url
 
     mode = LiveMode.SPAWN if args.view else LiveMode.SERVE if args.serve else None
     if mode is None and file_only and args.rrd:
@@ -100,14 +100,15 @@ def live_view_from_args(
         return None
     if args.rrd is not None:
         check_rrd_path(args.rrd)
+    web_port = choose_web_port(args.web_port) if mode is LiveMode.SERVE else None
     rec, uri = open_live_stream(
         mode,
         rrd_path=args.rrd,
         grpc_port=args.grpc_port,
-        web_port=args.web_port,
+        web_port=web_port,
     )
     if mode is LiveMode.SERVE:
-        print(f"Rerun web viewer: {web_viewer_url(uri, args.web_port)} (open it in a browser; "
+        print(f"Rerun web viewer: {web_viewer_url(uri, web_port)} (open it in a browser; "
               f"gRPC {uri})", file=sys.stderr)  # fmt: skip
     elif uri is not None:
         print(f"Rerun: streaming to {uri}", file=sys.stderr)
@@ -194,7 +195,7 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
 
     `wait` blocks while a `--serve` viewer reads the recording (default: until Ctrl-C)."""
     from gcs.viz.from_log import inputs_from_log, missing_series
-    from gcs.viz.live import LiveMode, open_live_stream, web_viewer_url
+    from gcs.viz.live import LiveMode, choose_web_port, open_live_stream, web_viewer_url
     from gcs.viz.rerun_view import build_recording, save_recording
 
     mode = LiveMode.SPAWN if args.spawn else LiveMode.SERVE if args.serve else None
@@ -209,16 +210,15 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
     if mode is None:
         print(f"rerun:   {save_recording(inputs, rrd)}")
         return 0
-    rec, uri = open_live_stream(
-        mode, rrd_path=rrd, grpc_port=args.grpc_port, web_port=args.web_port
-    )
+    web_port = choose_web_port(args.web_port) if mode is LiveMode.SERVE else None
+    rec, uri = open_live_stream(mode, rrd_path=rrd, grpc_port=args.grpc_port, web_port=web_port)
     try:
         build_recording(inputs, recording=rec, blueprint=False)  # the sinks carry the blueprint
         rec.flush()
         if rrd is not None:
             print(f"rerun:   {rrd}")
         if mode is LiveMode.SERVE:
-            print(f"Rerun web viewer: {web_viewer_url(uri, args.web_port)} (open it in a "
+            print(f"Rerun web viewer: {web_viewer_url(uri, web_port)} (open it in a "
                   f"browser; gRPC {uri}); press Ctrl-C to stop", file=sys.stderr)  # fmt: skip
             try:
                 (wait or _wait_for_interrupt)()

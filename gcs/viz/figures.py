@@ -355,7 +355,10 @@ def rotor_speed_figure(
     ax = fig.add_subplot()
     w = series.rotor_speed_rad_s[:, a, rotor]
     ax.plot(series.t_s, w, color=FOLLOWER, lw=0.9, label=f"ω_r{rotor + 1}, agent {a + 1}")
-    k = int(np.nanargmax(w)) if (a, rotor) != (top_a, top_r) else top_k
+    if (a, rotor) == (top_a, top_r):
+        k = top_k
+    else:  # a rotor never heard from (a SITL vehicle lost at once) is all NaN
+        k = int(np.argmax(np.nan_to_num(w, nan=-np.inf)))
     ax.axhline(w[k], color=FOLLOWER, lw=0.8, ls=":",
                label=f"its highest: {w[k]:.1f} rad/s at t = {series.t_s[k]:.2f} s")  # fmt: skip
     ax.plot(series.t_s[k], w[k], "o", color=FOLLOWER, ms=5)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -104,6 +105,22 @@ def open_live_stream(
     if mode is LiveMode.SERVE:
         rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=uri)
     return rec, uri
+
+
+def choose_web_port(web_port: int | None) -> int:
+    """The web viewer's port: the one asked for, else `DEFAULT_WEB_PORT` when it is free, else
+    one the OS picks. Chosen here and passed on, so that the address printed is the one served
+    (left to itself, rerun moves to a free port when 9090 is taken, and says nothing)."""
+    if web_port is not None:
+        return web_port
+    for port in (DEFAULT_WEB_PORT, 0):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise VizError("no free TCP port on 127.0.0.1 for the web viewer")
 
 
 DEFAULT_WEB_PORT = 9090  # where `rr.serve_web_viewer` serves when given no port
