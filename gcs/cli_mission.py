@@ -122,6 +122,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.keep_serving and not args.serve:
+        raise MqsError("--keep-serving keeps the --serve web viewer up: add --serve")
+    if args.keep_serving and args.engine == "sitl":
+        raise MqsError(
+            "--keep-serving: the SITL's view is served by its fusion-center process, which ends "
+            "with the run; serve the run afterwards with mqs view LOG --serve (or add "
+            "--engine fast)"
+        )
     if args.engine == "sitl":
         return cmd_run_sitl(args)
     return cmd_run_fast(args)
@@ -341,7 +349,18 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
             print(log_line(log_path))
         if args.rrd:
             print(f"Rerun recording: {args.rrd}")
-    return 0 if run.feasible else 1
+    status = 0 if run.feasible else 1
+    if args.keep_serving and view is not None:
+        from gcs.viz.cli import wait_for_interrupt
+
+        sys.stdout.flush()
+        print("Rerun web viewer: still serving the run; press Ctrl-C to stop", file=sys.stderr,
+              flush=True)  # fmt: skip
+        try:
+            wait_for_interrupt()
+        except KeyboardInterrupt:  # the way to stop serving: the run's status stands
+            pass
+    return status
 
 
 def _robust_plan(sc: Scenario, args: argparse.Namespace, prog: Progress) -> MissionPlan:
@@ -455,4 +474,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from gcs.viz.cli import add_view_args
 
     add_view_args(run)
+    run.add_argument("--keep-serving", action="store_true",
+                     help="with --serve and --engine fast: keep serving the finished run to the "
+                          "web viewer until Ctrl-C")  # fmt: skip
     run.set_defaults(handler=cmd_run)

@@ -223,3 +223,55 @@ def test_serve_prints_a_browser_address_that_serves_the_web_viewer(capsys):
             assert page.status == 200 and b"<html" in page.read().lower()
     finally:
         view.close()
+
+
+@pytest.mark.slow
+def test_keep_serving_serves_the_finished_run_until_ctrl_c(tmp_path):
+    """#23 item 5: the run exited as soon as it ended, leaving nothing to open."""
+    import re
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+    from pathlib import Path
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    mqs = Path(sys.executable).with_name("mqs")
+    cmd = [str(mqs), "run", "--engine", "fast", "--T", "10", "--no-log", "--serve",
+           "--keep-serving", "--grpc-port", str(ports[0]), "--web-port", str(ports[1])]  # fmt: skip
+    err_path = tmp_path / "err.txt"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while "still serving" not in err_path.read_text():
+            assert proc.poll() is None, err_path.read_text()
+            assert time.monotonic() < deadline, err_path.read_text()
+            time.sleep(0.2)
+        url = re.search(r"Rerun web viewer: (\S+)", err_path.read_text()).group(1)
+        with urllib.request.urlopen(url, timeout=30) as page:  # still up after the run
+            assert page.status == 200
+        assert proc.poll() is None  # and it waits
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode in (0, 1), err_path.read_text()  # the run's verdict, not 130
+    assert "flew T = 10.000 s" in out and "Traceback" not in err_path.read_text()
+
+
+def test_keep_serving_is_refused_where_it_cannot_serve(capsys):
+    from gcs.cli import main
+
+    assert main(["run", "--keep-serving", "--engine", "fast"]) == 2
+    assert "add --serve" in capsys.readouterr().err
+    assert main(["run", "--keep-serving", "--serve"]) == 2
+    assert "mqs view LOG --serve" in capsys.readouterr().err

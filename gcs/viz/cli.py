@@ -221,7 +221,7 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
             print(f"Rerun web viewer: {web_viewer_url(uri, web_port)} (open it in a "
                   f"browser; gRPC {uri}); press Ctrl-C to stop", file=sys.stderr)  # fmt: skip
             try:
-                (wait or _wait_for_interrupt)()
+                (wait or wait_for_interrupt)()
             except KeyboardInterrupt:
                 pass
     finally:
@@ -229,7 +229,8 @@ def cmd_view(args: argparse.Namespace, wait: Callable[[], None] | None = None) -
     return 0
 
 
-def _wait_for_interrupt() -> None:
+def wait_for_interrupt() -> None:
+    """Sleep until Ctrl-C (KeyboardInterrupt) or a signal's exception ends it."""
     while True:
         time.sleep(3600)
 
