@@ -142,6 +142,19 @@ class BaseFilter:
             )
         raise FilterError("the estimate became non-finite (covariance or state overflow)")
 
+    # ----- going back: filtering a late measurement at its own step ----------------------
+    def checkpoint(self) -> dict[str, Any]:
+        """The filter's whole state now, to :meth:`restore` later (`gcs.fusion` keeps one per
+        step of its history and re-runs from a late measurement's step). A step never writes
+        into the arrays it keeps: it replaces them, so a shallow copy of the attributes is a
+        snapshot (the caches in it are pure functions of the model and may be shared)."""
+        return dict(self.__dict__)
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        """Go back to the state :meth:`checkpoint` took; the next ``step`` continues from it."""
+        self.__dict__.clear()
+        self.__dict__.update(checkpoint)
+
     # ----- a compiled caller taking steps itself (gcs.compiled_loop) ----------------------
     def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         """([Φᵀ; Γᵀ; Kᵀ] (4N + 12 + rows, 4N), posterior (3, 4N)) when the next steps with

@@ -8,7 +8,7 @@ import time
 from typing import TYPE_CHECKING, TextIO
 
 from gcs import json_out
-from gcs.command import mission_time, positive, probability, runs_count
+from gcs.command import mission_time, non_negative, positive, probability, runs_count
 from gcs.errors import MqsError
 from gcs.summary import (
     format_clock,
@@ -100,13 +100,12 @@ class Progress:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from gcs.scenario import load_scenario
 
     if args.seeds is None and (args.confidence is not None or args.success is not None):
         raise MqsError("--confidence and --success judge a search over seeds: add --seeds M")
     if args.seeds is not None and args.total_time is not None:
         raise MqsError("--seeds searches T*: drop --T (or --seeds)")
-    sc = load_scenario(args.scenario)
+    sc = load_with_latency(args)
     prog = Progress(enabled=not args.json)
     if args.seeds is not None:
         plan = _robust_plan(sc, args, prog)
@@ -155,12 +154,13 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         from gcs.viz.errors import check_rrd_path
 
         check_rrd_path(args.rrd)
-    from gcs.scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_with_latency(args)
+    from gcs.sitl import refuse_latency
     from gcs.sitl.cli import check_swarm_size
 
     check_swarm_size(sc)  # before planning: a swarm the SITL cannot fly fails at once
+    refuse_latency(sc)
     if not args.no_log:
         from gcs.logbook.writer import ensure_log_folder
 
@@ -287,14 +287,13 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
     from gcs.logbook.writer import default_log_path, ensure_log_folder, release_unused_log_path
     from gcs.mission import MissionResult, plan_mission
     from gcs.planning.plan import plan_for_time
-    from gcs.scenario import load_scenario
     from gcs.viz.cli import live_view_from_args
 
     if args.rrd:
         from gcs.viz.errors import check_rrd_path
 
         check_rrd_path(args.rrd)
-    sc = load_scenario(args.scenario)
+    sc = load_with_latency(args)
     if not args.no_log:
         ensure_log_folder(args.out)  # before planning: a bad --out fails at once
     prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
@@ -388,6 +387,48 @@ def _robust_plan(sc: Scenario, args: argparse.Namespace, prog: Progress) -> Miss
     return MissionPlan(path, ts.t_star_s, ts)
 
 
+def add_latency_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("latency (in-process engine; the scenario's [latency])")
+    g.add_argument("--latency-ms", type=non_negative, metavar="L",
+                   help="delay every datagram between a vehicle and the fusion center by L ms "
+                        "each way, rounded up to whole steps")  # fmt: skip
+    g.add_argument(
+        "--jitter-ms",
+        type=non_negative,
+        metavar="J",
+        help="plus U(-J, J) ms per datagram, drawn from the scenario's seed",
+    )
+    g.add_argument("--no-latency-compensation", action="store_true",
+                   help="filter late measurements as they come and fly late setpoints and "
+                        "estimates as they are (for comparison)")  # fmt: skip
+
+
+def load_with_latency(args: argparse.Namespace) -> Scenario:
+    """The scenario of --scenario, with `[latency]` from the latency flags if any was given."""
+    from gcs.scenario import LatencySpec, load_scenario, with_latency
+
+    sc = load_scenario(args.scenario)
+    flags = (args.latency_ms, args.jitter_ms, args.no_latency_compensation or None)
+    if all(f is None for f in flags):
+        return sc
+    spec = LatencySpec(
+        one_way_ms=args.latency_ms or 0.0,
+        jitter_ms=args.jitter_ms or 0.0,
+        compensate=not args.no_latency_compensation,
+    )
+    from gcs.scenario import MAX_LATENCY_MS
+
+    for flag, v in (("--latency-ms", spec.one_way_ms), ("--jitter-ms", spec.jitter_ms)):
+        if v > MAX_LATENCY_MS:
+            raise MqsError(f"{flag} {v:g}: must be at most {MAX_LATENCY_MS:g} ms")
+    if not spec.active:
+        raise MqsError(
+            "--no-latency-compensation compares ways of handling latency: add --latency-ms "
+            "or --jitter-ms"
+        )
+    return with_latency(sc, spec)
+
+
 def add_time_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--T",
@@ -419,6 +460,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="with --seeds: the success rate to show (default 0.95)",
     )
+    add_latency_args(plan)
     plan.set_defaults(handler=cmd_plan)
 
     run = sub.add_parser("run", help="plan and fly the mission (T* unless --T), print a summary")
@@ -477,4 +519,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--keep-serving", action="store_true",
                      help="with --serve and --engine fast: keep serving the finished run to the "
                           "web viewer until Ctrl-C")  # fmt: skip
+    add_latency_args(run)
     run.set_defaults(handler=cmd_run)

@@ -11,6 +11,7 @@ Observers (logbook, Rerun) watch a run through `RunObserver`; the loop does not 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from estimator.formation import N_LEADERS
 from gcs.compiled_loop import CompiledLoop
 from gcs.errors import MqsError
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
+from gcs.latency import DelayLine, delay_steps
 from gcs.limits import MAX_TOTAL_TIME_S
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
@@ -112,6 +114,8 @@ class RunResult:
     max_estimation_error_m: list[float]
     rms_estimation_error_m: list[float]
     series: RunSeries | None = field(default=None, repr=False)
+    #: `[latency]` runs: the delays drawn and what the fusion center did with late data
+    latency: dict | None = None
 
     @property
     def feasible(self) -> bool:
@@ -138,6 +142,7 @@ class RunResult:
             wall_time_s=d["wall_time_s"],
             max_estimation_error_m=list(d["max_estimation_error_m"]),
             rms_estimation_error_m=list(d["rms_estimation_error_m"]),
+            latency=d.get("latency"),
         )
 
     def to_dict(self) -> dict:
@@ -155,6 +160,7 @@ class RunResult:
             "max_estimation_error_m": self.max_estimation_error_m,
             "rms_estimation_error_m": self.rms_estimation_error_m,
             "wall_time_s": self.wall_time_s,
+            "latency": self.latency,
             "speed_vs_real_time": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
         }
 
@@ -281,9 +287,14 @@ def run_mission(
       vehicle process runs); both give the same numbers.
     delivery: (step, arrived-rows mask (m0,)) → the rows the fusion center receives, to emulate
       a lossy link (e.g. `bench/loss_table.py`); the filter uses only the rows left True.
+
+    The scenario's `[latency]` delays measurements and answers by whole steps (`gcs.latency`).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    lat = scenario.latency
+    if lat.active and delivery is not None:
+        raise ValueError("delivery (emulated loss) and [latency] together are not modelled")
     dt_s = scenario.dt_s
     n = scenario.n_agents
     h = np.asarray(scenario.formation.H)
@@ -295,7 +306,8 @@ def run_mission(
     rngs = vehicle_generators(scenario.seed, n)
     vehicles = (_NumbaVehicles if backend == "numba" else _NumpyVehicles)(scenario, rngs)
 
-    fusion = FusionCenter(scenario, trajectory, n_steps)
+    history = lat.history_steps(dt_s) if lat.active and lat.compensate else 0
+    fusion = FusionCenter(scenario, trajectory, n_steps, history_steps=history)
     t_all = np.arange(n_steps) * dt_s
     desired_all = np.einsum("nl,kal->kna", h, fusion.lead_all[:, :, 0, :])  # (K, N, 3)
     d_min = reference_min_distance_m(scenario.ref_xy_m)
@@ -308,6 +320,11 @@ def run_mission(
     w2 = np.zeros((n_steps, n, 4))
     singular = np.zeros((n_steps, n), dtype=bool)
     x = hover_state(desired_all[0], scenario.quad)  # start hovering on the desired configuration
+    line = (
+        DelayLine(lat, delay_steps(lat, dt_s, scenario.seed, n_steps, n), desired_all[0], dt_s)
+        if lat.active
+        else None
+    )
     # nothing watches single steps: stretches with a held filter gain fly in compiled code
     loop = (
         CompiledLoop(
@@ -321,7 +338,10 @@ def run_mission(
             w2,
             singular,
         )  # fmt: skip
-        if isinstance(vehicles, _NumbaVehicles) and not observers and delivery is None
+        if isinstance(vehicles, _NumbaVehicles)
+        and not observers
+        and delivery is None
+        and line is None
         else None
     )
     wall0 = time.perf_counter()
@@ -345,7 +365,9 @@ def run_mission(
                 monitor.flag_divergence(k * dt_s, int(np.argmax(gone)))
                 stop = True
             else:
-                if isinstance(meas, dict):
+                if line is not None:
+                    y, mask = _delayed_arrivals(line, fusion, k, _by_agent(fusion, meas))
+                elif isinstance(meas, dict):
                     y, mask = fusion.assemble(meas)
                 else:
                     y, mask = meas.transpose(2, 0, 1), None  # None: every row arrived
@@ -357,7 +379,13 @@ def run_mission(
                     monitor.flag_divergence(k * dt_s, escaped)
                     stop = True
                 else:
-                    x_next, w2[k], singular[k] = vehicles.act(x, out, sigma_d)
+                    flown = out
+                    if line is not None:  # each vehicle flies the newest answer it has
+                        line.send_down(k, out.ref, out.fb_pos_m, out.fb_vel_m_s)
+                        inertial = output_derivatives(x, scenario.quad)[:, 2:4]
+                        ref, pos, vel = line.flown(k, inertial)
+                        flown = dataclasses.replace(out, ref=ref, fb_pos_m=pos, fb_vel_m_s=vel)
+                    x_next, w2[k], singular[k] = vehicles.act(x, flown, sigma_d)
                     series.pos_true_m[k] = x[:, :3]
                     series.pos_est_m[k] = out.estimate[:, 0, :].T
                     series.euler_rad[k] = x[:, EULER]
@@ -403,7 +431,40 @@ def run_mission(
         if steps_run
         else [0.0] * n,
         series=series.truncate(steps_run) if record else None,
+        latency=None if line is None else _latency_report(line, fusion),
     )
+
+
+def _delayed_arrivals(
+    line: DelayLine, fusion: FusionCenter, k: int, measurements: dict[int, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step k's measurements onto the uplinks; what reaches the fusion center at k, as the
+    (y, mask) of step k. Compensating, a late one goes to its own step (`put_late`); if not,
+    each agent's newest one is filtered now, as if it were of step k."""
+    line.send_up(k, measurements)
+    y, mask = fusion.empty_measurements()
+    newest: dict[int, tuple[int, np.ndarray]] = {}
+    for j, agent, z in line.arrivals(k):
+        if line.spec.compensate:
+            if j == k:
+                fusion.put(y, mask, agent, z)
+            else:
+                fusion.put_late(j, agent, z)
+        elif agent not in newest or j > newest[agent][0]:
+            newest[agent] = (j, z)
+    for agent, (_, z) in newest.items():
+        fusion.put(y, mask, agent, z)
+    return y, mask
+
+
+def _latency_report(line: DelayLine, fusion: FusionCenter) -> dict:
+    return {
+        **line.report(),
+        "history_steps": fusion.history_steps,
+        "late_applied": fusion.late_applied,
+        "late_dropped": fusion.late_dropped,
+        "steps_refiltered": fusion.steps_refiltered,
+    }
 
 
 def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) -> dict:

@@ -11,6 +11,7 @@ The fusion center never sees ground truth; it only sees measurements.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -109,10 +110,32 @@ def escaped_agent(out: FusionOutput, agents: np.ndarray | None = None) -> int | 
     return None if i < 0 else int(a[i])
 
 
-class FusionCenter:
-    """Runs the network Kalman filter and produces setpoints; one instance per run."""
+@dataclass
+class _Filtered:
+    """One step of the fusion center's history: the filter's state before it, and the
+    measurements it was filtered with (late ones are added, and the step filtered again)."""
 
-    def __init__(self, scenario: Scenario, trajectory: LeaderTrajectory, n_steps: int) -> None:
+    step: int
+    before: dict
+    y: np.ndarray  # (3, n_orders, m0)
+    mask: np.ndarray  # (m0,) rows in
+
+
+class FusionCenter:
+    """Runs the network Kalman filter and produces setpoints; one instance per run.
+
+    history_steps > 0: the last that many steps are kept (`put_late`): a measurement that
+    arrives after its step was filtered is filtered at its own step, and the steps since are
+    filtered again, so the estimate of now holds everything that has arrived (docs/wire.md,
+    "Latency"). A measurement older than the history is counted in `late_dropped`."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        trajectory: LeaderTrajectory,
+        n_steps: int,
+        history_steps: int = 0,
+    ) -> None:
         self.scenario = scenario
         self.trajectory = trajectory
         self.n_steps = n_steps
@@ -142,6 +165,12 @@ class FusionCenter:
         ref0, own0 = setpoints_kernel(x0, self.lead_all[0], self.alpha)
         first_beyond_wire(ref0, own0[0], own0[1], WIRE_LIMITS)
         self._lead_prev: np.ndarray | None = None
+        self.history_steps = int(history_steps)
+        self._history: deque[_Filtered] = deque()
+        self._rerun_from: int | None = None
+        self.late_applied = 0  # agents' measurements filtered at their own, earlier step
+        self.late_dropped = 0  # arrived after their step left the history
+        self.steps_refiltered = 0
 
     def empty_measurements(self) -> tuple[np.ndarray, np.ndarray]:
         """A zeroed measurement array (3, n_orders, m0) and an all-missing row mask."""
@@ -163,6 +192,35 @@ class FusionCenter:
             self.put(y, mask, agent, z)
         return y, mask
 
+    def put_late(self, step: int, agent: int, z: np.ndarray) -> bool:
+        """Agent `agent`'s measurement z (n_orders, rows, 3) of an already filtered `step`:
+        kept for filtering at that step with the next `step` call if the step is still in the
+        history (True), else counted in `late_dropped` (False)."""
+        hist = self._history
+        if not hist or not hist[0].step <= step <= hist[-1].step:
+            self.late_dropped += 1
+            return False
+        slot = hist[step - hist[0].step]
+        self.put(slot.y, slot.mask, agent, z)
+        self.late_applied += 1
+        if self._rerun_from is None or step < self._rerun_from:
+            self._rerun_from = step
+        return True
+
+    def _refilter(self) -> None:
+        """Filter again from the earliest step that got a late measurement up to the last one
+        filtered, from the filter's state before it."""
+        hist = self._history
+        i0 = self._rerun_from - hist[0].step
+        self._rerun_from = None
+        self.filter.restore(hist[i0].before)
+        for i in range(i0, len(hist)):
+            slot = hist[i]
+            slot.before = self.filter.checkpoint()
+            lead_prev = self.lead_all[slot.step - 1] if slot.step > 0 else None
+            self.filter.step(lead_prev, slot.y, slot.mask)
+            self.steps_refiltered += 1
+
     def advance_to(self, k: int) -> None:
         """Steps before k were taken outside `step` (`gcs.compiled_loop`, with the filter told
         through `commit_fixed_steps`): the next `step` is k."""
@@ -174,6 +232,18 @@ class FusionCenter:
 
         Steps must come in order 0, 1, 2, … (the filter predicts with step k−1's input)."""
         t_s = k * self.scenario.dt_s
+        if self.history_steps:
+            if self._rerun_from is not None:
+                self._refilter()
+            keep = _Filtered(
+                k,
+                self.filter.checkpoint(),
+                np.array(y),
+                self.all_rows.copy() if mask is None else np.array(mask),
+            )
+            self._history.append(keep)
+            if len(self._history) > self.history_steps:
+                self._history.popleft()
         x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
         lead = self.lead_all[k]
         ref, own = setpoints_kernel(x, lead, self.alpha)

@@ -90,6 +90,35 @@ class TStarSpec:
 
 
 @dataclass(frozen=True)
+class LatencySpec:
+    """`[latency]`: every datagram between a vehicle and the fusion center, both ways, is
+    delayed by one_way_ms + U(−jitter_ms, jitter_ms), drawn from the run's seed and rounded up
+    to whole steps (`gcs.latency`). compensate: the fusion center filters a late measurement
+    at its own step (a history of history_ms) and a vehicle carries a late setpoint and
+    estimate to now (`vehicle_sim.dead_reckoning`); false flies them as they come, for
+    comparison. The paper has no latency: 0 (the default) is its model."""
+
+    one_way_ms: float = 0.0
+    jitter_ms: float = 0.0
+    compensate: bool = True
+    history_ms: float = 200.0
+
+    @property
+    def active(self) -> bool:
+        return self.one_way_ms > 0.0 or self.jitter_ms > 0.0
+
+    def history_steps(self, dt_s: float) -> int:
+        """Steps of fusion-center history: history_ms, rounded up to whole steps."""
+        return max(1, math.ceil(self.history_ms * 1e-3 / dt_s - 1e-9))
+
+    def describe(self) -> str:
+        if not self.active:
+            return "none"
+        way = "compensated" if self.compensate else "not compensated"
+        return f"{self.one_way_ms:g} ± {self.jitter_ms:g} ms one way, {way}"
+
+
+@dataclass(frozen=True)
 class SitlSpec:
     """SITL-only settings: the link faults of every radio link (`[sitl.link_faults]`)."""
 
@@ -121,6 +150,7 @@ class Scenario:
     obstacles: tuple[Obstacle, ...]
     tstar: TStarSpec
     sitl: SitlSpec = SitlSpec()
+    latency: LatencySpec = LatencySpec()
 
     @property
     def n_agents(self) -> int:
@@ -573,6 +603,41 @@ def _parse_sitl(root: _Table, agents: _Agents) -> SitlSpec:
     return SitlSpec(LinkFaultPlan(base, tuple(sorted(uplinks))))
 
 
+#: the largest one-way latency and jitter a scenario may ask for, ms: a vehicle carries a late
+#: setpoint forward by its derivatives, which is meaningful for fractions of a second only
+MAX_LATENCY_MS = 1000.0
+
+
+def _parse_latency(root: _Table) -> LatencySpec:
+    t = root.table("latency")
+    high = dict(low=0.0, low_open=False, high=MAX_LATENCY_MS, why_high=" ms (gcs.scenario)")
+    spec = LatencySpec(
+        one_way_ms=t.number("one_way_ms", 0.0, **high),
+        jitter_ms=t.number("jitter_ms", 0.0, **high),
+        compensate=t.boolean("compensate", True),
+        history_ms=t.number("history_ms", 200.0, low=0.0, high=10 * MAX_LATENCY_MS),
+    )
+    t.finish()
+    return spec
+
+
+def with_latency(sc: Scenario, spec: LatencySpec) -> Scenario:
+    """The scenario with `[latency]` set to spec (the command-line flags): its text gets the
+    table, so that a log records what was flown. A scenario that has its own [latency] table
+    is edited there, not overridden."""
+    if "latency" in tomllib.loads(sc.text):
+        raise ScenarioError(
+            f"{sc.source}: has its own [latency] table; edit it there, or drop the "
+            "--latency-ms / --jitter-ms / --no-latency-compensation flags"
+        )
+    table = (
+        f"\n\n[latency]  # from the command line\none_way_ms = {spec.one_way_ms!r}\n"
+        f"jitter_ms = {spec.jitter_ms!r}\ncompensate = {str(spec.compensate).lower()}\n"
+        f"history_ms = {spec.history_ms!r}\n"
+    )
+    return parse_scenario(sc.text.rstrip("\n") + table, sc.source)
+
+
 def _parse(root: _Table, text: str) -> Scenario:
     seed = root.integer("seed", low=0)
     dt_s = root.number("dt_s", low=0.0)
@@ -603,6 +668,7 @@ def _parse(root: _Table, text: str) -> Scenario:
                 f"after it: must be at most {MAX_TOTAL_TIME_S:g} s together{_LONGEST}"
             )
     sitl = _parse_sitl(root, agents)
+    latency = _parse_latency(root)
     root.finish()  # every table above was read through root, so any other key is unknown
     return Scenario(
         source=root.source,
@@ -626,6 +692,7 @@ def _parse(root: _Table, text: str) -> Scenario:
         obstacles=obstacles,
         tstar=tstar,
         sitl=sitl,
+        latency=latency,
     )
 
 

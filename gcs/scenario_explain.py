@@ -59,6 +59,7 @@ def _tables(sc: Scenario) -> list[tuple[str, list[tuple[str, Any]]]]:
         ("safety", _init_fields(sc.safety)),
         ("planning", planning),
         ("tstar", _init_fields(sc.tstar)),
+        ("latency", _init_fields(sc.latency)),
     ]
 
 

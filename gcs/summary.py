@@ -28,6 +28,8 @@ def format_plan(sc: Scenario, plan: MissionPlan) -> str:
     for i, w in enumerate(plan.path.waypoints_m, start=1):
         lines.append(f"  Γ{i:<3d} x = {w[0]:8.2f}  y = {w[1]:8.2f}  z = {w[2]:7.2f}")
     lines.append(f"path length: {plan.path.length_m:.2f} m")
+    if sc.latency.active:
+        lines.append(f"latency: {sc.latency.describe()} (every candidate flies it)")
     lines.append(
         f"footprint radius {plan.path.footprint_radius_m:.3f} m, "
         f"obstacles inflated by {plan.path.inflation_radius_m:.3f} m"
@@ -137,8 +139,31 @@ def format_run_dict(sc: Scenario, run: dict) -> str:
             f"{max(tail['max_tracking_error_m']):.6f} m, max ω_r "
             f"{max(tail['max_rotor_speed_rad_s']):.1f} rad/s"
         )
+    if run.get("latency"):
+        lines.append(format_latency(run["latency"], run["dt_s"]))
     lines.append(verdict)
     return "\n".join(lines)
+
+
+def format_latency(lat: dict, dt_s: float) -> str:
+    """What the `[latency]` links did (`gcs.engine._latency_report`), in two lines."""
+    ms = 1e3 * dt_s
+    head = (
+        f"latency {lat['one_way_ms']:g} ± {lat['jitter_ms']:g} ms one way, in whole steps of "
+        f"{ms:g} ms: uplink {lat['uplink_steps_mean']:.2f} mean ({lat['uplink_steps_max']} "
+        f"max), downlink {lat['downlink_steps_mean']:.2f} mean ({lat['downlink_steps_max']} max)"
+    )
+    if not lat["compensate"]:
+        return (
+            head
+            + "\n  not compensated: measurements filtered when they came, answers flown as sent"
+        )
+    return head + (
+        f"\n  compensated: {lat['late_applied']} late measurements filtered at their own step "
+        f"({lat['steps_refiltered']} steps filtered again), {lat['late_dropped']} older than "
+        f"the {lat['history_steps'] * ms:g} ms history dropped; vehicles carried answers "
+        f"forward ({lat['stale_answers']} overtaken on the way)"
+    )
 
 
 def format_lost(lost: list[dict]) -> str:

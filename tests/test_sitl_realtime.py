@@ -29,7 +29,8 @@ from mavwire.domain import LeaderMeasurement, RelativeMeasurement
 from mavwire.endpoint import UdpEndpoint
 from mavwire.ids import GCS_SYSID
 from mavwire.link import Link
-from vehicle_sim.process import ProcessConfigError, VehicleConfig, VehicleProcess, taylor
+from vehicle_sim.dead_reckoning import taylor
+from vehicle_sim.process import ProcessConfigError, VehicleConfig, VehicleProcess
 
 T_S = 8.0
 SPEEDUP = 5.0

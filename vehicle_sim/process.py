@@ -64,6 +64,7 @@ from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import EXIT_DIVERGED, encode_diverged
 from vehicle_sim.controller import YawGains
+from vehicle_sim.dead_reckoning import taylor
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.errors import VehicleError
 from vehicle_sim.onboard import act, sense, vehicle_generators
@@ -90,20 +91,6 @@ MAX_DUE_ANSWERS = 4 * MAX_CATCH_UP_STEPS  # answers kept queued for steps not ye
 
 class ProcessConfigError(VehicleError):
     """A vehicle process setting is not valid."""
-
-
-def taylor(rows: np.ndarray, dt_s: float) -> np.ndarray:
-    """Derivative rows (orders 0..m, then axes) carried ``dt_s`` forward along their own Taylor
-    series: row o becomes Σ_{j≥o} rows[j] · dt^(j−o)/(j−o)!. Real-time mode uses it to bring
-    the latest setpoint, estimate or neighbour truth to the vehicle's current step."""
-    out = np.array(rows, dtype=np.float64)
-    m = out.shape[0]
-    for o in range(m):
-        c = 1.0
-        for j in range(o + 1, m):
-            c *= dt_s / (j - o)
-            out[o] += c * rows[j]
-    return out
 
 
 @dataclass(frozen=True)

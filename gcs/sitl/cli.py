@@ -14,6 +14,7 @@ import numpy as np
 from gcs.command import OneLineParser, mission_time, non_negative, positive
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
+from gcs.sitl import refuse_latency
 from gcs.summary import format_clock, format_run
 from mavwire.ids import GCS_SYSID, MAX_SWARM_AGENTS
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
@@ -333,6 +334,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     check_clock_args(args)
     sc = load_scenario(args.scenario)
     check_swarm_size(sc)
+    refuse_latency(sc)
     if args.settle is None:
         args.settle = sc.safety.settle_s
     key = signing_key(args)  # before planning: a bad key file fails at once

@@ -37,6 +37,7 @@ from gcs.safety import (
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
+from gcs.sitl import refuse_latency
 from gcs.sitl.realtime import fill_gaps, run_realtime
 from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
@@ -155,6 +156,7 @@ class FusionCenterProcess:
         link_faults: LinkFaultPlan | None = None,
         truth_board: str | None = None,
     ) -> None:
+        refuse_latency(scenario)
         if clock not in CLOCKS:
             raise SitlConfigError(f"clock={clock!r}; valid: {CLOCKS}")
         if not (isinstance(speedup, int | float) and 0 < speedup < float("inf")):

@@ -35,6 +35,7 @@ from gcs.command import run_command
 from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
 from gcs.scenario import Scenario
+from gcs.sitl import refuse_latency
 from gcs.sitl.cli import build_parser as process_commands
 from gcs.sitl.cli import check_swarm_size
 from gcs.sitl.lifeline import Lifeline
@@ -307,6 +308,7 @@ def launch_sitl(
       steps), e.g. for a progress line.
     """
     check_swarm_size(scenario)
+    refuse_latency(scenario)
     if settle_s is None:  # the scenario's tail after T, still checked
         settle_s = scenario.safety.settle_s
     n = scenario.n_agents

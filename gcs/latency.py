@@ -1,0 +1,120 @@
+"""Deterministic link latency in whole steps, and the in-process engine's delay line.
+
+`[latency]` (`gcs.scenario.LatencySpec`) delays every datagram between a vehicle and the
+fusion center by one_way_ms + U(−jitter_ms, jitter_ms), drawn from the run's seed. A datagram
+sent at step k with delay d s is first usable at step k + ⌈d / Δt⌉ (it lands during that
+many steps: at Δt = 10 ms, 20 ± 5 ms gives 2 or 3 steps; 0 ms gives the paper's same-step
+loop). One draw per vehicle, step and direction (`delay_steps`), so a run is repeatable.
+
+`DelayLine` is what the links do to the engine's closed loop: step k's measurements reach the
+fusion center at their arrival steps (`send_up` / `arrivals`), and each vehicle flies, at step
+k, on the newest answer that has reached it (`send_down` / `flown`), valid for an earlier step:
+carried to now when the scenario compensates (`vehicle_sim.dead_reckoning`), as it is if not.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+from gcs.scenario import LatencySpec
+from mavwire.codec import to_wire_precision
+from vehicle_sim.dead_reckoning import InertialHistory, carry_estimate, taylor
+
+#: the latency draws' own stream beside the vehicles' (`vehicle_generators`)
+LATENCY_STREAM = 0x1A7E
+
+
+def delay_steps(
+    spec: LatencySpec, dt_s: float, seed: int, n_steps: int, n_agents: int
+) -> np.ndarray:
+    """(2, n_steps, n_agents) whole-step delays: [0] vehicle → fusion center, [1] back."""
+    rng = np.random.default_rng([seed, LATENCY_STREAM])
+    u = rng.uniform(-1.0, 1.0, size=(2, n_steps, n_agents))
+    delay_s = np.maximum(spec.one_way_ms + spec.jitter_ms * u, 0.0) * 1e-3
+    return np.ceil(delay_s / dt_s - 1e-9).astype(np.int64)  # 20 ms / 10 ms is 2 steps, not 3
+
+
+class DelayLine:
+    """The links of one engine run, both ways, with their step delays (`delay_steps`).
+
+    Until a vehicle's first answer reaches it, it flies on what it was told at launch: hold
+    its start position (`start_m`, at rest), which is also its estimate of itself."""
+
+    def __init__(
+        self, spec: LatencySpec, delays: np.ndarray, start_m: np.ndarray, dt_s: float
+    ) -> None:
+        self.spec = spec
+        self.delays = delays
+        self.dt_s = dt_s
+        n = start_m.shape[0]
+        self._up: defaultdict[int, list[tuple[int, int, np.ndarray]]] = defaultdict(list)
+        self._down: defaultdict[int, list[tuple[int, int]]] = defaultdict(list)
+        self._answers: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # the newest answer each vehicle has: the step it is valid for, setpoint, estimate
+        self.valid_step = np.zeros(n, dtype=np.int64)
+        self.ref = np.zeros((n, 5, 3))
+        self.ref[:, 0] = to_wire_precision(start_m)
+        self.fb_pos_m = self.ref[:, 0].copy()
+        self.fb_vel_m_s = np.zeros((n, 3))
+        self.stale_answers = 0  # overtaken on the way by a newer one
+        self.inertial = InertialHistory(int(delays[1].max(initial=0)), n)
+
+    def send_up(self, k: int, measurements: dict[int, np.ndarray]) -> None:
+        """Step k's measurements by agent index (n_orders, rows, 3)."""
+        d = self.delays[0, k]
+        for agent, z in measurements.items():
+            self._up[k + int(d[agent])].append((k, agent, np.array(z)))
+
+    def arrivals(self, k: int) -> list[tuple[int, int, np.ndarray]]:
+        """(step taken, agent, measurement) of everything reaching the fusion center at k."""
+        return self._up.pop(k, [])
+
+    def send_down(self, k: int, ref: np.ndarray, fb_pos_m: np.ndarray, fb_vel_m_s: np.ndarray):
+        """The fusion center's answer of step k (already at wire precision), to every vehicle."""
+        self._answers[k] = (ref, fb_pos_m, fb_vel_m_s)
+        d = self.delays[1, k]
+        for agent in range(len(d)):
+            self._down[k + int(d[agent])].append((k, agent))
+
+    def flown(self, k: int, acc_jerk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What each vehicle flies at step k: setpoint (N, 5, 3), own position and velocity
+        estimate (N, 3). acc_jerk (N, 2, 3): each vehicle's inertial data at step k's start."""
+        for j, agent in self._down.pop(k, []):
+            if j < self.valid_step[agent]:
+                self.stale_answers += 1
+                continue
+            ref, pos, vel = self._answers[j]
+            self.valid_step[agent] = j
+            self.ref[agent] = ref[agent]
+            self.fb_pos_m[agent], self.fb_vel_m_s[agent] = pos[agent], vel[agent]
+        oldest = int(self.valid_step.min())
+        for j in [j for j in self._answers if j < oldest]:
+            del self._answers[j]
+        if not self.spec.compensate:
+            self.inertial.push(acc_jerk)
+            return self.ref, self.fb_pos_m, self.fb_vel_m_s
+        age = k - self.valid_step
+        ref = taylor(self.ref, age * self.dt_s)
+        pos, vel = carry_estimate(
+            self.fb_pos_m, self.fb_vel_m_s, self.inertial.recent(), age, self.dt_s
+        )
+        self.inertial.push(acc_jerk)
+        return ref, pos, vel
+
+    def report(self) -> dict:
+        """The delays drawn, in steps and ms, for the run's result."""
+        up, down = self.delays
+        ms = 1e3 * self.dt_s
+        return {
+            "one_way_ms": self.spec.one_way_ms,
+            "jitter_ms": self.spec.jitter_ms,
+            "compensate": self.spec.compensate,
+            "uplink_steps_mean": float(up.mean()) if up.size else 0.0,
+            "uplink_steps_max": int(up.max(initial=0)),
+            "downlink_steps_mean": float(down.mean()) if down.size else 0.0,
+            "downlink_steps_max": int(down.max(initial=0)),
+            "round_trip_ms_mean": float((up.mean() + down.mean()) * ms) if up.size else 0.0,
+            "stale_answers": self.stale_answers,
+        }
