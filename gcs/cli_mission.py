@@ -155,7 +155,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
 
         check_rrd_path(args.rrd)
 
-    sc = load_with_latency(args)
+    sc = load_with_latency(args, realtime=args.clock == "realtime")
     from gcs.sitl import refuse_latency
     from gcs.sitl.cli import check_swarm_size
 
@@ -403,8 +403,9 @@ def add_latency_args(p: argparse.ArgumentParser) -> None:
                         "estimates as they are (for comparison)")  # fmt: skip
 
 
-def load_with_latency(args: argparse.Namespace) -> Scenario:
-    """The scenario of --scenario, with `[latency]` from the latency flags if any was given."""
+def load_with_latency(args: argparse.Namespace, realtime: bool = False) -> Scenario:
+    """The scenario of --scenario, with `[latency]` from the latency flags if any was given
+    (realtime: the SITL's real-time clock, whose links have a latency of their own)."""
     from gcs.scenario import LatencySpec, load_scenario, with_latency
 
     sc = load_scenario(args.scenario)
@@ -421,10 +422,10 @@ def load_with_latency(args: argparse.Namespace) -> Scenario:
     for flag, v in (("--latency-ms", spec.one_way_ms), ("--jitter-ms", spec.jitter_ms)):
         if v > MAX_LATENCY_MS:
             raise MqsError(f"{flag} {v:g}: must be at most {MAX_LATENCY_MS:g} ms")
-    if not spec.active:
+    if not spec.active and not realtime:
         raise MqsError(
             "--no-latency-compensation compares ways of handling latency: add --latency-ms "
-            "or --jitter-ms"
+            "or --jitter-ms (or fly the SITL with --clock realtime, whose links have their own)"
         )
     return with_latency(sc, spec)
 

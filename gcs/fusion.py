@@ -196,16 +196,25 @@ class FusionCenter:
         """Agent `agent`'s measurement z (n_orders, rows, 3) of an already filtered `step`:
         kept for filtering at that step with the next `step` call if the step is still in the
         history (True), else counted in `late_dropped` (False)."""
+        return self.put_late_rows(step, self.rows[agent], z.transpose(2, 0, 1)) == "applied"
+
+    def put_late_rows(self, step: int, rows: np.ndarray, values: np.ndarray) -> str:
+        """C0 rows' values (3, n_orders, len(rows)) of an already filtered `step`: "applied"
+        (filtered at that step with the next `step` call), "duplicate" (those rows are in
+        already) or "dropped" (older than the history, counted in `late_dropped`)."""
         hist = self._history
         if not hist or not hist[0].step <= step <= hist[-1].step:
             self.late_dropped += 1
-            return False
+            return "dropped"
         slot = hist[step - hist[0].step]
-        self.put(slot.y, slot.mask, agent, z)
+        if slot.mask[rows].all():
+            return "duplicate"
+        slot.y[:, :, rows] = values
+        slot.mask[rows] = True
         self.late_applied += 1
         if self._rerun_from is None or step < self._rerun_from:
             self._rerun_from = step
-        return True
+        return "applied"
 
     def _refilter(self) -> None:
         """Filter again from the earliest step that got a late measurement up to the last one

@@ -114,9 +114,10 @@ def test_late_measurements_filtered_at_their_own_step_equal_the_on_time_filter(
 def test_a_measurement_older_than_the_history_is_counted_and_dropped(scenario, trajectory) -> None:
     fc = FusionCenter(scenario, trajectory, 20, history_steps=3)
     meas = _measurements(fc, 20, 2)
-    for k in range(10):
-        fc.step(k, *fc.assemble(meas[k]))
+    for k in range(10):  # agent 4's measurements of steps 6 … 9 are late
+        fc.step(k, *fc.assemble({i: z for i, z in meas[k].items() if k < 6 or i != 4}))
     assert fc.put_late(7, 4, meas[7][4])  # steps 7, 8, 9 are kept
+    assert not fc.put_late(7, 4, meas[7][4])  # in already: a duplicate, not counted
     assert not fc.put_late(6, 4, meas[6][4])
     assert not fc.put_late(10, 4, meas[10][4])  # not filtered yet: not late
     assert (fc.late_applied, fc.late_dropped) == (1, 2)
@@ -269,3 +270,97 @@ def test_the_sitl_refuses_a_latency_it_would_not_model(scenario, trajectory) -> 
 
     with pytest.raises(MqsError, match="in-process engine only"):
         FusionCenterProcess(with_latency(scenario, LatencySpec(5.0)), trajectory)
+
+
+# --- real time: the SITL's own latency ------------------------------------------------------
+
+
+def test_a_realtime_fusion_center_filters_a_late_frame_at_its_own_step(scenario, trajectory):
+    """The real-time inbox hands a frame of a step already filtered to the history: the
+    estimate then equals one that had the frame on time; a frame older than the history,
+    and one whose rows are in already, are counted apart."""
+    from gcs.sitl.fusion_process import FusionCenterProcess
+    from gcs.sitl.realtime import StepInbox
+    from mavwire import codec
+    from mavwire.domain import LeaderMeasurement
+    from mavwire.endpoint import UdpEndpoint
+    from mavwire.link import Link
+
+    fc = FusionCenterProcess(scenario, trajectory, clock="realtime")
+    ref = FusionCenter(scenario, trajectory, fc.n_steps)
+    assert fc.fusion.history_steps == 20  # the default 200 ms at 10 ms steps
+    try:
+        with UdpEndpoint() as ep:
+            leader = Link(ep, 1, 1, None)
+            values = np.arange(12.0).reshape(4, 3)
+
+            def frame(step: int):
+                m = LeaderMeasurement(1, step * fc.dt_us, scenario.measured_orders, values)
+                data = leader.pack(codec.encode_leader_measurement(m))
+                return fc.link.parse_datagram(data, ("127.0.0.1", 1))
+
+            inbox = StepInbox(fc)
+            for k in range(30):
+                if k != 25:
+                    inbox.route(frame(k), k)
+                y, mask = inbox.arrays(k)
+                fc.fusion.step(k, y, mask)
+                ref.step(k, *_leader_only(ref, k, values, scenario))
+                inbox.done(k)
+            inbox.route(frame(25), 30)  # five steps late: filtered at step 25
+            inbox.route(frame(25), 30)  # and again: its row is in
+            inbox.route(frame(3), 30)  # 27 steps late: beyond the history
+            y, mask = inbox.arrays(30)
+            got = fc.fusion.step(30, y, mask)
+            want = ref.step(30, *ref.empty_measurements())
+        ls = fc.links[1]
+        assert (ls.late_applied, ls.duplicate, ls.late) == (1, 1, 1)
+        assert np.array_equal(got.estimate, want.estimate)
+        assert fc.fusion.steps_refiltered == 5
+    finally:
+        fc.close()
+
+
+def _leader_only(fc: FusionCenter, k: int, values: np.ndarray, sc) -> tuple:
+    """Step k's (y, mask) with leader 1's measurement `values` (orders, axes) alone."""
+    y, mask = fc.empty_measurements()
+    fc.put(y, mask, 0, values[:, None, :])
+    return y, mask
+
+
+def test_a_realtime_vehicle_carries_its_late_estimate_by_dead_reckoning(scenario) -> None:
+    from vehicle_sim.process import VehicleConfig, VehicleProcess
+
+    kw = dict(
+        agent_id=1, n_agents=8, in_neighbour_ids=(), out_neighbour_ids=(),
+        params=scenario.quad, gains=scenario.gains, yaw_gains=scenario.yaw_gains,
+        snap_feedforward=False, dt_s=scenario.dt_s, orders=scenario.measured_orders,
+        measurement_sigma=0.1, disturbance_sigma_m_s2=0.1, seed=1, start_pos_m=(0.0, 0.0, 1.0),
+        gcs_addr=("127.0.0.1", 1), truth_addrs={1: ("127.0.0.1", 0)}, clock="realtime",
+    )  # fmt: skip
+    flown = {}
+    for comp in (True, False):
+        v = VehicleProcess(VehicleConfig(**kw, latency_compensation=comp))
+        try:
+            st, dt_us = v.st, v.dt_us
+            rng = np.random.default_rng(0)
+            acc_jerk = rng.normal(size=(6, 1, 2, 3))
+            for row in acc_jerk:
+                v.inertial.push(row)
+            st.ref = rng.normal(size=(5, 3))
+            st.ref_t_us = st.est_t_us = 4 * dt_us  # valid two steps before step 6
+            st.fb_pos_m, st.fb_vel_m_s = rng.normal(size=3), rng.normal(size=3)
+            flown[comp] = v._rt_flown(6 * dt_us)
+            if comp:
+                pos, vel = carry_estimate(
+                    st.fb_pos_m[None], st.fb_vel_m_s[None], acc_jerk, np.array([2]),
+                    scenario.dt_s,
+                )  # fmt: skip
+                assert np.array_equal(flown[comp][1], pos[0])
+                assert np.array_equal(flown[comp][2], vel[0])
+                assert np.array_equal(flown[comp][0], taylor(st.ref, 2 * scenario.dt_s))
+            else:
+                assert flown[comp][0] is st.ref and flown[comp][1] is st.fb_pos_m
+        finally:
+            v.link.close()
+            v.truth_link.close()

@@ -95,7 +95,7 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
         m = link["measurements"]
         # each measurement frame is one row; a leader has 1 row, the follower 3
         rows = 1 if int(agent) <= 3 else 3
-        applied = m["on_time"] + m["early"]
+        applied = m["on_time"] + m["early"] + m["late_applied"]  # late: at their own step
         assert applied <= rows * n_steps
         assert m["steps_incomplete"] <= n_steps
         assert applied >= rows * (n_steps - m["steps_incomplete"])  # complete steps had all

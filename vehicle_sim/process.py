@@ -64,7 +64,7 @@ from mavwire.profiling import profiled
 from mavwire.signing import SigningKey
 from mavwire.status import EXIT_DIVERGED, encode_diverged
 from vehicle_sim.controller import YawGains
-from vehicle_sim.dead_reckoning import taylor
+from vehicle_sim.dead_reckoning import InertialHistory, carry_estimate, taylor
 from vehicle_sim.dynamics import output_derivatives
 from vehicle_sim.errors import VehicleError
 from vehicle_sim.onboard import act, sense, vehicle_generators
@@ -125,6 +125,9 @@ class VehicleConfig:
     # lockstep on one host: the truth channel (neighbours and evaluation) through this
     # shared-memory board (mavwire.truth_board) instead of MQS_TRUTH datagrams
     truth_board: str | None = None
+    # real time: carry a late setpoint along its derivatives and the fusion center's late
+    # estimate of this vehicle by dead reckoning (`[latency] compensate`); False: fly as sent
+    latency_compensation: bool = True
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -234,6 +237,8 @@ class VehicleProcess:
             fb_vel_m_s=np.zeros(3),
         )
         self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
+        # real time: the inertial data of the steps a late estimate is carried over
+        self.inertial = InertialHistory(round(MAX_EXTRAPOLATION_S / cfg.dt_s), 1)
         self.board = None
         if cfg.truth_board is not None:
             from mavwire.truth_board import TruthBoard
@@ -484,18 +489,18 @@ class VehicleProcess:
         cfg, st = self.cfg, self.st
         t_us = st.step * self.dt_us
         self._rt_apply_due(t_us)
+        acc_jerk = self._outputs(st.x, cfg.params)[:, 2:4]  # this step's inertial data
         if st.mode == FlightMode.HOLD or st.ref_t_us < 0 or st.est_t_us < 0:
             if st.hold_ref is None:
                 st.hold_ref = st.ref.copy()
             self._hold_act(self.rng)
         else:
-            ref = taylor(st.ref, _age_s(t_us, st.ref_t_us))
-            est = taylor(np.stack([st.fb_pos_m, st.fb_vel_m_s]), _age_s(t_us, st.est_t_us))
+            ref, pos, vel = self._rt_flown(t_us)
             out = act(
                 st.x,
                 ref[None],
-                est[0][None],
-                est[1][None],
+                pos[None],
+                vel[None],
                 cfg.params,
                 cfg.gains,
                 cfg.yaw_gains,
@@ -507,8 +512,25 @@ class VehicleProcess:
             )
             st.x = out.next_state
             st.rotor_speed_sq = out.control.rotor_speed_sq[0]
+        self.inertial.push(acc_jerk)
         st.rotor_t_us = t_us
         st.step += 1
+
+    def _rt_flown(self, t_us: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The setpoint and own estimate to fly at t_us: the newest ones, valid earlier,
+        carried to t_us (at most MAX_EXTRAPOLATION_S): the setpoint along its derivatives,
+        the estimate by dead reckoning on this vehicle's own acceleration and jerk of each
+        step since (`vehicle_sim.dead_reckoning`). Uncompensated: as they were sent."""
+        st = self.st
+        if not self.cfg.latency_compensation:
+            return st.ref, st.fb_pos_m, st.fb_vel_m_s
+        ref = taylor(st.ref, _age_s(t_us, st.ref_t_us))
+        kept = self.inertial.recent()
+        age = min(round(_age_s(t_us, st.est_t_us) * 1e6 / self.dt_us), len(kept))
+        pos, vel = carry_estimate(
+            st.fb_pos_m[None], st.fb_vel_m_s[None], kept, np.array([age]), self.cfg.dt_s
+        )
+        return ref, pos[0], vel[0]
 
     def _rt_apply_due(self, t_us: int) -> None:
         """Take up the newest queued setpoint and estimate stamped at or before ``t_us``."""

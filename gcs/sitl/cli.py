@@ -236,6 +236,7 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         link_faults=fault_plan(args, sc).uplink(args.sysid),
         truth_board=args.truth_board,
+        latency_compensation=sc.latency.compensate,
     )
     vehicle = VehicleProcess(cfg)
     if args.exit_after > 0:  # a vehicle of `mqs run` passes 0: its lifeline ends it

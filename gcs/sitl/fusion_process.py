@@ -92,7 +92,8 @@ class LinkState:
     # real time: measurement frames by arrival against the step being filtered
     on_time: int = 0  # for the step being filtered
     early: int = 0  # for a later step, kept until that step (a slow fusion center)
-    late: int = 0  # for a step already filtered: counted, not applied
+    late: int = 0  # for a step already filtered and out of the history: not applied
+    late_applied: int = 0  # real time: for a step already filtered, filtered there now
     duplicate: int = 0  # a row already in for its step: applied once
     steps_incomplete: int = 0  # steps filtered without every row of this vehicle
     wrong_orders: int = 0  # measured orders other than the scenario's
@@ -193,7 +194,14 @@ class FusionCenterProcess:
         )  # fmt: skip
         self.connect_timeout_s = connect_timeout_s
         self.step_timeout_s = step_timeout_s
-        self.fusion = FusionCenter(scenario, trajectory, self.n_steps)
+        # real time: a measurement that arrives after its step was filtered is filtered at
+        # its own step (the history's re-run), unless the scenario says not to compensate
+        history = (
+            scenario.latency.history_steps(scenario.dt_s)
+            if clock == "realtime" and scenario.latency.compensate
+            else 0
+        )
+        self.fusion = FusionCenter(scenario, trajectory, self.n_steps, history_steps=history)
         self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
         self._inbox = StepInbox(self.edge_row, scenario.measured_orders)
         self._datagrams = StepDatagrams()
@@ -693,6 +701,7 @@ class FusionCenterProcess:
                     "on_time": ls.on_time,
                     "early": ls.early,
                     "late": ls.late,
+                    "late_applied": ls.late_applied,
                     "duplicate": ls.duplicate,
                     "wrong_orders": ls.wrong_orders,
                     "steps_incomplete": ls.steps_incomplete,

@@ -12,8 +12,11 @@ derivatives).
 
 Frames are classified against the step being filtered (`StepInbox.route`): a frame for step k
 is on time; for a later step, early (kept until that step: the fusion center itself is
-behind); for a step already filtered, late (counted, never applied: the filter cannot go
-back); a row that is already in for its step, a duplicate (applied once). When the loop falls
+behind); for a step already filtered, late: filtered at its own step if that step is still in
+the fusion center's history (`late_applied`; the steps since are filtered again, see
+`gcs.fusion.FusionCenter.put_late_rows`), else counted and dropped (`late`; also every late
+frame with `[latency] compensate = false`); a row that is already in for its step, a
+duplicate (applied once). When the loop falls
 more than one step behind the clock it filters every step (the filter is cheap and must
 predict through each) but sends setpoints only every SEND_EVERY_BEHIND steps until it has
 caught up; the steps not sent are counted as `sends_skipped`.
@@ -88,8 +91,17 @@ class StepInbox:
                 ls.wrong_orders += 1
                 continue
             s, off = divmod(obj.t_us, fc.dt_us)
-            if off or s < k:
+            if off:
                 ls.late += 1
+                continue
+            if s < k:  # filtered at its own step if still in the history, else lost
+                done = fc.fusion.put_late_rows(s, rows, values)
+                if done == "applied":
+                    ls.late_applied += 1
+                elif done == "duplicate":
+                    ls.duplicate += 1
+                else:
+                    ls.late += 1
                 continue
             if s >= min(k + MAX_EARLY_STEPS, fc.n_steps):
                 continue
