@@ -148,6 +148,11 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.sitl.cli import check_clock_args
 
     check_clock_args(argparse.Namespace(clock=args.clock, speedup=args.speedup or 1.0))
+    if args.clock == "lockstep" and (args.on_overrun or args.overrun_steps) is not None:
+        raise MqsError(
+            "--on-overrun / --overrun-steps: what a real-time run does when it falls behind "
+            "its clock; add --clock realtime (lockstep never falls behind)"
+        )
     if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd:
@@ -199,6 +204,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             keep_going=not args.stop_on_loss,
             loss_timeout_s=args.loss_timeout or LOSS_TIMEOUT_S,
             link_faults=args.link_faults,
+            on_overrun=args.on_overrun,
+            overrun_steps=args.overrun_steps,
             fc_args=(_live_view_args(args) if live else [])
             + ([] if args.decoded_log else ["--no-decoded-log"]),
         )
@@ -213,7 +220,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     if args.json:
         print(json_out.dumps({"plan": plan.to_dict(), "run": run, "links": out.summary["links"],
                               "rejected": rejected, "link_faults": out.summary.get("link_faults"),
-                              "clock": out.summary.get("clock"), "log": log}))  # fmt: skip
+                              "clock": out.summary.get("clock"),
+                              "overrun": out.summary.get("overrun"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
         if (warning := format_clock(out.summary)) is not None:
@@ -235,6 +243,8 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         save_recording(inputs_from_log(log_path), args.rrd)
         if not args.json:
             print(f"Rerun recording: {args.rrd}")
+    if (out.summary.get("overrun") or {}).get("stopped_at_step") is not None:
+        return EXIT_STOPPED  # the line above said where and why
     return exit_status(run["feasible"], len(run.get("lost", [])))
 
 
@@ -274,6 +284,8 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         "--speedup": args.speedup,
         "--key-file": args.key_file,
         "--no-signing": args.no_signing or None,
+        "--on-overrun": args.on_overrun,
+        "--overrun-steps": args.overrun_steps,
     }
     given = [flag for flag, value in sitl_only.items() if value is not None]
     if given:
@@ -496,9 +508,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument("--speedup", type=positive, metavar="X", help="SITL realtime: ×X (default 1)")
     signing.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
-    from gcs.sitl.cli import add_fault_args
+    from gcs.sitl.cli import add_fault_args, add_overrun_args
 
     add_fault_args(run)
+    add_overrun_args(run, defaults=False)
     run.add_argument(
         "--stop-on-loss",
         action="store_true",

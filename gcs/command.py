@@ -130,6 +130,17 @@ def runs_count(text: str) -> int:
     return value
 
 
+def step_count(text: str) -> int:
+    """argparse type: a whole number of steps, 1 to 1 000 000."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= value <= 1_000_000:
+        raise argparse.ArgumentTypeError(f"expected a whole number in 1..1000000, got {text!r}")
+    return value
+
+
 def non_negative(text: str) -> float:
     """argparse type: a finite number >= 0."""
     return number_arg(text, lambda v: v >= 0, ">= 0")

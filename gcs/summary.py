@@ -73,6 +73,24 @@ def format_clock(summary: dict) -> str | None:
     """A line for a real-time SITL run that did not keep its clock (`summary["clock"]`), else
     None: its safety figures then reflect an overloaded machine as much as the method."""
     clock = summary.get("clock") or {}
+    over = summary.get("overrun") or {}
+    events = over.get("events") or []
+    if events:
+        first, last = events[0], events[-1]
+        head = (
+            f"real time: the fusion center fell {first['behind_steps']} steps behind its clock "
+            f"(more than {over['threshold_steps']}) at t = {first['t_s']:.2f} s"
+        )
+        if over.get("stopped_at_step") is not None:
+            return (
+                f"{head}: stopped there (--on-overrun stop), so that no vehicle flew on stale "
+                "data; lower --speedup, or --on-overrun slow"
+            )
+        return (
+            f"{head}: slowed from ×{clock.get('speedup', 0):g} to ×{last['speedup']:.3g} "
+            f"({len(events)} time(s), the last at t = {last['t_s']:.2f} s; --on-overrun slow), "
+            "vehicles following; lower --speedup to fly at one speed"
+        )
     if clock.get("kept") is not False:
         return None
     return (

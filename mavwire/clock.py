@@ -99,6 +99,21 @@ class RealTimeClock:
         self._start_s -= ahead_us * 1e-6 / self.speedup
         return ahead_us
 
+    def set_speedup(self, speedup: float, at_step: int | None = None) -> None:
+        """Run at ``speedup`` from now on. Sim time goes on from where it is, or, with
+        ``at_step``, from halfway into that step (forward or back: a clock set back waits
+        there, it never runs a step twice; the fusion center slowing down sets it back to the
+        step it is filtering, and its vehicles to the step its answer names)."""
+        if not speedup > 0.0 or speedup == float("inf"):
+            raise ClockError(f"RealTimeClock speedup={speedup} must be a finite number > 0")
+        now_us = (
+            self.sim_time_us()
+            if at_step is None
+            else self.grid.time_us(at_step) + self.grid.dt_us // 2
+        )
+        self.speedup = float(speedup)
+        self._start_s = self._time_fn() - now_us * 1e-6 / self.speedup
+
     def wall_until_step_s(self, step: int) -> float:
         """Wall seconds from now until ``step`` starts (<= 0 if it already has)."""
         wall_at = self._start_s + self.grid.time_us(step) * 1e-6 / self.speedup

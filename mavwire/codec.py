@@ -34,6 +34,7 @@ from mavwire.domain import (
     RequestMessage,
     SetModeCommand,
     Setpoint,
+    SimSpeedup,
     StateEstimate,
     TakeoffCommand,
     Tick,
@@ -395,6 +396,34 @@ def decode_tick(msg: Message) -> Tick:
             f"MQS_TICK: time_usec={tick.t_us} != step {tick.step} * dt_usec {tick.dt_us}"
         )
     return tick
+
+
+#: the parameter a PARAM_SET names to change a real-time run's speed-up (ArduPilot SITL's)
+SIM_SPEEDUP_PARAM = "SIM_SPEEDUP"
+
+
+def encode_sim_speedup(s: SimSpeedup) -> Message:
+    """PARAM_SET SIM_SPEEDUP (fusion center -> vehicle): the run's new speed-up."""
+    return mav.MAVLink_param_set_message(
+        target_system=s.target_id,
+        target_component=1,
+        param_id=SIM_SPEEDUP_PARAM.encode(),
+        param_value=s.speedup,
+        param_type=mav.MAV_PARAM_TYPE_REAL32,
+    )
+
+
+@_decoder
+def decode_sim_speedup(msg: Message) -> SimSpeedup:
+    """PARAM_SET -> SimSpeedup; a parameter other than SIM_SPEEDUP is not one a vehicle has."""
+    _type(msg, "PARAM_SET")
+    name = msg.param_id
+    if not isinstance(name, str):
+        name = bytes(name).decode("ascii", "replace")
+    name = name.rstrip("\x00")
+    if name != SIM_SPEEDUP_PARAM:
+        raise UnsupportedError(f"PARAM_SET {name!r}: the only parameter is {SIM_SPEEDUP_PARAM}")
+    return SimSpeedup(msg.target_system, float(msg.param_value))
 
 
 def encode_tick_ack(a: TickAck) -> Message:

@@ -261,6 +261,20 @@ class TickAck:
         check_t_us("TickAck.t_us", self.t_us)
 
 
+@dataclass(frozen=True)
+class SimSpeedup:
+    """Real time: the fusion center runs its clock at ``speedup`` × wall time from now on;
+    vehicle ``target_id`` follows it (PARAM_SET of ArduPilot's SITL parameter SIM_SPEEDUP)."""
+
+    target_id: int
+    speedup: float
+
+    def __post_init__(self) -> None:
+        check_agent_id("SimSpeedup.target_id", self.target_id)
+        if not (math.isfinite(self.speedup) and self.speedup > 0.0):
+            raise WireError(f"SimSpeedup.speedup={self.speedup} must be a finite number > 0")
+
+
 class FlightMode(enum.IntEnum):
     """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED
     numbers, which is how MAVProxy and other stations name a quadrotor's custom modes)."""

@@ -54,6 +54,7 @@ _SINGLE: dict[str, Callable[[Inbound], object]] = {
     "COMMAND_LONG": lambda f: codec.decode_command(f.msg),
     "SET_MODE": lambda f: codec.decode_set_mode(f.msg),
     "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
+    "PARAM_SET": lambda f: codec.decode_sim_speedup(f.msg),
 }
 
 

@@ -277,6 +277,15 @@ class Link:
             mv.seq = (mv.seq + 1) % 256
         return b"".join(out)
 
+    def pack_unsent(self, msgs: Iterable[Outgoing]) -> bytes:
+        """The bytes `pack` gives, for a datagram that will not be sent (a warm-up): the
+        sequence number is left where it was, so receivers count no drop for it."""
+        seq = self._mav.seq
+        try:
+            return self.pack(msgs)
+        finally:
+            self._mav.seq = seq
+
     def send(self, msgs: Iterable[Outgoing], addr: Address) -> bool:
         """Send ``msgs`` to ``addr`` as one datagram; False if the OS dropped it."""
         return self._send(self.pack(msgs), addr)

@@ -46,6 +46,7 @@ from mavwire.domain import (
     LeaderMeasurement,
     RelativeMeasurement,
     Setpoint,
+    SimSpeedup,
     StateEstimate,
     Tick,
     TickAck,
@@ -239,6 +240,7 @@ class VehicleProcess:
         self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
         # real time: the inertial data of the steps a late estimate is carried over
         self.inertial = InertialHistory(round(MAX_EXTRAPOLATION_S / cfg.dt_s), 1)
+        self.speedups: list[tuple[int, float]] = []  # real time: (step, new speed-up) told
         self.board = None
         if cfg.truth_board is not None:
             from mavwire.truth_board import TruthBoard
@@ -635,6 +637,7 @@ class VehicleProcess:
             return
         dec = decode_inbound(frames, own_id=cfg.agent_id, pose=self._pose())
         fresh = False
+        clock_step, speedup = None, None
         for inbound, obj in dec.items:
             if inbound.sysid != GCS_SYSID:
                 continue
@@ -647,14 +650,23 @@ class VehicleProcess:
                 _queue(st.refs_due, (obj.t_us, st.ref_rx))
                 fresh = True
             elif isinstance(obj, Tick):
-                # the fusion center's clock was in this step when it sent this: never lag it
-                self.rt_clock.follow(obj.step)
+                clock_step = obj.step if clock_step is None else max(clock_step, obj.step)
+            elif isinstance(obj, SimSpeedup) and obj.target_id == cfg.agent_id:
+                speedup = obj.speedup
             elif isinstance(obj, StateEstimate):
                 if obj.t_us < st.est_rx_t_us:
                     st.stale_frames += 1
                     continue
                 st.est_rx_t_us = obj.t_us
                 _queue(st.ests_due, (obj.t_us, obj.pos_m.copy(), obj.vel_m_s.copy()))
+        if speedup is not None and speedup != self.rt_clock.speedup:
+            # the fusion center slowed its clock down: run at its pace, from its step (a
+            # vehicle ahead of it waits there; it never flies a step twice)
+            self.rt_clock.set_speedup(speedup, at_step=clock_step)
+            self.speedups.append((st.step, speedup))
+        elif clock_step is not None:
+            # the fusion center's clock was in this step when it sent this: never lag it
+            self.rt_clock.follow(clock_step)
         if fresh:
             st.last_fc_wall_s = time.monotonic()
             stale_s = (st.step * self.dt_us - min(st.ref_rx_t_us, st.est_rx_t_us)) * 1e-6

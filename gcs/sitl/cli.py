@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from gcs.command import OneLineParser, mission_time, non_negative, positive
+from gcs.command import OneLineParser, mission_time, non_negative, positive, step_count
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from gcs.sitl import refuse_latency
@@ -97,6 +97,24 @@ def add_clock_args(p: argparse.ArgumentParser) -> None:
                    help="lockstep (deterministic, as fast as possible) or realtime")  # fmt: skip
     p.add_argument("--speedup", type=parse_speedup, default=1.0, metavar="X",
                    help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
+
+
+def add_overrun_args(p: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """--on-overrun, --overrun-steps; defaults False: None when not given (`mqs run`, which
+    refuses them where they mean nothing)."""
+    from gcs.sitl.realtime import OVERRUN_POLICIES, OVERRUN_STEPS
+
+    p.add_argument("--on-overrun", choices=OVERRUN_POLICIES, default="slow" if defaults else None,
+                   help="real time: a fusion center more than --overrun-steps behind its clock "
+                        "slows the run's speed-up to what it keeps (slow, default) or stops it, "
+                        "status 4 (stop)")  # fmt: skip
+    p.add_argument(
+        "--overrun-steps",
+        type=step_count,
+        default=OVERRUN_STEPS if defaults else None,
+        metavar="N",
+        help=f"real time: how far behind is an overrun (default {OVERRUN_STEPS})",
+    )
 
 
 def check_clock_args(args: argparse.Namespace) -> None:
@@ -372,6 +390,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             speedup=args.speedup,
             link_faults=faults,
             truth_board=args.truth_board,
+            on_overrun=args.on_overrun,
+            overrun_steps=args.overrun_steps,
             observer=None
             if log is None
             else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
@@ -420,6 +440,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         ),
         "links": run.link_report,
         "sends_skipped": run.sends_skipped,
+        "overrun": run.overrun,
         "step_latency_ms": run.step_latency_ms(),
         "truth_gaps": run.truth_gaps,
         "peers": {a: vars(s) | {"dropped": s.dropped} for a, s in run.peer_stats.items()},
@@ -447,6 +468,10 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         print(format_run(sc, run.result))
         if (warning := format_clock(summary)) is not None:
             print(warning)
+    if (run.overrun or {}).get("stopped_at_step") is not None:
+        if args.quiet:  # the one line says why, quiet or not
+            print(format_clock(summary), file=sys.stderr)
+        return EXIT_STOPPED
     return exit_status(run.result.feasible, len(run.lost))
 
 
@@ -520,6 +545,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process
     add_clock_args(g)
+    add_overrun_args(g)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)
 

@@ -38,12 +38,19 @@ from gcs.safety import (
 )
 from gcs.scenario import Scenario
 from gcs.sitl import refuse_latency
-from gcs.sitl.realtime import fill_gaps, run_realtime
+from gcs.sitl.realtime import (
+    OVERRUN_POLICIES,
+    OVERRUN_STEPS,
+    Overrun,
+    fill_gaps,
+    run_realtime,
+)
 from gcs.sitl.step_kernels import ACKED, FRAMES, HEARD, KINDS, STATUSTEXT, take_batch
 from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_message
 from mavwire import codec
 from mavwire import frame_kernels as fk
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, Tick
+from mavwire.clock import RealTimeClock
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, SimSpeedup, Tick
 from mavwire.endpoint import UdpEndpoint
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
 from mavwire.ids import GCS_COMPID, GCS_SYSID
@@ -124,6 +131,7 @@ class SitlRun:
     step_wall_s: np.ndarray | None = None  # wall time of each step's loop iteration
     link_faults: dict | None = None  # the plan's specs and what the downlink injected
     lost: list = field(default_factory=list)  # gcs.safety.LostVehicle, in order of loss
+    overrun: dict | None = None  # real time: falling behind the clock, and what was done
 
     def step_latency_ms(self) -> dict[str, float] | None:
         """Percentiles of the per-step wall time (ms): lockstep's full round trip per step."""
@@ -156,8 +164,16 @@ class FusionCenterProcess:
         speedup: float = 1.0,
         link_faults: LinkFaultPlan | None = None,
         truth_board: str | None = None,
+        on_overrun: str = "slow",
+        overrun_steps: int = OVERRUN_STEPS,
     ) -> None:
         refuse_latency(scenario)
+        if on_overrun not in OVERRUN_POLICIES:
+            raise SitlConfigError(f"on_overrun={on_overrun!r}; valid: {OVERRUN_POLICIES}")
+        if not (isinstance(overrun_steps, int) and overrun_steps >= 1):
+            raise SitlConfigError(f"overrun_steps={overrun_steps!r}; valid: an integer >= 1")
+        self.overrun = Overrun(on_overrun, overrun_steps, scenario.dt_s)
+        self.rt_clock: RealTimeClock | None = None
         if clock not in CLOCKS:
             raise SitlConfigError(f"clock={clock!r}; valid: {CLOCKS}")
         if not (isinstance(speedup, int | float) and 0 < speedup < float("inf")):
@@ -515,7 +531,15 @@ class FusionCenterProcess:
             return None
         return rows, _layout(obj.values)
 
-    def send_step(self, k: int, out, *, tick: bool, clock_step: int | None = None) -> None:
+    def send_step(
+        self,
+        k: int,
+        out,
+        *,
+        tick: bool,
+        clock_step: int | None = None,
+        speedup: float | None = None,
+    ) -> None:
         """Every vehicle's setpoint and own estimate of step k, one datagram each; lockstep
         appends MQS_TICK(k+1) and skips lost vehicles. Real time appends MQS_TICK(clock_step)
         (the step the fusion center's clock is in), so that a vehicle whose clock lags can
@@ -527,19 +551,47 @@ class FusionCenterProcess:
             if rows is not None:
                 self._send_all_rows(ids, rows.view(np.uint8).reshape(len(ids), -1))
                 return
+        if not tick:
+            for i, frames in self._answers(k, out, ids, clock_step, speedup):
+                self.link.send_to(i, frames)
+            return
         a = [i - 1 for i in ids]
         p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
         bundles = codec.encode_swarm_step_payloads(
             t_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0], p_diag[:, 1]
         )
         for i, frames in zip(ids, bundles, strict=True):
-            if tick:
-                self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
-            else:
-                if clock_step is not None:
-                    beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
-                    frames.append(codec.encode_tick(beacon))
-                self.link.send_to(i, frames)
+            self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+
+    def warm_up_answers(self) -> None:
+        """Encode and frame one real-time answer for every vehicle, as `send_step` does, and
+        send none: the first pass through the codec's and the link's paths costs tens of ms
+        (compiled code loading for these array layouts), and at step 0 of a real-time run
+        that would be tens of steps behind the clock at once."""
+        n, z = self.n, np.zeros
+        out = FusionOutput(0, 0.0, z((3, 4, n)), np.ones((3, 4, n)), z((n, 5, 3)), z((n, 3)),
+                           z((n, 3)), z((3, 5, 3)))  # fmt: skip
+        for _agent, frames in self._answers(0, out, list(self.links), 0, self.speedup):
+            self.link.pack_unsent(frames)
+
+    def _answers(
+        self, k: int, out, ids: list[int], clock_step: int | None, speedup: float | None
+    ) -> list[tuple[int, list]]:
+        """Real time: each vehicle's frames of step k's answer (setpoint, its companion,
+        ODOMETRY), with PARAM_SET SIM_SPEEDUP while the clock slows and the clock's MQS_TICK."""
+        a = [i - 1 for i in ids]
+        p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
+        bundles = codec.encode_swarm_step_payloads(
+            k * self.dt_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0],
+            p_diag[:, 1],
+        )  # fmt: skip
+        for i, frames in zip(ids, bundles, strict=True):
+            if speedup is not None:  # the clock slowed down: the vehicles follow it
+                frames.append(codec.encode_sim_speedup(SimSpeedup(i, speedup)))
+            if clock_step is not None:
+                beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
+                frames.append(codec.encode_tick(beacon))
+        return list(zip(ids, bundles, strict=True))
 
     def _receivers(self, lockstep: bool) -> list[int]:
         """The agent ids a step's setpoints go to: lockstep, the vehicles not lost; real time,
@@ -633,6 +685,7 @@ class FusionCenterProcess:
             step_wall_s=self.step_wall_s.copy(),
             link_faults=self.fault_report(),
             lost=self.lost_vehicles(),
+            overrun=self.overrun.report(self.rt_clock) if self.clock == "realtime" else None,
         )
 
     def fault_report(self) -> dict:

@@ -33,7 +33,7 @@ import numpy as np
 
 from gcs.command import run_command
 from gcs.errors import MqsError
-from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_UNSAFE
+from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_STOPPED, EXIT_UNSAFE
 from gcs.scenario import Scenario
 from gcs.sitl import refuse_latency
 from gcs.sitl.cli import build_parser as process_commands
@@ -290,6 +290,8 @@ def launch_sitl(
     fc_args: Sequence[str] = (),
     on_started: Callable[[dict[str, tuple[str, int]]], None] | None = None,
     on_steps: Callable[[int, int], None] | None = None,
+    on_overrun: str | None = None,
+    overrun_steps: int | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
@@ -306,6 +308,8 @@ def launch_sitl(
       traffic during the flight (`gcs.swarm.Swarm.fly`'s ``during``).
     on_steps: called with (steps flown, steps) as the fusion center reports them (every 100
       steps), e.g. for a progress line.
+    on_overrun, overrun_steps: real time, a fusion center that falls behind its clock
+      (`gcs.sitl.realtime.Overrun`); None: its defaults.
     """
     check_swarm_size(scenario)
     refuse_latency(scenario)
@@ -335,6 +339,10 @@ def launch_sitl(
         fc_cmd = ["gcs", *common, "--port", str(gcs_port), "--scenario-name", scenario.source]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
         fc_cmd += ["--truth-log-port", str(truth_log_port)]
+        if on_overrun is not None:
+            fc_cmd += ["--on-overrun", on_overrun]
+        if overrun_steps is not None:
+            fc_cmd += ["--overrun-steps", str(overrun_steps)]
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
         if on_steps is not None:
             fc_cmd += ["--progress", str(progress_path)]
@@ -392,6 +400,8 @@ def launch_sitl(
                 if rc is not None:
                     # safe, unsafe, or safe with a vehicle lost; anything else is a failure
                     done = (EXIT_SAFE, EXIT_UNSAFE, EXIT_LOST)
+                    if rc == EXIT_STOPPED and _stopped_by_overrun(summary_path):
+                        break  # a real-time run stopped where it fell behind: a result
                     if rc not in done or not summary_path.exists():
                         raise LaunchError(f"the fusion center exited with status {rc}")
                     break
@@ -423,6 +433,15 @@ def launch_sitl(
             truth=arrays["truth"],
             wall_time_s=wall,
         )
+
+
+def _stopped_by_overrun(summary_path: Path) -> bool:
+    """Whether the fusion center's summary says it stopped on falling behind its clock."""
+    try:
+        summary = json.loads(summary_path.read_text())
+    except (OSError, ValueError):
+        return False
+    return (summary.get("overrun") or {}).get("stopped_at_step") is not None
 
 
 def _report_steps(path: Path, seen: str, on_steps: Callable[[int, int], None]) -> str:

@@ -44,6 +44,73 @@ SEND_EVERY_BEHIND = 10
 # A run that made less than this fraction of its speed-up did not keep its clock: its vehicles
 # flew on late setpoints and estimates, so its safety figures say more about the machine
 CLOCK_KEPT_FRACTION = 0.9
+#: what a run does when its fusion center falls behind its clock by more than OVERRUN_STEPS
+OVERRUN_POLICIES = ("slow", "stop")
+#: default: a quarter of a sim second, what a vehicle carries a late answer forward at most
+#: (`vehicle_sim.process.MAX_EXTRAPOLATION_S`); further behind, it would fly on stale data
+OVERRUN_STEPS = 25
+#: slowing down: the new speed-up is this fraction of what the last second achieved
+SLOW_MARGIN = 0.8
+RATE_WINDOW_S = 1.0  # the achieved speed is measured over this much wall time
+# a shorter measurement of the speed achieved says too little: the speed-up is halved instead
+MIN_RATE_WINDOW_S = 0.2
+MIN_SPEEDUP = 1e-3
+
+
+class Overrun:
+    """What the real-time loop does about falling behind its clock (`--on-overrun`).
+
+    `check(k, clock)` once a step: behind by more than `steps`, either "stop" (the run ends at
+    step k with status 4) or "slow": the clock goes on at SLOW_MARGIN of the speed-up the last
+    RATE_WINDOW_S achieved, from step k, and every vehicle is told (PARAM_SET SIM_SPEEDUP with
+    the answers of the next second of wall time). Every event is recorded for the summary."""
+
+    def __init__(self, policy: str, steps: int, dt_s: float) -> None:
+        if policy not in OVERRUN_POLICIES:
+            raise ValueError(f"on_overrun={policy!r}; valid: {OVERRUN_POLICIES}")
+        self.policy, self.steps, self.dt_s = policy, int(steps), dt_s
+        self.events: list[dict] = []
+        self.stopped_at_step: int | None = None
+        self.announce_until_s = -1.0
+        self._window: list[tuple[int, float]] = []
+
+    def check(self, k: int, clock: RealTimeClock) -> bool:
+        """False: step k goes on; True: the run stops before it."""
+        now = time.monotonic()
+        self._window.append((k, now))
+        while now - self._window[0][1] > RATE_WINDOW_S and len(self._window) > 2:
+            self._window.pop(0)
+        behind = clock.current_step() - k
+        if behind <= self.steps:
+            return False
+        event = {"step": k, "t_s": k * self.dt_s, "behind_steps": behind, "action": self.policy}
+        self.events.append(event)
+        if self.policy == "stop":
+            self.stopped_at_step = k
+            return True
+        k0, t0 = self._window[0]
+        if now - t0 >= MIN_RATE_WINDOW_S and k > k0:
+            new = SLOW_MARGIN * (k - k0) * self.dt_s / (now - t0)
+        else:
+            new = clock.speedup / 2
+        new = max(MIN_SPEEDUP, min(clock.speedup / 2**0.5, new))  # always a real slow-down
+        clock.set_speedup(new, at_step=k)
+        event["speedup"] = new
+        self.announce_until_s = now + RATE_WINDOW_S
+        self._window = [(k, time.monotonic())]
+        return False
+
+    def announcing(self) -> bool:
+        return time.monotonic() < self.announce_until_s
+
+    def report(self, clock: RealTimeClock | None) -> dict:
+        return {
+            "policy": self.policy,
+            "threshold_steps": self.steps,
+            "events": self.events,
+            "stopped_at_step": self.stopped_at_step,
+            "final_speedup": None if clock is None else clock.speedup,
+        }
 
 
 def clock_report(speedup: float, sim_s: float, wall_s: float) -> dict:
@@ -125,11 +192,13 @@ def run_realtime(
     est = np.zeros((n_steps, 3, 4, n))
     sps = np.zeros((n_steps, n, 5, 3))
     fc.wait_for_vehicles()
+    fc.warm_up_answers()
     wall0 = time.perf_counter()
     for i in fc.links:
         fc._send_tick(i, 0, [])  # the start signal: every vehicle's clock starts on it
     clock = RealTimeClock(fc.dt_us, fc.speedup)
-    step_wall_s = fc.sc.dt_s / fc.speedup
+    fc.rt_clock = clock
+    overrun = fc.overrun
     silent_after_s = fc.step_timeout_s
     inbox = StepInbox(fc)
     rows_of = [np.asarray(r) for r in fc.fusion.rows]
@@ -137,7 +206,11 @@ def run_realtime(
     t_prev = time.perf_counter()
     for k in range(n_steps):
         fc.current_step = k  # the sim time of log records
+        if overrun.check(k, clock):
+            fc.steps_run = k
+            break
         y, mask = inbox.arrays(k)
+        step_wall_s = fc.sc.dt_s / clock.speedup
         close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
         close_at = time.monotonic() + close_s
         live = np.zeros_like(mask)
@@ -174,7 +247,8 @@ def run_realtime(
                 ls.lost_at_step = None  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
-            fc.send_step(k, out, tick=False, clock_step=clock.current_step())
+            speedup = clock.speedup if overrun.announcing() else None
+            fc.send_step(k, out, tick=False, clock_step=clock.current_step(), speedup=speedup)
             last_sent = k
         else:
             fc.sends_skipped += 1
