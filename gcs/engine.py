@@ -366,7 +366,7 @@ def run_mission(
                 stop = True
             else:
                 if line is not None:
-                    y, mask = _delayed_arrivals(line, fusion, k, _by_agent(fusion, meas))
+                    y, mask = line.deliver_up(fusion, k, _by_agent(fusion, meas))
                 elif isinstance(meas, dict):
                     y, mask = fusion.assemble(meas)
                 else:
@@ -433,28 +433,6 @@ def run_mission(
         series=series.truncate(steps_run) if record else None,
         latency=None if line is None else _latency_report(line, fusion),
     )
-
-
-def _delayed_arrivals(
-    line: DelayLine, fusion: FusionCenter, k: int, measurements: dict[int, np.ndarray]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Step k's measurements onto the uplinks; what reaches the fusion center at k, as the
-    (y, mask) of step k. Compensating, a late one goes to its own step (`put_late`); if not,
-    each agent's newest one is filtered now, as if it were of step k."""
-    line.send_up(k, measurements)
-    y, mask = fusion.empty_measurements()
-    newest: dict[int, tuple[int, np.ndarray]] = {}
-    for j, agent, z in line.arrivals(k):
-        if line.spec.compensate:
-            if j == k:
-                fusion.put(y, mask, agent, z)
-            else:
-                fusion.put_late(j, agent, z)
-        elif agent not in newest or j > newest[agent][0]:
-            newest[agent] = (j, z)
-    for agent, (_, z) in newest.items():
-        fusion.put(y, mask, agent, z)
-    return y, mask
 
 
 def _latency_report(line: DelayLine, fusion: FusionCenter) -> dict:

@@ -15,12 +15,16 @@ carried to now when the scenario compensates (`vehicle_sim.dead_reckoning`), as 
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gcs.scenario import LatencySpec
 from mavwire.codec import to_wire_precision
 from vehicle_sim.dead_reckoning import InertialHistory, carry_estimate, taylor
+
+if TYPE_CHECKING:
+    from gcs.fusion import FusionCenter
 
 #: the latency draws' own stream beside the vehicles' (`vehicle_generators`)
 LATENCY_STREAM = 0x1A7E
@@ -70,6 +74,28 @@ class DelayLine:
     def arrivals(self, k: int) -> list[tuple[int, int, np.ndarray]]:
         """(step taken, agent, measurement) of everything reaching the fusion center at k."""
         return self._up.pop(k, [])
+
+    def deliver_up(
+        self, fusion: FusionCenter, k: int, measurements: dict[int, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Step k's measurements by agent onto the uplinks; what reaches the fusion center at
+        k, as the (y, mask) of its step k. Compensating, a late one goes to its own step
+        (`FusionCenter.put_late`); if not, each agent's newest one is filtered now, as if it
+        were of step k. The engine and the replay of its log both take this way."""
+        self.send_up(k, measurements)
+        y, mask = fusion.empty_measurements()
+        newest: dict[int, tuple[int, np.ndarray]] = {}
+        for j, agent, z in self.arrivals(k):
+            if self.spec.compensate:
+                if j == k:
+                    fusion.put(y, mask, agent, z)
+                else:
+                    fusion.put_late(j, agent, z)
+            elif agent not in newest or j > newest[agent][0]:
+                newest[agent] = (j, z)
+        for agent, (_, z) in newest.items():
+            fusion.put(y, mask, agent, z)
+        return y, mask
 
     def send_down(self, k: int, ref: np.ndarray, fb_pos_m: np.ndarray, fb_vel_m_s: np.ndarray):
         """The fusion center's answer of step k (already at wire precision), to every vehicle."""

@@ -364,3 +364,21 @@ def test_a_realtime_vehicle_carries_its_late_estimate_by_dead_reckoning(scenario
         finally:
             v.link.close()
             v.truth_link.close()
+
+
+# --- the log of a run with latency replays bit for bit ----------------------------------------
+
+
+@pytest.mark.parametrize("compensate", [True, False])
+def test_a_latency_run_replays_from_its_log_bit_for_bit(scenario, tmp_path, compensate):
+    from gcs.logbook.engine_observer import run_logged
+    from gcs.logbook.replay import replay
+
+    sc = with_latency(scenario, LatencySpec(30.0, 10.0, compensate))
+    traj = make_plan(sc, 3.0).trajectory
+    path = tmp_path / "late.mcap"
+    run = run_logged(sc, traj, path, decode=())
+    assert run.latency["compensate"] is compensate
+    rep = replay(path)
+    assert rep.steps == rep.steps_compared == run.steps_run
+    assert rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)

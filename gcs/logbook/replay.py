@@ -532,7 +532,17 @@ def replay(
             sc = dataclasses.replace(sc, filter=new_filter)
         traj = plan_for_time(plan_path(sc), sc, run.total_time_s).trajectory
         n_steps = n_steps_for(run.total_time_s, sc.dt_s, run.settle_s)
-        fc = FusionCenter(sc, traj, n_steps)
+        # a run with [latency]: its measurements reach the filter as its links delivered them
+        # (the same seeded delays), late ones filtered at their own step
+        lat = sc.latency
+        history = lat.history_steps(sc.dt_s) if lat.active and lat.compensate else 0
+        fc = FusionCenter(sc, traj, n_steps, history_steps=history)
+        line = None
+        if lat.active:
+            from gcs.latency import DelayLine, delay_steps
+
+            delays = delay_steps(lat, sc.dt_s, sc.seed, n_steps, sc.n_agents)
+            line = DelayLine(lat, delays, np.zeros((sc.n_agents, 3)), sc.dt_s)
         edge_row = {e: 3 + r for r, e in enumerate(sc.graph.edges)}
         orders = tuple(sc.measured_orders)
         dt_ns = int(round(sc.dt_s * 1e9))
@@ -556,9 +566,14 @@ def replay(
         kf, lead_all = fc.filter, fc.lead_all
 
         def run_step(k: int, y: np.ndarray, mask: np.ndarray, ref: np.ndarray | None) -> None:
-            # FusionCenter.step's filter call, exactly (predict with step k−1's leader input,
-            # none at k = 0); the setpoints it goes on to compute are not needed here
-            x = kf.step(lead_all[k - 1] if k else None, y, mask)
+            if line is None:
+                # FusionCenter.step's filter call, exactly (predict with step k−1's leader
+                # input, none at k = 0); the setpoints it goes on to compute are not needed
+                x = kf.step(lead_all[k - 1] if k else None, y, mask)
+            else:
+                taken = {i: y[:, :, r].transpose(1, 2, 0) for i, r in enumerate(fc.row_slices)
+                         if mask[r].all()}  # fmt: skip
+                x = fc.step(k, *line.deliver_up(fc, k, taken)).estimate
             if ref is not None:
                 tally["compared"] += 1
                 if not np.array_equal(x, ref, equal_nan=True):
@@ -603,6 +618,9 @@ def replay(
                     while originals and originals[0][0] == s:
                         _s, sysid, log_time, pub_time, data = originals.popleft()
                         writer.datagram(Direction.IN, sysid, data, log_time, pub_time)
+                    while line is not None and k < s:  # a step with nothing logged
+                        run_step(k, *fc.empty_measurements(), None)
+                        k += 1
                     run_step(s, y, mask, ref)
                     k = s + 1
         except BaseException as exc:
