@@ -13,6 +13,8 @@ ways), on the default scenario:
 Every figure is a run of this command; the load average is printed with each row.
 
 Run: .venv/bin/python bench/latency_table.py [--levels 0,10,20,50,100] [--sitl]
+     [--tstar T0,T1,...]   (the compensated T* of each level, from an earlier run of this
+                            command: the engine columns are then not searched again)
 """
 
 from __future__ import annotations
@@ -79,7 +81,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--levels", default="0,10,20,50,100", help="one-way latencies, ms")
     ap.add_argument("--sitl", action="store_true", help="also fly the real-time SITL at x1")
+    ap.add_argument("--tstar", help="compensated T* per level, s (skips the engine searches)")
     args = ap.parse_args()
+    levels = [float(x) for x in args.levels.split(",")]
+    given = [float(x) for x in args.tstar.split(",")] if args.tstar else None
+    if given is not None and len(given) != len(levels):
+        ap.error(f"--tstar has {len(given)} values for {len(levels)} levels")
     base = load_scenario(None)
     print(
         "| L ± J (ms) | engine, compensated: T* (s), track max, est max (m) | engine, not "
@@ -87,16 +94,20 @@ def main() -> None:
         "track / est (safe) | not compensated | load |"
     )
     print("|---|---|---|---|---|---|")
-    for lat in (float(x) for x in args.levels.split(",")):
+    for n, lat in enumerate(levels):
         row = [f"{lat:g} ± {0.2 * lat:g}"]
-        comp = _engine(base, lat, True)
-        for r in (comp, _engine(base, lat, False)):
-            row.append(
-                "none found"
-                if r["tstar"] is None
-                else f"{r['tstar']:.3f}, {r['track']:.3f}, {r['est']:.3f} "
-                f"(search {r['search_s']:.0f} s)"
-            )
+        if given is None:
+            comp = _engine(base, lat, True)
+            for r in (comp, _engine(base, lat, False)):
+                row.append(
+                    "none found"
+                    if r["tstar"] is None
+                    else f"{r['tstar']:.3f}, {r['track']:.3f}, {r['est']:.3f} "
+                    f"(search {r['search_s']:.0f} s)"
+                )
+        else:
+            comp = {"tstar": given[n]}
+            row += [f"T* = {given[n]:g} given", "not searched"]
         if args.sitl and comp["tstar"] is not None:
             for c in (True, False):
                 s = _sitl(base, lat, c, comp["tstar"])

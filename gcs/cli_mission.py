@@ -165,7 +165,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.sitl.cli import check_swarm_size
 
     check_swarm_size(sc)  # before planning: a swarm the SITL cannot fly fails at once
-    refuse_latency(sc)
+    refuse_latency(sc, args.clock)
     if not args.no_log:
         from gcs.logbook.writer import ensure_log_folder
 

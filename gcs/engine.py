@@ -431,18 +431,8 @@ def run_mission(
         if steps_run
         else [0.0] * n,
         series=series.truncate(steps_run) if record else None,
-        latency=None if line is None else _latency_report(line, fusion),
+        latency=None if line is None else line.report(fusion),
     )
-
-
-def _latency_report(line: DelayLine, fusion: FusionCenter) -> dict:
-    return {
-        **line.report(),
-        "history_steps": fusion.history_steps,
-        "late_applied": fusion.late_applied,
-        "late_dropped": fusion.late_dropped,
-        "steps_refiltered": fusion.steps_refiltered,
-    }
 
 
 def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) -> dict:

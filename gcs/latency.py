@@ -6,10 +6,12 @@ sent at step k with delay d s is first usable at step k + ⌈d / Δt⌉ (it land
 many steps: at Δt = 10 ms, 20 ± 5 ms gives 2 or 3 steps; 0 ms gives the paper's same-step
 loop). One draw per vehicle, step and direction (`delay_steps`), so a run is repeatable.
 
-`DelayLine` is what the links do to the engine's closed loop: step k's measurements reach the
-fusion center at their arrival steps (`send_up` / `arrivals`), and each vehicle flies, at step
-k, on the newest answer that has reached it (`send_down` / `flown`), valid for an earlier step:
-carried to now when the scenario compensates (`vehicle_sim.dead_reckoning`), as it is if not.
+`DelayLine` is what the links do to the closed loop: step k's measurements reach the fusion
+center at their arrival steps (`deliver_up`), and each vehicle flies, at step k, on the newest
+answer that has reached it (`send_down` / `deliver_down`), valid for an earlier step: carried
+to now when the scenario compensates (`vehicle_sim.dead_reckoning`), as it is if not. The
+engine flies its vehicles so (`flown`); the lockstep SITL's fusion center keeps the same line
+and sends each vehicle the answer that has reached it, which the vehicle carries itself.
 """
 
 from __future__ import annotations
@@ -40,6 +42,21 @@ def delay_steps(
     return np.ceil(delay_s / dt_s - 1e-9).astype(np.int64)  # 20 ms / 10 ms is 2 steps, not 3
 
 
+def measurements_by_agent(
+    fusion: FusionCenter, y: np.ndarray, mask: np.ndarray
+) -> dict[int, np.ndarray]:
+    """The (n_orders, rows, 3) measurement of every agent all of whose rows are in (y, mask)
+    of one step: what `deliver_up` takes, from a step gathered off the wire or a log."""
+    return {
+        i: y[:, :, r].transpose(1, 2, 0) for i, r in enumerate(fusion.row_slices) if mask[r].all()
+    }
+
+
+def max_delay_steps(spec: LatencySpec, dt_s: float) -> int:
+    """The most whole steps a datagram can be delayed by (`delay_steps`' largest value)."""
+    return int(np.ceil((spec.one_way_ms + spec.jitter_ms) * 1e-3 / dt_s - 1e-9))
+
+
 class DelayLine:
     """The links of one engine run, both ways, with their step delays (`delay_steps`).
 
@@ -62,6 +79,7 @@ class DelayLine:
         self.ref[:, 0] = to_wire_precision(start_m)
         self.fb_pos_m = self.ref[:, 0].copy()
         self.fb_vel_m_s = np.zeros((n, 3))
+        self.p_diag = np.zeros((3, 4, n))
         self.stale_answers = 0  # overtaken on the way by a newer one
         self.inertial = InertialHistory(int(delays[1].max(initial=0)), n)
 
@@ -97,27 +115,43 @@ class DelayLine:
             fusion.put(y, mask, agent, z)
         return y, mask
 
-    def send_down(self, k: int, ref: np.ndarray, fb_pos_m: np.ndarray, fb_vel_m_s: np.ndarray):
-        """The fusion center's answer of step k (already at wire precision), to every vehicle."""
-        self._answers[k] = (ref, fb_pos_m, fb_vel_m_s)
+    def send_down(
+        self,
+        k: int,
+        ref: np.ndarray,
+        fb_pos_m: np.ndarray,
+        fb_vel_m_s: np.ndarray,
+        p_diag: np.ndarray | None = None,
+    ) -> None:
+        """The fusion center's answer of step k (already at wire precision), to every vehicle;
+        p_diag (3, 4, N), the posterior variances its ODOMETRY reports (the SITL's)."""
+        self._answers[k] = (ref, fb_pos_m, fb_vel_m_s, p_diag)
         d = self.delays[1, k]
         for agent in range(len(d)):
             self._down[k + int(d[agent])].append((k, agent))
 
-    def flown(self, k: int, acc_jerk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What each vehicle flies at step k: setpoint (N, 5, 3), own position and velocity
-        estimate (N, 3). acc_jerk (N, 2, 3): each vehicle's inertial data at step k's start."""
+    def deliver_down(self, k: int) -> None:
+        """The answers reaching their vehicles at step k: each vehicle keeps the newest it has
+        (`valid_step`, `ref`, `fb_pos_m`, `fb_vel_m_s`, `p_diag`); an older one that arrives
+        after a newer one is counted and dropped."""
         for j, agent in self._down.pop(k, []):
             if j < self.valid_step[agent]:
                 self.stale_answers += 1
                 continue
-            ref, pos, vel = self._answers[j]
+            ref, pos, vel, p_diag = self._answers[j]
             self.valid_step[agent] = j
             self.ref[agent] = ref[agent]
             self.fb_pos_m[agent], self.fb_vel_m_s[agent] = pos[agent], vel[agent]
+            if p_diag is not None:
+                self.p_diag[:, :, agent] = p_diag[:, :, agent]
         oldest = int(self.valid_step.min())
         for j in [j for j in self._answers if j < oldest]:
             del self._answers[j]
+
+    def flown(self, k: int, acc_jerk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What each vehicle flies at step k: setpoint (N, 5, 3), own position and velocity
+        estimate (N, 3). acc_jerk (N, 2, 3): each vehicle's inertial data at step k's start."""
+        self.deliver_down(k)
         if not self.spec.compensate:
             self.inertial.push(acc_jerk)
             return self.ref, self.fb_pos_m, self.fb_vel_m_s
@@ -129,11 +163,16 @@ class DelayLine:
         self.inertial.push(acc_jerk)
         return ref, pos, vel
 
-    def report(self) -> dict:
-        """The delays drawn, in steps and ms, for the run's result."""
+    def report(self, fusion: FusionCenter) -> dict:
+        """The delays drawn (whole steps) and what `fusion` did with the late measurements,
+        for the run's result (`RunResult.latency`)."""
         up, down = self.delays
         ms = 1e3 * self.dt_s
         return {
+            "history_steps": fusion.history_steps,
+            "late_applied": fusion.late_applied,
+            "late_dropped": fusion.late_dropped,
+            "steps_refiltered": fusion.steps_refiltered,
             "one_way_ms": self.spec.one_way_ms,
             "jitter_ms": self.spec.jitter_ms,
             "compensate": self.spec.compensate,

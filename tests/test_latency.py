@@ -251,7 +251,7 @@ def test_latency_table_errors_name_the_key(scenario) -> None:
     ("argv", "message"),
     [
         (["plan", "--no-latency-compensation"], "add --latency-ms"),
-        (["run", "--latency-ms", "20", "--no-log"], "in-process engine only"),
+        (["run", "--clock", "realtime", "--latency-ms", "20", "--no-log"], "--link-faults"),
         (["run", "--engine", "fast", "--latency-ms", "-3"], "--latency-ms"),
         (["plan", "--latency-ms", "2000"], "at most 1000 ms"),
     ],
@@ -265,11 +265,13 @@ def test_latency_flags_refuse_what_cannot_be_flown(argv, message, capsys) -> Non
     assert message in capsys.readouterr().err
 
 
-def test_the_sitl_refuses_a_latency_it_would_not_model(scenario, trajectory) -> None:
+def test_real_time_refuses_a_latency_model_and_says_how_to_delay_its_links(scenario, trajectory):
     from gcs.sitl.fusion_process import FusionCenterProcess
 
-    with pytest.raises(MqsError, match="in-process engine only"):
-        FusionCenterProcess(with_latency(scenario, LatencySpec(5.0)), trajectory)
+    late = with_latency(scenario, LatencySpec(20.0, 5.0))
+    with pytest.raises(MqsError, match="latency=0.015,jitter=0.01"):
+        FusionCenterProcess(late, trajectory, clock="realtime")
+    FusionCenterProcess(late, trajectory).close()  # lockstep models it
 
 
 # --- real time: the SITL's own latency ------------------------------------------------------
@@ -382,3 +384,42 @@ def test_a_latency_run_replays_from_its_log_bit_for_bit(scenario, tmp_path, comp
     rep = replay(path)
     assert rep.steps == rep.steps_compared == run.steps_run
     assert rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)
+
+
+# --- the lockstep SITL with the same latency ---------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("compensate", [True, False])
+def test_lockstep_sitl_with_latency_equals_the_engine(scenario, compensate, tmp_path) -> None:
+    """The fusion center delays measurements and answers by the engine's own seeded whole
+    steps; vehicles carry late answers themselves: the runs agree to 1e-9, and the log of
+    the SITL run replays bit for bit."""
+    from gcs.logbook.replay import replay
+    from gcs.sitl.launcher import launch_sitl
+
+    class Collect:
+        def __init__(self) -> None:
+            self.est, self.truth = [], []
+
+        def on_step(self, data) -> None:
+            self.est.append(data.fusion.estimate)
+            self.truth.append(data.truth)
+
+    sc = with_latency(scenario, LatencySpec(25.0, 10.0, compensate))
+    traj = make_plan(sc, 4.0).trajectory
+    seen = Collect()
+    run = run_mission(sc, traj, observers=[seen])
+    log = tmp_path / "late.mcap"
+    out = launch_sitl(sc, 4.0, key=None, timeout_s=240, log_path=log)
+    est, truth = np.array(seen.est), np.array(seen.truth)
+    assert out.estimates.shape == est.shape
+    assert np.abs(out.estimates - est).max() <= 1e-9 * np.abs(est).max()
+    from mavwire.codec import to_wire_precision
+
+    assert np.abs(out.truth - to_wire_precision(truth)).max() <= 1e-9 * np.abs(truth).max()
+    assert out.summary["run"]["feasible"] == run.feasible
+    assert out.summary["run"]["latency"] == run.latency  # the same draws, the same handling
+    rep = replay(log)
+    assert rep.steps_compared == len(est) and rep.bit_exact

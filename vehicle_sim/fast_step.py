@@ -243,6 +243,11 @@ def _decode(table, pl, L, ic, fc, prev_step, ref, est):  # pragma: no cover - co
         return -1, 0
     if np.int64(step) != prev_step + 1:
         return -1, 0
+    # an answer for the step being flown; one valid earlier (a [latency] run) is carried to
+    # now by the exact path
+    answer_t = np.uint64(prev_step) * dt
+    if sp_t != answer_t or _u64(pl, o + L[ODOM_T]) != answer_t:
+        return -1, 0
     for order in range(3):
         _enu(pl, s + L[SPT_X] + 12 * order, ref, order)
     _enu(pl, h + L[SHO_JERK], ref, 3)

@@ -129,6 +129,11 @@ class VehicleConfig:
     # real time: carry a late setpoint along its derivatives and the fusion center's late
     # estimate of this vehicle by dead reckoning (`[latency] compensate`); False: fly as sent
     latency_compensation: bool = True
+    # lockstep with `[latency]`: the fusion center's answers are valid for earlier steps; they
+    # take the exact path, which carries them (the compiled step flies same-step answers)
+    delayed_answers: bool = False
+    # with delayed_answers: how many steps of inertial data to keep (the longest delay)
+    max_delay_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -241,6 +246,7 @@ class VehicleProcess:
         # real time: the inertial data of the steps a late estimate is carried over
         self.inertial = InertialHistory(round(MAX_EXTRAPOLATION_S / cfg.dt_s), 1)
         self.speedups: list[tuple[int, float]] = []  # real time: (step, new speed-up) told
+        self.lockstep_inertial = InertialHistory(cfg.max_delay_steps, 1)
         self.board = None
         if cfg.truth_board is not None:
             from mavwire.truth_board import TruthBoard
@@ -685,7 +691,7 @@ class VehicleProcess:
         """The compiled lockstep step (vehicle_sim.fast_step), where it gives the exact path's
         numbers: the numba backend, lockstep, and a follower's bundle the codec takes as one."""
         cfg = self.cfg
-        if cfg.backend != "numba" or cfg.clock != "lockstep":
+        if cfg.backend != "numba" or cfg.clock != "lockstep" or cfg.delayed_answers:
             return None
         ids = cfg.in_neighbour_ids
         if not cfg.is_leader and (not ids or cfg.agent_id in ids or len(set(ids)) < len(ids)):
@@ -818,16 +824,21 @@ class VehicleProcess:
             return
         if setpoint is not None:
             st.ref = setpoint.merged_into(st.ref)
+            st.ref_t_us = setpoint.t_us
         if estimate is not None:
             st.fb_pos_m = estimate.pos_m.copy()
             st.fb_vel_m_s = estimate.vel_m_s.copy()
+            st.est_t_us = estimate.t_us
         if setpoint is not None and st.step >= 0:
             # step 4 of step k−1: controller, rotor speeds, disturbance, RK4
+            ref, pos, vel = st.ref, st.fb_pos_m, st.fb_vel_m_s
+            if cfg.delayed_answers:
+                ref, pos, vel = self._lockstep_carried()
             out = act(
                 st.x,
-                st.ref[None],
-                st.fb_pos_m[None],
-                st.fb_vel_m_s[None],
+                ref[None],
+                pos[None],
+                vel[None],
                 cfg.params,
                 cfg.gains,
                 cfg.yaw_gains,
@@ -842,6 +853,31 @@ class VehicleProcess:
             st.rotor_t_us = st.step * self.dt_us
         if tick is not None:
             self._on_tick(tick)
+
+    def _lockstep_carried(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A `[latency]` lockstep run: the answer flown at this step was valid some steps ago
+        (the fusion center delays it as its links would): carried to now as the in-process
+        engine carries it (`gcs.latency.DelayLine.flown`), on this vehicle's own inertial
+        data of each step since; uncompensated, as it came."""
+        cfg, st = self.cfg, self.st
+        acc_jerk = self._outputs(st.x, cfg.params)[:, 2:4]
+        if not cfg.latency_compensation:
+            self.lockstep_inertial.push(acc_jerk)
+            return st.ref, st.fb_pos_m, st.fb_vel_m_s
+        now_us = st.step * self.dt_us
+        ref = taylor(st.ref, (now_us - st.ref_t_us) * 1e-6)
+        age = (now_us - st.est_t_us) // self.dt_us
+        kept = self.lockstep_inertial.recent()
+        if not 0 <= age <= len(kept):
+            raise VehicleError(
+                f"vehicle {cfg.agent_id}: an estimate {age} steps old at step {st.step}, beyond "
+                f"the {len(kept)} steps of inertial data kept"
+            )
+        pos, vel = carry_estimate(
+            st.fb_pos_m[None], st.fb_vel_m_s[None], kept, np.array([age]), cfg.dt_s
+        )
+        self.lockstep_inertial.push(acc_jerk)
+        return ref, pos[0], vel[0]
 
     def _on_tick(self, tick: Tick) -> None:
         cfg, st = self.cfg, self.st

@@ -539,7 +539,7 @@ def replay(
         fc = FusionCenter(sc, traj, n_steps, history_steps=history)
         line = None
         if lat.active:
-            from gcs.latency import DelayLine, delay_steps
+            from gcs.latency import DelayLine, delay_steps, measurements_by_agent
 
             delays = delay_steps(lat, sc.dt_s, sc.seed, n_steps, sc.n_agents)
             line = DelayLine(lat, delays, np.zeros((sc.n_agents, 3)), sc.dt_s)
@@ -571,8 +571,7 @@ def replay(
                 # input, none at k = 0); the setpoints it goes on to compute are not needed
                 x = kf.step(lead_all[k - 1] if k else None, y, mask)
             else:
-                taken = {i: y[:, :, r].transpose(1, 2, 0) for i, r in enumerate(fc.row_slices)
-                         if mask[r].all()}  # fmt: skip
+                taken = measurements_by_agent(fc, y, mask)
                 x = fc.step(k, *line.deliver_up(fc, k, taken)).estimate
             if ref is not None:
                 tally["compared"] += 1

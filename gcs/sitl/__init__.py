@@ -10,11 +10,14 @@ if TYPE_CHECKING:
     from gcs.scenario import Scenario
 
 
-def refuse_latency(scenario: Scenario) -> None:
-    """The SITL does not inject `[latency]` yet: refuse it rather than fly without it."""
-    if scenario.latency.active:
+def refuse_latency(scenario: Scenario, clock: str = "lockstep") -> None:
+    """`[latency]` is a model of whole-step delays: the lockstep SITL and the in-process
+    engine fly it; a real-time run's links delay datagrams for real (`--link-faults`)."""
+    if scenario.latency.active and clock == "realtime":
+        lat = scenario.latency
         raise MqsError(
-            f"{scenario.source}: [latency] ({scenario.latency.describe()}) is modelled by the "
-            "in-process engine only so far (mqs run --engine fast, mqs plan); the SITL's "
-            "links add the latency they really have: drop [latency] to fly the SITL"
+            f"{scenario.source}: [latency] ({lat.describe()}) models the links in whole steps, "
+            "for --clock lockstep and the in-process engine; in real time, delay the links "
+            f"themselves: --link-faults latency={max(lat.one_way_ms - lat.jitter_ms, 0) / 1e3:g},"
+            f"jitter={2 * lat.jitter_ms / 1e3:g}"
         )

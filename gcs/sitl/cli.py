@@ -228,6 +228,8 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         )
     i = args.sysid - 1
     graph = sc.graph
+    from gcs.latency import max_delay_steps
+
     cfg = VehicleConfig(
         agent_id=args.sysid,
         n_agents=n,
@@ -255,6 +257,8 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         link_faults=fault_plan(args, sc).uplink(args.sysid),
         truth_board=args.truth_board,
         latency_compensation=sc.latency.compensate,
+        delayed_answers=sc.latency.active and args.clock == "lockstep",
+        max_delay_steps=max_delay_steps(sc.latency, sc.dt_s),
     )
     vehicle = VehicleProcess(cfg)
     if args.exit_after > 0:  # a vehicle of `mqs run` passes 0: its lifeline ends it
@@ -353,7 +357,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     check_clock_args(args)
     sc = load_scenario(args.scenario)
     check_swarm_size(sc)
-    refuse_latency(sc)
+    refuse_latency(sc, args.clock)
     if args.settle is None:
         args.settle = sc.safety.settle_s
     key = signing_key(args)  # before planning: a bad key file fails at once

@@ -29,6 +29,7 @@ import numpy as np
 from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
 from gcs.errors import MqsError, RunStopped
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
+from gcs.latency import DelayLine, delay_steps, measurements_by_agent
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
     SafetyMonitor,
@@ -167,7 +168,7 @@ class FusionCenterProcess:
         on_overrun: str = "slow",
         overrun_steps: int = OVERRUN_STEPS,
     ) -> None:
-        refuse_latency(scenario)
+        refuse_latency(scenario, clock)
         if on_overrun not in OVERRUN_POLICIES:
             raise SitlConfigError(f"on_overrun={on_overrun!r}; valid: {OVERRUN_POLICIES}")
         if not (isinstance(overrun_steps, int) and overrun_steps >= 1):
@@ -211,13 +212,18 @@ class FusionCenterProcess:
         self.connect_timeout_s = connect_timeout_s
         self.step_timeout_s = step_timeout_s
         # real time: a measurement that arrives after its step was filtered is filtered at
-        # its own step (the history's re-run), unless the scenario says not to compensate
-        history = (
-            scenario.latency.history_steps(scenario.dt_s)
-            if clock == "realtime" and scenario.latency.compensate
-            else 0
-        )
+        # its own step (the history's re-run), unless the scenario says not to compensate;
+        # lockstep with [latency]: the links' delays in whole steps, as the engine has them
+        lat = scenario.latency
+        late = clock == "realtime" or lat.active
+        history = lat.history_steps(scenario.dt_s) if late and lat.compensate else 0
         self.fusion = FusionCenter(scenario, trajectory, self.n_steps, history_steps=history)
+        self.line: DelayLine | None = None
+        if clock == "lockstep" and lat.active:
+            h = np.asarray(scenario.formation.H)
+            start = np.einsum("nl,kal->kna", h, self.fusion.lead_all[:1, :, 0, :])[0]
+            delays = delay_steps(lat, scenario.dt_s, scenario.seed, self.n_steps, self.n)
+            self.line = DelayLine(lat, delays, start, scenario.dt_s)
         self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
         self._inbox = StepInbox(self.edge_row, scenario.measured_orders)
         self._datagrams = StepDatagrams()
@@ -593,6 +599,25 @@ class FusionCenterProcess:
                 frames.append(codec.encode_tick(beacon))
         return list(zip(ids, bundles, strict=True))
 
+    def _send_delayed(self, k: int, out: FusionOutput) -> None:
+        """Lockstep with [latency]: step k's answers go onto the downlinks, and every vehicle
+        gets, with MQS_TICK(k + 1), the newest answer its link has delivered by step k,
+        stamped with the step it is valid for (it carries it to now itself)."""
+        line = self.line
+        line.send_down(k, out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag)
+        line.deliver_down(k)
+        ids = self._receivers(True)
+        for j in sorted({int(line.valid_step[i - 1]) for i in ids}):
+            group = [i for i in ids if line.valid_step[i - 1] == j]
+            a = [i - 1 for i in group]
+            p_diag = line.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
+            bundles = codec.encode_swarm_step_payloads(
+                j * self.dt_us, group, line.ref[a], line.fb_pos_m[a], line.fb_vel_m_s[a],
+                p_diag[:, 0], p_diag[:, 1],
+            )  # fmt: skip
+            for i, frames in zip(group, bundles, strict=True):
+                self._send_tick(i, k + 1, frames)
+
     def _receivers(self, lockstep: bool) -> list[int]:
         """The agent ids a step's setpoints go to: lockstep, the vehicles not lost; real time,
         every vehicle heard from (it has an address)."""
@@ -645,6 +670,9 @@ class FusionCenterProcess:
                 break
             if self.board is not None:
                 self._read_board(k)  # every live vehicle acknowledged k: its slot is written
+            if self.line is not None:  # [latency]: what the links have delivered by now
+                taken = measurements_by_agent(self.fusion, y, mask)
+                y, mask = self.line.deliver_up(self.fusion, k, taken)
             out = self.fusion.step(k, y, mask)
             if self.stop_if_escaped(k, out, lockstep=True):
                 break
@@ -652,7 +680,10 @@ class FusionCenterProcess:
             sps[k] = out.ref
             if self.step_observer is not None:
                 self.step_observer(k, out)
-            self.send_step(k, out, tick=True)
+            if self.line is None:
+                self.send_step(k, out, tick=True)
+            else:
+                self._send_delayed(k, out)
             self._drain_truth()
             t_now = time.perf_counter()
             self.step_wall_s[k] = t_now - t_prev  # the whole round trip of step k
@@ -819,6 +850,7 @@ class FusionCenterProcess:
             max_estimation_error_m=sq.max(axis=0, initial=0.0).tolist(),
             rms_estimation_error_m=np.sqrt((sq**2).sum(axis=0) / n_seen).tolist(),
             series=series.truncate(run),
+            latency=None if self.line is None else self.line.report(self.fusion),
         )
 
     def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:

@@ -312,7 +312,7 @@ def launch_sitl(
       (`gcs.sitl.realtime.Overrun`); None: its defaults.
     """
     check_swarm_size(scenario)
-    refuse_latency(scenario)
+    refuse_latency(scenario, clock)
     if settle_s is None:  # the scenario's tail after T, still checked
         settle_s = scenario.safety.settle_s
     n = scenario.n_agents
