@@ -6,7 +6,9 @@ ways), on the default scenario:
 - in-process engine (`[latency]`, whole steps drawn from the seed): T*(L) by the scenario's
   bisection, compensated (the fusion center filters late measurements at their own step,
   vehicles carry late answers to now) and not; max tracking and estimation errors at that T*;
-- with `--sitl`: the real-time SITL at ×1 flown at the compensated T*(L), with the same
+- with `--sitl`: the lockstep SITL with the same `[latency]` at the compensated T*(L) (it
+  equals the engine to 1e-9, so its figures are the engine's at that seed), and the real-time
+  SITL at ×1 flown at the compensated T*(L), with the same
   latency injected on every radio link (`--link-faults latency=(L−J) s, jitter=2J s`, so that
   each datagram leaves L ± J later), on top of what the machine adds, compensated and not.
 
@@ -54,6 +56,19 @@ def _engine(base: Scenario, latency_ms: float, compensate: bool) -> dict:
     }
 
 
+def _lockstep(base: Scenario, latency_ms: float, total_s: float) -> dict:
+    """The lockstep SITL with the same [latency] (whole steps), compensated."""
+    from gcs.sitl.launcher import launch_sitl
+
+    sc = _scenario(base, latency_ms, True)
+    run = launch_sitl(sc, total_s, key=None, timeout_s=600).summary["run"]
+    return {
+        "track": max(run["safety"]["max_tracking_error_m"]),
+        "est": max(run["max_estimation_error_m"]),
+        "safe": run["feasible"],
+    }
+
+
 def _sitl(base: Scenario, latency_ms: float, compensate: bool, total_s: float) -> dict:
     from gcs.sitl.launcher import launch_sitl
 
@@ -90,10 +105,11 @@ def main() -> None:
     base = load_scenario(None)
     print(
         "| L ± J (ms) | engine, compensated: T* (s), track max, est max (m) | engine, not "
-        "compensated: T*, track, est | real-time SITL ×1 at the compensated T*: compensated "
-        "track / est (safe) | not compensated | load |"
+        "compensated: T*, track, est | lockstep SITL with the same [latency] at the "
+        "compensated T*: track / est | real-time SITL ×1 at the compensated T*, latency on "
+        "its links: compensated track / est (safe) | not compensated | load |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for n, lat in enumerate(levels):
         row = [f"{lat:g} ± {0.2 * lat:g}"]
         if given is None:
@@ -109,6 +125,10 @@ def main() -> None:
             comp = {"tstar": given[n]}
             row += [f"T* = {given[n]:g} given", "not searched"]
         if args.sitl and comp["tstar"] is not None:
+            ls = _lockstep(base, lat, comp["tstar"])
+            row.append(
+                f"{ls['track']:.3f} / {ls['est']:.3f} ({'safe' if ls['safe'] else 'unsafe'})"
+            )
             for c in (True, False):
                 s = _sitl(base, lat, c, comp["tstar"])
                 kept = "" if s["clock_kept"] else ", clock not kept"
@@ -116,7 +136,7 @@ def main() -> None:
                     f"{s['track']:.3f} / {s['est']:.3f} ({'safe' if s['safe'] else 'unsafe'}{kept})"
                 )
         else:
-            row += ["not flown", "not flown"]
+            row += ["not flown", "not flown", "not flown"]
         row.append(f"{os.getloadavg()[0]:.1f}")
         print("| " + " | ".join(row) + " |", flush=True)
 

@@ -13,6 +13,7 @@ from gcs.errors import MqsError
 from gcs.summary import (
     format_clock,
     format_faults,
+    format_link_age,
     format_lost,
     format_plan,
     format_rejections,
@@ -224,8 +225,9 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
                               "overrun": out.summary.get("overrun"), "log": log}))  # fmt: skip
     else:
         print(format_run_dict(sc, run))
-        if (warning := format_clock(out.summary)) is not None:
-            print(warning)
+        for line in (format_link_age(out.summary), format_clock(out.summary)):
+            if line is not None:
+                print(line)
         print(format_lost(run.get("lost", [])))
         if (refused := format_rejections(rejected)) is not None:
             print(refused)

@@ -69,6 +69,19 @@ def format_plan(sc: Scenario, plan: MissionPlan) -> str:
     return "\n".join(lines)
 
 
+def format_link_age(summary: dict) -> str | None:
+    """Real time: how old measurements reached the fusion center, the latency to plan with."""
+    age = (summary.get("clock") or {}).get("uplink_age_ms")
+    if not age:
+        return None
+    return (
+        f"real time: measurements reached the fusion center {age['mean']:.2f} ms after they "
+        f"were taken by its clock (mean; max {age['max']:.2f} ms; vehicles run up to half a "
+        f"step ahead of it): mqs plan --latency-ms {max(age['mean'], 0.0):.2f} gives T* for "
+        "this latency, in whole steps (any delay rounds up to one)"
+    )
+
+
 def format_clock(summary: dict) -> str | None:
     """A line for a real-time SITL run that did not keep its clock (`summary["clock"]`), else
     None: its safety figures then reflect an overloaded machine as much as the method."""

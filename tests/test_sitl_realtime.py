@@ -90,6 +90,13 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
         est_ls = np.array(lock.summary["run"]["max_estimation_error_m"])
         assert np.all(est_rt < 3.0 * est_ls), (est_rt, est_ls, why)
         assert run["feasible"]
+        # real time differs from lockstep by the latency it adds: the in-process engine with
+        # the latency this run measured tracks as it did
+        age = clock["uplink_age_ms"]
+        assert age["mean"] <= age["max"] and age["measurements"] > 0
+        model = _with_measured_latency(sc, max(age["mean"], 0.0))  # a clock ahead: < 0
+        e_model = np.array(model.safety["max_tracking_error_m"])
+        assert np.all(np.abs(e_rt - e_model) <= 0.5 * e_model + 0.02), (e_rt, e_model, why)
     n_steps = run["n_steps"]
     for agent, link in rt.summary["links"].items():
         m = link["measurements"]
@@ -103,6 +110,15 @@ def test_realtime_run_tracks_like_lockstep_and_accounts_for_its_frames(small_coa
         assert link["last_heard_s_ago"] is not None and link["frame_rate_hz"] > 0
         assert set(link["rejected"]) >= {"unsigned", "bad_signature", "replayed"}
         assert link["lost_at_step"] is None
+
+
+def _with_measured_latency(sc, latency_ms: float):
+    """The in-process engine on ``sc`` with its links delayed by ``latency_ms`` each way."""
+    from gcs.engine import run_mission
+    from gcs.scenario import LatencySpec, with_latency
+
+    late = with_latency(sc, LatencySpec(latency_ms))
+    return run_mission(late, plan_for_time(plan_path(late), late, T_S).trajectory)
 
 
 def test_the_inbox_applies_a_row_once_keeps_early_ones_and_drops_late_ones(small) -> None:

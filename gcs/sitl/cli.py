@@ -15,7 +15,7 @@ from gcs.command import OneLineParser, mission_time, non_negative, positive, ste
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
 from gcs.sitl import refuse_latency
-from gcs.summary import format_clock, format_run
+from gcs.summary import format_clock, format_link_age, format_run
 from mavwire.ids import GCS_SYSID, MAX_SWARM_AGENTS
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 
@@ -352,7 +352,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
-    from gcs.sitl.realtime import clock_report
+    from gcs.sitl.realtime import clock_report, uplink_age
 
     check_clock_args(args)
     sc = load_scenario(args.scenario)
@@ -439,6 +439,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         "clock": {"mode": run.clock, "speedup": args.speedup}
         | (
             clock_report(args.speedup, run.result.sim_time_s, run.result.wall_time_s)
+            | {"uplink_age_ms": uplink_age(run.links)}
             if run.clock == "realtime"
             else {}
         ),
@@ -470,8 +471,9 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         return EXIT_STOPPED
     if not args.quiet:
         print(format_run(sc, run.result))
-        if (warning := format_clock(summary)) is not None:
-            print(warning)
+        for line in (format_link_age(summary), format_clock(summary)):
+            if line is not None:
+                print(line)
     if (run.overrun or {}).get("stopped_at_step") is not None:
         if args.quiet:  # the one line says why, quiet or not
             print(format_clock(summary), file=sys.stderr)

@@ -102,6 +102,9 @@ class LinkState:
     early: int = 0  # for a later step, kept until that step (a slow fusion center)
     late: int = 0  # for a step already filtered and out of the history: not applied
     late_applied: int = 0  # real time: for a step already filtered, filtered there now
+    age_count: int = 0  # real time: measurements timed on arrival (sim time since taken)
+    age_sum_us: int = 0
+    age_max_us: int = 0
     duplicate: int = 0  # a row already in for its step: applied once
     steps_incomplete: int = 0  # steps filtered without every row of this vehicle
     wrong_orders: int = 0  # measured orders other than the scenario's
@@ -786,6 +789,8 @@ class FusionCenterProcess:
                     "early": ls.early,
                     "late": ls.late,
                     "late_applied": ls.late_applied,
+                    "age_ms_mean": ls.age_sum_us / ls.age_count / 1e3 if ls.age_count else None,
+                    "age_ms_max": ls.age_max_us / 1e3 if ls.age_count else None,
                     "duplicate": ls.duplicate,
                     "wrong_orders": ls.wrong_orders,
                     "steps_incomplete": ls.steps_incomplete,

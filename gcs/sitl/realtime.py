@@ -123,6 +123,19 @@ def clock_report(speedup: float, sim_s: float, wall_s: float) -> dict:
     }
 
 
+def uplink_age(links: dict) -> dict | None:
+    """Over every vehicle: how old (sim ms) measurements were when the fusion center got them,
+    mean and max; None if none was timed (`LinkState.age_*`)."""
+    n = sum(ls.age_count for ls in links.values())
+    if not n:
+        return None
+    return {
+        "mean": sum(ls.age_sum_us for ls in links.values()) / n / 1e3,
+        "max": max(ls.age_max_us for ls in links.values()) / 1e3,
+        "measurements": n,
+    }
+
+
 class StepInbox:
     """Measurement arrays per step not yet filtered: step → (y, mask) of the filter's layout."""
 
@@ -146,6 +159,8 @@ class StepInbox:
         being filtered now. Counts land in each vehicle's LinkState."""
         fc = self.fc
         fc.note_heard(frames)
+        clock = fc.rt_clock  # None outside a run (a test's inbox): nothing is timed
+        now_us = None if clock is None else clock.sim_time_us()
         for inbound, obj in decode_inbound(frames).items:
             ls = fc.links.get(inbound.sysid)
             if ls is None:
@@ -157,6 +172,13 @@ class StepInbox:
             if obj.orders != fc.sc.measured_orders:
                 ls.wrong_orders += 1
                 continue
+            # how old it is on arrival, by the fusion center's clock: the link's latency as
+            # the filter sees it (`[latency]` of a calibration, `mqs plan --latency-ms`)
+            if now_us is not None:
+                age_us = now_us - obj.t_us
+                ls.age_count += 1
+                ls.age_sum_us += age_us
+                ls.age_max_us = max(ls.age_max_us, age_us)
             s, off = divmod(obj.t_us, fc.dt_us)
             if off:
                 ls.late += 1
