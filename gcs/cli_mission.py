@@ -402,7 +402,7 @@ def _robust_plan(sc: Scenario, args: argparse.Namespace, prog: Progress) -> Miss
 
 
 def add_latency_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("latency (in-process engine; the scenario's [latency])")
+    g = p.add_argument_group("latency (in-process engine, lockstep SITL; the scenario's [latency])")
     g.add_argument("--latency-ms", type=non_negative, metavar="L",
                    help="delay every datagram between a vehicle and the fusion center by L ms "
                         "each way, rounded up to whole steps")  # fmt: skip

@@ -119,26 +119,25 @@ def probability(text: str) -> float:
     return number_arg(text, lambda v: 0 < v < 1, "strictly between 0 and 1")
 
 
-def runs_count(text: str) -> int:
-    """argparse type: a whole number of runs, 1 to 100 000."""
+def whole_number(text: str, low: int, high: int) -> int:
+    """argparse type helper: a whole number in low..high."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 1 <= value <= 100_000:
-        raise argparse.ArgumentTypeError(f"expected a whole number in 1..100000, got {text!r}")
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"expected a whole number in {low}..{high}, got {text!r}")
     return value
+
+
+def runs_count(text: str) -> int:
+    """argparse type: a whole number of runs, 1 to 100 000."""
+    return whole_number(text, 1, 100_000)
 
 
 def step_count(text: str) -> int:
     """argparse type: a whole number of steps, 1 to 1 000 000."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 1 <= value <= 1_000_000:
-        raise argparse.ArgumentTypeError(f"expected a whole number in 1..1000000, got {text!r}")
-    return value
+    return whole_number(text, 1, 1_000_000)
 
 
 def non_negative(text: str) -> float:

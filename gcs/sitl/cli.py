@@ -312,7 +312,8 @@ def _link_counters(report: dict) -> dict[str, int]:
     out = dict(report.get("rejected", {}))
     out["retransmits"] = report.get("retransmits", 0)
     for name, n in report.get("measurements", {}).items():
-        out[f"measurements_{name}"] = n
+        if isinstance(n, int):  # the counts; the arrival ages are in the summary
+            out[f"measurements_{name}"] = n
     return out
 
 
