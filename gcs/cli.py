@@ -75,12 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
     from gcs import cli_mission
     from gcs.logbook import cli as log_cli
     from gcs.sitl import cli as sitl_cli
+    from gcs.sweep import cli as sweep_cli
     from gcs.viz import cli as viz_cli
 
     cli_mission.register(sub)
     sitl_cli.register(sub)
     viz_cli.register(sub)
     log_cli.register(sub)
+    sweep_cli.register(sub)
     scenario = sub.add_parser("scenario", help="inspect scenario files")
     scenario_sub = scenario.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
     show = scenario_sub.add_parser("show", help="print the embedded default scenario (TOML)")

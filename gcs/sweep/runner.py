@@ -1,0 +1,212 @@
+"""Running a campaign: its tasks on local worker processes or a Dask cluster, each result
+written once, as it finishes, to one CSV file.
+
+- **Resumable:** the CSV names each row's task (`Task.key`); a rerun of the same SPEC reads
+  the file and runs only the tasks missing from it.
+- **Exactly once:** only this process writes rows, one per finished task. A local worker that
+  dies (killed, out of memory) breaks the pool: the tasks it and the others had in flight
+  are submitted again to a new pool, and a task whose worker died `MAX_ATTEMPTS` times is
+  reported and stopped on. On a Dask cluster the scheduler reruns a dead worker's tasks
+  elsewhere (its `allowed-failures`); its result still reaches this process once.
+- **Visible:** `progress(done, total, failed, eta_s)` after every row.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import multiprocessing
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+from gcs.errors import MqsError
+from gcs.sweep.spec import Campaign, Task
+from gcs.sweep.tasks import RESULT_FIELDS, run_task
+
+MAX_ATTEMPTS = 3  # a task whose worker died this many times is not tried again
+
+
+class SweepError(MqsError):
+    """A campaign could not go on (its results file, a task that kills its workers)."""
+
+
+@dataclass
+class SweepReport:
+    total: int
+    skipped: int  # done already (in the results file)
+    ran: int
+    failed: int  # rows with an `error` (a task that could not be planned or flown)
+    restarts: int  # local worker pools rebuilt after a worker died
+    wall_s: float
+    out_path: str
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+class ResultStore:
+    """The campaign's CSV: a header, then one row per finished task, flushed as written."""
+
+    def __init__(self, path: Path, campaign: Campaign) -> None:
+        self.path = path
+        self.fields = ["task", *(k for k, _ in campaign.grid), *RESULT_FIELDS]
+        self.done: set[str] = set()
+        if path.exists() and path.stat().st_size:
+            with path.open(newline="", encoding="utf-8") as fh:
+                reader = csv.DictReader(fh)
+                if reader.fieldnames != self.fields:
+                    raise SweepError(
+                        f"{path}: its columns {reader.fieldnames} are not this SPEC's "
+                        f"{self.fields}: another campaign's results; give another --out"
+                    )
+                self.done = {row["task"] for row in reader}
+            self._fh = path.open("a", newline="", encoding="utf-8")
+            self._csv = csv.DictWriter(self._fh, self.fields)
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = path.open("w", newline="", encoding="utf-8")
+            self._csv = csv.DictWriter(self._fh, self.fields)
+            self._csv.writeheader()
+            self._fh.flush()
+
+    def write(self, row: dict) -> None:
+        if row["task"] in self.done:  # never twice, whatever a scheduler did
+            return
+        self._csv.writerow({k: row.get(k, "") for k in self.fields})
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self.done.add(row["task"])
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def run_campaign(
+    campaign: Campaign,
+    out_path: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Callable[[int, int, int, float | None], None] | None = None,
+) -> SweepReport:
+    """Run every task of ``campaign`` not yet in ``out_path``: on ``workers`` local processes
+    (default: the machine's cores), or on the Dask cluster at ``scheduler`` (an address, e.g.
+    tcp://10.0.0.5:8786)."""
+    wall0 = time.perf_counter()
+    store = ResultStore(Path(out_path), campaign)
+    tasks = campaign.tasks()
+    todo = [t for t in tasks if t.key not in store.done]
+    state = {"ran": 0, "failed": 0, "restarts": 0}
+
+    def finished(row: dict) -> None:
+        store.write(row)
+        state["ran"] += 1
+        state["failed"] += bool(row.get("error"))
+        if progress is not None:
+            elapsed = time.perf_counter() - wall0
+            left = len(todo) - state["ran"]
+            eta = elapsed / state["ran"] * left if state["ran"] else None
+            progress(len(tasks) - left, len(tasks), state["failed"], eta)
+
+    try:
+        if scheduler is not None:
+            _on_dask(campaign, todo, scheduler, finished)
+        else:
+            state["restarts"] = _on_local(campaign, todo, workers or os.cpu_count() or 1, finished)
+    finally:
+        store.close()
+    return SweepReport(
+        total=len(tasks),
+        skipped=len(tasks) - len(todo),
+        ran=state["ran"],
+        failed=state["failed"],
+        restarts=state["restarts"],
+        wall_s=time.perf_counter() - wall0,
+        out_path=str(out_path),
+    )
+
+
+def _on_local(
+    campaign: Campaign, todo: list[Task], workers: int, finished: Callable[[dict], None]
+) -> int:
+    """Local worker processes (fresh interpreters: no copy of this one's state); the number
+    of pools rebuilt after a worker died."""
+    attempts = dict.fromkeys((t.key for t in todo), 0)
+    left = list(todo)
+    restarts = 0
+    ctx = multiprocessing.get_context("spawn")
+    while left:
+        with ProcessPoolExecutor(max_workers=min(workers, len(left)), mp_context=ctx) as pool:
+            futures = {pool.submit(run_task, campaign, t): t for t in left}
+            for t in left:
+                attempts[t.key] += 1
+            broken = False
+            written: set[str] = set()
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = futures[fut]
+                    try:
+                        row = fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        continue
+                    except Exception as exc:
+                        raise SweepError(
+                            f"task {task.key} failed with {type(exc).__name__}: {exc}; the "
+                            "results so far are kept, a rerun resumes after them"
+                        ) from exc
+                    finished(row)
+                    written.add(task.key)
+        left = [t for t in left if t.key not in written]
+        if left and broken:
+            restarts += 1
+            worst = max(left, key=lambda t: attempts[t.key])
+            if attempts[worst.key] >= MAX_ATTEMPTS:
+                raise SweepError(
+                    f"task {worst.key}: its worker died {attempts[worst.key]} times (killed, or "
+                    "out of memory); stopping. The results so far are kept"
+                )
+    return restarts
+
+
+def _dask_key(campaign: Campaign, task: Task) -> str:
+    """The task's name on the cluster: the same task of the same campaign, the same name."""
+    digest = hashlib.sha256(f"{campaign.source}\n{campaign.grid}\n{task.key}".encode())
+    return f"mqs-sweep-{digest.hexdigest()[:24]}"
+
+
+def _on_dask(
+    campaign: Campaign, todo: list[Task], scheduler: str, finished: Callable[[dict], None]
+) -> None:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise SweepError(
+            "--scheduler needs Dask's distributed scheduler: pip install 'mqs[cluster]'"
+        ) from None
+    try:
+        client = Client(scheduler, timeout="30s")
+    except OSError as exc:
+        raise SweepError(
+            f"--scheduler {scheduler}: cannot reach the Dask scheduler: {exc}"
+        ) from None
+    with client:
+        # one future per task; the driver alone writes rows, so a task rerun after its
+        # worker died is still written once
+        futures = [client.submit(run_task, campaign, t, key=_dask_key(campaign, t)) for t in todo]
+        for fut in as_completed(futures):
+            try:
+                row = fut.result()
+            except Exception as exc:
+                raise SweepError(
+                    f"a task failed on the cluster with {type(exc).__name__}: {exc}; the results "
+                    "so far are kept, a rerun resumes after them"
+                ) from exc
+            finished(row)
