@@ -60,6 +60,23 @@ def test_a_campaign_runs_every_task_once_and_resumes(tmp_path) -> None:
     assert (again.ran, again.skipped) == (0, 4) and _rows(out) == rows
 
 
+def test_the_command_resumes_and_draws_its_figures(tmp_path, capsys) -> None:
+    import matplotlib.image
+
+    spec = _spec(tmp_path, grid='total_time_s = [3.0, 4.0]\n"latency.one_way_ms" = [0.0, 20.0]')
+    out = tmp_path / "c.csv"
+    assert main(["sweep", spec, "--out", str(out), "--workers", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "8 tasks run (0 done before" in said
+    names = {"success_vs_t.png", "errors_vs_total_time_s.png", "errors_vs_latency_one_way_ms.png"}
+    figs = tmp_path / "c-figures"
+    assert {p.name for p in figs.iterdir()} == names
+    for p in figs.iterdir():
+        assert matplotlib.image.imread(p).shape[0] > 100  # a real picture
+    assert main(["sweep", spec, "--out", str(out), "--no-figures", "--json"]) == 0
+    assert '"ran": 0' in capsys.readouterr().out
+
+
 def _kill_a_worker_once_rows_appear(out, parent: int, sig=signal.SIGKILL) -> threading.Thread:
     """SIGKILL one worker process of ``parent`` once the first row is written."""
 

@@ -44,13 +44,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     report = run_campaign(
         campaign, out, workers=args.workers, scheduler=args.scheduler, progress=progress
     )
+    figures: list[Path] = []
+    if not args.no_figures:
+        from gcs.scenario import parse_scenario
+        from gcs.sweep.figures import write_figures
+
+        base = parse_scenario(campaign.scenario_text, campaign.scenario_source)
+        fig_dir = out.with_name(out.stem + "-figures")
+        figures = write_figures(campaign, out, fig_dir, base.safety.delta_m)
     if args.json:
-        print(json_out.dumps(report.to_dict()))
+        print(json_out.dumps(report.to_dict() | {"figures": [str(f) for f in figures]}))
     else:
         print(
             f"sweep: {report.ran} tasks run ({report.skipped} done before, {report.failed} with "
             f"an error) in {report.wall_s:.1f} s; results: {report.out_path}"
         )
+        if figures:
+            print(f"figures: {figures[0].parent} ({', '.join(f.name for f in figures)})")
     return 0
 
 
@@ -68,5 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="run on the Dask distributed cluster at ADDRESS "
                             "(e.g. tcp://10.0.0.5:8786; pip install 'mqs[cluster]')")  # fmt: skip
+    p.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="no figures at the end (default: beside the results, in FILE-figures/)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=cmd_sweep)
