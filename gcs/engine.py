@@ -306,8 +306,9 @@ def run_mission(
     rngs = vehicle_generators(scenario.seed, n)
     vehicles = (_NumbaVehicles if backend == "numba" else _NumpyVehicles)(scenario, rngs)
 
-    history = lat.history_steps(dt_s) if lat.active and lat.compensate else 0
-    fusion = FusionCenter(scenario, trajectory, n_steps, history_steps=history)
+    fusion = FusionCenter(
+        scenario, trajectory, n_steps, history_steps=lat.fusion_history_steps(dt_s)
+    )
     t_all = np.arange(n_steps) * dt_s
     desired_all = np.einsum("nl,kal->kna", h, fusion.lead_all[:, :, 0, :])  # (K, N, 3)
     d_min = reference_min_distance_m(scenario.ref_xy_m)

@@ -35,21 +35,42 @@ LATENCY_STREAM = 0x1A7E
 def delay_steps(
     spec: LatencySpec, dt_s: float, seed: int, n_steps: int, n_agents: int
 ) -> np.ndarray:
-    """(2, n_steps, n_agents) whole-step delays: [0] vehicle → fusion center, [1] back."""
-    rng = np.random.default_rng([seed, LATENCY_STREAM])
-    u = rng.uniform(-1.0, 1.0, size=(2, n_steps, n_agents))
+    """(2, n_steps, n_agents) whole-step delays: [0] vehicle → fusion center, [1] back. Each
+    direction draws from its own stream, step by step, so that step k's delays are the same
+    in a run of any length (every T* candidate sees the same links)."""
+    u = np.stack([
+        np.random.default_rng([seed, LATENCY_STREAM, way]).uniform(-1.0, 1.0, (n_steps, n_agents))
+        for way in (0, 1)
+    ])  # fmt: skip
     delay_s = np.maximum(spec.one_way_ms + spec.jitter_ms * u, 0.0) * 1e-3
     return np.ceil(delay_s / dt_s - 1e-9).astype(np.int64)  # 20 ms / 10 ms is 2 steps, not 3
 
 
 def measurements_by_agent(
     fusion: FusionCenter, y: np.ndarray, mask: np.ndarray
-) -> dict[int, np.ndarray]:
-    """The (n_orders, rows, 3) measurement of every agent all of whose rows are in (y, mask)
-    of one step: what `deliver_up` takes, from a step gathered off the wire or a log."""
-    return {
-        i: y[:, :, r].transpose(1, 2, 0) for i, r in enumerate(fusion.row_slices) if mask[r].all()
-    }
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """The (n_orders, rows, 3) measurement of every agent with a row in (y, mask) of one step,
+    and, for those with only some of their rows (a follower whose in-neighbour fell silent),
+    which: what `deliver_up` takes, from a step gathered off the wire or a log."""
+    taken, partial = {}, {}
+    for i, r in enumerate(fusion.row_slices):
+        have = mask[r]
+        if have.any():
+            taken[i] = y[:, :, r].transpose(1, 2, 0)
+            if not have.all():
+                partial[i] = have.copy()
+    return taken, partial
+
+
+def _rows(
+    fusion: FusionCenter, agent: int, z: np.ndarray, have: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """An agent's measurement z (n_orders, rows, 3) as C0 rows and their values (3, n_orders,
+    rows), only the rows it has (`have`; None: all), as `FusionCenter.put` lays them out."""
+    rows = fusion.rows[agent]
+    if have is None:
+        return rows, z.transpose(2, 0, 1)
+    return rows[have], z[:, have, :].transpose(2, 0, 1)
 
 
 def max_delay_steps(spec: LatencySpec, dt_s: float) -> int:
@@ -70,9 +91,12 @@ class DelayLine:
         self.delays = delays
         self.dt_s = dt_s
         n = start_m.shape[0]
-        self._up: defaultdict[int, list[tuple[int, int, np.ndarray]]] = defaultdict(list)
+        # arrival step -> (step taken, agent, measurement, the rows it has; None: all)
+        self._up: defaultdict[int, list[tuple]] = defaultdict(list)
+        self._filtered_up = np.full(n, -1)  # uncompensated: the newest step filtered, per agent
+        self.stale_measurements = 0  # uncompensated: overtaken by a newer one, dropped
         self._down: defaultdict[int, list[tuple[int, int]]] = defaultdict(list)
-        self._answers: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._answers: dict[int, tuple] = {}  # step -> (ref, fb_pos_m, fb_vel_m_s, p_diag)
         # the newest answer each vehicle has: the step it is valid for, setpoint, estimate
         self.valid_step = np.zeros(n, dtype=np.int64)
         self.ref = np.zeros((n, 5, 3))
@@ -83,36 +107,57 @@ class DelayLine:
         self.stale_answers = 0  # overtaken on the way by a newer one
         self.inertial = InertialHistory(int(delays[1].max(initial=0)), n)
 
-    def send_up(self, k: int, measurements: dict[int, np.ndarray]) -> None:
-        """Step k's measurements by agent index (n_orders, rows, 3)."""
+    def send_up(
+        self,
+        k: int,
+        measurements: dict[int, np.ndarray],
+        partial: dict[int, np.ndarray] | None = None,
+    ) -> None:
+        """Step k's measurements by agent index (n_orders, rows, 3); `partial`: for an agent
+        with only some of its rows, which (bool per row)."""
         d = self.delays[0, k]
         for agent, z in measurements.items():
-            self._up[k + int(d[agent])].append((k, agent, np.array(z)))
+            have = None if partial is None else partial.get(agent)
+            self._up[k + int(d[agent])].append((k, agent, np.array(z), have))
 
-    def arrivals(self, k: int) -> list[tuple[int, int, np.ndarray]]:
-        """(step taken, agent, measurement) of everything reaching the fusion center at k."""
+    def arrivals(self, k: int) -> list[tuple]:
+        """(step taken, agent, measurement, its rows or None) of everything reaching the
+        fusion center at k."""
         return self._up.pop(k, [])
 
     def deliver_up(
-        self, fusion: FusionCenter, k: int, measurements: dict[int, np.ndarray]
+        self,
+        fusion: FusionCenter,
+        k: int,
+        measurements: dict[int, np.ndarray],
+        partial: dict[int, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Step k's measurements by agent onto the uplinks; what reaches the fusion center at
         k, as the (y, mask) of its step k. Compensating, a late one goes to its own step
-        (`FusionCenter.put_late`); if not, each agent's newest one is filtered now, as if it
-        were of step k. The engine and the replay of its log both take this way."""
-        self.send_up(k, measurements)
+        (`FusionCenter.put_late_rows`); if not, each agent's newest one is filtered now, as if
+        it were of step k, and one older than what was filtered of that agent already is
+        dropped (`stale_measurements`). The engine, the lockstep SITL and the replay of
+        their logs all take this way."""
+        self.send_up(k, measurements, partial)
         y, mask = fusion.empty_measurements()
-        newest: dict[int, tuple[int, np.ndarray]] = {}
-        for j, agent, z in self.arrivals(k):
+        newest: dict[int, tuple] = {}
+        for j, agent, z, have in self.arrivals(k):
             if self.spec.compensate:
+                rows, values = _rows(fusion, agent, z, have)
                 if j == k:
-                    fusion.put(y, mask, agent, z)
+                    y[:, :, rows] = values
+                    mask[rows] = True
                 else:
-                    fusion.put_late(j, agent, z)
+                    fusion.put_late_rows(j, rows, values)
+            elif j < self._filtered_up[agent]:
+                self.stale_measurements += 1
             elif agent not in newest or j > newest[agent][0]:
-                newest[agent] = (j, z)
-        for agent, (_, z) in newest.items():
-            fusion.put(y, mask, agent, z)
+                newest[agent] = (j, z, have)
+        for agent, (j, z, have) in newest.items():
+            rows, values = _rows(fusion, agent, z, have)
+            y[:, :, rows] = values
+            mask[rows] = True
+            self._filtered_up[agent] = j
         return y, mask
 
     def send_down(
@@ -182,4 +227,5 @@ class DelayLine:
             "downlink_steps_max": int(down.max(initial=0)),
             "round_trip_ms_mean": float((up.mean() + down.mean()) * ms) if up.size else 0.0,
             "stale_answers": self.stale_answers,
+            "stale_measurements": self.stale_measurements,
         }

@@ -89,6 +89,9 @@ class TStarSpec:
     noise_free: bool = False
 
 
+DEFAULT_HISTORY_MS = 200.0  # of the fusion center's re-filtered history, without [latency]
+
+
 @dataclass(frozen=True)
 class LatencySpec:
     """`[latency]`: every datagram between a vehicle and the fusion center, both ways, is
@@ -101,15 +104,32 @@ class LatencySpec:
     one_way_ms: float = 0.0
     jitter_ms: float = 0.0
     compensate: bool = True
-    history_ms: float = 200.0
+    #: None: DEFAULT_HISTORY_MS, or longer if the longest delay is (a shorter history would
+    #: drop every late measurement); a value given must cover the longest delay
+    history_ms: float | None = None
 
     @property
     def active(self) -> bool:
         return self.one_way_ms > 0.0 or self.jitter_ms > 0.0
 
+    @property
+    def longest_ms(self) -> float:
+        return self.one_way_ms + self.jitter_ms
+
     def history_steps(self, dt_s: float) -> int:
-        """Steps of fusion-center history: history_ms, rounded up to whole steps."""
-        return max(1, math.ceil(self.history_ms * 1e-3 / dt_s - 1e-9))
+        """Steps of fusion-center history: history_ms (by default at least one step more than
+        the longest delay), rounded up to whole steps."""
+        ms = self.history_ms
+        if ms is None:
+            ms = max(DEFAULT_HISTORY_MS, self.longest_ms + dt_s * 1e3)
+        return max(1, math.ceil(ms * 1e-3 / dt_s - 1e-9))
+
+    def fusion_history_steps(self, dt_s: float, realtime: bool = False) -> int:
+        """The history a fusion center keeps: with compensation, for a run whose links are
+        delayed by this table or by a real clock; else none (one rule for the engine, the
+        SITL and the replay)."""
+        late = realtime or self.active
+        return self.history_steps(dt_s) if late and self.compensate else 0
 
     def describe(self) -> str:
         if not self.active:
@@ -615,9 +635,18 @@ def _parse_latency(root: _Table) -> LatencySpec:
         one_way_ms=t.number("one_way_ms", 0.0, **high),
         jitter_ms=t.number("jitter_ms", 0.0, **high),
         compensate=t.boolean("compensate", True),
-        history_ms=t.number("history_ms", 200.0, low=0.0, high=10 * MAX_LATENCY_MS),
+        history_ms=t.number("history_ms", low=0.0, high=10 * MAX_LATENCY_MS)
+        if t.has("history_ms")
+        else None,
     )
     t.finish()
+    if spec.history_ms is not None and spec.compensate and spec.history_ms < spec.longest_ms:
+        raise t.error(
+            "history_ms",
+            spec.history_ms,
+            f"must cover the longest delay, one_way_ms + jitter_ms = {spec.longest_ms:g} ms "
+            "(a measurement older than the history is dropped); leave it out for the default",
+        )
     return spec
 
 
@@ -633,7 +662,7 @@ def with_latency(sc: Scenario, spec: LatencySpec) -> Scenario:
     table = (
         f"\n\n[latency]  # from the command line\none_way_ms = {spec.one_way_ms!r}\n"
         f"jitter_ms = {spec.jitter_ms!r}\ncompensate = {str(spec.compensate).lower()}\n"
-        f"history_ms = {spec.history_ms!r}\n"
+        + ("" if spec.history_ms is None else f"history_ms = {spec.history_ms!r}\n")
     )
     return parse_scenario(sc.text.rstrip("\n") + table, sc.source)
 

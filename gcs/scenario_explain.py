@@ -29,6 +29,13 @@ def _init_fields(obj: Any) -> list[tuple[str, Any]]:
     return [(f.name, getattr(obj, f.name)) for f in fields(obj) if f.init]
 
 
+def _latency_fields(sc: Scenario) -> list[tuple[str, Any]]:
+    """`[latency]`, the default history as the ms it resolves to."""
+    fields_ = dict(_init_fields(sc.latency))
+    fields_["history_ms"] = sc.latency.history_steps(sc.dt_s) * sc.dt_s * 1e3
+    return list(fields_.items())
+
+
 def _tables(sc: Scenario) -> list[tuple[str, list[tuple[str, Any]]]]:
     """(table, [(key, value)]) as the file names them ("" is the top level)."""
     top = [("seed", sc.seed), ("dt_s", sc.dt_s)]
@@ -59,7 +66,7 @@ def _tables(sc: Scenario) -> list[tuple[str, list[tuple[str, Any]]]]:
         ("safety", _init_fields(sc.safety)),
         ("planning", planning),
         ("tstar", _init_fields(sc.tstar)),
-        ("latency", _init_fields(sc.latency)),
+        ("latency", _latency_fields(sc)),
     ]
 
 

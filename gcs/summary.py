@@ -177,7 +177,7 @@ def format_run_dict(sc: Scenario, run: dict) -> str:
 
 
 def format_latency(lat: dict, dt_s: float) -> str:
-    """What the `[latency]` links did (`gcs.engine._latency_report`), in two lines."""
+    """What the `[latency]` links did (`gcs.latency.DelayLine.report`), in two lines."""
     ms = 1e3 * dt_s
     head = (
         f"latency {lat['one_way_ms']:g} ± {lat['jitter_ms']:g} ms one way, in whole steps of "

@@ -25,6 +25,7 @@ from mavwire.domain import (
     RelativeMeasurement,
     SetModeCommand,
     Setpoint,
+    SimSpeedup,
     StateEstimate,
     TakeoffCommand,
     Tick,
@@ -116,7 +117,9 @@ def _fields(cls: type) -> list[tuple[str, str, int]]:
 
 
 def _values(msg: mav.MAVLink_message) -> dict[str, object]:
-    return {n: getattr(msg, n) for n in msg.fieldnames}
+    """The constructor's arguments: a char field (decoded to str on the object) as bytes."""
+    vals = {n: getattr(msg, n) for n in msg.fieldnames}
+    return {n: v.encode("ascii") if isinstance(v, str) else v for n, v in vals.items()}
 
 
 def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
@@ -139,6 +142,7 @@ def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
         mav.MAVLink_set_mode_message(4, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4),
         codec.encode_command_ack(CommandAck(4, 250, 400, 0)),
         codec.encode_global_position(ORIGIN, 120_000, z(3), z(3), 0.4),
+        codec.encode_sim_speedup(SimSpeedup(4, 0.5)),
     ]
 
 
@@ -329,6 +333,7 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
         "decode_command": (codec.decode_command, ["COMMAND_LONG"]),
         "decode_command_ack": (codec.decode_command_ack, ["COMMAND_ACK"]),
         "decode_set_mode": (codec.decode_set_mode, ["SET_MODE"]),
+        "decode_sim_speedup": (codec.decode_sim_speedup, ["PARAM_SET"]),
         "decode_global_position": (
             lambda m: codec.decode_global_position(m, ORIGIN),
             ["GLOBAL_POSITION_INT"],

@@ -180,11 +180,20 @@ def _run(sc, traj, **kw):
     return run_mission(sc, traj, record=True, **kw)
 
 
-def test_a_zero_latency_table_is_the_paper_loop_bit_for_bit(scenario, trajectory) -> None:
-    zero = with_latency(scenario, LatencySpec(0.0, 0.0))
-    a, b = _run(scenario, trajectory), _run(zero, trajectory)
-    assert b.latency is None
-    assert np.array_equal(a.series.pos_true_m, b.series.pos_true_m)
+def test_the_default_history_covers_the_longest_delay_and_a_short_one_is_refused(
+    scenario, trajectory
+) -> None:
+    long = with_latency(scenario, LatencySpec(250.0, 50.0))
+    assert long.latency.history_steps(long.dt_s) == 31  # 300 ms + one step
+    run = run_mission(long, make_plan(long, 2.0).trajectory, record=False)
+    assert run.latency["late_dropped"] == 0 and run.latency["late_applied"] > 0
+    assert scenario.latency.fusion_history_steps(scenario.dt_s, realtime=True) == 20
+    with pytest.raises(ScenarioError, match="latency.history_ms = 100.0: must cover"):
+        parse_scenario(
+            scenario.text
+            + "\n[latency]\none_way_ms = 100.0\njitter_ms = 20.0\nhistory_ms = 100.0\n",
+            "<t>",
+        )
 
 
 @pytest.fixture(scope="module")

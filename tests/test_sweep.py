@@ -102,9 +102,12 @@ def _children(pid: int) -> list[int]:
             try:
                 with open(f"/proc/{entry}/stat") as fh:
                     fields = fh.read().rsplit(")", 1)[1].split()
+                with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                    cmd = fh.read()
             except OSError:
                 continue
-            if int(fields[1]) == pid and fields[0] != "Z":
+            # multiprocessing's spawned workers, not its resource tracker
+            if int(fields[1]) == pid and fields[0] != "Z" and b"spawn_main" in cmd:
                 kids.append(int(entry))
     return sorted(kids)
 
@@ -202,6 +205,34 @@ def test_results_of_another_campaign_are_not_mixed_in(tmp_path, capsys) -> None:
     out = tmp_path / "out.csv"
     out.write_text("task,other\nx,1\n")
     spec = _spec(tmp_path)
-    assert main(["sweep", spec, "--out", str(out)]) == 2
+    assert main(["sweep", spec, "--out", str(out), "--no-figures"]) == 2
     assert "another campaign's results" in capsys.readouterr().err
     assert out.read_text() == "task,other\nx,1\n"  # nothing written over
+    # the same columns, but the scenario changed under the same SPEC: not resumed either
+    good = tmp_path / "good.csv"
+    assert main(["sweep", spec, "--out", str(good), "--no-figures", "--workers", "1"]) == 0
+    (tmp_path / "short.toml").write_text(edited_default(extra={"seed": "7"}))
+    assert main(["sweep", spec, "--out", str(good), "--no-figures"]) == 2
+    assert "another campaign's results" in capsys.readouterr().err
+
+
+def test_a_row_cut_short_by_a_kill_is_run_again(tmp_path) -> None:
+    campaign = load_spec(_spec(tmp_path))
+    out = tmp_path / "out.csv"
+    run_campaign(campaign, out, workers=1)
+    text = out.read_text()
+    out.write_text(text[: text.rindex("\n", 0, -1) + 1] + text.splitlines()[-1][:20])
+    rep = run_campaign(campaign, out, workers=1)
+    assert rep.ran == 1  # the last row, cut short, is run again; the rest stand
+    assert sorted(r["task"] for r in _rows(out)) == sorted(t.key for t in campaign.tasks())
+
+
+def test_a_scenario_with_its_own_t_is_flown_not_searched(tmp_path) -> None:
+    text = edited_default().replace("dt_s = 0.01", "dt_s = 0.01\ntotal_time_s = 3.0", 1)
+    (tmp_path / "short.toml").write_text(text)
+    spec = tmp_path / "spec.toml"
+    spec.write_text('scenario = "short.toml"\nseeds = 1\n[grid]\n"safety.delta_m" = [0.5]\n')
+    rep = run_campaign(load_spec(spec), tmp_path / "o.csv", workers=1)
+    (row,) = _rows(tmp_path / "o.csv")
+    assert rep.ran == 1 and row["tstar_searched"] == "False"
+    assert row["total_time_flown_s"] == "3.0"

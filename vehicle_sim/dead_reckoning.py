@@ -64,7 +64,7 @@ def carry_estimate(
 
 class InertialHistory:
     """The last `depth` steps of a batch's acceleration and jerk (B, 2, 3 each), for
-    `carry_estimate`: `push` at the start of each step, `recent(a)` the last a of them."""
+    `carry_estimate`: `push` at the start of each step, `recent()` the ones kept."""
 
     def __init__(self, depth: int, n_vehicles: int) -> None:
         self.depth = max(int(depth), 1)

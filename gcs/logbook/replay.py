@@ -535,8 +535,7 @@ def replay(
         # a run with [latency]: its measurements reach the filter as its links delivered them
         # (the same seeded delays), late ones filtered at their own step
         lat = sc.latency
-        history = lat.history_steps(sc.dt_s) if lat.active and lat.compensate else 0
-        fc = FusionCenter(sc, traj, n_steps, history_steps=history)
+        fc = FusionCenter(sc, traj, n_steps, history_steps=lat.fusion_history_steps(sc.dt_s))
         line = None
         if lat.active:
             from gcs.latency import DelayLine, delay_steps, measurements_by_agent
@@ -571,8 +570,8 @@ def replay(
                 # input, none at k = 0); the setpoints it goes on to compute are not needed
                 x = kf.step(lead_all[k - 1] if k else None, y, mask)
             else:
-                taken = measurements_by_agent(fc, y, mask)
-                x = fc.step(k, *line.deliver_up(fc, k, taken)).estimate
+                taken, partial = measurements_by_agent(fc, y, mask)
+                x = fc.step(k, *line.deliver_up(fc, k, taken, partial)).estimate
             if ref is not None:
                 tally["compared"] += 1
                 if not np.array_equal(x, ref, equal_nan=True):

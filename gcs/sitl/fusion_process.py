@@ -104,7 +104,7 @@ class LinkState:
     late_applied: int = 0  # real time: for a step already filtered, filtered there now
     age_count: int = 0  # real time: measurements timed on arrival (sim time since taken)
     age_sum_us: int = 0
-    age_max_us: int = 0
+    age_max_us: int | None = None
     duplicate: int = 0  # a row already in for its step: applied once
     steps_incomplete: int = 0  # steps filtered without every row of this vehicle
     wrong_orders: int = 0  # measured orders other than the scenario's
@@ -218,8 +218,7 @@ class FusionCenterProcess:
         # its own step (the history's re-run), unless the scenario says not to compensate;
         # lockstep with [latency]: the links' delays in whole steps, as the engine has them
         lat = scenario.latency
-        late = clock == "realtime" or lat.active
-        history = lat.history_steps(scenario.dt_s) if late and lat.compensate else 0
+        history = lat.fusion_history_steps(scenario.dt_s, realtime=clock == "realtime")
         self.fusion = FusionCenter(scenario, trajectory, self.n_steps, history_steps=history)
         self.line: DelayLine | None = None
         if clock == "lockstep" and lat.active:
@@ -560,17 +559,22 @@ class FusionCenterProcess:
             if rows is not None:
                 self._send_all_rows(ids, rows.view(np.uint8).reshape(len(ids), -1))
                 return
-        if not tick:
+            for i, frames in self._bundles(t_us, ids, out.ref, out.fb_pos_m, out.fb_vel_m_s,
+                                           out.p_diag):  # fmt: skip
+                self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+        else:
             for i, frames in self._answers(k, out, ids, clock_step, speedup):
                 self.link.send_to(i, frames)
-            return
+
+    def _bundles(self, t_us, ids, ref, pos_m, vel_m_s, p_diag) -> list[tuple[int, list]]:
+        """Each of vehicles `ids`' frames of an answer stamped t_us (setpoint, its companion,
+        ODOMETRY with its variances), from arrays over every agent."""
         a = [i - 1 for i in ids]
-        p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
+        var = p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
         bundles = codec.encode_swarm_step_payloads(
-            t_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0], p_diag[:, 1]
+            t_us, ids, ref[a], pos_m[a], vel_m_s[a], var[:, 0], var[:, 1]
         )
-        for i, frames in zip(ids, bundles, strict=True):
-            self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
+        return list(zip(ids, bundles, strict=True))
 
     def warm_up_answers(self) -> None:
         """Encode and frame one real-time answer for every vehicle, as `send_step` does, and
@@ -588,19 +592,16 @@ class FusionCenterProcess:
     ) -> list[tuple[int, list]]:
         """Real time: each vehicle's frames of step k's answer (setpoint, its companion,
         ODOMETRY), with PARAM_SET SIM_SPEEDUP while the clock slows and the clock's MQS_TICK."""
-        a = [i - 1 for i in ids]
-        p_diag = out.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
-        bundles = codec.encode_swarm_step_payloads(
-            k * self.dt_us, ids, out.ref[a], out.fb_pos_m[a], out.fb_vel_m_s[a], p_diag[:, 0],
-            p_diag[:, 1],
-        )  # fmt: skip
-        for i, frames in zip(ids, bundles, strict=True):
+        answers = self._bundles(
+            k * self.dt_us, ids, out.ref, out.fb_pos_m, out.fb_vel_m_s, out.p_diag
+        )
+        for i, frames in answers:
             if speedup is not None:  # the clock slowed down: the vehicles follow it
                 frames.append(codec.encode_sim_speedup(SimSpeedup(i, speedup)))
             if clock_step is not None:
                 beacon = Tick(clock_step, clock_step * self.dt_us, self.dt_us, i)
                 frames.append(codec.encode_tick(beacon))
-        return list(zip(ids, bundles, strict=True))
+        return answers
 
     def _send_delayed(self, k: int, out: FusionOutput) -> None:
         """Lockstep with [latency]: step k's answers go onto the downlinks, and every vehicle
@@ -612,13 +613,10 @@ class FusionCenterProcess:
         ids = self._receivers(True)
         for j in sorted({int(line.valid_step[i - 1]) for i in ids}):
             group = [i for i in ids if line.valid_step[i - 1] == j]
-            a = [i - 1 for i in group]
-            p_diag = line.p_diag[:, :, a].transpose(2, 1, 0)  # (K, order, axis)
-            bundles = codec.encode_swarm_step_payloads(
-                j * self.dt_us, group, line.ref[a], line.fb_pos_m[a], line.fb_vel_m_s[a],
-                p_diag[:, 0], p_diag[:, 1],
-            )  # fmt: skip
-            for i, frames in zip(group, bundles, strict=True):
+            answers = self._bundles(
+                j * self.dt_us, group, line.ref, line.fb_pos_m, line.fb_vel_m_s, line.p_diag
+            )
+            for i, frames in answers:
                 self._send_tick(i, k + 1, frames)
 
     def _receivers(self, lockstep: bool) -> list[int]:
@@ -674,8 +672,8 @@ class FusionCenterProcess:
             if self.board is not None:
                 self._read_board(k)  # every live vehicle acknowledged k: its slot is written
             if self.line is not None:  # [latency]: what the links have delivered by now
-                taken = measurements_by_agent(self.fusion, y, mask)
-                y, mask = self.line.deliver_up(self.fusion, k, taken)
+                taken, partial = measurements_by_agent(self.fusion, y, mask)
+                y, mask = self.line.deliver_up(self.fusion, k, taken, partial)
             out = self.fusion.step(k, y, mask)
             if self.stop_if_escaped(k, out, lockstep=True):
                 break
@@ -790,7 +788,7 @@ class FusionCenterProcess:
                     "late": ls.late,
                     "late_applied": ls.late_applied,
                     "age_ms_mean": ls.age_sum_us / ls.age_count / 1e3 if ls.age_count else None,
-                    "age_ms_max": ls.age_max_us / 1e3 if ls.age_count else None,
+                    "age_ms_max": ls.age_max_us / 1e3 if ls.age_count else None,  # by its clock
                     "duplicate": ls.duplicate,
                     "wrong_orders": ls.wrong_orders,
                     "steps_incomplete": ls.steps_incomplete,

@@ -131,7 +131,7 @@ def uplink_age(links: dict) -> dict | None:
         return None
     return {
         "mean": sum(ls.age_sum_us for ls in links.values()) / n / 1e3,
-        "max": max(ls.age_max_us for ls in links.values()) / 1e3,
+        "max": max(ls.age_max_us for ls in links.values() if ls.age_count) / 1e3,
         "measurements": n,
     }
 
@@ -178,7 +178,7 @@ class StepInbox:
                 age_us = now_us - obj.t_us
                 ls.age_count += 1
                 ls.age_sum_us += age_us
-                ls.age_max_us = max(ls.age_max_us, age_us)
+                ls.age_max_us = age_us if ls.age_max_us is None else max(ls.age_max_us, age_us)
             s, off = divmod(obj.t_us, fc.dt_us)
             if off:
                 ls.late += 1

@@ -19,13 +19,14 @@ from matplotlib.figure import Figure
 
 from gcs.robust_tstar import lower_bound, upper_bound
 from gcs.sweep.spec import Campaign
+from gcs.viz.errors import VizError
 
 CONFIDENCE = 0.95  # of each two-sided interval (each one-sided bound at 0.975)
 
 
 def _rows(path: Path) -> list[dict]:
     with path.open(newline="", encoding="utf-8") as fh:
-        return [r for r in csv.DictReader(fh) if not r["error"]]
+        return list(csv.DictReader(fh))
 
 
 def _num(row: dict, key: str) -> float:
@@ -49,8 +50,12 @@ def _label(keys: list[str], values: tuple) -> str:
 
 def write_figures(campaign: Campaign, results: Path, out_dir: Path, delta_m: float) -> list[Path]:
     """The campaign's figures from `results` into `out_dir`; the files written."""
-    rows = _rows(results)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    every = _rows(results)  # a task that could not be flown counts as not safe
+    rows = [r for r in every if not r["error"]]  # the others have figures to plot
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise VizError(f"{out_dir}: cannot write the figures there: {exc.strerror}") from None
     written: list[Path] = []
     swept = campaign.swept()
     one_sided = 1.0 - (1.0 - CONFIDENCE) / 2.0
@@ -58,9 +63,9 @@ def write_figures(campaign: Campaign, results: Path, out_dir: Path, delta_m: flo
         fig = _figure()
         ax = fig.add_subplot()
         rest = _others(campaign, "total_time_s")
-        for combo in _combos(rows, rest):
+        for combo in _combos(every, rest):
             sel = [
-                r for r in rows if all(_num(r, k) == v for k, v in zip(rest, combo, strict=True))
+                r for r in every if all(_num(r, k) == v for k, v in zip(rest, combo, strict=True))
             ]
             ts = sorted({_num(r, "total_time_s") for r in sel})
             rate, lo, hi = [], [], []
@@ -110,7 +115,8 @@ def write_figures(campaign: Campaign, results: Path, out_dir: Path, delta_m: flo
                 line = ax.plot(xs, mean, marker="o", label=_label(rest, combo))[0]
                 ax.fill_between(xs, [np.nanmin(y) for y in ys], [np.nanmax(y) for y in ys],
                                 color=line.get_color(), alpha=0.2)  # fmt: skip
-        axes[0].axhline(delta_m, color="tab:green", ls="--", label=f"δ = {delta_m:g} m")
+        if "safety.delta_m" not in swept:  # else each line has its own δ
+            axes[0].axhline(delta_m, color="tab:green", ls="--", label=f"δ = {delta_m:g} m")
         axes[0].set_ylabel("max tracking error (m)")
         axes[1].set_ylabel("RMS estimation error (m)")
         for ax in axes:

@@ -13,6 +13,7 @@ written once, as it finishes, to one CSV file.
 
 from __future__ import annotations
 
+import collections
 import csv
 import hashlib
 import multiprocessing
@@ -50,29 +51,52 @@ class SweepReport:
 
 
 class ResultStore:
-    """The campaign's CSV: a header, then one row per finished task, flushed as written."""
+    """The campaign's CSV: a header, then one row per finished task, flushed as written; beside
+    it, `<FILE>.campaign` names the campaign (a digest of its scenario, seeds and grid), so
+    that a rerun resumes only its own campaign's rows."""
 
     def __init__(self, path: Path, campaign: Campaign) -> None:
         self.path = path
         self.fields = ["task", *(k for k, _ in campaign.grid), *RESULT_FIELDS]
         self.done: set[str] = set()
-        if path.exists() and path.stat().st_size:
-            with path.open(newline="", encoding="utf-8") as fh:
-                reader = csv.DictReader(fh)
-                if reader.fieldnames != self.fields:
-                    raise SweepError(
-                        f"{path}: its columns {reader.fieldnames} are not this SPEC's "
-                        f"{self.fields}: another campaign's results; give another --out"
-                    )
-                self.done = {row["task"] for row in reader}
-            self._fh = path.open("a", newline="", encoding="utf-8")
-            self._csv = csv.DictWriter(self._fh, self.fields)
-        else:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = path.open("w", newline="", encoding="utf-8")
-            self._csv = csv.DictWriter(self._fh, self.fields)
-            self._csv.writeheader()
-            self._fh.flush()
+        tag = path.with_name(path.name + ".campaign")
+        digest = campaign.digest()
+        try:
+            if path.exists() and path.stat().st_size:
+                self._check_same(path, tag, digest)
+                self._cut_partial_row(path)
+                with path.open(newline="", encoding="utf-8") as fh:
+                    self.done = {row["task"] for row in csv.DictReader(fh)}
+                self._fh = path.open("a", newline="", encoding="utf-8")
+                self._csv = csv.DictWriter(self._fh, self.fields)
+            else:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tag.write_text(f"{digest}\n{campaign.source}\n", encoding="utf-8")
+                self._fh = path.open("w", newline="", encoding="utf-8")
+                self._csv = csv.DictWriter(self._fh, self.fields)
+                self._csv.writeheader()
+                self._fh.flush()
+        except OSError as exc:
+            raise SweepError(f"{path}: cannot write the results there: {exc.strerror}") from None
+
+    def _check_same(self, path: Path, tag: Path, digest: str) -> None:
+        with path.open(newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), [])
+        theirs = tag.read_text(encoding="utf-8").split("\n", 1)[0] if tag.exists() else None
+        if header != self.fields or theirs != digest:
+            raise SweepError(
+                f"{path}: holds another campaign's results (other columns, scenario, seeds or "
+                "grid); give another --out, or remove it to start again"
+            )
+
+    @staticmethod
+    def _cut_partial_row(path: Path) -> None:
+        """A run killed while writing a row leaves part of it: cut back to the last newline."""
+        data = path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            with path.open("r+b") as fh:
+                fh.truncate(end)
 
     def write(self, row: dict) -> None:
         if row["task"] in self.done:  # never twice, whatever a scheduler did
@@ -98,8 +122,8 @@ def run_campaign(
     (default: the machine's cores), or on the Dask cluster at ``scheduler`` (an address, e.g.
     tcp://10.0.0.5:8786)."""
     wall0 = time.perf_counter()
-    store = ResultStore(Path(out_path), campaign)
     tasks = campaign.tasks()
+    store = ResultStore(Path(out_path), campaign)
     todo = [t for t in tasks if t.key not in store.done]
     state = {"ran": 0, "failed": 0, "restarts": 0}
 
@@ -134,45 +158,52 @@ def run_campaign(
 def _on_local(
     campaign: Campaign, todo: list[Task], workers: int, finished: Callable[[dict], None]
 ) -> int:
-    """Local worker processes (fresh interpreters: no copy of this one's state); the number
-    of pools rebuilt after a worker died."""
-    attempts = dict.fromkeys((t.key for t in todo), 0)
-    left = list(todo)
+    """Local worker processes (fresh interpreters: no copy of this one's state), at most
+    `workers` tasks in flight, so that a pool broken by a dying worker names the tasks it
+    may have cost; the number of pools rebuilt."""
+    queue = collections.deque(todo)
+    attempts: collections.Counter[str] = collections.Counter()
     restarts = 0
     ctx = multiprocessing.get_context("spawn")
-    while left:
-        with ProcessPoolExecutor(max_workers=min(workers, len(left)), mp_context=ctx) as pool:
-            futures = {pool.submit(run_task, campaign, t): t for t in left}
-            for t in left:
-                attempts[t.key] += 1
-            broken = False
-            written: set[str] = set()
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+    while queue:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=ctx)
+        in_flight: dict = {}
+        broken: list[Task] = []
+        try:
+            while queue or in_flight:
+                while queue and len(in_flight) < workers and not broken:
+                    task = queue.popleft()
+                    attempts[task.key] += 1
+                    in_flight[pool.submit(run_task, campaign, task)] = task
+                if not in_flight:
+                    break
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    task = futures[fut]
+                    task = in_flight.pop(fut)
                     try:
                         row = fut.result()
                     except BrokenProcessPool:
-                        broken = True
+                        broken.append(task)
                         continue
-                    except Exception as exc:
+                    except Exception as exc:  # a bug, not a refusal (those are rows)
                         raise SweepError(
                             f"task {task.key} failed with {type(exc).__name__}: {exc}; the "
                             "results so far are kept, a rerun resumes after them"
                         ) from exc
                     finished(row)
-                    written.add(task.key)
-        left = [t for t in left if t.key not in written]
-        if left and broken:
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)  # the queued tasks are not run
+            raise
+        pool.shutdown(wait=True)
+        if broken:
             restarts += 1
-            worst = max(left, key=lambda t: attempts[t.key])
+            worst = max(broken, key=lambda t: attempts[t.key])
             if attempts[worst.key] >= MAX_ATTEMPTS:
                 raise SweepError(
-                    f"task {worst.key}: its worker died {attempts[worst.key]} times (killed, or "
-                    "out of memory); stopping. The results so far are kept"
+                    f"task {worst.key}: its worker died in each of {attempts[worst.key]} tries "
+                    "(killed, or out of memory); stopping. The results so far are kept"
                 )
+            queue.extendleft(reversed(broken))  # they go first on the new pool
     return restarts
 
 

@@ -17,6 +17,7 @@ checked as the scenario checks it. `agents` sweeps N over generated scenarios
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import math
 import tomllib
@@ -125,6 +126,11 @@ class Campaign:
             point = tuple(zip(keys, values, strict=True))
             out += [Task(point, i, s) for i, s in enumerate(seeds)]
         return out
+
+    def digest(self) -> str:
+        """What makes the campaign's rows: its scenario, seeds and grid (not the SPEC's name)."""
+        what = f"{self.scenario_text}\n{self.n_seeds}\n{self.grid!r}".encode()
+        return hashlib.sha256(what).hexdigest()
 
     def swept(self) -> list[str]:
         return [k for k, v in self.grid if len(v) > 1]

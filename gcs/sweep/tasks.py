@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from gcs.errors import MqsError
+from gcs.command import user_errors
 from gcs.scenario import Scenario, parse_scenario
 from gcs.sweep.spec import OVERRIDES, Campaign, Task
 
@@ -75,6 +75,7 @@ def run_task(campaign: Campaign, task: Task) -> dict:
             s = run.safety
             v = run.first_violation
             row |= {
+                "tstar_searched": plan.tstar is not None,  # a scenario's own T is flown
                 "total_time_flown_s": plan.total_time_s,
                 "feasible": run.feasible,
                 "first_violation": "" if v is None else v.condition,
@@ -87,7 +88,7 @@ def run_task(campaign: Campaign, task: Task) -> dict:
                 "rms_estimation_error_m": sum(run.rms_estimation_error_m)
                 / len(run.rms_estimation_error_m),
             }
-    except MqsError as exc:  # the scenario's, the planner's or the engine's refusal
+    except user_errors() as exc:  # the scenario's, planner's, filter's or vehicle's refusal
         row["error"] = f"{type(exc).__name__}: {exc}"
     row["wall_s"] = time.perf_counter() - wall0
     return row
