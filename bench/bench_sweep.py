@@ -11,15 +11,19 @@ Run: .venv/bin/python bench/bench_sweep.py [--seeds 50] [--values 20]
 
 from __future__ import annotations
 
-import argparse
-import os
-import tempfile
-import time
-from pathlib import Path
+from gcs.threads import one_blas_thread
 
-from gcs.sweep.runner import run_campaign
-from gcs.sweep.spec import load_spec
-from gcs.sweep.tasks import run_task
+one_blas_thread()  # as the mqs command does; the workers inherit it (gcs/threads.py)
+
+import argparse  # noqa: E402
+import os  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from gcs.sweep.runner import run_campaign  # noqa: E402
+from gcs.sweep.spec import load_spec  # noqa: E402
+from gcs.sweep.tasks import run_task  # noqa: E402
 
 
 def main() -> None:

@@ -6,12 +6,9 @@ returns the process exit status (`gcs.command` runs it: one-line errors, signals
 
 from __future__ import annotations
 
-import os
+from gcs.threads import one_blas_thread
 
-# The filter's matrices are small (4N×4N): BLAS threads only contend for the two cores with the
-# vehicle processes, and made a run ~4× slower here. Set before numpy is first imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+one_blas_thread()  # before numpy is first imported (gcs/threads.py says why)
 
 import argparse  # noqa: E402
 import sys  # noqa: E402

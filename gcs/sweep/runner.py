@@ -28,6 +28,7 @@ from pathlib import Path
 from gcs.errors import MqsError
 from gcs.sweep.spec import Campaign, Task
 from gcs.sweep.tasks import RESULT_FIELDS, run_task
+from gcs.threads import one_blas_thread
 
 MAX_ATTEMPTS = 3  # a task whose worker died this many times is not tried again
 
@@ -164,6 +165,7 @@ def _on_local(
     queue = collections.deque(todo)
     attempts: collections.Counter[str] = collections.Counter()
     restarts = 0
+    one_blas_thread()  # the workers inherit it (gcs/threads.py: twice as fast on 2 cores)
     ctx = multiprocessing.get_context("spawn")
     while queue:
         pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=ctx)
@@ -231,7 +233,8 @@ def _on_dask(
     with client:
         # one future per task; the driver alone writes rows, so a task rerun after its
         # worker died is still written once
-        futures = [client.submit(run_task, campaign, t, key=_dask_key(campaign, t)) for t in todo]
+        shared = client.scatter(campaign, broadcast=True)  # sent once, not with every task
+        futures = [client.submit(run_task, shared, t, key=_dask_key(campaign, t)) for t in todo]
         for fut in as_completed(futures):
             try:
                 row = fut.result()
