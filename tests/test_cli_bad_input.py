@@ -76,6 +76,8 @@ def _handler_cases(bad: dict[str, str]) -> dict[str, list[list[str]]]:
         "replay": [["replay", bad[k]] for k in FILE_KINDS],
         "inspect": [["inspect", bad[k]] for k in FILE_KINDS],
         "log": [["log", "recover", bad[k], bad["missing"] + ".out"] for k in FILE_KINDS],
+        "sweep": [["sweep", bad[k]] for k in FILE_KINDS]
+        + [["sweep", bad["text"], "--out", bad["dir"]]],
     }
 
 
@@ -120,6 +122,11 @@ ARGPARSE_CASES = {
     "replay": [["replay", "x.mcap", "--speed", "-2"]],
     "inspect": [["inspect"]],
     "log": [["log", "recover", "only-one"]],
+    "sweep": [
+        ["sweep"],
+        ["sweep", "s.toml", "--workers", "0"],
+        ["sweep", "s.toml", "--workers", "2", "--scheduler", "tcp://x:1"],
+    ],  # fmt: skip
 }
 
 
