@@ -38,6 +38,15 @@ def _as_float(a: object) -> np.ndarray:
     return np.asarray(a, dtype=float)
 
 
+def _forgotten(p: np.ndarray, idx: np.ndarray, var: float) -> np.ndarray:
+    """A copy of covariance p with the rows and columns idx set to var·I."""
+    out = p.copy()
+    out[idx, :] = 0.0
+    out[:, idx] = 0.0
+    out[idx, idx] = var
+    return out
+
+
 def _spd_inverse(a: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite matrix by Cholesky (LAPACK potrf/potri)."""
     c, info = lapack.dpotrf(a, lower=0, clean=1)
@@ -154,6 +163,41 @@ class BaseFilter:
         """Go back to the state :meth:`checkpoint` took; the next ``step`` continues from it."""
         self.__dict__.clear()
         self.__dict__.update(checkpoint)
+
+    # ----- the swarm changes: a lost vehicle, a rejoining one -------------------------------
+    def remodel(self, model: NetworkModel) -> "BaseFilter":
+        """The same filter over a re-formed measurement model (in-neighbours re-selected, same
+        agents and orders): the estimate and, where the form keeps one, its covariance are
+        carried over; the caches of the old rows are not."""
+        if model.n_agents != self.n_agents or model.orders != self.model.orders:
+            raise FilterError(
+                f"remodel needs the same agents and orders: {model.n_agents} agents, orders "
+                f"{model.orders}; this filter has {self.n_agents}, {self.model.orders}"
+            )
+        new = type(self)(model, self.discrete.dt_s, self.settings, self.x)
+        new.k = self.k
+        new._carry_covariance(self)
+        return new
+
+    def _carry_covariance(self, old: "BaseFilter") -> None:
+        """Take over ``old``'s covariance (a form whose covariance follows from C keeps its own)."""
+
+    def _state_index(self, agent: int) -> np.ndarray:
+        """Indices of agent ``agent``'s four orders in one axis's state vector (order-major)."""
+        return np.arange(N_ORDERS) * self.n_agents + agent
+
+    def forget_agent(self, agent: int, sigma: float) -> None:
+        """Forget what the filter knew of agent ``agent`` (0-based): its covariance becomes
+        σ² I, uncorrelated with the rest, so that the next measurements of it decide its
+        estimate (a vehicle that rejoins after being lost starts afresh, not from its stale
+        estimate). The steady form's gain is fixed: it keeps its covariance, and its estimate
+        of the agent converges at that gain's rate."""
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise FilterError(f"sigma must be finite and > 0, got {sigma!r}")
+        self._forget(agent, float(sigma) ** 2)
+
+    def _forget(self, agent: int, var: float) -> None:
+        """The covariance rows and columns of one agent's states set to var·I."""
 
     # ----- a compiled caller taking steps itself (gcs.compiled_loop) ----------------------
     def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -452,6 +496,13 @@ class AxisFilter(BaseFilter):
             return None
         return fr.fixed._stacked, self._xt
 
+    def _carry_covariance(self, old: BaseFilter) -> None:
+        self.p_post, self.p_prior = old.p_post.copy(), old.p_prior.copy()
+
+    def _forget(self, agent: int, var: float) -> None:
+        self.p_post = _forgotten(self.p_post, self._state_index(agent), var)
+        self._frozen = self._lazy = self._last_key = None  # the held covariance no longer holds
+
     def commit_fixed_steps(
         self, n_steps: int, xt_prev: np.ndarray, ut: np.ndarray, yt: np.ndarray, xt: np.ndarray
     ) -> None:
@@ -563,6 +614,14 @@ class FullFilter(BaseFilter):
         self.k += 1
         return self.x
 
+    def _carry_covariance(self, old: BaseFilter) -> None:
+        self.p_post, self.p_prior = old.p_post.copy(), old.p_prior.copy()
+
+    def _forget(self, agent: int, var: float) -> None:
+        # the 12N state is (order, axis, agent)-major
+        idx = (np.arange(N_ORDERS)[:, None] * 3 + np.arange(3)[None, :]) * self.n_agents + agent
+        self.p_post = _forgotten(self.p_post, idx.ravel(), var)
+
     @property
     def x(self) -> np.ndarray:
         """Posterior estimate (3, 4, N)."""
@@ -633,6 +692,9 @@ class SteadyStateFilter(BaseFilter):
 
     def _prior_t(self, xt: np.ndarray, ut: np.ndarray | None) -> np.ndarray:
         return self._fixed.prior(xt, ut)
+
+    def _forget(self, agent: int, var: float) -> None:
+        pass  # the gain is fixed (see forget_agent)
 
     def fixed_gain_state(self) -> tuple[np.ndarray, np.ndarray] | None:
         return (self._fixed._stacked, self._xt) if self.dense else None

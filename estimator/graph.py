@@ -5,7 +5,7 @@ in ascending index and each of its in-neighbours in the listed order, one row e_
 (follower i measures r_j − r_i). ``edges[r − 3] == (i, j)``.
 """
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Set
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +24,10 @@ class MeasurementGraph:
         edges: (follower, neighbour) pairs in C0 row order (rows 3, 4, …).
         c0: (m0, N) measurement matrix.
         n_rows: m0 = 3 + len(edges).
+        table: the sets the scenario listed (per agent, 0-based), or None for proximity.
+        n_neighbours: the proximity rule's set size.
+        absent: agents taken out (lost vehicles, `among`): nobody measures them, a follower
+            among them measures nobody; a leader's row stays in C0 and never arrives.
     """
 
     n_agents: int
@@ -31,6 +35,71 @@ class MeasurementGraph:
     edges: tuple[tuple[int, int], ...]
     c0: np.ndarray
     n_rows: int
+    table: tuple[tuple[int, ...], ...] | None = None
+    n_neighbours: int = 3
+    absent: frozenset[int] = frozenset()
+    ref_xy_m: np.ndarray | None = None  # (N, 2), for re-selection by distance
+
+    @property
+    def _ref(self) -> np.ndarray:
+        if self.ref_xy_m is None:
+            raise GraphError("this graph keeps no reference positions to re-select by")
+        return self.ref_xy_m
+
+    def among(self, alive: Sequence[bool], *, reselect: bool = True) -> "MeasurementGraph":
+        """The graph among the living agents (``alive`` (N,) bool).
+
+        reselect (the default): by this graph's own rule. Proximity takes each living
+        follower's `n_neighbours` nearest living agents (fewer if fewer live); a table keeps
+        each follower's living members and tops its set back up to the listed size with the
+        nearest living agents it does not list (ties to the lower index). Then, while some
+        living follower has no chain to a living leader, the lowest such follower swaps its
+        farthest in-neighbour for its nearest anchored living agent, so every survivor stays
+        localizable whenever a leader lives. reselect=False: the sets only lose their dead
+        members (the paper's fixed graph, for comparison); a follower may be left unanchored.
+        """
+        live = np.asarray(alive, dtype=bool)
+        if live.shape != (self.n_agents,):
+            raise GraphError(f"alive must have shape ({self.n_agents},), got {live.shape}")
+        ref = self._ref
+        sets: list[tuple[int, ...]] = [()] * N_LEADERS
+        for i in range(N_LEADERS, self.n_agents):
+            if not live[i]:
+                sets.append(())
+                continue
+            if not reselect:
+                sets.append(tuple(j for j in self.in_neighbours[i] if live[j]))
+                continue
+            if self.table is None:
+                keep: list[int] = []
+                size = self.n_neighbours
+            else:
+                keep = [j for j in self.table[i] if live[j]]
+                size = len(self.table[i])
+            others = [j for j in _by_distance(ref, i) if live[j] and j not in keep]
+            sets.append(tuple(keep + others[: max(size - len(keep), 0)]))
+        absent = frozenset(int(i) for i in np.flatnonzero(~live))
+        graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent)
+        if not reselect or all(i in absent for i in range(N_LEADERS)):
+            return graph
+        while graph.unanchored:
+            loose = set(graph.unanchored)
+            i = next(f for f in sorted(loose) if f >= N_LEADERS)
+            anchor = next(j for j in _by_distance(ref, i) if live[j] and j not in loose)
+            nbrs = list(sets[i])
+            if nbrs:
+                nbrs[-1] = anchor  # the farthest: sets are nearest first, table members first
+            else:
+                nbrs = [anchor]
+            sets[i] = tuple(nbrs)
+            graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent)
+        return graph
+
+    @property
+    def unanchored(self) -> tuple[int, ...]:
+        """Living agents with no chain of measurements to a living leader (0-based)."""
+        loose = unanchored_agents(self.n_agents, self.edges, dead_leaders=self.absent)
+        return tuple(i for i in loose if i not in self.absent)
 
     def rows_of(self, agent: int) -> tuple[int, ...]:
         """C0 row indices carrying agent ``agent``'s own measurements (0-based index)."""
@@ -58,15 +127,19 @@ def proximity_in_neighbours(ref_xy_m: object, n_neighbours: int = 3) -> tuple[tu
         raise GraphError(f"n_neighbours must be an integer, got {n_neighbours!r}")
     if n > N_LEADERS and not 1 <= n_neighbours <= n - 1:
         raise GraphError(f"n_neighbours must be in 1..{n - 1} for N = {n}, got {n_neighbours}")
-    diff = ref[:, None, :] - ref[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
     out: list[tuple[int, ...]] = [()] * N_LEADERS
     for i in range(N_LEADERS, n):
-        d = dist[i].copy()
-        d[i] = np.inf
-        order = np.lexsort((np.arange(n), d))  # by distance, then by index
-        out.append(tuple(int(j) for j in order[:n_neighbours]))
+        out.append(_by_distance(ref, i)[:n_neighbours])
     return tuple(out)
+
+
+def _by_distance(ref: np.ndarray, i: int) -> tuple[int, ...]:
+    """Every agent but i, nearest to i first in the x-y plane; ties go to the lower index."""
+    diff = ref - ref[i]
+    d = np.sqrt(np.einsum("jk,jk->j", diff, diff))
+    d[i] = np.inf
+    order = np.lexsort((np.arange(len(ref)), d))  # by distance, then by index
+    return tuple(int(j) for j in order[:-1])
 
 
 def _normalise_sets(
@@ -125,19 +198,22 @@ def _normalise_sets(
     return tuple(out)
 
 
-def unanchored_agents(n_agents: int, edges: Sequence[tuple[int, int]]) -> tuple[int, ...]:
+def unanchored_agents(
+    n_agents: int, edges: Sequence[tuple[int, int]], dead_leaders: Set[int] = frozenset()
+) -> tuple[int, ...]:
     """Agents with no chain of relative measurements to a leader (0-based, sorted).
 
     The fusion center combines every row, so a chain may run either way along an edge: an
     agent is anchored when its connected component of the measurement graph (edges taken
-    undirected) contains a leader. These are exactly the agents in ker C0.
+    undirected) contains a leader whose own row arrives (not in ``dead_leaders``). These are
+    exactly the agents in ker C0.
     """
     adj: list[list[int]] = [[] for _ in range(n_agents)]
     for i, j in edges:
         adj[i].append(j)
         adj[j].append(i)
     anchored = [False] * n_agents
-    stack = list(range(min(N_LEADERS, n_agents)))
+    stack = [i for i in range(min(N_LEADERS, n_agents)) if i not in dead_leaders]
     for s in stack:
         anchored[s] = True
     while stack:
@@ -179,9 +255,10 @@ def build_graph(
         sets = proximity_in_neighbours(ref, n_neighbours)
     else:
         sets = _normalise_sets(in_neighbours, n)
-    edges = tuple((i, j) for i in range(N_LEADERS, n) for j in sets[i])
+    table = None if in_neighbours is None else sets
+    graph = _assemble(ref, sets, table, n_neighbours, frozenset())
     if require_localizable:
-        lost = unanchored_agents(n, edges)
+        lost = graph.unanchored
         if lost:
             ids = [i + 1 for i in lost]
             raise GraphError(
@@ -189,6 +266,19 @@ def build_graph(
                 "a leader: they only measure each other, so their common position is "
                 "unobservable; add an in-neighbour linking them to the rest"
             )
+    return graph
+
+
+def _assemble(
+    ref: np.ndarray,
+    sets: tuple[tuple[int, ...], ...],
+    table: tuple[tuple[int, ...], ...] | None,
+    n_neighbours: int,
+    absent: frozenset[int],
+) -> MeasurementGraph:
+    """The graph of these in-neighbour sets: edges in C0 row order and C0 itself."""
+    n = len(sets)
+    edges = tuple((i, j) for i in range(N_LEADERS, n) for j in sets[i])
     m0 = N_LEADERS + len(edges)
     c0 = np.zeros((m0, n))
     c0[np.arange(N_LEADERS), np.arange(N_LEADERS)] = 1.0
@@ -196,4 +286,6 @@ def build_graph(
         c0[N_LEADERS + r, j] += 1.0
         c0[N_LEADERS + r, i] -= 1.0
     c0.setflags(write=False)
-    return MeasurementGraph(n_agents=n, in_neighbours=sets, edges=edges, c0=c0, n_rows=m0)
+    ref = np.array(ref, dtype=float)
+    ref.setflags(write=False)
+    return MeasurementGraph(n, sets, edges, c0, m0, table, n_neighbours, absent, ref)

@@ -22,6 +22,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.compiled_loop import CompiledLoop
+from gcs.engine_faults import FaultedSwarm
 from gcs.errors import MqsError
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
 from gcs.latency import DelayLine, delay_steps
@@ -36,8 +37,10 @@ from gcs.safety import (
 from gcs.scenario import Scenario
 from mavwire.codec import ABSURD_LIMIT
 from vehicle_sim.dynamics import output_derivatives
+from vehicle_sim.numba_swarm import SwarmKernels
 from vehicle_sim.onboard import act, sense, vehicle_generators
 from vehicle_sim.state import EULER, hover_state
+from vehicle_sim.swarm_sensing import SensingPlan
 
 #: per derivative order (position … jerk), the largest magnitude the wire carries
 TRUTH_LIMIT = np.asarray(ABSURD_LIMIT[:4])[None, :, None]
@@ -116,6 +119,8 @@ class RunResult:
     series: RunSeries | None = field(default=None, repr=False)
     #: `[latency]` runs: the delays drawn and what the fusion center did with late data
     latency: dict | None = None
+    #: vehicles lost and rejoined, and what each re-selected (`SwarmChange.to_dict`)
+    changes: list = field(default_factory=list)
 
     @property
     def feasible(self) -> bool:
@@ -143,6 +148,7 @@ class RunResult:
             max_estimation_error_m=list(d["max_estimation_error_m"]),
             rms_estimation_error_m=list(d["rms_estimation_error_m"]),
             latency=d.get("latency"),
+            changes=list(d.get("changes", [])),
         )
 
     def to_dict(self) -> dict:
@@ -161,6 +167,7 @@ class RunResult:
             "rms_estimation_error_m": self.rms_estimation_error_m,
             "wall_time_s": self.wall_time_s,
             "latency": self.latency,
+            "changes": self.changes,
             "speed_vs_real_time": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
         }
 
@@ -186,6 +193,12 @@ class _NumpyVehicles:
         self.rngs = rngs
         self.nbrs = [list(n) for n in scenario.graph.in_neighbours]
 
+    def use_edges(self, edges: Sequence[tuple[int, int]]) -> None:
+        """Sense these (follower, neighbour) pairs from now on (a fault changed who flies)."""
+        self.nbrs = [[] for _ in range(self.sc.n_agents)]
+        for i, j in edges:
+            self.nbrs[i].append(j)
+
     def observe(
         self, x: np.ndarray, sigma: float, sigma_d: float
     ) -> tuple[np.ndarray, dict[int, np.ndarray] | None, np.ndarray]:
@@ -198,6 +211,7 @@ class _NumpyVehicles:
         meas = {
             i: sense(truth[i], truth[nb] if i >= N_LEADERS else None, orders, sigma, self.rngs[i])
             for i, nb in enumerate(self.nbrs)
+            if nb or i < N_LEADERS  # a follower whose in-neighbours are all gone senses nothing
         }
         return truth, meas, gone
 
@@ -234,16 +248,19 @@ class _NumbaVehicles:
     draws (`vehicle_sim.numba_swarm`)."""
 
     def __init__(self, scenario: Scenario, rngs: Sequence[np.random.Generator]) -> None:
-        from vehicle_sim.numba_swarm import SwarmKernels
-        from vehicle_sim.swarm_sensing import SensingPlan
+        self.sc, self.rngs = scenario, rngs
+        self.use_edges(scenario.graph.edges)
+        self._dist: np.ndarray | None = None
 
-        sc = scenario
-        plan = SensingPlan(sc.n_agents, sc.graph.edges, sc.measured_orders)
+    def use_edges(self, edges: Sequence[tuple[int, int]]) -> None:
+        """Sense these (follower, neighbour) pairs from now on (a fault changed who flies);
+        the generators go on where they were."""
+        sc = self.sc
+        plan = SensingPlan(sc.n_agents, tuple(edges), sc.measured_orders)
         self.kernels = SwarmKernels(
-            plan, rngs, sc.quad, sc.gains, sc.yaw_gains, sc.snap_feedforward, sc.dt_s,
+            plan, self.rngs, sc.quad, sc.gains, sc.yaw_gains, sc.snap_feedforward, sc.dt_s,
             ABSURD_LIMIT[:4],
         )  # fmt: skip
-        self._dist: np.ndarray | None = None
 
     def observe(
         self, x: np.ndarray, sigma: float, sigma_d: float
@@ -295,6 +312,8 @@ def run_mission(
     lat = scenario.latency
     if lat.active and delivery is not None:
         raise ValueError("delivery (emulated loss) and [latency] together are not modelled")
+    if scenario.faults and delivery is not None:
+        raise ValueError("delivery (emulated loss) and [[faults]] together are not modelled")
     dt_s = scenario.dt_s
     n = scenario.n_agents
     h = np.asarray(scenario.formation.H)
@@ -326,6 +345,10 @@ def run_mission(
         if lat.active
         else None
     )
+    faulted = FaultedSwarm(scenario, fusion, n_steps, desired_all[0]) if scenario.faults else None
+    if faulted is not None:  # a dead vehicle is out of every check from its loss on
+        dead = np.flatnonzero(faulted.schedule.dead_from < n_steps)
+        monitor.mark_lost(dead, faulted.schedule.dead_from[dead] * dt_s)
     # nothing watches single steps: stretches with a held filter gain fly in compiled code
     loop = (
         CompiledLoop(
@@ -343,6 +366,7 @@ def run_mission(
         and not observers
         and delivery is None
         and line is None
+        and faulted is None
         else None
     )
     wall0 = time.perf_counter()
@@ -358,7 +382,13 @@ def run_mission(
             if escaped is not None:  # as the per-step check below
                 monitor.flag_divergence(k * dt_s, escaped)
                 stop = True
-        if k < block_end and not stop:
+        if k < block_end and not stop and faulted is not None:
+            k, x, stop = _faulted_step(
+                k, x, scenario, vehicles, fusion, faulted, monitor, series, w2, singular,
+                desired_all, cert_all, trajectory, sigma, sigma_d, observers,
+            )  # fmt: skip
+            steps_run = k
+        elif k < block_end and not stop:
             truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
             # a state the wire could not carry (non-finite, or beyond the codec's limits) means
             # the closed loop diverged: the SITL would refuse to send it, so the run ends here
@@ -418,6 +448,8 @@ def run_mission(
     wall = time.perf_counter() - wall0
     series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
     est_err = series.estimation_error_m[:steps_run]
+    if faulted is not None:  # a lost vehicle's errors are not the filter's
+        est_err = np.where(_lost_mask(monitor, series.t_s[:steps_run]), 0.0, est_err)
     return RunResult(
         total_time_s=trajectory.total_time_s,
         dt_s=dt_s,
@@ -433,7 +465,86 @@ def run_mission(
         else [0.0] * n,
         series=series.truncate(steps_run) if record else None,
         latency=None if line is None else line.report(fusion),
+        changes=[c.to_dict() for c in fusion.changes],
     )
+
+
+def _lost_mask(monitor: SafetyMonitor, t_s: np.ndarray) -> np.ndarray:
+    """(K, N): the steps on which each vehicle was out of the checks (lost)."""
+    t = t_s[:, None]
+    return (t >= monitor.lost_from_s[None, :]) & (t < monitor.back_from_s[None, :])
+
+
+def _faulted_step(
+    k, x, sc, vehicles, fusion, faulted, monitor, series, w2, singular, desired_all, cert_all,
+    trajectory, sigma, sigma_d, observers,
+):  # fmt: skip
+    """One step of a run with `[[faults]]` (gcs.engine_faults): (next step, next state, stop)."""
+    if faulted.begin(k):
+        vehicles.use_edges(faulted.plan_edges)
+    truth, meas, gone = vehicles.observe(x, sigma, sigma_d)
+    if meas is None:  # (a dead vehicle's state is kept as it was: always within reach)
+        monitor.flag_divergence(k * sc.dt_s, int(np.argmax(gone)))
+        return k, x, True
+    if isinstance(meas, dict):  # the numpy backend's, by agent: in row order
+        meas = np.concatenate([meas[i] for i in sorted(meas)], axis=1)
+    rows = meas
+    y, mask, heard = faulted.deliver(fusion, rows)
+    n_changes = len(fusion.changes)
+    out = fusion.step(k, y, mask, heard=heard)
+    for c in fusion.changes[n_changes:]:
+        a = c.agent_id - 1
+        if c.kind == "lost":
+            t0 = min(c.t_s, monitor.lost_from_s[a])
+            monitor.mark_lost([a], [t0])
+        else:
+            monitor.mark_lost([a], [monitor.lost_from_s[a]], [c.t_s])
+    if fusion.replanned_from is not None and fusion.replanned_from == k + 1:
+        _replan_series(fusion, trajectory, desired_all, cert_all, series, k + 1)
+    flying = np.flatnonzero(~faulted.dead & fusion.answered)
+    escaped = escaped_agent(out, flying)
+    if escaped is not None:
+        monitor.flag_divergence(k * sc.dt_s, escaped)
+        return k, x, True
+    flown = faulted.flown(k, out, fusion)
+    inertial = output_derivatives(x, sc.quad)[:, 2:4]
+    x_next, w2[k], singular[k] = vehicles.act(x, flown, sigma_d)
+    faulted.carry(inertial)
+    dead = faulted.dead
+    x_next[dead] = x[dead]
+    w2[k, dead] = np.nan
+    singular[k, dead] = False
+    series.pos_true_m[k] = np.where(dead[:, None], np.nan, x[:, :3])
+    series.pos_est_m[k] = out.estimate[:, 0, :].T
+    series.euler_rad[k] = x[:, EULER]
+    if observers:
+        data = StepData(
+            k, k * sc.dt_s, rows_to_agents(fusion, y, mask), out, truth, x,
+            np.sqrt(np.maximum(w2[k], 0.0)), desired_all[k],
+        )  # fmt: skip
+        for ob in observers:
+            ob.on_step(data)
+    return k + 1, x_next, False
+
+
+def rows_to_agents(fusion: FusionCenter, y: np.ndarray, mask: np.ndarray) -> dict:
+    """The measurements that arrived, by agent, in the (orders, rows, 3) layout."""
+    return {
+        i: y[:, :, r].transpose(1, 2, 0)
+        for i, r in enumerate(fusion.rows)
+        if r.size and mask[r].all()
+    }
+
+
+def _replan_series(fusion, trajectory, desired_all, cert_all, series, k0: int) -> None:
+    """A "hold" changed the plan from step k0: the desired positions and the certificate."""
+    h = fusion.h
+    desired_all[k0:] = np.einsum("nl,kal->kna", h, fusion.lead_all[k0:, :, 0, :])
+    series.pos_desired_m[k0:] = desired_all[k0:]
+    d_min = reference_min_distance_m(fusion.scenario.ref_xy_m)
+    q = trajectory.q_derivatives_many(fusion.plan_time_s[k0:])[:, 0]
+    cert_all[k0:] = certificate_margin_m(q, d_min)
+    series.certificate_m[k0:] = cert_all[k0:]
 
 
 def _by_agent(fusion: FusionCenter, meas: dict[int, np.ndarray] | np.ndarray) -> dict:

@@ -19,11 +19,17 @@ import numpy as np
 from numba import njit
 
 from estimator.filters import make_filter
+from estimator.formation import N_LEADERS
+from estimator.graph import MeasurementGraph
 from estimator.network import NetworkModel, build_network
+from gcs.membership import SwarmChange, compose_reference, warp_to_stop
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario
 from mavwire.codec import ABSURD_LIMIT
 
+# A vehicle taken back after it was lost: its estimate's σ (m, m/s, …), so that its first
+# measurements decide it (the prior keeps a weight of ~R/σ² = 1e-6)
+REJOIN_SIGMA_M = 100.0
 # What the wire carries per derivative order (m … m/s⁴): the codec's limits, as one array
 WIRE_LIMITS = np.asarray(ABSURD_LIMIT, dtype=np.float64)
 
@@ -42,6 +48,8 @@ class FusionOutput:
     fb_pos_m: np.ndarray  # (N, 3) each vehicle's own estimated position
     fb_vel_m_s: np.ndarray  # (N, 3) each vehicle's own estimated velocity
     lead: np.ndarray  # (3, 5, 3) planned leader reference at t_s
+    #: followers (0-based) whose in-neighbours this step re-selected -> their new set, to tell
+    told: dict[int, tuple[int, ...]] | None = None
 
 
 def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -141,23 +149,11 @@ class FusionCenter:
         self.n_steps = n_steps
         # the planned leader input for every step, computed once: (K, 3, 5, 3)
         self.lead_all = trajectory.leader_reference_many(np.arange(n_steps) * scenario.dt_s)
-        self.model: NetworkModel = build_network(
-            scenario.formation, scenario.graph, scenario.gains, scenario.measured_orders
-        )
         self.h = np.asarray(scenario.formation.H)  # (N, 3)
         self.alpha = np.asarray(scenario.formation.alpha)  # (N-3, 3)
         self.n_agents = scenario.formation.n_agents
         self.n_orders = len(scenario.measured_orders)
-        self.n_rows = scenario.graph.n_rows
-        self.rows = [np.asarray(scenario.graph.rows_of(i)) for i in range(self.n_agents)]
-        # the same rows as slices where they are consecutive (they are, in C0's order):
-        # a slice gives a view, ~100× cheaper than indexing with a list
-        self.row_slices = [
-            slice(int(r[0]), int(r[-1]) + 1) if r.size and (np.diff(r) == 1).all() else r
-            for r in self.rows
-        ]
-        self.all_rows = np.ones(self.n_rows, dtype=bool)
-        self.all_rows.setflags(write=False)
+        self._use_graph(scenario.graph)
         x0 = initial_estimate(self.lead_all[0], self.h)
         self.filter = make_filter(self.model, scenario.dt_s, scenario.filter, x0)
         # load the compiled pass now: inside step 0 its first call (0.66 s here) would stall a
@@ -171,6 +167,32 @@ class FusionCenter:
         self.late_applied = 0  # agents' measurements filtered at their own, earlier step
         self.late_dropped = 0  # arrived after their step left the history
         self.steps_refiltered = 0
+        # who is in the swarm (gcs.membership): only watched when a caller says who it heard
+        self.alive = np.ones(self.n_agents, dtype=bool)
+        self.silent_steps = np.zeros(self.n_agents, dtype=np.int64)
+        self.changes: list[SwarmChange] = []
+        self.rejoining = np.zeros(self.n_agents, dtype=bool)  # back, not yet measured
+        self._pending_diff: dict = {}
+        self.lost_leaders: set[int] = set()  # 0-based; their plan stands in for them
+        self.plan_time_s = np.arange(n_steps) * scenario.dt_s  # σ(t): warped by a "hold"
+        self.replanned_from: int | None = None  # first step whose plan a "hold" changed
+
+    def _use_graph(self, graph: MeasurementGraph) -> None:
+        """Measure by `graph` from now on: the network model and the row bookkeeping."""
+        sc = self.scenario
+        self.graph = graph
+        self.model: NetworkModel = build_network(sc.formation, graph, sc.gains, sc.measured_orders)
+        self.n_rows = graph.n_rows
+        self.rows = [np.asarray(graph.rows_of(i), dtype=np.int64) for i in range(self.n_agents)]
+        # the same rows as slices where they are consecutive (they are, in C0's order):
+        # a slice gives a view, ~100× cheaper than indexing with a list
+        self.row_slices = [
+            slice(int(r[0]), int(r[-1]) + 1) if r.size and (np.diff(r) == 1).all() else r
+            for r in self.rows
+        ]
+        self.edge_row = {e: N_LEADERS + r for r, e in enumerate(graph.edges)}
+        self.all_rows = np.ones(self.n_rows, dtype=bool)
+        self.all_rows.setflags(write=False)
 
     def empty_measurements(self) -> tuple[np.ndarray, np.ndarray]:
         """A zeroed measurement array (3, n_orders, m0) and an all-missing row mask."""
@@ -235,9 +257,20 @@ class FusionCenter:
         through `commit_fixed_steps`): the next `step` is k."""
         self._lead_prev = self.lead_all[k - 1]
 
-    def step(self, k: int, y: np.ndarray, mask: np.ndarray | None) -> FusionOutput:
+    def step(
+        self,
+        k: int,
+        y: np.ndarray,
+        mask: np.ndarray | None,
+        heard: np.ndarray | None = None,
+    ) -> FusionOutput:
         """Filter step k (time k·Δt) on the rows that arrived (mask; None: all of them), then
         every vehicle's setpoint.
+
+        heard (N,) bool: the vehicles heard this step; with it, a vehicle silent for the
+        scenario's `loss_timeout_steps` is lost, and a lost one heard again is taken back
+        (gcs.membership): `answered` says whom this step's setpoints are for. None: nobody
+        is watched.
 
         Steps must come in order 0, 1, 2, … (the filter predicts with step k−1's input)."""
         t_s = k * self.scenario.dt_s
@@ -254,8 +287,16 @@ class FusionCenter:
             if len(self._history) > self.history_steps:
                 self._history.popleft()
         x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
+        told = None
+        if heard is not None:
+            told = self._membership(k, mask, np.asarray(heard, dtype=bool))
         lead = self.lead_all[k]
-        ref, own = setpoints_kernel(x, lead, self.alpha)
+        flown = x
+        if self.lost_leaders:  # a lost leader's plan stands in for its estimate
+            flown = x.copy()
+            for j in self.lost_leaders:
+                flown[:, :, j] = lead[:, :4, j]
+        ref, own = setpoints_kernel(flown, lead, self.alpha)
         self._lead_prev = lead
         return FusionOutput(
             step=k,
@@ -266,4 +307,96 @@ class FusionCenter:
             fb_pos_m=own[0],
             fb_vel_m_s=own[1],
             lead=lead,
+            told=told,
         )
+
+    # ----- membership (gcs.membership) ---------------------------------------------------
+    @property
+    def answered(self) -> np.ndarray:
+        """(N,) bool: the vehicles this step's setpoints are for (in the swarm, and not
+        rejoining: a vehicle taken back is answered once its first measurement is filtered)."""
+        return self.alive & ~self.rejoining
+
+    def _membership(
+        self, k: int, mask: np.ndarray | None, heard: np.ndarray
+    ) -> dict[int, tuple[int, ...]] | None:
+        """Step k's losses and rejoins; the followers whose in-neighbours changed -> their
+        new sets (None: nothing changed)."""
+        spec = self.scenario.membership
+        events: list[tuple[str, int]] = []
+        for i in np.flatnonzero(self.rejoining):
+            rows = self.rows[i]
+            if mask is None or (rows.size and mask[rows].any()):
+                self.rejoining[i] = False  # its measurement is in this step's estimate
+                events.append(("rejoined", int(i)))
+        back = np.flatnonzero(~self.alive & heard)
+        self.silent_steps[heard] = 0
+        self.silent_steps[~heard & self.alive] += 1
+        lost = np.flatnonzero(self.alive & (self.silent_steps >= spec.loss_timeout_steps))
+        for i in lost:
+            self.alive[i] = False
+            self.rejoining[i] = False
+            events.append(("lost", int(i)))
+        for i in back:  # in the graph again, its estimate forgotten: answered once measured
+            self.alive[i] = True
+            self.rejoining[i] = True
+        told = None
+        if back.size or lost.size:
+            told = self._reselect(back)
+        for kind, i in events:
+            self._record(k, kind, i)
+        return told
+
+    def _reselect(self, back: np.ndarray) -> dict[int, tuple[int, ...]]:
+        """The graph among the living, the filter re-formed for it (rejoining agents'
+        estimates forgotten); who is told what."""
+        before = self.graph
+        graph = before.among(self.alive, reselect=self.scenario.membership.reselect)
+        self._use_graph(graph)
+        self.filter = self.filter.remodel(self.model)
+        for i in back:
+            self.filter.forget_agent(int(i), REJOIN_SIGMA_M)
+        self._history.clear()  # its rows are the old graph's
+        self._rerun_from = None
+        told = {
+            i: graph.in_neighbours[i]
+            for i in range(N_LEADERS, self.n_agents)
+            if self.alive[i] and (graph.in_neighbours[i] != before.in_neighbours[i] or i in back)
+        }
+        self._pending_diff.update(
+            {
+                i + 1: (
+                    tuple(j + 1 for j in before.in_neighbours[i]),
+                    tuple(j + 1 for j in graph.in_neighbours[i]),
+                )
+                for i in told
+                if i not in back
+            }
+        )
+        return told
+
+    def _record(self, k: int, kind: str, i: int) -> None:
+        """A change of step k into `changes`, with what the re-selection did (once a step)."""
+        policy = self._leader_policy(k, kind, i) if i < N_LEADERS else None
+        diff, self._pending_diff = self._pending_diff, {}
+        unanchored = tuple(a + 1 for a in self.graph.unanchored)
+        self.changes.append(
+            SwarmChange(kind, i + 1, k, k * self.scenario.dt_s, diff, unanchored, policy)
+        )
+
+    def _leader_policy(self, k: int, kind: str, i: int) -> str:
+        """A leader lost or back: its plan stands in for it while it is lost; "hold" brings
+        the whole formation to rest along its path from the first loss on."""
+        spec = self.scenario.membership
+        if kind == "rejoined":
+            self.lost_leaders.discard(i)
+            return spec.lost_leader
+        self.lost_leaders.add(i)
+        if spec.lost_leader == "hold" and self.replanned_from is None and k + 1 < self.n_steps:
+            t = np.arange(k + 1, self.n_steps) * self.scenario.dt_s
+            sigma = warp_to_stop(t, k * self.scenario.dt_s, spec.hold_stop_s)
+            self.plan_time_s[k + 1 :] = sigma[:, 0]
+            ref = self.trajectory.leader_reference_many(sigma[:, 0])
+            self.lead_all[k + 1 :] = compose_reference(ref, sigma)
+            self.replanned_from = k + 1
+        return spec.lost_leader

@@ -175,6 +175,7 @@ class SafetyMonitor:
     block_separation_m: np.ndarray | None = field(init=False, default=None)
     counts: dict[str, int] = field(init=False)
     lost_from_s: np.ndarray = field(init=False)  # (N,) when each agent was lost (inf: never)
+    back_from_s: np.ndarray = field(init=False)  # (N,) when it rejoined (inf: never)
     #: the run's T: the steps after it (the settling tail) also have maxima of their own
     tail_from_s: float = np.inf
     tail_max_tracking_error_m: np.ndarray = field(init=False)
@@ -195,6 +196,7 @@ class SafetyMonitor:
 
     def __post_init__(self) -> None:
         self.lost_from_s = np.full(self.n_agents, np.inf)
+        self.back_from_s = np.full(self.n_agents, np.inf)
         self.max_tracking_error_m = np.zeros(self.n_agents)
         self.max_rotor_speed_rad_s = np.zeros(self.n_agents)
         self.tail_max_tracking_error_m = np.zeros(self.n_agents)
@@ -210,9 +212,14 @@ class SafetyMonitor:
     def certificate_limit_m(self) -> float:
         return 2.0 * (self.delta_m + self.vehicle_radius_m)
 
-    def mark_lost(self, agents: Sequence[int], t_s: Sequence[float]) -> None:
-        """Leave ``agents`` (0-based) out of every check from ``t_s`` on (lost vehicles)."""
-        self.lost_from_s[np.asarray(agents, dtype=int)] = t_s
+    def mark_lost(
+        self, agents: Sequence[int], t_s: Sequence[float], until_s: Sequence[float] | None = None
+    ) -> None:
+        """Leave ``agents`` (0-based) out of every check from ``t_s`` on (lost vehicles), up to
+        ``until_s`` (a vehicle that rejoined; None: for good)."""
+        a = np.asarray(agents, dtype=int)
+        self.lost_from_s[a] = t_s
+        self.back_from_s[a] = np.inf if until_s is None else until_s
 
     def _flag(self, v: Violation) -> None:
         self.counts[v.condition] += 1
@@ -236,7 +243,8 @@ class SafetyMonitor:
         singular (C,N) bool, pos_m (C,N,3) true positions, obstacle_clearance_m (C,N) signed
         distance of every agent to the nearest obstacle, certificate_m (C,) σ_min(Q)·d_min.
         """
-        gone = t_s[:, None] >= self.lost_from_s[None, :]  # (C, N) lost vehicles, left out
+        # (C, N) lost vehicles, left out
+        gone = (t_s[:, None] >= self.lost_from_s[None, :]) & (t_s[:, None] < self.back_from_s)
         lost = bool(gone.any())
         if lost:  # values that pass every check and move no extremum
             tracking_error_m = np.where(gone, 0.0, tracking_error_m)

@@ -28,6 +28,7 @@ from estimator.kalman import FilterSettings
 from estimator.network import check_euler_step, check_orders
 from gcs.errors import PlanningError, ScenarioError
 from gcs.limits import MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_TOTAL_TIME_S
+from gcs.membership import FAULT_KINDS, LOST_LEADER_POLICIES, MembershipSpec, PlannedFault
 from gcs.planning.obstacles import Box, Cylinder, Obstacle, describe, nearest_obstacle
 from mavwire.faults import FaultSpec, FaultSpecError, LinkFaultPlan
 from vehicle_sim.controller import YawGains
@@ -171,6 +172,8 @@ class Scenario:
     tstar: TStarSpec
     sitl: SitlSpec = SitlSpec()
     latency: LatencySpec = LatencySpec()
+    membership: MembershipSpec = MembershipSpec()
+    faults: tuple[PlannedFault, ...] = ()
 
     @property
     def n_agents(self) -> int:
@@ -650,6 +653,56 @@ def _parse_latency(root: _Table) -> LatencySpec:
     return spec
 
 
+def _parse_membership(root: _Table) -> MembershipSpec:
+    t = root.table("membership")
+    spec = MembershipSpec(
+        loss_timeout_steps=t.integer(
+            "loss_timeout_steps", MembershipSpec.loss_timeout_steps, low=1
+        ),  # fmt: skip
+        reselect=t.boolean("reselect", True),
+        lost_leader=t.choice("lost_leader", LOST_LEADER_POLICIES, "hold"),
+        hold_stop_s=t.number(
+            "hold_stop_s",
+            MembershipSpec.hold_stop_s,
+            low=0.0,
+            high=MAX_TOTAL_TIME_S,
+            why_high=_LONGEST,
+        ),  # fmt: skip
+    )
+    t.finish()
+    return spec
+
+
+def _parse_faults(root: _Table, agents: _Agents, dt_s: float) -> tuple[PlannedFault, ...]:
+    out: list[PlannedFault] = []
+    for t in root.tables("faults"):
+        kind = t.choice("kind", FAULT_KINDS)
+        agent = t.integer("agent", low=1)
+        if agent not in agents.ids:
+            raise t.error("agent", agent, f"must be an agent id, one of 1..{len(agents.ids)}")
+        t_s = t.number("t_s", low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
+        duration = None
+        if kind == "link_cut":
+            duration = t.number("duration_s", low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
+        elif t.has("duration_s"):
+            why = 'applies to kind = "link_cut" only (a lost process stays lost)'
+            raise t.error("duration_s", t.data["duration_s"], why)
+        t.finish()
+        fault = PlannedFault(kind, agent, t_s, duration)
+        k0, k1 = fault.steps(dt_s)
+        for other in out:
+            if other.agent_id != agent:
+                continue
+            o0, o1 = other.steps(dt_s)
+            ends = (o1 is None and k0 >= o0) or (k1 is None and o0 >= k0)
+            if ends or (o1 is not None and k1 is not None and k0 < o1 and o0 < k1):
+                why = (f"overlaps the fault before it on agent {agent} ({other.describe()}); "
+                       "give each agent faults that do not meet")  # fmt: skip
+                raise t.error("t_s", t_s, why)
+        out.append(fault)
+    return tuple(sorted(out, key=lambda f: (f.t_s, f.agent_id)))
+
+
 def with_latency(sc: Scenario, spec: LatencySpec) -> Scenario:
     """The scenario with `[latency]` set to spec (the command-line flags): its text gets the
     table, so that a log records what was flown. A scenario that has its own [latency] table
@@ -698,6 +751,13 @@ def _parse(root: _Table, text: str) -> Scenario:
             )
     sitl = _parse_sitl(root, agents)
     latency = _parse_latency(root)
+    membership = _parse_membership(root)
+    faults = _parse_faults(root, agents, dt_s)
+    if faults and latency.active:
+        raise ScenarioError(
+            f"{root.source}: [[faults]] with [latency] is not modelled (a cut vehicle's carried "
+            "answers and the links' delays would compound); drop one of them"
+        )
     root.finish()  # every table above was read through root, so any other key is unknown
     return Scenario(
         source=root.source,
@@ -722,6 +782,8 @@ def _parse(root: _Table, text: str) -> Scenario:
         tstar=tstar,
         sitl=sitl,
         latency=latency,
+        membership=membership,
+        faults=faults,
     )
 
 
