@@ -11,10 +11,10 @@ from gcs import json_out
 from gcs.command import mission_time, non_negative, positive, probability, runs_count
 from gcs.errors import MqsError
 from gcs.summary import (
+    format_changes,
     format_clock,
     format_faults,
     format_link_age,
-    format_lost,
     format_plan,
     format_rejections,
     format_run,
@@ -162,11 +162,11 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         check_rrd_path(args.rrd)
 
     sc = load_with_latency(args, realtime=args.clock == "realtime")
-    from gcs.sitl import refuse_latency
+    from gcs.sitl import refuse_for_clock
     from gcs.sitl.cli import check_swarm_size
 
     check_swarm_size(sc)  # before planning: a swarm the SITL cannot fly fails at once
-    refuse_latency(sc, args.clock)
+    refuse_for_clock(sc, args.clock)
     if not args.no_log:
         from gcs.logbook.writer import ensure_log_folder
 
@@ -228,7 +228,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         for line in (format_link_age(out.summary), format_clock(out.summary)):
             if line is not None:
                 print(line)
-        print(format_lost(run.get("lost", [])))
+        print(format_changes(run.get("changes", []), run.get("lost", [])))
         if (refused := format_rejections(rejected)) is not None:
             print(refused)
         faults = out.summary.get("link_faults") or {}
@@ -278,6 +278,8 @@ def _no_feasible_time(sc: Scenario, plan: MissionPlan, as_json: bool) -> int:
 
 
 def cmd_run_fast(args: argparse.Namespace) -> int:
+    from gcs.safety import exit_status
+
     sitl_only = {
         "--link-faults": args.link_faults,
         "--loss-timeout": args.loss_timeout,
@@ -309,6 +311,9 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         check_rrd_path(args.rrd)
     sc = load_with_latency(args)
     if not args.no_log:
+        from gcs.logbook.engine_observer import refuse_faults
+
+        refuse_faults(sc)  # before planning, as a bad --out
         ensure_log_folder(args.out)  # before planning: a bad --out fails at once
     prog = Progress(enabled=not args.json, dt_s=sc.dt_s)
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
@@ -356,13 +361,15 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         print(json_out.dumps(out))
     else:
         print(format_run(sc, run))
+        if run.changes or sc.faults:
+            print(format_changes(run.changes))
         if log_path is not None:
             from gcs.logbook.prune import log_line
 
             print(log_line(log_path))
         if args.rrd:
             print(f"Rerun recording: {args.rrd}")
-    status = 0 if run.feasible else 1
+    status = exit_status(run.feasible, sum(c["kind"] == "lost" for c in run.changes))
     if args.keep_serving and view is not None:
         from gcs.viz.cli import wait_for_interrupt
 

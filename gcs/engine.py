@@ -447,9 +447,9 @@ def run_mission(
 
     wall = time.perf_counter() - wall0
     series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
-    est_err = series.estimation_error_m[:steps_run]
-    if faulted is not None:  # a lost vehicle's errors are not the filter's
-        est_err = np.where(_lost_mask(monitor, series.t_s[:steps_run]), 0.0, est_err)
+    est_max, est_rms = estimation_error_summary(
+        series.estimation_error_m[:steps_run], lost_mask(monitor, series.t_s[:steps_run])
+    )
     return RunResult(
         total_time_s=trajectory.total_time_s,
         dt_s=dt_s,
@@ -459,20 +459,28 @@ def run_mission(
         first_violation=monitor.first,
         safety=monitor.summary(),
         wall_time_s=wall,
-        max_estimation_error_m=est_err.max(axis=0, initial=0.0).tolist(),
-        rms_estimation_error_m=np.sqrt((est_err**2).mean(axis=0)).tolist()
-        if steps_run
-        else [0.0] * n,
+        max_estimation_error_m=est_max,
+        rms_estimation_error_m=est_rms,
         series=series.truncate(steps_run) if record else None,
         latency=None if line is None else line.report(fusion),
         changes=[c.to_dict() for c in fusion.changes],
     )
 
 
-def _lost_mask(monitor: SafetyMonitor, t_s: np.ndarray) -> np.ndarray:
+def lost_mask(monitor: SafetyMonitor, t_s: np.ndarray) -> np.ndarray:
     """(K, N): the steps on which each vehicle was out of the checks (lost)."""
     t = t_s[:, None]
     return (t >= monitor.lost_from_s[None, :]) & (t < monitor.back_from_s[None, :])
+
+
+def estimation_error_summary(err_m: np.ndarray, out: np.ndarray) -> tuple[list, list]:
+    """Per agent, the largest and the RMS estimation error (K, N) over the steps it was in
+    the swarm (not ``out``, not NaN); 0 for an agent never in it."""
+    e = np.where(out, np.nan, err_m)
+    seen = ~np.isnan(e)
+    sq = np.where(seen, e, 0.0)
+    n_seen = np.maximum(seen.sum(axis=0), 1)
+    return sq.max(axis=0, initial=0.0).tolist(), np.sqrt((sq**2).sum(axis=0) / n_seen).tolist()
 
 
 def _faulted_step(
@@ -493,12 +501,7 @@ def _faulted_step(
     n_changes = len(fusion.changes)
     out = fusion.step(k, y, mask, heard=heard)
     for c in fusion.changes[n_changes:]:
-        a = c.agent_id - 1
-        if c.kind == "lost":
-            t0 = min(c.t_s, monitor.lost_from_s[a])
-            monitor.mark_lost([a], [t0])
-        else:
-            monitor.mark_lost([a], [monitor.lost_from_s[a]], [c.t_s])
+        monitor.note_change(c.kind, c.agent_id - 1, c.t_s)
     if fusion.replanned_from is not None and fusion.replanned_from == k + 1:
         _replan_series(fusion, trajectory, desired_all, cert_all, series, k + 1)
     flying = np.flatnonzero(~faulted.dead & fusion.answered)
@@ -514,7 +517,7 @@ def _faulted_step(
     x_next[dead] = x[dead]
     w2[k, dead] = np.nan
     singular[k, dead] = False
-    series.pos_true_m[k] = np.where(dead[:, None], np.nan, x[:, :3])
+    series.pos_true_m[k] = np.where(faulted.gone[:, None], np.nan, x[:, :3])
     series.pos_est_m[k] = out.estimate[:, 0, :].T
     series.euler_rad[k] = x[:, EULER]
     if observers:

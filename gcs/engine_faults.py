@@ -1,7 +1,8 @@
 """A scenario's `[[faults]]` flown by the in-process engine, as the lockstep SITL flies them.
 
-- `vehicle_loss`: from its step the vehicle is gone: it senses, sends and flies no more (its
-  state is kept as it was, out of every check), and its out-neighbours no longer see it.
+- `vehicle_loss`: at its step the vehicle dies: its true state of that step is the last one
+  (its out-neighbours still see it then, as the SITL's dying process has just published it),
+  and from that step on it senses, sends and flies no more, out of every check.
 - `link_cut`: for its steps the vehicle's radio is quiet both ways. It still senses and flies:
   its measurements do not reach the fusion center, and it flies the last answer it had,
   carried to now (the setpoint along its own derivatives, its own estimate by dead reckoning,
@@ -66,20 +67,22 @@ class FaultedSwarm:
         self.pos = np.array(start_m, dtype=float)
         self.vel = np.zeros((n, 3))
         self.dead = np.zeros(n, dtype=bool)
+        self.gone = np.zeros(n, dtype=bool)
         self.cut = np.zeros(n, dtype=bool)
 
-    def edges(self, dead: np.ndarray) -> tuple[tuple[int, int], ...]:
-        """What the living vehicles sense: each its told in-neighbours that still fly."""
+    def edges(self, dead: np.ndarray, gone: np.ndarray) -> tuple[tuple[int, int], ...]:
+        """What the living vehicles sense: each its told in-neighbours still there."""
         n = self.sc.n_agents
         return tuple(
-            (i, j) for i in range(N_LEADERS, n) if not dead[i] for j in self.told[i] if not dead[j]
+            (i, j) for i in range(N_LEADERS, n) if not dead[i] for j in self.told[i] if not gone[j]
         )
 
     def begin(self, k: int) -> bool:
         """Step k's dead and cut vehicles; True if the sensing plan changed."""
         self.dead = self.schedule.dead(k)
+        self.gone = self.schedule.dead(k - 1)  # died before this step: nothing to see
         self.cut = self.schedule.cut(k)
-        edges = self.edges(self.dead)
+        edges = self.edges(self.dead, self.gone)
         changed = edges != self.plan_edges
         self.plan_edges = edges
         return changed

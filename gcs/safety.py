@@ -221,6 +221,15 @@ class SafetyMonitor:
         self.lost_from_s[a] = t_s
         self.back_from_s[a] = np.inf if until_s is None else until_s
 
+    def note_change(self, kind: str, agent: int, t_s: float) -> None:
+        """A vehicle (0-based) lost at t_s (out of the checks from then, or from an earlier
+        loss of it already marked) or rejoined at t_s (in them again from then)."""
+        if kind == "lost":
+            self.lost_from_s[agent] = min(t_s, self.lost_from_s[agent])
+            self.back_from_s[agent] = np.inf
+        else:
+            self.back_from_s[agent] = t_s
+
     def _flag(self, v: Violation) -> None:
         self.counts[v.condition] += 1
         if self.first is None:

@@ -681,6 +681,9 @@ def _parse_faults(root: _Table, agents: _Agents, dt_s: float) -> tuple[PlannedFa
         if agent not in agents.ids:
             raise t.error("agent", agent, f"must be an agent id, one of 1..{len(agents.ids)}")
         t_s = t.number("t_s", low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
+        if round(t_s / dt_s) < 1:
+            raise t.error("t_s", t_s, f"must be at least one step, dt_s = {dt_s:g} s (the "
+                          "vehicles fly step 0 on the plan's start)")  # fmt: skip
         duration = None
         if kind == "link_cut":
             duration = t.number("duration_s", low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)

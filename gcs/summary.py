@@ -197,11 +197,17 @@ def format_latency(lat: dict, dt_s: float) -> str:
     )
 
 
-def format_lost(lost: list[dict]) -> str:
-    """`vehicles lost: none`, or one line per lost vehicle (`LostVehicle.describe`)."""
-    if not lost:
+def format_changes(changes: list[dict], lost: list[int] = ()) -> str:
+    """`vehicles lost: none`, or one line per vehicle lost or taken back, with what the fusion
+    center re-selected (`SwarmChange.describe`); `lost` (SITL) adds vehicles whose link went
+    silent too late in the run to be declared lost."""
+    declared = {c["agent_id"] for c in changes if c["kind"] == "lost"}
+    late = [i for i in lost if i not in declared]
+    if not changes and not late:
         return "vehicles lost: none"
-    return "\n".join(["vehicles lost:"] + ["  " + v["detail"] for v in lost])
+    lines = ["swarm changes:"] + ["  " + c["detail"] for c in changes]
+    lines += [f"  agent {i} fell silent (too late in the run to be declared lost)" for i in late]
+    return "\n".join(lines)
 
 
 def format_faults(summary: dict) -> str:

@@ -30,6 +30,7 @@ from mavwire.domain import (
     FlightMode,
     GlobalPosition,
     LeaderMeasurement,
+    Neighbours,
     RelativeMeasurement,
     RequestMessage,
     SetModeCommand,
@@ -424,6 +425,26 @@ def decode_sim_speedup(msg: Message) -> SimSpeedup:
     if name != SIM_SPEEDUP_PARAM:
         raise UnsupportedError(f"PARAM_SET {name!r}: the only parameter is {SIM_SPEEDUP_PARAM}")
     return SimSpeedup(msg.target_system, float(msg.param_value))
+
+
+def encode_neighbours(nb: Neighbours) -> Message:
+    """MQS_NEIGHBOURS (fusion center -> vehicle): its re-selected in- or out-neighbours."""
+    ids = list(nb.ids) + [0] * (Neighbours.MAX_IDS - len(nb.ids))
+    return mav.MAVLink_mqs_neighbours_message(
+        time_usec=nb.t_us, target_system=nb.target_id, target_component=1,
+        relation=nb.relation, count=len(nb.ids), sysids=ids,
+    )  # fmt: skip
+
+
+@_decoder
+def decode_neighbours(msg: Message) -> Neighbours:
+    """MQS_NEIGHBOURS -> Neighbours; a count beyond the array, or a padding that is not 0,
+    is refused."""
+    _type(msg, "MQS_NEIGHBOURS")
+    ids = list(msg.sysids)
+    if not 0 <= msg.count <= len(ids) or any(ids[msg.count :]):
+        raise WireError(f"MQS_NEIGHBOURS count={msg.count} does not match sysids {ids}")
+    return Neighbours(msg.target_system, msg.time_usec, msg.relation, tuple(ids[: msg.count]))
 
 
 def encode_tick_ack(a: TickAck) -> Message:

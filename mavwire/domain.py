@@ -275,6 +275,36 @@ class SimSpeedup:
             raise WireError(f"SimSpeedup.speedup={self.speedup} must be a finite number > 0")
 
 
+@dataclass(frozen=True)
+class Neighbours:
+    """The measurement graph re-selected (MQS_NEIGHBOURS): from the step after ``t_us`` on,
+    vehicle ``target_id`` measures ``ids`` (relation IN, in that order) or is measured by them
+    (relation OUT: where its truth goes)."""
+
+    IN = 0
+    OUT = 1
+    MAX_IDS = 32
+
+    target_id: int
+    t_us: int
+    relation: int
+    ids: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        check_agent_id("Neighbours.target_id", self.target_id)
+        if self.relation not in (self.IN, self.OUT):
+            raise WireError(f"Neighbours.relation={self.relation}: 0 (in) or 1 (out)")
+        if len(self.ids) > self.MAX_IDS:
+            raise WireError(
+                f"Neighbours.ids has {len(self.ids)} agents; one message carries at most "
+                f"{self.MAX_IDS}"
+            )
+        for j in self.ids:
+            check_agent_id("Neighbours.ids", j)
+        if len(set(self.ids)) != len(self.ids) or self.target_id in self.ids:
+            raise WireError(f"Neighbours.ids {self.ids}: distinct agents other than the target")
+
+
 class FlightMode(enum.IntEnum):
     """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED
     numbers, which is how MAVProxy and other stations name a quadrotor's custom modes)."""

@@ -55,6 +55,7 @@ _SINGLE: dict[str, Callable[[Inbound], object]] = {
     "SET_MODE": lambda f: codec.decode_set_mode(f.msg),
     "COMMAND_ACK": lambda f: codec.decode_command_ack(f.msg),
     "PARAM_SET": lambda f: codec.decode_sim_speedup(f.msg),
+    "MQS_NEIGHBOURS": lambda f: codec.decode_neighbours(f.msg),
 }
 
 

@@ -248,8 +248,7 @@ class Link:
         self.key = key
         self._mav = _SigningMAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._mav.robust_parsing = True
-        self.accept_sysids = None if accept_sysids is None else frozenset(accept_sysids)
-        self._mav.accept_sysids = self.accept_sysids
+        self.accept_only(accept_sysids)
         if key is not None:
             self._mav.signing.secret_key = key.secret
             self._mav.signing.sign_outgoing = True
@@ -261,6 +260,11 @@ class Link:
         self._on_reject = on_reject
 
     # --- sending ---------------------------------------------------------------------------
+
+    def accept_only(self, sysids: Iterable[int] | None) -> None:
+        """Hear only these system ids from now on (None: every one); others are "foreign"."""
+        self.accept_sysids = None if sysids is None else frozenset(sysids)
+        self._mav.accept_sysids = self.accept_sysids
 
     def pack(self, msgs: Iterable[Outgoing]) -> bytes:
         """Frames of ``msgs`` (signed if keyed), concatenated in order; each frame takes the

@@ -158,15 +158,19 @@ def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
     assert proc.returncode == 3, (stderr[-2000:], stdout[-3000:])
     out = json.loads(stdout)
     run = out["run"]
-    (lost,) = run["lost"]
-    assert lost["condition"] == "lost" and lost["agent_id"] == 8
-    assert 0 < lost["step"] < run["n_steps"]
-    assert lost["t_s"] == pytest.approx(lost["step"] * run["dt_s"])
+    assert run["lost"] == [8]
+    (lost,) = run["changes"]  # declared after loss_timeout_steps without a word from it
+    assert lost["kind"] == "lost" and lost["agent_id"] == 8
     sc = parse_scenario(edited_default(), "x")
+    silent_from = out["links"]["8"]["lost_at_step"]
+    assert lost["step"] == silent_from + sc.membership.loss_timeout_steps - 1
+    assert lost["t_s"] == pytest.approx(lost["step"] * run["dt_s"])
+    # every follower that measured it measures three of the living instead (re-selected)
     followers = {f + 1 for f, nb in enumerate(sc.graph.in_neighbours) if 7 in nb}
-    assert {int(f) for f in lost["followers"]} == followers and followers
-    for f, left in lost["followers"].items():
-        assert 8 not in left and len(left) == len(sc.graph.in_neighbours[int(f) - 1]) - 1
+    assert {int(f) for f in lost["reselected"]} == followers and followers
+    for old, new in lost["reselected"].values():
+        assert 8 in old and 8 not in new and len(new) == 3
+    assert lost["unanchored"] == []
     # the lost vehicle is not a violation of its own: its missing truth is left out
     assert run["feasible"] and run["first_violation"] is None
     assert np.isfinite(run["safety"]["max_tracking_error_m"]).all()

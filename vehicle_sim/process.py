@@ -30,6 +30,7 @@ one vehicle, with its own generator, so both engines give the same numbers.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -44,6 +45,7 @@ from mavwire.clock import RealTimeClock
 from mavwire.domain import (
     FlightMode,
     LeaderMeasurement,
+    Neighbours,
     RelativeMeasurement,
     Setpoint,
     SimSpeedup,
@@ -134,6 +136,9 @@ class VehicleConfig:
     delayed_answers: bool = False
     # with delayed_answers: how many steps of inertial data to keep (the longest delay)
     max_delay_steps: int = 0
+    # lockstep, a scenario's [[faults]] vehicle_loss: the process kills itself (SIGKILL) when
+    # the tick of this step arrives, so that it dies at the same step in every run
+    dies_at_step: int | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -242,6 +247,10 @@ class VehicleProcess:
             fb_pos_m=np.asarray(cfg.start_pos_m, dtype=float),
             fb_vel_m_s=np.zeros(3),
         )
+        # who this vehicle measures and who measures it: the start's, until the fusion center
+        # re-selects them (MQS_NEIGHBOURS)
+        self.in_ids: tuple[int, ...] = cfg.in_neighbour_ids
+        self.out_ids: tuple[int, ...] = cfg.out_neighbour_ids
         self.out_addrs = [cfg.truth_addrs[j] for j in cfg.out_neighbour_ids]
         # real time: the inertial data of the steps a late estimate is carried over
         self.inertial = InertialHistory(round(MAX_EXTRAPOLATION_S / cfg.dt_s), 1)
@@ -576,7 +585,7 @@ class VehicleProcess:
         t_us = st.step * self.dt_us
         truth = self._outputs(st.x, cfg.params)[0]
         self._check_truth(truth, st.step)
-        if cfg.out_neighbour_ids:
+        if self.out_ids:
             msg = codec.encode_truth(Truth(cfg.agent_id, t_us, truth))
             self.truth_link.send_many([msg], self.out_addrs)
         frames = []
@@ -589,23 +598,21 @@ class VehicleProcess:
                 LeaderMeasurement(cfg.agent_id, t_us, cfg.orders, z[:, 0, :])
             )
             st.last_sent_t_us = t_us
-        elif all(j in st.neighbours for j in cfg.in_neighbour_ids):
+        elif all(j in st.neighbours for j in self.in_ids):
             nbr = np.stack(
                 [
                     taylor(st.neighbours[j][1], _age_s(t_us, st.neighbours[j][0]))
-                    for j in cfg.in_neighbour_ids
+                    for j in self.in_ids
                 ]
             )
             z = sense(truth, nbr, cfg.orders, cfg.measurement_sigma, self.rng)
             # a neighbour whose truth stopped coming (its process held up) is not measured:
             # its truth carried further than MAX_EXTRAPOLATION_S would be reported as where
             # it is now, and the filter would pull its estimate back there
-            stale = [
-                t_us - st.neighbours[j][0] > MAX_EXTRAPOLATION_S * 1e6 for j in cfg.in_neighbour_ids
-            ]
+            stale = [t_us - st.neighbours[j][0] > MAX_EXTRAPOLATION_S * 1e6 for j in self.in_ids]
             st.stale_neighbour_rows += sum(stale)
             try:
-                for r, j in enumerate(cfg.in_neighbour_ids):
+                for r, j in enumerate(self.in_ids):
                     if stale[r]:
                         continue
                     frames.append(
@@ -633,7 +640,7 @@ class VehicleProcess:
         newest = {addr: data for data, addr in self.truth_link.endpoint.recv_all()}
         for addr, data in newest.items():
             for f in self.truth_link.parse_datagram(data, addr):
-                if f.msg.get_type() != "MQS_TRUTH" or f.sysid not in cfg.in_neighbour_ids:
+                if f.msg.get_type() != "MQS_TRUTH" or f.sysid not in self.in_ids:
                     continue
                 t = codec.decode_truth(f.msg)
                 if t.t_us >= st.neighbours.get(f.sysid, (-1, None))[0]:
@@ -659,6 +666,8 @@ class VehicleProcess:
                 clock_step = obj.step if clock_step is None else max(clock_step, obj.step)
             elif isinstance(obj, SimSpeedup) and obj.target_id == cfg.agent_id:
                 speedup = obj.speedup
+            elif isinstance(obj, Neighbours) and obj.target_id == cfg.agent_id:
+                self._use_neighbours(obj)
             elif isinstance(obj, StateEstimate):
                 if obj.t_us < st.est_rx_t_us:
                     st.stale_frames += 1
@@ -693,7 +702,7 @@ class VehicleProcess:
         cfg = self.cfg
         if cfg.backend != "numba" or cfg.clock != "lockstep" or cfg.delayed_answers:
             return None
-        ids = cfg.in_neighbour_ids
+        ids = self.in_ids
         if not cfg.is_leader and (not ids or cfg.agent_id in ids or len(set(ids)) < len(ids)):
             return None
         from vehicle_sim.fast_step import VehicleKernels
@@ -712,7 +721,12 @@ class VehicleProcess:
         if wait_s > 0 and not link.wait(wait_s):
             return False
         datagrams = link.endpoint.recv_all()
-        if self.fast is None or len(datagrams) != 1:
+        dies = self.cfg.dies_at_step
+        if (
+            self.fast is None
+            or len(datagrams) != 1
+            or (dies is not None and self.st.step + 1 >= dies)
+        ):
             self._handle([f for data, addr in datagrams for f in link.parse_datagram(data, addr)])
             return True
         batch = link.parse_batch(datagrams)
@@ -756,7 +770,7 @@ class VehicleProcess:
             if cfg.is_leader:
                 frames = self._leader_frames(t_us, fast.z)
             else:
-                ids = cfg.in_neighbour_ids
+                ids = self.in_ids
                 frames = codec.encode_relative_payloads(cfg.agent_id, ids, t_us, cfg.orders, fast.z)
             self._send_step(step, t_us, frames)
             return
@@ -782,13 +796,13 @@ class VehicleProcess:
                 fast.nbr_ids, step, fast.nbr, fast.present, cfg.truth_timeout_s, self._is_running
             ):
                 return True
-            ids = cfg.in_neighbour_ids
+            ids = self.in_ids
             have = {j: fast.nbr[r].copy() for r, j in enumerate(ids) if fast.present[r]}
             self._note_missing(set(ids) - have.keys())
         else:
             have = self._neighbour_truth(step, t_us)
-            if len(have) == len(cfg.in_neighbour_ids):
-                fast.nbr[:] = [have[j] for j in cfg.in_neighbour_ids]
+            if len(have) == len(self.in_ids):
+                fast.nbr[:] = [have[j] for j in self.in_ids]
                 return True
         self._send_step(step, t_us, self._relative_frames(t_us, truth, have))
         return False
@@ -812,6 +826,8 @@ class VehicleProcess:
             elif isinstance(obj, Tick) and obj.target_id in (0, cfg.agent_id):
                 if tick is None or obj.step >= tick.step:
                     tick = obj
+            elif isinstance(obj, Neighbours) and obj.target_id == cfg.agent_id:
+                self._use_neighbours(obj)
         if setpoint is None and estimate is None and tick is None:
             return
         st.last_fc_wall_s = time.monotonic()
@@ -854,6 +870,26 @@ class VehicleProcess:
         if tick is not None:
             self._on_tick(tick)
 
+    def _use_neighbours(self, nb: Neighbours) -> None:
+        """The fusion center re-selected the graph: measure these in-neighbours from the next
+        step on, or send the truth to these out-neighbours. The compiled step is bound to the
+        start's in-neighbours: the exact path (same numbers) flies from then on."""
+        cfg = self.cfg
+        if nb.relation == Neighbours.OUT:
+            if nb.ids != self.out_ids:
+                self.out_ids = nb.ids
+                self.out_addrs = [cfg.truth_addrs[j] for j in nb.ids]
+            return
+        if cfg.is_leader or nb.ids == self.in_ids:
+            return
+        self._say(f"in-neighbours now {list(nb.ids)} (were {list(self.in_ids)})")
+        self.in_ids = nb.ids
+        self.truth_link.accept_only(nb.ids)
+        self.st.silent &= set(nb.ids)
+        if self.fast is not None:
+            self.fast.bind_board(None)
+            self.fast = None
+
     def _lockstep_carried(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A `[latency]` lockstep run: the answer flown at this step was valid some steps ago
         (the fusion center delays it as its links would): carried to now as the in-process
@@ -885,6 +921,10 @@ class VehicleProcess:
         truth = self._outputs(st.x, cfg.params)[0]  # (4, 3)
         self._check_truth(truth, tick.step)
         self._publish_truth(tick.step, tick.t_us, truth)
+        if cfg.dies_at_step is not None and tick.step >= cfg.dies_at_step:
+            # where it is now is known; it measures and flies no more
+            self._say(f"[[faults]] vehicle_loss at step {tick.step}: killing this process")
+            os.kill(os.getpid(), signal.SIGKILL)
         if cfg.is_leader:
             z = sense(truth, None, cfg.orders, cfg.measurement_sigma, self.rng)
             frames = self._leader_frames(tick.t_us, z)
@@ -910,7 +950,7 @@ class VehicleProcess:
     def _relative_frames(self, t_us: int, truth: np.ndarray, have: dict[int, np.ndarray]) -> list:
         """Measure the in-neighbours whose truth came (all of them, unless one died)."""
         cfg = self.cfg
-        ids = [j for j in cfg.in_neighbour_ids if j in have]
+        ids = [j for j in self.in_ids if j in have]
         if not ids:
             return []
         nbr = np.stack([have[j] for j in ids])
@@ -954,7 +994,7 @@ class VehicleProcess:
         """
         cfg, st = self.cfg, self.st
         if self.board is not None:
-            want = [j for j in cfg.in_neighbour_ids if j not in st.silent]
+            want = [j for j in self.in_ids if j not in st.silent]
             have = self.board.wait_truths(want, step, cfg.truth_timeout_s, lambda: self.running)
             # a silent neighbour's truth is looked for without waiting: it may have come back
             for j in st.silent - set(want):
@@ -973,7 +1013,7 @@ class VehicleProcess:
                 st.truths.setdefault(t.t_us, {})[inbound.sysid] = t.derivs
             have = st.truths.get(t_us, {})
             st.silent -= have.keys()
-            want = set(cfg.in_neighbour_ids) - st.silent
+            want = set(self.in_ids) - st.silent
             if want <= have.keys() or time.monotonic() >= deadline or not self.running:
                 self._note_missing(want - have.keys())
                 for old in [t for t in st.truths if t <= t_us]:

@@ -29,6 +29,7 @@ import numpy as np
 
 from estimator.formation import N_LEADERS
 from gcs.engine import RunResult, StepData
+from gcs.errors import MqsError
 from gcs.logbook.engine_frames import StepFramer
 from gcs.logbook.runlog import RunLog
 from gcs.logbook.topics import Direction
@@ -58,6 +59,17 @@ FRAME_HERE = (Direction.IN, Direction.OUT)
 DECODE_HERE = (Direction.IN,)
 
 
+def refuse_faults(scenario: Scenario) -> None:
+    """The in-process engine's log frames each vehicle's measurements by the start's graph,
+    which `[[faults]]` change: such a run is logged by the SITL (its log is the traffic)."""
+    if scenario.faults:
+        raise MqsError(
+            f"{scenario.source}: an in-process run with [[faults]] is not logged (its frames "
+            "would follow the start's in-neighbours, which the faults change); fly it with "
+            "--engine sitl, whose log is the traffic itself, or add --no-log"
+        )
+
+
 class EngineLogObserver:
     """A `gcs.engine.RunObserver` writing each step to `log`; call `finish(result)` at the end
     (closes the log with the result and the safety summary). `batch` hands a step's arrays
@@ -74,6 +86,7 @@ class EngineLogObserver:
         log_truth: bool = True,
         batch: bool = True,
     ) -> None:
+        refuse_faults(scenario)
         self.log = log
         self.sc = scenario
         self.n = scenario.n_agents
@@ -223,6 +236,7 @@ def run_logged(
     from gcs.engine import n_steps_for, run_mission
     from gcs.logbook.runinfo import RunInfo
 
+    refuse_faults(scenario)
     if settle_s is None:
         settle_s = scenario.safety.settle_s
     n_steps = n_steps_for(trajectory.total_time_s, scenario.dt_s, settle_s)

@@ -14,7 +14,7 @@ import numpy as np
 from gcs.command import OneLineParser, mission_time, non_negative, positive, step_count
 from gcs.errors import MqsError, Terminated
 from gcs.scenario import Scenario, load_scenario
-from gcs.sitl import refuse_latency
+from gcs.sitl import refuse_for_clock
 from gcs.summary import format_clock, format_link_age, format_run
 from mavwire.ids import GCS_SYSID, MAX_SWARM_AGENTS
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
@@ -230,6 +230,14 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
     graph = sc.graph
     from gcs.latency import max_delay_steps
 
+    # [[faults]] of this vehicle: it dies at its step (lockstep: the step is the run's), or
+    # flies through a cut on the last answer it had, carried (as under [latency])
+    mine = [f for f in sc.faults if f.agent_id == args.sysid]
+    dies_at = next((f.steps(sc.dt_s)[0] for f in mine if f.kind == "vehicle_loss"), None)
+    cut_steps = max(
+        (k1 - k0 + 2 for f in mine if f.kind == "link_cut" for k0, k1 in [f.steps(sc.dt_s)]),
+        default=0,
+    )  # the answer flown last before a cut is this old when the first after it comes
     cfg = VehicleConfig(
         agent_id=args.sysid,
         n_agents=n,
@@ -257,8 +265,9 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         link_faults=fault_plan(args, sc).uplink(args.sysid),
         truth_board=args.truth_board,
         latency_compensation=sc.latency.compensate,
-        delayed_answers=sc.latency.active and args.clock == "lockstep",
-        max_delay_steps=max_delay_steps(sc.latency, sc.dt_s),
+        delayed_answers=(sc.latency.active or cut_steps > 0) and args.clock == "lockstep",
+        max_delay_steps=max(max_delay_steps(sc.latency, sc.dt_s), cut_steps),
+        dies_at_step=dies_at,
     )
     vehicle = VehicleProcess(cfg)
     if args.exit_after > 0:  # a vehicle of `mqs run` passes 0: its lifeline ends it
@@ -318,8 +327,9 @@ def _link_counters(report: dict) -> dict[str, int]:
 
 
 def run_dict(run) -> dict:
-    """The run's result as JSON: `RunResult.to_dict()`, plus the vehicles lost (`lost`)."""
-    return run.result.to_dict() | {"lost": [v.to_dict() for v in run.lost]}
+    """The run's result as JSON: `RunResult.to_dict()` (with the swarm's `changes`), plus the
+    agent ids lost (`lost`: silent on their link, or declared lost)."""
+    return run.result.to_dict() | {"lost": run.lost}
 
 
 def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):
@@ -358,7 +368,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     check_clock_args(args)
     sc = load_scenario(args.scenario)
     check_swarm_size(sc)
-    refuse_latency(sc, args.clock)
+    refuse_for_clock(sc, args.clock)
     if args.settle is None:
         args.settle = sc.safety.settle_s
     key = signing_key(args)  # before planning: a bad key file fails at once
@@ -427,7 +437,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         _close_log(log, run, dt_ns)
     # Agents (not lost) whose truth never reached the evaluation port: their safety is
     # unknown, not failed (vehicles started by hand without --truth-log).
-    lost_ids = {v.agent_id for v in run.lost}
+    lost_ids = set(run.lost)
     no_truth = [
         i + 1
         for i in range(sc.n_agents)

@@ -26,7 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from gcs.engine import RunResult, RunSeries, monitor_block, n_steps_for
+from gcs.engine import (
+    RunResult,
+    RunSeries,
+    estimation_error_summary,
+    lost_mask,
+    monitor_block,
+    n_steps_for,
+)
+from gcs.engine_faults import FaultSchedule
 from gcs.errors import MqsError, RunStopped
 from gcs.fusion import FusionCenter, FusionOutput, escaped_agent
 from gcs.latency import DelayLine, delay_steps, measurements_by_agent
@@ -34,11 +42,10 @@ from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import (
     SafetyMonitor,
     certificate_margin_m,
-    lost_vehicles,
     reference_min_distance_m,
 )
 from gcs.scenario import Scenario
-from gcs.sitl import refuse_latency
+from gcs.sitl import refuse_for_clock
 from gcs.sitl.realtime import (
     OVERRUN_POLICIES,
     OVERRUN_STEPS,
@@ -51,7 +58,7 @@ from gcs.sitl.step_traffic import StepDatagrams, StepInbox, batch_inbounds, row_
 from mavwire import codec
 from mavwire import frame_kernels as fk
 from mavwire.clock import RealTimeClock
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, SimSpeedup, Tick
+from mavwire.domain import LeaderMeasurement, Neighbours, RelativeMeasurement, SimSpeedup, Tick
 from mavwire.endpoint import UdpEndpoint
 from mavwire.faults import FaultyEndpoint, LinkFaultPlan, faulty
 from mavwire.ids import GCS_COMPID, GCS_SYSID
@@ -134,7 +141,7 @@ class SitlRun:
     truth_gaps: int = 0  # real time: evaluation truth rows filled from the previous step
     step_wall_s: np.ndarray | None = None  # wall time of each step's loop iteration
     link_faults: dict | None = None  # the plan's specs and what the downlink injected
-    lost: list = field(default_factory=list)  # gcs.safety.LostVehicle, in order of loss
+    lost: list[int] = field(default_factory=list)  # agent ids lost (link silent, or declared)
     overrun: dict | None = None  # real time: falling behind the clock, and what was done
 
     def step_latency_ms(self) -> dict[str, float] | None:
@@ -171,7 +178,7 @@ class FusionCenterProcess:
         on_overrun: str = "slow",
         overrun_steps: int = OVERRUN_STEPS,
     ) -> None:
-        refuse_latency(scenario, clock)
+        refuse_for_clock(scenario, clock)
         if on_overrun not in OVERRUN_POLICIES:
             raise SitlConfigError(f"on_overrun={on_overrun!r}; valid: {OVERRUN_POLICIES}")
         if not (isinstance(overrun_steps, int) and overrun_steps >= 1):
@@ -226,13 +233,21 @@ class FusionCenterProcess:
             start = np.einsum("nl,kal->kna", h, self.fusion.lead_all[:1, :, 0, :])[0]
             delays = delay_steps(lat, scenario.dt_s, scenario.seed, self.n_steps, self.n)
             self.line = DelayLine(lat, delays, start, scenario.dt_s)
-        self.edge_row = {e: 3 + r for r, e in enumerate(scenario.graph.edges)}
-        self._inbox = StepInbox(self.edge_row, scenario.measured_orders)
         self._datagrams = StepDatagrams()
-        # the agent id each C0 row belongs to (a step's incomplete vehicles at once)
-        self._row_agent = np.zeros(self.fusion.n_rows, dtype=np.int64)
-        for a, rows in enumerate(self.fusion.rows):
-            self._row_agent[rows] = a + 1
+        self._use_graph()
+        # [[faults]]: the link cuts this process plays (a vehicle_loss is the vehicle's own)
+        self.schedule = FaultSchedule(scenario, self.n_steps)
+        graph = scenario.graph
+        # what each vehicle was last told of its neighbours (MQS_NEIGHBOURS), agent ids
+        self.told = {i + 1: _neighbour_ids(graph, i) for i in range(self.n)}
+        # the last answer each vehicle got, and its step: a vehicle that gets none (cut off,
+        # taken back but not yet measured) is sent it again with each tick, and carries it
+        self.answer_step = np.full(self.n, -1, dtype=np.int64)
+        self.answer_ref = np.zeros((self.n, 5, 3))
+        self.answer_pos = np.zeros((self.n, 3))
+        self.answer_vel = np.zeros((self.n, 3))
+        self.answer_var = np.ones((3, 4, self.n))
+        self._untold: set[int] = set()  # vehicles whose neighbours changed, not yet told
         self._live_flags = np.zeros(self.n + 1, dtype=bool)
         self._counts = np.zeros((4, self.n + 1), dtype=np.int64)  # per step, see _close_step
         self.links = {i: LinkState(i) for i in range(1, self.n + 1)}
@@ -252,6 +267,18 @@ class FusionCenterProcess:
             self.board = TruthBoard(truth_board, self.n)
             board_precompile()  # its read loaded before step 0
         fk.precompile()  # load the framing kernels now, not inside step 0 while all wait
+
+    def _use_graph(self) -> None:
+        """The fusion center's graph (re-selected after a loss or rejoin) into the inbox's
+        edge table and the rows' owners."""
+        fusion = self.fusion
+        self._graph = fusion.graph
+        self.edge_row = fusion.edge_row
+        self._inbox = StepInbox(self.edge_row, self.sc.measured_orders)
+        # the agent id each C0 row belongs to (a step's incomplete vehicles at once)
+        self._row_agent = np.zeros(fusion.n_rows, dtype=np.int64)
+        for a, rows in enumerate(fusion.rows):
+            self._row_agent[rows] = a + 1
 
     @property
     def port(self) -> int:
@@ -448,6 +475,7 @@ class FusionCenterProcess:
                     break
         if queued:  # the loop ended on a divergence: what came meanwhile is still taken
             self._take(link.parse_batch(queued), k, waiting)
+        self.acked = [i for i in live if i not in waiting]
         return self._close_step(k, live)
 
     def _all_sent(self, queued: list[tuple[bytes, tuple]], waiting: set[int]) -> bool:
@@ -619,6 +647,52 @@ class FusionCenterProcess:
             for i, frames in answers:
                 self._send_tick(i, k + 1, frames)
 
+    def _send_membered(self, k: int, out: FusionOutput, cut: np.ndarray) -> None:
+        """Lockstep once the swarm changed or a radio is cut: each vehicle reached (answered
+        by the fusion center, its radio up) gets step k's answer, with MQS_NEIGHBOURS where
+        its neighbours are not what it was last told; every other one gets its last answer
+        again (it carries it, as a vehicle that hears nothing flies on what it had), all with
+        MQS_TICK(k + 1)."""
+        ids = self._receivers(True)
+        reached = [i for i in ids if self.fusion.answered[i - 1] and not cut[i - 1]]
+        a = [i - 1 for i in reached]
+        self.answer_step[a] = k
+        self.answer_ref[a] = out.ref[a]
+        self.answer_pos[a] = out.fb_pos_m[a]
+        self.answer_vel[a] = out.fb_vel_m_s[a]
+        self.answer_var[:, :, a] = out.p_diag[:, :, a]
+        told = {i: self._neighbour_frames(k, i) for i in reached if i in self._untold}
+        for j in sorted({int(self.answer_step[i - 1]) for i in ids}):
+            group = [i for i in ids if self.answer_step[i - 1] == j]
+            answers = self._bundles(
+                j * self.dt_us, group, self.answer_ref, self.answer_pos, self.answer_vel,
+                self.answer_var,
+            )  # fmt: skip
+            for i, frames in answers:
+                self._send_tick(i, k + 1, frames + told.get(i, []))
+
+    def _unanswered(self) -> bool:
+        """Whether a vehicle still ticked is not answered (lost but heard, or taken back and
+        not yet measured): it gets its last answer again."""
+        answered = self.fusion.answered
+        return bool(self.fusion.changes) and not all(
+            answered[i - 1] for i in self._receivers(True)
+        )
+
+    def _neighbour_frames(self, k: int, agent_id: int) -> list:
+        """MQS_NEIGHBOURS for a vehicle whose in- or out-neighbours in the fusion center's
+        graph are not the ones it was last told (they are from now on)."""
+        now = _neighbour_ids(self.fusion.graph, agent_id - 1)
+        frames = [
+            codec.encode_neighbours(Neighbours(agent_id, k * self.dt_us, relation, ids))
+            for relation, ids, was in zip((Neighbours.IN, Neighbours.OUT), now,
+                                          self.told[agent_id], strict=True)  # fmt: skip
+            if ids != was and not (relation == Neighbours.IN and agent_id <= 3)
+        ]
+        self.told[agent_id] = now
+        self._untold.discard(agent_id)
+        return frames
+
     def _receivers(self, lockstep: bool) -> list[int]:
         """The agent ids a step's setpoints go to: lockstep, the vehicles not lost; real time,
         every vehicle heard from (it has an address)."""
@@ -633,7 +707,8 @@ class FusionCenterProcess:
         the wire carries (`gcs.fusion.escaped_agent`): the closed loop diverged. It is recorded
         as that vehicle's divergence at step k and the run ends there, as the in-process engine
         ends it, before the step is logged or sent."""
-        escaped = escaped_agent(out, [i - 1 for i in self._receivers(lockstep)])
+        ids = [i for i in self._receivers(lockstep) if self.fusion.answered[i - 1]]
+        escaped = escaped_agent(out, [i - 1 for i in ids])
         if escaped is None:
             return False
         self.links[escaped + 1].diverged_at_step = k
@@ -674,17 +749,31 @@ class FusionCenterProcess:
             if self.line is not None:  # [latency]: what the links have delivered by now
                 taken, partial = measurements_by_agent(self.fusion, y, mask)
                 y, mask = self.line.deliver_up(self.fusion, k, taken, partial)
-            out = self.fusion.step(k, y, mask)
+            cut = self.schedule.cut(k)
+            for i in np.flatnonzero(cut):  # a cut radio: its frames never reached us
+                mask[self.fusion.rows[i]] = False
+            heard = np.zeros(n, dtype=bool)
+            heard[[i - 1 for i in self.acked]] = True
+            out = self.fusion.step(k, y, mask, heard=heard & ~cut)
+            if self.fusion.graph is not self._graph:
+                self._use_graph()
+                g = self.fusion.graph
+                self._untold = {i for i in self.links if _neighbour_ids(g, i - 1) != self.told[i]}
             if self.stop_if_escaped(k, out, lockstep=True):
                 break
             est[k] = out.estimate
             sps[k] = out.ref
             if self.step_observer is not None:
                 self.step_observer(k, out)
-            if self.line is None:
-                self.send_step(k, out, tick=True)
-            else:
+            if self.line is not None:
                 self._send_delayed(k, out)
+            elif self._untold or cut.any() or self._unanswered():
+                self._send_membered(k, out, cut)
+            else:
+                self.send_step(k, out, tick=True)
+                self.answer_step[:] = k  # every vehicle got step k's answer
+                self.answer_ref[:], self.answer_var[:] = out.ref, out.p_diag
+                self.answer_pos[:], self.answer_vel[:] = out.fb_pos_m, out.fb_vel_m_s
             self._drain_truth()
             t_now = time.perf_counter()
             self.step_wall_s[k] = t_now - t_prev  # the whole round trip of step k
@@ -716,7 +805,7 @@ class FusionCenterProcess:
             truth_gaps=truth_gaps,
             step_wall_s=self.step_wall_s.copy(),
             link_faults=self.fault_report(),
-            lost=self.lost_vehicles(),
+            lost=self.lost_ids(),
             overrun=self.overrun.report(self.rt_clock) if self.clock == "realtime" else None,
         )
 
@@ -728,10 +817,12 @@ class FusionCenterProcess:
         out["downlink_injected"] = vars(ep.stats()) if isinstance(ep, FaultyEndpoint) else None
         return out
 
-    def lost_vehicles(self) -> list:
-        """`gcs.safety.LostVehicle` records of the vehicles lost (lockstep: never back)."""
-        lost = {i: ls.lost_at_step for i, ls in self.links.items() if ls.lost_at_step is not None}
-        return lost_vehicles(self.sc.graph, lost, self.sc.dt_s)
+    def lost_ids(self) -> list[int]:
+        """Agent ids lost during the run: silent for good on their link, or declared lost by
+        the fusion center (a vehicle taken back counts too: it was lost)."""
+        link = {i for i, ls in self.links.items() if ls.lost_at_step is not None}
+        declared = {c.agent_id for c in self.fusion.changes if c.kind == "lost"}
+        return sorted(link | declared)
 
     def _drain_truth_until_complete(self, wait_s: float, resend: bool = False) -> None:
         """Evaluation rows still on their way (of live vehicles, up to the last step run);
@@ -806,8 +897,8 @@ class FusionCenterProcess:
         series.t_s[:] = t_all
         series.pos_desired_m[:] = np.einsum("nl,kal->kna", h, self.fusion.lead_all[:, :, 0, :])
         d_min = reference_min_distance_m(sc.ref_xy_m)
-        series.certificate_m[:] = certificate_margin_m(
-            self.traj.q_derivatives_many(t_all)[:, 0], d_min
+        series.certificate_m[:] = certificate_margin_m(  # on the plan's time (a "hold")
+            self.traj.q_derivatives_many(self.fusion.plan_time_s)[:, 0], d_min
         )
         # missing truth is a violation (inf), except a lost vehicle's from its loss on (NaN:
         # the monitor leaves it out)
@@ -826,6 +917,8 @@ class FusionCenterProcess:
         w2 = np.nan_to_num(self.w2, nan=0.0)
         monitor = SafetyMonitor.for_scenario(sc, d_min, self.traj.total_time_s)
         monitor.mark_lost(np.arange(n), lost_from * sc.dt_s)
+        for c in self.fusion.changes:  # lost and taken back, as the in-process engine marks
+            monitor.note_change(c.kind, c.agent_id - 1, c.t_s)
         singular = np.zeros((n_steps, n), dtype=bool)
         run = self.steps_run
         diverged = self.diverged
@@ -837,10 +930,9 @@ class FusionCenterProcess:
         if diverged and not run % 250:
             self._flag_divergence(monitor, diverged)
         series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
-        err = np.where(gone, np.nan, series.estimation_error_m)[:run]
-        seen = ~np.isnan(err)
-        sq = np.where(seen, err, 0.0)
-        n_seen = np.maximum(seen.sum(axis=0), 1)
+        est_max, est_rms = estimation_error_summary(
+            series.estimation_error_m[:run], gone[:run] | lost_mask(monitor, t_all[:run])
+        )
         return RunResult(
             total_time_s=self.traj.total_time_s,
             dt_s=sc.dt_s,
@@ -850,10 +942,11 @@ class FusionCenterProcess:
             first_violation=monitor.first,
             safety=monitor.summary(),
             wall_time_s=wall_s,
-            max_estimation_error_m=sq.max(axis=0, initial=0.0).tolist(),
-            rms_estimation_error_m=np.sqrt((sq**2).sum(axis=0) / n_seen).tolist(),
+            max_estimation_error_m=est_max,
+            rms_estimation_error_m=est_rms,
             series=series.truncate(run),
             latency=None if self.line is None else self.line.report(self.fusion),
+            changes=[c.to_dict() for c in self.fusion.changes],
         )
 
     def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:
@@ -862,3 +955,10 @@ class FusionCenterProcess:
         k = min(diverged.values())
         agent = min(i for i, s in diverged.items() if s == k)
         monitor.flag_divergence(k * self.sc.dt_s, agent - 1)
+
+
+def _neighbour_ids(graph, i: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Agent i's (0-based) in- and out-neighbours in ``graph``, as agent ids."""
+    ins = tuple(j + 1 for j in graph.in_neighbours[i])
+    outs = tuple(a + 1 for a, nbrs in enumerate(graph.in_neighbours) if i in nbrs)
+    return ins, outs

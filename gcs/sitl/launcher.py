@@ -35,7 +35,7 @@ from gcs.command import run_command
 from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_STOPPED, EXIT_UNSAFE
 from gcs.scenario import Scenario
-from gcs.sitl import refuse_latency
+from gcs.sitl import refuse_for_clock
 from gcs.sitl.cli import build_parser as process_commands
 from gcs.sitl.cli import check_swarm_size
 from gcs.sitl.lifeline import Lifeline
@@ -312,7 +312,8 @@ def launch_sitl(
       (`gcs.sitl.realtime.Overrun`); None: its defaults.
     """
     check_swarm_size(scenario)
-    refuse_latency(scenario, clock)
+    refuse_for_clock(scenario, clock)
+    planned_deaths = {f"vehicle {f.agent_id}" for f in scenario.faults if f.kind == "vehicle_loss"}
     if settle_s is None:  # the scenario's tail after T, still checked
         settle_s = scenario.safety.settle_s
     n = scenario.n_agents
@@ -407,6 +408,8 @@ def launch_sitl(
                     break
                 for name, p in procs[1:]:
                     rc_v = p.poll()
+                    if name in planned_deaths:  # a [[faults]] vehicle_loss: the plan
+                        continue
                     if rc_v is not None and rc_v != EXIT_DIVERGED and not keep_going:
                         raise LaunchError(
                             f"{name} (pid {p.pid}) died early with status {rc_v}; "

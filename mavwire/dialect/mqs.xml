@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!-- mqs dialect: what common.xml lacks for a cooperative-localization swarm in SITL.
-     Message ids 60101-60106 (private range above 60100). Every vector is MAVLink LOCAL_NED
+     Message ids 60101-60107 (private range above 60100). Every vector is MAVLink LOCAL_NED
      (x north, y east, z down) unless stated; every time is simulation time since the run's
      start (step 0), in microseconds. Field-by-field documentation: docs/wire.md. -->
 <mavlink>
@@ -82,6 +82,15 @@
       <description>Vehicle to fusion center (lockstep clock): the vehicle finished step `step` (integrated to time_usec + dt) and is ready for step + 1.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the finished step (the tick's time_usec).</field>
       <field type="uint32_t" name="step">Index of the finished step.</field>
+    </message>
+    <message id="60107" name="MQS_NEIGHBOURS">
+      <description>Fusion center to one vehicle: its neighbours in the measurement graph after the graph was re-selected (a vehicle lost or taken back). relation 0: the in-neighbours the target measures, in the order its MQS_RELATIVE_STATE messages use from the step after time_usec on; relation 1: the vehicles that measure the target (where its truth goes when it is sent as MQS_TRUTH datagrams). Sent with the answer of the step whose time_usec it carries, and again while the target's measurements show another set.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the step this set was chosen at; it applies from the next step.</field>
+      <field type="uint8_t" name="target_system">Target vehicle system id (agent id).</field>
+      <field type="uint8_t" name="target_component">Target component id.</field>
+      <field type="uint8_t" name="relation">0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target).</field>
+      <field type="uint8_t" name="count">How many of sysids are valid (the rest are 0).</field>
+      <field type="uint8_t[32]" name="sysids">Agent ids, count of them.</field>
     </message>
   </messages>
 </mavlink>

@@ -6348,6 +6348,7 @@ MAVLINK_MSG_ID_MQS_SETPOINT_HIGHER_ORDER = 60103
 MAVLINK_MSG_ID_MQS_TRUTH = 60104
 MAVLINK_MSG_ID_MQS_TICK = 60105
 MAVLINK_MSG_ID_MQS_TICK_ACK = 60106
+MAVLINK_MSG_ID_MQS_NEIGHBOURS = 60107
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6824,6 +6825,56 @@ class MAVLink_mqs_tick_ack_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_mqs_tick_ack_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_mqs_neighbours_message(MAVLink_message):
+    """
+    Fusion center to one vehicle: its neighbours in the measurement
+    graph after the graph was re-selected (a vehicle lost or taken
+    back). relation 0: the in-neighbours the target measures, in the
+    order its MQS_RELATIVE_STATE messages use from the step after
+    time_usec on; relation 1: the vehicles that measure the target
+    (where its truth goes when it is sent as MQS_TRUTH datagrams).
+    Sent with the answer of the step whose time_usec it carries, and
+    again while the target's measurements show another set.
+    """
+
+    id = MAVLINK_MSG_ID_MQS_NEIGHBOURS
+    msgname = "MQS_NEIGHBOURS"
+    fieldnames = ["time_usec", "target_system", "target_component", "relation", "count", "sysids"]
+    ordered_fieldnames = ["time_usec", "target_system", "target_component", "relation", "count", "sysids"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QBBBBB")
+    orders = [0, 1, 2, 3, 4, 5]
+    lengths = [1, 1, 1, 1, 1, 32]
+    array_lengths = [0, 0, 0, 0, 0, 32]
+    crc_extra = 244
+    unpacker = struct.Struct("<QBBBB32B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, target_system: int, target_component: int, relation: int, count: int, sysids: Sequence[int]):
+        MAVLink_message.__init__(self, MAVLink_mqs_neighbours_message.id, MAVLink_mqs_neighbours_message.msgname)
+        self._fieldnames = MAVLink_mqs_neighbours_message.fieldnames
+        self._instance_field = MAVLink_mqs_neighbours_message.instance_field
+        self._instance_offset = MAVLink_mqs_neighbours_message.instance_offset
+        self.time_usec = time_usec
+        self.target_system = target_system
+        self.target_component = target_component
+        self.relation = relation
+        self.count = count
+        self.sysids = sysids
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.target_system, self.target_component, self.relation, self.count, self.sysids[0], self.sysids[1], self.sysids[2], self.sysids[3], self.sysids[4], self.sysids[5], self.sysids[6], self.sysids[7], self.sysids[8], self.sysids[9], self.sysids[10], self.sysids[11], self.sysids[12], self.sysids[13], self.sysids[14], self.sysids[15], self.sysids[16], self.sysids[17], self.sysids[18], self.sysids[19], self.sysids[20], self.sysids[21], self.sysids[22], self.sysids[23], self.sysids[24], self.sysids[25], self.sysids[26], self.sysids[27], self.sysids[28], self.sysids[29], self.sysids[30], self.sysids[31]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_mqs_neighbours_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16905,6 +16956,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_MQS_TRUTH: MAVLink_mqs_truth_message,
     MAVLINK_MSG_ID_MQS_TICK: MAVLink_mqs_tick_message,
     MAVLINK_MSG_ID_MQS_TICK_ACK: MAVLink_mqs_tick_ack_message,
+    MAVLINK_MSG_ID_MQS_NEIGHBOURS: MAVLink_mqs_neighbours_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17694,6 +17746,50 @@ class MAVLink(object):
 
         """
         self.send(self.mqs_tick_ack_encode(time_usec, step), force_mavlink1=force_mavlink1)
+
+    def mqs_neighbours_encode(self, time_usec: int, target_system: int, target_component: int, relation: int, count: int, sysids: Sequence[int]) -> MAVLink_mqs_neighbours_message:
+        """
+        Fusion center to one vehicle: its neighbours in the measurement graph
+        after the graph was re-selected (a vehicle lost or taken
+        back). relation 0: the in-neighbours the target measures, in
+        the order its MQS_RELATIVE_STATE messages use from the step
+        after time_usec on; relation 1: the vehicles that measure the
+        target (where its truth goes when it is sent as MQS_TRUTH
+        datagrams). Sent with the answer of the step whose time_usec
+        it carries, and again while the target's measurements show
+        another set.
+
+        time_usec                 : Simulation time of the step this set was chosen at; it applies from the next step. [us] (type:uint64_t)
+        target_system             : Target vehicle system id (agent id). (type:uint8_t)
+        target_component          : Target component id. (type:uint8_t)
+        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target). (type:uint8_t)
+        count                     : How many of sysids are valid (the rest are 0). (type:uint8_t)
+        sysids                    : Agent ids, count of them. (type:uint8_t)
+
+        """
+        return MAVLink_mqs_neighbours_message(time_usec, target_system, target_component, relation, count, sysids)
+
+    def mqs_neighbours_send(self, time_usec: int, target_system: int, target_component: int, relation: int, count: int, sysids: Sequence[int], force_mavlink1: bool = False) -> None:
+        """
+        Fusion center to one vehicle: its neighbours in the measurement graph
+        after the graph was re-selected (a vehicle lost or taken
+        back). relation 0: the in-neighbours the target measures, in
+        the order its MQS_RELATIVE_STATE messages use from the step
+        after time_usec on; relation 1: the vehicles that measure the
+        target (where its truth goes when it is sent as MQS_TRUTH
+        datagrams). Sent with the answer of the step whose time_usec
+        it carries, and again while the target's measurements show
+        another set.
+
+        time_usec                 : Simulation time of the step this set was chosen at; it applies from the next step. [us] (type:uint64_t)
+        target_system             : Target vehicle system id (agent id). (type:uint8_t)
+        target_component          : Target component id. (type:uint8_t)
+        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target). (type:uint8_t)
+        count                     : How many of sysids are valid (the rest are 0). (type:uint8_t)
+        sysids                    : Agent ids, count of them. (type:uint8_t)
+
+        """
+        self.send(self.mqs_neighbours_encode(time_usec, target_system, target_component, relation, count, sysids), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
