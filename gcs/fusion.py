@@ -274,6 +274,11 @@ class FusionCenter:
 
         Steps must come in order 0, 1, 2, … (the filter predicts with step k−1's input)."""
         t_s = k * self.scenario.dt_s
+        if heard is not None and not self.alive.all():
+            # a lost leader's row is still in C0: what it sends is not used until it is back
+            mask = self.all_rows.copy() if mask is None else np.array(mask)
+            for i in np.flatnonzero(~self.alive):
+                mask[self.rows[i]] = False
         if self.history_steps:
             if self._rerun_from is not None:
                 self._refilter()

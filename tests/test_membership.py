@@ -347,3 +347,49 @@ def test_mqs_neighbours_refuses_a_count_that_does_not_match_its_ids():
         Neighbours(6, 0, Neighbours.IN, (4, 6))
     with pytest.raises(WireError, match="at most 32"):
         Neighbours(1, 0, Neighbours.OUT, tuple(range(2, 40)))
+
+
+# --- the lockstep SITL flies the same faults --------------------------------------------------
+
+
+class _Collect:
+    def __init__(self) -> None:
+        self.est: list[np.ndarray] = []
+        self.truth: list[np.ndarray] = []
+
+    def on_step(self, data) -> None:
+        self.est.append(data.fusion.estimate)
+        self.truth.append(data.truth)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_lockstep_sitl_flies_planned_faults_as_the_engine_and_its_log_replays(tmp_path):
+    """A follower dies, a leader's radio is cut for a second and it is taken back, another
+    follower's radio drops for less than the timeout: the SITL (processes killing themselves,
+    the fusion center dropping a cut vehicle's datagrams) equals the engine to 1e-9, with the
+    same losses, re-selections and rejoins, and its log replays bit for bit."""
+    from gcs.logbook.replay import replay
+    from gcs.sitl.launcher import launch_sitl
+    from mavwire.codec import to_wire_precision
+
+    text = faulted(loss(6, 4.0), cut(2, 6.0, 1.0), cut(7, 8.0, 0.1))
+    sc = parse_scenario(text, "<test>")
+    seen = _Collect()
+    run = run_mission(sc, make_plan(sc, T_S).trajectory, observers=[seen])
+    assert [(c["kind"], c["agent_id"]) for c in run.changes] == [
+        ("lost", 6), ("lost", 2), ("rejoined", 2)
+    ]  # fmt: skip
+    log = tmp_path / "faults.mcap"
+    out = launch_sitl(sc, T_S, key=None, timeout_s=300, loss_timeout_s=1.0, log_path=log)
+    got = out.summary["run"]
+    est, truth = np.array(seen.est), np.array(seen.truth)
+    assert out.estimates.shape == est.shape
+    assert np.abs(out.estimates - est).max() <= 1e-9 * np.abs(est).max()
+    live = ~np.isnan(out.truth)
+    want = to_wire_precision(truth)
+    assert np.abs(out.truth[live] - want[live]).max() <= 1e-9 * np.abs(truth).max()
+    assert got["changes"] == run.changes and got["lost"] == [2, 6]
+    assert got["feasible"] == run.feasible
+    rep = replay(log)
+    assert rep.steps_compared == len(est) and rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)

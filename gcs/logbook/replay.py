@@ -43,7 +43,7 @@ from gcs.logbook.reader import LogReader, open_log
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.runlog import PLAN_METADATA, RunLog
 from gcs.logbook.topics import Direction
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
 from mavwire.frame_kernels import record_dtype
 from mavwire.generated import mqs as mav
 from mavwire.inbox import decode_inbound
@@ -191,6 +191,9 @@ _MEASUREMENT_IDS = frozenset(
 )
 
 
+_ACK_IDS = frozenset({mav.MAVLINK_MSG_ID_MQS_TICK_ACK})
+
+
 class _Parser:
     """pymavlink's decoder (CRC checked, the project's dialect), one frame at a time.
 
@@ -200,9 +203,10 @@ class _Parser:
     `mavwire.link.Link` runs it.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, also: frozenset[int] = frozenset()) -> None:
         self._mav = mav.MAVLink(None)
         self._mav.robust_parsing = True
+        self._wanted = _MEASUREMENT_IDS | also  # `also`: more message ids to decode
 
     def inbound(
         self, data: bytes, addr: tuple[str, int], cuts: list | None
@@ -215,7 +219,7 @@ class _Parser:
         out = []
         decode = self._mav.decode
         for start, end, msgid in cuts:
-            if msgid not in _MEASUREMENT_IDS:
+            if msgid not in self._wanted:
                 continue
             try:
                 msg = decode(bytearray(data[start:end]))
@@ -543,6 +547,20 @@ def replay(
             delays = delay_steps(lat, sc.dt_s, sc.seed, n_steps, sc.n_agents)
             line = DelayLine(lat, delays, np.zeros((sc.n_agents, 3)), sc.dt_s)
         edge_row = {e: 3 + r for r, e in enumerate(sc.graph.edges)}
+        # a run whose swarm changed (a vehicle lost or taken back, planned or not): the fusion
+        # center heard each vehicle by its tick's acknowledgement, and re-selected its graph;
+        # replay hears them from the same datagrams, frame by frame (the graph changes)
+        schedule = None
+        changed = _swarm_changed(log)
+        if line is not None and changed:
+            raise ReplayError(
+                f"log {log.path}: its swarm changed (a vehicle lost) under [latency]; replay "
+                "does not re-run that"
+            )
+        if line is None and (sc.faults or changed is not False):
+            from gcs.engine_faults import FaultSchedule
+
+            schedule = FaultSchedule(sc, n_steps)
         orders = tuple(sc.measured_orders)
         dt_ns = int(round(sc.dt_s * 1e9))
         dt_us = dt_ns // 1000
@@ -555,17 +573,27 @@ def replay(
         writer: RunLog | None = None
         if asked or out_path is not None:
             writer = _new_log(log, run, sc, overrides, out_path)
-        parser = _Parser()
+        # a swarm change: who acknowledged each step is who the fusion center heard
+        parser = _Parser(frozenset() if schedule is None else _ACK_IDS)
         # without pymavlink's C CRC the fast path would not be fast: take the exact one
-        fast = not (exact_parser or mav.mcrf4xx is None) or None
+        fast = not (exact_parser or mav.mcrf4xx is None or schedule is not None) or None
         tally = {"compared": 0, "datagrams": 0, "frames": 0, "rejected": 0}
         diffs: list[tuple[int, float, bool]] = []
         play0 = clock()
 
         kf, lead_all = fc.filter, fc.lead_all
 
-        def run_step(k: int, y: np.ndarray, mask: np.ndarray, ref: np.ndarray | None) -> None:
-            if line is None:
+        def run_step(
+            k: int, y: np.ndarray, mask: np.ndarray, ref: np.ndarray | None, heard=None
+        ) -> None:
+            nonlocal kf
+            if schedule is not None:  # as the SITL fusion center: a cut radio is not heard
+                cut = schedule.cut(k)
+                for i in np.flatnonzero(cut):
+                    mask[fc.rows[i]] = False
+                x = fc.step(k, y, mask, heard=heard & ~cut).estimate
+                kf = fc.filter  # re-formed when the graph changed
+            elif line is None:
                 # FusionCenter.step's filter call, exactly (predict with step k−1's leader
                 # input, none at k = 0); the setpoints it goes on to compute are not needed
                 x = kf.step(lead_all[k - 1] if k else None, y, mask)
@@ -585,15 +613,19 @@ def replay(
                 if wait > 0:
                     sleep(wait)
 
-        def exact_step(s: int, datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+        def exact_step(s: int, datagrams: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             y, mask = fc.empty_measurements()
+            heard = np.zeros(sc.n_agents, dtype=bool)
             for data in datagrams:
                 inbound, n_frames = parser.inbound(data, ("log", 0), _cut_frames(data))
                 tally["frames"] += n_frames
                 dec = decode_inbound(inbound)
                 tally["rejected"] += len(dec.rejected)
-                _put_measurements(fc, y, mask, dec.items, s * dt_us, orders, edge_row)
-            return y, mask
+                _put_measurements(fc, y, mask, dec.items, s * dt_us, orders, fc.edge_row)
+                for ack in dec.of_type(TickAck):
+                    if ack.step == s and 1 <= ack.agent_id <= sc.n_agents:
+                        heard[ack.agent_id - 1] = True
+            return y, mask, heard
 
         job = _DecodeJob(
             str(log.path), in_topics + est_topics, n_steps, dt_ns, fc.n_rows, orders,
@@ -607,8 +639,9 @@ def replay(
                 originals = collections.deque(originals)
                 for b, (s, ref, n_datagrams, datagrams) in enumerate(steps):
                     tally["datagrams"] += n_datagrams
+                    heard = None
                     if ys is None or exact[b]:
-                        y, mask = exact_step(s, datagrams)
+                        y, mask, heard = exact_step(s, datagrams)
                     else:
                         y, mask = ys[b], masks[b]
                         tally["frames"] += int(frames[b])
@@ -619,7 +652,7 @@ def replay(
                     while line is not None and k < s:  # a step with nothing logged
                         run_step(k, *fc.empty_measurements(), None)
                         k += 1
-                    run_step(s, y, mask, ref)
+                    run_step(s, y, mask, ref, heard)
                     k = s + 1
         except BaseException as exc:
             if writer is not None:
@@ -749,6 +782,14 @@ def _largest_difference(x: np.ndarray, ref: np.ndarray) -> float:
     differ = ~((x == ref) | (np.isnan(x) & np.isnan(ref)))
     d = np.abs(x - ref)[differ]
     return float(np.max(np.where(np.isnan(d), np.inf, d))) if d.size else 0.0
+
+
+def _swarm_changed(log: LogReader) -> bool | None:
+    """Whether the run's result lists a vehicle lost or taken back; None if the run wrote no
+    result (it ended early: it may have)."""
+    if topics.RUN_RESULT not in log.topics():
+        return None
+    return any(m.obj.get("changes") for m in log.json(topics.RUN_RESULT))
 
 
 def _put_measurements(fc, y, mask, items, t_us: int, orders, edge_row) -> None:
