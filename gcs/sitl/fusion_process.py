@@ -675,9 +675,7 @@ class FusionCenterProcess:
         """Whether a vehicle still ticked is not answered (lost but heard, or taken back and
         not yet measured): it gets its last answer again."""
         answered = self.fusion.answered
-        return bool(self.fusion.changes) and not all(
-            answered[i - 1] for i in self._receivers(True)
-        )
+        return bool(self.fusion.changes) and not all(answered[i - 1] for i in self._receivers(True))
 
     def _neighbour_frames(self, k: int, agent_id: int) -> list:
         """MQS_NEIGHBOURS for a vehicle whose in- or out-neighbours in the fusion center's
@@ -685,8 +683,9 @@ class FusionCenterProcess:
         now = _neighbour_ids(self.fusion.graph, agent_id - 1)
         frames = [
             codec.encode_neighbours(Neighbours(agent_id, k * self.dt_us, relation, ids))
-            for relation, ids, was in zip((Neighbours.IN, Neighbours.OUT), now,
-                                          self.told[agent_id], strict=True)  # fmt: skip
+            for relation, ids, was in zip(
+                (Neighbours.IN, Neighbours.OUT), now, self.told[agent_id], strict=True
+            )  # fmt: skip
             if ids != was and not (relation == Neighbours.IN and agent_id <= 3)
         ]
         self.told[agent_id] = now
