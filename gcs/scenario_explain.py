@@ -67,6 +67,7 @@ def _tables(sc: Scenario) -> list[tuple[str, list[tuple[str, Any]]]]:
         ("planning", planning),
         ("tstar", _init_fields(sc.tstar)),
         ("latency", _latency_fields(sc)),
+        ("membership", _init_fields(sc.membership)),
     ]
 
 
@@ -91,4 +92,6 @@ def explain(sc: Scenario) -> str:
             lines.append(f"{i + 1} = {_value([j + 1 for j in nb])}")
     faults = "on" if sc.sitl.link_faults.active else "none"
     lines.append(f"# {len(sc.obstacles)} obstacles; SITL link faults: {faults}")
+    planned = "; ".join(f.describe() for f in sc.faults) or "none"
+    lines.append(f"# planned faults ([[faults]]): {planned}")
     return "\n".join(lines)

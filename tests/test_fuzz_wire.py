@@ -22,6 +22,7 @@ from mavwire.domain import (
     CommandAck,
     FlightMode,
     LeaderMeasurement,
+    Neighbours,
     RelativeMeasurement,
     SetModeCommand,
     Setpoint,
@@ -143,6 +144,7 @@ def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
         codec.encode_command_ack(CommandAck(4, 250, 400, 0)),
         codec.encode_global_position(ORIGIN, 120_000, z(3), z(3), 0.4),
         codec.encode_sim_speedup(SimSpeedup(4, 0.5)),
+        codec.encode_neighbours(Neighbours(6, 120_000, Neighbours.IN, (4, 7, 8))),
     ]
 
 
@@ -334,6 +336,7 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
         "decode_command_ack": (codec.decode_command_ack, ["COMMAND_ACK"]),
         "decode_set_mode": (codec.decode_set_mode, ["SET_MODE"]),
         "decode_sim_speedup": (codec.decode_sim_speedup, ["PARAM_SET"]),
+        "decode_neighbours": (codec.decode_neighbours, ["MQS_NEIGHBOURS"]),
         "decode_global_position": (
             lambda m: codec.decode_global_position(m, ORIGIN),
             ["GLOBAL_POSITION_INT"],

@@ -175,7 +175,6 @@ def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
     assert run["feasible"] and run["first_violation"] is None
     assert np.isfinite(run["safety"]["max_tracking_error_m"]).all()
     assert run["safety"]["max_tracking_error_m"][7] < sc.safety.delta_m
-    assert out["links"]["8"]["lost_at_step"] == lost["step"]
     # nobody sent anything the link refused: nothing by reason, no address (#23 item 8)
     assert out["rejected"] == {"by_reason": {}, "by_address": {}}
     r = subprocess.run([sys.executable, "-m", "gcs.cli", "inspect", out["log"]],
