@@ -4,8 +4,8 @@ For each agent (a `[[faults]] vehicle_loss` at `--at` × T of the no-fault T*), 
 
 - at the no-fault T*: safe among the survivors or not, the largest survivor tracking error,
   what the fusion center re-selected;
-- T* with that failure planned (the scenario's bisection, every candidate flying the loss at
-  the same fraction of its own T);
+- T* with that failure planned (bisection in [0.8, 2] × the no-fault T* to a quarter of the
+  scenario's tolerance, every candidate flying the loss at the same fraction of its own T);
 - the same two with the re-selection off (`[membership] reselect = false`: the paper's fixed
   graph, shrunk), with `--fixed`.
 
@@ -47,10 +47,12 @@ def _row(agent: int, at: float, t_ref: float, fixed: bool) -> dict:
     track[agent - 1] = np.nan
     change = next((c for c in run.changes if c["kind"] == "lost"), None)
     t0 = time.perf_counter()
-    # T* with the loss planned: each candidate T flies it at the same fraction of T
-    lo, hi = sc.tstar.t_min_s, sc.tstar.t_max_s
+    # T* with the loss planned: each candidate T flies it at the same fraction of T, bisected
+    # in [0.8, 2] × the no-fault T* (a loss can only lengthen it so much, and the default
+    # bracket's first candidates, 1000 s flights, would take minutes each)
+    lo, hi = 0.8 * t_ref, 2.0 * t_ref
     ok = None
-    while hi - lo > sc.tstar.tolerance_s:
+    while hi - lo > sc.tstar.tolerance_s / 4:
         mid = 0.5 * (lo + hi)
         cand = parse_scenario(_text(agent, at * mid, fixed), "candidate")
         r = run_mission(cand, plan_for_time(path, cand, mid).trajectory, stop_on_violation=True,

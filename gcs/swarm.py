@@ -42,15 +42,16 @@ ENGINES = ("sitl", "fast")
 class Flight:
     """What one :meth:`Swarm.fly` gave, the same type for both engines: the run's result,
     each step's true and estimated positions (K, N, 3) m ENU, and for the SITL the fusion
-    center's whole summary (links, faults, clock: docs/cli.md; None in-process) and the
-    vehicles it lost."""
+    center's whole summary (links, faults, clock: docs/cli.md; None in-process) and the agent
+    ids it lost (silent on their link, or declared lost; `result.changes` says what each loss
+    and rejoin re-selected, for both engines)."""
 
     engine: str
     result: RunResult
     pos_true_m: np.ndarray
     pos_est_m: np.ndarray
     summary: dict | None = None
-    lost: list[dict] = field(default_factory=list)
+    lost: list[int] = field(default_factory=list)
 
 
 DURING_GRACE_S = 30.0  # how long fly waits for a during= function once the flight has ended

@@ -184,6 +184,32 @@ def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
     assert not _children_of(proc.pid)
 
 
+def test_real_time_loses_a_killed_vehicle_by_sim_time_and_reselects(tmp_path):
+    # real time: the fusion center hears a vehicle by its frames; silent for
+    # loss_timeout_steps of sim time, it is lost and its out-neighbours measure others
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "10",
+           "--json", "--no-signing", "--no-log", "--clock", "realtime"]  # fmt: skip
+    started = time.monotonic()
+
+    def flying() -> bool:  # a few seconds into the flight (start-up takes a few)
+        return time.monotonic() - started > 9.0
+
+    proc, stdout, stderr = _run_killing_vehicle_8(cmd, flying, 200)
+    assert proc.returncode in (1, 3), (stderr[-2000:], stdout[-3000:])
+    run = json.loads(stdout)["run"]
+    assert 8 in run["lost"]
+    lost = [c for c in run["changes"] if c["kind"] == "lost" and c["agent_id"] == 8]
+    assert lost, run["changes"]
+    sc = parse_scenario(edited_default(), "x")
+    followers = {f + 1 for f, nb in enumerate(sc.graph.in_neighbours) if 7 in nb}
+    assert {int(f) for f in lost[0]["reselected"]} == followers
+    assert "in-neighbours now" in stderr  # the followers were told (MQS_NEIGHBOURS)
+    time.sleep(0.3)
+    assert not _children_of(proc.pid)
+
+
 def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
     scen = tmp_path / "short.toml"
     scen.write_text(edited_default())

@@ -280,6 +280,13 @@ class FusionCenterProcess:
         for a, rows in enumerate(fusion.rows):
             self._row_agent[rows] = a + 1
 
+    def regraphed(self) -> None:
+        """The fusion center re-selected its graph: the inbox follows it, and every vehicle
+        whose neighbours changed is to be told (`_neighbour_frames`)."""
+        self._use_graph()
+        g = self.fusion.graph
+        self._untold = {i for i in self.links if _neighbour_ids(g, i - 1) != self.told[i]}
+
     @property
     def port(self) -> int:
         return self.link.endpoint.port
@@ -590,8 +597,11 @@ class FusionCenterProcess:
             for i, frames in self._bundles(t_us, ids, out.ref, out.fb_pos_m, out.fb_vel_m_s,
                                            out.p_diag):  # fmt: skip
                 self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
-        else:
+        else:  # real time: a vehicle taken back is answered once its measurement is in
+            ids = [i for i in ids if self.fusion.answered[i - 1]]
             for i, frames in self._answers(k, out, ids, clock_step, speedup):
+                if i in self._untold:
+                    frames += self._neighbour_frames(k, i)
                 self.link.send_to(i, frames)
 
     def _bundles(self, t_us, ids, ref, pos_m, vel_m_s, p_diag) -> list[tuple[int, list]]:
@@ -755,9 +765,7 @@ class FusionCenterProcess:
             heard[[i - 1 for i in self.acked]] = True
             out = self.fusion.step(k, y, mask, heard=heard & ~cut)
             if self.fusion.graph is not self._graph:
-                self._use_graph()
-                g = self.fusion.graph
-                self._untold = {i for i in self.links if _neighbour_ids(g, i - 1) != self.told[i]}
+                self.regraphed()
             if self.stop_if_escaped(k, out, lockstep=True):
                 break
             est[k] = out.estimate

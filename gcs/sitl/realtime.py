@@ -223,8 +223,10 @@ def run_realtime(
     overrun = fc.overrun
     silent_after_s = fc.step_timeout_s
     inbox = StepInbox(fc)
-    rows_of = [np.asarray(r) for r in fc.fusion.rows]
     last_sent = -SEND_EVERY_BEHIND
+    # who was heard at each step (any frame since the last): a vehicle silent for the
+    # scenario's loss_timeout_steps of sim time is lost, one heard again is taken back
+    frames_seen = np.zeros(n + 1, dtype=np.int64)
     t_prev = time.perf_counter()
     for k in range(n_steps):
         fc.current_step = k  # the sim time of log records
@@ -235,9 +237,10 @@ def run_realtime(
         step_wall_s = fc.sc.dt_s / clock.speedup
         close_s = clock.wall_until_step_s(k) + GATHER_FRACTION * step_wall_s
         close_at = time.monotonic() + close_s
+        rows_of = fc.fusion.rows
         live = np.zeros_like(mask)
         for i, ls in fc.links.items():
-            if ls.lost_at_step is None:
+            if ls.lost_at_step is None and fc.fusion.alive[i - 1]:
                 live[rows_of[i - 1]] = True
         inbox.route(fc.link.receive(), k)
         while not mask[live].all():
@@ -251,7 +254,13 @@ def run_realtime(
             # run ends there, as lockstep ends it
             fc.steps_run = min(k, *fc.diverged.values())
             break
-        out = fc.fusion.step(k, y, mask)
+        frames_now = np.array([0] + [ls.frames for ls in fc.links.values()], dtype=np.int64)
+        heard = (frames_now > frames_seen)[1:]
+        frames_seen = frames_now
+        out = fc.fusion.step(k, y, mask, heard=heard)
+        if fc.fusion.graph is not fc._graph:  # re-selected: rows and edges are new
+            fc.regraphed()
+            inbox.pending.clear()  # early frames in the old rows' layout: lost with them
         if fc.stop_if_escaped(k, out, lockstep=False):
             break
         inbox.done(k)
