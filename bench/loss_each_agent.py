@@ -9,8 +9,9 @@ For each agent (a `[[faults]] vehicle_loss` at `--at` × T of the no-fault T*), 
 - the same two with the re-selection off (`[membership] reselect = false`: the paper's fixed
   graph, shrunk), with `--fixed`.
 
-A lost leader takes the scenario's policy (`lost_leader`, "hold" by default). Every figure is
-a run of this command; the load average is printed at the start.
+A lost leader: with "hold" (the default policy) the formation comes to rest short of the
+goal, so no T* is searched; the "continue" row flies on to the goal and has one. Every figure
+is a run of this command; the load average is printed at the start.
 
 Run: .venv/bin/python bench/loss_each_agent.py [--at 0.5] [--agents 1,2,...] [--fixed]
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import time
 
 import numpy as np
@@ -30,17 +32,18 @@ from gcs.scenario import default_scenario_text, parse_scenario
 from gcs.threads import one_blas_thread
 
 
-def _text(agent: int | None, t_s: float, fixed: bool) -> str:
+def _text(agent: int | None, t_s: float, fixed: bool, policy: str = "hold") -> str:
     text = default_scenario_text()
     if fixed:
-        text += "\n[membership]\nreselect = false\n"
+        text = re.sub(r"(?m)^reselect = true$", "reselect = false", text)
+    text = re.sub(r'(?m)^lost_leader = "hold"$', f'lost_leader = "{policy}"', text)
     if agent is not None:
         text += f'\n[[faults]]\nkind = "vehicle_loss"\nagent = {agent}\nt_s = {t_s!r}\n'
     return text
 
 
-def _row(agent: int, at: float, t_ref: float, fixed: bool) -> dict:
-    sc = parse_scenario(_text(agent, at * t_ref, fixed), f"loss of agent {agent}")
+def _row(agent: int, at: float, t_ref: float, fixed: bool, policy: str) -> dict:
+    sc = parse_scenario(_text(agent, at * t_ref, fixed, policy), f"loss of agent {agent}")
     path = plan_mission(sc, t_ref).path
     run = run_mission(sc, plan_for_time(path, sc, t_ref).trajectory)
     track = np.array(run.safety["max_tracking_error_m"])
@@ -54,13 +57,17 @@ def _row(agent: int, at: float, t_ref: float, fixed: bool) -> dict:
     ok = None
     while hi - lo > sc.tstar.tolerance_s / 4:
         mid = 0.5 * (lo + hi)
-        cand = parse_scenario(_text(agent, at * mid, fixed), "candidate")
+        cand = parse_scenario(_text(agent, at * mid, fixed, policy), "candidate")
         r = run_mission(cand, plan_for_time(path, cand, mid).trajectory, stop_on_violation=True,
                         record=False)  # fmt: skip
         if r.feasible:
             hi, ok = mid, mid
         else:
             lo = mid
+    if policy == "hold" and agent <= 3:
+        return {"agent": agent, "safe": run.feasible, "track": float(np.nanmax(track)),
+                "reselected": "" if change is None else change["detail"].split("; ", 1)[-1],
+                "tstar": None, "search_s": 0.0}  # fmt: skip
     return {
         "agent": agent,
         "safe": run.feasible,
@@ -82,15 +89,18 @@ def main() -> None:
     base = parse_scenario(_text(None, 0.0, False), "default")
     t_ref = plan_mission(base).total_time_s
     print(f"no-fault T* = {t_ref:g} s; loss at t = {args.at:g} T")
-    print("| agent lost | re-select | safe at T* | max survivor error (m) | T* with the loss (s) "
-          "| search (s) | re-selected |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("| agent lost | re-select | leader policy | safe at T* | max survivor error (m) "
+          "| T* with the loss (s) | search (s) | re-selected |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for agent in (int(a) for a in args.agents.split(",")):
+        policies = ("hold", "continue") if agent <= 3 else ("-",)
         for fixed in (False, True) if args.fixed else (False,):
-            r = _row(agent, args.at, t_ref, fixed)
-            print(f"| {agent} | {'no' if fixed else 'yes'} | {'yes' if r['safe'] else 'no'} | "
-                  f"{r['track']:.4f} | {r['tstar']:.3f} | {r['search_s']:.0f} | "
-                  f"{r['reselected']} |", flush=True)  # fmt: skip
+            for policy in policies:
+                r = _row(agent, args.at, t_ref, fixed, "hold" if policy == "-" else policy)
+                tstar = "held short of the goal" if r["tstar"] is None else f"{r['tstar']:.3f}"
+                print(f"| {agent} | {'no' if fixed else 'yes'} | {policy} | "
+                      f"{'yes' if r['safe'] else 'no'} | {r['track']:.4f} | {tstar} | "
+                      f"{r['search_s']:.0f} | {r['reselected']} |", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

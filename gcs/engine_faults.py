@@ -105,24 +105,20 @@ class FaultedSwarm:
                 mask[row] = True
         return y, mask, reach
 
-    def strays(self, fusion: FusionCenter) -> dict[int, tuple[int, ...]]:
-        """Reachable living followers that measure a set other than the graph's: told again."""
-        reach = ~self.dead & ~self.cut
-        return {
-            i: fusion.graph.in_neighbours[i]
-            for i in range(N_LEADERS, self.sc.n_agents)
-            if reach[i] and fusion.alive[i] and self.told[i] != fusion.graph.in_neighbours[i]
-        }
+    def tell(self, fusion: FusionCenter) -> None:
+        """Every follower the fusion center reaches (in its graph, radio up; answered or only
+        taken back) learns its in-neighbours if they are not what it last learnt (SITL:
+        MQS_NEIGHBOURS with this step's answer); it measures them from the next step on."""
+        reach = ~self.dead & ~self.cut & fusion.alive
+        for i in range(N_LEADERS, self.sc.n_agents):
+            if reach[i]:
+                self.told[i] = fusion.graph.in_neighbours[i]
 
     def flown(self, k: int, out: FusionOutput, fusion: FusionCenter) -> FusionOutput:
         """`out` with what each vehicle flies at step k: its answer if one reached it, else
         its last one carried to now (then `carry` moves every own estimate on one step)."""
         answered = ~self.dead & ~self.cut & fusion.answered
-        told = dict(out.told or {})
-        told.update(self.strays(fusion))
-        for i, nbrs in told.items():
-            if answered[i]:
-                self.told[i] = tuple(nbrs)
+        self.tell(fusion)
         a = np.flatnonzero(answered)
         self.answer_step[a] = k
         self.ref[a] = out.ref[a]

@@ -48,8 +48,6 @@ class FusionOutput:
     fb_pos_m: np.ndarray  # (N, 3) each vehicle's own estimated position
     fb_vel_m_s: np.ndarray  # (N, 3) each vehicle's own estimated velocity
     lead: np.ndarray  # (3, 5, 3) planned leader reference at t_s
-    #: followers (0-based) whose in-neighbours this step re-selected -> their new set, to tell
-    told: dict[int, tuple[int, ...]] | None = None
 
 
 def initial_estimate(lead0: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -292,9 +290,8 @@ class FusionCenter:
             if len(self._history) > self.history_steps:
                 self._history.popleft()
         x = self.filter.step(self._lead_prev, y, mask)  # a fresh (3, 4, N) array
-        told = None
         if heard is not None:
-            told = self._membership(k, mask, np.asarray(heard, dtype=bool))
+            self._membership(k, mask, np.asarray(heard, dtype=bool))
         lead = self.lead_all[k]
         flown = x
         if self.lost_leaders:  # a lost leader's plan stands in for its estimate
@@ -312,7 +309,6 @@ class FusionCenter:
             fb_pos_m=own[0],
             fb_vel_m_s=own[1],
             lead=lead,
-            told=told,
         )
 
     # ----- membership (gcs.membership) ---------------------------------------------------
@@ -322,11 +318,9 @@ class FusionCenter:
         rejoining: a vehicle taken back is answered once its first measurement is filtered)."""
         return self.alive & ~self.rejoining
 
-    def _membership(
-        self, k: int, mask: np.ndarray | None, heard: np.ndarray
-    ) -> dict[int, tuple[int, ...]] | None:
-        """Step k's losses and rejoins; the followers whose in-neighbours changed -> their
-        new sets (None: nothing changed)."""
+    def _membership(self, k: int, mask: np.ndarray | None, heard: np.ndarray) -> None:
+        """Step k's losses and rejoins, and the graph re-selected for them (callers tell each
+        vehicle its new neighbours: `graph`)."""
         spec = self.scenario.membership
         events: list[tuple[str, int]] = []
         for i in np.flatnonzero(self.rejoining):
@@ -345,16 +339,14 @@ class FusionCenter:
         for i in back:  # in the graph again, its estimate forgotten: answered once measured
             self.alive[i] = True
             self.rejoining[i] = True
-        told = None
         if back.size or lost.size:
-            told = self._reselect(back)
+            self._reselect(back)
         for kind, i in events:
             self._record(k, kind, i)
-        return told
 
-    def _reselect(self, back: np.ndarray) -> dict[int, tuple[int, ...]]:
+    def _reselect(self, back: np.ndarray) -> None:
         """The graph among the living, the filter re-formed for it (rejoining agents'
-        estimates forgotten); who is told what."""
+        estimates forgotten), and what changed for each follower, for the record."""
         before = self.graph
         graph = before.among(self.alive, reselect=self.scenario.membership.reselect)
         self._use_graph(graph)
@@ -363,22 +355,18 @@ class FusionCenter:
             self.filter.forget_agent(int(i), REJOIN_SIGMA_M)
         self._history.clear()  # its rows are the old graph's
         self._rerun_from = None
-        told = {
-            i: graph.in_neighbours[i]
-            for i in range(N_LEADERS, self.n_agents)
-            if self.alive[i] and (graph.in_neighbours[i] != before.in_neighbours[i] or i in back)
-        }
         self._pending_diff.update(
             {
                 i + 1: (
                     tuple(j + 1 for j in before.in_neighbours[i]),
                     tuple(j + 1 for j in graph.in_neighbours[i]),
                 )
-                for i in told
-                if i not in back
+                for i in range(N_LEADERS, self.n_agents)
+                if self.alive[i]
+                and i not in back
+                and graph.in_neighbours[i] != before.in_neighbours[i]
             }
         )
-        return told
 
     def _record(self, k: int, kind: str, i: int) -> None:
         """A change of step k into `changes`, with what the re-selection did (once a step)."""

@@ -31,8 +31,11 @@ def faulted(*faults: str, membership: str = "", settle_s: float | None = 0.0) ->
     """The short test scenario's text with `[membership]` lines and `[[faults]]` entries, each
     given as its TOML lines (e.g. 'kind = "vehicle_loss"\\nagent = 6\\nt_s = 4.0')."""
     text = edited_default(settle_s=settle_s)
-    if membership:
-        text += f"\n[membership]\n{membership}\n"
+    for line in filter(None, membership.splitlines()):  # into the default's [membership]
+        key = line.split("=", 1)[0].strip()
+        text, n = re.subn(rf"(?m)^{key} = .*$", line, text)
+        if not n:
+            text = text.replace("[membership]\n", f"[membership]\n{line}\n", 1)
     for f in faults:
         text += f"\n[[faults]]\n{f}\n"
     return text
@@ -365,15 +368,16 @@ class _Collect:
 @pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_lockstep_sitl_flies_planned_faults_as_the_engine_and_its_log_replays(tmp_path):
-    """A follower dies, a leader's radio is cut for a second and it is taken back, another
+    """A follower dies, a leader's radio is cut for two seconds and it is taken back, another
     follower's radio drops for less than the timeout: the SITL (processes killing themselves,
     the fusion center dropping a cut vehicle's datagrams) equals the engine to 1e-9, with the
-    same losses, re-selections and rejoins, and its log replays bit for bit."""
+    same losses, re-selections and rejoins; the leader's estimate is back within two seconds;
+    and the log replays bit for bit."""
     from gcs.logbook.replay import replay
     from gcs.sitl.launcher import launch_sitl
     from mavwire.codec import to_wire_precision
 
-    text = faulted(loss(6, 4.0), cut(2, 6.0, 1.0), cut(7, 8.0, 0.1))
+    text = faulted(loss(6, 4.0), cut(2, 5.0, 2.0), cut(7, 8.0, 0.1))
     sc = parse_scenario(text, "<test>")
     seen = _Collect()
     run = run_mission(sc, make_plan(sc, T_S).trajectory, observers=[seen])
@@ -391,5 +395,12 @@ def test_lockstep_sitl_flies_planned_faults_as_the_engine_and_its_log_replays(tm
     assert np.abs(out.truth[live] - want[live]).max() <= 1e-9 * np.abs(truth).max()
     assert got["changes"] == run.changes and got["lost"] == [2, 6]
     assert got["feasible"] == run.feasible
+    # the leader's own estimate in the SITL, against its truth: back within 2 s of its rejoin
+    back = run.changes[-1]
+    t = np.arange(len(est)) * sc.dt_s
+    err = np.linalg.norm(out.estimates[:, :, 0, 1] - out.truth[:, 1, 0, :], axis=1)
+    pre = np.sqrt(np.mean(err[(t > 1.0) & (t < 5.0)] ** 2))
+    late = (t >= back["t_s"] + 0.1) & (t < back["t_s"] + 2.0)
+    assert np.sqrt(np.mean(err[late] ** 2)) < 2 * pre
     rep = replay(log)
     assert rep.steps_compared == len(est) and rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)

@@ -210,6 +210,55 @@ def test_real_time_loses_a_killed_vehicle_by_sim_time_and_reselects(tmp_path):
     assert not _children_of(proc.pid)
 
 
+def test_real_time_takes_back_a_vehicle_stopped_longer_than_the_timeout(tmp_path):
+    # SIGSTOP a follower for 1 s (four times the loss timeout of sim time), then SIGCONT: it
+    # is lost, heard again, taken back and answered once its measurement is in
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
+           "--json", "--no-signing", "--no-log", "--clock", "realtime"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    started = time.monotonic()
+
+    def stop_and_go() -> None:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline:
+            kids = _children_of(proc.pid)
+            if len(kids) == 9 and time.monotonic() - started > 9.0:
+                # real time starts each vehicle as a fresh `mqs vehicle --sysid i` process
+                victim = next(k for k in kids if _sysid_of(k) == 8)
+                os.kill(victim, signal.SIGSTOP)
+                time.sleep(1.0)
+                os.kill(victim, signal.SIGCONT)
+                return
+            time.sleep(0.1)
+
+    t = threading.Thread(target=stop_and_go, daemon=True)
+    t.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    t.join(timeout=5)
+    assert proc.returncode in (0, 1, 3), stderr[-2000:]
+    run = json.loads(stdout)["run"]
+    kinds = [(c["kind"], c["agent_id"]) for c in run["changes"]]
+    assert ("lost", 8) in kinds and ("rejoined", 8) in kinds, kinds
+    assert kinds.index(("lost", 8)) < kinds.index(("rejoined", 8))
+    assert run["lost"] == [8]  # once, though lost and back
+    time.sleep(0.3)
+    assert not _children_of(proc.pid)
+
+
+def _sysid_of(pid: int) -> int | None:
+    """The --sysid of an `mqs vehicle` process (None for another)."""
+    with open(f"/proc/{pid}/cmdline", "rb") as fh:
+        args = fh.read().split(b"\x00")
+    return int(args[args.index(b"--sysid") + 1]) if b"--sysid" in args else None
+
+
 def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
     scen = tmp_path / "short.toml"
     scen.write_text(edited_default())

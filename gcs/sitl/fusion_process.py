@@ -598,7 +598,11 @@ class FusionCenterProcess:
                                            out.p_diag):  # fmt: skip
                 self._send_tick(i, k + 1, frames)  # tick n_steps only flushes the last step
         else:  # real time: a vehicle taken back is answered once its measurement is in
-            ids = [i for i in ids if self.fusion.answered[i - 1]]
+            answered = self.fusion.answered
+            for i in ids:  # taken back, not yet answered: only its neighbours
+                if not answered[i - 1] and self.fusion.alive[i - 1] and i in self._untold:
+                    self.link.send_to(i, self._neighbour_frames(k, i))
+            ids = [i for i in ids if answered[i - 1]]
             for i, frames in self._answers(k, out, ids, clock_step, speedup):
                 if i in self._untold:
                     frames += self._neighbour_frames(k, i)
@@ -671,7 +675,13 @@ class FusionCenterProcess:
         self.answer_pos[a] = out.fb_pos_m[a]
         self.answer_vel[a] = out.fb_vel_m_s[a]
         self.answer_var[:, :, a] = out.p_diag[:, :, a]
-        told = {i: self._neighbour_frames(k, i) for i in reached if i in self._untold}
+        # neighbours go to every vehicle reached, answered or only taken back (it must measure
+        # its new set to be measured at all), as `gcs.engine_faults.FaultedSwarm.tell`
+        told = {
+            i: self._neighbour_frames(k, i)
+            for i in ids
+            if i in self._untold and self.fusion.alive[i - 1] and not cut[i - 1]
+        }
         for j in sorted({int(self.answer_step[i - 1]) for i in ids}):
             group = [i for i in ids if self.answer_step[i - 1] == j]
             answers = self._bundles(
