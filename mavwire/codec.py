@@ -1287,7 +1287,7 @@ def swarm_step_rows(
     ref = np.asarray(ref, dtype=np.float64)
     vectors = [np.asarray(a, dtype=np.float64) for a in (pos_m, vel_m_s, pos_var_m2, vel_var_m2_s2)]
     rows = np.empty(len(ids), layout.dtype)
-    raw = rows.view(np.uint8).reshape(len(ids), -1)
+    raw = rows.view(np.uint8).reshape(len(ids), layout.dtype.itemsize)  # no vehicle: (0, size)
     if (
         len(ids)
         and ref.shape == (len(ids), 5, 3)

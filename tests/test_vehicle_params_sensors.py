@@ -91,3 +91,9 @@ def test_bad_sensor_settings():
         measure_relative(own, nb[:, :3], (0,), 0.1, rng)
     with pytest.raises(ShapeError, match="own"):
         measure_relative(own[:3], nb, (0,), 0.1, rng)
+
+
+def test_coefficients_too_small_to_invert_are_refused_by_name():
+    # found by the scenario fuzzer: b = 5e-324 passed "> 0", then b·l underflowed to 0
+    with pytest.raises(ParameterError, match="thrust_coeff_n_s2 = 5e-324"):
+        QuadParams(thrust_coeff_n_s2=5e-324)

@@ -90,3 +90,10 @@ def test_tick_payload_equals_the_message_payload() -> None:
         raw = codec.encode_tick_payload(tick)
         msg = codec.encode_tick(tick)
         assert (raw.msgid, raw.crc_extra, raw.payload) == (msg.id, msg.crc_extra, payload_of(msg))
+
+
+def test_a_step_for_no_vehicle_encodes_to_nothing():
+    # every vehicle lost or taken back and not yet answered: nobody to send to
+    z = np.zeros
+    assert codec.encode_swarm_step_payloads(0, [], z((0, 5, 3)), z((0, 3)), z((0, 3)),
+                                            z((0, 3)), z((0, 3))) == []  # fmt: skip

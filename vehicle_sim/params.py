@@ -59,7 +59,15 @@ class QuadParams:
             dtype=np.float64,
         )
         # Closed-form inverse (rotor j's ω² from p, τφ, τθ, τψ): exact zeros stay zeros.
-        q_b, h_bl, q_k = 0.25 / b, 0.5 / bl, 0.25 / k
+        with np.errstate(over="ignore"):
+            inv = np.array([0.25, 0.5, 0.25]) / np.array([b, bl, k]) if bl > 0.0 else None
+        if inv is None or not np.isfinite(inv).all():
+            raise ParameterError(
+                f"QuadParams: thrust_coeff_n_s2 = {b!r}, arm_length_m = {self.arm_length_m!r} "
+                f"and torque_coeff_n_m_s2 = {k!r} are too small for the mixer to be inverted "
+                "in double precision (b·l and k must be well above 1e-300)"
+            )
+        q_b, h_bl, q_k = (float(v) for v in inv)
         mixer_inv = np.array(
             [
                 [q_b, 0.0, -h_bl, -q_k],

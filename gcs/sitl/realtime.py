@@ -55,6 +55,10 @@ RATE_WINDOW_S = 1.0  # the achieved speed is measured over this much wall time
 # a shorter measurement of the speed achieved says too little: the speed-up is halved instead
 MIN_RATE_WINDOW_S = 0.2
 MIN_SPEEDUP = 1e-3
+# A vehicle heard within this much wall time counts as heard at every step: a process the
+# machine held up for a moment is not lost, however high the speed-up (`[membership]`'s
+# loss_timeout_steps of sim time count from there)
+HEARD_GRACE_WALL_S = 0.2
 
 
 class Overrun:
@@ -224,9 +228,10 @@ def run_realtime(
     silent_after_s = fc.step_timeout_s
     inbox = StepInbox(fc)
     last_sent = -SEND_EVERY_BEHIND
-    # who was heard at each step (any frame since the last): a vehicle silent for the
-    # scenario's loss_timeout_steps of sim time is lost, one heard again is taken back
-    frames_seen = np.zeros(n + 1, dtype=np.int64)
+    # who was heard at each step (a frame since the last, or within HEARD_GRACE_WALL_S): a
+    # vehicle silent for the scenario's loss_timeout_steps of sim time beyond that is lost,
+    # one heard again is taken back
+    frames_seen = np.zeros(n, dtype=np.int64)
     t_prev = time.perf_counter()
     for k in range(n_steps):
         fc.current_step = k  # the sim time of log records
@@ -254,8 +259,10 @@ def run_realtime(
             # run ends there, as lockstep ends it
             fc.steps_run = min(k, *fc.diverged.values())
             break
-        frames_now = np.array([0] + [ls.frames for ls in fc.links.values()], dtype=np.int64)
-        heard = (frames_now > frames_seen)[1:]
+        now = time.monotonic()
+        frames_now = np.array([ls.frames for ls in fc.links.values()], dtype=np.int64)
+        recent = [now - ls.last_heard_wall_s < HEARD_GRACE_WALL_S for ls in fc.links.values()]
+        heard = (frames_now > frames_seen) | np.array(recent)
         frames_seen = frames_now
         out = fc.fusion.step(k, y, mask, heard=heard)
         if fc.fusion.graph is not fc._graph:  # re-selected: rows and edges are new
