@@ -39,6 +39,7 @@ class MeasurementGraph:
     n_neighbours: int = 3
     absent: frozenset[int] = frozenset()
     ref_xy_m: np.ndarray | None = None  # (N, 2), for re-selection by distance
+    start: tuple[tuple[int, ...], ...] | None = None  # the sets the run started with
 
     @property
     def _ref(self) -> np.ndarray:
@@ -67,8 +68,9 @@ class MeasurementGraph:
             if not live[i]:
                 sets.append(())
                 continue
-            if not reselect:
-                sets.append(tuple(j for j in self.in_neighbours[i] if live[j]))
+            if not reselect:  # the start's set, less its dead (a vehicle back gets it back)
+                base = self.in_neighbours if self.start is None else self.start
+                sets.append(tuple(j for j in base[i] if live[j]))
                 continue
             if self.table is None:
                 keep: list[int] = []
@@ -79,7 +81,7 @@ class MeasurementGraph:
             others = [j for j in _by_distance(ref, i) if live[j] and j not in keep]
             sets.append(tuple(keep + others[: max(size - len(keep), 0)]))
         absent = frozenset(int(i) for i in np.flatnonzero(~live))
-        graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent)
+        graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent, self.start)
         if not reselect or all(i in absent for i in range(N_LEADERS)):
             return graph
         while graph.unanchored:
@@ -92,7 +94,7 @@ class MeasurementGraph:
             else:
                 nbrs = [anchor]
             sets[i] = tuple(nbrs)
-            graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent)
+            graph = _assemble(ref, tuple(sets), self.table, self.n_neighbours, absent, self.start)
         return graph
 
     @property
@@ -256,7 +258,7 @@ def build_graph(
     else:
         sets = _normalise_sets(in_neighbours, n)
     table = None if in_neighbours is None else sets
-    graph = _assemble(ref, sets, table, n_neighbours, frozenset())
+    graph = _assemble(ref, sets, table, n_neighbours, frozenset(), sets)
     if require_localizable:
         lost = graph.unanchored
         if lost:
@@ -275,6 +277,7 @@ def _assemble(
     table: tuple[tuple[int, ...], ...] | None,
     n_neighbours: int,
     absent: frozenset[int],
+    start: tuple[tuple[int, ...], ...] | None,
 ) -> MeasurementGraph:
     """The graph of these in-neighbour sets: edges in C0 row order and C0 itself."""
     n = len(sets)
@@ -288,4 +291,4 @@ def _assemble(
     c0.setflags(write=False)
     ref = np.array(ref, dtype=float)
     ref.setflags(write=False)
-    return MeasurementGraph(n, sets, edges, c0, m0, table, n_neighbours, absent, ref)
+    return MeasurementGraph(n, sets, edges, c0, m0, table, n_neighbours, absent, ref, start)

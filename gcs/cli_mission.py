@@ -361,15 +361,15 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         print(json_out.dumps(out))
     else:
         print(format_run(sc, run))
-        if run.changes or sc.faults:
-            print(format_changes(run.changes))
+        if run.changes or run.lost or sc.faults:
+            print(format_changes(run.changes, run.lost))
         if log_path is not None:
             from gcs.logbook.prune import log_line
 
             print(log_line(log_path))
         if args.rrd:
             print(f"Rerun recording: {args.rrd}")
-    status = exit_status(run.feasible, sum(c["kind"] == "lost" for c in run.changes))
+    status = exit_status(run.feasible, len(run.lost))
     if args.keep_serving and view is not None:
         from gcs.viz.cli import wait_for_interrupt
 

@@ -121,6 +121,8 @@ class RunResult:
     latency: dict | None = None
     #: vehicles lost and rejoined, and what each re-selected (`SwarmChange.to_dict`)
     changes: list = field(default_factory=list)
+    #: agent ids lost during the run: declared lost, or dead too late in it to be declared
+    lost: list = field(default_factory=list)
 
     @property
     def feasible(self) -> bool:
@@ -149,6 +151,7 @@ class RunResult:
             rms_estimation_error_m=list(d["rms_estimation_error_m"]),
             latency=d.get("latency"),
             changes=list(d.get("changes", [])),
+            lost=list(d.get("lost", [])),
         )
 
     def to_dict(self) -> dict:
@@ -168,6 +171,7 @@ class RunResult:
             "wall_time_s": self.wall_time_s,
             "latency": self.latency,
             "changes": self.changes,
+            "lost": self.lost,
             "speed_vs_real_time": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
         }
 
@@ -448,7 +452,7 @@ def run_mission(
     wall = time.perf_counter() - wall0
     series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
     est_max, est_rms = estimation_error_summary(
-        series.estimation_error_m[:steps_run], lost_mask(monitor, series.t_s[:steps_run])
+        series.estimation_error_m[:steps_run], monitor.lost_mask(series.t_s[:steps_run])
     )
     return RunResult(
         total_time_s=trajectory.total_time_s,
@@ -464,13 +468,11 @@ def run_mission(
         series=series.truncate(steps_run) if record else None,
         latency=None if line is None else line.report(fusion),
         changes=[c.to_dict() for c in fusion.changes],
+        lost=sorted(
+            {c.agent_id for c in fusion.changes if c.kind == "lost"}
+            | set(() if faulted is None else faulted.schedule.died_by(steps_run))
+        ),
     )
-
-
-def lost_mask(monitor: SafetyMonitor, t_s: np.ndarray) -> np.ndarray:
-    """(K, N): the steps on which each vehicle was out of the checks (lost)."""
-    t = t_s[:, None]
-    return (t >= monitor.lost_from_s[None, :]) & (t < monitor.back_from_s[None, :])
 
 
 def estimation_error_summary(err_m: np.ndarray, out: np.ndarray) -> tuple[list, list]:

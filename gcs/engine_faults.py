@@ -42,6 +42,10 @@ class FaultSchedule:
     def dead(self, k: int) -> np.ndarray:
         return self.dead_from <= k
 
+    def died_by(self, steps: int) -> list[int]:
+        """Agent ids whose process died within the first `steps` steps."""
+        return [int(i) + 1 for i in np.flatnonzero(self.dead_from < steps)]
+
     def cut(self, k: int) -> np.ndarray:
         out = np.zeros(len(self.dead_from), dtype=bool)
         for i, k0, k1 in self.cuts:

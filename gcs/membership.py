@@ -5,9 +5,10 @@ acknowledgement). A vehicle silent for `loss_timeout_steps` steps in a row is de
 that step; one heard again after that rejoins. Either way the in-neighbours are re-selected
 among the living by the scenario's own rule (`MeasurementGraph.among`), the filter's
 measurement model is re-formed for the new rows with the estimate and covariance carried over
-(`BaseFilter.remodel`), and the followers whose sets changed are told (docs/wire.md,
-MQS_IN_NEIGHBOURS). A rejoining vehicle starts afresh in the filter from its first measurement
-(`BaseFilter.reset_agent`), never from its stale estimate.
+(`BaseFilter.remodel`), and every vehicle whose in- or out-neighbours changed is told
+(docs/wire.md, MQS_NEIGHBOURS). A vehicle taken back has its covariance forgotten
+(`BaseFilter.forget_agent`), so its first measurements decide its estimate, and it is
+answered once one is in, never from its stale estimate.
 
 A lost leader leaves the formation without one of its three defining points, so the scenario
 chooses (`lost_leader`): its planned path stands in for it in every follower's α-weighted sum

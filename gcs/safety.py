@@ -174,8 +174,8 @@ class SafetyMonitor:
     first: Violation | None = field(init=False, default=None)
     block_separation_m: np.ndarray | None = field(init=False, default=None)
     counts: dict[str, int] = field(init=False)
-    lost_from_s: np.ndarray = field(init=False)  # (N,) when each agent was lost (inf: never)
-    back_from_s: np.ndarray = field(init=False)  # (N,) when it rejoined (inf: never)
+    #: (agent, lost from s, back from s): the stretches each vehicle was out of the checks
+    lost_spans: list[tuple[int, float, float]] = field(init=False)
     #: the run's T: the steps after it (the settling tail) also have maxima of their own
     tail_from_s: float = np.inf
     tail_max_tracking_error_m: np.ndarray = field(init=False)
@@ -195,8 +195,7 @@ class SafetyMonitor:
         )
 
     def __post_init__(self) -> None:
-        self.lost_from_s = np.full(self.n_agents, np.inf)
-        self.back_from_s = np.full(self.n_agents, np.inf)
+        self.lost_spans = []
         self.max_tracking_error_m = np.zeros(self.n_agents)
         self.max_rotor_speed_rad_s = np.zeros(self.n_agents)
         self.tail_max_tracking_error_m = np.zeros(self.n_agents)
@@ -212,23 +211,35 @@ class SafetyMonitor:
     def certificate_limit_m(self) -> float:
         return 2.0 * (self.delta_m + self.vehicle_radius_m)
 
-    def mark_lost(
-        self, agents: Sequence[int], t_s: Sequence[float], until_s: Sequence[float] | None = None
-    ) -> None:
-        """Leave ``agents`` (0-based) out of every check from ``t_s`` on (lost vehicles), up to
-        ``until_s`` (a vehicle that rejoined; None: for good)."""
-        a = np.asarray(agents, dtype=int)
-        self.lost_from_s[a] = t_s
-        self.back_from_s[a] = np.inf if until_s is None else until_s
+    def mark_lost(self, agents: Sequence[int], t_s: Sequence[float]) -> None:
+        """Leave ``agents`` (0-based) out of every check from ``t_s`` on (lost vehicles; inf:
+        never)."""
+        ids = np.asarray(agents, dtype=int).tolist()
+        for a, t in zip(ids, np.broadcast_to(np.asarray(t_s, dtype=float), len(ids)), strict=True):
+            if np.isfinite(t):
+                self.note_change("lost", a, float(t))
 
     def note_change(self, kind: str, agent: int, t_s: float) -> None:
-        """A vehicle (0-based) lost at t_s (out of the checks from then, or from an earlier
-        loss of it already marked) or rejoined at t_s (in them again from then)."""
+        """A vehicle (0-based) lost at t_s (out of the checks from then; lost already: from
+        the earlier time) or rejoined at t_s (in them again from then)."""
+        spans = self.lost_spans
+        last = next((j for j in range(len(spans) - 1, -1, -1) if spans[j][0] == agent), None)
+        open_ = last is not None and spans[last][2] == np.inf
         if kind == "lost":
-            self.lost_from_s[agent] = min(t_s, self.lost_from_s[agent])
-            self.back_from_s[agent] = np.inf
-        else:
-            self.back_from_s[agent] = t_s
+            if open_:
+                spans[last] = (agent, min(spans[last][1], t_s), np.inf)
+            else:
+                spans.append((agent, t_s, np.inf))
+        elif open_:
+            spans[last] = (agent, spans[last][1], t_s)
+
+    def lost_mask(self, t_s: np.ndarray) -> np.ndarray:
+        """(len(t_s), N): the steps on which each vehicle was out of the checks (lost)."""
+        t = np.asarray(t_s, dtype=float)
+        out = np.zeros((t.size, self.n_agents), dtype=bool)
+        for a, t0, t1 in self.lost_spans:
+            out[:, a] |= (t >= t0) & (t < t1)
+        return out
 
     def _flag(self, v: Violation) -> None:
         self.counts[v.condition] += 1
@@ -252,8 +263,7 @@ class SafetyMonitor:
         singular (C,N) bool, pos_m (C,N,3) true positions, obstacle_clearance_m (C,N) signed
         distance of every agent to the nearest obstacle, certificate_m (C,) σ_min(Q)·d_min.
         """
-        # (C, N) lost vehicles, left out
-        gone = (t_s[:, None] >= self.lost_from_s[None, :]) & (t_s[:, None] < self.back_from_s)
+        gone = self.lost_mask(t_s)  # (C, N) lost vehicles, left out
         lost = bool(gone.any())
         if lost:  # values that pass every check and move no extremum
             tracking_error_m = np.where(gone, 0.0, tracking_error_m)

@@ -279,10 +279,11 @@ class SimSpeedup:
 class Neighbours:
     """The measurement graph re-selected (MQS_NEIGHBOURS): from the step after ``t_us`` on,
     vehicle ``target_id`` measures ``ids`` (relation IN, in that order) or is measured by them
-    (relation OUT: where its truth goes)."""
+    (relation OUT: where its truth goes; OUT_MORE: 32 more of them, after an OUT)."""
 
     IN = 0
     OUT = 1
+    OUT_MORE = 2
     MAX_IDS = 32
 
     target_id: int
@@ -292,8 +293,8 @@ class Neighbours:
 
     def __post_init__(self) -> None:
         check_agent_id("Neighbours.target_id", self.target_id)
-        if self.relation not in (self.IN, self.OUT):
-            raise WireError(f"Neighbours.relation={self.relation}: 0 (in) or 1 (out)")
+        if self.relation not in (self.IN, self.OUT, self.OUT_MORE):
+            raise WireError(f"Neighbours.relation={self.relation}: 0 (in), 1 (out) or 2 (more out)")
         if len(self.ids) > self.MAX_IDS:
             raise WireError(
                 f"Neighbours.ids has {len(self.ids)} agents; one message carries at most "

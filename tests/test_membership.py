@@ -404,3 +404,28 @@ def test_lockstep_sitl_flies_planned_faults_as_the_engine_and_its_log_replays(tm
     assert np.sqrt(np.mean(err[late] ** 2)) < 2 * pre
     rep = replay(log)
     assert rep.steps_compared == len(est) and rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)
+
+
+def test_the_fixed_graph_gives_a_vehicle_taken_back_its_start_set():
+    sc, run = fly(faulted(cut(6, 4.0, 1.0), membership="reselect = false"))
+    lost, back = run.changes
+    assert (lost["kind"], back["kind"]) == ("lost", "rejoined")
+    assert back["reselected"] == {"5": [[4, 7], [4, 6, 7]], "8": [[7, 3], [7, 3, 6]]}
+
+
+def test_a_vehicle_lost_twice_is_out_of_the_checks_only_while_it_is_lost():
+    from gcs.safety import SafetyMonitor
+
+    m = SafetyMonitor(3, 0.5, 750.0, 0.2, 2.0)
+    m.note_change("lost", 2, 1.0)
+    m.note_change("rejoined", 2, 2.0)
+    m.note_change("lost", 2, 3.0)
+    m.note_change("lost", 2, 3.5)  # already lost: the earlier time stands
+    out = m.lost_mask(np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0]))
+    assert out[:, 2].tolist() == [False, True, True, False, False, True, True]
+    assert not out[:, :2].any()
+
+
+def test_a_vehicle_that_dies_too_late_to_be_declared_lost_is_still_lost():
+    sc, run = fly(faulted(loss(6, T_S - 0.05)))  # 5 steps before the end: never declared
+    assert run.changes == [] and run.lost == [6]

@@ -139,6 +139,9 @@ class VehicleConfig:
     # lockstep, a scenario's [[faults]] vehicle_loss: the process kills itself (SIGKILL) when
     # the tick of this step arrives, so that it dies at the same step in every run
     dies_at_step: int | None = None
+    # every vehicle's planned death step (agent id -> step): a dead in-neighbour's truth is
+    # not waited for after it (the fusion center does not wait for the dead either)
+    planned_deaths: dict[int, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -721,6 +724,9 @@ class VehicleProcess:
         if wait_s > 0 and not link.wait(wait_s):
             return False
         datagrams = link.endpoint.recv_all()
+        for j, died in self.cfg.planned_deaths.items():  # its last truth was of that step
+            if died <= self.st.step and j in self.in_ids:
+                self.st.silent.add(j)
         dies = self.cfg.dies_at_step
         if (
             self.fast is None
@@ -875,10 +881,11 @@ class VehicleProcess:
         step on, or send the truth to these out-neighbours. The compiled step is bound to the
         start's in-neighbours: the exact path (same numbers) flies from then on."""
         cfg = self.cfg
-        if nb.relation == Neighbours.OUT:
-            if nb.ids != self.out_ids:
-                self.out_ids = nb.ids
-                self.out_addrs = [cfg.truth_addrs[j] for j in nb.ids]
+        if nb.relation in (Neighbours.OUT, Neighbours.OUT_MORE):
+            ids = nb.ids if nb.relation == Neighbours.OUT else self.out_ids + nb.ids
+            if ids != self.out_ids:
+                self.out_ids = ids
+                self.out_addrs = [cfg.truth_addrs[j] for j in ids]
             return
         if cfg.is_leader or nb.ids == self.in_ids:
             return

@@ -264,10 +264,14 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         link_faults=fault_plan(args, sc).uplink(args.sysid),
         truth_board=args.truth_board,
-        latency_compensation=sc.latency.compensate,
+        # a cut vehicle carries its last answer whatever [latency] says (it has no delays)
+        latency_compensation=sc.latency.compensate or not sc.latency.active,
         delayed_answers=(sc.latency.active or cut_steps > 0) and args.clock == "lockstep",
         max_delay_steps=max(max_delay_steps(sc.latency, sc.dt_s), cut_steps),
         dies_at_step=dies_at,
+        planned_deaths={
+            f.agent_id: f.steps(sc.dt_s)[0] for f in sc.faults if f.kind == "vehicle_loss"
+        },
     )
     vehicle = VehicleProcess(cfg)
     if args.exit_after > 0:  # a vehicle of `mqs run` passes 0: its lifeline ends it
@@ -327,9 +331,9 @@ def _link_counters(report: dict) -> dict[str, int]:
 
 
 def run_dict(run) -> dict:
-    """The run's result as JSON: `RunResult.to_dict()` (with the swarm's `changes`), plus the
-    agent ids lost (`lost`: silent on their link, or declared lost)."""
-    return run.result.to_dict() | {"lost": run.lost}
+    """The run's result as JSON: `RunResult.to_dict()` (with the swarm's `changes` and the
+    agent ids `lost`: silent on their link, or declared lost)."""
+    return run.result.to_dict()
 
 
 def _live_view(args: argparse.Namespace, sc: Scenario, plan, traj):

@@ -30,7 +30,6 @@ from gcs.engine import (
     RunResult,
     RunSeries,
     estimation_error_summary,
-    lost_mask,
     monitor_block,
     n_steps_for,
 )
@@ -284,8 +283,10 @@ class FusionCenterProcess:
         """The fusion center re-selected its graph: the inbox follows it, and every vehicle
         whose neighbours changed is to be told (`_neighbour_frames`)."""
         self._use_graph()
-        g = self.fusion.graph
-        self._untold = {i for i in self.links if _neighbour_ids(g, i - 1) != self.told[i]}
+        g, alive = self.fusion.graph, self.fusion.alive
+        self._untold = {
+            i for i in self.links if alive[i - 1] and _neighbour_ids(g, i - 1) != self.told[i]
+        }  # a lost vehicle is told when it is taken back (the graph changes again then)
 
     @property
     def port(self) -> int:
@@ -442,6 +443,11 @@ class FusionCenterProcess:
         a retransmission or the step's timeout, and before the step ends, so that no datagram
         received is left unparsed. They are placed at the step's end, in arrival order
         (`gcs.sitl.step_traffic`)."""
+        for i in np.flatnonzero(self.schedule.dead(k)).tolist():
+            ls = self.links[i + 1]  # a [[faults]] vehicle_loss: its process dies at its step
+            if ls.lost_at_step is None:
+                ls.steps_missed += 1
+                ls.lost_at_step = k
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
         self._inbox.clear()
@@ -701,13 +707,18 @@ class FusionCenterProcess:
         """MQS_NEIGHBOURS for a vehicle whose in- or out-neighbours in the fusion center's
         graph are not the ones it was last told (they are from now on)."""
         now = _neighbour_ids(self.fusion.graph, agent_id - 1)
-        frames = [
-            codec.encode_neighbours(Neighbours(agent_id, k * self.dt_us, relation, ids))
-            for relation, ids, was in zip(
-                (Neighbours.IN, Neighbours.OUT), now, self.told[agent_id], strict=True
-            )  # fmt: skip
-            if ids != was and not (relation == Neighbours.IN and agent_id <= 3)
-        ]
+        (ins, outs), (ins_was, outs_was) = now, self.told[agent_id]
+        t_us, n = k * self.dt_us, Neighbours.MAX_IDS
+        parts = []
+        if ins != ins_was and agent_id > 3:
+            parts.append(Neighbours(agent_id, t_us, Neighbours.IN, ins))
+        if outs != outs_was:  # 32 a message: a hub's first, then OUT_MORE for the rest
+            parts.append(Neighbours(agent_id, t_us, Neighbours.OUT, outs[:n]))
+            parts += [
+                Neighbours(agent_id, t_us, Neighbours.OUT_MORE, outs[a : a + n])
+                for a in range(n, len(outs), n)
+            ]
+        frames = [codec.encode_neighbours(nb) for nb in parts]
         self.told[agent_id] = now
         self._untold.discard(agent_id)
         return frames
@@ -948,7 +959,7 @@ class FusionCenterProcess:
             self._flag_divergence(monitor, diverged)
         series.rotor_speed_rad_s[:] = np.sqrt(np.maximum(w2, 0.0))
         est_max, est_rms = estimation_error_summary(
-            series.estimation_error_m[:run], gone[:run] | lost_mask(monitor, t_all[:run])
+            series.estimation_error_m[:run], gone[:run] | monitor.lost_mask(t_all[:run])
         )
         return RunResult(
             total_time_s=self.traj.total_time_s,
@@ -964,6 +975,7 @@ class FusionCenterProcess:
             series=series.truncate(run),
             latency=None if self.line is None else self.line.report(self.fusion),
             changes=[c.to_dict() for c in self.fusion.changes],
+            lost=self.lost_ids(),
         )
 
     def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:

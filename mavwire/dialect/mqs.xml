@@ -84,11 +84,11 @@
       <field type="uint32_t" name="step">Index of the finished step.</field>
     </message>
     <message id="60107" name="MQS_NEIGHBOURS">
-      <description>Fusion center to one vehicle: its neighbours in the measurement graph after the graph was re-selected (a vehicle lost or taken back). relation 0: the in-neighbours the target measures, in the order its MQS_RELATIVE_STATE messages use from the step after time_usec on; relation 1: the vehicles that measure the target (where its truth goes when it is sent as MQS_TRUTH datagrams). Sent with the answer of the step whose time_usec it carries, and again while the target's measurements show another set.</description>
+      <description>Fusion center to one vehicle: its neighbours in the measurement graph after the graph was re-selected (a vehicle lost or taken back). relation 0: the in-neighbours the target measures, in the order its MQS_RELATIVE_STATE messages use from the step after time_usec on; relation 1: the vehicles that measure the target (where its truth goes when it is sent as MQS_TRUTH datagrams), the first 32; relation 2: 32 more of them, after a relation 1. Sent to each vehicle the fusion center reaches whose set changed, with the answer of the step whose time_usec it carries (a vehicle it cannot reach then is told once it reaches it).</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the step this set was chosen at; it applies from the next step.</field>
       <field type="uint8_t" name="target_system">Target vehicle system id (agent id).</field>
       <field type="uint8_t" name="target_component">Target component id.</field>
-      <field type="uint8_t" name="relation">0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target).</field>
+      <field type="uint8_t" name="relation">0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target); 2: more out-neighbours, appended to the last relation 1.</field>
       <field type="uint8_t" name="count">How many of sysids are valid (the rest are 0).</field>
       <field type="uint8_t[32]" name="sysids">Agent ids, count of them.</field>
     </message>

@@ -6834,9 +6834,11 @@ class MAVLink_mqs_neighbours_message(MAVLink_message):
     back). relation 0: the in-neighbours the target measures, in the
     order its MQS_RELATIVE_STATE messages use from the step after
     time_usec on; relation 1: the vehicles that measure the target
-    (where its truth goes when it is sent as MQS_TRUTH datagrams).
-    Sent with the answer of the step whose time_usec it carries, and
-    again while the target's measurements show another set.
+    (where its truth goes when it is sent as MQS_TRUTH datagrams), the
+    first 32; relation 2: 32 more of them, after a relation 1. Sent to
+    each vehicle the fusion center reaches whose set changed, with the
+    answer of the step whose time_usec it carries (a vehicle it cannot
+    reach then is told once it reaches it).
     """
 
     id = MAVLINK_MSG_ID_MQS_NEIGHBOURS
@@ -17755,14 +17757,16 @@ class MAVLink(object):
         the order its MQS_RELATIVE_STATE messages use from the step
         after time_usec on; relation 1: the vehicles that measure the
         target (where its truth goes when it is sent as MQS_TRUTH
-        datagrams). Sent with the answer of the step whose time_usec
-        it carries, and again while the target's measurements show
-        another set.
+        datagrams), the first 32; relation 2: 32 more of them, after a
+        relation 1. Sent to each vehicle the fusion center reaches
+        whose set changed, with the answer of the step whose time_usec
+        it carries (a vehicle it cannot reach then is told once it
+        reaches it).
 
         time_usec                 : Simulation time of the step this set was chosen at; it applies from the next step. [us] (type:uint64_t)
         target_system             : Target vehicle system id (agent id). (type:uint8_t)
         target_component          : Target component id. (type:uint8_t)
-        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target). (type:uint8_t)
+        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target); 2: more out-neighbours, appended to the last relation 1. (type:uint8_t)
         count                     : How many of sysids are valid (the rest are 0). (type:uint8_t)
         sysids                    : Agent ids, count of them. (type:uint8_t)
 
@@ -17777,14 +17781,16 @@ class MAVLink(object):
         the order its MQS_RELATIVE_STATE messages use from the step
         after time_usec on; relation 1: the vehicles that measure the
         target (where its truth goes when it is sent as MQS_TRUTH
-        datagrams). Sent with the answer of the step whose time_usec
-        it carries, and again while the target's measurements show
-        another set.
+        datagrams), the first 32; relation 2: 32 more of them, after a
+        relation 1. Sent to each vehicle the fusion center reaches
+        whose set changed, with the answer of the step whose time_usec
+        it carries (a vehicle it cannot reach then is told once it
+        reaches it).
 
         time_usec                 : Simulation time of the step this set was chosen at; it applies from the next step. [us] (type:uint64_t)
         target_system             : Target vehicle system id (agent id). (type:uint8_t)
         target_component          : Target component id. (type:uint8_t)
-        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target). (type:uint8_t)
+        relation                  : 0: in-neighbours (whom the target measures); 1: out-neighbours (who measures the target); 2: more out-neighbours, appended to the last relation 1. (type:uint8_t)
         count                     : How many of sysids are valid (the rest are 0). (type:uint8_t)
         sysids                    : Agent ids, count of them. (type:uint8_t)
 
