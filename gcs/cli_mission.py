@@ -148,12 +148,12 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
         )
     from gcs.sitl.cli import check_clock_args
 
-    check_clock_args(argparse.Namespace(clock=args.clock, speedup=args.speedup or 1.0))
-    if args.clock == "lockstep" and (args.on_overrun or args.overrun_steps) is not None:
-        raise MqsError(
-            "--on-overrun / --overrun-steps: what a real-time run does when it falls behind "
-            "its clock; add --clock realtime (lockstep never falls behind)"
+    check_clock_args(
+        argparse.Namespace(
+            clock=args.clock, speedup=args.speedup or 1.0, on_overrun=args.on_overrun,
+            overrun_steps=args.overrun_steps,
         )
+    )  # fmt: skip
     if args.rrd and args.no_log and not live:
         raise MqsError("--rrd with the SITL engine is made from the run's log: drop --no-log")
     if args.rrd:

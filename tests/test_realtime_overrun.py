@@ -120,6 +120,9 @@ def test_on_overrun_stop_ends_the_run_with_one_line_and_status_4(tmp_path, capsy
         (["run", "--engine", "fast", "--overrun-steps", "5", "--no-log"], "--overrun-steps"),
         (["run", "--clock", "realtime", "--overrun-steps", "0", "--no-log"], "--overrun-steps"),
         (["gcs", "--on-overrun", "later"], "--on-overrun"),
+        # the fusion center started by hand, in lockstep: the flags mean nothing there either
+        (["gcs", "--on-overrun", "stop"], "add --clock realtime"),
+        (["gcs", "--overrun-steps", "5"], "add --clock realtime"),
     ],
 )
 def test_overrun_flags_refuse_what_means_nothing(argv, message, capsys) -> None:

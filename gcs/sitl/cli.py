@@ -118,11 +118,18 @@ def add_overrun_args(p: argparse.ArgumentParser, defaults: bool = True) -> None:
 
 
 def check_clock_args(args: argparse.Namespace) -> None:
-    """`--speedup` other than 1 only with `--clock realtime` (lockstep has no speed-up)."""
+    """`--speedup` other than 1, `--on-overrun` and `--overrun-steps` only with `--clock
+    realtime` (lockstep has no speed-up and never falls behind a clock)."""
     if args.clock == "lockstep" and args.speedup != 1.0:
         raise MqsError(
             f"--speedup {args.speedup:g} needs --clock realtime (lockstep has no speed-up: it "
             "steps as fast as the processes answer)"
+        )
+    overrun = [getattr(args, n, None) for n in ("on_overrun", "overrun_steps")]
+    if args.clock == "lockstep" and any(v is not None for v in overrun):
+        raise MqsError(
+            "--on-overrun / --overrun-steps: what a real-time run does when it falls behind "
+            "its clock; add --clock realtime (lockstep never falls behind)"
         )
 
 
@@ -367,7 +374,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.evaluation_feed import EvaluationFeed, log_sink, view_sink
     from gcs.sitl.fusion_process import FusionCenterProcess
-    from gcs.sitl.realtime import clock_report, uplink_age
+    from gcs.sitl.realtime import OVERRUN_STEPS, clock_report, uplink_age
 
     check_clock_args(args)
     sc = load_scenario(args.scenario)
@@ -409,8 +416,8 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             speedup=args.speedup,
             link_faults=faults,
             truth_board=args.truth_board,
-            on_overrun=args.on_overrun,
-            overrun_steps=args.overrun_steps,
+            on_overrun=args.on_overrun or "slow",
+            overrun_steps=OVERRUN_STEPS if args.overrun_steps is None else args.overrun_steps,
             observer=None
             if log is None
             else log.link_observer(lambda: holder["fc"].current_step * dt_ns),
@@ -566,7 +573,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process
     add_clock_args(g)
-    add_overrun_args(g)
+    add_overrun_args(g, defaults=False)
     add_signing_args(g)
     g.set_defaults(handler=cmd_gcs)
 
