@@ -22,7 +22,7 @@ from estimator.filters import make_filter
 from estimator.formation import N_LEADERS
 from estimator.graph import MeasurementGraph
 from estimator.network import NetworkModel, build_network
-from gcs.membership import SwarmChange, compose_reference, warp_to_stop
+from gcs.membership import SwarmChange, held_plan
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.scenario import Scenario
 from mavwire.codec import ABSURD_LIMIT
@@ -386,10 +386,9 @@ class FusionCenter:
             return spec.lost_leader
         self.lost_leaders.add(i)
         if spec.lost_leader == "hold" and self.replanned_from is None and k + 1 < self.n_steps:
-            t = np.arange(k + 1, self.n_steps) * self.scenario.dt_s
-            sigma = warp_to_stop(t, k * self.scenario.dt_s, spec.hold_stop_s)
-            self.plan_time_s[k + 1 :] = sigma[:, 0]
-            ref = self.trajectory.leader_reference_many(sigma[:, 0])
-            self.lead_all[k + 1 :] = compose_reference(ref, sigma)
+            lead, plan_t = held_plan(
+                self.trajectory, k, self.n_steps, self.scenario.dt_s, spec.hold_stop_s
+            )
+            self.lead_all[k + 1 :], self.plan_time_s[k + 1 :] = lead, plan_t
             self.replanned_from = k + 1
         return spec.lost_leader

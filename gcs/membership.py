@@ -137,6 +137,29 @@ def warp_to_stop(t_s: np.ndarray, t0_s: float, stop_s: float) -> np.ndarray:
     return out
 
 
+def held_plan(trajectory, k0: int, n_steps: int, dt_s: float, stop_s: float):
+    """A "hold" from step k0 on: (the leaders' reference (n_steps − k0 − 1, 3, 5, 3) and the
+    plan's time (n_steps − k0 − 1,) of steps k0 + 1 … n_steps − 1), the plan slowed to rest
+    from t = k0·Δt over stop_s (`warp_to_stop`). The fusion center flies it; a log's view
+    rebuilds it from the run's changes (`first_hold`)."""
+    t = np.arange(k0 + 1, n_steps) * dt_s
+    sigma = warp_to_stop(t, k0 * dt_s, stop_s)
+    return compose_reference(trajectory.leader_reference_many(sigma[:, 0]), sigma), sigma[:, 0]
+
+
+def first_hold(changes: list[dict]) -> int | None:
+    """The step a run's first lost leader put the formation on "hold" (`SwarmChange` dicts),
+    or None."""
+    return next(
+        (
+            c["step"]
+            for c in changes
+            if c["kind"] == "lost" and c["agent_id"] <= 3 and c.get("policy") == "hold"
+        ),
+        None,
+    )
+
+
 def compose_reference(ref_sigma: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """r(σ(t)) and its time derivatives 0..4 (Faà di Bruno) from the plan's derivatives in σ,
     ref_sigma (K, 3, 5, L) = [time, axis, order, leader], and σ's, sigma (K, 5)."""

@@ -404,6 +404,12 @@ def test_lockstep_sitl_flies_planned_faults_as_the_engine_and_its_log_replays(tm
     assert np.sqrt(np.mean(err[late] ** 2)) < 2 * pre
     rep = replay(log)
     assert rep.steps_compared == len(est) and rep.bit_exact, (rep.first_diff_step, rep.max_abs_diff)
+    # the leader's loss held the formation: the log's view draws the held plan, as flown
+    from gcs.viz.from_log import inputs_from_log
+
+    series = inputs_from_log(log).series
+    assert np.array_equal(series.pos_desired_m, run.series.pos_desired_m)
+    assert np.array_equal(series.certificate_m, run.series.certificate_m)
 
 
 def test_the_fixed_graph_gives_a_vehicle_taken_back_its_start_set():

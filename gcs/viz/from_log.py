@@ -28,6 +28,7 @@ from gcs.logbook import topics
 from gcs.logbook.encoding import decode_array
 from gcs.logbook.reader import LogReader, open_log
 from gcs.logbook.replay import logged_run
+from gcs.membership import first_hold, held_plan
 from gcs.planning.plan import plan_for_time, plan_path
 from gcs.planning.trajectory import LeaderTrajectory
 from gcs.safety import SafetyMonitor, certificate_margin_m, reference_min_distance_m
@@ -167,9 +168,17 @@ def _series_from_steps(
     arrays: _StepArrays,
     dt_s: float,
     n_steps: int,
+    hold: int | None = None,
 ) -> RunSeries:
-    """The `RunSeries` of logged steps, the derived columns computed as the engine does."""
+    """The `RunSeries` of logged steps, the derived columns computed as the engine does;
+    `hold`: the step a lost leader put the formation on hold (`gcs.membership.first_hold`)."""
     k, n = arrays.x.shape[0], scenario.n_agents
+    # the plan's time of each step: the run's own, slowed by a "hold" from its step on
+    plan_t = np.arange(max(n_steps, k)) * dt_s
+    if hold is not None and hold + 1 < len(plan_t):
+        plan_t[hold + 1 :] = held_plan(
+            trajectory, hold, len(plan_t), dt_s, scenario.membership.hold_stop_s
+        )[1]
     series = RunSeries.allocate(k, n)
     series.t_s[:] = np.arange(k) * dt_s
     series.pos_true_m[:] = arrays.derivs[:, :, 0, :]
@@ -177,14 +186,14 @@ def _series_from_steps(
         series.pos_desired_m[:] = arrays.desired_m
     else:  # r_i,d = H S_L along the plan, computed as the engine does (`run_mission`)
         h = np.asarray(scenario.formation.H)
-        lead = trajectory.leader_reference_many(np.arange(n_steps) * dt_s)[:k, :, 0, :]
+        lead = trajectory.leader_reference_many(plan_t[:k])[:, :, 0, :]  # (a hold: warped)
         series.pos_desired_m[:] = np.einsum("nl,kal->kna", h, lead)
     series.pos_est_m[:] = arrays.x[:, :, 0, :].transpose(0, 2, 1)
     series.rotor_speed_rad_s[:] = arrays.rotor_speed_rad_s
     series.euler_rad[:] = np.nan if arrays.euler_rad is None else arrays.euler_rad
     d_min = reference_min_distance_m(scenario.ref_xy_m)
     series.certificate_m[:] = certificate_margin_m(
-        trajectory.q_derivatives_many(series.t_s)[:, 0], d_min
+        trajectory.q_derivatives_many(plan_t[:k])[:, 0], d_min
     )
     monitor = SafetyMonitor.for_scenario(scenario, d_min, trajectory.total_time_s)
     # The log keeps rotor speeds, not their squares, nor the controller's singularity flags:
@@ -225,8 +234,9 @@ def inputs_from_log(path: str | Path) -> VizInputs:
         )
     trajectory = plan_for_time(path_plan, scenario, run.total_time_s).trajectory
     series = _series_from_steps(
-        scenario, trajectory, arrays, run.dt_s, max(run.n_steps, arrays.x.shape[0])
-    )
+        scenario, trajectory, arrays, run.dt_s, max(run.n_steps, arrays.x.shape[0]),
+        first_hold((result or {}).get("changes", [])),
+    )  # fmt: skip
     scene = scene_from_scenario(scenario, wp, run.total_time_s)
     pos_std_m = np.sqrt(np.maximum(arrays.p_diag[:, :, 0, :].transpose(0, 2, 1), 0.0))
     return VizInputs(scene, series, pos_std_m=pos_std_m, result=result)
