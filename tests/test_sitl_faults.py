@@ -310,3 +310,59 @@ def test_a_diverging_run_ends_as_diverged_like_the_engine(extra, t_s):
     assert got["lost"] == []
     agent = run.first_violation.agent_id
     assert out.summary["links"][str(agent)]["diverged_at_step"] == run.steps_run
+
+
+def test_lockstep_takes_back_a_vehicle_stopped_longer_than_the_loss_timeout(tmp_path):
+    # SIGSTOP vehicle 8 for 3 s (the loss timeout is 1 s wall), then SIGCONT: the fusion
+    # center flew on without it, kept ticking it, hears it again and takes it back
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
+           "--json", "--no-signing", "--out", str(tmp_path), "--loss-timeout", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def stop_and_go() -> None:
+        deadline = time.monotonic() + 150
+        flying = _log_grew(tmp_path, 300_000)
+        while time.monotonic() < deadline:
+            kids = _children_of(proc.pid)
+            if len(kids) == 9 and flying():
+                started = {}
+                for k in kids:
+                    with open(f"/proc/{k}/stat") as fh:
+                        started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])
+                victim = max(kids, key=lambda k: (started[k], k))  # vehicle 8, started last
+                os.kill(victim, signal.SIGSTOP)
+                time.sleep(3.0)
+                os.kill(victim, signal.SIGCONT)
+                return
+            time.sleep(0.1)
+
+    t = threading.Thread(target=stop_and_go, daemon=True)
+    t.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=280)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    t.join(timeout=5)
+    assert proc.returncode in (1, 3), stderr[-2000:]
+    out = json.loads(stdout)
+    run = out["run"]
+    kinds = [(c["kind"], c["agent_id"]) for c in run["changes"]]
+    assert kinds == [("lost", 8), ("rejoined", 8)], kinds
+    assert run["lost"] == [8] and out["links"]["8"]["lost_at_step"] is None
+    # the stopped stretch is out of the checks, not a violation of missing truth
+    fv = run["first_violation"]
+    assert (
+        fv is None
+        or fv["agent_id"] != 8
+        or fv["condition"] != "tracking_error"
+        or (fv["t_s"] >= run["changes"][1]["t_s"])
+    ), fv
+    r = subprocess.run([sys.executable, "-m", "gcs.cli", "replay", out["log"]],
+                       capture_output=True, text=True, timeout=200)  # fmt: skip
+    assert r.returncode == 0 and "bit for bit" in r.stdout, (r.stdout, r.stderr)
+    time.sleep(0.3)
+    assert not _children_of(proc.pid)

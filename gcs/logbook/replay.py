@@ -43,7 +43,7 @@ from gcs.logbook.reader import LogReader, open_log
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.runlog import PLAN_METADATA, RunLog
 from gcs.logbook.topics import Direction
-from mavwire.domain import LeaderMeasurement, RelativeMeasurement, TickAck
+from mavwire.domain import LeaderMeasurement, RelativeMeasurement
 from mavwire.frame_kernels import record_dtype
 from mavwire.generated import mqs as mav
 from mavwire.inbox import decode_inbound
@@ -622,9 +622,11 @@ def replay(
                 dec = decode_inbound(inbound)
                 tally["rejected"] += len(dec.rejected)
                 _put_measurements(fc, y, mask, dec.items, s * dt_us, orders, fc.edge_row)
-                for ack in dec.of_type(TickAck):
-                    if ack.step == s and 1 <= ack.agent_id <= sc.n_agents:
-                        heard[ack.agent_id - 1] = True
+                # heard: any of its frames came in this step (a live vehicle's is its
+                # acknowledgement of the step; one back from a silence answers an old tick)
+                for f in inbound:
+                    if 1 <= f.sysid <= sc.n_agents:
+                        heard[f.sysid - 1] = True
             return y, mask, heard
 
         job = _DecodeJob(

@@ -116,6 +116,18 @@ class LinkState:
     wrong_orders: int = 0  # measured orders other than the scenario's
     retransmits: int = 0  # lockstep: ticks sent again (no acknowledgement in time)
     diverged_at_step: int | None = None  # the vehicle reported its divergence at this step
+    # [first step silent, step heard again or None]: each time its link went silent
+    silences: list = field(default_factory=list)
+
+    def go_silent(self, k: int) -> None:
+        """Silent (not waited for) from step k on."""
+        self.lost_at_step = k
+        self.silences.append([k, None])
+
+    def back(self, k: int) -> None:
+        """Heard again at step k: waited for again (lockstep) from the next step."""
+        self.lost_at_step = None
+        self.silences[-1][1] = k
 
     def heard(self, now: float) -> None:
         if self.first_heard_wall_s is None:
@@ -447,7 +459,7 @@ class FusionCenterProcess:
             ls = self.links[i + 1]  # a [[faults]] vehicle_loss: its process dies at its step
             if ls.lost_at_step is None:
                 ls.steps_missed += 1
-                ls.lost_at_step = k
+                ls.go_silent(k)
         live = [i for i, ls in self.links.items() if ls.lost_at_step is None]
         waiting = set(live)
         self._inbox.clear()
@@ -469,7 +481,7 @@ class FusionCenterProcess:
                 for i in waiting if not self.any_diverged else ():
                     ls = self.links[i]
                     ls.steps_missed += 1
-                    ls.lost_at_step = k
+                    ls.go_silent(k)
                 break
             if now >= resend_at:
                 self._retransmit(waiting)
@@ -673,7 +685,7 @@ class FusionCenterProcess:
         its neighbours are not what it was last told; every other one gets its last answer
         again (it carries it, as a vehicle that hears nothing flies on what it had), all with
         MQS_TICK(k + 1)."""
-        ids = self._receivers(True)
+        ids = self._receivers(True) + self._silent_ticked(k)
         reached = [i for i in ids if self.fusion.answered[i - 1] and not cut[i - 1]]
         a = [i - 1 for i in reached]
         self.answer_step[a] = k
@@ -697,9 +709,11 @@ class FusionCenterProcess:
             for i, frames in answers:
                 self._send_tick(i, k + 1, frames + told.get(i, []))
 
-    def _unanswered(self) -> bool:
-        """Whether a vehicle still ticked is not answered (lost but heard, or taken back and
-        not yet measured): it gets its last answer again."""
+    def _unanswered(self, k: int) -> bool:
+        """Whether a vehicle still ticked is not answered (lost but heard, taken back and not
+        yet measured, or silent): it gets its last answer again."""
+        if self._silent_ticked(k):
+            return True
         answered = self.fusion.answered
         return bool(self.fusion.changes) and not all(answered[i - 1] for i in self._receivers(True))
 
@@ -730,6 +744,17 @@ class FusionCenterProcess:
             i
             for i, ls in self.links.items()
             if ((ls.lost_at_step is None) if lockstep else (self.link.address_of(i) is not None))
+        ]
+
+    def _silent_ticked(self, k: int) -> list[int]:
+        """Lockstep: the silent vehicles that still get each step's tick, not waited for (a
+        process stopped and continued hears it, answers, and is taken back); not a planned
+        death."""
+        dead = self.schedule.dead(k)
+        return [
+            i
+            for i, ls in self.links.items()
+            if ls.lost_at_step is not None and not dead[i - 1] and self.link.address_of(i)
         ]
 
     def stop_if_escaped(self, k: int, out: FusionOutput, *, lockstep: bool) -> bool:
@@ -763,6 +788,7 @@ class FusionCenterProcess:
         t_prev = time.perf_counter()
         for k in range(n_steps):
             self.current_step = k
+            frames_before = [ls.frames for ls in self.links.values()]
             y, mask = self._gather(k)
             if all(ls.lost_at_step is not None for ls in self.links.values()):
                 # nobody left to fly for (#23 item 3): the run cannot finish, say so once
@@ -784,6 +810,13 @@ class FusionCenterProcess:
                 mask[self.fusion.rows[i]] = False
             heard = np.zeros(n, dtype=bool)
             heard[[i - 1 for i in self.acked]] = True
+            dead = self.schedule.dead(k)
+            for (i, ls), before in zip(self.links.items(), frames_before, strict=True):
+                # a silent vehicle heard again (a process stopped, then continued): waited
+                # for from the next step, taken back by the fusion center
+                if ls.lost_at_step is not None and ls.frames > before and not dead[i - 1]:
+                    ls.back(k)
+                    heard[i - 1] = True
             out = self.fusion.step(k, y, mask, heard=heard & ~cut)
             if self.fusion.graph is not self._graph:
                 self.regraphed()
@@ -795,7 +828,7 @@ class FusionCenterProcess:
                 self.step_observer(k, out)
             if self.line is not None:
                 self._send_delayed(k, out)
-            elif self._untold or cut.any() or self._unanswered():
+            elif self._untold or cut.any() or self._unanswered(k):
                 self._send_membered(k, out, cut)
             else:
                 self.send_step(k, out, tick=True)
@@ -859,8 +892,12 @@ class FusionCenterProcess:
         deadline = time.monotonic() + wait_s
         resend_at = time.monotonic() + self.retransmit_s
         live = [i - 1 for i, ls in self.links.items() if ls.lost_at_step is None]
+        # a vehicle that was silent and came back: its rows of then will never come
+        back = [ls.silences[-1][1] if ls.silences else None for ls in self.links.values()]
+        since = np.array([0 if b is None else b + 1 for b in back])
+        needed = np.arange(self.steps_run)[:, None] >= since[None, live]
         while time.monotonic() < deadline:
-            missing = np.isnan(self.w2[: self.steps_run, live]).any(axis=(0, 2))
+            missing = (np.isnan(self.w2[: self.steps_run, live]).any(axis=2) & needed).any(axis=0)
             if not missing.any():
                 return
             if resend and time.monotonic() >= resend_at:
@@ -930,23 +967,16 @@ class FusionCenterProcess:
         )
         # missing truth is a violation (inf), except a lost vehicle's from its loss on (NaN:
         # the monitor leaves it out)
-        lost_from = np.full(n, n_steps)
         missing = np.isnan(self.truth).any(axis=(2, 3)) | np.isnan(self.w2).any(axis=2)
-        for i, ls in self.links.items():
-            if ls.lost_at_step is not None:  # from its first step with a row missing on
-                a = i - 1
-                first = int(np.argmax(missing[:, a])) if missing[:, a].any() else n_steps
-                lost_from[a] = min(ls.lost_at_step, first)
-        gone = np.arange(n_steps)[:, None] >= lost_from[None, :]  # (K, N)
+        monitor = SafetyMonitor.for_scenario(sc, d_min, self.traj.total_time_s)
+        for t_s, _, kind, a in self._lost_events(missing):
+            monitor.note_change(kind, a, t_s)
+        gone = monitor.lost_mask(t_all)  # (K, N)
         pos_true = np.nan_to_num(self.truth[:, :, 0, :], nan=np.inf)
         pos_true[gone] = np.nan
         series.pos_true_m[:] = pos_true
         series.pos_est_m[:] = est[:, :, 0, :].transpose(0, 2, 1)
         w2 = np.nan_to_num(self.w2, nan=0.0)
-        monitor = SafetyMonitor.for_scenario(sc, d_min, self.traj.total_time_s)
-        monitor.mark_lost(np.arange(n), lost_from * sc.dt_s)
-        for c in self.fusion.changes:  # lost and taken back, as the in-process engine marks
-            monitor.note_change(c.kind, c.agent_id - 1, c.t_s)
         singular = np.zeros((n_steps, n), dtype=bool)
         run = self.steps_run
         diverged = self.diverged
@@ -977,6 +1007,32 @@ class FusionCenterProcess:
             changes=[c.to_dict() for c in self.fusion.changes],
             lost=self.lost_ids(),
         )
+
+    def _lost_events(self, missing: np.ndarray) -> list[tuple[float, int, str, int]]:
+        """(t_s, order, kind, agent index) of every stretch a vehicle was out of the checks,
+        in time order: each silence of its link, from the first of the rows it took with it
+        (a vehicle that stops leaves the step before without its ω²) until it was heard again
+        (if the fusion center never declared it lost meanwhile), and the fusion center's own
+        losses and rejoins, as the in-process engine marks them."""
+        dt = self.sc.dt_s
+        events = []
+        for i, ls in self.links.items():
+            a = i - 1
+            for s0, s1 in ls.silences:
+                start = s0
+                while start > 0 and missing[start - 1, a]:
+                    start -= 1
+                events.append((start * dt, 0, "lost", a))
+                end = self.n_steps if s1 is None else s1
+                declared = any(
+                    c.agent_id == i and c.kind == "lost" and s0 <= c.step <= end
+                    for c in self.fusion.changes
+                )
+                if s1 is not None and not declared:
+                    events.append((s1 * dt, 1, "rejoined", a))
+        for c in self.fusion.changes:
+            events.append((c.t_s, 0 if c.kind == "lost" else 1, c.kind, c.agent_id - 1))
+        return sorted(events)
 
     def _flag_divergence(self, monitor: SafetyMonitor, diverged: dict[int, int]) -> None:
         """The first divergence reported: its step, and the lowest agent id at that step (the

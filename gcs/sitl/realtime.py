@@ -280,9 +280,9 @@ def run_realtime(
             if not mask[rows_of[i - 1]].all():
                 ls.steps_incomplete += 1
             if ls.lost_at_step is None and now - ls.last_heard_wall_s > silent_after_s:
-                ls.lost_at_step = k
+                ls.go_silent(k)
             elif ls.lost_at_step is not None and now - ls.last_heard_wall_s <= silent_after_s:
-                ls.lost_at_step = None  # heard again: a real-time link recovers
+                ls.back(k)  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
             speedup = clock.speedup if overrun.announcing() else None
