@@ -120,11 +120,7 @@ def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
     while time.monotonic() < deadline:
         kids = _children_of(pid_of_parent)
         if len(kids) == n + 1 and flying():
-            started = {}
-            for k in kids:
-                with open(f"/proc/{k}/stat") as fh:
-                    started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])  # starttime
-            os.kill(max(kids, key=lambda k: (started[k], k)), signal.SIGKILL)
+            os.kill(_last_started(kids), signal.SIGKILL)
             return
         time.sleep(0.1)
 
@@ -217,31 +213,15 @@ def test_real_time_takes_back_a_vehicle_stopped_longer_than_the_timeout(tmp_path
     scen.write_text(edited_default())
     cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
            "--json", "--no-signing", "--no-log", "--clock", "realtime"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     started = time.monotonic()
 
-    def stop_and_go() -> None:
-        deadline = time.monotonic() + 150
-        while time.monotonic() < deadline:
-            kids = _children_of(proc.pid)
-            if len(kids) == 9 and time.monotonic() - started > 9.0:
-                # real time starts each vehicle as a fresh `mqs vehicle --sysid i` process
-                victim = next(k for k in kids if _sysid_of(k) == 8)
-                os.kill(victim, signal.SIGSTOP)
-                time.sleep(1.0)
-                os.kill(victim, signal.SIGCONT)
-                return
-            time.sleep(0.1)
+    def vehicle_8(kids: list[int]) -> int | None:
+        if time.monotonic() - started < 9.0:  # a few seconds into the flight
+            return None
+        # real time starts each vehicle as a fresh `mqs vehicle --sysid i` process
+        return next(k for k in kids if _sysid_of(k) == 8)
 
-    t = threading.Thread(target=stop_and_go, daemon=True)
-    t.start()
-    try:
-        stdout, stderr = proc.communicate(timeout=200)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    t.join(timeout=5)
+    proc, stdout, stderr = _run_stopping(cmd, vehicle_8, stop_s=1.0, timeout_s=200)
     assert proc.returncode in (0, 1, 3), stderr[-2000:]
     run = json.loads(stdout)["run"]
     kinds = [(c["kind"], c["agent_id"]) for c in run["changes"]]
@@ -250,6 +230,45 @@ def test_real_time_takes_back_a_vehicle_stopped_longer_than_the_timeout(tmp_path
     assert run["lost"] == [8]  # once, though lost and back
     time.sleep(0.3)
     assert not _children_of(proc.pid)
+
+
+def _run_stopping(cmd: list[str], pick, stop_s: float, timeout_s: float):
+    """Run `cmd` (an 8-vehicle `mqs run`); once `pick(children)` names a child, SIGSTOP it
+    for `stop_s`, then SIGCONT. (process, stdout, stderr); the run is killed if it outlives
+    `timeout_s`."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def stop_and_go() -> None:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline:
+            kids = _children_of(proc.pid)
+            victim = pick(kids) if len(kids) == 9 else None
+            if victim is not None:
+                os.kill(victim, signal.SIGSTOP)
+                time.sleep(stop_s)
+                os.kill(victim, signal.SIGCONT)
+                return
+            time.sleep(0.1)
+
+    t = threading.Thread(target=stop_and_go, daemon=True)
+    t.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    t.join(timeout=5)
+    return proc, stdout, stderr
+
+
+def _last_started(pids: list[int]) -> int:
+    """The last started of `pids`, by start time (ticks of 10 ms), then pid (pids wrap)."""
+    started = {}
+    for k in pids:
+        with open(f"/proc/{k}/stat") as fh:
+            started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])  # starttime
+    return max(pids, key=lambda k: (started[k], k))
 
 
 def _sysid_of(pid: int) -> int | None:
@@ -319,34 +338,12 @@ def test_lockstep_takes_back_a_vehicle_stopped_longer_than_the_loss_timeout(tmp_
     scen.write_text(edited_default())
     cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
            "--json", "--no-signing", "--out", str(tmp_path), "--loss-timeout", "1"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    flying = _log_grew(tmp_path, 300_000)
 
-    def stop_and_go() -> None:
-        deadline = time.monotonic() + 150
-        flying = _log_grew(tmp_path, 300_000)
-        while time.monotonic() < deadline:
-            kids = _children_of(proc.pid)
-            if len(kids) == 9 and flying():
-                started = {}
-                for k in kids:
-                    with open(f"/proc/{k}/stat") as fh:
-                        started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])
-                victim = max(kids, key=lambda k: (started[k], k))  # vehicle 8, started last
-                os.kill(victim, signal.SIGSTOP)
-                time.sleep(3.0)
-                os.kill(victim, signal.SIGCONT)
-                return
-            time.sleep(0.1)
+    def vehicle_8(kids: list[int]) -> int | None:
+        return _last_started(kids) if flying() else None  # forked: vehicle 8 started last
 
-    t = threading.Thread(target=stop_and_go, daemon=True)
-    t.start()
-    try:
-        stdout, stderr = proc.communicate(timeout=280)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    t.join(timeout=5)
+    proc, stdout, stderr = _run_stopping(cmd, vehicle_8, stop_s=3.0, timeout_s=280)
     assert proc.returncode in (1, 3), stderr[-2000:]
     out = json.loads(stdout)
     run = out["run"]
