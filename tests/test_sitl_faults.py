@@ -112,6 +112,14 @@ def test_a_lossy_signed_lockstep_run_completes_with_the_loss_it_was_given(tmp_pa
     assert rep.steps_compared == n_steps and rep.max_abs_diff == 0.0
 
 
+def _short_run(tmp_path, total_time_s: int, *options: str) -> list[str]:
+    """`mqs run` of the short test scenario (written into tmp_path) for T = total_time_s."""
+    scen = tmp_path / "short.toml"
+    scen.write_text(edited_default())
+    return [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T",
+            str(total_time_s), *options]  # fmt: skip
+
+
 def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
     """SIGKILL the last started of the n + 1 children of `pid_of_parent` (vehicle n) once
     `flying()`. By start time (ticks of 10 ms), then pid: pid order alone breaks where pids
@@ -146,10 +154,7 @@ def _run_killing_vehicle_8(cmd: list[str], flying, timeout_s: float):
 
 
 def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
-    scen = tmp_path / "short.toml"
-    scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
-           "--json", "--no-signing", "--out", str(tmp_path)]  # fmt: skip
+    cmd = _short_run(tmp_path, 12, "--json", "--no-signing", "--out", str(tmp_path))
     proc, stdout, stderr = _run_killing_vehicle_8(cmd, _log_grew(tmp_path, 300_000), 280)
     assert proc.returncode == 3, (stderr[-2000:], stdout[-3000:])
     out = json.loads(stdout)
@@ -183,10 +188,7 @@ def test_mqs_run_flies_on_when_a_vehicle_dies_and_says_what_it_did(tmp_path):
 def test_real_time_loses_a_killed_vehicle_by_sim_time_and_reselects(tmp_path):
     # real time: the fusion center hears a vehicle by its frames; silent for
     # loss_timeout_steps of sim time, it is lost and its out-neighbours measure others
-    scen = tmp_path / "short.toml"
-    scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "10",
-           "--json", "--no-signing", "--no-log", "--clock", "realtime"]  # fmt: skip
+    cmd = _short_run(tmp_path, 10, "--json", "--no-signing", "--no-log", "--clock", "realtime")
     started = time.monotonic()
 
     def flying() -> bool:  # a few seconds into the flight (start-up takes a few)
@@ -209,10 +211,7 @@ def test_real_time_loses_a_killed_vehicle_by_sim_time_and_reselects(tmp_path):
 def test_real_time_takes_back_a_vehicle_stopped_longer_than_the_timeout(tmp_path):
     # SIGSTOP a follower for 1 s (four times the loss timeout of sim time), then SIGCONT: it
     # is lost, heard again, taken back and answered once its measurement is in
-    scen = tmp_path / "short.toml"
-    scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
-           "--json", "--no-signing", "--no-log", "--clock", "realtime"]  # fmt: skip
+    cmd = _short_run(tmp_path, 12, "--json", "--no-signing", "--no-log", "--clock", "realtime")
     started = time.monotonic()
 
     def vehicle_8(kids: list[int]) -> int | None:
@@ -279,10 +278,7 @@ def _sysid_of(pid: int) -> int | None:
 
 
 def test_mqs_run_stop_on_loss_stops_the_run(tmp_path):
-    scen = tmp_path / "short.toml"
-    scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "60",
-           "--no-signing", "--no-log", "--stop-on-loss"]  # fmt: skip
+    cmd = _short_run(tmp_path, 60, "--no-signing", "--no-log", "--stop-on-loss")
     proc, _, stderr = _run_killing_vehicle_8(cmd, lambda: True, 200)
     assert proc.returncode == 4, stderr[-2000:]
     assert "vehicle 8" in stderr and "died early" in stderr
@@ -334,10 +330,9 @@ def test_a_diverging_run_ends_as_diverged_like_the_engine(extra, t_s):
 def test_lockstep_takes_back_a_vehicle_stopped_longer_than_the_loss_timeout(tmp_path):
     # SIGSTOP vehicle 8 for 3 s (the loss timeout is 1 s wall), then SIGCONT: the fusion
     # center flew on without it, kept ticking it, hears it again and takes it back
-    scen = tmp_path / "short.toml"
-    scen.write_text(edited_default())
-    cmd = [sys.executable, "-m", "gcs.cli", "run", "--scenario", str(scen), "--T", "12",
-           "--json", "--no-signing", "--out", str(tmp_path), "--loss-timeout", "1"]  # fmt: skip
+    cmd = _short_run(
+        tmp_path, 12, "--json", "--no-signing", "--out", str(tmp_path), "--loss-timeout", "1"
+    )
     flying = _log_grew(tmp_path, 300_000)
 
     def vehicle_8(kids: list[int]) -> int | None:
