@@ -48,7 +48,7 @@ def block_cost_ms(sc, total_time_s: float, blocks: int = 40, steps: int = 25) ->
     import numpy as np
 
     from gcs.planning.plan import plan_for_time, plan_path
-    from gcs.viz.cli import certificate_series, leader_paths_m
+    from gcs.viz.cli import certificate_series
     from gcs.viz.inputs import scene_from_scenario
     from gcs.viz.live import LiveMode, LiveView, open_live_stream
 
@@ -57,7 +57,7 @@ def block_cost_ms(sc, total_time_s: float, blocks: int = 40, steps: int = 25) ->
     scene = scene_from_scenario(sc, path.waypoints_m, total_time_s)
     rec, _ = open_live_stream(LiveMode.FILE, rrd_path=Path(tempfile.mkdtemp()) / "cost.rrd")
     view = LiveView(rec, scene, certificate_fn=certificate_series(traj, scene.d_min_m),
-                    leader_paths_m=leader_paths_m(traj), block_steps=steps,
+                    leader_paths_m=traj.leader_paths_m(), block_steps=steps,
                     flush_interval_s=1e9)  # fmt: skip
     n = sc.n_agents
     z3, w = np.zeros((n, 3)), np.full((n, 4), 600.0)

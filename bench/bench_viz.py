@@ -23,7 +23,7 @@ from gcs.engine import RunSeries, run_mission
 from gcs.planning.trajectory import build_leader_trajectory
 from gcs.scenario import load_scenario
 from gcs.viz import entities as ent
-from gcs.viz.cli import certificate_series, leader_paths_m
+from gcs.viz.cli import certificate_series
 from gcs.viz.figures import write_figure_set
 from gcs.viz.inputs import VizInputs, scene_from_scenario
 from gcs.viz.live import LiveMode, LiveView, open_live_stream
@@ -57,7 +57,7 @@ def bench_live(total_time_s: float, repeats: int, tmp: Path) -> list[tuple[str, 
             rec,
             scene,
             certificate_fn=certificate_series(traj, d_min),
-            leader_paths_m=leader_paths_m(traj),
+            leader_paths_m=traj.leader_paths_m(),
         )
         t0 = time.perf_counter()
         result = run_mission(sc, traj, observers=[view], record=True)

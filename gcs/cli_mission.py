@@ -136,6 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_run_sitl(args: argparse.Namespace) -> int:
+    from gcs.foxglove.live import foxglove_args
     from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.launcher import LaunchError, launch_sitl
     from mavwire.signing import SigningKey
@@ -208,6 +209,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             on_overrun=args.on_overrun,
             overrun_steps=args.overrun_steps,
             fc_args=(_live_view_args(args) if live else [])
+            + foxglove_args(args)
             + ([] if args.decoded_log else ["--no-decoded-log"]),
         )
     except LaunchError as exc:
@@ -299,6 +301,7 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
             f"clock); the in-process engine has no wire and flies as fast as it can{loss}"
         )
     from gcs.engine import run_mission
+    from gcs.foxglove.live import foxglove_from_args
     from gcs.logbook.engine_observer import run_logged
     from gcs.logbook.writer import default_log_path, ensure_log_folder, release_unused_log_path
     from gcs.mission import MissionResult, plan_mission
@@ -324,7 +327,13 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
         print()
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
     view = live_view_from_args(args, sc, plan, traj)
-    observers = [view] if view is not None else []
+    try:
+        fox = foxglove_from_args(args, sc, traj)
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
+    observers = [v for v in (view, fox) if v is not None]
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
     try:
         if log_path is None:
@@ -348,6 +357,8 @@ def cmd_run_fast(args: argparse.Namespace) -> int:
             )
     finally:
         release_unused_log_path(log_path)
+        if fox is not None:
+            fox.close()
         if view is not None:
             view.close()
     if args.rrd and view is None:
@@ -539,6 +550,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     from gcs.viz.cli import add_view_args
 
     add_view_args(run)
+    from gcs.foxglove.live import add_foxglove_args
+
+    add_foxglove_args(run)
     run.add_argument("--keep-serving", action="store_true",
                      help="with --serve and --engine fast: keep serving the finished run to the "
                           "web viewer until Ctrl-C")  # fmt: skip

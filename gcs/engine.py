@@ -16,7 +16,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -59,6 +59,20 @@ class StepData:
     state: np.ndarray  # (N, 14) vehicle states
     rotor_speed_rad_s: np.ndarray  # (N, 4)
     desired: np.ndarray  # (N, 3) planned desired position
+
+    def view_fields(self) -> dict[str, Any]:
+        """What a live view draws of this step (`LiveView.add`, `FoxgloveLive.add` keywords):
+        positions (N, 3) ENU m, rotor speeds (N, 4), φ θ ψ (N, 3), position variances (N, 3)."""
+        return {
+            "step": self.step,
+            "t_s": self.t_s,
+            "pos_true_m": self.state[:, :3],
+            "desired_m": self.desired,
+            "pos_est_m": self.fusion.estimate[:, 0, :].T,
+            "rotor_speed_rad_s": self.rotor_speed_rad_s,
+            "euler_rad": self.state[:, EULER],
+            "pos_var_m2": self.fusion.p_diag[:, 0, :].T,
+        }
 
 
 class RunObserver(Protocol):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 import pytest
 from mcap.writer import Writer
 
@@ -111,8 +110,6 @@ def test_writer_rejects_bad_arguments_by_name(tmp_path):
             lb.json("/fc/x", "x", {"a": object()}, 0)
         with pytest.raises(LogError, match="key 1"):
             lb.metadata("m", {1: "a"})
-        with pytest.raises(LogError, match=r"shape \(8, 3\)"):
-            lb.swarm_poses(np.zeros((8, 3)), 0)
         with pytest.raises(LogError, match="agent_id 0"):
             lb.truth(0, 0, {})
     with pytest.raises(LogError, match="is closed"):

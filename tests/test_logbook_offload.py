@@ -28,8 +28,6 @@ def _drive(lb, rng):
         x[...] = rng.standard_normal((3, 4, 8))  # reused buffer: the call must snapshot it
         lb.estimate(k, k * 10**7, x, np.ones((3, 4, 8)))
     lb.metadata("mqs.run", {"seed": "1"})
-    lb.swarm_poses(np.arange(24.0).reshape(3, 8), 5)
-    lb.obstacles(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([0.5, 0.7]), 12.0)
 
 
 def _content(path):
@@ -37,8 +35,7 @@ def _content(path):
         frames = [(f.sysid, f.raw, f.t_sim_ns, f.t_wall_ns) for f in log.frames()]
         est = [decode_array(m.obj["x"]) for m in log.json("/fc/estimate")]
         dec = [m.obj for m in log.json("/decoded/in/3/ODOMETRY")]
-        scene = [m.obj for m in log.json(["/swarm/poses", "/scene/obstacles"])]
-        return frames, est, dec, scene, log.metadata()["mqs.run"], log.metadata()["mqs.end"]
+        return frames, est, dec, log.metadata()["mqs.run"], log.metadata()["mqs.end"]
 
 
 def test_offloaded_log_equals_the_in_process_log(tmp_path):
@@ -51,8 +48,6 @@ def test_offloaded_log_equals_the_in_process_log(tmp_path):
     assert all(np.array_equal(p, q) for p, q in zip(a[1], b[1], strict=True))
     assert len({e.tobytes() for e in b[1]}) == 200  # every step's snapshot, not the last one
     assert a[2:] == b[2:]
-    poses = b[3][-1] if "poses" in b[3][-1] else b[3][0]
-    assert [p["position"]["x"] for p in poses["poses"]] == list(range(8))
     assert lp.counts["/mavlink/in/1/ODOMETRY"] == 200
 
 

@@ -266,27 +266,26 @@ def test_nonfinite_fields_become_null_and_finite_ones_stay(tmp_path):
     ]
 
 
-def test_foxglove_topics_use_the_well_known_schema_names(tmp_path):
+def test_an_sdk_message_is_logged_with_the_sdks_own_schema_and_bytes(tmp_path):
+    from foxglove import messages as fm
+    from mcap_protobuf.decoder import DecoderFactory
+
     path = tmp_path / "fox.mcap"
-    pos = np.random.default_rng(1).standard_normal((3, 8))
+    pose = fm.Pose(position=fm.Vector3(x=1.5, y=-2.0, z=10.25), orientation=fm.Quaternion(w=1.0))
+    msg = fm.PosesInFrame(timestamp=fm.Timestamp(sec=1, nsec=5), frame_id="world", poses=[pose])
     with Logbook(path) as lb:
-        lb.swarm_poses(pos, 1_500_000_000)
-        lb.obstacles(np.array([[5.0, 6.0, 0.0]]), np.array([1.0]), 20.0, 0)
+        lb.message("/foxglove/poses/true", msg, 1_000_000_005)
+        with pytest.raises(LogError, match="topic 'poses'"):
+            lb.message("poses", msg, 0)
     with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    names = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
-    assert names == {
-        "/swarm/poses": "foxglove.PosesInFrame",
-        "/scene/obstacles": "foxglove.SceneUpdate",
-    }
-    with open_log(path) as log:
-        (poses,) = [m.obj for m in log.json("/swarm/poses")]
-        (scene,) = [m.obj for m in log.json("/scene/obstacles")]
-    assert poses["timestamp"] == {"sec": 1, "nsec": 500_000_000} and poses["frame_id"] == "world"
-    got = np.array([[p["position"][a] for p in poses["poses"]] for a in "xyz"])
-    assert np.array_equal(got, pos)
-    (cyl,) = scene["entities"][0]["cylinders"]
-    assert cyl["size"] == {"x": 2.0, "y": 2.0, "z": 20.0}
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        ((schema, channel, raw, decoded),) = list(reader.iter_decoded_messages())
+    want = fm.PosesInFrame.get_schema()
+    assert (schema.name, schema.encoding, schema.data) == (want.name, want.encoding, want.data)
+    assert channel.message_encoding == "protobuf" and raw.data == msg.encode()
+    assert raw.log_time == 1_000_000_005 and decoded.frame_id == "world"
+    p = decoded.poses[0].position
+    assert (p.x, p.y, p.z) == (1.5, -2.0, 10.25)
 
 
 def test_flat_records_are_written_as_the_json_encoder_writes_them():

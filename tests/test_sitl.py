@@ -112,6 +112,20 @@ def test_lockstep_sitl_equals_the_in_process_engine(scenario, tmp_path, signed):
     series = inputs_from_log(log_path).series
     assert np.array_equal(series.pos_true_m, out.truth[:, :, 0, :])
     assert np.array_equal(series.pos_est_m, out.estimates[:, :, 0, :].transpose(0, 2, 1))
+    # and Foxglove's 3D panel draws the same truth, at the log's decoded cadence (#22)
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from gcs.logbook.runlog import decode_stride
+
+    stride = decode_stride(scenario.dt_s)
+    with open(log_path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        drawn = list(reader.iter_decoded_messages(topics=["/foxglove/poses/true"]))
+    assert len(drawn) == len(range(0, len(est), stride))
+    for (_s, _c, _m, msg), k in zip(drawn, range(0, len(est), stride), strict=True):
+        pos = [[p.position.x, p.position.y, p.position.z] for p in msg.poses]
+        assert np.array_equal(pos, out.truth[k, :, 0, :])
 
 
 def test_a_killed_vehicle_stops_the_run_and_leaves_no_process(scenario):

@@ -11,7 +11,7 @@ from rerun.chunk import RrdReader
 
 from gcs.scenario import load_scenario
 from gcs.viz import entities as ent
-from gcs.viz.cli import add_view_args, leader_paths_m, live_view_from_args, register
+from gcs.viz.cli import add_view_args, live_view_from_args, register
 from gcs.viz.figures import FIGURES
 
 
@@ -76,7 +76,7 @@ def test_leader_paths_follow_the_trajectory():
     sc = load_scenario(None)
     wp = np.array([[0.0, 0.0, 10.0], [4.0, 3.0, 10.0]])
     traj = build_leader_trajectory(wp, 5.0, np.asarray(sc.ref_xy_m)[:3])
-    paths = leader_paths_m(traj, 11)
+    paths = traj.leader_paths_m(11)
     assert paths.shape == (11, 3, 3)
     ref = np.column_stack([np.asarray(sc.ref_xy_m)[:3], np.zeros(3)])
     assert np.allclose(paths[0], ref + wp[0])

@@ -234,6 +234,7 @@ def run_logged(
     here too (`RunLog`); None: as `FRAME_HERE` and `DECODE_HERE` when offloaded, so that
     both cores share the work."""
     from gcs.engine import n_steps_for, run_mission
+    from gcs.foxglove.scene import foxglove_scene
     from gcs.logbook.runinfo import RunInfo
 
     refuse_faults(scenario)
@@ -262,6 +263,7 @@ def run_logged(
             waypoints_m=waypoints_m,
             noise_free=bool(run_kwargs.get("noise_free", False)),
         )
+        log.scene(foxglove_scene(scenario, trajectory))
         observers = [*run_kwargs.pop("observers", ()), EngineLogObserver(log, scenario)]
         result = run_mission(
             scenario, trajectory, settle_s=settle_s, observers=observers, **run_kwargs

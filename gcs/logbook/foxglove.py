@@ -1,156 +1,83 @@
-"""Foxglove well-known JSON schemas (recognised by their exact names) and payload builders.
+"""A run's Foxglove topics, written by the log writer from the step records it already gets.
 
-`foxglove.PosesInFrame` shows the swarm's poses, `foxglove.SceneUpdate` the obstacles. Field
-names follow the Foxglove schema reference: Time = {sec, nsec}, Pose = {position {x, y, z},
-orientation {x, y, z, w}}, Vector3 = {x, y, z}, Color = {r, g, b, a} in 0..1. Positions are in
-the world frame ENU, metres (conventions.md), published as frame `world`.
+`RunLog.scene` sends the static scene once; the writer then draws every estimate record and
+every swarm (truth) record of a decoded step (≤ 30 Hz of sim time, `runlog.decode_due`) with
+`gcs.foxglove.scene`, and joins the two records of a step into its metrics record. Everything
+is computed here, in the writer, off the fusion center's step, for both engines alike.
 """
 
 from __future__ import annotations
 
-import json
-from typing import Any
-
 import numpy as np
 
-from gcs.errors import LogError
+from gcs.foxglove.scene import (
+    METRICS_SCHEMA_BYTES,
+    FoxgloveScene,
+    estimate_messages,
+    metrics_record,
+    static_messages,
+    truth_messages,
+)
+from gcs.logbook import topics
+from gcs.logbook.writer import Logbook
 
-POSES_IN_FRAME = "foxglove.PosesInFrame"
-SCENE_UPDATE = "foxglove.SceneUpdate"
-WORLD_FRAME = "world"
-
-_NUM = {"type": "number"}
-_TIME = {
-    "type": "object",
-    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-}
-_VEC3 = {"type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_QUAT = {"type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-_COLOR = {"type": "object", "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
-_CYLINDER = {
-    "type": "object",
-    "properties": {
-        "pose": _POSE,
-        "size": _VEC3,
-        "bottom_scale": _NUM,
-        "top_scale": _NUM,
-        "color": _COLOR,
-    },
-}
-_ENTITY = {
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
-        "id": {"type": "string"},
-        "lifetime": _TIME,
-        "frame_locked": {"type": "boolean"},
-        "metadata": {"type": "array", "items": {"type": "object"}},
-        "arrows": {"type": "array", "items": {"type": "object"}},
-        "cubes": {"type": "array", "items": {"type": "object"}},
-        "spheres": {"type": "array", "items": {"type": "object"}},
-        "cylinders": {"type": "array", "items": _CYLINDER},
-        "lines": {"type": "array", "items": {"type": "object"}},
-        "triangles": {"type": "array", "items": {"type": "object"}},
-        "texts": {"type": "array", "items": {"type": "object"}},
-        "models": {"type": "array", "items": {"type": "object"}},
-    },
-}
-
-SCHEMAS: dict[str, bytes] = {
-    POSES_IN_FRAME: json.dumps(
-        {
-            "title": POSES_IN_FRAME,
-            "type": "object",
-            "properties": {
-                "timestamp": _TIME,
-                "frame_id": {"type": "string"},
-                "poses": {"type": "array", "items": _POSE},
-            },
-        }
-    ).encode(),
-    SCENE_UPDATE: json.dumps(
-        {
-            "title": SCENE_UPDATE,
-            "type": "object",
-            "properties": {
-                "deletions": {"type": "array", "items": {"type": "object"}},
-                "entities": {"type": "array", "items": _ENTITY},
-            },
-        }
-    ).encode(),
-}
+_KEEP_PENDING = 64  # steps whose other half has not come (yet): the oldest are dropped
 
 
-def _time(t_ns: int) -> dict[str, int]:
-    return {"sec": int(t_ns) // 1_000_000_000, "nsec": int(t_ns) % 1_000_000_000}
+class FoxgloveLog:
+    """Draws a run into `lb`'s Foxglove topics (topics.FOXGLOVE_*)."""
+
+    def __init__(self, lb: Logbook, scene: FoxgloveScene, t_wall_ns: int) -> None:
+        self.lb = lb
+        self.scene = scene
+        for topic, msg in static_messages(scene):
+            lb.message(topic, msg, 0, t_wall_ns)
+        self._est: dict[int, np.ndarray] = {}
+        self._truth: dict[int, tuple] = {}
+
+    def estimate(
+        self, step: int, t_ns: int, t_wall_ns: int, x: np.ndarray, p_diag: np.ndarray
+    ) -> None:
+        """A decoded step's estimate `x` (3, 4, N) and covariance diagonal (3, 4, N)."""
+        pos_est = x[:, 0, :].T
+        for topic, msg in estimate_messages(t_ns, pos_est, p_diag[:, 0, :].T):
+            self.lb.message(topic, msg, t_ns, t_wall_ns)
+        truth = self._truth.pop(step, None)
+        if truth is None:
+            self._est[step] = pos_est
+            _trim(self._est)
+        else:
+            self._metrics(step, t_ns, t_wall_ns, pos_est, *truth)
+
+    def swarm(
+        self,
+        step: int,
+        t_ns: int,
+        t_wall_ns: int,
+        pos_m: np.ndarray,
+        desired_m: np.ndarray,
+        rotor_speed_rad_s: np.ndarray,
+        euler_rad: np.ndarray | None,
+        min_separation_m: float,
+    ) -> None:
+        """A decoded step's truth (N, 3), desired positions (N, 3), rotor speeds (N, 4),
+        attitudes (N, 3) or None, and the smallest pairwise distance (the safety record's)."""
+        for topic, msg in truth_messages(self.scene, t_ns, pos_m, desired_m, euler_rad):
+            self.lb.message(topic, msg, t_ns, t_wall_ns)
+        truth = (pos_m, desired_m, rotor_speed_rad_s, min_separation_m)
+        pos_est = self._est.pop(step, None)
+        if pos_est is None:
+            self._truth[step] = truth
+            _trim(self._truth)
+        else:
+            self._metrics(step, t_ns, t_wall_ns, pos_est, *truth)
+
+    def _metrics(self, step, t_ns, t_wall_ns, pos_est, pos, desired, rotor, sep) -> None:
+        rec = metrics_record(self.scene, step, t_ns * 1e-9, pos, desired, pos_est, rotor, sep)
+        self.lb.json(topics.FOXGLOVE_METRICS, "mqs.FoxgloveMetrics", rec, t_ns, t_wall_ns,
+                     schema=METRICS_SCHEMA_BYTES)  # fmt: skip
 
 
-def _vec3(v: np.ndarray) -> dict[str, float]:
-    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
-
-
-def poses_in_frame(pos_m: np.ndarray, t_ns: int) -> dict[str, Any]:
-    """A `foxglove.PosesInFrame` of the swarm: `pos_m` shape (3, N), ENU metres, identity yaw."""
-    pos = np.asarray(pos_m, dtype=np.float64)
-    if pos.ndim != 2 or pos.shape[0] != 3:
-        raise LogError(f"swarm pos_m has shape {pos.shape}; expected (3, N) (axis, agent)")
-    ident = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-    return {
-        "timestamp": _time(t_ns),
-        "frame_id": WORLD_FRAME,
-        "poses": [
-            {"position": _vec3(pos[:, i]), "orientation": ident} for i in range(pos.shape[1])
-        ],
-    }
-
-
-def obstacle_scene(
-    center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_ns: int
-) -> dict[str, Any]:
-    """A `foxglove.SceneUpdate` with one vertical cylinder per obstacle.
-
-    `center_m` shape (K, 2) or (K, 3) (east, north[, base height]) in metres, `radius_m`
-    shape (K,), `height_m` the cylinders' height. Lifetime 0 = forever.
-    """
-    c = np.asarray(center_m, dtype=np.float64)
-    r = np.asarray(radius_m, dtype=np.float64).reshape(-1)
-    if c.ndim != 2 or c.shape[1] not in (2, 3) or c.shape[0] != r.shape[0]:
-        raise LogError(
-            f"obstacle center_m shape {c.shape} and radius_m shape {r.shape} do not match; "
-            "expected (K, 2) or (K, 3) and (K,)"
-        )
-    if not (np.all(r > 0) and height_m > 0):
-        raise LogError(f"obstacle radii {r.tolist()} and height {height_m} must be positive")
-    base = c[:, 2] if c.shape[1] == 3 else np.zeros(c.shape[0])
-    cylinders = [
-        {
-            "pose": {
-                "position": {"x": float(c[k, 0]), "y": float(c[k, 1]), "z": float(base[k])},
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            },
-            "size": {"x": 2 * float(r[k]), "y": 2 * float(r[k]), "z": float(height_m)},
-            "bottom_scale": 1.0,
-            "top_scale": 1.0,
-            "color": {"r": 0.8, "g": 0.3, "b": 0.2, "a": 0.6},
-        }
-        for k in range(c.shape[0])
-    ]
-    entity = {
-        "timestamp": _time(t_ns),
-        "frame_id": WORLD_FRAME,
-        "id": "obstacles",
-        "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": False,
-        "metadata": [],
-        "arrows": [],
-        "cubes": [],
-        "spheres": [],
-        "cylinders": cylinders,
-        "lines": [],
-        "triangles": [],
-        "texts": [],
-        "models": [],
-    }
-    return {"deletions": [], "entities": [entity]}
+def _trim(pending: dict) -> None:
+    while len(pending) > _KEEP_PENDING:
+        del pending[min(pending)]

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from gcs.logbook.offload import LogbookProcess
 from gcs.logbook.runinfo import RUN_METADATA_NAME, SCENARIO_ATTACHMENT, RunInfo
 from gcs.logbook.topics import Direction
 from gcs.logbook.writer import Logbook
+
+if TYPE_CHECKING:
+    from gcs.foxglove.scene import FoxgloveScene
 
 PLAN_METADATA = "mqs.plan"
 DEFAULT_BATCH_RECORDS = 128
@@ -137,6 +140,12 @@ def _write_packed(lb: Logbook, blob: bytes, decode: frozenset[str] | None) -> No
                 continue
             topic, schema = _KINDS[kind]
             lb.json(topic, schema, obj, t_sim, t_wall)
+            if (
+                kind == _ESTIMATE
+                and lb.foxglove_log is not None
+                and decode_due(lb.decode_cadence, t_sim)
+            ):
+                lb.foxglove_log.estimate(step, t_sim, t_wall, obj["x"], obj["p_diag"])
         else:  # pragma: no cover - written only by RunLog
             raise LogError(f"run-log record buffer is corrupt at byte {pos} (op {op})")
 
@@ -156,6 +165,10 @@ def _write_swarm_step(lb: Logbook, obj: dict, t_sim: int, t_wall: int) -> None:
         "max_rotor_speed_rad_s": rotor.max(axis=1),
     }
     lb.json(topics.SAFETY_STEP, "mqs.SafetyStep", safety, t_sim, t_wall)
+    if lb.foxglove_log is not None and decode_due(lb.decode_cadence, t_sim):
+        sep = float(safety["min_separation_m"][0])
+        euler = obj.get("euler_rad")
+        lb.foxglove_log.swarm(obj["step"], t_sim, t_wall, pos, desired, rotor, euler, sep)
 
 
 def _write_engine_frames(lb: Logbook, kind: int, obj: dict, t_sim: int, t_wall: int,
@@ -251,6 +264,11 @@ def write_records(lb: Logbook, batch: list[tuple], decode: frozenset[str] | None
                 _write_datagram(lb, _DIRECTIONS[d], sysid, data, t_sim, t_wall, decode)
         elif op == "e":
             lb.engine_framer = StepFramer(**rec[1])
+        elif op == "f":  # the Foxglove scene (`RunLog.scene`): static messages now, steps after
+            # imported here: `gcs.foxglove.scene` itself imports this package (its topics)
+            from gcs.logbook.foxglove import FoxgloveLog
+
+            lb.foxglove_log = FoxgloveLog(lb, rec[1], rec[2])
         elif op == "r":  # the decoded topics' cadence (`RunLog.start`)
             lb.decode_cadence = (rec[1], rec[2])
         elif op == "m":
@@ -420,6 +438,13 @@ class RunLog:
             obj["waypoints_m"] = np.asarray(waypoints_m, dtype=float).tolist()
         self._push(("j", topics.PLAN, "mqs.Plan", obj, 0, self._clock()))
         self.flush()
+
+    def scene(self, scene: FoxgloveScene) -> None:
+        """The run's static scene for Foxglove (`gcs.foxglove.scene.foxglove_scene`): from
+        here on the writer draws the swarm, the estimates, the desired formation and the frames
+        at the decoded cadence (`logbook.foxglove`); obstacles and the plan once, now."""
+        self._check_open()
+        self._push(("f", scene, self._clock()))
 
     def close(self, result: Any = None, status: str = "complete", error: str = "") -> None:
         """Write the result (a `RunResult` or its dict) and safety summary; close the file."""

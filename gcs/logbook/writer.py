@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from gcs import __version__
 from gcs.errors import LogError
-from gcs.logbook import foxglove, topics
+from gcs.logbook import topics
 from gcs.logbook.encoding import (
     LIST_MAX_ELEMENTS,
     JsonPayloads,
@@ -140,30 +140,6 @@ class TypedRecords:
         """One vehicle's ground truth (e.g. pos_m, vel_m_s, rotor speeds) under `/truth/`."""
         self.json(topics.truth_topic(agent_id), "mqs.Truth", dict(state), t_sim_ns)
 
-    def swarm_poses(self, pos_m: np.ndarray, t_sim_ns: int) -> None:
-        """The swarm's positions (3, N), ENU metres, as a Foxglove `PosesInFrame`."""
-        payload = foxglove.poses_in_frame(pos_m, t_sim_ns)
-        self.json(
-            topics.SWARM_POSES,
-            foxglove.POSES_IN_FRAME,
-            payload,
-            t_sim_ns,
-            schema=foxglove.SCHEMAS[foxglove.POSES_IN_FRAME],
-        )
-
-    def obstacles(
-        self, center_m: np.ndarray, radius_m: np.ndarray, height_m: float, t_sim_ns: int = 0
-    ) -> None:
-        """Obstacles as vertical cylinders, a Foxglove `SceneUpdate`."""
-        payload = foxglove.obstacle_scene(center_m, radius_m, height_m, t_sim_ns)
-        self.json(
-            topics.OBSTACLES,
-            foxglove.SCENE_UPDATE,
-            payload,
-            t_sim_ns,
-            schema=foxglove.SCHEMAS[foxglove.SCENE_UPDATE],
-        )
-
     def run_info(self, info: RunInfo) -> None:
         """The run's metadata record and its scenario text as an attachment."""
         self.metadata(RUN_METADATA_NAME, info.as_metadata())
@@ -221,6 +197,7 @@ class Logbook(TypedRecords):
         # enum in a key costs a Python-level hash, ~70 a step)
         self._decoded_channels: dict[int, dict[str, int]] = {}
         self.engine_framer: Any = None  # the in-process engine's `StepFramer` (RunLog's records)
+        self.foxglove_log: Any = None  # `logbook.foxglove.FoxgloveLog` once RunLog sent a scene
         # RunLog's decoded topics: (Δt ns, every how many steps), None for every frame
         self.decode_cadence: tuple[int, int] | None = None
         self._seq: dict[int, int] = {}
@@ -350,6 +327,24 @@ class Logbook(TypedRecords):
             self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
             self._maybe_flush()
 
+    def message(self, topic: str, msg: Any, t_sim_ns: int, t_wall_ns: int | None = None) -> None:
+        """Log a Foxglove SDK message (`foxglove.messages`, e.g. `SceneUpdate`) on `topic`: its
+        bytes are the SDK's `encode()`, its channel's schema the SDK's own `get_schema()`
+        (protobuf), so Foxglove and any protobuf reader decode it as the SDK defines it."""
+        if not isinstance(topic, str) or not topic.startswith("/"):
+            raise LogError(f"topic {topic!r} must be a string starting with '/'")
+        t_sim = _ns(t_sim_ns, "t_sim_ns")
+        data = msg.encode()
+        with self._lock:
+            self._check_open()
+            chan = self._channels.get(topic)
+            if chan is None:
+                schema = msg.get_schema()
+                chan = self._channel(topic, topics.PROTOBUF_ENCODING, schema.name, schema.data,
+                                     schema_encoding=schema.encoding)  # fmt: skip
+            self._add(chan, data, t_sim, self._wall_ns(t_wall_ns))
+            self._maybe_flush()
+
     def raw(
         self,
         topic: str,
@@ -453,10 +448,10 @@ class Logbook(TypedRecords):
         self._seq[chan] = seq + 1
         self._writer.add_message(chan, t_sim, data, t_wall, seq)
 
-    def _schema(self, name: str, data: bytes) -> int:
+    def _schema(self, name: str, data: bytes, encoding: str = topics.JSONSCHEMA_ENCODING) -> int:
         sid = self._schemas.get(name)
         if sid is None:
-            sid = self._writer.register_schema(name, topics.JSONSCHEMA_ENCODING, data)
+            sid = self._writer.register_schema(name, encoding, data)
             self._schemas[name] = sid
         return sid
 
@@ -467,8 +462,9 @@ class Logbook(TypedRecords):
         schema_name: str,
         schema: bytes | None,
         metadata: Mapping[str, str] | None = None,
+        schema_encoding: str = topics.JSONSCHEMA_ENCODING,
     ) -> int:
-        sid = self._schema(schema_name, schema) if schema is not None else 0
+        sid = self._schema(schema_name, schema, schema_encoding) if schema is not None else 0
         chan = self._writer.register_channel(topic, encoding, sid, dict(metadata or {}))
         self._channels[topic] = chan
         self._seq[chan] = 0

@@ -167,6 +167,12 @@ class LeaderTrajectory:
         out[:, :, 0] += start
         return out
 
+    def leader_paths_m(self, n_samples: int = 2000) -> np.ndarray:
+        """The leaders' planned positions at `n_samples` times over [0, T]: (M, 3 leaders, 3),
+        for drawing the plan (the Rerun and Foxglove views)."""
+        t = np.linspace(0.0, self.total_time_s, n_samples)
+        return self.leader_reference_many(t)[:, :, 0, :].transpose(0, 2, 1)
+
     def leader_reference_many(self, t_s: np.ndarray) -> np.ndarray:
         """Leaders' desired positions and derivatives at times t_s (K,): (K, 3, 5, 3).
 

@@ -294,6 +294,7 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
 def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
     """The fusion center's run log: every datagram as it passes, estimates each step."""
     from gcs.engine import n_steps_for
+    from gcs.foxglove.scene import foxglove_scene
     from gcs.logbook.runinfo import RunInfo
     from gcs.logbook.runlog import RunLog
 
@@ -317,6 +318,7 @@ def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
         waypoints_m=plan.path.waypoints_m,
         extra={"link_faults": json.dumps(faults.describe(sc.agent_ids))},
     )
+    log.scene(foxglove_scene(sc, traj))
     return log
 
 
@@ -369,6 +371,7 @@ def _progress_file(path: str):
 
 
 def cmd_gcs(args: argparse.Namespace) -> int:
+    from gcs.foxglove.live import foxglove_from_args
     from gcs.mission import plan_mission
     from gcs.planning.plan import plan_for_time
     from gcs.safety import EXIT_STOPPED, exit_status
@@ -389,11 +392,19 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     traj = plan_for_time(plan.path, sc, plan.total_time_s).trajectory
     faults = fault_plan(args, sc)
     view = _live_view(args, sc, plan, traj)  # first: a bad --rrd or port leaves no log open
-    log = _open_log(args, sc, key, plan, traj, faults) if args.log else None
+    fox = log = None
+    try:
+        fox = foxglove_from_args(args, sc, traj)
+        log = _open_log(args, sc, key, plan, traj, faults) if args.log else None
+    except BaseException:
+        for v in (view, fox):
+            if v is not None:
+                v.close()
+        raise
     dt_ns = int(round(sc.dt_s * 1e9))
     holder: dict = {}
     sinks = [] if log is None else [log_sink(log, dt_ns)]
-    sinks += [] if view is None else [view_sink(view)]
+    sinks += [view_sink(v) for v in (view, fox) if v is not None]
     feed = EvaluationFeed(sinks)
 
     def step_observer(k: int, out) -> None:
@@ -442,8 +453,9 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     finally:
         if fc is not None:
             fc.close()
-        if view is not None:
-            view.close()
+        for v in (view, fox):
+            if v is not None:
+                v.close()
     if log is not None:
         _close_log(log, run, dt_ns)
     # Agents (not lost) whose truth never reached the evaluation port: their safety is
@@ -572,6 +584,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     from gcs.viz.cli import add_view_args
 
     add_view_args(g)  # --view / --serve / --rrd: a live Rerun view fed by this process
+    from gcs.foxglove.live import add_foxglove_args
+
+    add_foxglove_args(g)  # --foxglove: the same steps to the Foxglove app
     add_clock_args(g)
     add_overrun_args(g, defaults=False)
     add_signing_args(g)

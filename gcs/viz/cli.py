@@ -34,7 +34,8 @@ if TYPE_CHECKING:
 DEFAULT_REPORT_DIR = Path("logs") / "report"
 
 
-def _port(text: str) -> int:
+def tcp_port(text: str) -> int:
+    """argparse type: a TCP port number 1..65535."""
     try:
         value = int(text)
     except ValueError:
@@ -52,17 +53,8 @@ def add_view_args(p: argparse.ArgumentParser) -> None:
         "--serve", action="store_true", help="stream the run live to the Rerun web viewer"
     )
     p.add_argument("--rrd", metavar="FILE", help="also save the Rerun recording (.rrd) here")
-    p.add_argument("--grpc-port", type=_port, default=9876, help="Rerun gRPC port (9876)")
-    p.add_argument("--web-port", type=_port, default=None, help="web viewer port (--serve)")
-
-
-def leader_paths_m(trajectory: LeaderTrajectory, n_samples: int = 2000) -> np.ndarray:
-    """The leaders' planned positions at `n_samples` times over [0, T]: (M, 3 leaders, 3)."""
-    from gcs.viz.inputs import N_LEADERS
-
-    t = np.linspace(0.0, trajectory.total_time_s, n_samples)
-    ref = trajectory.leader_reference_many(t)  # (M, axis, order, leader)
-    return ref[:, :, 0, :N_LEADERS].transpose(0, 2, 1)
+    p.add_argument("--grpc-port", type=tcp_port, default=9876, help="Rerun gRPC port (9876)")
+    p.add_argument("--web-port", type=tcp_port, default=None, help="web viewer port (--serve)")
 
 
 def certificate_series(
@@ -117,7 +109,7 @@ def live_view_from_args(
         rec,
         scene,
         certificate_fn=certificate_series(trajectory, scene.d_min_m),
-        leader_paths_m=leader_paths_m(trajectory),
+        leader_paths_m=trajectory.leader_paths_m(),
         flush_interval_s=flush_interval_s,
     )
 
@@ -243,8 +235,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = v.add_mutually_exclusive_group()
     g.add_argument("--spawn", action="store_true", help="stream to a spawned native viewer")
     g.add_argument("--serve", action="store_true", help="serve it to the Rerun web viewer")
-    v.add_argument("--grpc-port", type=_port, default=9876, help="Rerun gRPC port (9876)")
-    v.add_argument("--web-port", type=_port, default=None, help="web viewer port (--serve)")
+    v.add_argument("--grpc-port", type=tcp_port, default=9876, help="Rerun gRPC port (9876)")
+    v.add_argument("--web-port", type=tcp_port, default=None, help="web viewer port (--serve)")
     v.set_defaults(handler=cmd_view)
 
     p = sub.add_parser(

@@ -20,27 +20,17 @@ from gcs.planning.obstacles import Box, Cylinder
 from gcs.viz import entities as ent
 from gcs.viz.errors import VizError
 from gcs.viz.inputs import N_LEADERS, SceneInfo
-
-LEADER_RGB = (214, 39, 40)
-FOLLOWER_RGB = (31, 119, 180)
-ESTIMATE_RGB = (255, 160, 40)
-LIMIT_RGB = (40, 160, 60)
-OBSTACLE_RGBA = (120, 120, 120, 140)
-GRAPH_RGB = (60, 110, 220)
-#: per-agent line colours (matplotlib's tab10, cycled)
-AGENT_PALETTE = (
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-    (127, 127, 127),
-    (188, 189, 34),
-    (23, 190, 207),
+from gcs.viz.palette import (
+    ESTIMATE_RGB,
+    FOLLOWER_RGB,
+    GRAPH_RGB,
+    LEADER_RGB,
+    LIMIT_RGB,
+    OBSTACLE_RGBA,
+    ROTOR_SHADES,
+    agent_rgb,
+    role_colors,
 )
-ROTOR_SHADES = (1.0, 0.8, 0.6, 0.4)
 
 
 @dataclass(frozen=True)
@@ -72,17 +62,6 @@ class ViewOptions:
     def trail_window_rows(self, dt_s: float) -> int:
         """Points per trail: trail_window_s at one point every trail_stride_steps steps."""
         return max(1, int(round(self.trail_window_s / (self.trail_stride_steps * dt_s))))
-
-
-def agent_rgb(index: int) -> tuple[int, int, int]:
-    return AGENT_PALETTE[index % len(AGENT_PALETTE)]
-
-
-def role_colors(n_agents: int) -> np.ndarray:
-    """(N, 3) uint8: leaders red, followers blue (as in the paper's Fig. 1a)."""
-    out = np.tile(np.array(FOLLOWER_RGB, dtype=np.uint8), (n_agents, 1))
-    out[:N_LEADERS] = LEADER_RGB
-    return out
 
 
 def _shade(rgb: tuple[int, int, int], f: float) -> tuple[int, int, int]:

@@ -33,7 +33,6 @@ from gcs.viz.columns import ViewOptions, log_static_scene, send_series
 from gcs.viz.errors import VizError
 from gcs.viz.inputs import SceneInfo
 from gcs.viz.rerun_view import new_stream
-from vehicle_sim.state import EULER
 
 
 class LiveMode(Enum):
@@ -211,16 +210,7 @@ class LiveView:
 
     def on_step(self, data: StepData) -> None:
         """A step of the in-process engine (a `RunObserver`)."""
-        self.add(
-            step=data.step,
-            t_s=data.t_s,
-            pos_true_m=data.state[:, :3],
-            desired_m=data.desired,
-            pos_est_m=data.fusion.estimate[:, 0, :].T,
-            rotor_speed_rad_s=data.rotor_speed_rad_s,
-            euler_rad=data.state[:, EULER],
-            pos_var_m2=data.fusion.p_diag[:, 0, :].T,
-        )
+        self.add(**data.view_fields())
 
     def add(
         self,
