@@ -23,6 +23,7 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
+from gcs.errors import MqsError
 from gcs.foxglove.layout import LAYOUT_FILE, PLOTS, layout_json
 from gcs.foxglove.live import FoxgloveLive
 from gcs.foxglove.scene import METRICS_SCHEMA, agent_label, body_quaternions, foxglove_scene
@@ -249,6 +250,14 @@ def test_the_live_server_sends_at_most_its_rate_of_wall_time():
         fx.add(step=0, t_s=0.0, pos_true_m=np.zeros((n, 3)), desired_m=np.zeros((n, 3)),
                pos_est_m=np.zeros((n, 3)), rotor_speed_rad_s=np.ones((n, 4)),
                euler_rad=np.zeros((n, 3)), pos_var_m2=np.ones((n, 3)))  # fmt: skip
+
+
+def test_a_port_in_use_is_one_line_naming_the_option():
+    sc = short_scenario()
+    scene = foxglove_scene(sc, plan_for_time(plan_path(sc), sc, T_S).trajectory)
+    with FoxgloveLive(scene, port=0) as first:
+        with pytest.raises(MqsError, match=rf"127.0.0.1:{first.port} .*--foxglove-port"):
+            FoxgloveLive(scene, port=first.port)
 
 
 def _free_port() -> int:

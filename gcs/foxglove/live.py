@@ -69,10 +69,10 @@ class FoxgloveLive:
                 name="mqs", host=host, port=port, context=self._ctx,
                 server_listener=self._listener,
             )  # fmt: skip
-        except Exception as exc:  # the SDK raises its own error for a port in use
+        except RuntimeError as exc:  # the SDK's error for a port in use, say
             raise MqsError(
                 f"Foxglove server: cannot listen on {host}:{port} ({exc}); choose another "
-                "--foxglove-port"
+                "--foxglove-port (0: any free one)"
             ) from None
         self.host = host
         self.port = int(self.server.port)
@@ -158,6 +158,10 @@ class FoxgloveLive:
 
 def add_foxglove_args(p: Any) -> None:
     """`--foxglove` and `--foxglove-port` for a run command (argparse parser or group)."""
+
+    def port_or_any(text: str) -> int:
+        return 0 if text.strip() == "0" else tcp_port(text)
+
     from gcs.viz.cli import tcp_port
 
     p.add_argument(
@@ -165,8 +169,13 @@ def add_foxglove_args(p: Any) -> None:
         action="store_true",
         help="serve the run live to the Foxglove app (WebSocket; docs/foxglove.md)",
     )
-    p.add_argument("--foxglove-port", type=tcp_port, default=DEFAULT_PORT, metavar="PORT",
-                   help=f"Foxglove WebSocket port ({DEFAULT_PORT})")  # fmt: skip
+    p.add_argument(
+        "--foxglove-port",
+        type=port_or_any,
+        default=DEFAULT_PORT,
+        metavar="PORT",
+        help=f"Foxglove WebSocket port ({DEFAULT_PORT}; 0: any free one, printed)",
+    )
 
 
 def foxglove_from_args(args: Any, scenario: Any, trajectory: Any) -> FoxgloveLive | None:
