@@ -94,3 +94,24 @@ def test_a_killed_fast_engine_leaves_a_closed_log_of_every_step_it_handed_over(t
         for d in ("in", "out"):
             got = counts[f"/mavlink/{d}/{sysid}"]
             assert n - 1 <= got - (d == "out") <= n + 1, (d, sysid, got, n)
+    # Foxglove's channels (#22) stop with the steps, every message decodes with its schema,
+    # and a copy cut in half and recovered still decodes up to its cut
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from gcs.logbook.recover import recover
+    from gcs.logbook.runlog import decode_stride
+
+    def drawn(p: Path) -> list[int]:
+        with open(p, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            msgs = reader.iter_decoded_messages(topics=[topics.FOXGLOVE_POSES_TRUE])
+            return [len(poses.poses) for _s, _c, _m, poses in msgs]
+
+    got = drawn(path)
+    assert set(got) == {8} and abs(len(got) - -(-n // decode_stride(0.01))) <= 1
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    recover(cut, tmp_path / "recovered.mcap")
+    again = drawn(tmp_path / "recovered.mcap")
+    assert 0 < len(again) < len(got) and set(again) == {8}

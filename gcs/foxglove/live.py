@@ -99,11 +99,15 @@ class FoxgloveLive:
                 self._channels[topic] = ch
             ch.log(msg.encode(), log_time=t_ns)
 
+    def due(self) -> bool:
+        """Whether a step given now would be sent (`1 / rate_hz` since the last one): callers
+        ask before they gather a step, so that the steps skipped cost next to nothing."""
+        return self.clock() - self._last_s >= self.period_s
+
     def on_step(self, data: Any) -> None:
         """A step of the in-process engine (a `RunObserver`)."""
-        if self.clock() - self._last_s < self.period_s:
-            return  # skipped before anything is copied: the engine's step stays cheap
-        self.add(**data.view_fields())
+        if self.due():
+            self.add(**data.view_fields())
 
     def add(
         self,
@@ -121,10 +125,9 @@ class FoxgloveLive:
         `1 / rate_hz` of wall time has passed since the last one sent."""
         if self.closed:
             raise MqsError("the Foxglove server is closed; it cannot take more steps")
-        now = self.clock()
-        if now - self._last_s < self.period_s:
+        if not self.due():
             return
-        self._last_s = now
+        self._last_s = self.clock()
         t_ns = int(round(t_s * 1e9))
         if self._listener.due.is_set():
             self._listener.due.clear()

@@ -150,11 +150,16 @@ def log_sink(log: Any, dt_ns: int) -> Callable[[EvaluationStep], None]:
 
 
 def view_sink(view: Any) -> Callable[[EvaluationStep], None]:
-    """Streams each step to a `gcs.viz.live.LiveView` (no attitude: the SITL's truth has none)."""
+    """Streams each step to a live view (`gcs.viz.live.LiveView`, `gcs.foxglove.live.
+    FoxgloveLive`; no attitude: the SITL's truth has none). A view with `due()` is asked first
+    and skips the step before anything is gathered for it."""
     n = None
+    due = getattr(view, "due", None)
 
     def send(s: EvaluationStep) -> None:
         nonlocal n
+        if due is not None and not due():
+            return
         n = n or s.derivs.shape[0]
         view.add(
             step=s.step,
