@@ -36,8 +36,9 @@ def _sitl(total_time_s: float, foxglove: bool) -> float:
     if foxglove:
         cmd += ["--foxglove", "--foxglove-port", "0"]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                   timeout=900)  # fmt: skip
+    subprocess.run(
+        cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=900
+    )
     return time.perf_counter() - t0
 
 
@@ -58,8 +59,10 @@ def main() -> None:
             f"lockstep SITL N=8 T={args.T:g} s --no-log: without {base:.2f} s, with --foxglove "
             f"{fox:.2f} s (median of {args.repeats}): ratio {fox / base:.3f}"
         )
-        print(f"  runs without: {[round(x, 2) for x in rows[False]]}, with: "
-              f"{[round(x, 2) for x in rows[True]]}")  # fmt: skip
+        print(
+            f"  runs without: {[round(x, 2) for x in rows[False]]}, with: "
+            f"{[round(x, 2) for x in rows[True]]}"
+        )
 
     from gcs.engine import run_mission
     from gcs.logbook.engine_observer import run_logged
@@ -88,8 +91,10 @@ def main() -> None:
     for name, runs in out.items():
         wall = statistics.median(w for w, _ in runs)
         cpu = statistics.median(c for _, c in runs)
-        print(f"in-process N=8 T={args.T:g} s, {name:15s}: wall {wall:6.2f} s ({wall / base:5.2f}× "
-              f"the unlogged run), writer CPU {cpu:5.2f} s")  # fmt: skip
+        print(
+            f"in-process N=8 T={args.T:g} s, {name:15s}: wall {wall:6.2f} s ({wall / base:5.2f}× "
+            f"the unlogged run), writer CPU {cpu:5.2f} s"
+        )
 
 
 if __name__ == "__main__":

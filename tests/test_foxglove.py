@@ -116,8 +116,9 @@ def test_the_drawn_swarm_is_the_runs_truth_estimate_and_desired_positions(logged
         assert msg.frame_id == "world" and msg.timestamp.ToNanoseconds() == t
         assert np.array_equal([_xyz(p.position) for p in msg.poses], pos)
     for t, msg in _decoded(path, topics.FOXGLOVE_POSES_ESTIMATE):
-        assert np.array_equal([_xyz(p.position) for p in msg.poses],
-                              decode_array(est[t]["x"])[:, 0, :].T)  # fmt: skip
+        assert np.array_equal(
+            [_xyz(p.position) for p in msg.poses], decode_array(est[t]["x"])[:, 0, :].T
+        )
     for t, msg in _decoded(path, topics.FOXGLOVE_ESTIMATE)[::10]:
         var = decode_array(est[t]["p_diag"])[:, 0, :].T
         sizes = [_xyz(e.spheres[0].size) for e in msg.entities]
@@ -144,8 +145,9 @@ def test_the_body_frames_carry_the_true_attitude(logged):
     for t, msg in _decoded(path, topics.FOXGLOVE_TF)[::25]:
         ned, *agents = msg.transforms
         assert (ned.parent_frame_id, ned.child_frame_id) == ("world", "ned")
-        r_ned = Rotation.from_quat([ned.rotation.x, ned.rotation.y, ned.rotation.z,
-                                    ned.rotation.w]).as_matrix()  # fmt: skip
+        r_ned = Rotation.from_quat(
+            [ned.rotation.x, ned.rotation.y, ned.rotation.z, ned.rotation.w]
+        ).as_matrix()
         assert np.allclose(r_ned, [[0, 1, 0], [1, 0, 0], [0, 0, -1]], atol=1e-15)
         euler = decode_array(truth[t]["euler_rad"])
         pos = decode_array(truth[t]["derivs"])[:, 0, :]
@@ -212,8 +214,10 @@ def test_the_metrics_are_the_safety_records_and_the_certificate(logged):
         assert m["estimation_error_m"] == err.tolist()
         # from the leaders' desired positions by eq. (2), the trajectory's own Q to round-off
         assert m["certificate_m"] == pytest.approx(want_cert, rel=1e-9)
-        assert (m["delta_m"], m["omega_max_rad_s"]) == (sc.safety.delta_m,
-                                                        sc.safety.omega_max_rad_s)  # fmt: skip
+        assert (m["delta_m"], m["omega_max_rad_s"]) == (
+            sc.safety.delta_m,
+            sc.safety.omega_max_rad_s,
+        )
         assert m["certificate_limit_m"] == 2 * (sc.safety.delta_m + sc.safety.vehicle_radius_m)
         assert set(m) == set(METRICS_SCHEMA["properties"])
 
@@ -241,15 +245,29 @@ def test_the_live_server_sends_at_most_its_rate_of_wall_time():
     with FoxgloveLive(foxglove_scene(sc, traj), port=0, rate_hz=30.0, clock=lambda: now[0]) as fx:
         for k in range(300):  # 3 s of this clock at 100 steps a second
             now[0] = k * 0.01
-            fx.add(step=k, t_s=k * 0.01, pos_true_m=np.zeros((n, 3)), desired_m=np.zeros((n, 3)),
-                   pos_est_m=np.zeros((n, 3)), rotor_speed_rad_s=np.ones((n, 4)),
-                   euler_rad=np.zeros((n, 3)), pos_var_m2=np.ones((n, 3)))  # fmt: skip
+            fx.add(
+                step=k,
+                t_s=k * 0.01,
+                pos_true_m=np.zeros((n, 3)),
+                desired_m=np.zeros((n, 3)),
+                pos_est_m=np.zeros((n, 3)),
+                rotor_speed_rad_s=np.ones((n, 4)),
+                euler_rad=np.zeros((n, 3)),
+                pos_var_m2=np.ones((n, 3)),
+            )
         # a step every 4th (0.04 s ≥ 1/30 s): 75 of 300, never two within 1/30 s
         assert fx.steps_sent == 75
     with pytest.raises(Exception, match="closed"):
-        fx.add(step=0, t_s=0.0, pos_true_m=np.zeros((n, 3)), desired_m=np.zeros((n, 3)),
-               pos_est_m=np.zeros((n, 3)), rotor_speed_rad_s=np.ones((n, 4)),
-               euler_rad=np.zeros((n, 3)), pos_var_m2=np.ones((n, 3)))  # fmt: skip
+        fx.add(
+            step=0,
+            t_s=0.0,
+            pos_true_m=np.zeros((n, 3)),
+            desired_m=np.zeros((n, 3)),
+            pos_est_m=np.zeros((n, 3)),
+            rotor_speed_rad_s=np.ones((n, 4)),
+            euler_rad=np.zeros((n, 3)),
+            pos_var_m2=np.ones((n, 3)),
+        )
 
 
 def test_a_port_in_use_is_one_line_naming_the_option():
@@ -273,8 +291,9 @@ def _receive_poses(url: str, deadline: float, want: int = 3) -> tuple[list, obje
 
     factory, decoders, channels = DecoderFactory(), {}, {}
     poses, obstacles = [], None
-    with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
-                 open_timeout=10) as ws:  # fmt: skip
+    with connect(
+        url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=10
+    ) as ws:
         while time.monotonic() < deadline and (len(poses) < want or obstacles is None):
             try:
                 frame = ws.recv(timeout=1.0)
@@ -286,8 +305,16 @@ def _receive_poses(url: str, deadline: float, want: int = 3) -> tuple[list, obje
                     new = [c for c in op["channels"] if c["id"] not in channels]
                     for c in new:
                         channels[c["id"]] = c
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                        {"id": c["id"], "channelId": c["id"]} for c in new]}))  # fmt: skip
+                    ws.send(
+                        json.dumps(
+                            {
+                                "op": "subscribe",
+                                "subscriptions": [
+                                    {"id": c["id"], "channelId": c["id"]} for c in new
+                                ],
+                            }
+                        )
+                    )
                 continue
             opcode, sub = struct.unpack_from("<BI", frame)
             if opcode != 1:
@@ -298,8 +325,12 @@ def _receive_poses(url: str, deadline: float, want: int = 3) -> tuple[list, obje
             if sub not in decoders:
                 import base64
 
-                schema = Schema(id=sub, name=ch["schemaName"], encoding=ch["schemaEncoding"],
-                                data=base64.b64decode(ch["schema"]))  # fmt: skip
+                schema = Schema(
+                    id=sub,
+                    name=ch["schemaName"],
+                    encoding=ch["schemaEncoding"],
+                    data=base64.b64decode(ch["schema"]),
+                )
                 decoders[sub] = factory.decoder_for("protobuf", schema)
             msg = decoders[sub](frame[13:])
             if ch["topic"] == topics.FOXGLOVE_POSES_TRUE:
@@ -313,12 +344,31 @@ def _live_run(tmp_path: Path, engine: str, total_time_s: float) -> None:
     scenario = tmp_path / "short.toml"
     scenario.write_text(edited_default(obstacles=True, goal_m=GOAL))
     port = _free_port()
-    cmd = [sys.executable, "-m", "gcs", "run", "--engine", engine, "--scenario", str(scenario),
-           "--T", str(total_time_s), "--no-log", "--foxglove",
-           "--foxglove-port", str(port)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "gcs",
+        "run",
+        "--engine",
+        engine,
+        "--scenario",
+        str(scenario),
+        "--T",
+        str(total_time_s),
+        "--no-log",
+        "--foxglove",
+        "--foxglove-port",
+        str(port),
+    ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env=env, start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 120
         url = None

@@ -27,15 +27,27 @@ _SCENE = (
 )
 # (panel title, [(metrics field, label, colour)]): what each plot shows, limit beside value
 PLOTS = (
-    ("Tracking error vs δ (m)", [("max_tracking_error_m", "max ‖r − r_d‖", "#1f77b4"),
-                                 ("delta_m", "δ", "#d62728")]),
+    (
+        "Tracking error vs δ (m)",
+        [("max_tracking_error_m", "max ‖r − r_d‖", "#1f77b4"), ("delta_m", "δ", "#d62728")],
+    ),
     ("Estimation error (m)", [("max_estimation_error_m", "max ‖r̂ − r‖", "#ff7f0e")]),
-    ("Rotor speed vs ω_max (rad/s)", [("swarm_max_rotor_speed_rad_s", "max ω_r", "#2ca02c"),
-                                      ("omega_max_rad_s", "ω_max", "#d62728")]),
-    ("Certificate (m)", [("certificate_m", "σ_min(Q)·d_min", "#9467bd"),
-                         ("certificate_limit_m", "2(δ + ε)", "#d62728"),
-                         ("min_separation_m", "min pairwise distance", "#8c564b")]),
-)  # fmt: skip
+    (
+        "Rotor speed vs ω_max (rad/s)",
+        [
+            ("swarm_max_rotor_speed_rad_s", "max ω_r", "#2ca02c"),
+            ("omega_max_rad_s", "ω_max", "#d62728"),
+        ],
+    ),
+    (
+        "Certificate (m)",
+        [
+            ("certificate_m", "σ_min(Q)·d_min", "#9467bd"),
+            ("certificate_limit_m", "2(δ + ε)", "#d62728"),
+            ("min_separation_m", "min pairwise distance", "#8c564b"),
+        ],
+    ),
+)
 
 
 def _plot(title: str, series: list[tuple[str, str, str]]) -> fl.PlotPanel:
@@ -46,11 +58,16 @@ def _plot(title: str, series: list[tuple[str, str, str]]) -> fl.PlotPanel:
             color=colour,
             enabled=True,
             timestamp_method="receiveTime",
-        )  # fmt: skip
+        )
         for field, label, colour in series
     ]
-    config = fl.PlotConfig(paths=paths, show_legend=True, legend_display="floating",
-                           is_synced=True, x_axis_val="timestamp")  # fmt: skip
+    config = fl.PlotConfig(
+        paths=paths,
+        show_legend=True,
+        legend_display="floating",
+        is_synced=True,
+        x_axis_val="timestamp",
+    )
     return fl.PlotPanel(title=title, config=config)
 
 
@@ -62,11 +79,14 @@ def swarm_layout() -> fl.Layout:
     three_d = fl.ThreeDeePanel(
         title="Swarm (world ENU)",
         config=fl.ThreeDeeConfig(
-            topics=scene_topics, follow_tf="world", follow_mode="follow-none",
-            camera_state=fl.ThreeDeeCameraState(distance=120.0, perspective=True, phi=55.0,
-                                                theta_offset=45.0),
+            topics=scene_topics,
+            follow_tf="world",
+            follow_mode="follow-none",
+            camera_state=fl.ThreeDeeCameraState(
+                distance=120.0, perspective=True, phi=55.0, theta_offset=45.0
+            ),
         ),
-    )  # fmt: skip
+    )
     plots = fl.SplitContainer(
         direction="column", items=[fl.SplitItem(content=_plot(t, s)) for t, s in PLOTS]
     )
@@ -77,7 +97,7 @@ def swarm_layout() -> fl.Layout:
                 fl.SplitItem(proportion=3, content=three_d),
                 fl.SplitItem(proportion=2, content=plots),
             ],
-        )  # fmt: skip
+        )
     )
 
 

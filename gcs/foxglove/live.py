@@ -66,9 +66,12 @@ class FoxgloveLive:
         self._listener = _Subscribed()
         try:
             self.server = foxglove.start_server(
-                name="mqs", host=host, port=port, context=self._ctx,
+                name="mqs",
+                host=host,
+                port=port,
+                context=self._ctx,
                 server_listener=self._listener,
-            )  # fmt: skip
+            )
         except RuntimeError as exc:  # the SDK's error for a port in use, say
             raise MqsError(
                 f"Foxglove server: cannot listen on {host}:{port} ({exc}); choose another "
@@ -94,8 +97,9 @@ class FoxgloveLive:
         for topic, msg in messages:
             ch = self._channels.get(topic)
             if ch is None:
-                ch = foxglove.Channel(topic, schema=msg.get_schema(), message_encoding="protobuf",
-                                      context=self._ctx)  # fmt: skip
+                ch = foxglove.Channel(
+                    topic, schema=msg.get_schema(), message_encoding="protobuf", context=self._ctx
+                )
                 self._channels[topic] = ch
             ch.log(msg.encode(), log_time=t_ns)
 
@@ -135,8 +139,9 @@ class FoxgloveLive:
         self._send(truth_messages(self.scene, t_ns, pos_true_m, desired_m, euler_rad), t_ns)
         self._send(estimate_messages(t_ns, pos_est_m, pos_var_m2), t_ns)
         sep = min_separation_m(pos_true_m)
-        rec = metrics_record(self.scene, step, t_s, pos_true_m, desired_m, pos_est_m,
-                             rotor_speed_rad_s, sep)  # fmt: skip
+        rec = metrics_record(
+            self.scene, step, t_s, pos_true_m, desired_m, pos_est_m, rotor_speed_rad_s, sep
+        )
         self._metrics.log(rec, log_time=t_ns)
         self.steps_sent += 1
 
@@ -190,8 +195,12 @@ def foxglove_from_args(args: Any, scenario: Any, trajectory: Any) -> FoxgloveLiv
     from gcs.foxglove.scene import foxglove_scene
 
     live = FoxgloveLive(foxglove_scene(scenario, trajectory), port=args.foxglove_port)
-    print(f"Foxglove: {live.url} (in the Foxglove app: Open connection → Foxglove WebSocket; "
-          "layout: docs/foxglove.md)", file=sys.stderr, flush=True)  # fmt: skip
+    print(
+        f"Foxglove: {live.url} (in the Foxglove app: Open connection → Foxglove WebSocket; "
+        "layout: docs/foxglove.md)",
+        file=sys.stderr,
+        flush=True,
+    )
     return live
 
 

@@ -36,6 +36,7 @@ WORLD = "world"
 NED = "ned"
 ESTIMATE_SIGMAS = 2.0  # ellipsoid half-size in posterior σ, as the Rerun view draws it
 LABEL_RISE_M = 0.6  # labels float this far above their agent
+MIN_AGENT_RADIUS_M = 0.05  # an agent is drawn no smaller, even with ε = 0
 _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 # world → ned: x_ned = north = y_enu, y_ned = east = x_enu, z_ned = −z_enu, i.e. a half turn
 # about (1, 1, 0)/√2
@@ -176,13 +177,14 @@ def static_messages(scene: FoxgloveScene, t_ns: int = 0) -> list[tuple[str, Mess
                     bottom_scale=1.0,
                     top_scale=1.0,
                     color=grey,
-                )  # fmt: skip
+                )
             )
             top = z1
         name = ob.name or f"{ob.kind} {k + 1}"
         texts.append(_text((centre[0], centre[1], top + LABEL_RISE_M), name, grey))
-    obstacles = fm.SceneEntity(timestamp=t, frame_id=WORLD, id="obstacles", cubes=cubes,
-                               cylinders=cylinders, texts=texts)  # fmt: skip
+    obstacles = fm.SceneEntity(
+        timestamp=t, frame_id=WORLD, id="obstacles", cubes=cubes, cylinders=cylinders, texts=texts
+    )
     paths = scene.leader_paths_m
     lines = [
         fm.LinePrimitive(
@@ -192,16 +194,20 @@ def static_messages(scene: FoxgloveScene, t_ns: int = 0) -> list[tuple[str, Mess
             scale_invariant=False,
             points=[_point(p) for p in paths[:, i]],
             color=_role_color(i),
-        )  # fmt: skip
+        )
         for i in range(N_LEADERS)
     ]
     gold = _color(palette.LIMIT_RGB)
-    spheres = [fm.SpherePrimitive(pose=_pose(w), size=_vec((0.6, 0.6, 0.6)), color=gold)
-               for w in scene.waypoints_m]  # fmt: skip
-    wp_texts = [_text(w + (0, 0, LABEL_RISE_M), f"Γ{j + 1}", gold)
-                for j, w in enumerate(scene.waypoints_m)]  # fmt: skip
-    plan = fm.SceneEntity(timestamp=t, frame_id=WORLD, id="plan", lines=lines, spheres=spheres,
-                          texts=wp_texts)  # fmt: skip
+    spheres = [
+        fm.SpherePrimitive(pose=_pose(w), size=_vec((0.6, 0.6, 0.6)), color=gold)
+        for w in scene.waypoints_m
+    ]
+    wp_texts = [
+        _text(w + (0, 0, LABEL_RISE_M), f"Γ{j + 1}", gold) for j, w in enumerate(scene.waypoints_m)
+    ]
+    plan = fm.SceneEntity(
+        timestamp=t, frame_id=WORLD, id="plan", lines=lines, spheres=spheres, texts=wp_texts
+    )
     return [
         (topics.FOXGLOVE_OBSTACLES, fm.SceneUpdate(entities=[obstacles])),
         (topics.FOXGLOVE_PLAN, fm.SceneUpdate(entities=[plan])),
@@ -209,23 +215,21 @@ def static_messages(scene: FoxgloveScene, t_ns: int = 0) -> list[tuple[str, Mess
 
 
 def _text(at: Any, text: str, color: fm.Color) -> fm.TextPrimitive:
-    return fm.TextPrimitive(pose=_pose(at), billboard=True, font_size=14.0,
-                            scale_invariant=True, color=color, text=text)  # fmt: skip
+    return fm.TextPrimitive(
+        pose=_pose(at), billboard=True, font_size=14.0, scale_invariant=True, color=color, text=text
+    )
 
 
 @functools.lru_cache(maxsize=8)
-def _style(n: int, vehicle_radius_m: float, delta_m: float) -> SimpleNamespace:
+def _style(n: int) -> SimpleNamespace:
     """What every step of an N-agent scene draws alike, built once (the SDK's objects are
     copied into each message that takes them)."""
-    d, dd = 2 * max(vehicle_radius_m, 0.05), 2 * delta_m
     return SimpleNamespace(
         colour=[_role_color(i) for i in range(n)],
         ghost=[_role_color(i, 0.25) for i in range(n)],
         frame=[agent_frame(i) for i in range(n)],
         label=[agent_label(i) for i in range(n)],
         estimate_id=[f"estimate{i + 1}" for i in range(n)],
-        agent_size=fm.Vector3(x=d, y=d, z=d),
-        delta_size=fm.Vector3(x=dd, y=dd, z=dd),
         orange=_color(palette.ESTIMATE_RGB, 0.5),
         triangle=_color(palette.LEADER_RGB, 0.8),
         origin=_pose((0.0, 0.0, 0.0)),
@@ -245,7 +249,9 @@ def truth_messages(
     t = _time(t_ns)
     pos = np.asarray(pos_m, dtype=float)
     n = pos.shape[0]
-    st = _style(n, scene.vehicle_radius_m, scene.delta_m)
+    st = _style(n)
+    d = 2 * max(scene.vehicle_radius_m, MIN_AGENT_RADIUS_M)
+    agent_size = fm.Vector3(x=d, y=d, z=d)
     quats = body_quaternions(euler_rad, n)
     rows = pos.tolist()
     vec, pose_of = fm.Vector3, fm.Pose
@@ -254,15 +260,29 @@ def truth_messages(
         x, y, z = rows[i]
         at = vec(x=x, y=y, z=z)
         pose = pose_of(position=at, orientation=quats[i])
-        label = fm.TextPrimitive(pose=_pose((x, y, z + LABEL_RISE_M)), billboard=True,
-                                 font_size=14.0, scale_invariant=True, color=st.colour[i],
-                                 text=st.label[i])  # fmt: skip
-        sphere = fm.SpherePrimitive(pose=pose, size=st.agent_size, color=st.colour[i])
-        agents.append(fm.SceneEntity(timestamp=t, frame_id=WORLD, id=st.frame[i],
-                                     spheres=[sphere], texts=[label]))  # fmt: skip
-        transforms.append(fm.FrameTransform(timestamp=t, parent_frame_id=WORLD,
-                                            child_frame_id=st.frame[i], translation=at,
-                                            rotation=quats[i]))  # fmt: skip
+        label = fm.TextPrimitive(
+            pose=_pose((x, y, z + LABEL_RISE_M)),
+            billboard=True,
+            font_size=14.0,
+            scale_invariant=True,
+            color=st.colour[i],
+            text=st.label[i],
+        )
+        sphere = fm.SpherePrimitive(pose=pose, size=agent_size, color=st.colour[i])
+        agents.append(
+            fm.SceneEntity(
+                timestamp=t, frame_id=WORLD, id=st.frame[i], spheres=[sphere], texts=[label]
+            )
+        )
+        transforms.append(
+            fm.FrameTransform(
+                timestamp=t,
+                parent_frame_id=WORLD,
+                child_frame_id=st.frame[i],
+                translation=at,
+                rotation=quats[i],
+            )
+        )
         poses.append(pose)
     return [
         (topics.FOXGLOVE_AGENTS, fm.SceneUpdate(deletions=_clear(t), entities=agents)),
@@ -273,19 +293,26 @@ def truth_messages(
 
 
 def _ned_transform(t: fm.Timestamp) -> fm.FrameTransform:
-    return fm.FrameTransform(timestamp=t, parent_frame_id=WORLD, child_frame_id=NED,
-                             translation=_vec((0, 0, 0)), rotation=_ENU_TO_NED)  # fmt: skip
+    return fm.FrameTransform(
+        timestamp=t,
+        parent_frame_id=WORLD,
+        child_frame_id=NED,
+        translation=_vec((0, 0, 0)),
+        rotation=_ENU_TO_NED,
+    )
 
 
 def desired_formation(scene: FoxgloveScene, t: fm.Timestamp, desired_m: np.ndarray) -> Any:
     """The desired positions as spheres of radius δ (an agent inside its sphere is within the
     tracking bound) and the leaders' desired triangle, which fixes the homogeneous map."""
     des = np.asarray(desired_m, dtype=float)
-    st = _style(des.shape[0], scene.vehicle_radius_m, scene.delta_m)
+    st = _style(des.shape[0])
+    dd = 2 * scene.delta_m
+    delta_size = fm.Vector3(x=dd, y=dd, z=dd)
     finite = np.isfinite(des).all(axis=1)
     rows = des.tolist()
     spheres = [
-        fm.SpherePrimitive(pose=_pose(rows[i]), size=st.delta_size, color=st.ghost[i])
+        fm.SpherePrimitive(pose=_pose(rows[i]), size=delta_size, color=st.ghost[i])
         for i in np.flatnonzero(finite).tolist()
     ]
     lines = []
@@ -298,10 +325,9 @@ def desired_formation(scene: FoxgloveScene, t: fm.Timestamp, desired_m: np.ndarr
                 scale_invariant=False,
                 points=[_point(p) for p in rows[:N_LEADERS]],
                 color=st.triangle,
-            )  # fmt: skip
+            )
         )
-    entity = fm.SceneEntity(timestamp=t, frame_id=WORLD, id="desired", spheres=spheres,
-                            lines=lines)  # fmt: skip
+    entity = fm.SceneEntity(timestamp=t, frame_id=WORLD, id="desired", spheres=spheres, lines=lines)
     return fm.SceneUpdate(deletions=_clear(t), entities=[entity])
 
 
@@ -313,21 +339,21 @@ def estimate_messages(
     t = _time(t_ns)
     est = np.asarray(pos_est_m, dtype=float)
     size = 2 * ESTIMATE_SIGMAS * np.sqrt(np.maximum(np.asarray(pos_var_m2, dtype=float), 0.0))
-    st = _style(est.shape[0], 0.0, 1.0)
+    st = _style(est.shape[0])
     known = np.isfinite(est).all(axis=1) & np.isfinite(size).all(axis=1)
     rows, sizes = est.tolist(), size.tolist()
     entities, poses = [], []
     for i in np.flatnonzero(known).tolist():
         pose = _pose(rows[i])
         sphere = fm.SpherePrimitive(pose=pose, size=_vec(sizes[i]), color=st.orange)
-        entities.append(fm.SceneEntity(timestamp=t, frame_id=WORLD, id=st.estimate_id[i],
-                                       spheres=[sphere]))  # fmt: skip
+        entities.append(
+            fm.SceneEntity(timestamp=t, frame_id=WORLD, id=st.estimate_id[i], spheres=[sphere])
+        )
         poses.append(pose)
     return [
         (topics.FOXGLOVE_ESTIMATE, fm.SceneUpdate(deletions=_clear(t), entities=entities)),
-        (topics.FOXGLOVE_POSES_ESTIMATE,
-         fm.PosesInFrame(timestamp=t, frame_id=WORLD, poses=poses)),
-    ]  # fmt: skip
+        (topics.FOXGLOVE_POSES_ESTIMATE, fm.PosesInFrame(timestamp=t, frame_id=WORLD, poses=poses)),
+    ]
 
 
 _NUMBER = {"type": ["number", "null"]}

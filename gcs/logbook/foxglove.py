@@ -74,8 +74,14 @@ class FoxgloveLog:
 
     def _metrics(self, step, t_ns, t_wall_ns, pos_est, pos, desired, rotor, sep) -> None:
         rec = metrics_record(self.scene, step, t_ns * 1e-9, pos, desired, pos_est, rotor, sep)
-        self.lb.json(topics.FOXGLOVE_METRICS, "mqs.FoxgloveMetrics", rec, t_ns, t_wall_ns,
-                     schema=METRICS_SCHEMA_BYTES)  # fmt: skip
+        self.lb.json(
+            topics.FOXGLOVE_METRICS,
+            "mqs.FoxgloveMetrics",
+            rec,
+            t_ns,
+            t_wall_ns,
+            schema=METRICS_SCHEMA_BYTES,
+        )
 
 
 def _trim(pending: dict) -> None:
