@@ -68,6 +68,50 @@ def test_overrun_slows_to_what_was_made_or_stops(monkeypatch) -> None:
         Overrun("pause", 25, 0.01)
 
 
+def _fly(over: Overrun, clock: RealTimeClock, now: FakeTime, capacity, steps: int) -> None:
+    """A model machine: step k's frames come when the clock reaches step k (the fusion center
+    waits for them: idle), then filtering takes Δt / capacity(t) of wall (busy), so that
+    flat out it makes `capacity` × real time."""
+    for k in range(steps):
+        assert not over.check(k, clock)
+        wait = max(0.0, clock.wall_until_step_s(k))
+        now.t += wait
+        over.note_step(wait, True)
+        now.t += 0.01 / capacity(now.t)
+
+
+def test_slow_settles_near_what_the_machine_makes_instead_of_crawling(monkeypatch) -> None:
+    """#24: a slow start (processes starting: the first half second makes ×0.1 here) used to
+    set the speed for the whole run, and each later overrun measured the waits after the last
+    slow-down as well (N = 32 at ×1 crawled at ×0.05 on a machine making ×0.6). Counting busy
+    time only and speeding back up when idle, it settles just under what the machine makes."""
+    now = FakeTime()
+    monkeypatch.setattr("gcs.sitl.realtime.time.monotonic", now)
+    for capacity in (0.6, 1.0, 3.0):
+        clock = RealTimeClock(10_000, 10.0, now)
+        over = Overrun("slow", 25, 0.01)
+        start = now.t
+        _fly(over, clock, now, lambda t, c=capacity, t0=start: 0.1 if t - t0 < 0.5 else c, 12_000)
+        assert 0.7 * capacity <= clock.speedup <= capacity, (capacity, over.events)
+        assert not [e for e in over.events if e["action"] == "slow" and e["t_s"] > 1.0]
+        assert clock.current_step() - 11_999 <= 25  # on its clock at the end
+
+
+def test_slow_speeds_back_up_when_the_load_goes_but_never_past_the_asked(monkeypatch) -> None:
+    now = FakeTime()
+    monkeypatch.setattr("gcs.sitl.realtime.time.monotonic", now)
+    clock = RealTimeClock(10_000, 2.0, now)
+    over = Overrun("slow", 25, 0.01)
+    start = now.t
+    # loaded (×0.5) for the first 20 s of wall, then the machine makes ×8
+    _fly(over, clock, now, lambda t: 0.5 if t - start < 20.0 else 8.0, 30_000)
+    actions = [e["action"] for e in over.events]
+    assert "slow" in actions and "faster" in actions
+    assert clock.speedup == 2.0  # back to what was asked, and no further
+    assert all(e["speedup"] <= 2.0 for e in over.events)
+    assert actions[-1] == "faster"
+
+
 def test_the_new_speedup_crosses_the_wire_as_arducopters_sim_speedup_parameter() -> None:
     mv = mav.MAVLink(None, srcSystem=250, srcComponent=190)
     frame = codec.encode_sim_speedup(SimSpeedup(4, 0.375)).pack(mv)

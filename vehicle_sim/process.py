@@ -473,6 +473,11 @@ class VehicleProcess:
                     or (st.ref_rx_t_us >= 0 and stale_s > cfg.hold_after_s)
                 ):
                     self._enter_hold()
+            elif time.monotonic() >= self.next_hb_wall_s:
+                # waiting at its step (the fusion center slowed its clock and set it back):
+                # a heartbeat a second keeps it heard, however long the wait
+                self.link.send([self._heartbeat()], cfg.gcs_addr)
+                self.next_hb_wall_s = time.monotonic() + HEARTBEAT_PERIOD_S
             timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
             # a faulty uplink's delayed datagrams leave on time meanwhile
             wait_readable([self.link.endpoint, self.truth_link.endpoint], timeout)

@@ -49,12 +49,24 @@ OVERRUN_POLICIES = ("slow", "stop")
 #: default: a quarter of a sim second, what a vehicle carries a late answer forward at most
 #: (`vehicle_sim.process.MAX_EXTRAPOLATION_S`); further behind, it would fly on stale data
 OVERRUN_STEPS = 25
-#: slowing down: the new speed-up is this fraction of what the last second achieved
+#: slowing down: the new speed-up is this fraction of what the machine made over the last
+#: second, counting only the fusion center's busy time (not its waits for frames or the clock)
 SLOW_MARGIN = 0.8
-RATE_WINDOW_S = 1.0  # the achieved speed is measured over this much wall time
-# a shorter measurement of the speed achieved says too little: the speed-up is halved instead
+RATE_WINDOW_S = 1.0  # the speed made is measured over this much wall time
+# a shorter measurement of the speed made says too little: the speed-up is halved instead
 MIN_RATE_WINDOW_S = 0.2
 MIN_SPEEDUP = 1e-3
+#: speeding back up: on its clock for this long since the last change, idle this fraction of
+#: that time (waiting for frames or the clock) with nearly every step complete, the clock goes
+#: SPEED_UP_FACTOR faster, up to the speed-up asked
+SPEED_UP_AFTER_S = 3.0
+IDLE_TO_SPEED_UP = 0.3
+MAX_INCOMPLETE_TO_SPEED_UP = 0.05
+SPEED_UP_FACTOR = 1.25
+#: a speed-up it fell behind at is not tried again for a while: the ceiling is this fraction of
+#: it, lifted by SPEED_UP_FACTOR every CEILING_LIFT_S on time (the machine's load may go)
+CEILING_MARGIN = 0.9
+CEILING_LIFT_S = 10.0
 # A vehicle heard within this much wall time counts as heard at every step: a process the
 # machine held up for a moment is not lost, however high the speed-up (`[membership]`'s
 # loss_timeout_steps of sim time count from there)
@@ -64,10 +76,15 @@ HEARD_GRACE_WALL_S = 0.2
 class Overrun:
     """What the real-time loop does about falling behind its clock (`--on-overrun`).
 
-    `check(k, clock)` once a step: behind by more than `steps`, either "stop" (the run ends at
-    step k with status 4) or "slow": the clock goes on at SLOW_MARGIN of the speed-up the last
-    RATE_WINDOW_S achieved, from step k, and every vehicle is told (PARAM_SET SIM_SPEEDUP with
-    the answers of the next second of wall time). Every event is recorded for the summary."""
+    `check(k, clock)` once a step, before it; `note_step(idle_s, complete)` after its gather.
+    Behind by more than `steps`: "stop" ends the run at step k (status 4); "slow" goes on from
+    step k at SLOW_MARGIN of the speed the machine made over the last RATE_WINDOW_S, measured
+    over the fusion center's busy time. The waits are left out because after a slow-down the
+    vehicles wait at their steps and the fusion center with them, and a rate that counted
+    those waits would slow it again and again. On time and idle for SPEED_UP_AFTER_S, "slow"
+    tries SPEED_UP_FACTOR faster, up to the asked speed-up, so a run settles near what the
+    machine makes. Every vehicle is told of each change (PARAM_SET SIM_SPEEDUP with the
+    answers of the next second of wall time). Every event is recorded for the summary."""
 
     def __init__(self, policy: str, steps: int, dt_s: float) -> None:
         if policy not in OVERRUN_POLICIES:
@@ -76,33 +93,73 @@ class Overrun:
         self.events: list[dict] = []
         self.stopped_at_step: int | None = None
         self.announce_until_s = -1.0
-        self._window: list[tuple[int, float]] = []
+        self.asked: float | None = None  # the run's own speed-up, seen at the first check
+        self.idle_s = 0.0  # the fusion center's waits so far (wall s)
+        self.incomplete = 0  # steps filtered without every live vehicle's frames
+        self._window: list[tuple[int, float, float]] = []  # (step, wall s, idle_s then)
+        self._since: tuple[int, float, float, int] = (0, 0.0, 0.0, 0)  # at the last change
+        self._ceiling = (float("inf"), 0.0)  # (speed-up, since when)
+
+    def note_step(self, idle_s: float, complete: bool) -> None:
+        """Step filtered: it waited `idle_s` wall seconds (frames, clock); all frames in?"""
+        self.idle_s += idle_s
+        self.incomplete += not complete
 
     def check(self, k: int, clock: RealTimeClock) -> bool:
         """False: step k goes on; True: the run stops before it."""
         now = time.monotonic()
-        self._window.append((k, now))
+        if self.asked is None:
+            self.asked = clock.speedup
+            self._since = (k, now, self.idle_s, self.incomplete)
+        self._window.append((k, now, self.idle_s))
         while now - self._window[0][1] > RATE_WINDOW_S and len(self._window) > 2:
             self._window.pop(0)
         behind = clock.current_step() - k
         if behind <= self.steps:
+            if self.policy == "slow":
+                self._maybe_faster(k, now, clock, behind)
             return False
         event = {"step": k, "t_s": k * self.dt_s, "behind_steps": behind, "action": self.policy}
         self.events.append(event)
         if self.policy == "stop":
             self.stopped_at_step = k
             return True
-        k0, t0 = self._window[0]
-        if now - t0 >= MIN_RATE_WINDOW_S and k > k0:
-            new = SLOW_MARGIN * (k - k0) * self.dt_s / (now - t0)
+        k0, t0, idle0 = self._window[0]
+        busy_s = (now - t0) - (self.idle_s - idle0)
+        if now - t0 >= MIN_RATE_WINDOW_S and k > k0 and busy_s > 0:
+            new = SLOW_MARGIN * (k - k0) * self.dt_s / busy_s
         else:
             new = clock.speedup / 2
         new = max(MIN_SPEEDUP, min(clock.speedup / 2**0.5, new))  # always a real slow-down
+        self._ceiling = (CEILING_MARGIN * clock.speedup, now)  # it could not keep this one
         clock.set_speedup(new, at_step=k)
         event["speedup"] = new
-        self.announce_until_s = now + RATE_WINDOW_S
-        self._window = [(k, time.monotonic())]
+        self._changed(k, now)
         return False
+
+    def _maybe_faster(self, k: int, now: float, clock: RealTimeClock, behind: int) -> None:
+        k0, t0, idle0, incomplete0 = self._since
+        if now - t0 < SPEED_UP_AFTER_S or k <= k0:
+            return
+        ceiling, since = self._ceiling
+        ceiling *= SPEED_UP_FACTOR ** ((now - since) // CEILING_LIFT_S)
+        top = min(self.asked, ceiling)
+        idle = (self.idle_s - idle0) / (now - t0)
+        incomplete = (self.incomplete - incomplete0) / (k - k0)
+        if clock.speedup * 1.0001 >= top or idle < IDLE_TO_SPEED_UP:
+            return
+        if incomplete > MAX_INCOMPLETE_TO_SPEED_UP:
+            return
+        new = min(top, clock.speedup * SPEED_UP_FACTOR)
+        clock.set_speedup(new)  # from where it is: nobody waits
+        event = {"step": k, "t_s": k * self.dt_s, "behind_steps": behind, "action": "faster"}
+        self.events.append(event | {"speedup": new})
+        self._changed(k, now)
+
+    def _changed(self, k: int, now: float) -> None:
+        self.announce_until_s = now + RATE_WINDOW_S
+        self._window = [(k, now, self.idle_s)]
+        self._since = (k, now, self.idle_s, self.incomplete)
 
     def announcing(self) -> bool:
         return time.monotonic() < self.announce_until_s
@@ -248,12 +305,18 @@ def run_realtime(
             if ls.lost_at_step is None and fc.fusion.alive[i - 1]:
                 live[rows_of[i - 1]] = True
         inbox.route(fc.link.receive(), k)
-        while not mask[live].all():
+        idle_s = 0.0
+        # with nobody to wait for (every vehicle lost) it still keeps its clock
+        while not (live.any() and mask[live].all()):
             left = close_at - time.monotonic()
             if left <= 0:
                 break
-            if fc.link.wait(left):
+            t_wait = time.monotonic()
+            ready = fc.link.wait(left)
+            idle_s += time.monotonic() - t_wait
+            if ready:
                 inbox.route(fc.link.receive(), k)
+        overrun.note_step(idle_s, bool(mask[live].all()))
         if fc.any_diverged:
             # a vehicle reported that its state left the wire's range (at its own step): the
             # run ends there, as lockstep ends it
