@@ -99,10 +99,14 @@ def format_clock(summary: dict) -> str | None:
                 f"{head}: stopped there (--on-overrun stop), so that no vehicle flew on stale "
                 "data; lower --speedup, or --on-overrun slow"
             )
+        slows = sum(e["action"] == "slow" for e in events)
+        faster = len(events) - slows
+        again = f", {faster} time(s) faster again" if faster else ""
         return (
-            f"{head}: slowed from ×{clock.get('speedup', 0):g} to ×{last['speedup']:.3g} "
-            f"({len(events)} time(s), the last at t = {last['t_s']:.2f} s; --on-overrun slow), "
-            "vehicles following; lower --speedup to fly at one speed"
+            f"{head}: slowed from ×{clock.get('speedup', 0):g}, ending at "
+            f"×{over.get('final_speedup') or last['speedup']:.3g} ({slows} slow-down(s){again}, "
+            f"the last change at t = {last['t_s']:.2f} s; --on-overrun slow), vehicles "
+            "following; lower --speedup to fly at one speed"
         )
     if clock.get("kept") is not False:
         return None

@@ -325,6 +325,26 @@ def test_a_vehicle_held_up_flies_each_missed_step_on_the_answer_computed_for_it(
             v.truth_link.close()
 
 
+def test_a_vehicle_waiting_at_its_step_still_sends_a_heartbeat_a_second(small) -> None:
+    """#24: set back by a slow-down, a vehicle can wait many seconds before its next step;
+    silent that long it was taken for lost. Its wait now sends a heartbeat each second."""
+    with UdpEndpoint() as ep:
+        fc = Link(ep, GCS_SYSID, 190, None)
+        v = _realtime_vehicle(small, 2, (), fc)
+        try:
+            v.rt_clock.set_speedup(0.01, at_step=0)  # far behind the vehicle's step
+            v.st.step, v.next_hb_wall_s = 50, 0.0
+            assert v.rt_clock.current_step() < v.st.step
+            v._rt_keepalive()
+            time.sleep(0.05)
+            got = [f for f in fc.receive() if f.msg.get_type() == "HEARTBEAT"]
+            assert [f.sysid for f in got] == [2]
+            assert v.next_hb_wall_s > time.monotonic() + 0.5  # the next one a second later
+        finally:
+            v.link.close()
+            v.truth_link.close()
+
+
 def test_a_follower_does_not_measure_a_neighbour_whose_truth_stopped_coming(small) -> None:
     """In-neighbour 3's truth is 0.4 s old (its process held up): carried that far it would
     be reported as where 3 is now, so the follower sends rows to 1 and 2 only, and counts it."""

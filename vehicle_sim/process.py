@@ -474,14 +474,17 @@ class VehicleProcess:
                 ):
                     self._enter_hold()
             elif time.monotonic() >= self.next_hb_wall_s:
-                # waiting at its step (the fusion center slowed its clock and set it back):
-                # a heartbeat a second keeps it heard, however long the wait
-                self.link.send([self._heartbeat()], cfg.gcs_addr)
-                self.next_hb_wall_s = time.monotonic() + HEARTBEAT_PERIOD_S
+                self._rt_keepalive()
             timeout = max(0.0, clock.wall_until_step_s(st.step + 1))
             # a faulty uplink's delayed datagrams leave on time meanwhile
             wait_readable([self.link.endpoint, self.truth_link.endpoint], timeout)
             self._rt_receive()
+
+    def _rt_keepalive(self) -> None:
+        """Waiting at its step (the fusion center slowed its clock and set it back, maybe for
+        many seconds): a heartbeat a second keeps it heard, so it is not taken for lost."""
+        self.link.send([self._heartbeat()], self.cfg.gcs_addr)
+        self.next_hb_wall_s = time.monotonic() + HEARTBEAT_PERIOD_S
 
     def _warm_up(self) -> None:
         """Call every per-step kernel once on copies, before announcing ourselves: numba loads
