@@ -59,18 +59,29 @@ def test_a_landed_vehicle_sits_on_the_ground_armed_or_not() -> None:
     assert np.array_equal(p.truth()[1:], np.zeros((3, 3)))  # the ground holds it: no -g
 
 
-def test_takeoff_is_denied_unless_armed_guided_and_landed() -> None:
+def test_takeoff_is_denied_unless_armed_and_landed() -> None:
     p = Autopilot(config())
     denied = mav.MAV_RESULT_DENIED
     assert p.command(TakeoffCommand(ID, 2.0)) == denied  # disarmed, HOLD
-    p.command(ArmCommand(ID, True))
-    assert p.command(TakeoffCommand(ID, 2.0)) == denied  # HOLD
     p.command(SetModeCommand(ID, FlightMode.GUIDED))
-    p.command(ArmCommand(ID, False))
-    assert p.command(TakeoffCommand(ID, 2.0)) == denied  # disarmed
+    assert p.command(TakeoffCommand(ID, 2.0)) == denied  # disarmed, GUIDED
     p.command(ArmCommand(ID, True))
     assert p.command(TakeoffCommand(ID, 2.0)) == mav.MAV_RESULT_ACCEPTED
     assert p.command(TakeoffCommand(ID, 3.0)) == denied  # already flying
+
+
+def test_takeoff_in_hold_climbs_and_holds_there_ignoring_setpoints() -> None:
+    """ArduCopter takes a user takeoff in LOITER (our HOLD) as in GUIDED; a station with no
+    custom modes (MAVSDK on a GENERIC autopilot) arms and takes off without a mode change."""
+    p = Autopilot(config())
+    assert p.command(ArmCommand(ID, True)) == mav.MAV_RESULT_ACCEPTED
+    assert p.command(TakeoffCommand(ID, 2.5)) == mav.MAV_RESULT_ACCEPTED
+    assert p.mode == FlightMode.HOLD
+    fly(p, 2.0)
+    assert not p.setpoint(setpoint([[9.0, 9.0, 9.0], *[[0.0] * 3] * 4], [[True] * 3] * 5))
+    fly(p, 6.0)
+    np.testing.assert_allclose(p.x[0, :3], [1.0, -2.0, 2.5], atol=5e-3)
+    np.testing.assert_allclose(p.x[0, 3:6], 0.0, atol=5e-3)
 
 
 def test_takeoff_climbs_to_the_height_above_its_ground_point() -> None:

@@ -107,9 +107,11 @@ class Autopilot:
     """The standalone vehicle's flight logic, free of I/O: commands, setpoints, ground, steps.
 
     - Landed: on the ground (z = 0, level, at rest, rotors idle: thrust 0), whatever it is told.
-    - Takeoff (armed, GUIDED, landed): rotors spin up to hover thrust, the reference becomes the
-      ground point at the takeoff height; the paper's controller flies it there.
-    - HOLD: the reference is where the vehicle was when HOLD began, at rest; setpoints ignored.
+    - Takeoff (armed, landed, in HOLD or GUIDED: ArduCopter takes a user takeoff in LOITER and
+      GUIDED): rotors spin up to hover thrust, the reference becomes the ground point at the
+      takeoff height; the paper's controller flies it there. In HOLD it then holds there.
+    - HOLD: the reference is where the vehicle was when HOLD began (or its takeoff point), at
+      rest; setpoints ignored.
     - GUIDED: SET_POSITION_TARGET_LOCAL_NED per axis: the components it gives replace the
       reference; orders above the lowest given one that it ignores get no feed-forward (0);
       orders below it (e.g. position under a velocity-only setpoint) integrate from where the
@@ -178,8 +180,8 @@ class Autopilot:
                 self.x[0, THRUST_RATE] = 0.0
             return ACCEPTED
         if isinstance(cmd, TakeoffCommand):
-            if not self.armed or self.mode != FlightMode.GUIDED or not self.landed:
-                return DENIED  # needs: armed, GUIDED, on the ground
+            if not self.armed or not self.landed:
+                return DENIED  # needs: armed, on the ground (HOLD or GUIDED)
             self.landed = False
             self.x[0, THRUST] = self.cfg.params.hover_thrust_n  # spin up
             self.ref = np.vstack([[*self.x[0, :2], cmd.height_m], np.zeros((4, 3))])
