@@ -29,9 +29,11 @@ from mavwire.domain import (
     CommandAck,
     FlightMode,
     GlobalPosition,
+    LandCommand,
     LeaderMeasurement,
     Neighbours,
     RelativeMeasurement,
+    RepositionCommand,
     RequestMessage,
     SetModeCommand,
     Setpoint,
@@ -774,7 +776,7 @@ def decode_attitude(msg: Message) -> Attitude:
 
 
 def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
-    """COMMAND_LONG for an ArmCommand, TakeoffCommand or SetModeCommand."""
+    """COMMAND_LONG for an ArmCommand, TakeoffCommand, SetModeCommand or LandCommand."""
     p = [0.0] * 7
     if isinstance(cmd, ArmCommand):
         command = mav.MAV_CMD_COMPONENT_ARM_DISARM
@@ -790,6 +792,9 @@ def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
         command = mav.MAV_CMD_DO_SET_MODE
         p[0] = float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         p[1] = float(int(cmd.mode))
+    elif isinstance(cmd, LandCommand):
+        command = mav.MAV_CMD_NAV_LAND
+        p[3] = float("nan")  # keep the heading
     else:
         raise EncodeError(f"unknown command {cmd!r}")
     return mav.MAVLink_command_long_message(cmd.target_id, target_component, command, 0, *p)
@@ -797,9 +802,13 @@ def encode_command(cmd: VehicleCommand, target_component: int = 1) -> Message:
 
 @_decoder
 def decode_command(msg: Message) -> VehicleCommand:
-    """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand | RequestMessage.
+    """COMMAND_LONG -> ArmCommand | TakeoffCommand | SetModeCommand | LandCommand |
+    RequestMessage.
 
     TAKEOFF: param7 = height above the local origin (m), param4 = yaw (deg, NED) or NaN.
+    NAV_LAND: lands below where the vehicle is; a landing location (param5/param6 other than
+    0 or NaN) raises UnsupportedError; abort altitude, precision-land mode, yaw and ground
+    altitude (params 1, 2, 4, 7) are not used (the vehicle knows its ground: z = 0).
     DO_SET_MODE: with CUSTOM_MODE_ENABLED in param1, param2 is the FlightMode; without it the
     GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. REQUEST_MESSAGE: param1 = the
     message id; GET_HOME_POSITION and REQUEST_AUTOPILOT_CAPABILITIES ask for HOME_POSITION
@@ -816,6 +825,17 @@ def decode_command(msg: Message) -> VehicleCommand:
             return ArmCommand(target, msg.param1 == 1.0, msg.param2 == ARM_FORCE_MAGIC)
         except WireError as e:
             raise DecodeError(f"COMMAND_LONG ARM_DISARM: {e}") from e
+    if msg.command == mav.MAV_CMD_NAV_LAND:
+        for name, v in (("param5 (latitude)", msg.param5), ("param6 (longitude)", msg.param6)):
+            if not (math.isnan(v) or v == 0.0):
+                raise UnsupportedError(
+                    f"NAV_LAND {name}={v}: landing at a location is not supported; the vehicle "
+                    "lands below where it is (send 0 or NaN)"
+                )
+        try:
+            return LandCommand(target)
+        except WireError as e:
+            raise DecodeError(f"COMMAND_LONG NAV_LAND: {e}") from e
     if msg.command == mav.MAV_CMD_NAV_TAKEOFF:
         height = _checked("TAKEOFF param7 (height, m)", msg.param7, 0)
         yaw = None
@@ -843,10 +863,72 @@ def decode_command(msg: Message) -> VehicleCommand:
     raise UnsupportedError(
         f"COMMAND_LONG command={msg.command} (params {params}) is not supported; supported: "
         f"{mav.MAV_CMD_COMPONENT_ARM_DISARM} ARM_DISARM, {mav.MAV_CMD_NAV_TAKEOFF} TAKEOFF, "
-        f"{mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE, {mav.MAV_CMD_REQUEST_MESSAGE} REQUEST_MESSAGE, "
+        f"{mav.MAV_CMD_NAV_LAND} NAV_LAND, {mav.MAV_CMD_DO_SET_MODE} DO_SET_MODE, "
+        f"{mav.MAV_CMD_REQUEST_MESSAGE} REQUEST_MESSAGE, "
         f"{mav.MAV_CMD_GET_HOME_POSITION} GET_HOME_POSITION, "
-        f"{mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES} REQUEST_AUTOPILOT_CAPABILITIES"
+        f"{mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES} REQUEST_AUTOPILOT_CAPABILITIES "
+        f"(and {mav.MAV_CMD_DO_REPOSITION} DO_REPOSITION as COMMAND_INT)"
     )
+
+
+# DO_REPOSITION frames: is the altitude above the home position (the local origin), else AMSL?
+# (COMMAND_INT carries lat/lon as 1e-7 deg integers in all four; the *_INT names are the
+# older, deprecated spelling of the same frames)
+_REPOSITION_FRAMES = {
+    mav.MAV_FRAME_GLOBAL: False,
+    mav.MAV_FRAME_GLOBAL_INT: False,
+    mav.MAV_FRAME_GLOBAL_RELATIVE_ALT: True,
+    mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: True,
+}
+_REPOSITION_FLAGS = (
+    mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE | mav.MAV_DO_REPOSITION_FLAGS_RELATIVE_YAW
+)
+
+
+@_decoder
+def decode_command_int(msg: Message, origin: frames.GeodeticOrigin) -> RepositionCommand:
+    """COMMAND_INT MAV_CMD_DO_REPOSITION -> RepositionCommand in ENU about ``origin``.
+
+    x, y: latitude, longitude (1e-7 deg); z: altitude (m), AMSL in frame GLOBAL (GLOBAL_INT),
+    above the home position (the local origin) in GLOBAL_RELATIVE_ALT (_INT). param2:
+    MAV_DO_REPOSITION_FLAGS or NaN (0); CHANGE_MODE becomes ``change_mode``. Ground speed,
+    loiter radius and yaw (params 1, 3, 4) are not used: the vehicle's controller sets the
+    approach, and its yaw loop holds heading 0 (docs/wire.md). Other commands, and other
+    frames, raise UnsupportedError (the vehicle answers MAV_RESULT_UNSUPPORTED).
+    """
+    _type(msg, "COMMAND_INT")
+    if msg.command != mav.MAV_CMD_DO_REPOSITION:
+        raise UnsupportedError(
+            f"COMMAND_INT command={msg.command} is not supported; as COMMAND_INT mqs takes "
+            f"{mav.MAV_CMD_DO_REPOSITION} DO_REPOSITION only (send others as COMMAND_LONG)"
+        )
+    relative = _REPOSITION_FRAMES.get(msg.frame)
+    if relative is None:
+        raise UnsupportedError(
+            f"DO_REPOSITION frame={msg.frame}; supported: {mav.MAV_FRAME_GLOBAL} GLOBAL, "
+            f"{mav.MAV_FRAME_GLOBAL_RELATIVE_ALT} GLOBAL_RELATIVE_ALT, "
+            f"{mav.MAV_FRAME_GLOBAL_INT} GLOBAL_INT, "
+            f"{mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT} GLOBAL_RELATIVE_ALT_INT"
+        )
+    flags = 0.0 if math.isnan(msg.param2) else float(msg.param2)
+    if not (0 <= flags <= _REPOSITION_FLAGS and flags == int(flags)):
+        raise DecodeError(
+            f"DO_REPOSITION param2 (flags)={msg.param2}; valid: NaN or a sum of "
+            f"{mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE} CHANGE_MODE, "
+            f"{mav.MAV_DO_REPOSITION_FLAGS_RELATIVE_YAW} RELATIVE_YAW"
+        )
+    if not (abs(msg.x) <= 900_000_000 and abs(msg.y) <= 1_800_000_000):
+        raise DecodeError(
+            f"DO_REPOSITION x, y = {msg.x}, {msg.y}: not a latitude, longitude in 1e-7 deg "
+            "(|lat| <= 90, |lon| <= 180)"
+        )
+    alt_m = _checked("DO_REPOSITION z (altitude, m)", msg.z, 0)
+    if relative:
+        alt_m += origin.alt_m
+    pos = frames.enu_from_geodetic(origin, msg.x * 1e-7, msg.y * 1e-7, alt_m)
+    _check_rows("DO_REPOSITION position", [pos], (0,))
+    change_mode = bool(int(flags) & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE)
+    return RepositionCommand(msg.target_system, pos, change_mode)
 
 
 # the older commands that each ask for one message
@@ -880,6 +962,16 @@ def encode_autopilot_version(agent_id: int) -> Message:
         os_custom_version=[0] * 8, vendor_id=0, product_id=0,
         uid=check_agent_id("AUTOPILOT_VERSION agent_id", agent_id), uid2=[0] * 18,
     )  # fmt: skip
+
+
+def encode_extended_sys_state(landed_state: int) -> Message:
+    """EXTENDED_SYS_STATE: ``landed_state`` (a MAV_LANDED_STATE), not a VTOL (vtol_state
+    UNDEFINED). MAVSDK's in_air and landed_state come from it."""
+    if landed_state not in range(mav.MAV_LANDED_STATE_ENUM_END):
+        raise EncodeError(f"landed_state={landed_state!r} is not a MAV_LANDED_STATE")
+    return mav.MAVLink_extended_sys_state_message(
+        vtol_state=mav.MAV_VTOL_STATE_UNDEFINED, landed_state=landed_state
+    )
 
 
 def encode_sys_status() -> Message:

@@ -307,11 +307,12 @@ class Neighbours:
 
 
 class FlightMode(enum.IntEnum):
-    """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED
-    numbers, which is how MAVProxy and other stations name a quadrotor's custom modes)."""
+    """An mqs vehicle's mode (dialect enum MQS_CUSTOM_MODE: ArduCopter's LOITER, GUIDED and
+    LAND numbers, which is how MAVProxy and other stations name a quadrotor's custom modes)."""
 
     HOLD = 5
     GUIDED = 4
+    LAND = 9
 
 
 @dataclass(frozen=True)
@@ -387,6 +388,32 @@ class SetModeCommand:
 
 
 @dataclass(frozen=True)
+class LandCommand:
+    """COMMAND_LONG MAV_CMD_NAV_LAND to ``target_id``: land on the ground below (mode LAND)."""
+
+    target_id: int
+
+    def __post_init__(self) -> None:
+        check_agent_id("LandCommand.target_id", self.target_id)
+
+
+@dataclass(frozen=True, eq=False)
+class RepositionCommand:
+    """COMMAND_INT MAV_CMD_DO_REPOSITION to ``target_id``: fly to ``pos_m`` (ENU about the
+    local origin, m) and hold there; ``change_mode`` (MAV_DO_REPOSITION_FLAGS_CHANGE_MODE):
+    switch to GUIDED for it rather than require GUIDED already."""
+
+    target_id: int
+    pos_m: NDArray[np.float64]
+    change_mode: bool = False
+
+    def __post_init__(self) -> None:
+        check_agent_id("RepositionCommand.target_id", self.target_id)
+        _set(self, "pos_m", frozen_array("RepositionCommand.pos_m", self.pos_m, (3,)))
+        _set(self, "change_mode", bool(self.change_mode))
+
+
+@dataclass(frozen=True)
 class RequestMessage:
     """COMMAND_LONG MAV_CMD_REQUEST_MESSAGE (and its older forms GET_HOME_POSITION,
     REQUEST_AUTOPILOT_CAPABILITIES): send ``message_id`` once."""
@@ -398,7 +425,9 @@ class RequestMessage:
         check_agent_id("RequestMessage.target_id", self.target_id)
 
 
-VehicleCommand = ArmCommand | TakeoffCommand | SetModeCommand | RequestMessage
+VehicleCommand = (
+    ArmCommand | TakeoffCommand | SetModeCommand | LandCommand | RepositionCommand | RequestMessage
+)
 
 
 @dataclass(frozen=True)

@@ -69,9 +69,10 @@ def decode_inbound(
     """Decode ``frames`` (from ``Link.receive``).
 
     ``own_id`` is needed for ODOMETRY (it names no target); ``pose`` for setpoints in offset or
-    body frames; ``origin`` for GLOBAL_POSITION_INT. Without them those frames are unhandled or
-    rejected. A LOCAL_POSITION_NED without its companion is unhandled (a plain position report);
-    a SET_POSITION_TARGET_LOCAL_NED without one decodes with jerk and snap kept current.
+    body frames; ``origin`` for GLOBAL_POSITION_INT and COMMAND_INT (a DO_REPOSITION's
+    latitude and longitude). Without them those frames are unhandled or rejected. A
+    LOCAL_POSITION_NED without its companion is unhandled (a plain position report); a
+    SET_POSITION_TARGET_LOCAL_NED without one decodes with jerk and snap kept current.
     """
     single = _SINGLE
     if own_id is not None or origin is not None:
@@ -80,6 +81,7 @@ def decode_inbound(
             single["ODOMETRY"] = lambda f: codec.decode_state_estimate(f.msg, own_id)
         if origin is not None:
             single["GLOBAL_POSITION_INT"] = lambda f: codec.decode_global_position(f.msg, origin)
+            single["COMMAND_INT"] = lambda f: codec.decode_command_int(f.msg, origin)
 
     out = Decoded()
     used: set[int] = set()

@@ -21,9 +21,11 @@ from mavwire.domain import (
     Attitude,
     CommandAck,
     FlightMode,
+    LandCommand,
     LeaderMeasurement,
     Neighbours,
     RelativeMeasurement,
+    RepositionCommand,
     SetModeCommand,
     Setpoint,
     SimSpeedup,
@@ -123,6 +125,14 @@ def _values(msg: mav.MAVLink_message) -> dict[str, object]:
     return {n: v.encode("ascii") if isinstance(v, str) else v for n, v in vals.items()}
 
 
+def _reposition() -> mav.MAVLink_message:
+    """COMMAND_INT DO_REPOSITION (CHANGE_MODE) to a point near ORIGIN, 4 m above it."""
+    return mav.MAVLink_command_int_message(
+        4, 1, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1.0, 1.0, 0.0, 0.0,
+        470_000_300, 80_000_200, 404.0,
+    )  # fmt: skip
+
+
 def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
     """One genuine, decodable message (or companion pair, flattened) of every kind mqs uses."""
     z = rng.standard_normal
@@ -140,6 +150,8 @@ def _valid_messages(rng: np.random.Generator) -> list[mav.MAVLink_message]:
         codec.encode_command(ArmCommand(4, True)),
         codec.encode_command(TakeoffCommand(4, 5.0, 0.2)),
         codec.encode_command(SetModeCommand(4, FlightMode.HOLD)),
+        codec.encode_command(LandCommand(4)),
+        _reposition(),
         mav.MAVLink_set_mode_message(4, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4),
         codec.encode_command_ack(CommandAck(4, 250, 400, 0)),
         codec.encode_global_position(ORIGIN, 120_000, z(3), z(3), 0.4),
@@ -177,6 +189,8 @@ def _assert_sane(obj: object) -> None:
         arrays.append((obj.values, obj.orders))
     elif isinstance(obj, Truth):
         arrays.append((obj.derivs, (0, 1, 2, 3)))
+    elif isinstance(obj, RepositionCommand):
+        arrays.append((obj.pos_m[None], (0,)))
     elif isinstance(obj, StateEstimate):
         arrays += [(obj.pos_m[None], (0,)), (obj.vel_m_s[None], (1,))]
         assert np.isfinite(obj.pos_var_m2).all() and (obj.pos_var_m2 >= 0).all()
@@ -333,6 +347,7 @@ def _decoders() -> dict[str, tuple[Callable[..., object], list[str]]]:
         "decode_heartbeat": (codec.decode_heartbeat, ["HEARTBEAT"]),
         "decode_attitude": (codec.decode_attitude, ["ATTITUDE"]),
         "decode_command": (codec.decode_command, ["COMMAND_LONG"]),
+        "decode_command_int": (lambda m: codec.decode_command_int(m, ORIGIN), ["COMMAND_INT"]),
         "decode_command_ack": (codec.decode_command_ack, ["COMMAND_ACK"]),
         "decode_set_mode": (codec.decode_set_mode, ["SET_MODE"]),
         "decode_sim_speedup": (codec.decode_sim_speedup, ["PARAM_SET"]),

@@ -6,10 +6,18 @@ import numpy as np
 import pytest
 
 from gcs.scenario import load_scenario
-from mavwire.domain import ArmCommand, FlightMode, SetModeCommand, Setpoint, TakeoffCommand
+from mavwire.domain import (
+    ArmCommand,
+    FlightMode,
+    LandCommand,
+    RepositionCommand,
+    SetModeCommand,
+    Setpoint,
+    TakeoffCommand,
+)
 from mavwire.frames import GeodeticOrigin
 from mavwire.generated import mqs as mav
-from vehicle_sim.standalone import Autopilot, StandaloneConfig, StandaloneError
+from vehicle_sim.standalone import LAND_SPEED_M_S, Autopilot, StandaloneConfig, StandaloneError
 
 SC = load_scenario(None)
 ID = 3
@@ -74,9 +82,10 @@ def test_takeoff_in_hold_climbs_and_holds_there_ignoring_setpoints() -> None:
     """ArduCopter takes a user takeoff in LOITER (our HOLD) as in GUIDED; a station with no
     custom modes (MAVSDK on a GENERIC autopilot) arms and takes off without a mode change."""
     p = Autopilot(config())
+    assert p.landed_state() == mav.MAV_LANDED_STATE_ON_GROUND
     assert p.command(ArmCommand(ID, True)) == mav.MAV_RESULT_ACCEPTED
     assert p.command(TakeoffCommand(ID, 2.5)) == mav.MAV_RESULT_ACCEPTED
-    assert p.mode == FlightMode.HOLD
+    assert p.mode == FlightMode.HOLD and p.landed_state() == mav.MAV_LANDED_STATE_IN_AIR
     fly(p, 2.0)
     assert not p.setpoint(setpoint([[9.0, 9.0, 9.0], *[[0.0] * 3] * 4], [[True] * 3] * 5))
     fly(p, 6.0)
@@ -143,6 +152,99 @@ def test_a_reference_on_the_ground_lands_and_idles_the_rotors() -> None:
     fly(p, 10.0)
     assert p.landed and p.x[0, 2] == 0.0 and p.x[0, 12] == 0.0
     assert not p.setpoint(setpoint([[0.0, 0.0, 5.0], *[[0.0] * 3] * 4], [[True] * 3] * 5))
+
+
+def test_land_descends_at_the_land_speed_and_disarms_back_in_hold_at_touchdown() -> None:
+    p = airborne(3.0)
+    valid = [[True] * 3, *[[False] * 3] * 4]
+    assert p.setpoint(setpoint([[2.0, -1.0, 3.0], *[[0.0] * 3] * 4], valid))
+    fly(p, 8.0)
+    z0 = p.x[0, 2]
+    assert abs(z0 - 3.0) < 1e-3
+    assert p.command(LandCommand(ID)) == mav.MAV_RESULT_ACCEPTED
+    assert p.mode == FlightMode.LAND and p.landed_state() == mav.MAV_LANDED_STATE_LANDING
+    assert not p.setpoint(setpoint([[9.0, 9.0, 9.0], *[[0.0] * 3] * 4], [[True] * 3] * 5))
+    fly(p, 3.0)
+    # the reference went down LAND_SPEED_M_S for 3 s (to round-off); the vehicle follows it
+    assert p.ref[0, 2] == pytest.approx(z0 - 3.0 * LAND_SPEED_M_S, abs=1e-9)
+    assert abs(p.x[0, 2] - p.ref[0, 2]) < 0.05
+    np.testing.assert_allclose(p.x[0, :2], [2.0, -1.0], atol=1e-2)
+    assert p.command(LandCommand(ID)) == mav.MAV_RESULT_ACCEPTED  # again: the same descent
+    assert p.ref[0, 2] == pytest.approx(z0 - 3.0 * LAND_SPEED_M_S, abs=1e-9)
+    fly(p, 1.5)
+    assert p.x[0, 5] == pytest.approx(-LAND_SPEED_M_S, abs=0.02)  # settled on the descent rate
+    fly(p, 1.0)  # 3 m at 0.5 m/s: the reference reaches the ground at 6 s, not before
+    assert not p.landed and p.armed and p.mode == FlightMode.LAND
+    fly(p, 1.0)
+    assert p.landed and not p.armed and p.mode == FlightMode.HOLD
+    assert p.landed_state() == mav.MAV_LANDED_STATE_ON_GROUND
+    assert p.x[0, 2] == 0.0 and p.x[0, 12] == 0.0  # on the ground, rotors idle
+    np.testing.assert_allclose(p.x[0, :2], [2.0, -1.0], atol=1e-2)
+    # back as it started: it arms and takes off again in HOLD
+    assert p.command(ArmCommand(ID, True)) == mav.MAV_RESULT_ACCEPTED
+    assert p.command(TakeoffCommand(ID, 1.0)) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_land_on_the_ground_disarms_and_another_mode_ends_a_landing() -> None:
+    p = Autopilot(config())
+    p.command(SetModeCommand(ID, FlightMode.GUIDED))
+    p.command(ArmCommand(ID, True))
+    assert p.command(SetModeCommand(ID, FlightMode.LAND)) == mav.MAV_RESULT_ACCEPTED
+    assert (p.armed, p.mode, p.landed) == (False, FlightMode.HOLD, True)
+    p = airborne(3.0)
+    assert p.command(SetModeCommand(ID, FlightMode.LAND)) == mav.MAV_RESULT_ACCEPTED
+    assert p.mode == FlightMode.LAND
+    fly(p, 2.0)
+    assert p.command(SetModeCommand(ID, FlightMode.GUIDED)) == mav.MAV_RESULT_ACCEPTED
+    here = p.x[0, :3].copy()
+    assert 1.5 < here[2] < 2.5 and (p.lowest == 0).all()
+    np.testing.assert_array_equal(p.ref[0], here)
+    np.testing.assert_array_equal(p.ref[1:], np.zeros((4, 3)))
+    fly(p, 8.0)  # it stopped descending and holds where it was when LAND ended
+    assert not p.landed and p.armed
+    np.testing.assert_allclose(p.x[0, :3], here, atol=1e-2)
+
+
+def test_reposition_needs_armed_airborne_and_guided_or_its_change_mode_flag() -> None:
+    denied, accepted = mav.MAV_RESULT_DENIED, mav.MAV_RESULT_ACCEPTED
+    p = Autopilot(config())
+    p.command(SetModeCommand(ID, FlightMode.GUIDED))
+    p.command(ArmCommand(ID, True))
+    assert p.command(RepositionCommand(ID, [0.0, 0.0, 3.0], change_mode=True)) == denied  # landed
+    p = airborne(2.0)
+    assert p.command(RepositionCommand(ID, [3.0, 0.5, 4.0])) == accepted
+    fly(p, 10.0)
+    np.testing.assert_allclose(p.x[0, :3], [3.0, 0.5, 4.0], atol=1e-2)
+    np.testing.assert_allclose(p.x[0, 3:6], 0.0, atol=1e-2)
+    p.command(SetModeCommand(ID, FlightMode.HOLD))
+    assert p.command(RepositionCommand(ID, [0.0, 0.0, 2.0])) == denied  # HOLD, no flag
+    assert p.mode == FlightMode.HOLD
+    assert p.command(RepositionCommand(ID, [0.0, 0.0, 2.0], change_mode=True)) == accepted
+    assert p.mode == FlightMode.GUIDED
+    fly(p, 10.0)
+    np.testing.assert_allclose(p.x[0, :3], [0.0, 0.0, 2.0], atol=1e-2)
+    p.command(ArmCommand(ID, False, force=True))
+    assert p.command(RepositionCommand(ID, [0.0, 0.0, 2.0], change_mode=True)) == denied
+
+
+def test_telemetry_reports_the_landed_state() -> None:
+    p = Autopilot(config())
+    states = []
+    for step, seconds in (
+        (lambda: None, 0.1),
+        (lambda: (p.command(ArmCommand(ID, True)), p.command(TakeoffCommand(ID, 1.0))), 3.0),
+        (lambda: p.command(LandCommand(ID)), 0.1),
+    ):
+        step()
+        fly(p, seconds)
+        (ess,) = [m for m in p.telemetry() if m.get_type() == "EXTENDED_SYS_STATE"]
+        assert ess.vtol_state == mav.MAV_VTOL_STATE_UNDEFINED
+        states.append(ess.landed_state)
+    assert states == [
+        mav.MAV_LANDED_STATE_ON_GROUND,
+        mav.MAV_LANDED_STATE_IN_AIR,
+        mav.MAV_LANDED_STATE_LANDING,
+    ]
 
 
 @pytest.mark.parametrize(

@@ -19,12 +19,15 @@ import pytest
 from pymavlink.dialects.v20 import common
 
 from gcs.sitl.launcher import free_udp_ports
+from mavwire.frames import GeodeticOrigin, geodetic_from_enu
 from mavwire.link import signing_timestamp
 from mavwire.signing import SigningKey
 
 SYSID = 3
 SPEEDUP = 5.0
 CUSTOM_HOLD, CUSTOM_GUIDED = 5, 4  # MQS_CUSTOM_MODE: ArduCopter's LOITER and GUIDED numbers
+CUSTOM_LAND = 9  # and its LAND
+DEFAULT_ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)  # `mqs vehicle`'s --origin default
 
 
 class Station:
@@ -72,6 +75,16 @@ class Station:
     def command(self, command: int, *params: float, expect: int | None = None) -> int:
         p = [*params, *[0.0] * (7 - len(params))]
         self.send(common.MAVLink_command_long_message(SYSID, 1, command, 0, *p))
+        return self._ack(command, expect)
+
+    def command_int(
+        self, command: int, frame: int, params: tuple, xyz: tuple, expect: int | None = None
+    ) -> int:
+        """COMMAND_INT: params 1..4, then x, y (int32) and z."""
+        self.send(common.MAVLink_command_int_message(SYSID, 1, frame, command, 0, 0, *params, *xyz))
+        return self._ack(command, expect)
+
+    def _ack(self, command: int, expect: int | None) -> int:
         ack = self.until(
             lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 5.0, "COMMAND_ACK"
         )
@@ -174,6 +187,49 @@ def test_a_common_xml_station_flies_a_standalone_vehicle(unsigned) -> None:
     st.poll(0.3)
     gpi = st.last["GLOBAL_POSITION_INT"]
     assert abs(gpi.relative_alt - 4000) < 30
+    assert proc.poll() is None
+
+
+def landed_state(m, state: int) -> bool:
+    return m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == state
+
+
+def test_standard_commands_alone_take_off_go_to_a_location_and_land(unsigned) -> None:
+    """What a station without custom modes sends (MAVSDK on a GENERIC autopilot): arm and
+    NAV_TAKEOFF in HOLD, DO_REPOSITION as COMMAND_INT with CHANGE_MODE, NAV_LAND; the vehicle
+    lands, disarms and is back in HOLD. Every COMMAND_INT is answered (they went unanswered)."""
+    st, proc = unsigned
+    ok, denied = common.MAV_RESULT_ACCEPTED, common.MAV_RESULT_DENIED
+    st.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_HOLD), 30.0, "HOLD HEARTBEAT")
+    st.until(lambda m: landed_state(m, common.MAV_LANDED_STATE_ON_GROUND), 5.0, "ON_GROUND")
+    nan, rel = float("nan"), common.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    roi = common.MAV_CMD_DO_SET_ROI_LOCATION
+    st.command_int(roi, rel, (0, 0, 0, 0), (0, 0, 0.0), expect=common.MAV_RESULT_UNSUPPORTED)
+    # from (2, -1) at 1.5 m; 5 m high, so that LAND lasts 2 s wall (10 s sim) and a HEARTBEAT
+    # (1 Hz wall) falls inside
+    lat, lon, _ = geodetic_from_enu(DEFAULT_ORIGIN, [3.0, -0.5, 5.0])
+    target = (int(round(lat * 1e7)), int(round(lon * 1e7)), 5.0)
+    reposition = common.MAV_CMD_DO_REPOSITION
+    change_mode = common.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+    st.command_int(reposition, rel, (nan, change_mode, nan, nan), target, expect=denied)  # landed
+
+    st.command(common.MAV_CMD_COMPONENT_ARM_DISARM, 1, expect=ok)
+    st.command(common.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, 1.5, expect=ok)
+    st.until(lambda m: near(m, -1.0, 2.0, -1.5, 0.05), 20.0, "LOCAL_POSITION_NED at 1.5 m")
+    st.until(lambda m: landed_state(m, common.MAV_LANDED_STATE_IN_AIR), 5.0, "IN_AIR")
+    assert is_hb(st.last["HEARTBEAT"], armed=True, mode=CUSTOM_HOLD)
+    st.command_int(reposition, rel, (nan, 0, nan, nan), target, expect=denied)  # HOLD, no flag
+    st.command_int(reposition, rel, (nan, change_mode, nan, nan), target, expect=ok)
+    st.until(lambda m: is_hb(m, armed=True, mode=CUSTOM_GUIDED), 5.0, "GUIDED HEARTBEAT")
+    st.until(lambda m: near(m, -0.5, 3.0, -5.0, 0.03), 20.0, "LOCAL_POSITION_NED at the target")
+
+    st.command(common.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan, expect=ok)
+    st.until(lambda m: landed_state(m, common.MAV_LANDED_STATE_LANDING), 5.0, "LANDING")
+    st.until(lambda m: is_hb(m, armed=True, mode=CUSTOM_LAND), 5.0, "LAND HEARTBEAT")
+    st.until(lambda m: is_hb(m, armed=False, mode=CUSTOM_HOLD), 20.0, "disarmed HOLD HEARTBEAT")
+    st.until(lambda m: landed_state(m, common.MAV_LANDED_STATE_ON_GROUND), 5.0, "ON_GROUND")
+    lpn = st.until(lambda m: m.get_type() == "LOCAL_POSITION_NED", 5.0, "LOCAL_POSITION_NED")
+    assert lpn.z == 0.0 and abs(lpn.x + 0.5) < 0.03 and abs(lpn.y - 3.0) < 0.03
     assert proc.poll() is None
 
 

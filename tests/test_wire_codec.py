@@ -13,8 +13,10 @@ from mavwire.domain import (
     Attitude,
     CommandAck,
     FlightMode,
+    LandCommand,
     LeaderMeasurement,
     RelativeMeasurement,
+    RepositionCommand,
     SetModeCommand,
     Setpoint,
     StateEstimate,
@@ -173,6 +175,8 @@ def test_heartbeat_round_trip(endpoints) -> None:
         TakeoffCommand(3, height_m=10.0, yaw_rad=-1.25),
         SetModeCommand(3, FlightMode.GUIDED),
         SetModeCommand(3, FlightMode.HOLD),
+        SetModeCommand(3, FlightMode.LAND),
+        LandCommand(3),
     ],
 )
 def test_command_round_trip(endpoints, cmd) -> None:
@@ -209,6 +213,87 @@ def test_the_plain_set_mode_message_follows_the_do_set_mode_rules() -> None:
         codec.decode_set_mode(mav.MAVLink_set_mode_message(3, custom, 99))
     with pytest.raises(DecodeError, match="SET_MODE"):
         codec.decode_set_mode(mav.MAVLink_set_mode_message(0, custom, int(FlightMode.GUIDED)))
+
+
+def test_nav_land_lands_where_it_is_and_refuses_a_landing_location() -> None:
+    def land(*params: float) -> mav.MAVLink_message:
+        p = list(params) + [0.0] * (7 - len(params))
+        return mav.MAVLink_command_long_message(3, 1, mav.MAV_CMD_NAV_LAND, 0, *p)
+
+    nan = float("nan")
+    assert codec.decode_command(land(0, 0, 0, 0, 0, 0, 0)) == LandCommand(3)  # MAVProxy's `land`
+    assert codec.decode_command(land(nan, nan, nan, nan, nan, nan, nan)) == LandCommand(3)  # MAVSDK
+    for lat_lon in ((47.4, 0.0), (nan, 8.5)):
+        with pytest.raises(UnsupportedError, match="landing at a location"):
+            codec.decode_command(land(0, 0, 0, nan, *lat_lon))
+
+
+ORIGIN = GeodeticOrigin(47.397742, 8.545594, 488.0)
+
+
+def reposition(
+    lat_deg: float, lon_deg: float, alt_m: float, frame: int = mav.MAV_FRAME_GLOBAL_INT, **kw
+) -> mav.MAVLink_message:
+    """COMMAND_INT DO_REPOSITION as MAVSDK's goto_location sends it (flags CHANGE_MODE)."""
+    f = dict(param1=float("nan"), param2=1.0, param3=float("nan"), param4=0.0) | kw
+    return mav.MAVLink_command_int_message(
+        kw.get("target", 3), 1, frame, mav.MAV_CMD_DO_REPOSITION, 0, 0,
+        f["param1"], f["param2"], f["param3"], f["param4"],
+        int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), alt_m,
+    )  # fmt: skip
+
+
+def test_reposition_takes_a_global_position_to_the_local_frame() -> None:
+    want = np.array([-2.0, 3.0, 4.0])  # ENU
+    lat, lon, alt_amsl = frames.geodetic_from_enu(ORIGIN, want)
+    for frame, alt in (
+        (mav.MAV_FRAME_GLOBAL_INT, alt_amsl),
+        (mav.MAV_FRAME_GLOBAL, alt_amsl),
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 4.0),
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, 4.0),
+    ):
+        cmd = codec.decode_command_int(reposition(lat, lon, alt, frame), ORIGIN)
+        assert isinstance(cmd, RepositionCommand) and cmd.target_id == 3 and cmd.change_mode
+        # 1e-7 deg of latitude is 1.1 cm, of longitude here 0.75 cm; altitude as float32
+        np.testing.assert_allclose(cmd.pos_m, want, atol=6e-3)
+    # 1 m north and east of the origin by the WGS-84 radii of curvature at 47.4 deg
+    a, e2, phi = 6378137.0, 6.69437999014e-3, np.radians(ORIGIN.lat_deg)
+    r_north = a * (1 - e2) / (1 - e2 * np.sin(phi) ** 2) ** 1.5 + ORIGIN.alt_m
+    r_east = (a / np.sqrt(1 - e2 * np.sin(phi) ** 2) + ORIGIN.alt_m) * np.cos(phi)
+    lat = ORIGIN.lat_deg + np.degrees(100.0 / r_north)
+    lon = ORIGIN.lon_deg + np.degrees(100.0 / r_east)
+    cmd = codec.decode_command_int(reposition(lat, lon, ORIGIN.alt_m), ORIGIN)
+    np.testing.assert_allclose(cmd.pos_m, [100.0, 100.0, 0.0], atol=1e-2)
+    for flags, change_mode in ((float("nan"), False), (0.0, False), (2.0, False), (3.0, True)):
+        cmd = codec.decode_command_int(reposition(lat, lon, 500.0, param2=flags), ORIGIN)
+        assert cmd.change_mode is change_mode
+
+
+def test_reposition_refuses_what_it_cannot_fly_by_name() -> None:
+    lat, lon = ORIGIN.lat_deg, ORIGIN.lon_deg
+    for msg, err, match in (
+        (reposition(lat, lon, float("nan")), DecodeError, "z \\(altitude, m\\)=nan"),
+        (reposition(91.0, lon, 500.0), DecodeError, "not a latitude, longitude"),
+        (reposition(lat, lon, 500.0, param2=4.0), DecodeError, "param2 \\(flags\\)=4.0"),
+        (reposition(lat, lon, 500.0, param2=0.5), DecodeError, "param2 \\(flags\\)=0.5"),
+        (reposition(lat, lon, 500.0, target=0), DecodeError, "target_id=0"),
+        (reposition(lat, lon, 500.0, mav.MAV_FRAME_LOCAL_NED), UnsupportedError, "frame=1"),
+    ):
+        with pytest.raises(err, match=match):
+            codec.decode_command_int(msg, ORIGIN)
+    roi = mav.MAVLink_command_int_message(
+        3, 1, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_DO_SET_ROI_LOCATION, 0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    with pytest.raises(UnsupportedError, match="COMMAND_INT command=195 .* DO_REPOSITION only"):
+        codec.decode_command_int(roi, ORIGIN)
+
+
+def test_extended_sys_state_carries_the_landed_state(endpoints) -> None:
+    for state in (mav.MAV_LANDED_STATE_ON_GROUND, mav.MAV_LANDED_STATE_LANDING):
+        (msg,) = wire(endpoints, [codec.encode_extended_sys_state(state)], sender_id=2)
+        assert (msg.landed_state, msg.vtol_state) == (state, mav.MAV_VTOL_STATE_UNDEFINED)
+    with pytest.raises(EncodeError, match="landed_state=5"):
+        codec.encode_extended_sys_state(mav.MAV_LANDED_STATE_ENUM_END)
 
 
 def test_command_ack_round_trip(endpoints) -> None:
@@ -261,8 +346,9 @@ def test_decode_rejects_inconsistent_frames() -> None:
         codec.decode_tick(bad_tick)
     with pytest.raises(WireError, match="expected a MQS_TICK"):
         codec.decode_tick(_lpn())
-    unsupported = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_NAV_LAND, 0, *[0.0] * 7)
-    with pytest.raises(UnsupportedError, match=f"command={mav.MAV_CMD_NAV_LAND}"):
+    cmd = mav.MAV_CMD_DO_REPOSITION  # a COMMAND_INT command: the error says so
+    unsupported = mav.MAVLink_command_long_message(1, 1, cmd, 0, *[0.0] * 7)
+    with pytest.raises(UnsupportedError, match=f"command={cmd} .* DO_REPOSITION as COMMAND_INT"):
         codec.decode_command(unsupported)
 
 

@@ -1,11 +1,12 @@
 """One quadcopter without a fusion center, flown by any MAVLink ground station.
 
 `mqs vehicle --standalone`: a third-party station that knows only common.xml (MAVProxy,
-QGroundControl, a pymavlink script) sees it (HEARTBEAT, positions, attitude, the ArduCopter
-mode numbers), arms it, switches modes, takes off and moves it with
-SET_POSITION_TARGET_LOCAL_NED; `Autopilot` is the vehicle side of that conversation and
-`StandaloneVehicle` its process loop on the wall clock. It flies the same `vehicle_sim.onboard`
-code as a swarm vehicle (`vehicle_sim.process`), with GPS-like feedback of its own state.
+QGroundControl, MAVSDK, a pymavlink script) sees it (HEARTBEAT, positions, attitude, landed
+state, the ArduCopter mode numbers), arms it, switches modes, takes off, moves it with
+SET_POSITION_TARGET_LOCAL_NED or DO_REPOSITION and lands it; `Autopilot` is the vehicle side
+of that conversation and `StandaloneVehicle` its process loop on the wall clock. It flies the
+same `vehicle_sim.onboard` code as a swarm vehicle (`vehicle_sim.process`), with GPS-like
+feedback of its own state.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from mavwire.domain import (
     Attitude,
     CommandAck,
     FlightMode,
+    LandCommand,
     LeaderMeasurement,
+    RepositionCommand,
     RequestMessage,
     SetModeCommand,
     Setpoint,
@@ -51,9 +54,13 @@ from vehicle_sim.state import EULER, POS, RATES, THRUST, THRUST_RATE, VEL, hover
 
 TELEMETRY_HZ = 10.0
 LANDED_HEIGHT_M = 0.02  # at or below this height, with a reference on the ground: touched down
+LAND_SPEED_M_S = 0.5  # LAND's descent (ArduCopter's LAND_SPEED default, 50 cm/s)
 ACCEPTED = mav.MAV_RESULT_ACCEPTED
 DENIED = mav.MAV_RESULT_DENIED
 UNSUPPORTED = mav.MAV_RESULT_UNSUPPORTED
+
+
+_FLIGHT_COMMANDS = (ArmCommand, TakeoffCommand, SetModeCommand, LandCommand, RepositionCommand)
 
 
 class StandaloneError(ProcessConfigError):
@@ -115,7 +122,14 @@ class Autopilot:
     - GUIDED: SET_POSITION_TARGET_LOCAL_NED per axis: the components it gives replace the
       reference; orders above the lowest given one that it ignores get no feed-forward (0);
       orders below it (e.g. position under a velocity-only setpoint) integrate from where the
-      vehicle was, so a velocity command moves the reference.
+      vehicle was, so a velocity command moves the reference. DO_REPOSITION (armed, airborne;
+      in GUIDED, or from any mode with its CHANGE_MODE flag, which switches to GUIDED): the
+      reference becomes the target, at rest.
+    - LAND (NAV_LAND, or the mode LAND): the reference descends at LAND_SPEED_M_S from where
+      the vehicle is to the ground below it; setpoints ignored. At touchdown the vehicle
+      disarms and is back in HOLD, as it started (ArduCopter's LAND disarms too; HOLD lets a
+      station without custom modes arm and take off again). On the ground LAND disarms at
+      once. Another mode ends the landing, holding where the vehicle is.
     - Touchdown: at or below LANDED_HEIGHT_M with the reference on the ground, or any ground
       contact while disarmed; below ground is clamped (z = 0, no downward velocity).
     - A forced disarm in the air stops the rotors: the vehicle falls to the ground.
@@ -180,19 +194,47 @@ class Autopilot:
                 self.x[0, THRUST_RATE] = 0.0
             return ACCEPTED
         if isinstance(cmd, TakeoffCommand):
-            if not self.armed or not self.landed:
-                return DENIED  # needs: armed, on the ground (HOLD or GUIDED)
+            if not self.armed or self.mode == FlightMode.LAND or not self.landed:
+                return DENIED  # needs: armed, HOLD or GUIDED, on the ground
             self.landed = False
             self.x[0, THRUST] = self.cfg.params.hover_thrust_n  # spin up
             self.ref = np.vstack([[*self.x[0, :2], cmd.height_m], np.zeros((4, 3))])
             self.lowest[:] = 0
             return ACCEPTED
+        if isinstance(cmd, RepositionCommand):
+            if not self.armed or self.landed:
+                return DENIED  # needs: armed, airborne
+            if self.mode != FlightMode.GUIDED:
+                if not cmd.change_mode:
+                    return DENIED  # HOLD and LAND ignore targets unless told to leave them
+                self.mode = FlightMode.GUIDED
+            self.ref = np.vstack([cmd.pos_m, np.zeros((4, 3))])
+            self.lowest[:] = 0
+            return ACCEPTED
+        if isinstance(cmd, LandCommand):
+            return self._land()
         if isinstance(cmd, SetModeCommand):
-            if cmd.mode == FlightMode.HOLD and self.mode != FlightMode.HOLD:
-                self._hold_here()
+            if cmd.mode == FlightMode.LAND:
+                return self._land()
+            entering_hold = cmd.mode == FlightMode.HOLD and self.mode != FlightMode.HOLD
+            if entering_hold or self.mode == FlightMode.LAND:
+                self._hold_here()  # entering HOLD, or leaving LAND: stop where it is
             self.mode = cmd.mode
             return ACCEPTED
         return UNSUPPORTED
+
+    def _land(self) -> int:
+        if self.landed:
+            self.armed = False  # already down: the landing is over
+            self.mode = FlightMode.HOLD
+            return ACCEPTED
+        if self.mode != FlightMode.LAND:  # a repeated NAV_LAND goes on with the same descent
+            self.mode = FlightMode.LAND
+            self.ref = np.zeros((5, 3))
+            self.ref[0] = self.x[0, POS]
+            self.ref[1, 2] = -LAND_SPEED_M_S
+            self.lowest[:] = (0, 0, 1)  # the height integrates the descent rate
+        return ACCEPTED
 
     def setpoint(self, sp: Setpoint) -> bool:
         """Apply a setpoint; False (ignored) unless armed, airborne and GUIDED."""
@@ -238,6 +280,9 @@ class Autopilot:
                 for a in range(3):
                     for o in range(int(self.lowest[a]) - 1, -1, -1):
                         self.ref[o, a] += self.ref[o + 1, a] * dt
+                if self.mode == FlightMode.LAND and self.ref[0, 2] <= 0.0:
+                    self.ref[:2, 2] = 0.0  # the descent reached the ground: it stops there
+                    self.lowest[2] = 0
                 out = act(
                     self.x,
                     self.ref[None],
@@ -267,14 +312,26 @@ class Autopilot:
             x[VEL.stop - 1] = max(0.0, x[VEL.stop - 1])
         if z <= LANDED_HEIGHT_M and (not self.armed or self.ref[0, 2] <= LANDED_HEIGHT_M):
             self._rest_on_ground()
+            if self.mode == FlightMode.LAND:
+                self.armed = False  # the landing is over: disarmed, in HOLD as at the start
+                self.mode = FlightMode.HOLD
 
     # --- telemetry ---------------------------------------------------------------------------
 
     def heartbeat(self) -> mav.MAVLink_message:
         return codec.encode_heartbeat(VehicleStatus(self.cfg.agent_id, self.armed, self.mode))
 
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE: ON_GROUND when landed, LANDING while LAND descends, else IN_AIR."""
+        if self.landed:
+            return mav.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == FlightMode.LAND:
+            return mav.MAV_LANDED_STATE_LANDING
+        return mav.MAV_LANDED_STATE_IN_AIR
+
     def telemetry(self) -> list[mav.MAVLink_message]:
-        """LOCAL_POSITION_NED (+ its higher-order companion), GLOBAL_POSITION_INT, ATTITUDE."""
+        """LOCAL_POSITION_NED (+ its higher-order companion), GLOBAL_POSITION_INT, ATTITUDE,
+        EXTENDED_SYS_STATE."""
         cfg, t_us = self.cfg, self.t_us
         d = self.truth()
         yaw = float(self.x[0, EULER][2])
@@ -285,6 +342,7 @@ class Autopilot:
         frames.append(
             codec.encode_attitude(Attitude(cfg.agent_id, t_us, self.x[0, EULER], self.x[0, RATES]))
         )
+        frames.append(codec.encode_extended_sys_state(self.landed_state()))
         return frames
 
 
@@ -346,10 +404,10 @@ class StandaloneVehicle:
     def handle(self, frames) -> None:
         """Commands (answered with COMMAND_ACK to the sender) and setpoints addressed to us."""
         cfg, pilot = self.cfg, self.pilot
-        dec = decode_inbound(frames, pose=pilot.pose())
+        dec = decode_inbound(frames, pose=pilot.pose(), origin=cfg.origin)
         for inbound, obj in dec.items:
             self.stations.add(inbound.addr)
-            if isinstance(obj, ArmCommand | TakeoffCommand | SetModeCommand):
+            if isinstance(obj, _FLIGHT_COMMANDS):
                 if obj.target_id == cfg.agent_id:
                     self._ack(inbound, pilot.command(obj), obj)
             elif isinstance(obj, RequestMessage):
@@ -368,7 +426,7 @@ class StandaloneVehicle:
             if said not in self._said:  # once per kind: stations repeat what they ask
                 self._said.add(said)
                 print(f"vehicle {cfg.agent_id}: refused {msg.get_type()}: {err}", file=sys.stderr)
-            if msg.get_type() in ("COMMAND_LONG", "SET_MODE"):
+            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT", "SET_MODE"):
                 result = UNSUPPORTED if isinstance(err, UnsupportedError) else DENIED
                 self._ack(inbound, result, None)
 
@@ -395,7 +453,7 @@ class StandaloneVehicle:
     def _ack(self, inbound, result: int, cmd: object) -> None:
         msg = inbound.msg
         # SET_MODE has no command field: ArduPilot acks it with the message's id instead
-        command = msg.command if msg.get_type() == "COMMAND_LONG" else msg.get_msgId()
+        command = msg.get_msgId() if msg.get_type() == "SET_MODE" else msg.command
         ack = CommandAck(self.cfg.agent_id, inbound.sysid, command, result)
         self.link.send([codec.encode_command_ack(ack)], inbound.addr)
         if cmd is not None:

@@ -27,12 +27,15 @@
       </entry>
     </enum>
     <enum name="MQS_CUSTOM_MODE">
-      <description>HEARTBEAT.custom_mode of an mqs vehicle (with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED set in base_mode); also param2 of MAV_CMD_DO_SET_MODE. The values are ArduCopter's numbers for the nearest modes (LOITER 5, GUIDED 4): ground stations name a QUADROTOR's custom modes by ArduCopter's table whatever its autopilot, so MAVProxy shows and sets these by name.</description>
+      <description>HEARTBEAT.custom_mode of an mqs vehicle (with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED set in base_mode); also param2 of MAV_CMD_DO_SET_MODE. The values are ArduCopter's numbers for the nearest modes (LOITER 5, GUIDED 4, LAND 9): ground stations name a QUADROTOR's custom modes by ArduCopter's table whatever its autopilot, so MAVProxy shows and sets these by name.</description>
       <entry value="5" name="MQS_CUSTOM_MODE_HOLD">
         <description>Hold the current position; setpoints are ignored.</description>
       </entry>
       <entry value="4" name="MQS_CUSTOM_MODE_GUIDED">
         <description>Track SET_POSITION_TARGET_LOCAL_NED setpoints (from the fusion center or any ground station).</description>
+      </entry>
+      <entry value="9" name="MQS_CUSTOM_MODE_LAND">
+        <description>Descend onto the ground below the current position (MAV_CMD_NAV_LAND enters it); setpoints are ignored. At touchdown the vehicle disarms and returns to HOLD.</description>
       </entry>
     </enum>
   </enums>

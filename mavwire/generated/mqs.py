@@ -381,8 +381,10 @@ MQS_CUSTOM_MODE_GUIDED = 4
 enums["MQS_CUSTOM_MODE"][4] = EnumEntry("MQS_CUSTOM_MODE_GUIDED", """Track SET_POSITION_TARGET_LOCAL_NED setpoints (from the fusion center or any ground station).""")
 MQS_CUSTOM_MODE_HOLD = 5
 enums["MQS_CUSTOM_MODE"][5] = EnumEntry("MQS_CUSTOM_MODE_HOLD", """Hold the current position; setpoints are ignored.""")
-MQS_CUSTOM_MODE_ENUM_END = 6
-enums["MQS_CUSTOM_MODE"][6] = EnumEntry("MQS_CUSTOM_MODE_ENUM_END", """""")
+MQS_CUSTOM_MODE_LAND = 9
+enums["MQS_CUSTOM_MODE"][9] = EnumEntry("MQS_CUSTOM_MODE_LAND", """Descend onto the ground below the current position (MAV_CMD_NAV_LAND enters it); setpoints are ignored. At touchdown the vehicle disarms and returns to HOLD.""")
+MQS_CUSTOM_MODE_ENUM_END = 10
+enums["MQS_CUSTOM_MODE"][10] = EnumEntry("MQS_CUSTOM_MODE_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
