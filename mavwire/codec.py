@@ -810,10 +810,12 @@ def decode_command(msg: Message) -> VehicleCommand:
     0 or NaN) raises UnsupportedError; abort altitude, precision-land mode, yaw and ground
     altitude (params 1, 2, 4, 7) are not used (the vehicle knows its ground: z = 0).
     DO_SET_MODE: with CUSTOM_MODE_ENABLED in param1, param2 is the FlightMode; without it the
-    GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. REQUEST_MESSAGE: param1 = the
-    message id; GET_HOME_POSITION and REQUEST_AUTOPILOT_CAPABILITIES ask for HOME_POSITION
-    and AUTOPILOT_VERSION (what stock stations ask at connect). Other commands raise
-    UnsupportedError (the vehicle answers MAV_RESULT_UNSUPPORTED).
+    GUIDED_ENABLED bit of param1 selects GUIDED, else HOLD. A custom sub-mode (param3 other
+    than 0 or NaN) is refused: that is PX4's numbering, whose AUTO (4) is not GUIDED (4).
+    REQUEST_MESSAGE: param1 = the message id; GET_HOME_POSITION and
+    REQUEST_AUTOPILOT_CAPABILITIES ask for HOME_POSITION and AUTOPILOT_VERSION (what stock
+    stations ask at connect). Other commands raise UnsupportedError (the vehicle answers
+    MAV_RESULT_UNSUPPORTED).
     """
     _type(msg, "COMMAND_LONG")
     target = msg.target_system
@@ -854,6 +856,11 @@ def decode_command(msg: Message) -> VehicleCommand:
         except WireError as e:
             raise DecodeError(f"COMMAND_LONG REQUEST_MESSAGE: {e}") from e
     if msg.command == mav.MAV_CMD_DO_SET_MODE:
+        if not (math.isnan(msg.param3) or msg.param3 == 0.0):
+            raise DecodeError(
+                f"DO_SET_MODE param3 (custom sub-mode)={msg.param3}; mqs modes have none (send "
+                "0 or NaN): a sub-mode is PX4's numbering, e.g. AUTO (4) LOITER (3)"
+            )
         base = int(_checked("DO_SET_MODE param1", msg.param1, 0))
         mode = _flight_mode(base, msg.param2, "DO_SET_MODE param2")
         try:

@@ -438,6 +438,12 @@ def test_commands_with_bad_parameters_are_refused_by_name() -> None:
         codec.decode_command(long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.5))
     with pytest.raises(DecodeError, match="param2=7"):
         codec.decode_command(long(mav.MAV_CMD_DO_SET_MODE, 1, 7))
+    # MAVSDK's hold() on a non-ArduPilot autopilot: PX4's AUTO.LOITER (main 4, sub 3), not GUIDED
+    with pytest.raises(DecodeError, match="param3 \\(custom sub-mode\\)=3;"):
+        codec.decode_command(long(mav.MAV_CMD_DO_SET_MODE, 129, 4, 3))
+    nan = float("nan")
+    want = SetModeCommand(2, FlightMode.GUIDED)
+    assert codec.decode_command(long(mav.MAV_CMD_DO_SET_MODE, 1, 4, nan, nan, nan, nan)) == want
     with pytest.raises(DecodeError, match="target_id=0"):  # broadcast arming is refused
         codec.decode_command(long(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=0))
 
