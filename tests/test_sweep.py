@@ -130,13 +130,15 @@ def test_a_killed_local_worker_loses_no_task_and_doubles_none(tmp_path) -> None:
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("distributed", reason="needs dask[distributed]")
+    import distributed
+
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as c:
         yield c
 
 
+@pytest.mark.requires("distributed")
 @pytest.mark.timeout(300)
 def test_a_dask_cluster_gives_the_rows_local_processes_give(tmp_path, cluster) -> None:
     campaign = load_spec(_spec(tmp_path))
@@ -147,6 +149,7 @@ def test_a_dask_cluster_gives_the_rows_local_processes_give(tmp_path, cluster) -
     assert _same(_rows(local), _rows(dask))
 
 
+@pytest.mark.requires("distributed")
 @pytest.mark.timeout(300)
 def test_a_killed_dask_worker_loses_no_task_and_doubles_none(tmp_path, cluster) -> None:
     campaign = load_spec(_spec(tmp_path, seeds=4))

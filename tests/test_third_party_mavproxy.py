@@ -10,21 +10,20 @@ pymavlink's common.xml bindings. Every process is ended, always.
 from __future__ import annotations
 
 import os
-import shutil
 import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common
+from requires import mavproxy_executable
 
 from gcs.sitl.launcher import free_udp_ports
 
-MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
-pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed in the venv")
+MAVPROXY = mavproxy_executable()
+pytestmark = pytest.mark.requires("mavproxy")
 
 SYSID = 4
 SPEEDUP = 5.0
