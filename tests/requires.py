@@ -47,6 +47,14 @@ def _module(name: str) -> Callable[[], bool]:
 _TEST_EXTRA = "in this venv: pip install -e '.[test]'"
 
 REQUIREMENTS: dict[str, Requirement] = {
+    "chromium": Requirement(
+        lambda: shutil.which("chromium") is not None,
+        "the chromium executable (Debian package chromium: apt-get install chromium)",
+        debian="chromium",
+    ),
+    "playwright": Requirement(
+        _module("playwright"), f"the Python package playwright {_TEST_EXTRA}"
+    ),
     "mavproxy": Requirement(
         lambda: mavproxy_executable() is not None,
         f"MAVProxy's mavproxy.py beside {sys.executable} (the Python package MAVProxy "
