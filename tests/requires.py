@@ -60,6 +60,9 @@ REQUIREMENTS: dict[str, Requirement] = {
         f"MAVProxy's mavproxy.py beside {sys.executable} (the Python package MAVProxy "
         f"{_TEST_EXTRA})",
     ),
+    "mavsdk": Requirement(
+        _module("mavsdk"), f"the Python package mavsdk (MAVSDK's binding) {_TEST_EXTRA}"
+    ),
     "distributed": Requirement(
         _module("distributed"), f"the Python package dask[distributed] {_TEST_EXTRA}"
     ),

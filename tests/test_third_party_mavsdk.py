@@ -14,7 +14,6 @@ bounded; the vehicle process and MAVSDK's instance end whatever happens.
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import math
 import os
 import subprocess
@@ -24,11 +23,7 @@ import pytest
 
 from gcs.sitl.launcher import free_udp_ports
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("mavsdk") is None,
-    reason="the `mavsdk` package (MAVSDK's Python binding, pip install 'mavsdk>=4.1') is "
-    "not installed",
-)
+pytestmark = pytest.mark.requires("mavsdk")
 
 SYSID = 6
 SPEEDUP = 5.0
