@@ -130,17 +130,80 @@ def cmd_run(args: argparse.Namespace) -> int:
             "with the run; serve the run afterwards with mqs view LOG --serve (or add "
             "--engine fast)"
         )
+    if args.manifest is not None and args.engine != "sitl":
+        raise MqsError("--manifest places SITL processes on hosts: drop --engine fast")
     if args.engine == "sitl":
         return cmd_run_sitl(args)
+    args.clock = args.clock or "lockstep"
     return cmd_run_fast(args)
+
+
+def _manifest_run(args: argparse.Namespace):
+    """`mqs run --manifest M`: the manifest, once the options it decides were refused and its
+    scenario, clock and speed-up put into ``args``."""
+    from gcs.sitl.manifest import load_manifest
+
+    decided = {
+        "--clock": args.clock,
+        "--speedup": args.speedup,
+        "--loss-timeout": args.loss_timeout,
+        # they would change the scenario on this host only
+        "--latency-ms": args.latency_ms,
+        "--jitter-ms": args.jitter_ms,
+        "--no-latency-compensation": args.no_latency_compensation or None,
+    }
+    given = [flag for flag, value in decided.items() if value is not None]
+    if given:
+        raise MqsError(
+            f"{given[0]}: with --manifest every host reads the run's clock, timeouts and "
+            f"scenario from the manifest {args.manifest} (and [latency] from the scenario); "
+            "drop it"
+        )
+    manifest = load_manifest(args.manifest)
+    if manifest.scenario is not None:
+        if args.scenario is not None:
+            raise MqsError(
+                f"--scenario {args.scenario}: the manifest {args.manifest} names its scenario "
+                f"({manifest.scenario}); drop one of them"
+            )
+        args.scenario = str(manifest.scenario)
+    args.clock, args.speedup = manifest.clock, manifest.speedup
+    return manifest
+
+
+def _shared_key(args: argparse.Namespace, manifest):
+    """The signing key of a run spread over hosts: every host must hold it (--key-file, or
+    $MQS_SIGNING_KEY), unless --no-signing; a run on this host alone makes its own."""
+    import os
+
+    from mavwire.signing import DEFAULT_ENV_VAR, SigningKey
+
+    if args.no_signing:
+        return None
+    if args.key_file:
+        return SigningKey.from_file(args.key_file)
+    if os.environ.get(DEFAULT_ENV_VAR):
+        return SigningKey.from_env(DEFAULT_ENV_VAR)
+    if manifest is not None and not manifest.same_host():
+        raise MqsError(
+            f"the manifest {args.manifest} spreads the swarm over several hosts, which must "
+            f"share one signing key: give every host the same --key-file FILE (or "
+            f"${DEFAULT_ENV_VAR}), or pass --no-signing everywhere"
+        )
+    return SigningKey.generate()
 
 
 def cmd_run_sitl(args: argparse.Namespace) -> int:
     from gcs.foxglove.live import foxglove_args
     from gcs.safety import EXIT_STOPPED, exit_status
     from gcs.sitl.launcher import LaunchError, launch_sitl
-    from mavwire.signing import SigningKey
 
+    manifest = None
+    if args.manifest is not None:
+        manifest = _manifest_run(args)
+        if manifest.fusion_center.host not in manifest.local_hosts():
+            return _run_vehicles_here(args, manifest)
+    args.clock = args.clock or "lockstep"
     live = bool(args.view or args.serve)  # the fusion-center process streams the run
     if args.noise_free:
         raise MqsError(
@@ -178,18 +241,14 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     plan = plan_mission(sc, args.total_time, progress=prog.candidate)
     if plan.total_time_s is None:
         return _no_feasible_time(sc, plan, args.json)
-    if args.no_signing:
-        key = None
-    elif args.key_file:
-        key = SigningKey.from_file(args.key_file)
-    else:
-        key = SigningKey.generate()
+    key = _shared_key(args, manifest)
     if not args.json:
         print(format_plan(sc, plan))
         print()
         sig = "unsigned" if key is None else f"signed, key fingerprint {key.fingerprint}"
         clock = "lockstep" if args.clock == "lockstep" else f"real time ×{args.speedup or 1.0:g}"
-        print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, {clock}, {sig}")
+        where = "" if manifest is None else f", placed by {args.manifest}"
+        print(f"SITL: 1 fusion center + {sc.n_agents} vehicle processes, {clock}, {sig}{where}")
     from gcs.logbook.writer import default_log_path, release_unused_log_path
 
     log_path = None if args.no_log else default_log_path(args.out, scenario_stem(sc))
@@ -205,6 +264,7 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
             on_steps=prog.steps,
             keep_going=not args.stop_on_loss,
             loss_timeout_s=args.loss_timeout or LOSS_TIMEOUT_S,
+            manifest=manifest,
             link_faults=args.link_faults,
             on_overrun=args.on_overrun,
             overrun_steps=args.overrun_steps,
@@ -250,6 +310,36 @@ def cmd_run_sitl(args: argparse.Namespace) -> int:
     if (out.summary.get("overrun") or {}).get("stopped_at_step") is not None:
         return EXIT_STOPPED  # the line above said where and why
     return exit_status(run["feasible"], len(run.get("lost", [])))
+
+
+def _run_vehicles_here(args: argparse.Namespace, manifest) -> int:
+    """`mqs run --manifest M` on a host without the fusion center: its vehicles only."""
+    from gcs.safety import EXIT_STOPPED
+    from gcs.sitl.launcher import LaunchError, run_vehicles_here
+
+    others = {"--T": args.total_time, "--json": args.json or None, "--view": args.view or None,
+              "--serve": args.serve or None, "--rrd": args.rrd}  # fmt: skip
+    given = [flag for flag, value in others.items() if value is not None]
+    if given:
+        raise MqsError(
+            f"{given[0]}: this host runs only vehicles of {args.manifest}; give it to mqs run "
+            f"on the fusion center's host, {manifest.fusion_center.host} "
+            f"({manifest.fusion_center.address})"
+        )
+    from gcs.scenario import load_scenario
+
+    manifest.check_scenario(load_scenario(args.scenario))  # bad input here, not in each child
+    try:
+        return run_vehicles_here(
+            manifest,
+            key=_shared_key(args, manifest),
+            scenario_path=None if manifest.scenario is not None else args.scenario,
+            link_faults=args.link_faults,
+            progress=lambda m: print("  " + m, file=sys.stderr),
+        )
+    except LaunchError as exc:
+        print(f"mqs run: {exc}", file=sys.stderr)
+        return EXIT_STOPPED
 
 
 def _live_view_args(args: argparse.Namespace) -> list[str]:
@@ -523,9 +613,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument(
         "--clock",
         choices=["lockstep", "realtime"],
-        default="lockstep",
         help="SITL clock: lockstep (deterministic, default) or realtime (wall × --speedup)",
     )
+    run.add_argument("--manifest", metavar="FILE",
+                     help="SITL over several hosts (docs/manifest.md): start the processes the "
+                          "manifest places on this host; on the fusion center's, fly and wait "
+                          "for the others to connect")  # fmt: skip
     run.add_argument("--speedup", type=positive, metavar="X", help="SITL realtime: ×X (default 1)")
     signing.add_argument("--key-file", metavar="FILE", help="SITL: signing key file")
     from gcs.sitl.cli import add_fault_args, add_overrun_args

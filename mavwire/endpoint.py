@@ -11,6 +11,12 @@ from mavwire.errors import WireError
 
 Address = tuple[str, int]
 MAX_DATAGRAM = 65507  # largest IPv4 UDP payload
+# A send the network refused at once is a datagram lost, as on any radio: no route (a host's
+# link down), a firewall's output rule (EPERM), no buffer. Counted, never raised.
+_SEND_LOST = frozenset(
+    {errno.ENETUNREACH, errno.EHOSTUNREACH, errno.ENETDOWN, errno.EHOSTDOWN, errno.EPERM,
+     errno.ENOBUFS, errno.EADDRNOTAVAIL}
+)  # fmt: skip
 
 
 class EndpointError(WireError):
@@ -45,13 +51,19 @@ class UdpEndpoint:
 
     def send(self, data: bytes, addr: Address) -> bool:
         """Send one datagram; False (and counted in ``send_errors``) if the OS refused it
-        (buffer full, peer port closed): UDP is lossy and the caller tolerates it."""
+        (buffer full, peer port closed, no route to the peer's network, a firewall): UDP is
+        lossy and the caller tolerates it."""
         if len(data) > MAX_DATAGRAM:
             raise EndpointError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
         try:
             self._sock.sendto(data, addr)
             return True
         except (BlockingIOError, ConnectionRefusedError):
+            self.send_errors += 1
+            return False
+        except OSError as e:
+            if e.errno not in _SEND_LOST:
+                raise
             self.send_errors += 1
             return False
 
@@ -68,6 +80,8 @@ class UdpEndpoint:
             except OSError as e:
                 if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                     break
+                if e.errno in _SEND_LOST:  # an ICMP error of an earlier send: nothing to read
+                    continue
                 raise
             out.append((data, addr[:2]))
         return out

@@ -37,6 +37,11 @@ def parse_addr(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def parse_addrs(text: str) -> list[tuple[str, int]]:
+    """argparse type: comma-separated HOST:PORT addresses."""
+    return [parse_addr(a) for a in text.split(",")]
+
+
 def parse_ports(text: str) -> list[int]:
     """argparse type: comma-separated UDP ports."""
     try:
@@ -93,10 +98,53 @@ def parse_speedup(text: str) -> float:
 
 
 def add_clock_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep (deterministic, as fast as possible) or realtime")  # fmt: skip
-    p.add_argument("--speedup", type=parse_speedup, default=1.0, metavar="X",
+    """--clock, --speedup; None when not given (a manifest says them instead), see
+    `resolve_placement`."""
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="lockstep (deterministic, as fast as possible; default) or "
+                        "realtime")  # fmt: skip
+    p.add_argument("--speedup", type=parse_speedup, metavar="X",
                    help="realtime: sim time = wall time × X (default 1)")  # fmt: skip
+
+
+# What a manifest says for every process, so that all hosts agree: refused beside --manifest.
+_PLACED = {
+    "vehicle": {"gcs": "--gcs", "host": "--host", "truth_ports": "--truth-ports",
+                "truth_peers": "--truth-peers", "truth_log": "--truth-log", "clock": "--clock",
+                "speedup": "--speedup"},
+    "gcs": {"host": "--host", "port": "--port", "truth_log_port": "--truth-log-port",
+            "truth_log": "--truth-log", "clock": "--clock", "speedup": "--speedup",
+            "step_timeout": "--step-timeout", "retransmit": "--retransmit",
+            "connect_timeout": "--connect-timeout"},
+}  # fmt: skip
+
+
+def resolve_placement(args: argparse.Namespace, role: str):
+    """`mqs vehicle|gcs`: with ``--manifest``, the addresses, clock and timeouts it gives (and
+    its scenario, unless it names none), refusing the options it decides; without, the
+    options' defaults. The manifest (or None)."""
+    manifest = None
+    if args.manifest is not None:
+        from gcs.sitl.manifest import load_manifest
+
+        given = [flag for name, flag in _PLACED[role].items() if getattr(args, name) is not None]
+        if given:
+            raise MqsError(
+                f"{given[0]}: the manifest {args.manifest} says where every process is and how "
+                "the run is clocked and timed, so that all hosts agree; drop it"
+            )
+        manifest = load_manifest(args.manifest)
+        if manifest.scenario is not None:
+            if args.scenario is not None:
+                raise MqsError(
+                    f"--scenario {args.scenario}: the manifest {args.manifest} names its "
+                    f"scenario ({manifest.scenario}); drop one of them"
+                )
+            args.scenario = str(manifest.scenario)
+        args.clock, args.speedup = manifest.clock, manifest.speedup
+    args.clock = args.clock or "lockstep"
+    args.speedup = 1.0 if args.speedup is None else args.speedup
+    return manifest
 
 
 def add_overrun_args(p: argparse.ArgumentParser, defaults: bool = True) -> None:
@@ -219,20 +267,37 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     from vehicle_sim.process import VehicleConfig, VehicleProcess
 
+    if args.standalone and args.manifest is not None:
+        raise MqsError("--manifest places swarm vehicles; a --standalone vehicle takes --gcs")
+    manifest = resolve_placement(args, "vehicle")
     sc = load_scenario(args.scenario)
     if not args.standalone:
         check_clock_args(args)
     if args.standalone:
+        args.gcs = args.gcs or DEFAULT_GCS
+        args.host = args.host or "127.0.0.1"
         return cmd_standalone(args, sc)
-    if args.truth_ports is None:
-        raise MqsError("--truth-ports is required for a swarm vehicle (or pass --standalone)")
     n = sc.n_agents
     if not 1 <= args.sysid <= n:
         raise MqsError(f"--sysid {args.sysid} is not an agent of {sc.source} (valid: 1..{n})")
-    if len(args.truth_ports) != n:
-        raise MqsError(
-            f"--truth-ports lists {len(args.truth_ports)} ports; the scenario has {n} vehicles"
-        )
+    if manifest is not None:
+        manifest.check_scenario(sc)
+        place, fc = manifest.vehicles[args.sysid], manifest.fusion_center
+        truth_addrs = manifest.truth_addrs()
+        args.gcs, args.truth_log, args.host = fc.swarm_addr, fc.truth_log_addr, place.bind
+        # as `mqs run` gives its vehicles: half the fusion center's loss timeout, so that a
+        # follower that waited for a dead neighbour still answers in time
+        if args.truth_timeout is None:
+            args.truth_timeout = manifest.loss_timeout_s / 2
+        if args.exit_after is None:
+            args.exit_after = manifest.exit_after_s
+        if args.setpoint_timeout is None and args.clock == "lockstep":
+            args.setpoint_timeout = LOCKSTEP_SETPOINT_TIMEOUT_S
+    else:
+        truth_addrs = _truth_addrs(args, n)
+    args.gcs = args.gcs or DEFAULT_GCS
+    args.truth_timeout = 30.0 if args.truth_timeout is None else args.truth_timeout
+    args.exit_after = EXIT_AFTER_S if args.exit_after is None else args.exit_after
     i = args.sysid - 1
     graph = sc.graph
     from gcs.latency import max_delay_steps
@@ -261,7 +326,7 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
         seed=sc.seed,
         start_pos_m=args.start or start_position(sc, args.sysid),
         gcs_addr=args.gcs,
-        truth_addrs={j + 1: (args.host, p) for j, p in enumerate(args.truth_ports)},
+        truth_addrs=truth_addrs,
         truth_log_addr=args.truth_log,
         bind_host=args.host,
         key=signing_key(args),
@@ -289,6 +354,33 @@ def _cmd_vehicle(args: argparse.Namespace) -> int:
 
         watch_silence(lambda: vehicle.st.last_fc_wall_s, args.exit_after, say)
     return vehicle.run()
+
+
+DEFAULT_GCS = ("127.0.0.1", 14560)
+# lockstep: a vehicle waits for its peers; only a long silence means the fusion center is gone
+# (then it holds position). What `mqs run` gives its vehicles, and a manifest's.
+LOCKSTEP_SETPOINT_TIMEOUT_S = 30.0
+
+
+def _truth_addrs(args: argparse.Namespace, n: int) -> dict[int, tuple[str, int]]:
+    """Every vehicle's truth-channel address from --truth-peers (HOST:PORT each) or
+    --truth-ports (ports on --host); the bind address (--host) defaults to this vehicle's own
+    truth peer's host."""
+    if args.truth_peers is not None:
+        addrs, flag = args.truth_peers, "--truth-peers"
+    elif args.truth_ports is not None:
+        host = args.host or "127.0.0.1"
+        addrs, flag = [(host, p) for p in args.truth_ports], "--truth-ports"
+    else:
+        raise MqsError(
+            "--truth-peers (or --truth-ports, or --manifest) is required for a swarm vehicle "
+            "(or pass --standalone)"
+        )
+    if len(addrs) != n:
+        raise MqsError(f"{flag} lists {len(addrs)} addresses; the scenario has {n} vehicles")
+    if args.host is None:
+        args.host = addrs[args.sysid - 1][0]
+    return {j + 1: a for j, a in enumerate(addrs)}
 
 
 def _open_log(args: argparse.Namespace, sc: Scenario, key, plan, traj, faults):
@@ -379,10 +471,26 @@ def cmd_gcs(args: argparse.Namespace) -> int:
     from gcs.sitl.fusion_process import FusionCenterProcess
     from gcs.sitl.realtime import OVERRUN_STEPS, clock_report, uplink_age
 
+    manifest = resolve_placement(args, "gcs")
     check_clock_args(args)
     sc = load_scenario(args.scenario)
     check_swarm_size(sc)
     refuse_for_clock(sc, args.clock)
+    if args.truth_log is not None and args.truth_log_port is not None:
+        raise MqsError("--truth-log HOST:PORT and --truth-log-port P: give one of them")
+    if manifest is not None:
+        manifest.check_scenario(sc)
+        fc_place = manifest.fusion_center
+        args.host, args.port = fc_place.bind, fc_place.port
+        args.truth_log = (fc_place.bind, fc_place.truth_log_port)
+        args.step_timeout = manifest.loss_timeout_s
+        args.retransmit = manifest.retransmit_s
+        args.connect_timeout = manifest.connect_timeout_s
+    args.host = args.host or "127.0.0.1"
+    args.port = 14560 if args.port is None else args.port
+    if args.truth_log is None:
+        args.truth_log = (args.host, args.truth_log_port or 0)
+    args.step_timeout = 30.0 if args.step_timeout is None else args.step_timeout
     if args.settle is None:
         args.settle = sc.safety.settle_s
     key = signing_key(args)  # before planning: a bad key file fails at once
@@ -419,7 +527,10 @@ def cmd_gcs(args: argparse.Namespace) -> int:
             traj,
             host=args.host,
             port=args.port,
-            truth_log_port=args.truth_log_port,
+            truth_log=args.truth_log,
+            retransmit_s=args.retransmit,
+            connect_timeout_s=args.connect_timeout or 60.0,
+            placement=None if manifest is None else manifest.describe,
             key=key,
             settle_s=args.settle,
             step_timeout_s=args.step_timeout,
@@ -441,7 +552,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(
                 f"fusion center listening on {args.host}:{fc.port}; evaluation truth on "
-                f"{args.host}:{fc.truth_log_port} (mqs vehicle --truth-log)",
+                f"{args.truth_log[0]}:{fc.truth_log_port} (mqs vehicle --truth-log)",
                 flush=True,
             )
         run = fc.run(progress=None if args.progress is None else _progress_file(args.progress))
@@ -496,7 +607,7 @@ def cmd_gcs(args: argparse.Namespace) -> int:
         with open(args.summary, "w") as fh:
             json.dump(summary, fh)
     if no_truth:
-        where = f"{args.host}:{fc.truth_log_port}"
+        where = f"{args.truth_log[0]}:{fc.truth_log_port}"
         print(
             f"mqs gcs: no truth from agents {no_truth} reached the evaluation port {where}, "
             f"so the run's safety cannot be judged; start each vehicle with --truth-log {where}",
@@ -519,11 +630,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     v = sub.add_parser("vehicle", help="run one simulated quadcopter (a SITL vehicle process)")
     v.add_argument("--sysid", type=int, required=True, help="agent id = MAVLink system id")
     v.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: embedded)")
-    v.add_argument("--gcs", type=parse_addr, default=("127.0.0.1", 14560), metavar="HOST:PORT",
+    v.add_argument("--manifest", metavar="FILE",
+                   help="swarm manifest (TOML, docs/manifest.md): this vehicle's addresses, its "
+                        "peers', the fusion center's, the clock and timeouts")  # fmt: skip
+    v.add_argument("--gcs", type=parse_addr, metavar="HOST:PORT",
                    help="the fusion center's UDP address (default 127.0.0.1:14560)")  # fmt: skip
-    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    v.add_argument("--truth-ports", type=parse_ports, metavar="P1,P2,…",
-                   help="truth-channel UDP port of every vehicle, in agent order")  # fmt: skip
+    v.add_argument("--host", help="address to bind (default: this vehicle's --truth-peers "
+                                  "host, else 127.0.0.1)")  # fmt: skip
+    peers = v.add_mutually_exclusive_group()
+    peers.add_argument("--truth-peers", type=parse_addrs, metavar="H1:P1,H2:P2,…",
+                       help="truth-channel address of every vehicle, in agent order (this "
+                            "vehicle binds its own)")  # fmt: skip
+    peers.add_argument("--truth-ports", type=parse_ports, metavar="P1,P2,…",
+                       help="truth-channel UDP port of every vehicle on --host, in agent "
+                            "order (every vehicle on this host)")  # fmt: skip
     v.add_argument("--standalone", action="store_true",
                    help="no fusion center: fly for a ground station at --gcs")  # fmt: skip
     v.add_argument("--port", type=int, default=0,
@@ -540,12 +660,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "shared-memory board (mqs run makes one) instead of datagrams")  # fmt: skip
     v.add_argument("--start", type=parse_xyz, metavar="X,Y,Z",
                    help="start position, m ENU (default: its planned place at t=0)")  # fmt: skip
-    v.add_argument("--truth-timeout", type=positive, default=30.0, metavar="S",
-                   help="measure the others after S s without an in-neighbour's truth")  # fmt: skip
+    v.add_argument("--truth-timeout", type=positive, metavar="S",
+                   help="measure the others after S s without an in-neighbour's truth "
+                        "(default 30; with --manifest, half its loss_timeout_s)")  # fmt: skip
     v.add_argument("--setpoint-timeout", type=float, metavar="S",
                    help="hold position after S s without setpoints (lockstep: wall, default 10;"
                         " realtime: sim time, default 2)")  # fmt: skip
-    v.add_argument("--exit-after", type=non_negative, default=EXIT_AFTER_S, metavar="S",
+    v.add_argument("--exit-after", type=non_negative, metavar="S",
                    help="exit (status 0, one line on stderr) after S wall seconds without a "
                         "frame from the fusion center, counted from the start or its last one "
                         f"(default {EXIT_AFTER_S:g}: more than its 30 s loss timeout plus the "
@@ -564,14 +685,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--settle", type=non_negative, metavar="S",
                    help="how long to fly on after T, holding the goal, still checked "
                         "(default: the scenario's [safety] settle_s)")  # fmt: skip
-    g.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    g.add_argument("--port", type=int, default=14560, help="the swarm's UDP port (default 14560)")
-    g.add_argument("--truth-log-port", type=int, default=0, help="evaluation truth port")
+    g.add_argument("--manifest", metavar="FILE",
+                   help="swarm manifest (TOML, docs/manifest.md): the fusion center's addresses, "
+                        "where each vehicle runs, the clock and timeouts")  # fmt: skip
+    g.add_argument("--host", help="address to bind (default 127.0.0.1)")
+    g.add_argument("--port", type=int, help="the swarm's UDP port (default 14560)")
+    g.add_argument("--truth-log-port", type=int,
+                   help="evaluation truth port on --host (default: any free port)")  # fmt: skip
+    g.add_argument("--truth-log", type=parse_addr, metavar="HOST:PORT",
+                   help="evaluation truth address to bind (or --truth-log-port)")  # fmt: skip
+    g.add_argument("--retransmit", type=positive, metavar="S",
+                   help="lockstep: send a tick again after S wall seconds without its "
+                        "acknowledgement (default 1 on a clean link; a few round trips of "
+                        "the network)")  # fmt: skip
+    g.add_argument("--connect-timeout", type=positive, metavar="S",
+                   help="give up once no new vehicle announced itself for S s "
+                        "(default 60)")  # fmt: skip
     g.add_argument("--truth-board", metavar="FILE",
                    help="lockstep: also read the evaluation truth from the vehicles' "
                         "shared-memory board")  # fmt: skip
-    g.add_argument("--step-timeout", type=positive, default=30.0, metavar="S",
-                   help="mark a vehicle lost after this many seconds of silence")  # fmt: skip
+    g.add_argument("--step-timeout", type=positive, metavar="S",
+                   help="mark a vehicle lost after this many seconds of silence "
+                        "(default 30)")  # fmt: skip
     add_fault_args(g)
     g.add_argument("--result", metavar="FILE.npz", help="write estimates/setpoints/truth")
     g.add_argument("--summary", metavar="FILE.json", help="write the run summary as JSON")

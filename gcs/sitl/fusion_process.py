@@ -175,6 +175,7 @@ class FusionCenterProcess:
         host: str = "127.0.0.1",
         port: int = 0,
         truth_log_port: int = 0,
+        truth_log: tuple[str, int] | None = None,
         key: SigningKey | None = None,
         settle_s: float = 0.0,
         connect_timeout_s: float = 60.0,
@@ -188,8 +189,18 @@ class FusionCenterProcess:
         truth_board: str | None = None,
         on_overrun: str = "slow",
         overrun_steps: int = OVERRUN_STEPS,
+        retransmit_s: float | None = None,
+        placement: Callable[[list[int]], str] | None = None,
     ) -> None:
+        """``truth_log``: the evaluation port's bind address (default ``host``:
+        ``truth_log_port``). ``retransmit_s``: lockstep, a tick not acknowledged within this is
+        sent again (default: RETRANSMIT_CLEAN_S, or with link faults on RETRANSMIT_FAULTY_S
+        plus their delays). ``placement``: names where agents run, for the message about
+        vehicles that never connected (a manifest's `describe`)."""
         refuse_for_clock(scenario, clock)
+        if retransmit_s is not None and not 0 < retransmit_s < float("inf"):
+            raise SitlConfigError(f"retransmit_s={retransmit_s!r}; valid: a finite number > 0")
+        self.placement = placement
         if on_overrun not in OVERRUN_POLICIES:
             raise SitlConfigError(f"on_overrun={on_overrun!r}; valid: {OVERRUN_POLICIES}")
         if not (isinstance(overrun_steps, int) and overrun_steps >= 1):
@@ -224,10 +235,12 @@ class FusionCenterProcess:
         self.retransmit_s = RETRANSMIT_CLEAN_S
         if self.fault_plan.active:
             self.retransmit_s = RETRANSMIT_FAULTY_S + 2 * self.fault_plan.max_delay_s()
+        if retransmit_s is not None:
+            self.retransmit_s = float(retransmit_s)
         # agent id -> the last tick datagram: its messages, or its `StepDatagrams` row
         self._last_tick: dict[int, list | np.ndarray] = {}
         self.truth_link = Link(
-            UdpEndpoint(host, truth_log_port), GCS_SYSID, GCS_COMPID + 1, key,
+            UdpEndpoint(*(truth_log or (host, truth_log_port))), GCS_SYSID, GCS_COMPID + 1, key,
             accept_sysids=vehicles,
         )  # fmt: skip
         self.connect_timeout_s = connect_timeout_s
@@ -365,9 +378,11 @@ class FusionCenterProcess:
                     if refused.unsigned
                     else ""
                 )
+                where = "" if self.placement is None else f" ({self.placement(missing)})"
                 raise RunStopped(
-                    f"vehicles {missing} sent no HEARTBEAT within {self.connect_timeout_s:g} s "
-                    f"of the last one that did ({len(heard)} of {self.n} did){why}"
+                    f"vehicles {missing}{where} never connected: they sent no HEARTBEAT within "
+                    f"{self.connect_timeout_s:g} s of the last one that did ({len(heard)} of "
+                    f"{self.n} did){why}"
                 )
             self.link.wait(min(left, 0.1))
             frames = self.link.receive()

@@ -36,9 +36,10 @@ from gcs.errors import MqsError
 from gcs.safety import EXIT_LOST, EXIT_SAFE, EXIT_STOPPED, EXIT_UNSAFE
 from gcs.scenario import Scenario
 from gcs.sitl import refuse_for_clock
+from gcs.sitl.cli import LOCKSTEP_SETPOINT_TIMEOUT_S, check_swarm_size
 from gcs.sitl.cli import build_parser as process_commands
-from gcs.sitl.cli import check_swarm_size
 from gcs.sitl.lifeline import Lifeline
+from gcs.sitl.manifest import Manifest
 from mavwire.faults import FaultSpec
 from mavwire.signing import DEFAULT_ENV_VAR as KEY_ENV
 from mavwire.signing import SigningKey
@@ -292,6 +293,7 @@ def launch_sitl(
     on_steps: Callable[[int, int], None] | None = None,
     on_overrun: str | None = None,
     overrun_steps: int | None = None,
+    manifest: Manifest | None = None,
 ) -> SitlOutcome:
     """Fly `scenario` for T = `total_time_s` as N + 1 processes on `host`; `clock` "lockstep"
     (deterministic) or "realtime" (wall clock × `speedup`).
@@ -310,6 +312,13 @@ def launch_sitl(
       steps), e.g. for a progress line.
     on_overrun, overrun_steps: real time, a fusion center that falls behind its clock
       (`gcs.sitl.realtime.Overrun`); None: its defaults.
+    manifest: a swarm manifest whose fusion center is on this host: the fusion center and the
+      vehicles placed on this host are started with ``--manifest`` (its addresses, clock and
+      timeouts; `host`, `clock`, `speedup` and `loss_timeout_s` here are then not used), the
+      others are waited for, started on their hosts by the user (`mqs run --manifest` or `mqs
+      vehicle --manifest` there); the fusion center names any that never connect. The truth
+      channel goes through a shared-memory board when every process is on this host (in
+      lockstep), else as datagrams.
     """
     check_swarm_size(scenario)
     refuse_for_clock(scenario, clock)
@@ -318,6 +327,18 @@ def launch_sitl(
         settle_s = scenario.safety.settle_s
     n = scenario.n_agents
     say = progress or (lambda _msg: None)
+    here = list(range(1, n + 1))  # the vehicles this launcher starts
+    if manifest is not None:
+        manifest.check_scenario(scenario)
+        local = manifest.local_hosts()
+        if manifest.fusion_center.host not in local:
+            raise LaunchError(
+                f"the manifest's fusion center is on {manifest.fusion_center.host} "
+                f"({manifest.fusion_center.address}), not this host"
+            )
+        clock, speedup = manifest.clock, manifest.speedup
+        here = [i for i, v in manifest.vehicles.items() if v.host in local]
+    away = [i for i in range(1, n + 1) if i not in here]
     _precompile()
     with tempfile.TemporaryDirectory(prefix="mqs-sitl-", dir=workdir) as tmp:
         tmpdir = Path(tmp)
@@ -326,20 +347,32 @@ def launch_sitl(
         result_path = tmpdir / "result.npz"
         summary_path = tmpdir / "summary.json"
         progress_path = tmpdir / "progress"
-        ports = free_udp_ports(n + 2, host)
-        gcs_port, truth_log_port, truth_ports = ports[0], ports[1], ports[2:]
-        truth_arg = ",".join(str(p) for p in truth_ports)
-        common = ["--scenario", str(scen_path), "--host", host]
+        if manifest is None:
+            ports = free_udp_ports(n + 2, host)
+            gcs_port, truth_log_port, truth_ports = ports[0], ports[1], ports[2:]
+            truth_arg = ",".join(f"{host}:{p}" for p in truth_ports)
+            gcs_addr, truth_log_addr = (host, gcs_port), (host, truth_log_port)
+            common = ["--scenario", str(scen_path)]
+            if clock != "lockstep":
+                common += ["--clock", clock, "--speedup", repr(float(speedup))]
+            placed = ["--host", host]  # the fusion center's bind address
+        else:
+            gcs_addr = manifest.fusion_center.swarm_addr
+            truth_log_addr = manifest.fusion_center.truth_log_addr
+            # the manifest's scenario, else the launcher's (a copy of the same text)
+            common = ["--manifest", str(manifest.path)]
+            if manifest.scenario is None:
+                common += ["--scenario", str(scen_path)]
+            placed = []
         if key is None:
             common.append("--no-signing")
-        if clock != "lockstep":
-            common += ["--clock", clock, "--speedup", repr(float(speedup))]
         if link_faults is not None:
             common += ["--link-faults", link_faults.to_text()]
         env = _child_env(key)
-        fc_cmd = ["gcs", *common, "--port", str(gcs_port), "--scenario-name", scenario.source]
+        fc_cmd = ["gcs", *common, *placed, "--scenario-name", scenario.source]
         fc_cmd += ["--T", repr(total_time_s), "--settle", repr(settle_s)]
-        fc_cmd += ["--truth-log-port", str(truth_log_port)]
+        if manifest is None:
+            fc_cmd += ["--port", str(gcs_port), "--truth-log-port", str(truth_log_port)]
         if on_overrun is not None:
             fc_cmd += ["--on-overrun", on_overrun]
         if overrun_steps is not None:
@@ -347,7 +380,7 @@ def launch_sitl(
         fc_cmd += ["--result", str(result_path), "--summary", str(summary_path), "--quiet"]
         if on_steps is not None:
             fc_cmd += ["--progress", str(progress_path)]
-        if loss_timeout_s is not None:
+        if loss_timeout_s is not None and manifest is None:
             fc_cmd += ["--step-timeout", repr(loss_timeout_s)]
         if log_path is not None:
             fc_cmd += ["--log", str(log_path)]
@@ -357,7 +390,7 @@ def launch_sitl(
         lifeline: Lifeline | None = None
         finished = False
         try:
-            if clock == "lockstep":
+            if clock == "lockstep" and not away:
                 # every process on this host: the truth channel through shared memory
                 board = create_board_file(n)
                 fc_cmd += ["--truth-board", str(board)]
@@ -365,23 +398,25 @@ def launch_sitl(
             lifeline = Lifeline(remove=[tmpdir] + ([] if board is None else [board]))
             fc = start_child(fc_cmd, env, fork=False, lifeline=lifeline)
             procs.append(("fusion center", fc))
-            for i in range(1, n + 1):
+            for i in here:
                 cmd = ["vehicle", "--sysid", str(i), *common]
                 # the lifeline ends a vehicle with its launcher: no timer of its own
                 cmd += ["--exit-after", "0"]
-                cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-ports", truth_arg]
-                cmd += ["--truth-log", f"{host}:{truth_log_port}"]
+                if manifest is None:
+                    cmd += ["--gcs", f"{host}:{gcs_port}", "--truth-peers", truth_arg]
+                    cmd += ["--truth-log", f"{host}:{truth_log_port}"]
                 if board is not None:
                     cmd += ["--truth-board", str(board)]
-                if loss_timeout_s is not None:
+                if loss_timeout_s is not None and manifest is None:
                     # half the fusion center's: a follower that waited for a dead neighbour
                     # still answers before the fusion center would give up on it too
                     cmd += ["--truth-timeout", repr(loss_timeout_s / 2)]
                 # lockstep: a vehicle waits for its peers; only a long silence means the
                 # fusion center is gone (then the vehicle holds position). Real time: the
                 # vehicle's own default, 2 s of sim time, unless given.
-                if setpoint_timeout_s is not None or clock == "lockstep":
-                    hold_s = 30.0 if setpoint_timeout_s is None else setpoint_timeout_s
+                if setpoint_timeout_s is not None or (clock == "lockstep" and manifest is None):
+                    hold_s = LOCKSTEP_SETPOINT_TIMEOUT_S
+                    hold_s = hold_s if setpoint_timeout_s is None else setpoint_timeout_s
                     cmd += ["--setpoint-timeout", repr(hold_s)]
                 # real time: vehicles are the physics clock, they must not be starved, nor
                 # start on a copy of the launcher's memory (its first writes fault page by
@@ -389,9 +424,14 @@ def launch_sitl(
                 lockstep = clock == "lockstep"
                 child = start_child(cmd, env, nice=lockstep, fork=lockstep, lifeline=lifeline)
                 procs.append((f"vehicle {i}", child))
-            say(f"started the fusion center and {n} vehicles (pids {[p.pid for _, p in procs]})")
+            say(
+                f"started the fusion center and {len(here)} vehicles "
+                f"(pids {[p.pid for _, p in procs]})"
+            )
+            if away:
+                say(f"waiting for vehicles {manifest.describe(away)} to connect")
             if on_started is not None:
-                on_started({"fusion_center": (host, gcs_port), "truth_log": (host, truth_log_port)})
+                on_started({"fusion_center": gcs_addr, "truth_log": truth_log_addr})
             t0 = time.monotonic()
             seen = ""
             while True:
@@ -436,6 +476,71 @@ def launch_sitl(
             truth=arrays["truth"],
             wall_time_s=wall,
         )
+
+
+def run_vehicles_here(
+    manifest: Manifest,
+    *,
+    key: SigningKey | None,
+    scenario_path: str | None = None,
+    link_faults: FaultSpec | None = None,
+    progress: Callable[[str], None] | None = None,
+    poll_s: float = 0.2,
+) -> int:
+    """`mqs run --manifest M` on a host without the fusion center: start the vehicles the
+    manifest places on this host, each ending after the manifest's ``exit_after_s`` without a
+    frame from its fusion center (the run is over, or the fusion center is gone), and
+    supervise them until all have ended. Ctrl-C or SIGTERM tears them down; if this process
+    is killed, their lifelines end them. The status: 0 if every vehicle ended on its own
+    (done, or diverged and reported), else 4 with one line naming the vehicles that failed."""
+    local = manifest.local_hosts()
+    here = [i for i, v in manifest.vehicles.items() if v.host in local]
+    if not here:
+        hosts = ", ".join(f"{h} ({a})" for h, a in sorted(manifest.hosts.items()))
+        raise LaunchError(
+            f"no process of {manifest.path} runs on this host: none of its hosts' addresses is "
+            f"an address of this machine ({hosts})"
+        )
+    say = progress or (lambda _msg: None)
+    common = ["--manifest", str(manifest.path)]
+    if scenario_path is not None:
+        common += ["--scenario", scenario_path]
+    if key is None:
+        common.append("--no-signing")
+    if link_faults is not None:
+        common += ["--link-faults", link_faults.to_text()]
+    lockstep = manifest.clock == "lockstep"
+    if lockstep:
+        _precompile()  # forked vehicles start with their kernels loaded
+    env = _child_env(key)
+    procs: list[tuple[str, subprocess.Popen | ForkedChild]] = []
+    lifeline = Lifeline(remove=[])
+    finished = False
+    try:
+        for i in here:
+            cmd = ["vehicle", "--sysid", str(i), *common]
+            child = start_child(cmd, env, nice=lockstep, fork=lockstep, lifeline=lifeline)
+            procs.append((f"vehicle {i}", child))
+        say(
+            f"started vehicles {manifest.describe(here)} (pids {[p.pid for _, p in procs]}); "
+            f"the fusion center is at {manifest.fusion_center.address}:"
+            f"{manifest.fusion_center.port}"
+        )
+        while any(p.poll() is None for _, p in procs):
+            time.sleep(poll_s)
+        finished = True
+    finally:
+        with _signals_deferred(replay=finished):
+            _teardown(procs)
+            lifeline.close()
+    failed = [
+        f"{name} (pid {p.pid}) ended with status {p.returncode}"
+        for name, p in procs
+        if p.returncode not in (0, EXIT_DIVERGED)
+    ]
+    if failed:
+        raise LaunchError("; ".join(failed))
+    return EXIT_SAFE
 
 
 def _stopped_by_overrun(summary_path: Path) -> bool:
