@@ -131,13 +131,14 @@ class Hosts:
 
     # --- kernel loss ---------------------------------------------------------------------------
 
-    def drop(self, role: str, match: str, percent: int) -> None:
+    def drop(self, role: str, match: str, percent: int, name: str) -> None:
         """Drop ``percent`` % of the datagrams ``match`` (an nft match, e.g. "udp dport 14560")
-        on host ``role``'s input hook, counted by nftables."""
+        on host ``role``'s input hook, counted by nftables under the comment ``name``."""
         rules = (
             f"table inet {NFT_TABLE} {{\n chain input {{\n"
             "  type filter hook input priority 0; policy accept;\n"
-            f"  {match} numgen random mod 100 < {percent} counter drop\n }}\n}}\n"
+            f'  {match} numgen random mod 100 < {percent} counter drop comment "{name}"\n'
+            " }\n}\n"
         )
         out = subprocess.run(
             ["ip", "netns", "exec", self.ns[role], "nft", "-f", "-"],
@@ -147,13 +148,16 @@ class Hosts:
             raise RuntimeError(f"nft on {role}: {out.stderr.strip()}")
         self.nft.add(role)
 
-    def dropped(self, role: str) -> int:
-        """Packets nftables dropped on host ``role`` so far."""
+    def dropped(self, role: str, name: str) -> int:
+        """Packets nftables dropped on host ``role`` so far by the rule ``name``."""
         out = _run(["ip", "netns", "exec", self.ns[role], "nft", "-j", "list", "table", "inet",
                     NFT_TABLE])  # fmt: skip
         total = 0
         for item in json.loads(out.stdout)["nftables"]:
-            for expr in item.get("rule", {}).get("expr", []):
+            rule = item.get("rule", {})
+            if rule.get("comment") != name:
+                continue
+            for expr in rule.get("expr", []):
                 if "counter" in expr:
                     total += expr["counter"]["packets"]
         return total

@@ -134,30 +134,38 @@ def test_lockstep_across_namespaces_equals_the_in_process_engine(hosts, tmp_path
 @pytest.mark.timeout(600)
 def test_one_percent_kernel_loss_matches_the_retransmits_and_incomplete_steps(hosts, tmp_path):
     """1 % of the radio links' step datagrams dropped by the kernel (nftables on each
-    receiving namespace's input hook): the run completes every step; each lost answer costs
-    one retransmission, each lost measurement one retransmission and one incomplete step."""
+    receiving namespace's input hook, its own counters per sending host): the run completes
+    every step, and a lost measurement stays lost (its rows masked). A leader waits for no
+    one, so its lost datagrams are exactly its retransmissions: one per lost answer or
+    measurement, and one incomplete step per lost measurement. A follower waits for its
+    in-neighbours' truth before it answers, so one of its in-neighbours' lost ticks may
+    (in a cycle of followers) bring it its own tick again, answered twice: its incomplete
+    steps still match exactly, its retransmissions at least."""
     if has_netem(hosts.ns["ground"]):  # pragma: no cover (this kernel has none)
-        pass  # netem would add delay; the loss here is the kernel's own either way
+        pytest.fail("netem exists here: add its delay to this test")
     big = f"udp length > {STEP_DATAGRAM_UDP_LEN}"
-    hosts.drop("ground", f"udp dport {FC_PORT} {big}", 1)  # uplinks: measurements
-    for role in ("hostA", "hostB"):
-        hosts.drop(role, f"udp sport {FC_PORT} {big}", 1)  # downlinks: answers and ticks
+    for role in ("hostA", "hostB"):  # uplinks, counted per sending host; downlinks
+        hosts.drop("ground", f"ip saddr {hosts.addr[role]} udp dport {FC_PORT} {big}", 1, role)
+        hosts.drop(role, f"udp sport {FC_PORT} {big}", 1, "down")
     T = 8.0
     status, summary, _out, veh, _ = _fly(hosts, tmp_path, T, retransmit_s=0.5)
     assert status in (0, 1), (tmp_path / "ground.err").read_text()
     run, links = summary["run"], summary["links"]
     assert run["steps_run"] == run["n_steps"] and run["lost"] == []
-    up = hosts.dropped("ground")
-    down = hosts.dropped("hostA") + hosts.dropped("hostB")
-    retransmits = sum(ls["retransmits"] for ls in links.values())
-    incomplete = sum(ls["measurements"]["steps_incomplete"] for ls in links.values())
-    n = len(links)
-    print(f"kernel drops: {up} up, {down} down; {retransmits} retransmits, "
-          f"{incomplete} incomplete steps")  # fmt: skip
-    assert up + down > 0
-    assert retransmits - incomplete == down, (retransmits, incomplete, down, up)
-    # a measurement lost answering the last tick is never gathered (the run is over)
-    assert 0 <= up - incomplete <= n, (retransmits, incomplete, down, up)
+    groups = {"hostA": (1, 2, 3), "hostB": (4, 5, 6, 7, 8)}
+    for role, ids in groups.items():
+        up, down = hosts.dropped("ground", role), hosts.dropped(role, "down")
+        retransmits = sum(links[str(i)]["retransmits"] for i in ids)
+        incomplete = sum(links[str(i)]["measurements"]["steps_incomplete"] for i in ids)
+        print(f"{role}: kernel drops {up} up, {down} down; {retransmits} retransmits, "
+              f"{incomplete} incomplete steps")  # fmt: skip
+        # a measurement lost answering the last tick is never gathered (the run is over)
+        last = up - incomplete
+        assert 0 <= last <= len(ids), (role, up, down, retransmits, incomplete)
+        if role == "hostA":
+            assert retransmits == down + up - last, (role, up, down, retransmits, incomplete)
+        else:
+            assert retransmits >= down + up - last, (role, up, down, retransmits, incomplete)
     for p in veh.values():
         assert p.poll() is None  # still flying (waiting), no crash
     assert "Traceback" not in _vehicle_errors(tmp_path)

@@ -378,9 +378,9 @@ class FusionCenterProcess:
                     if refused.unsigned
                     else ""
                 )
-                where = "" if self.placement is None else f" ({self.placement(missing)})"
+                who = missing if self.placement is None else self.placement(missing)
                 raise RunStopped(
-                    f"vehicles {missing}{where} never connected: they sent no HEARTBEAT within "
+                    f"vehicles {who} never connected: they sent no HEARTBEAT within "
                     f"{self.connect_timeout_s:g} s of the last one that did ({len(heard)} of "
                     f"{self.n} did){why}"
                 )
@@ -499,7 +499,7 @@ class FusionCenterProcess:
                     ls.go_silent(k)
                 break
             if now >= resend_at:
-                self._retransmit(waiting)
+                self._retransmit(self._unexplained(waiting))
                 resend_at = now + self.retransmit_s
             wait_s = min(left, resend_at - now)
             if link.wait(min(wait_s, QUEUE_QUIET_S) if queued else wait_s):
@@ -517,6 +517,25 @@ class FusionCenterProcess:
             self._take(link.parse_batch(queued), k, waiting)
         self.acked = [i for i in live if i not in waiting]
         return self._close_step(k, live)
+
+    def _unexplained(self, waiting: set[int]) -> list[int]:
+        """The vehicles of ``waiting`` to send their tick again: all but those downstream
+        (along in-neighbour edges) of a waiting vehicle whose own in-neighbours all answered.
+        A follower waits for its in-neighbours' truth before it answers, so one lost tick
+        holds up everyone that measures its vehicle, directly or not: sending them theirs
+        again would only make them answer twice. Each lost datagram then costs one
+        retransmission, and a chain of waits with no such start (a cycle) gets all of its."""
+        ins = self._graph.in_neighbours
+        roots = [i for i in waiting if not any(j + 1 in waiting for j in ins[i - 1])]
+        held: set[int] = set()
+        todo = list(roots)
+        while todo:
+            j = todo.pop()
+            for i in waiting:
+                if i not in held and i not in roots and j - 1 in ins[i - 1]:
+                    held.add(i)
+                    todo.append(i)
+        return sorted(waiting - held)
 
     def _all_sent(self, queued: list[tuple[bytes, tuple]], waiting: set[int]) -> bool:
         """Whether a datagram from the address of every vehicle in ``waiting`` is queued
