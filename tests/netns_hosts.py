@@ -45,12 +45,6 @@ def why_no_netns() -> str | None:
     return None
 
 
-def why_no_nft() -> str | None:
-    if shutil.which("nft") is None:
-        return "the `nft` command is missing: install Debian's nftables package"
-    return None
-
-
 def has_netem(ns: str) -> bool:
     """Whether this kernel knows the netem qdisc (this one does not)."""
     out = _run(["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", "lo", "root", "netem",

@@ -11,6 +11,7 @@ tests/conftest.py imports the hooks below; tests/test_requires.py tests them.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 import shutil
@@ -40,6 +41,13 @@ def mavproxy_executable() -> str | None:
     return shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
 
 
+@functools.cache
+def _netns_allowed() -> bool:
+    from netns_hosts import why_no_netns  # tests/netns_hosts.py: tries `ip netns add`
+
+    return why_no_netns() is None
+
+
 def _module(name: str) -> Callable[[], bool]:
     return lambda: importlib.util.find_spec(name) is not None
 
@@ -59,6 +67,17 @@ REQUIREMENTS: dict[str, Requirement] = {
         lambda: mavproxy_executable() is not None,
         f"MAVProxy's mavproxy.py beside {sys.executable} (the Python package MAVProxy "
         f"{_TEST_EXTRA})",
+    ),
+    "iproute2": Requirement(
+        lambda: _netns_allowed(),
+        "network namespaces: root and the ip command (Debian package iproute2: apt-get "
+        "install iproute2)",
+        debian="iproute2",
+    ),
+    "nftables": Requirement(
+        lambda: shutil.which("nft") is not None,
+        "the nft command (Debian package nftables: apt-get install nftables)",
+        debian="nftables",
     ),
     "mavsdk": Requirement(
         _module("mavsdk"), f"the Python package mavsdk (MAVSDK's binding) {_TEST_EXTRA}"

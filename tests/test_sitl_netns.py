@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 from engine_scenarios import edited_default
-from netns_hosts import Hosts, has_netem, leftover_namespaces, read_json, why_no_netns, why_no_nft
+from netns_hosts import Hosts, has_netem, leftover_namespaces, read_json
 
 from gcs.engine import run_mission
 from gcs.planning.plan import plan_for_time, plan_path
@@ -24,8 +24,7 @@ from mavwire.codec import to_wire_precision
 from mavwire.signing import SigningKey
 
 pytestmark = pytest.mark.slow
-_WHY = why_no_netns()
-needs_netns = pytest.mark.skipif(_WHY is not None, reason=_WHY or "")
+needs_netns = pytest.mark.requires("iproute2")
 FC_PORT, TRUTH_LOG_PORT = 14560, 14561
 # every datagram of the lockstep's step traffic is longer than this (UDP length, bytes): a
 # measurement with its acknowledgement (>= 128 signed), a step's answer (>= 400); the
@@ -130,7 +129,7 @@ def test_lockstep_across_namespaces_equals_the_in_process_engine(hosts, tmp_path
 
 
 @needs_netns
-@pytest.mark.skipif(why_no_nft() is not None, reason=why_no_nft() or "")
+@pytest.mark.requires("nftables")
 @pytest.mark.timeout(600)
 def test_one_percent_kernel_loss_matches_the_retransmits_and_incomplete_steps(hosts, tmp_path):
     """1 % of the radio links' step datagrams dropped by the kernel (nftables on each
