@@ -212,10 +212,16 @@ def test_real_time_takes_back_a_vehicle_stopped_longer_than_the_timeout(tmp_path
     # SIGSTOP a follower for 1 s (four times the loss timeout of sim time), then SIGCONT: it
     # is lost, heard again, taken back and answered once its measurement is in
     cmd = _short_run(tmp_path, 12, "--json", "--no-signing", "--no-log", "--clock", "realtime")
-    started = time.monotonic()
+    flying_since: list[float] = []
 
     def vehicle_8(kids: list[int]) -> int | None:
-        if time.monotonic() - started < 9.0:  # a few seconds into the flight
+        # two seconds into the flight, however long the processes took to start: the fusion
+        # center writes its progress file at its first step
+        if not flying_since:
+            if _flight_started(kids):
+                flying_since.append(time.monotonic())
+            return None
+        if time.monotonic() - flying_since[0] < 2.0:
             return None
         # real time starts each vehicle as a fresh `mqs vehicle --sysid i` process
         return next(k for k in kids if _sysid_of(k) == 8)
@@ -268,6 +274,20 @@ def _last_started(pids: list[int]) -> int:
         with open(f"/proc/{k}/stat") as fh:
             started[k] = int(fh.read().rsplit(")", 1)[1].split()[19])  # starttime
     return max(pids, key=lambda k: (started[k], k))
+
+
+def _flight_started(kids: list[int]) -> bool:
+    """Whether the fusion center among `kids` has flown its first step (its --progress file,
+    which the launcher always asks for, is written then)."""
+    for pid in kids:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                args = fh.read().split(b"\x00")
+        except FileNotFoundError:  # gone meanwhile
+            continue
+        if b"gcs" in args and b"--progress" in args:
+            return os.path.exists(args[args.index(b"--progress") + 1].decode())
+    return False
 
 
 def _sysid_of(pid: int) -> int | None:
