@@ -11,7 +11,7 @@ from test_sitl_realtime import four_vehicles
 
 from gcs.cli import main
 from gcs.sitl.launcher import launch_sitl
-from gcs.sitl.realtime import SLOW_MARGIN, Overrun
+from gcs.sitl.realtime import ANNOUNCE_STEPS, SLOW_MARGIN, Overrun
 from mavwire import codec
 from mavwire.clock import RealTimeClock
 from mavwire.domain import SimSpeedup
@@ -59,6 +59,11 @@ def test_overrun_slows_to_what_was_made_or_stops(monkeypatch) -> None:
     assert clock.speedup == speeds[-1]
     assert all(e["behind_steps"] > 25 and e["action"] == "slow" for e in over.events)
     assert clock.current_step() - 399 <= 25  # it keeps its clock now
+    # the answers after a change carry it for a second of wall and 20 steps, whichever is
+    # longer: a starved fusion center sends only a few answers in that second
+    k = over.events[-1]["step"]
+    now.t += 5.0
+    assert over.announcing(k + ANNOUNCE_STEPS - 1) and not over.announcing(k + ANNOUNCE_STEPS)
     stop = Overrun("stop", 25, 0.01)
     clock = RealTimeClock(10_000, 10.0, now)
     now.t += 1.0

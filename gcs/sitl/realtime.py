@@ -66,6 +66,8 @@ SPEED_UP_FACTOR = 1.25
 #: a speed-up it fell behind at is not tried again for a while: the ceiling is this fraction of
 #: it, lifted by SPEED_UP_FACTOR every CEILING_LIFT_S on time (the machine's load may go)
 CEILING_MARGIN = 0.9
+#: after a change, answers carry the new speed-up for at least this many steps as well
+ANNOUNCE_STEPS = 20
 CEILING_LIFT_S = 10.0
 # A vehicle heard within this much wall time counts as heard at every step: a process the
 # machine held up for a moment is not lost, however high the speed-up (`[membership]`'s
@@ -93,6 +95,7 @@ class Overrun:
         self.events: list[dict] = []
         self.stopped_at_step: int | None = None
         self.announce_until_s = -1.0
+        self.announce_until_step = -1
         self.asked: float | None = None  # the run's own speed-up, seen at the first check
         self.idle_s = 0.0  # the fusion center's waits so far (wall s)
         self.incomplete = 0  # steps filtered without every live vehicle's frames
@@ -158,11 +161,15 @@ class Overrun:
 
     def _changed(self, k: int, now: float) -> None:
         self.announce_until_s = now + RATE_WINDOW_S
+        self.announce_until_step = k + ANNOUNCE_STEPS
         self._window = [(k, now, self.idle_s)]
         self._since = (k, now, self.idle_s, self.incomplete)
 
-    def announcing(self) -> bool:
-        return time.monotonic() < self.announce_until_s
+    def announcing(self, k: int) -> bool:
+        """Whether step k's answers carry the clock's speed-up: for a second of wall time
+        after a change and for ANNOUNCE_STEPS steps, whichever is longer (a starved fusion
+        center may send only a step or two in that second, and a UDP datagram can be lost)."""
+        return time.monotonic() < self.announce_until_s or k < self.announce_until_step
 
     def report(self, clock: RealTimeClock | None) -> dict:
         return {
@@ -348,7 +355,7 @@ def run_realtime(
                 ls.back(k)  # heard again: a real-time link recovers
         now_step = clock.current_step()
         if now_step <= k + 1 or k - last_sent >= SEND_EVERY_BEHIND or k == n_steps - 1:
-            speedup = clock.speedup if overrun.announcing() else None
+            speedup = clock.speedup if overrun.announcing(k) else None
             fc.send_step(k, out, tick=False, clock_step=clock.current_step(), speedup=speedup)
             last_sent = k
         else:
