@@ -1,13 +1,24 @@
 """#23 item 5: the web viewer that `mqs run --serve` prints, opened in a real browser, shows
-the run: Debian's Chromium, driven by playwright, loads the printed address, and the viewer's
-own store ends up holding every entity the run logged, row for row.
+the run: Debian's Chromium, driven by playwright, loads the printed address; the browser
+receives every entity the run logged, row for row, on the gRPC stream of the printed `url=`;
+and the viewer does not crash.
 
-How the viewer is asked what it holds: the served page keeps its Rerun `WebHandle` as
-`window._handle`, and `WebHandle.save_recording()` encodes the viewer's active recording as
-RRD bytes. Those bytes are read back with rerun's own reader (`rerun.chunk.RrdReader`) and
-compared with the `.rrd` the run saved at the same time (`--rrd`: the same recording stream
-as the one served). The browser's traffic is checked too: the viewer must have read the
-stream from the gRPC address in the printed `url=`. Nothing here looks at pixels.
+Only public interfaces are used, of the page and of the libraries. What the browser received is
+read with the Chrome DevTools Protocol (playwright's `new_cdp_session`): `Network.enable`, then
+`Network.streamResourceContent` (documented, marked experimental) for the viewer's gRPC-web POST
+to the `url=` address, which answers with the bytes received so far; the `Network.dataReceived`
+events after it carry the rest, in their `data`. Those bytes are read with published formats
+only: gRPC-web framing; the protobuf wire format, without Rerun's schema (every length-delimited
+field, at any depth); and the Arrow IPC streams in those fields, as they are or LZ4-block
+compressed (how Rerun sends them), read with pyarrow. Looking for the entity paths in the bytes
+as received is not enough: LZ4 encodes some of them as back-references to earlier bytes, and they
+are not there verbatim. The Arrow batches of the recording (the messages that name its recording
+id; the blueprints travel on the same stream) hold their entity path in `rerun:entity_path`,
+with the leading `/`, as the chunks of rerun's own reader do. They are compared, row for row,
+with the `.rrd` the run saved at the same time (`--rrd`: the same recording stream as the one
+served), read with that reader. A crash is seen where a user would see it: an uncaught error in
+the page, or the page's console reporting a panic, a crash or a failed start. Nothing here looks
+at pixels.
 
 The browser is kept off the network: every host name but 127.0.0.1 resolves to nothing inside
 Chromium (the page asks for web fonts and an examples list on the internet).
@@ -16,6 +27,7 @@ Chromium (the page asks for web fonts and an examples list on the internet).
 from __future__ import annotations
 
 import base64
+import contextlib
 import re
 import shutil
 import signal
@@ -25,10 +37,12 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
+import pyarrow as pa
+import pyarrow.ipc
 import pytest
 from engine_scenarios import edited_default
 
@@ -56,15 +70,11 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
 ]
-# the viewer's active recording as base64 RRD bytes; null while it has none
-SAVE_RECORDING_JS = """() => {
-  let bytes;
-  try { bytes = window._handle.save_recording(); } catch (e) { return null; }
-  let s = "";
-  for (let i = 0; i < bytes.length; i += 0x8000)
-    s += String.fromCharCode.apply(null, bytes.subarray(i, i + 0x8000));
-  return btoa(s);
-}"""
+ARROW_IPC_CONTINUATION = b"\xff\xff\xff\xff"  # how every message of an Arrow IPC stream begins
+# what the page's console says when the viewer panics or cannot start
+CRASH_WORDS = re.compile(r"panic|crash|failed to start", re.IGNORECASE)
+
+Contents = tuple[dict[str, list[int]], set[str]]
 
 
 def _free_tcp_ports(n: int) -> list[int]:
@@ -78,22 +88,212 @@ def _free_tcp_ports(n: int) -> list[int]:
             s.close()
 
 
-def rrd_contents(path: Path) -> tuple[dict[str, list[int]], set[str]]:
-    """What a recording holds: {entity path: sorted steps of its rows on the `step` timeline},
-    and the set of entity paths with static data. Raises ValueError on a file without a
-    recording store (a viewer that has received nothing yet saves one)."""
-    from rerun.chunk import RrdReader
-
+def _contents(batches: Iterable[pa.RecordBatch]) -> Contents:
+    """What Rerun chunks as Arrow batches hold: {entity path: sorted steps of its rows on the
+    `step` timeline}, and the set of entity paths with static data."""
     steps: dict[str, set[int]] = defaultdict(set)
     static: set[str] = set()
-    for chunk in RrdReader(path).stream():
-        rb = chunk.to_record_batch()
+    for rb in batches:
         entity = rb.schema.metadata[b"rerun:entity_path"].decode()
         if ent.STEP in rb.schema.names:
             steps[entity].update(rb.column(ent.STEP).to_pylist())
         else:
             static.add(entity)
     return {e: sorted(s) for e, s in steps.items()}, static
+
+
+def rrd_contents(path: Path) -> tuple[Contents, str]:
+    """What the recording of an .rrd file holds (`_contents`), and its recording id."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    (recording,) = reader.recordings()
+    chunks = reader.stream(store=recording)
+    return _contents(c.to_record_batch() for c in chunks), recording.recording_id
+
+
+def _lz4_block(src: bytes) -> bytes:
+    """An LZ4 block decompressed (the LZ4 block format); ValueError or IndexError if it is
+    not one."""
+    out, i = bytearray(), 0
+    while True:
+        token = src[i]
+        i += 1
+        n_literals = token >> 4
+        if n_literals == 15:
+            while src[i] == 255:
+                n_literals += 255
+                i += 1
+            n_literals += src[i]
+            i += 1
+        if i + n_literals > len(src):
+            raise ValueError("literals past the end")
+        out += src[i : i + n_literals]
+        i += n_literals
+        if i == len(src):  # the last sequence has literals only
+            return bytes(out)
+        offset = src[i] | src[i + 1] << 8
+        i += 2
+        length = token & 15
+        if length == 15:
+            while src[i] == 255:
+                length += 255
+                i += 1
+            length += src[i]
+            i += 1
+        length += 4
+        if not 0 < offset <= len(out):
+            raise ValueError("match before the start")
+        start = len(out) - offset
+        if length <= offset:
+            out += out[start : start + length]
+        else:  # the match overlaps what it writes: its first `offset` bytes, repeated
+            out += (out[start:] * (length // offset + 1))[:length]
+
+
+def _varint(data: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = data[i]
+        i += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, i
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint too long")
+
+
+def _length_delimited(message: bytes) -> list[bytes]:
+    """The length-delimited field values of a protobuf message, read with the wire format alone
+    (no schema); ValueError or IndexError if the bytes are not a protobuf message."""
+    values, i = [], 0
+    while i < len(message):
+        key, i = _varint(message, i)
+        wire_type = key & 7
+        if key >> 3 == 0:
+            raise ValueError("field number 0")
+        if wire_type == 0:
+            _, i = _varint(message, i)
+        elif wire_type == 1:
+            i += 8
+        elif wire_type == 5:
+            i += 4
+        elif wire_type == 2:
+            n, i = _varint(message, i)
+            if i + n > len(message):
+                raise ValueError("field past the end")
+            values.append(message[i : i + n])
+            i += n
+        else:
+            raise ValueError(f"wire type {wire_type}")
+    if i != len(message):
+        raise ValueError("field past the end")
+    return values
+
+
+def _as_arrow(value: bytes) -> list[pa.RecordBatch] | None:
+    """The record batches of `value` if it is an Arrow IPC stream, as is or as an LZ4 block."""
+    candidates = [value]
+    with contextlib.suppress(ValueError, IndexError):
+        candidates.append(_lz4_block(value))
+    for data in candidates:
+        if data.startswith(ARROW_IPC_CONTINUATION):
+            with contextlib.suppress(pa.ArrowInvalid):
+                return list(pa.ipc.open_stream(data))
+    return None
+
+
+def _arrow_batches(message: bytes) -> list[pa.RecordBatch]:
+    """Every Arrow record batch in a protobuf message: in its length-delimited fields, at any
+    depth (a field that does not read as a message is a string or bytes)."""
+    batches = []
+    for value in _length_delimited(message):
+        found = _as_arrow(value)
+        if found is None:
+            with contextlib.suppress(ValueError, IndexError):
+                found = _arrow_batches(value)
+        batches += found or []
+    return batches
+
+
+def _grpc_web_messages(body: bytes) -> Iterator[bytes]:
+    """The messages of a gRPC-web response body: frames of a flag byte and a 4-byte big-endian
+    length; flag 0 is a message, 0x80 the trailers. A frame still arriving is left out."""
+    i = 0
+    while i + 5 <= len(body):
+        flag, n = body[i], int.from_bytes(body[i + 1 : i + 5], "big")
+        if i + 5 + n > len(body):
+            return
+        if flag == 0:
+            yield body[i + 5 : i + 5 + n]
+        i += 5 + n
+
+
+def wire_contents(bodies: Iterable[bytes], recording_id: str) -> Contents:
+    """What the gRPC-web response bodies carried of the recording `recording_id`
+    (`_contents`): the batches of every message that names it."""
+    rid = recording_id.encode()
+    return _contents(
+        rb
+        for body in bodies
+        for message in _grpc_web_messages(body)
+        if rid in message
+        for rb in _arrow_batches(message)
+        if b"rerun:entity_path" in (rb.schema.metadata or {})
+    )
+
+
+class GrpcWebCapture:
+    """The bodies of a page's POST responses from `origin`, as its browser received them, by
+    the Chrome DevTools Protocol: `Network.streamResourceContent` once the response's headers
+    are in (its `bufferedData`: the bytes until then), then the `data` of each
+    `Network.dataReceived` of the request."""
+
+    def __init__(self, page, origin: str) -> None:
+        self.origin = origin
+        self.posts: dict[str, str] = {}  # request id: URL
+        self.statuses: dict[str, int] = {}
+        self.failures: list[str] = []
+        self._buffered: dict[str, bytes] = {}
+        self._streamed: dict[str, bytearray] = defaultdict(bytearray)
+        self._cdp = page.context.new_cdp_session(page)
+        self._cdp.on("Network.requestWillBeSent", self._on_request)
+        self._cdp.on("Network.responseReceived", self._on_response)
+        self._cdp.on("Network.dataReceived", self._on_data)
+        self._cdp.on("Network.loadingFailed", self._on_failed)
+        self._cdp.send("Network.enable")
+
+    def bodies(self) -> list[bytes]:
+        return [self._buffered[r] + self._streamed[r] for r in self.posts if r in self._buffered]
+
+    def _on_request(self, event) -> None:
+        request = event["request"]
+        if request["method"] == "POST" and request["url"].startswith(self.origin + "/"):
+            self.posts[event["requestId"]] = request["url"]
+
+    def _on_response(self, event) -> None:
+        from playwright.sync_api import Error
+
+        rid = event["requestId"]
+        if rid not in self.posts:
+            return
+        self.statuses[rid] = event["response"]["status"]
+        try:
+            answer = self._cdp.send("Network.streamResourceContent", {"requestId": rid})
+        except Error as e:
+            self.failures.append(f"streamResourceContent: {e}")
+            return
+        # data streamed while this call was under way is in _streamed already: it comes after
+        self._buffered[rid] = base64.b64decode(answer["bufferedData"])
+
+    def _on_data(self, event) -> None:
+        if event["requestId"] in self.posts and event.get("data"):
+            self._streamed[event["requestId"]] += base64.b64decode(event["data"])
+
+    def _on_failed(self, event) -> None:
+        if event["requestId"] in self.posts:
+            self.failures.append(f"{self.posts[event['requestId']]}: {event['errorText']}")
 
 
 @pytest.fixture
@@ -154,32 +354,8 @@ def browser_page():
         shutil.rmtree(profile, ignore_errors=True)
 
 
-def _viewer_recording(page, into: Path) -> tuple[dict[str, list[int]], set[str]] | None:
-    """What the viewer holds now, or None while it holds no recording."""
-    b64 = page.evaluate(SAVE_RECORDING_JS)
-    if not b64:
-        return None
-    into.write_bytes(base64.b64decode(b64))
-    try:
-        return rrd_contents(into)
-    except ValueError:  # a store with nothing in it yet
-        return None
-
-
-def _difference(sent, seen, page) -> str:
-    """What the viewer lacks (or has too much of), and its panic message if it crashed."""
-    from playwright.sync_api import Error
-
-    try:
-        panic = page.evaluate(
-            "() => window._handle?.has_panicked() && window._handle.panic_message()"
-        )
-    except Error:  # the page itself is gone
-        panic = None
-    if panic:
-        return f"the viewer crashed: {panic}"
-    if seen is None:
-        return "the viewer holds no recording"
+def _difference(sent: Contents, seen: Contents) -> str:
+    """What the browser lacks (or has too much of)."""
     (s_steps, s_static), (v_steps, v_static) = sent, seen
     missing = sorted(set(s_steps) - set(v_steps)) + sorted(s_static - v_static)
     rows = {e: f"{len(v_steps[e])} of {len(s)} sent" for e, s in s_steps.items()
@@ -188,12 +364,10 @@ def _difference(sent, seen, page) -> str:
     return f"missing entities {missing}; rows differ {rows}; entities never sent {extra}"
 
 
-def test_the_served_viewer_in_a_browser_receives_every_entity_of_the_run(
-    served_run, browser_page, tmp_path
-):
+def test_the_served_viewer_in_a_browser_receives_every_entity_of_the_run(served_run, browser_page):
     url, sent_rrd, out = served_run
     assert f"flew T = {T_S}.000 s: {100 * T_S + 1}/{100 * T_S + 1} steps" in out, out
-    sent = rrd_contents(sent_rrd)
+    sent, recording_id = rrd_contents(sent_rrd)
     steps, static = sent
     # the run logged the names it is known by, over the whole flight
     all_steps = list(range(100 * T_S + 1))
@@ -206,21 +380,27 @@ def test_the_served_viewer_in_a_browser_receives_every_entity_of_the_run(
     assert "/" + ent.WAYPOINTS in static
 
     grpc = parse_qs(urlparse(url).query)["url"][0]  # rerun+http://127.0.0.1:PORT/relay
-    grpc_origin = "http://" + urlparse(grpc).netloc
-    streamed = []
+    capture = GrpcWebCapture(browser_page, "http://" + urlparse(grpc).netloc)
+    crashes: list[str] = []
+    browser_page.on("pageerror", lambda e: crashes.append(f"uncaught: {e}"))
     browser_page.on(
-        "response",
-        lambda r: (
-            streamed.append(r.status)
-            if r.url.startswith(grpc_origin + "/") and r.request.method == "POST"
+        "console",
+        lambda m: (
+            crashes.append(f"console: {m.text[:2000]}")
+            if m.type == "error" and CRASH_WORDS.search(m.text)
             else None
         ),
     )
     browser_page.goto(url, timeout=60_000)
-    browser_page.wait_for_function("() => window._handle !== undefined", timeout=90_000)
     seen, deadline = None, time.monotonic() + 120
-    while seen != sent and time.monotonic() < deadline:
+    while seen != sent and not crashes and time.monotonic() < deadline:
         browser_page.wait_for_timeout(2_000)
-        seen = _viewer_recording(browser_page, tmp_path / "seen.rrd")
-    assert 200 in streamed, f"the viewer never read {grpc} (POST answers: {streamed})"
-    assert seen == sent, _difference(sent, seen, browser_page)
+        seen = wire_contents(capture.bodies(), recording_id)
+    # the page checks the viewer for a panic once a second: give it time to take in the data
+    browser_page.wait_for_timeout(3_000)
+    assert not crashes, f"the viewer crashed: {crashes}"
+    assert capture.posts, f"the viewer never asked {grpc} for the stream"
+    assert seen == sent, (
+        f"{_difference(sent, seen)} (POSTs {list(capture.posts.values())}, answered "
+        f"{list(capture.statuses.values())}, failures {capture.failures})"
+    )
