@@ -41,10 +41,14 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
+import lz4.block
 import pyarrow as pa
 import pyarrow.ipc
 import pytest
 from engine_scenarios import edited_default
+from google.protobuf import empty_pb2
+from google.protobuf.message import DecodeError
+from google.protobuf.unknown_fields import UnknownFieldSet
 
 from gcs.viz import entities as ent
 
@@ -113,89 +117,24 @@ def rrd_contents(path: Path) -> tuple[Contents, str]:
 
 
 def _lz4_block(src: bytes) -> bytes:
-    """An LZ4 block decompressed (the LZ4 block format); ValueError or IndexError if it is
-    not one."""
-    out, i = bytearray(), 0
-    while True:
-        token = src[i]
-        i += 1
-        n_literals = token >> 4
-        if n_literals == 15:
-            while src[i] == 255:
-                n_literals += 255
-                i += 1
-            n_literals += src[i]
-            i += 1
-        if i + n_literals > len(src):
-            raise ValueError("literals past the end")
-        out += src[i : i + n_literals]
-        i += n_literals
-        if i == len(src):  # the last sequence has literals only
-            return bytes(out)
-        offset = src[i] | src[i + 1] << 8
-        i += 2
-        length = token & 15
-        if length == 15:
-            while src[i] == 255:
-                length += 255
-                i += 1
-            length += src[i]
-            i += 1
-        length += 4
-        if not 0 < offset <= len(out):
-            raise ValueError("match before the start")
-        start = len(out) - offset
-        if length <= offset:
-            out += out[start : start + length]
-        else:  # the match overlaps what it writes: its first `offset` bytes, repeated
-            out += (out[start:] * (length // offset + 1))[:length]
-
-
-def _varint(data: bytes, i: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = data[i]
-        i += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, i
-        shift += 7
-        if shift > 63:
-            raise ValueError("varint too long")
+    """An LZ4 block (no size header) decompressed by the lz4 package (mcap's dependency);
+    LZ4 expands at most 255-fold, which bounds the output."""
+    return lz4.block.decompress(src, uncompressed_size=255 * len(src) + 16)
 
 
 def _length_delimited(message: bytes) -> list[bytes]:
-    """The length-delimited field values of a protobuf message, read with the wire format alone
-    (no schema); ValueError or IndexError if the bytes are not a protobuf message."""
-    values, i = [], 0
-    while i < len(message):
-        key, i = _varint(message, i)
-        wire_type = key & 7
-        if key >> 3 == 0:
-            raise ValueError("field number 0")
-        if wire_type == 0:
-            _, i = _varint(message, i)
-        elif wire_type == 1:
-            i += 8
-        elif wire_type == 5:
-            i += 4
-        elif wire_type == 2:
-            n, i = _varint(message, i)
-            if i + n > len(message):
-                raise ValueError("field past the end")
-            values.append(message[i : i + n])
-            i += n
-        else:
-            raise ValueError(f"wire type {wire_type}")
-    if i != len(message):
-        raise ValueError("field past the end")
-    return values
+    """The length-delimited field values of a protobuf message read without its schema:
+    parsed as an empty message, every field is an unknown field (protobuf's public
+    `UnknownFieldSet`); DecodeError if the bytes are not a protobuf message."""
+    holder = empty_pb2.Empty()
+    holder.ParseFromString(message)
+    return [f.data for f in UnknownFieldSet(holder) if f.wire_type == 2]
 
 
 def _as_arrow(value: bytes) -> list[pa.RecordBatch] | None:
     """The record batches of `value` if it is an Arrow IPC stream, as is or as an LZ4 block."""
     candidates = [value]
-    with contextlib.suppress(ValueError, IndexError):
+    with contextlib.suppress(lz4.block.LZ4BlockError):
         candidates.append(_lz4_block(value))
     for data in candidates:
         if data.startswith(ARROW_IPC_CONTINUATION):
@@ -211,7 +150,7 @@ def _arrow_batches(message: bytes) -> list[pa.RecordBatch]:
     for value in _length_delimited(message):
         found = _as_arrow(value)
         if found is None:
-            with contextlib.suppress(ValueError, IndexError):
+            with contextlib.suppress(DecodeError):
                 found = _arrow_batches(value)
         batches += found or []
     return batches
