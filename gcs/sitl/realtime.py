@@ -57,11 +57,11 @@ RATE_WINDOW_S = 1.0  # the speed made is measured over this much wall time
 MIN_RATE_WINDOW_S = 0.2
 MIN_SPEEDUP = 1e-3
 #: speeding back up: on its clock for this long since the last change, idle this fraction of
-#: that time (waiting for frames or the clock) with nearly every step complete, the clock goes
-#: SPEED_UP_FACTOR faster, up to the speed-up asked
+#: that time (waiting for frames or the clock), with at most MAX_INCOMPLETE_TO_SPEED_UP of its
+#: steps missing a frame, the clock goes SPEED_UP_FACTOR faster, up to the speed-up asked
 SPEED_UP_AFTER_S = 3.0
 IDLE_TO_SPEED_UP = 0.3
-MAX_INCOMPLETE_TO_SPEED_UP = 0.05
+MAX_INCOMPLETE_TO_SPEED_UP = 0.2
 SPEED_UP_FACTOR = 1.25
 #: a speed-up it fell behind at is not tried again for a while: the ceiling is this fraction of
 #: it, lifted by SPEED_UP_FACTOR every CEILING_LIFT_S on time (the machine's load may go)
