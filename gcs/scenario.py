@@ -5,7 +5,7 @@ formation point, see `gcs.planning.trajectory`), the measurement graph, quadcopt
 gains, Δt, noise, safety limits, obstacles, the planning problem and the T* search. Every error
 names the file, the dotted key and the value, and says what would be valid; unknown keys are
 rejected by name. Adding a table (e.g. [sitl]) is one `_parse_*` function reading it through
-the root `_Table`, called from `_parse`, plus its field on `Scenario`.
+the root `TomlTable`, called from `_parse`, plus its field on `Scenario`.
 """
 
 from __future__ import annotations
@@ -188,7 +188,11 @@ def _show(value: object) -> str:
     return repr(value) if not isinstance(value, dict) else "{…}"
 
 
-class _Table:
+class TomlTable:
+    """A TOML table being read: typed getters that name the dotted key and the file in every
+    error, and a record of the keys used, so that an unknown key is refused. The scenario
+    parser and the swarm manifest (`gcs.sitl.manifest`) both read through it."""
+
     def __init__(self, data: dict[str, Any], key: str, source: str) -> None:
         self.data, self.key, self.source = data, key, source
         self._used: set[str] = set()
@@ -272,17 +276,17 @@ class _Table:
         arr.setflags(write=False)
         return arr
 
-    def table(self, name: str, required: bool = False) -> _Table:
+    def table(self, name: str, required: bool = False) -> TomlTable:
         value = self.get(name, _REQUIRED if required else {})
         if not isinstance(value, dict):
             raise self.error(name, value, "must be a table")
-        return _Table(value, self.dotted(name), self.source)
+        return TomlTable(value, self.dotted(name), self.source)
 
-    def tables(self, name: str, required: bool = False) -> list[_Table]:
+    def tables(self, name: str, required: bool = False) -> list[TomlTable]:
         value = self.get(name, _REQUIRED if required else [])
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
             raise self.error(name, value, f"must be an array of tables, written [[{name}]]")
-        return [_Table(v, f"{self.dotted(name)}[{k}]", self.source) for k, v in enumerate(value)]
+        return [TomlTable(v, f"{self.dotted(name)}[{k}]", self.source) for k, v in enumerate(value)]
 
     def finish(self) -> None:
         """Reject every key that no parser read, naming it and the valid keys."""
@@ -315,7 +319,7 @@ class _Agents:
     ref_xy_m: np.ndarray
 
 
-def _parse_agents(root: _Table) -> _Agents:
+def _parse_agents(root: TomlTable) -> _Agents:
     rows = root.tables("agents", required=True)
     if len(rows) < N_LEADERS:
         raise root.error("agents", f"{len(rows)} agents", "needs at least the 3 leaders")
@@ -339,7 +343,7 @@ def _parse_agents(root: _Table) -> _Agents:
     return _Agents(ids=ids, ref_xy_m=ref)
 
 
-def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
+def _parse_graph(root: TomlTable, agents: _Agents) -> MeasurementGraph:
     t = root.table("graph")
     n_nb = t.integer("n_neighbours", 3, low=1)
     raw = t.get("in_neighbours", "proximity")
@@ -347,7 +351,7 @@ def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
     if raw == "proximity":
         in_neighbours = None
     elif isinstance(raw, dict):
-        sets = _Table(raw, t.dotted("in_neighbours"), t.source)
+        sets = TomlTable(raw, t.dotted("in_neighbours"), t.source)
         in_neighbours = {}
         for key in raw:
             members = sets.get(key)
@@ -373,7 +377,7 @@ def _parse_graph(root: _Table, agents: _Agents) -> MeasurementGraph:
     return _build(t.source, "graph", lambda: build_graph(agents.ref_xy_m, in_neighbours, n_nb))
 
 
-def _parse_quad(root: _Table) -> QuadParams:
+def _parse_quad(root: TomlTable) -> QuadParams:
     t = root.table("quad")
     names = [f.name for f in fields(QuadParams) if f.init]
     values = {k: t.number(k, low=0.0) for k in names if t.has(k)}
@@ -397,7 +401,7 @@ def _hover_inputs(quad: QuadParams) -> str:
     )
 
 
-def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
+def _parse_control(root: TomlTable) -> tuple[OuterLoopGains, YawGains, bool]:
     t = root.table("control")
     outer_names = ("k1_jerk", "k2_acc", "k3_vel", "k4_pos")
     outer = {k: t.number(k, low=0.0) for k in outer_names if t.has(k)}
@@ -409,7 +413,7 @@ def _parse_control(root: _Table) -> tuple[OuterLoopGains, YawGains, bool]:
     return gains, yaw_gains, snap_ff
 
 
-def _parse_sensing(root: _Table) -> tuple[tuple[int, ...], NoiseSpec]:
+def _parse_sensing(root: TomlTable) -> tuple[tuple[int, ...], NoiseSpec]:
     t = root.table("sensing")
     orders = t.get("measured_orders", list(VALID_ORDERS))
     ok = isinstance(orders, list) and len(orders) > 0
@@ -432,7 +436,7 @@ def _parse_sensing(root: _Table) -> tuple[tuple[int, ...], NoiseSpec]:
     return tuple(orders), noise
 
 
-def _parse_filter(root: _Table) -> FilterSettings:
+def _parse_filter(root: TomlTable) -> FilterSettings:
     t = root.table("filter")
     kw: dict[str, Any] = {}
     for name in ("form", "discretisation"):
@@ -465,7 +469,7 @@ def default_settle_s(gains: OuterLoopGains, dt_s: float) -> float:
     return steps * dt_s
 
 
-def _parse_safety(root: _Table, quad: QuadParams, gains: OuterLoopGains,
+def _parse_safety(root: TomlTable, quad: QuadParams, gains: OuterLoopGains,
                   dt_s: float) -> SafetySpec:  # fmt: skip
     t = root.table("safety")
     settle = (
@@ -491,7 +495,7 @@ def _parse_safety(root: _Table, quad: QuadParams, gains: OuterLoopGains,
     return spec
 
 
-def _check_min_distance(root: _Table, agents: _Agents, safety: SafetySpec) -> None:
+def _check_min_distance(root: TomlTable, agents: _Agents, safety: SafetySpec) -> None:
     """d_min > 2(δ + ε): the reference configuration certifies no collision under Q = I."""
     ref = agents.ref_xy_m
     dist = np.linalg.norm(ref[:, None, :] - ref[None, :, :], axis=2)
@@ -508,7 +512,7 @@ def _check_min_distance(root: _Table, agents: _Agents, safety: SafetySpec) -> No
         )
 
 
-def _parse_obstacles(root: _Table) -> tuple[Obstacle, ...]:
+def _parse_obstacles(root: TomlTable) -> tuple[Obstacle, ...]:
     out: list[Obstacle] = []
     rows = root.tables("obstacles")
     if len(rows) > MAX_OBSTACLES:
@@ -542,7 +546,7 @@ def _parse_obstacles(root: _Table) -> tuple[Obstacle, ...]:
     return tuple(out)
 
 
-def _parse_planning(root: _Table, obstacles: tuple[Obstacle, ...]) -> PlanningSpec:
+def _parse_planning(root: TomlTable, obstacles: tuple[Obstacle, ...]) -> PlanningSpec:
     t = root.table("planning", required=True)
     lo, hi = t.vector("bounds_min_m", 3), t.vector("bounds_max_m", 3)
     if np.any(hi <= lo):
@@ -584,7 +588,7 @@ def _parse_planning(root: _Table, obstacles: tuple[Obstacle, ...]) -> PlanningSp
     return spec
 
 
-def _parse_tstar(root: _Table) -> TStarSpec:
+def _parse_tstar(root: TomlTable) -> TStarSpec:
     t = root.table("tstar")
     t_min = t.number("t_min_s", 10.0, low=0.0)
     t_max = t.number("t_max_s", 2000.0, low=0.0, high=MAX_TOTAL_TIME_S, why_high=_LONGEST)
@@ -600,7 +604,7 @@ def _parse_tstar(root: _Table) -> TStarSpec:
     return spec
 
 
-def _parse_sitl(root: _Table, agents: _Agents) -> SitlSpec:
+def _parse_sitl(root: TomlTable, agents: _Agents) -> SitlSpec:
     """`[sitl.link_faults]`: fault keys for every link, and `[sitl.link_faults.uplink.<id>]`
     tables for one vehicle's uplink (keys there replace the shared ones)."""
     t = root.table("sitl")
@@ -631,7 +635,7 @@ def _parse_sitl(root: _Table, agents: _Agents) -> SitlSpec:
 MAX_LATENCY_MS = 1000.0
 
 
-def _parse_latency(root: _Table) -> LatencySpec:
+def _parse_latency(root: TomlTable) -> LatencySpec:
     t = root.table("latency")
     high = dict(low=0.0, low_open=False, high=MAX_LATENCY_MS, why_high=" ms (gcs.scenario)")
     spec = LatencySpec(
@@ -653,7 +657,7 @@ def _parse_latency(root: _Table) -> LatencySpec:
     return spec
 
 
-def _parse_membership(root: _Table) -> MembershipSpec:
+def _parse_membership(root: TomlTable) -> MembershipSpec:
     t = root.table("membership")
     spec = MembershipSpec(
         loss_timeout_steps=t.integer(
@@ -673,7 +677,7 @@ def _parse_membership(root: _Table) -> MembershipSpec:
     return spec
 
 
-def _parse_faults(root: _Table, agents: _Agents, dt_s: float) -> tuple[PlannedFault, ...]:
+def _parse_faults(root: TomlTable, agents: _Agents, dt_s: float) -> tuple[PlannedFault, ...]:
     out: list[PlannedFault] = []
     for t in root.tables("faults"):
         kind = t.choice("kind", FAULT_KINDS)
@@ -723,7 +727,7 @@ def with_latency(sc: Scenario, spec: LatencySpec) -> Scenario:
     return parse_scenario(sc.text.rstrip("\n") + table, sc.source)
 
 
-def _parse(root: _Table, text: str) -> Scenario:
+def _parse(root: TomlTable, text: str) -> Scenario:
     seed = root.integer("seed", low=0)
     dt_s = root.number("dt_s", low=0.0)
     total = (
@@ -802,7 +806,7 @@ def parse_scenario(text: str, source: str) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    return _parse(_Table(data, "", source), text)
+    return _parse(TomlTable(data, "", source), text)
 
 
 DEFAULT_RESOURCE = "default.toml"

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gcs.errors import ScenarioError
-from gcs.scenario import Scenario, _Table
+from gcs.scenario import Scenario, TomlTable
 from mavwire.endpoint import Address
 
 CLOCKS = ("lockstep", "realtime")
@@ -139,7 +139,7 @@ def _can_bind(address: str) -> bool:
         s.close()
 
 
-def _address(t: _Table, name: str, default: object = ...) -> str:
+def _address(t: TomlTable, name: str, default: object = ...) -> str:
     value = t.string(name) if default is ... else t.string(name, default)
     try:
         ipaddress.IPv4Address(value)
@@ -156,7 +156,7 @@ def _address(t: _Table, name: str, default: object = ...) -> str:
     return value
 
 
-def _port(t: _Table, name: str, default: object = ...) -> int:
+def _port(t: TomlTable, name: str, default: object = ...) -> int:
     value = t.integer(name) if default is ... else t.integer(name, default)
     if not 1 <= value <= 65535:
         raise t.error(name, value, "must be a UDP port in 1..65535")
@@ -183,14 +183,14 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     except tomllib.TOMLDecodeError as exc:
         raise ManifestError(f"{path}: not valid TOML: {exc}") from None
     try:
-        return _parse(_Table(data, "", str(path)), path)
+        return _parse(TomlTable(data, "", str(path)), path)
     except ManifestError:
         raise
     except ScenarioError as exc:  # the table reader's one line, as a manifest error
         raise ManifestError(str(exc)) from None
 
 
-def _parse(root: _Table, path: Path) -> Manifest:
+def _parse(root: TomlTable, path: Path) -> Manifest:
     scen = root.string("scenario", "")
     scenario = None if not scen else (path.parent / scen)
     clock = root.choice("clock", CLOCKS, "lockstep")
@@ -207,7 +207,7 @@ def _parse(root: _Table, path: Path) -> Manifest:
     if not hosts:
         raise root.error("hosts", {}, 'must name at least one host: name = "ADDRESS"')
 
-    def host_of(t: _Table) -> str:
+    def host_of(t: TomlTable) -> str:
         name = t.string("host")
         if name not in hosts:
             raise t.error("host", name, f"must be one of [hosts]: {', '.join(sorted(hosts))}")
