@@ -102,8 +102,21 @@ def test_slow_settles_near_what_the_machine_makes_instead_of_crawling(monkeypatc
         assert clock.current_step() - 11_999 <= 25  # on its clock at the end
 
 
+def test_a_run_that_keeps_its_clock_is_left_alone(monkeypatch) -> None:
+    """On time and idle from the start, at the asked speed-up: nothing to do. (On a machine up
+    for 9 h, the never-set ceiling's lifts overflowed a float here and ended every run.)"""
+    now = FakeTime()
+    now.t = 40_000.0
+    monkeypatch.setattr("gcs.sitl.realtime.time.monotonic", now)
+    clock = RealTimeClock(10_000, 1.0, now)
+    over = Overrun("slow", 25, 0.01)
+    _fly(over, clock, now, lambda t: 3.0, 1_000)
+    assert over.events == [] and clock.speedup == 1.0
+
+
 def test_slow_speeds_back_up_when_the_load_goes_but_never_past_the_asked(monkeypatch) -> None:
     now = FakeTime()
+    now.t = 40_000.0  # a machine up for half a day: the ceiling's lifts once overflowed here
     monkeypatch.setattr("gcs.sitl.realtime.time.monotonic", now)
     clock = RealTimeClock(10_000, 2.0, now)
     over = Overrun("slow", 25, 0.01)

@@ -125,7 +125,7 @@ def _kill_last_child_when(pid_of_parent: int, n: int, flying) -> None:
     `flying()`. By start time (ticks of 10 ms), then pid: pid order alone breaks where pids
     wrap at pid_max."""
     deadline = time.monotonic() + 150
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and os.path.exists(f"/proc/{pid_of_parent}"):
         kids = _children_of(pid_of_parent)
         if len(kids) == n + 1 and flying():
             os.kill(_last_started(kids), signal.SIGKILL)
@@ -150,6 +150,7 @@ def _run_killing_vehicle_8(cmd: list[str], flying, timeout_s: float):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+        killer.join(timeout=10)  # never left running into the next test (it forks only alone)
     return proc, stdout, stderr
 
 
@@ -245,7 +246,7 @@ def _run_stopping(cmd: list[str], pick, stop_s: float, timeout_s: float):
 
     def stop_and_go() -> None:
         deadline = time.monotonic() + 150
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and proc.poll() is None:  # ends with the run
             kids = _children_of(proc.pid)
             victim = pick(kids) if len(kids) == 9 else None
             if victim is not None:
@@ -263,7 +264,7 @@ def _run_stopping(cmd: list[str], pick, stop_s: float, timeout_s: float):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-    t.join(timeout=5)
+        t.join(timeout=10)  # never left running into the next test (it forks only alone)
     return proc, stdout, stderr
 
 

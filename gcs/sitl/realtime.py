@@ -24,6 +24,7 @@ caught up; the steps not sent are counted as `sends_skipped`.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -145,7 +146,9 @@ class Overrun:
         if now - t0 < SPEED_UP_AFTER_S or k <= k0:
             return
         ceiling, since = self._ceiling
-        ceiling *= SPEED_UP_FACTOR ** ((now - since) // CEILING_LIFT_S)
+        if math.isfinite(ceiling):  # lifted with time on the clock, never past the asked
+            lifts = min((now - since) // CEILING_LIFT_S, 100.0)
+            ceiling *= SPEED_UP_FACTOR**lifts
         top = min(self.asked, ceiling)
         idle = (self.idle_s - idle0) / (now - t0)
         incomplete = (self.incomplete - incomplete0) / (k - k0)
