@@ -179,30 +179,41 @@ def test_one_percent_kernel_loss_matches_the_retransmits_and_incomplete_steps(ho
 @needs_netns
 @pytest.mark.timeout(600)
 def test_a_host_cut_off_longer_than_the_loss_timeout_is_lost_then_rejoins(hosts, tmp_path):
-    """hostB's link down for 8 s against the 5 s loss timeout, mid-run, then up: its followers
-    are reported lost, then taken back, and no process crashes."""
+    """hostB's link down for over 6 s against the 5 s loss timeout, mid-run, then up: its
+    followers are reported lost, then taken back, and no process crashes."""
     cut = {}
+
+    def steps_done(progress) -> int:
+        try:
+            return int(progress.read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return 0
 
     def cut_host_b(progress, fc) -> None:
         deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and fc.poll() is None:
-            try:
-                done = int(progress.read_text().split()[0])
-            except (OSError, ValueError, IndexError):
-                done = 0
-            if done >= 200:
-                break
+        while time.monotonic() < deadline and fc.poll() is None and steps_done(progress) < 200:
             time.sleep(0.1)
         assert fc.poll() is None, "the run ended before the cut"
+        at_cut = steps_done(progress)
         hosts.link("hostB", up=False)
         cut["at"] = time.monotonic()
         try:
-            time.sleep(8.0)
+            # down for at least 6 s, longer than the 5 s loss timeout, and until the fusion
+            # center has declared hostB lost: it then flies on with hostA alone, and fast, so a
+            # fixed 8 s cut could outlast the whole run on a quick machine
+            while fc.poll() is None and time.monotonic() < cut["at"] + 60:
+                if time.monotonic() - cut["at"] >= 6.0 and steps_done(progress) >= at_cut + 300:
+                    break
+                time.sleep(0.05)
         finally:
             hosts.link("hostB", up=True)
+            cut["back_while_flying"] = fc.poll() is None
+            cut["down_s"] = time.monotonic() - cut["at"]
 
-    status, summary, _out, veh, _ = _fly(hosts, tmp_path, 40.0, during=cut_host_b,
+    status, summary, _out, veh, _ = _fly(hosts, tmp_path, 100.0, during=cut_host_b,
                                          loss_timeout_s=5.0, exit_after_s=60.0)  # fmt: skip
+    assert cut["back_while_flying"], "the run ended before hostB's link came back"
+    assert cut["down_s"] > 5.0  # longer than the loss timeout
     assert status in (0, 1, 3), (tmp_path / "ground.err").read_text()
     run = summary["run"]
     assert run["steps_run"] == run["n_steps"]
