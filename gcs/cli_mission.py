@@ -141,7 +141,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _manifest_run(args: argparse.Namespace):
     """`mqs run --manifest M`: the manifest, once the options it decides were refused and its
     scenario, clock and speed-up put into ``args``."""
-    from gcs.sitl.manifest import load_manifest
+    from gcs.sitl.cli import apply_manifest
 
     decided = {
         "--clock": args.clock,
@@ -153,22 +153,11 @@ def _manifest_run(args: argparse.Namespace):
         "--no-latency-compensation": args.no_latency_compensation or None,
     }
     given = [flag for flag, value in decided.items() if value is not None]
-    if given:
-        raise MqsError(
-            f"{given[0]}: with --manifest every host reads the run's clock, timeouts and "
-            f"scenario from the manifest {args.manifest} (and [latency] from the scenario); "
-            "drop it"
-        )
-    manifest = load_manifest(args.manifest)
-    if manifest.scenario is not None:
-        if args.scenario is not None:
-            raise MqsError(
-                f"--scenario {args.scenario}: the manifest {args.manifest} names its scenario "
-                f"({manifest.scenario}); drop one of them"
-            )
-        args.scenario = str(manifest.scenario)
-    args.clock, args.speedup = manifest.clock, manifest.speedup
-    return manifest
+    return apply_manifest(
+        args,
+        given,
+        "gives every host the run's clock and timeouts, and its scenario (with its [latency])",
+    )
 
 
 def _shared_key(args: argparse.Namespace, manifest):

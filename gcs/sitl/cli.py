@@ -119,29 +119,39 @@ _PLACED = {
 }  # fmt: skip
 
 
+def apply_manifest(args: argparse.Namespace, given: list[str], why: str):
+    """The manifest of ``args.manifest``, once the options it decides (``given``: those the
+    user gave anyway) are refused with ``why`` it decides them; its scenario (unless it names
+    none), clock and speed-up are put into ``args``."""
+    from gcs.sitl.manifest import load_manifest
+
+    if given:
+        raise MqsError(f"{given[0]}: the manifest {args.manifest} {why}; drop it")
+    manifest = load_manifest(args.manifest)
+    if manifest.scenario is not None:
+        if args.scenario is not None:
+            raise MqsError(
+                f"--scenario {args.scenario}: the manifest {args.manifest} names its "
+                f"scenario ({manifest.scenario}); drop one of them"
+            )
+        args.scenario = str(manifest.scenario)
+    args.clock, args.speedup = manifest.clock, manifest.speedup
+    return manifest
+
+
 def resolve_placement(args: argparse.Namespace, role: str):
     """`mqs vehicle|gcs`: with ``--manifest``, the addresses, clock and timeouts it gives (and
     its scenario, unless it names none), refusing the options it decides; without, the
     options' defaults. The manifest (or None)."""
     manifest = None
     if args.manifest is not None:
-        from gcs.sitl.manifest import load_manifest
-
         given = [flag for name, flag in _PLACED[role].items() if getattr(args, name) is not None]
-        if given:
-            raise MqsError(
-                f"{given[0]}: the manifest {args.manifest} says where every process is and how "
-                "the run is clocked and timed, so that all hosts agree; drop it"
-            )
-        manifest = load_manifest(args.manifest)
-        if manifest.scenario is not None:
-            if args.scenario is not None:
-                raise MqsError(
-                    f"--scenario {args.scenario}: the manifest {args.manifest} names its "
-                    f"scenario ({manifest.scenario}); drop one of them"
-                )
-            args.scenario = str(manifest.scenario)
-        args.clock, args.speedup = manifest.clock, manifest.speedup
+        manifest = apply_manifest(
+            args,
+            given,
+            "says where every process is and how the run is clocked and timed, so "
+            "that all hosts agree",
+        )
     args.clock = args.clock or "lockstep"
     args.speedup = 1.0 if args.speedup is None else args.speedup
     return manifest
