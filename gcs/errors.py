@@ -2,8 +2,8 @@
 (`exit_status`: a `RunStopped` is 4, the run could not finish)."""
 
 import os
+import signal
 import sys
-import threading
 from types import FrameType
 
 
@@ -45,12 +45,14 @@ def raise_terminated(signum: int, frame: FrameType | None) -> None:
     """A signal handler: raise :class:`Terminated` in the main thread, unless the signal came
     inside llvmlite: numba's compiled-code cache is read and written through llvmlite's ctypes
     callbacks, where an exception is printed, dropped, and the process would not stop. Then
-    the signal is sent again 20 ms later, until it lands outside (llvmlite's Python code is
-    thin: a compile spends most of its time in numba's, where raising is fine)."""
+    the signal is taken again 20 ms later (on SIGALRM), until it lands outside (llvmlite's
+    Python code is thin: a compile spends most of its time in numba's, where raising is
+    fine)."""
     if _inside_llvmlite(frame):
-        timer = threading.Timer(0.02, os.kill, (os.getpid(), signum))
-        timer.daemon = True
-        timer.start()
+        # a timer signal, not a thread: starting a thread inside a handler can deadlock on
+        # threading's own lock when the handler interrupted the main thread holding it
+        signal.signal(signal.SIGALRM, lambda _alarm, later: raise_terminated(signum, later))
+        signal.setitimer(signal.ITIMER_REAL, 0.02)
         return
     raise Terminated(f"stopped by signal {signum}")
 
