@@ -15,18 +15,17 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import subprocess
 import sys
 
 import pytest
+from test_third_party_station import start_vehicle, stop
 
 from gcs.sitl.launcher import free_udp_ports
 
 pytestmark = pytest.mark.requires("mavsdk")
 
 SYSID = 6
-SPEEDUP = 5.0
 TAKEOFF_M = 2.5
 GOTO_NED_M = (3.0, -2.0, -4.0)  # north, east, down of home
 TOL_M = 0.05
@@ -62,29 +61,10 @@ async def until(subscription, pred, seconds: float, what: str):
     raise AssertionError(f"no {what} within {seconds} s; last: {last}")
 
 
-def start_vehicle(station_port: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "gcs", "vehicle", "--sysid", str(SYSID), "--standalone"]
-    cmd += ["--port", str(free_udp_ports(1)[0]), "--gcs", f"127.0.0.1:{station_port}"]
-    cmd += ["--no-signing", "--speedup", str(SPEEDUP)]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-def stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-
-
 @pytest.fixture
 def vehicle():
     port = free_udp_ports(1)[0]
-    proc = start_vehicle(port)
+    proc = start_vehicle(port, "--no-signing", sysid=SYSID)
     try:
         yield port, proc
     finally:

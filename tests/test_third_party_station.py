@@ -96,9 +96,11 @@ class Station:
         self.sock.close()
 
 
-def start_vehicle(station_port: int, *extra: str) -> subprocess.Popen:
+def start_vehicle(station_port: int, *extra: str, sysid: int = SYSID) -> subprocess.Popen:
+    """A standalone `mqs vehicle` talking to a station at `station_port` (the third-party
+    station tests share it)."""
     vehicle_port = free_udp_ports(1)[0]
-    cmd = [sys.executable, "-m", "gcs", "vehicle", "--sysid", str(SYSID), "--standalone"]
+    cmd = [sys.executable, "-m", "gcs", "vehicle", "--sysid", str(sysid), "--standalone"]
     cmd += ["--port", str(vehicle_port), "--gcs", f"127.0.0.1:{station_port}"]
     cmd += ["--speedup", str(SPEEDUP), *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -113,7 +115,7 @@ def stop(proc: subprocess.Popen) -> str:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=5)
-    return proc.stderr.read().decode() if proc.stderr else ""
+    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
 
 
 def is_hb(m, armed: bool, mode: int) -> bool:
